@@ -1,0 +1,1 @@
+"""Batched simulators behind one protocol (see :mod:`physics.protocol`)."""

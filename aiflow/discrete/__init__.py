@@ -1,0 +1,40 @@
+"""Discrete Active Inference: categorical generative models, state inference, expected free energy, plans.
+
+Pure functions (:mod:`.inference`, :mod:`.expected_free_energy`, :mod:`.planning`) and a thin module
+(:class:`CategoricalModel`, :class:`ActiveInferenceAgent`). Logs use ``ln(x + e^-16)`` (:func:`log_stable`).
+"""
+
+from .expected_free_energy import ambiguity, expected_free_energy, predicted_observations, risk
+from .inference import free_energy, infer_states, infer_states_fixed_point, log_likelihood
+from .maths import LOG_EPSILON, entropy_of_columns, log_stable
+from .model import ActiveInferenceAgent, CategoricalModel
+from .planning import (
+    bayesian_model_average,
+    enumerate_plans,
+    factor_sequences,
+    plan_posterior,
+    select_action,
+    sequence_marginals,
+)
+
+__all__ = [
+    "LOG_EPSILON",
+    "ActiveInferenceAgent",
+    "CategoricalModel",
+    "ambiguity",
+    "bayesian_model_average",
+    "entropy_of_columns",
+    "enumerate_plans",
+    "expected_free_energy",
+    "factor_sequences",
+    "free_energy",
+    "infer_states",
+    "infer_states_fixed_point",
+    "log_likelihood",
+    "log_stable",
+    "plan_posterior",
+    "predicted_observations",
+    "risk",
+    "select_action",
+    "sequence_marginals",
+]

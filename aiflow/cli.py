@@ -95,8 +95,15 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--seed", type=int, default=None)
     run.add_argument("--trials", type=int, default=None)
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/TASK)")
+    run.add_argument("--threads", type=int, default=1,
+                     help="torch CPU threads (default 1: control loops on small tensors lose to threading overhead)")
     run.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
-    args = parser.parse_args(argv)
+    # overrides may come before or after the flags: collect the leftovers of a first pass
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        if args.command != "run" or any(item.startswith("-") for item in extra):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args.overrides = [*args.overrides, *extra]
 
     if args.command == "list":
         entries = tasks.available()
@@ -110,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError as error:
         print(error.args[0], file=sys.stderr)
         return 2
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
     out = args.out or Path("runs") / args.task
     out.mkdir(parents=True, exist_ok=True)
     config = build_config(module, args.seed, args.trials, out, args.overrides)

@@ -1,8 +1,8 @@
 """The one protocol every batched simulator of ``physics/`` follows.
 
-Data-oriented split (as in Newton / Warp): a simulator owns its *model* (parameters that do not change during a
-rollout: masses, frictions, sizes, possibly randomised per world), is *reset* to one observed state, and *rolls
-out* a batch of K input sequences over T steps in one call.
+Data-oriented split (as in Newton / Warp): a simulator owns its *model* (parameters that do not change during
+a rollout: masses, frictions, sizes, possibly randomised per world), is *reset* to one observed state, and
+*rolls out* a batch of K input sequences over T steps in one call.
 
 Shapes: K worlds (samples), T steps, ``state_dim`` / ``control_dim`` as declared by the simulator.
 """
@@ -23,7 +23,8 @@ class Rollout:
     Attributes
     ----------
     states : TensorDict
-        batch_size ``(K, T)``; named entries such as ``"robot_pos"`` ``(K, T, 2)``. The state *after* each step.
+        batch_size ``(K, T)``; named entries such as ``"robot_pos"`` ``(K, T, 2)``. The state *after* each
+        step.
     contact_forces : torch.Tensor
         ``(K, T, C)`` magnitude of the contact force on each of C contact groups (e.g. obstacles) per step.
     """
@@ -42,7 +43,8 @@ class BatchedSimulator(Protocol):
     device: str
 
     def reset(self, state: TensorDict) -> None:
-        """Set every world to the observed ``state`` (batch_size ``()``: one state broadcast to all worlds)."""
+        """Set every world to the observed ``state`` (batch_size ``()``: one state broadcast to all
+        worlds)."""
         ...
 
     def rollout(self, controls: torch.Tensor) -> Rollout:

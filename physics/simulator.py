@@ -1,0 +1,336 @@
+"""Shared machinery of the Warp simulators: per-world parameters and their randomisation, reset, rollout,
+step, and the differentiable (``wp.Tape``) rollout wrapped as a ``torch.autograd.Function``.
+
+Data-oriented split (Newton / Warp style):
+
+* *model*: per-world parameters ``world_params`` ``(K, P)`` (masses, frictions, sizes; named by
+``param_names``,
+  viewable as a TensorDict through :attr:`WarpSimulator.params`) plus constants fixed at construction (time
+  step, gains, obstacles);
+* *state*: ``(K, D)`` rows laid out by ``state_layout`` (e.g. ``robot_pos`` 2, ``robot_vel`` 2);
+* *control*: ``(K, T, m)`` input sequences handed to :meth:`WarpSimulator.rollout`.
+
+Randomisation (``../shared/spec/mppi.md`` section 2): per world and per parameter,
+
+    relative uniform:  p_k = p_nominal (1 + a u_k),  u_k ~ U(-1, 1)        (masses, frictions; a = 0.3)
+    additive Gaussian: p_k = p_nominal + s z_k,      z_k ~ N(0, 1)         (sizes; s = 1-5 mm)
+
+re-drawn by :meth:`WarpSimulator.resample`. A "real world" is the same class built with ``num_worlds=1`` and
+``randomisation=None`` (nominal parameters), advanced with :meth:`WarpSimulator.step`.
+
+Subclasses provide the kernels: ``_launch_rollout`` (the fused kernel: the whole time loop in one launch, one
+thread per world, forward only) and ``_record_substep`` (one sub-step as differentiable launches, recorded on
+a tape by :meth:`WarpSimulator.rollout_differentiable`)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import torch
+import warp as wp
+from tensordict import TensorDict
+
+from physics.protocol import Rollout
+
+# Smallest size a Gaussian size perturbation may produce (m): keeps radii and half extents positive.
+MIN_SIZE = 1.0e-3
+
+
+@dataclass(frozen=True)
+class Randomisation:
+    """Per-world parameter noise: ``relative_uniform[name] = a`` draws ``p (1 + U(-a, a))`` (``0 <= a < 1``);
+    ``additive_gaussian[name] = s`` draws ``p + N(0, s^2)`` (clamped to at least ``MIN_SIZE``)."""
+
+    relative_uniform: Mapping[str, float] = field(default_factory=dict)
+    additive_gaussian: Mapping[str, float] = field(default_factory=dict)
+
+
+def _torch_device(device: str) -> torch.device:
+    return torch.device(str(wp.device_to_torch(device)))
+
+
+class WarpSimulator:
+    """Base of the batched Warp simulators (implements :class:`physics.protocol.BatchedSimulator`).
+
+    Parameters
+    ----------
+    num_worlds : int
+        K, the number of simulated worlds (one thread each).
+    nominal : Mapping[str, float]
+        nominal value of every name in ``param_names``.
+    randomisation : Randomisation | None
+        per-world noise; ``None`` keeps every world nominal.
+    dt : float
+        control period (s); each control step is integrated in ``substeps`` semi-implicit Euler sub-steps.
+    substeps : int
+        sub-steps per control step (penalty contact needs ``h = dt / substeps`` well below ``sqrt(m / k)``).
+    device : str
+        Warp device, e.g. ``"cpu"`` or ``"cuda:0"``; tensors live on the matching torch device.
+    seed : int
+        seed of the generator used by :meth:`resample`.
+    """
+
+    state_layout: ClassVar[tuple[tuple[str, int], ...]]
+    param_names: ClassVar[tuple[str, ...]]
+    num_contact_groups: ClassVar[int]
+    control_dim: int
+
+    def __init__(
+        self,
+        num_worlds: int,
+        nominal: Mapping[str, float],
+        randomisation: Randomisation | None,
+        dt: float,
+        substeps: int,
+        device: str,
+        seed: int,
+    ) -> None:
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ValueError(f"num_worlds must be a positive int, got {num_worlds!r}")
+        if not dt > 0.0:
+            raise ValueError(f"dt must be positive, got {dt!r}")
+        if not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f"substeps must be a positive int, got {substeps!r}")
+        missing = set(self.param_names) - set(nominal)
+        if missing:
+            raise ValueError(f"nominal is missing parameters {sorted(missing)}")
+        for name in self.param_names:
+            if not float(nominal[name]) >= 0.0:
+                raise ValueError(f"nominal {name} must be finite and non-negative, got {nominal[name]!r}")
+        if randomisation is not None:
+            for table in (randomisation.relative_uniform, randomisation.additive_gaussian):
+                for name, value in table.items():
+                    if name not in self.param_names:
+                        raise ValueError(
+                            f"randomisation names unknown parameter {name!r}; known {self.param_names}"
+                        )
+                    if (
+                        not 0.0
+                        <= float(value)
+                        < (1.0 if table is randomisation.relative_uniform else float("inf"))
+                    ):
+                        raise ValueError(f"randomisation of {name} must be in [0, 1) / >= 0, got {value!r}")
+        self.num_worlds = num_worlds
+        self.dt = float(dt)
+        self.substeps = substeps
+        self.device = str(wp.get_device(device))
+        self.torch_device = _torch_device(self.device)
+        self.randomisation = randomisation
+        self.nominal = torch.tensor(
+            [float(nominal[name]) for name in self.param_names], dtype=torch.float32, device=self.torch_device
+        )
+        self.world_params = self.nominal.expand(num_worlds, -1).contiguous()
+        self._generator = torch.Generator(device="cpu").manual_seed(seed)
+        self.state_dim = sum(size for _, size in self.state_layout)
+        self._initial = torch.zeros(num_worlds, self.state_dim, dtype=torch.float32, device=self.torch_device)
+        self._initial_wp = wp.from_torch(self._initial)
+        if randomisation is not None:
+            self.resample()
+
+    # ------------------------------------------------------------------ model
+    @property
+    def params(self) -> TensorDict:
+        """Per-world parameters as a TensorDict, batch ``(K,)``, entries ``(K,)`` (views of
+        ``world_params``)."""
+        return TensorDict(
+            {name: self.world_params[:, i] for i, name in enumerate(self.param_names)},
+            batch_size=(self.num_worlds,),
+        )
+
+    def resample(self) -> None:
+        """Draw new per-world parameters from the nominal ones and ``randomisation`` (module docstring)."""
+        params = self.nominal.expand(self.num_worlds, -1).clone().cpu()
+        if self.randomisation is not None:
+            for name, spread in self.randomisation.relative_uniform.items():
+                i = self.param_names.index(name)
+                u = torch.rand(self.num_worlds, generator=self._generator) * 2.0 - 1.0
+                params[:, i] = params[:, i] * (1.0 + float(spread) * u)
+            for name, std in self.randomisation.additive_gaussian.items():
+                i = self.param_names.index(name)
+                z = torch.randn(self.num_worlds, generator=self._generator)
+                params[:, i] = (params[:, i] + float(std) * z).clamp_min(MIN_SIZE)
+        self.world_params.copy_(params.to(self.torch_device))
+
+    # ------------------------------------------------------------------ state
+    def _pack(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        out, start = {}, 0
+        for name, size in self.state_layout:
+            out[name] = rows[..., start : start + size]
+            start += size
+        return out
+
+    def _unpack(self, state: TensorDict) -> torch.Tensor:
+        """``(D,)`` or ``(K, D)`` rows from a state TensorDict (missing velocities default to zero)."""
+        if not isinstance(state, TensorDict):
+            raise ValueError(f"state must be a TensorDict, got {type(state).__name__}")
+        batch = tuple(state.batch_size)
+        if batch not in ((), (self.num_worlds,)):
+            raise ValueError(f"state batch_size must be () or ({self.num_worlds},), got {batch}")
+        parts = []
+        for name, size in self.state_layout:
+            if name in state.keys():
+                value = state.get(name).to(device=self.torch_device, dtype=torch.float32)
+            elif name.endswith("_vel"):
+                value = torch.zeros(*batch, size, device=self.torch_device)
+            else:
+                raise ValueError(
+                    f"state is missing {name!r} (expected keys {[n for n, _ in self.state_layout]})"
+                )
+            if tuple(value.shape) != (*batch, size):
+                raise ValueError(
+                    f"state[{name!r}] must have shape {(*batch, size)}, got {tuple(value.shape)}"
+                )
+            parts.append(value)
+        rows = torch.cat(parts, dim=-1)
+        if not torch.isfinite(rows).all():
+            raise ValueError("state contains NaN or infinite values")
+        return rows
+
+    def reset(self, state: TensorDict) -> None:
+        """Set every world to the observed ``state`` (batch ``()``, broadcast to all K worlds; batch ``(K,)``
+        sets each world)."""
+        self._initial.copy_(self._unpack(state).expand(self.num_worlds, self.state_dim))
+
+    @property
+    def state(self) -> TensorDict:
+        """The current (reset or stepped) state: batch ``()`` for one world, ``(K,)`` otherwise."""
+        rows = self._initial[0] if self.num_worlds == 1 else self._initial
+        return TensorDict(self._pack(rows.clone()), batch_size=tuple(rows.shape[:-1]))
+
+    # --------------------------------------------------------------- rollouts
+    def _check_controls(self, controls: torch.Tensor) -> torch.Tensor:
+        if not isinstance(controls, torch.Tensor):
+            raise ValueError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
+        if (
+            controls.dim() != 3
+            or controls.shape[0] != self.num_worlds
+            or controls.shape[2] != self.control_dim
+        ):
+            raise ValueError(
+                f"controls must have shape (K={self.num_worlds}, T, m={self.control_dim}), "
+                f"got {tuple(controls.shape)}"
+            )
+        if controls.shape[1] < 1:
+            raise ValueError("controls must have a horizon T >= 1")
+        if not torch.isfinite(controls).all():
+            raise ValueError("controls contain NaN or infinite values")
+        return controls.detach().to(device=self.torch_device, dtype=torch.float32).contiguous()
+
+    def rollout(self, controls: torch.Tensor) -> Rollout:
+        """Roll out ``controls`` ``(K, T, m)`` from the reset state in one kernel launch (forward only).
+
+        Returns states (TensorDict batch ``(K, T)``, the state after each control step) and contact forces
+        ``(K, T, C)`` (per group, the sum over contacts of the contact force magnitude, averaged over
+        sub-steps).
+        """
+        controls = self._check_controls(controls)
+        k, horizon, _ = controls.shape
+        states = torch.empty(k, horizon, self.state_dim, device=self.torch_device)
+        contacts = torch.empty(k, horizon, self.num_contact_groups, device=self.torch_device)
+        self._launch_rollout(wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts), horizon)
+        return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
+
+    def step(self, control: torch.Tensor) -> TensorDict:
+        """Advance the worlds by one control step with ``control`` ``(m,)`` (one world) or ``(K, m)``, keep
+        the result as the new state and return it (batch ``()`` for one world, ``(K,)`` otherwise)."""
+        if not isinstance(control, torch.Tensor):
+            raise ValueError(f"control must be a torch.Tensor, got {type(control).__name__}")
+        if control.dim() == 1 and self.num_worlds == 1:
+            control = control[None]
+        if tuple(control.shape) != (self.num_worlds, self.control_dim):
+            raise ValueError(
+                f"control must have shape ({self.control_dim},) or ({self.num_worlds}, {self.control_dim}), "
+                f"got {tuple(control.shape)}"
+            )
+        result = self.rollout(control[:, None, :])
+        rows = torch.cat([result.states.get(name)[:, 0] for name, _ in self.state_layout], dim=-1)
+        self._initial.copy_(rows)
+        return self.state
+
+    def rollout_differentiable(
+        self, controls: torch.Tensor, world_params: torch.Tensor | None = None
+    ) -> Rollout:
+        """Roll out with one recorded launch per sub-step on a ``wp.Tape``; gradients of any scalar function
+        of the returned states and contact forces flow back to ``controls`` ``(K, T, m)`` and ``world_params``
+        ``(K, P)`` (default: this simulator's parameters, as a leaf without gradient).
+
+        Same equations and outputs as :meth:`rollout` (up to float rounding); slower (``2 T substeps``
+        launches).
+        """
+        if (
+            not isinstance(controls, torch.Tensor)
+            or controls.dim() != 3
+            or controls.shape[0] != self.num_worlds
+        ):
+            raise ValueError(f"controls must have shape (K={self.num_worlds}, T, m={self.control_dim})")
+        self._check_controls(controls)
+        if world_params is None:
+            world_params = self.world_params
+        if tuple(world_params.shape) != tuple(self.world_params.shape):
+            raise ValueError(f"world_params must have shape {tuple(self.world_params.shape)}")
+        if not torch.isfinite(world_params).all():
+            raise ValueError("world_params contain NaN or infinite values")
+        k, horizon, _ = controls.shape
+        substates, subcontacts = _TapeRollout.apply(self, controls, world_params)
+        s = self.substeps
+        states = substates[s::s].transpose(0, 1)
+        contacts = subcontacts.reshape(horizon, s, k, self.num_contact_groups).mean(dim=1).transpose(0, 1)
+        return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
+
+    # ------------------------------------------------------------ subclasses
+    def _launch_rollout(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int) -> None:
+        raise NotImplementedError
+
+    def _record_substep(
+        self,
+        j: int,
+        controls: wp.array,
+        params: wp.array,
+        substates: wp.array,
+        subcontacts: wp.array,
+    ) -> None:
+        """Launch sub-step ``j`` (control step ``j // substeps``): read ``substates[j]`` ``(K, D)``, write
+        ``substates[j + 1]`` and ``subcontacts[j]`` ``(K, C)``; only writes to fresh arrays (tape-safe)."""
+        raise NotImplementedError
+
+
+class _TapeRollout(torch.autograd.Function):
+    """``(controls (K, T, m), world_params (K, P)) -> (substates (T S + 1, K, D), subcontacts (T S, K, C))``.
+
+    Forward records every sub-step launch on a ``wp.Tape``; backward seeds the tape with the incoming
+    gradients and returns the adjoints of the controls and the parameters."""
+
+    @staticmethod
+    def forward(ctx, sim: WarpSimulator, controls: torch.Tensor, world_params: torch.Tensor):
+        k, horizon, _ = controls.shape
+        n = horizon * sim.substeps
+        controls_wp = wp.from_torch(controls.detach().float().contiguous().clone(), requires_grad=True)
+        params_wp = wp.from_torch(world_params.detach().float().contiguous().clone(), requires_grad=True)
+        substates = wp.zeros((n + 1, k, sim.state_dim), dtype=float, device=sim.device, requires_grad=True)
+        subcontacts = wp.zeros(
+            (n, k, sim.num_contact_groups), dtype=float, device=sim.device, requires_grad=True
+        )
+        wp.copy(substates, sim._initial_wp, count=k * sim.state_dim)
+        tape = wp.Tape()
+        with tape:
+            for j in range(n):
+                sim._record_substep(j, controls_wp, params_wp, substates, subcontacts)
+        ctx.tape = tape
+        ctx.arrays = (controls_wp, params_wp, substates, subcontacts)
+        return wp.to_torch(substates).clone(), wp.to_torch(subcontacts).clone()
+
+    @staticmethod
+    def backward(ctx, grad_substates: torch.Tensor, grad_subcontacts: torch.Tensor):
+        controls_wp, params_wp, substates, subcontacts = ctx.arrays
+        ctx.tape.backward(
+            grads={
+                substates: wp.from_torch(grad_substates.float().contiguous()),
+                subcontacts: wp.from_torch(grad_subcontacts.float().contiguous()),
+            }
+        )
+        grad_controls = wp.to_torch(controls_wp.grad).clone()
+        grad_params = wp.to_torch(params_wp.grad).clone()
+        ctx.tape.zero()
+        return None, grad_controls, grad_params

@@ -18,7 +18,8 @@ integration).
 
 Static obstacles come as two arrays shared by all worlds: circles ``(N_c, 3)`` rows ``[x, y, r]`` and boxes
 ``(N_b, 5)`` rows ``[x, y, yaw, h_x, h_y]`` (walls are long thin boxes); the kernels see boxes as
-:func:`box_table` rows ``[x, y, cos yaw, sin yaw, h_x, h_y]`` so no trigonometry is repeated per contact.
+:func:`box_table` rows ``[x, y, cos yaw, sin yaw, h_x, h_y, R]`` so no trigonometry is repeated per contact
+and far boxes are skipped by a bounding-circle test.
 """
 
 from __future__ import annotations
@@ -543,6 +544,17 @@ def box_vs_box(
 
 
 def box_table(boxes: torch.Tensor) -> torch.Tensor:
-    """``(N_b, 5)`` rows ``[x, y, yaw, h_x, h_y]`` -> ``(N_b, 6)`` rows ``[x, y, cos, sin, h_x, h_y]``."""
+    """``(N_b, 5)`` rows ``[x, y, yaw, h_x, h_y]`` -> ``(N_b, 7)`` rows ``[x, y, cos, sin, h_x, h_y, R]`` with
+    ``R = ||(h_x, h_y)||`` the bounding-circle radius (used by :func:`may_touch` to skip far boxes)."""
     yaw = boxes[:, 2:3]
-    return torch.cat([boxes[:, :2], torch.cos(yaw), torch.sin(yaw), boxes[:, 3:]], dim=1).contiguous()
+    bound = torch.linalg.vector_norm(boxes[:, 3:5], dim=1, keepdim=True)
+    return torch.cat([boxes[:, :2], torch.cos(yaw), torch.sin(yaw), boxes[:, 3:5], bound], dim=1).contiguous()
+
+
+@wp.func
+def may_touch(p: wp.vec2, radius: float, box_row: int, boxes: wp.array2d(dtype=float)) -> bool:
+    """Broad phase: can a disc of ``radius`` at ``p`` touch the bounding circle of :func:`box_table` row
+    ``box_row``? ``||p - c||^2 < (r + R)^2``."""
+    d = p - wp.vec2(boxes[box_row, 0], boxes[box_row, 1])
+    reach = radius + boxes[box_row, 6]
+    return wp.dot(d, d) < reach * reach

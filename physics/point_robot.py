@@ -26,12 +26,13 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from physics.contact import box_table, clip_norm, disc_vs_box, disc_vs_circle
+from physics.contact import box_table, clip_norm, disc_vs_box, disc_vs_circle, may_touch
 from physics.simulator import Randomisation, WarpSimulator
 
 MASS = wp.constant(0)
 RADIUS = wp.constant(1)
 FRICTION = wp.constant(2)
+
 
 #: Spec randomisation: +-30 % mass and friction, 3 mm Gaussian noise on the robot radius.
 DEFAULT_RANDOMISATION = Randomisation(
@@ -70,6 +71,8 @@ def _obstacle_wrench(
     if i < n_circles:
         return disc_vs_circle(q, qd, radius, inv_mass, 0.0, circles[i], c.stiffness, c.damping, friction, c.h)
     b = i - n_circles
+    if not may_touch(wp.vec2(q[0], q[1]), radius, b, boxes):
+        return wp.vec3(0.0, 0.0, 0.0), 0.0
     return disc_vs_box(
         q,
         qd,

@@ -145,3 +145,175 @@ def point_robot(
             contacts[:, t, 0] += contacts_t / substeps
         states[:, t, :2], states[:, t, 2:] = p, v
     return states, contacts
+
+
+def box_vertices(centre, yaw, half):
+    """(4, K, 2) vertices of boxes with centres (K, 2), yaws (K,), half extents (K, 2)."""
+    r = rot(yaw)
+    signs = [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)]
+    return [centre + apply(r, half * np.array(s)) for s in signs]
+
+
+def planar_push(
+    initial,
+    controls,
+    params,
+    circles,
+    boxes,
+    *,
+    shape,
+    drive,
+    dt,
+    substeps,
+    max_speed,
+    max_yaw_rate,
+    max_accel,
+    max_yaw_accel,
+    time_constant,
+    lateral_time_constant,
+    stiffness,
+    damping,
+    gravity=9.81,
+):
+    """initial (K, 12), controls (K, T, m), params (K, 8) in ``PlanarPush.param_names`` order.
+
+    ``shape`` in {"box", "sphere"}, ``drive`` in {"world", "body", "differential"}. Returns states (K, T, 12)
+    and contacts (K, T, 2).
+    """
+    k_worlds, horizon, _ = controls.shape
+    m_r, r_r, m_o, sx, sy, mu_g, mu_ro, mu_obs = (params[:, i].astype(np.float64) for i in range(8))
+    i_r = 0.5 * m_r * r_r**2
+    i_o = m_o * (sx**2 + sy**2) / 3.0 if shape == "box" else 0.4 * m_o * sx**2
+    half = np.stack([sx, sy], -1)
+    rho = np.sqrt(i_o / m_o)
+    h = dt / substeps
+    x = initial.astype(np.float64).copy()
+    rp, ryaw, rv, rw = x[:, 0:2], x[:, 2], x[:, 3:5], x[:, 5]
+    op, oyaw, ov, ow = x[:, 6:8], x[:, 8], x[:, 9:11], x[:, 11]
+    zeros1, zeros2 = np.zeros(k_worlds), np.zeros((k_worlds, 2))
+    states = np.zeros((k_worlds, horizon, 12))
+    contacts = np.zeros((k_worlds, horizon, 2))
+
+    def static(depth, normal, point, p, v, w, inv_m, inv_i, mu):
+        f, arm, _ = contact_force(
+            depth,
+            normal,
+            point,
+            p,
+            v,
+            w,
+            inv_m,
+            inv_i,
+            p,
+            zeros2,
+            zeros1,
+            0.0,
+            0.0,
+            stiffness,
+            damping,
+            mu,
+            h,
+        )
+        return f, cross(arm, f), np.linalg.norm(f, axis=-1)
+
+    for t in range(horizon):
+        u = controls[:, t].astype(np.float64)
+        if drive == "differential":
+            u = np.stack([u[:, 0], np.zeros(k_worlds), u[:, 1]], -1)
+        for _ in range(substeps):
+            f_r, tau_r, f_o, tau_o = zeros2.copy(), zeros1.copy(), zeros2.copy(), zeros1.copy()
+            # robot-object
+            if shape == "box":
+                depth, n = box_contact(rp, r_r, op, oyaw, half)
+            else:
+                depth, n = circle_contact(rp, r_r, op, sx)
+            f, arm_a, arm_b = contact_force(
+                depth,
+                n,
+                rp - n * r_r[:, None],
+                rp,
+                rv,
+                rw,
+                1 / m_r,
+                1 / i_r,
+                op,
+                ov,
+                ow,
+                1 / m_o,
+                1 / i_o,
+                stiffness,
+                damping,
+                mu_ro,
+                h,
+            )
+            f_r, tau_r = f_r + f, tau_r + cross(arm_a, f)
+            f_o, tau_o = f_o - f, tau_o - cross(arm_b, f)
+            mag_r, mag_o = zeros1.copy(), zeros1.copy()
+            # robot-obstacles
+            robot_hits = [circle_contact(rp, r_r, c[:2], c[2]) for c in circles]
+            robot_hits += [box_contact(rp, r_r, b[:2], b[2], b[3:5]) for b in boxes]
+            for depth, n in robot_hits:
+                f, tau, m = static(depth, n, rp - n * r_r[:, None], rp, rv, rw, 1 / m_r, 1 / i_r, mu_obs)
+                f_r, tau_r, mag_r = f_r + f, tau_r + tau, mag_r + m
+            # object-obstacles: (depth, normal on object, point)
+            hits = []
+            for c in circles:
+                centre = np.broadcast_to(c[:2], (k_worlds, 2))
+                if shape == "box":
+                    depth, n = box_contact(centre, np.full(k_worlds, c[2]), op, oyaw, half)
+                    hits.append((depth, -n, centre - n * c[2]))
+                else:
+                    depth, n = circle_contact(op, sx, c[:2], c[2])
+                    hits.append((depth, n, op - n * sx[:, None]))
+            for b in boxes:
+                if shape == "box":
+                    for v in box_vertices(op, oyaw, half):
+                        depth, n = vertex_depth(v, b[:2], b[2], b[3:5])
+                        hits.append((depth, n, v))
+                    bc = np.broadcast_to(b[:2], (k_worlds, 2))
+                    for v in box_vertices(
+                        bc, np.full(k_worlds, b[2]), np.broadcast_to(b[3:5], (k_worlds, 2))
+                    ):
+                        depth, n = vertex_depth(v, op, oyaw, half)
+                        hits.append((depth, -n, v))
+                else:
+                    depth, n = box_contact(op, sx, b[:2], b[2], b[3:5])
+                    hits.append((depth, n, op - n * sx[:, None]))
+            for depth, n, point in hits:
+                f, tau, m = static(depth, n, point, op, ov, ow, 1 / m_o, 1 / i_o, mu_obs)
+                f_o, tau_o, mag_o = f_o + f, tau_o + tau, mag_o + m
+            # robot drive
+            v_cmd = clip_norm(u[:, :2], max_speed)
+            r = rot(ryaw)
+            if drive != "world":
+                v_cmd = apply(r, v_cmd)
+            accel = clip_norm((v_cmd - rv) / time_constant, max_accel)
+            if drive == "differential":
+                error = apply(np.swapaxes(r, -1, -2), v_cmd - rv)
+                body = np.stack(
+                    [
+                        np.clip(error[:, 0] / time_constant, -max_accel, max_accel),
+                        error[:, 1] / lateral_time_constant,
+                    ],
+                    -1,
+                )
+                accel = apply(r, body)
+            alpha = np.clip(
+                (np.clip(u[:, 2], -max_yaw_rate, max_yaw_rate) - rw) / time_constant,
+                -max_yaw_accel,
+                max_yaw_accel,
+            )
+            rv = rv + h * (accel + f_r / m_r[:, None])
+            rw = rw + h * (alpha + tau_r / i_r)
+            rp, ryaw = rp + h * rv, ryaw + h * rw
+            ov_free, ow_free = ov + h * f_o / m_o[:, None], ow + h * tau_o / i_o
+            speed = np.sqrt(np.sum(ov_free**2, -1) + (rho * ow_free) ** 2)
+            scale = 1.0 - np.minimum(mu_g * gravity * h, speed) / np.maximum(speed, 1e-300)
+            ov, ow = ov_free * scale[:, None], ow_free * scale
+            op, oyaw = op + h * ov, oyaw + h * ow
+            contacts[:, t, 0] += mag_r / substeps
+            contacts[:, t, 1] += mag_o / substeps
+        states[:, t] = np.concatenate(
+            [rp, ryaw[:, None], rv, rw[:, None], op, oyaw[:, None], ov, ow[:, None]], -1
+        )
+    return states, contacts

@@ -6,15 +6,19 @@ points from the other shape towards the body the force acts on.
 
 Penalty contact with Coulomb friction (force on body A at one contact, ``n`` the normal, ``t = perp(n)``):
 
-    f_n = max(k * depth - c * (v_rel . n), 0)              if depth > 0, else 0
-    f_t = clamp(-(v_rel . t) / (w_t * h), -mu f_n, mu f_n)
-    F   = f_n n + f_t t
+    k_eff = min(k, m_n / (2 h^2)),  c_eff = min(c, m_n / (4 h))           (m_n = 1 / w_n)
+    f_n   = max(k_eff * depth - c_eff * (v_rel . n), 0)   if depth > 0, else 0
+    f_t   = clamp(-(v_rel . t) / (2 w_t h), -mu f_n, mu f_n)
+    F     = f_n n + f_t t
 
 ``v_rel`` is the velocity of A's contact point minus B's, ``k`` the stiffness, ``c`` the damping, ``mu`` the
-friction coefficient, ``h`` the integration sub-step and ``w_t = 1/m_A + (r_A x t)^2 / I_A + (same for B)``
-the inverse effective mass along ``t``. The friction force is the Coulomb force, capped by the force that
-would stop the tangential slip within one sub-step (so sticking contacts do not oscillate under explicit
-integration).
+friction coefficient, ``h`` the integration sub-step and ``w_d = 1/m_A + (r_A x d)^2 / I_A + (same for B)``
+the inverse effective mass of the contact along direction ``d`` (``n`` or ``t``). Explicit (semi-implicit
+Euler) integration is stable only while ``k h^2 / m_n`` and ``c h / m_n`` stay small, which a light body hit
+at a corner (large ``(r x n)^2 / I``) can violate; the caps keep every contact stable (they soften the
+contacts of light bodies, e.g. a 1 kg box at h = 10 ms: k_eff ~ 2000 N/m per corner). The friction force
+is the Coulomb force, capped by the force that removes half of the tangential slip in one sub-step, so
+sticking contacts (several on one body included) do not oscillate.
 
 Static obstacles come as two arrays shared by all worlds: circles ``(N_c, 3)`` rows ``[x, y, r]`` and boxes
 ``(N_b, 5)`` rows ``[x, y, yaw, h_x, h_y]`` (walls are long thin boxes); the kernels see boxes as
@@ -26,6 +30,15 @@ from __future__ import annotations
 
 import torch
 import warp as wp
+
+# Explicit-integration stability caps, relative to a contact's effective mass m_n = 1 / w_n (see the module
+# docstring): stiffness k <= SPRING_CAP m_n / h^2 (omega h <= 0.7), damping c <= DAMPING_CAP m_n / h, and
+# the friction that stops a sticking contact removes STICK_GAIN of the slip per sub-step (several simultaneous
+# contacts on one body then cannot overshoot and reverse the slip). Chosen so that a light box squeezed
+# between the robot and an obstacle (three stiff contacts at once) stays stable at h = 10 ms.
+SPRING_CAP = wp.constant(0.5)
+DAMPING_CAP = wp.constant(0.25)
+STICK_GAIN = wp.constant(0.5)
 
 # Smallest squared distance used under a square root: keeps sqrt and its adjoint finite at coincident points.
 _TINY = 1.0e-18
@@ -111,32 +124,11 @@ def disc_box_contact(p: wp.vec2, radius: float, box_pos: wp.vec2, box_rot: wp.ve
 
 
 @wp.func
-def point_box_contact(v: wp.vec2, box_pos: wp.vec2, box_rot: wp.vec2, half: wp.vec2):
-    """A point (a box vertex) against an oriented box: depth to the nearest face and its outward normal.
-
-    ``depth = min(h_x - |q_x|, h_y - |q_y|)`` with ``q`` the point in the box frame; ``depth <= 0`` when
-    outside. Returns ``(depth, normal)`` in the world frame (box -> point)."""
-    q = unrotate_by(v - box_pos, box_rot)
-    gap_x = half[0] - wp.abs(q[0])
-    gap_y = half[1] - wp.abs(q[1])
-    depth = wp.min(gap_x, gap_y)
-    normal = wp.vec2(0.0, wp.where(q[1] >= 0.0, 1.0, -1.0))
-    if gap_x < gap_y:
-        normal = wp.vec2(wp.where(q[0] >= 0.0, 1.0, -1.0), 0.0)
-    return depth, rotate_by(normal, box_rot)
-
-
-@wp.func
-def box_vertex(box_pos: wp.vec2, box_rot: wp.vec2, half: wp.vec2, sx: float, sy: float) -> wp.vec2:
-    """Vertex ``box_pos + R(yaw) (s_x h_x, s_y h_y)`` of an oriented box, ``s_x, s_y`` in ``{-1, 1}``."""
-    return box_pos + rotate_by(wp.vec2(sx * half[0], sy * half[1]), box_rot)
-
-
-@wp.func
 def penalty_force(
     depth: float,
     normal: wp.vec2,
     v_rel: wp.vec2,
+    inv_mass_normal: float,
     inv_mass_tangent: float,
     stiffness: float,
     damping: float,
@@ -144,16 +136,18 @@ def penalty_force(
     h: float,
 ) -> wp.vec2:
     """Penalty contact force on body A (module docstring): spring-damper normal force and capped Coulomb
-    friction.
+    friction, with the stiffness and damping capped by the contact's effective mass for explicit stability.
 
     Zero when ``depth <= 0``.
     """
+    k = wp.min(stiffness, SPRING_CAP / (inv_mass_normal * h * h))
+    c = wp.min(damping, DAMPING_CAP / (inv_mass_normal * h))
     vn = wp.dot(v_rel, normal)
-    fn = wp.where(depth > 0.0, wp.max(stiffness * depth - damping * vn, 0.0), 0.0)
+    fn = wp.where(depth > 0.0, wp.max(k * depth - c * vn, 0.0), 0.0)
     tangent = wp.vec2(-normal[1], normal[0])
     vt = wp.dot(v_rel, tangent)
     limit = friction * fn
-    ft = wp.clamp(-vt / (inv_mass_tangent * h), -limit, limit)
+    ft = wp.clamp(-STICK_GAIN * vt / (inv_mass_tangent * h), -limit, limit)
     return normal * fn + tangent * ft
 
 
@@ -193,10 +187,15 @@ def pair_contact(
     v_a = wp.vec2(qd_a[0], qd_a[1]) + spin_velocity(qd_a[2], arm_a)
     v_b = wp.vec2(qd_b[0], qd_b[1]) + spin_velocity(qd_b[2], arm_b)
     tangent = wp.vec2(-normal[1], normal[0])
+    inv_mass_normal = inverse_mass_along(normal, arm_a, inv_mass_a, inv_inertia_a) + inverse_mass_along(
+        normal, arm_b, inv_mass_b, inv_inertia_b
+    )
     inv_mass_tangent = inverse_mass_along(tangent, arm_a, inv_mass_a, inv_inertia_a) + inverse_mass_along(
         tangent, arm_b, inv_mass_b, inv_inertia_b
     )
-    f = penalty_force(depth, normal, v_a - v_b, inv_mass_tangent, stiffness, damping, friction, h)
+    f = penalty_force(
+        depth, normal, v_a - v_b, inv_mass_normal, inv_mass_tangent, stiffness, damping, friction, h
+    )
     wrench_a = wp.vec3(f[0], f[1], cross2(arm_a, f))
     wrench_b = wp.vec3(-f[0], -f[1], -cross2(arm_b, f))
     return wrench_a, wrench_b, wp.length(f)
@@ -323,55 +322,81 @@ def box_vs_circle(
 
 
 @wp.func
-def box_vertex_in_box(
-    q: wp.vec3,
-    rot: wp.vec2,
-    qd: wp.vec3,
-    half: wp.vec2,
-    inv_mass: float,
-    inv_inertia: float,
-    box_pos: wp.vec2,
-    box_rot: wp.vec2,
-    box_half: wp.vec2,
-    sx: float,
-    sy: float,
-    stiffness: float,
-    damping: float,
-    friction: float,
-    h: float,
-):
-    """Contact of the moving box's vertex ``(s_x, s_y)`` with a static box: (wrench, |F|) on the mover."""
-    vertex = box_vertex(wp.vec2(q[0], q[1]), rot, half, sx, sy)
-    depth, normal = point_box_contact(vertex, box_pos, box_rot, box_half)
-    return static_contact(
-        depth, normal, vertex, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
-    )
+def perp(v: wp.vec2) -> wp.vec2:
+    """``v`` turned by +90 degrees: ``(-v_y, v_x)``."""
+    return wp.vec2(-v[1], v[0])
 
 
 @wp.func
-def static_vertex_in_box(
-    q: wp.vec3,
-    rot: wp.vec2,
-    qd: wp.vec3,
-    half: wp.vec2,
-    inv_mass: float,
-    inv_inertia: float,
-    box_pos: wp.vec2,
-    box_rot: wp.vec2,
-    box_half: wp.vec2,
-    sx: float,
-    sy: float,
-    stiffness: float,
-    damping: float,
-    friction: float,
-    h: float,
+def box_overlap(axis: wp.vec2, d: wp.vec2, rot_a: wp.vec2, half_a: wp.vec2, rot_b: wp.vec2, half_b: wp.vec2):
+    """Separating-axis overlap of two oriented boxes along ``axis`` (``d`` joins their centres):
+    ``sum over boxes of (h_x |u_x . axis| + h_y |u_y . axis|) - |d . axis|`` (positive: overlapping)."""
+    ra = half_a[0] * wp.abs(wp.dot(rot_a, axis)) + half_a[1] * wp.abs(wp.dot(perp(rot_a), axis))
+    rb = half_b[0] * wp.abs(wp.dot(rot_b, axis)) + half_b[1] * wp.abs(wp.dot(perp(rot_b), axis))
+    return ra + rb - wp.abs(wp.dot(d, axis))
+
+
+@wp.func
+def box_manifold(
+    ref_pos: wp.vec2,
+    ref_rot: wp.vec2,
+    ref_half: wp.vec2,
+    ref_axis: int,
+    inc_pos: wp.vec2,
+    inc_rot: wp.vec2,
+    inc_half: wp.vec2,
 ):
-    """Contact of the static box's vertex ``(s_x, s_y)`` with the moving box: (wrench, |F|) on the mover."""
-    vertex = box_vertex(box_pos, box_rot, box_half, sx, sy)
-    depth, normal = point_box_contact(vertex, wp.vec2(q[0], q[1]), rot, half)
-    return static_contact(
-        depth, -normal, vertex, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
-    )
+    """Contact manifold of a reference box face against the incident box (Sutherland-Hodgman clipping).
+
+    The reference face is the face of the reference box along its axis ``ref_axis`` (0: x, 1: y) that faces
+    the incident box, with outward normal ``n``; the incident face is the incident box's face most
+    anti-parallel to ``n``. Its edge is clipped to the reference face's lateral extent; each clipped end
+    ``v`` with separation ``s = (v - p_ref) . n - h_ref < 0`` is a contact of depth ``-s`` at ``v``.
+    Returns ``(n, depth_1, point_1, depth_2, point_2)`` (a depth ``<= 0`` means no contact there).
+    """
+    u = ref_rot
+    hn = ref_half[0]
+    ht = ref_half[1]
+    if ref_axis == 1:
+        u = perp(ref_rot)
+        hn = ref_half[1]
+        ht = ref_half[0]
+    sign = wp.where(wp.dot(inc_pos - ref_pos, u) >= 0.0, 1.0, -1.0)
+    n = u * sign
+    t = perp(n)
+    i0 = inc_rot
+    i1 = perp(inc_rot)
+    d0 = wp.dot(i0, n)
+    d1 = wp.dot(i1, n)
+    face = i1 * wp.where(d1 >= 0.0, -1.0, 1.0)
+    edge = i0 * inc_half[0]
+    centre = inc_pos + face * inc_half[1]
+    if wp.abs(d0) > wp.abs(d1):
+        face = i0 * wp.where(d0 >= 0.0, -1.0, 1.0)
+        edge = i1 * inc_half[1]
+        centre = inc_pos + face * inc_half[0]
+    v1 = centre + edge
+    v2 = centre - edge
+    s1 = wp.dot(v1 - ref_pos, t)
+    s2 = wp.dot(v2 - ref_pos, t)
+    ds = s2 - s1
+    lo = float(0.0)  # noqa: UP018 (a Warp dynamic variable, not a constant)
+    hi = float(1.0)  # noqa: UP018
+    if wp.abs(ds) > 1.0e-9:
+        la = (-ht - s1) / ds
+        lb = (ht - s1) / ds
+        lo = wp.max(0.0, wp.min(la, lb))
+        hi = wp.min(1.0, wp.max(la, lb))
+    elif wp.abs(s1) > ht:
+        hi = -1.0
+    p1 = v1 + (v2 - v1) * lo
+    p2 = v1 + (v2 - v1) * hi
+    depth1 = hn - wp.dot(p1 - ref_pos, n)
+    depth2 = hn - wp.dot(p2 - ref_pos, n)
+    if lo > hi:
+        depth1 = -1.0
+        depth2 = -1.0
+    return n, depth1, p1, depth2, p2
 
 
 @wp.func
@@ -390,156 +415,47 @@ def box_vs_box(
     friction: float,
     h: float,
 ):
-    """Wrench and force magnitude on a moving box from a static box: vertex-in-box penalty contacts both ways.
+    """Wrench and force magnitude on a moving box (pose ``q``, ``rot``, ``half``) from a static box.
 
-    Each of the 8 vertices (4 of each box) that lies inside the other box is a contact with the depth and
-    outward normal of the nearest face (:func:`point_box_contact`). This is exact for the shallow penetrations
-    a stiff penalty keeps; two boxes crossing with no vertex inside (deep penetration) are not detected. A
-    bounding-circle test skips the vertex tests for boxes far apart."""
+    Separating axes: the four face normals of the two boxes (:func:`box_overlap`); no contact if any overlap
+    is ``<= 0``. Otherwise the axis of least overlap gives the contact normal and the reference face (the
+    static box's axis is preferred unless the moving box's overlap is clearly smaller, 0.95 x - 0.5 mm, so the
+    normal does not flicker between parallel faces), and :func:`box_manifold` gives up to two contact points
+    sharing that normal.
+    """
     wrench = wp.vec3(0.0, 0.0, 0.0)
     magnitude = float(0.0)  # noqa: UP018 (a Warp dynamic variable, not a constant)
-    bound_depth, bound_normal = disc_box_contact(
-        wp.vec2(q[0], q[1]), wp.length(half), box_pos, box_rot, box_half
-    )
-    if bound_depth > 0.0:
-        w0, m0 = box_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            1.0,
-            1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w1, m1 = box_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            -1.0,
-            1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w2, m2 = box_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            -1.0,
-            -1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w3, m3 = box_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            1.0,
-            -1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w4, m4 = static_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            1.0,
-            1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w5, m5 = static_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            -1.0,
-            1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w6, m6 = static_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            -1.0,
-            -1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        w7, m7 = static_vertex_in_box(
-            q,
-            rot,
-            qd,
-            half,
-            inv_mass,
-            inv_inertia,
-            box_pos,
-            box_rot,
-            box_half,
-            1.0,
-            -1.0,
-            stiffness,
-            damping,
-            friction,
-            h,
-        )
-        wrench = w0 + w1 + w2 + w3 + w4 + w5 + w6 + w7
-        magnitude = m0 + m1 + m2 + m3 + m4 + m5 + m6 + m7
+    p = wp.vec2(q[0], q[1])
+    d = p - box_pos
+    overlap_a0 = box_overlap(rot, d, rot, half, box_rot, box_half)
+    overlap_a1 = box_overlap(perp(rot), d, rot, half, box_rot, box_half)
+    overlap_b0 = box_overlap(box_rot, d, rot, half, box_rot, box_half)
+    overlap_b1 = box_overlap(perp(box_rot), d, rot, half, box_rot, box_half)
+    if wp.min(wp.min(overlap_a0, overlap_a1), wp.min(overlap_b0, overlap_b1)) > 0.0:
+        overlap_a = wp.min(overlap_a0, overlap_a1)
+        overlap_b = wp.min(overlap_b0, overlap_b1)
+        if overlap_a < 0.95 * overlap_b - 0.0005:
+            axis = wp.where(overlap_a0 <= overlap_a1, 0, 1)
+            n, depth1, p1, depth2, p2 = box_manifold(p, rot, half, axis, box_pos, box_rot, box_half)
+            w1, m1 = static_contact(
+                depth1, -n, p1, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
+            )
+            w2, m2 = static_contact(
+                depth2, -n, p2, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
+            )
+            wrench = w1 + w2
+            magnitude = m1 + m2
+        else:
+            axis = wp.where(overlap_b0 <= overlap_b1, 0, 1)
+            n, depth1, p1, depth2, p2 = box_manifold(box_pos, box_rot, box_half, axis, p, rot, half)
+            w1, m1 = static_contact(
+                depth1, n, p1, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
+            )
+            w2, m2 = static_contact(
+                depth2, n, p2, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
+            )
+            wrench = w1 + w2
+            magnitude = m1 + m2
     return wrench, magnitude
 
 

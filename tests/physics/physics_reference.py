@@ -57,32 +57,24 @@ def box_contact(p, radius, centre, yaw, half):
     return depth, apply(r, normal)
 
 
-def vertex_depth(v, centre, yaw, half):
-    """Depth (to the nearest face) and outward normal of points v (K, 2) inside boxes."""
-    r = rot(np.broadcast_to(yaw, v.shape[:1]))
-    q = apply(np.swapaxes(r, -1, -2), v - centre)
-    gap = half - np.abs(q)
-    x_face = gap[:, 0] < gap[:, 1]
-    normal = np.where(
-        x_face[:, None],
-        np.stack([np.where(q[:, 0] >= 0, 1.0, -1.0), np.zeros(len(q))], -1),
-        np.stack([np.zeros(len(q)), np.where(q[:, 1] >= 0, 1.0, -1.0)], -1),
-    )
-    return np.minimum(gap[:, 0], gap[:, 1]), apply(r, normal)
-
-
 def contact_force(depth, normal, point, pa, va, wa, inv_ma, inv_ia, pb, vb, wb, inv_mb, inv_ib, k, c, mu, h):
-    """Penalty normal force + capped Coulomb friction on body A; returns (F (K, 2), arm_a, arm_b)."""
+    """Penalty normal force + capped Coulomb friction on body A, stiffness and damping capped by the
+    effective mass (k <= m_n / (2 h^2), c <= m_n / (4 h)), half the slip removed when sticking.
+
+    Returns (F, arm_a, arm_b)."""
     arm_a, arm_b = point - pa, point - pb
     vel_a = va + wa[:, None] * np.stack([-arm_a[:, 1], arm_a[:, 0]], -1)
     vel_b = vb + wb[:, None] * np.stack([-arm_b[:, 1], arm_b[:, 0]], -1)
     v_rel = vel_a - vel_b
     t = np.stack([-normal[:, 1], normal[:, 0]], -1)
-    vn = np.sum(v_rel * normal, -1)
-    fn = np.where(depth > 0, np.maximum(k * depth - c * vn, 0.0), 0.0)
+    w_n = inv_ma + cross(arm_a, normal) ** 2 * inv_ia + inv_mb + cross(arm_b, normal) ** 2 * inv_ib
     w_t = inv_ma + cross(arm_a, t) ** 2 * inv_ia + inv_mb + cross(arm_b, t) ** 2 * inv_ib
+    k_eff = np.minimum(k, 0.5 / (w_n * h * h))
+    c_eff = np.minimum(c, 0.25 / (w_n * h))
+    vn = np.sum(v_rel * normal, -1)
+    fn = np.where(depth > 0, np.maximum(k_eff * depth - c_eff * vn, 0.0), 0.0)
     vt = np.sum(v_rel * t, -1)
-    ft = np.clip(-vt / (w_t * h), -mu * fn, mu * fn)
+    ft = np.clip(-0.5 * vt / (w_t * h), -mu * fn, mu * fn)
     force = normal * fn[:, None] + t * ft[:, None]
     return np.where((depth > 0)[:, None], force, 0.0), arm_a, arm_b
 
@@ -147,11 +139,61 @@ def point_robot(
     return states, contacts
 
 
-def box_vertices(centre, yaw, half):
-    """(4, K, 2) vertices of boxes with centres (K, 2), yaws (K,), half extents (K, 2)."""
-    r = rot(yaw)
-    signs = [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)]
-    return [centre + apply(r, half * np.array(s)) for s in signs]
+def box_axes(yaw):
+    """(K, 2, 2): rows are the box x and y axes in the world frame."""
+    return np.swapaxes(rot(yaw), -1, -2)
+
+
+def sat_box_contacts(pa, yaw_a, half_a, pb, yaw_b, half_b):
+    """Moving boxes A (K) against one static box B: list of (depth, normal on A, point) (K each), from the
+    separating axes of the four face normals and the clipped incident edge against the reference face."""
+    k = len(pa)
+    axes_a, axes_b = box_axes(yaw_a), box_axes(np.full(k, yaw_b))
+    half_b = np.broadcast_to(half_b, (k, 2))
+    pb = np.broadcast_to(pb, (k, 2))
+    d = pa - pb
+
+    def overlap(axis):
+        ra = sum(half_a[:, i] * np.abs(np.sum(axes_a[:, i] * axis, -1)) for i in range(2))
+        rb = sum(half_b[:, i] * np.abs(np.sum(axes_b[:, i] * axis, -1)) for i in range(2))
+        return ra + rb - np.abs(np.sum(d * axis, -1))
+
+    oa = np.stack([overlap(axes_a[:, 0]), overlap(axes_a[:, 1])], -1)
+    ob = np.stack([overlap(axes_b[:, 0]), overlap(axes_b[:, 1])], -1)
+    touching = np.minimum(oa.min(-1), ob.min(-1)) > 0
+    ref_is_a = oa.min(-1) < 0.95 * ob.min(-1) - 0.0005
+    idx = np.arange(k)
+    axis_a, axis_b = np.argmin(oa, -1), np.argmin(ob, -1)  # ties -> x axis, like the kernel's <=
+    ref_p, inc_p = np.where(ref_is_a[:, None], pa, pb), np.where(ref_is_a[:, None], pb, pa)
+    ref_axes = np.where(ref_is_a[:, None, None], axes_a, axes_b)
+    inc_axes = np.where(ref_is_a[:, None, None], axes_b, axes_a)
+    ref_half = np.where(ref_is_a[:, None], half_a, half_b)
+    inc_half = np.where(ref_is_a[:, None], half_b, half_a)
+    ref_axis = np.where(ref_is_a, axis_a, axis_b)
+    u = ref_axes[idx, ref_axis]
+    hn, ht = ref_half[idx, ref_axis], ref_half[idx, 1 - ref_axis]
+    n = u * np.where(np.sum((inc_p - ref_p) * u, -1) >= 0, 1.0, -1.0)[:, None]
+    t = np.stack([-n[:, 1], n[:, 0]], -1)
+    dots = np.stack([np.sum(inc_axes[:, i] * n, -1) for i in range(2)], -1)
+    face_axis = np.where(np.abs(dots[:, 0]) > np.abs(dots[:, 1]), 0, 1)
+    face = -np.where(dots[idx, face_axis] >= 0, 1.0, -1.0)[:, None] * inc_axes[idx, face_axis]
+    centre = inc_p + face * inc_half[idx, face_axis][:, None]
+    edge = inc_axes[idx, 1 - face_axis] * inc_half[idx, 1 - face_axis][:, None]
+    v1, v2 = centre + edge, centre - edge
+    s1, s2 = np.sum((v1 - ref_p) * t, -1), np.sum((v2 - ref_p) * t, -1)
+    ds = s2 - s1
+    moving = np.abs(ds) > 1e-9
+    safe = np.where(moving, ds, 1.0)
+    la, lb = (-ht - s1) / safe, (ht - s1) / safe
+    lo = np.where(moving, np.maximum(0.0, np.minimum(la, lb)), 0.0)
+    hi = np.where(moving, np.minimum(1.0, np.maximum(la, lb)), np.where(np.abs(s1) > ht, -1.0, 1.0))
+    on_a = np.where(ref_is_a[:, None], -n, n)
+    contacts = []
+    for lam in (lo, hi):
+        point = v1 + (v2 - v1) * lam[:, None]
+        depth = hn - np.sum((point - ref_p) * n, -1)
+        contacts.append((np.where(touching & (lo <= hi), depth, -1.0), on_a, point))
+    return contacts
 
 
 def planar_push(
@@ -267,15 +309,7 @@ def planar_push(
                     hits.append((depth, n, op - n * sx[:, None]))
             for b in boxes:
                 if shape == "box":
-                    for v in box_vertices(op, oyaw, half):
-                        depth, n = vertex_depth(v, b[:2], b[2], b[3:5])
-                        hits.append((depth, n, v))
-                    bc = np.broadcast_to(b[:2], (k_worlds, 2))
-                    for v in box_vertices(
-                        bc, np.full(k_worlds, b[2]), np.broadcast_to(b[3:5], (k_worlds, 2))
-                    ):
-                        depth, n = vertex_depth(v, op, oyaw, half)
-                        hits.append((depth, -n, v))
+                    hits += sat_box_contacts(op, oyaw, half, b[:2], b[2], b[3:5])
                 else:
                     depth, n = box_contact(op, sx, b[:2], b[2], b[3:5])
                     hits.append((depth, n, op - n * sx[:, None]))

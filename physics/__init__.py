@@ -1,1 +1,39 @@
-"""Batched simulators behind one protocol (see :mod:`physics.protocol`)."""
+"""Batched simulators behind one protocol (see :mod:`physics.protocol`).
+
+Every simulator resets K worlds to one observed state, rolls out K input sequences ``(K, T, m)`` in one fused
+Warp kernel launch (one thread per world, the time loop inside the kernel) and returns a
+:class:`physics.protocol.Rollout`: states (TensorDict, batch ``(K, T)``) and contact forces ``(K, T, C)``.
+
+* :class:`physics.point_robot.PointRobot` holonomic point robot among circles and boxes, ``m = 2``, ``C = 1``.
+* :class:`physics.planar_push.PlanarPush` omnidirectional base pushing a box or a sphere among walls and
+  obstacles, ``m = 3`` (world or body frame), ``C = 2`` (obstacle force on robot, on object).
+* :class:`physics.diffdrive.DiffDrivePush` the same with a differential-drive robot, ``m = 2``.
+* :mod:`physics.contact` planar contact geometry and penalty contact with Coulomb friction (Warp functions).
+* :mod:`physics.simulator` shared machinery: per-world randomisation (:class:`Randomisation`), reset, ``step``
+  for the nominal "real world" (``sim.clone()``), and ``rollout_differentiable`` (``wp.Tape`` -> torch
+  autograd).
+
+The classes are importable from here (``from physics import PlanarPush``); Warp is imported on first use.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "PointRobot": "physics.point_robot",
+    "PlanarPush": "physics.planar_push",
+    "DiffDrivePush": "physics.diffdrive",
+    "Randomisation": "physics.simulator",
+    "WarpSimulator": "physics.simulator",
+    "Rollout": "physics.protocol",
+    "BatchedSimulator": "physics.protocol",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'physics' has no attribute {name!r}")

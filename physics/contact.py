@@ -421,11 +421,15 @@ def box_vs_box(
     is ``<= 0``. Otherwise the axis of least overlap gives the contact normal and the reference face (the
     static box's axis is preferred unless the moving box's overlap is clearly smaller, 0.95 x - 0.5 mm, so the
     normal does not flicker between parallel faces), and :func:`box_manifold` gives up to two contact points
-    sharing that normal.
+    sharing that normal. An exact test of the moving box's bounding circle against the static box first skips
+    boxes far apart (long walls pass the :func:`may_touch` broad phase).
     """
     wrench = wp.vec3(0.0, 0.0, 0.0)
     magnitude = float(0.0)  # noqa: UP018 (a Warp dynamic variable, not a constant)
     p = wp.vec2(q[0], q[1])
+    bound_depth, bound_normal = disc_box_contact(p, wp.length(half), box_pos, box_rot, box_half)
+    if bound_depth <= 0.0:  # the moving box's bounding circle misses the static box: no contact
+        return wrench, magnitude
     d = p - box_pos
     overlap_a0 = box_overlap(rot, d, rot, half, box_rot, box_half)
     overlap_a1 = box_overlap(perp(rot), d, rot, half, box_rot, box_half)

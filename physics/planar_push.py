@@ -199,9 +199,12 @@ def robot_object_contact(
     """Robot-object contact: ``(wrench on robot, wrench on object)``."""
     p = wp.vec2(rq[0], rq[1])
     o = wp.vec2(oq[0], oq[1])
-    depth, normal = disc_circle_contact(p, b.robot_radius, o, b.object_half[0])
+    depth = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    normal = wp.vec2(0.0, 0.0)
     if c.object_shape == SHAPE_BOX:
         depth, normal = disc_box_contact(p, b.robot_radius, o, orot, b.object_half)
+    else:
+        depth, normal = disc_circle_contact(p, b.robot_radius, o, b.object_half[0])
     wrench_r = wp.vec3(0.0, 0.0, 0.0)
     wrench_o = wp.vec3(0.0, 0.0, 0.0)
     if depth > 0.0:

@@ -2,6 +2,8 @@ import numpy as np
 import physics_reference as ref
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from tensordict import TensorDict
 
 from physics.point_robot import DEFAULT_RANDOMISATION, PointRobot
@@ -161,3 +163,29 @@ def test_tape_gradient_matches_finite_differences():
             else:
                 numeric.view(-1)[i] = (cost(controls, plus) - cost(controls, minus)) / (2 * eps)
         torch.testing.assert_close(grad, numeric, atol=2e-3, rtol=3e-2)
+
+
+def test_simulators_are_importable_from_the_package():
+    import physics
+
+    assert physics.PointRobot is PointRobot and physics.PlanarPush.__name__ == "PlanarPush"
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_random_controls_never_push_the_robot_deeper_than_its_impact_energy_allows(seed):
+    sim = PointRobot(32, CIRCLES, BOXES, randomisation=DEFAULT_RANDOMISATION, seed=seed, **CONSTANTS)
+    sim.reset(origin())
+    controls = torch.randn(32, 40, 2, generator=torch.Generator().manual_seed(seed)) * 3.0
+    p = sim.rollout(controls).states["robot_pos"].numpy().reshape(-1, 2).astype(np.float64)
+    radius = np.repeat(sim.params["robot_radius"].numpy(), 40)
+    # Spring energy k d^2 / 2 cannot exceed the impact energy m v_max^2 / 2, plus the static push m a_max / k.
+    mass = 1.3 * 1.0
+    bound = CONSTANTS["max_speed"] * np.sqrt(mass / CONSTANTS["stiffness"])
+    bound += mass * CONSTANTS["max_accel"] / CONSTANTS["stiffness"]
+    for c in CIRCLES:
+        depth, _ = ref.circle_contact(p, radius, np.array(c[:2]), c[2])
+        assert depth.max() < bound
+    for b in BOXES:
+        depth, _ = ref.box_contact(p, radius, np.array(b[:2]), b[2], np.array(b[3:5]))
+        assert depth.max() < bound

@@ -53,3 +53,28 @@ def test_randomisation_of_unknown_parameter_is_rejected():
 def test_relative_spread_of_one_or_more_is_rejected():
     with pytest.raises(ValueError, match="robot_mass"):
         PointRobot(2, randomisation=Randomisation(relative_uniform={"robot_mass": 1.0}))
+
+
+def test_planar_push_default_randomisation_follows_the_spec():
+    from physics.planar_push import DEFAULT_RANDOMISATION as PUSH
+    from physics.planar_push import PlanarPush
+
+    sim = PlanarPush(K, "box", object_mass=2.0, object_size=(0.2, 0.1), randomisation=PUSH)
+    for name in ("object_mass", "ground_friction", "robot_object_friction", "obstacle_friction"):
+        ratio = sim.params[name] / sim.nominal[sim.param_names.index(name)]
+        assert ratio.min() >= 0.7 and ratio.max() <= 1.3 and abs(ratio.mean().item() - 1.0) < 0.01
+    for name, nominal in (("object_size_x", 0.2), ("object_size_y", 0.1)):
+        noise = sim.params[name] - nominal
+        assert abs(noise.std().item() - 0.002) < 1e-4 and abs(noise.mean().item()) < 1e-4
+    assert torch.all(sim.params["robot_mass"] == sim.nominal[0])  # the robot itself is known
+
+
+def test_real_world_clone_of_the_differential_drive_keeps_its_drive_and_is_nominal():
+    from physics.diffdrive import DiffDrivePush
+    from physics.planar_push import DEFAULT_RANDOMISATION as PUSH
+
+    planner = DiffDrivePush(32, "box", boxes=[[1.0, 0.0, 0.0, 0.1, 0.5]], randomisation=PUSH)
+    real = planner.clone()
+    assert real.control_dim == 2 and real.constants.drive == planner.constants.drive
+    assert torch.equal(real.world_params, real.nominal[None])
+    assert torch.equal(real.boxes, planner.boxes)

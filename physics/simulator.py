@@ -24,6 +24,7 @@ a tape by :meth:`WarpSimulator.rollout_differentiable`)."""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -49,6 +50,14 @@ class Randomisation:
 
 def _torch_device(device: str) -> torch.device:
     return torch.device(str(wp.device_to_torch(device)))
+
+
+def torch_stream(device: torch.device):
+    """Context that runs Warp launches on torch's current CUDA stream (so kernels and torch ops on the shared
+    buffers are ordered); a no-op on the CPU."""
+    if device.type != "cuda":
+        return contextlib.nullcontext()
+    return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device)))
 
 
 class WarpSimulator:
@@ -231,7 +240,10 @@ class WarpSimulator:
         k, horizon, _ = controls.shape
         states = torch.empty(k, horizon, self.state_dim, device=self.torch_device)
         contacts = torch.empty(k, horizon, self.num_contact_groups, device=self.torch_device)
-        self._launch_rollout(wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts), horizon)
+        with torch_stream(self.torch_device):
+            self._launch_rollout(
+                wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts), horizon
+            )
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
 
     def step(self, control: torch.Tensor) -> TensorDict:
@@ -314,24 +326,27 @@ class _TapeRollout(torch.autograd.Function):
         subcontacts = wp.zeros(
             (n, k, sim.num_contact_groups), dtype=float, device=sim.device, requires_grad=True
         )
-        wp.copy(substates, sim._initial_wp, count=k * sim.state_dim)
         tape = wp.Tape()
-        with tape:
-            for j in range(n):
-                sim._record_substep(j, controls_wp, params_wp, substates, subcontacts)
+        with torch_stream(sim.torch_device):
+            wp.copy(substates, sim._initial_wp, count=k * sim.state_dim)
+            with tape:
+                for j in range(n):
+                    sim._record_substep(j, controls_wp, params_wp, substates, subcontacts)
         ctx.tape = tape
+        ctx.torch_device = sim.torch_device
         ctx.arrays = (controls_wp, params_wp, substates, subcontacts)
         return wp.to_torch(substates).clone(), wp.to_torch(subcontacts).clone()
 
     @staticmethod
     def backward(ctx, grad_substates: torch.Tensor, grad_subcontacts: torch.Tensor):
         controls_wp, params_wp, substates, subcontacts = ctx.arrays
-        ctx.tape.backward(
-            grads={
-                substates: wp.from_torch(grad_substates.float().contiguous()),
-                subcontacts: wp.from_torch(grad_subcontacts.float().contiguous()),
-            }
-        )
+        with torch_stream(ctx.torch_device):
+            ctx.tape.backward(
+                grads={
+                    substates: wp.from_torch(grad_substates.float().contiguous()),
+                    subcontacts: wp.from_torch(grad_subcontacts.float().contiguous()),
+                }
+            )
         grad_controls = wp.to_torch(controls_wp.grad).clone()
         grad_params = wp.to_torch(params_wp.grad).clone()
         ctx.tape.zero()

@@ -589,14 +589,10 @@ class PlanarPush(WarpSimulator):
             num_worlds, randomisation=randomisation, seed=seed, frame=self.frame, **self._config
         )
 
-    def _launch_rollout(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int) -> None:
-        wp.launch(
-            planar_push_rollout_kernel,
-            dim=self.num_worlds,
-            inputs=[controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
-                    self.constants, horizon, states, contacts],
-            device=self.device,
-        )  # fmt: skip
+    def _rollout_inputs(self, controls, states, contacts, horizon):
+        inputs = [controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
+                  self.constants, horizon, states, contacts]  # fmt: skip
+        return planar_push_rollout_kernel, inputs
 
     def _record_substep(self, j, controls, params, substates, subcontacts) -> None:
         if j == 0:

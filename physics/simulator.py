@@ -18,7 +18,7 @@ Randomisation (``../shared/spec/mppi.md`` section 2): per world and per paramete
 re-drawn by :meth:`WarpSimulator.resample`. A "real world" is the same class built with ``num_worlds=1`` and
 ``randomisation=None`` (nominal parameters), advanced with :meth:`WarpSimulator.step`.
 
-Subclasses provide the kernels: ``_launch_rollout`` (the fused kernel: the whole time loop in one launch, one
+Subclasses provide the kernels: ``_rollout_inputs`` (the fused kernel: the whole time loop in one launch, one
 thread per world, forward only) and ``_record_substep`` (one sub-step as differentiable launches, recorded on
 a tape by :meth:`WarpSimulator.rollout_differentiable`)."""
 
@@ -135,6 +135,7 @@ class WarpSimulator:
         self.state_dim = sum(size for _, size in self.state_layout)
         self._initial = torch.zeros(num_worlds, self.state_dim, dtype=torch.float32, device=self.torch_device)
         self._initial_wp = wp.from_torch(self._initial)
+        self._recorded_launch = None
         if randomisation is not None:
             self.resample()
 
@@ -241,9 +242,7 @@ class WarpSimulator:
         states = torch.empty(k, horizon, self.state_dim, device=self.torch_device)
         contacts = torch.empty(k, horizon, self.num_contact_groups, device=self.torch_device)
         with torch_stream(self.torch_device):
-            self._launch_rollout(
-                wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts), horizon
-            )
+            self._launch_fused(controls, states, contacts, horizon)
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
 
     def step(self, control: torch.Tensor) -> TensorDict:
@@ -293,8 +292,39 @@ class WarpSimulator:
         contacts = subcontacts.reshape(horizon, s, k, self.num_contact_groups).mean(dim=1).transpose(0, 1)
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
 
+    def _launch_fused(
+        self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int
+    ) -> None:
+        """Launch the fused rollout kernel. The launch is recorded once (``wp.launch(record_cmd=True)``) and
+        replayed with only the per-call arguments (controls, outputs, horizon) swapped in as ctypes, which
+        removes most of Warp's Python launch overhead."""
+        per_call = (
+            wp.from_torch(controls, return_ctype=True),
+            wp.from_torch(states, return_ctype=True),
+            wp.from_torch(contacts, return_ctype=True),
+        )
+        if self._recorded_launch is None:
+            arrays = (wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts))
+            kernel, inputs = self._rollout_inputs(*arrays, horizon)
+            if inputs[-3] != horizon or inputs[-2] is not arrays[1] or inputs[-1] is not arrays[2]:
+                raise RuntimeError("_rollout_inputs must end with (horizon, states, contacts)")
+            self._controls_index = next(i for i, x in enumerate(inputs) if x is arrays[0])
+            self._recorded_launch = wp.launch(
+                kernel, dim=self.num_worlds, inputs=inputs, device=self.device, record_cmd=True
+            )
+            self._horizon_index = len(inputs) - 3
+        launch = self._recorded_launch
+        launch.set_param_at_index_from_ctype(self._controls_index, per_call[0])
+        launch.set_param_at_index_from_ctype(self._horizon_index, horizon)
+        launch.set_param_at_index_from_ctype(self._horizon_index + 1, per_call[1])
+        launch.set_param_at_index_from_ctype(self._horizon_index + 2, per_call[2])
+        cuda = self.torch_device.type == "cuda"
+        launch.launch(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)) if cuda else None)
+
     # ------------------------------------------------------------ subclasses
-    def _launch_rollout(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int) -> None:
+    def _rollout_inputs(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int):
+        """``(kernel, inputs)`` of the fused rollout kernel; ``inputs`` end with ``(horizon, states,
+        contacts)``."""
         raise NotImplementedError
 
     def _record_substep(

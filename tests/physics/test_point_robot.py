@@ -189,3 +189,18 @@ def test_random_controls_never_push_the_robot_deeper_than_its_impact_energy_allo
     for b in BOXES:
         depth, _ = ref.box_contact(p, radius, np.array(b[:2]), b[2], np.array(b[3:5]))
         assert depth.max() < bound
+
+
+def test_replayed_launch_takes_each_call_its_own_controls_and_horizon():
+    sim = PointRobot(4, CIRCLES, BOXES)
+    sim.reset(origin())
+    first = spoke_controls(4, 7)
+    second = -spoke_controls(4, 3)
+    sim.rollout(first)
+    replayed = sim.rollout(second)
+    fresh = PointRobot(4, CIRCLES, BOXES)
+    fresh.reset(origin())
+    expected = fresh.rollout(second)
+    assert replayed.states.batch_size == torch.Size([4, 3])
+    assert torch.equal(replayed.states["robot_pos"], expected.states["robot_pos"])
+    assert torch.equal(replayed.contact_forces, expected.contact_forces)

@@ -473,8 +473,18 @@ def box_table(boxes: torch.Tensor) -> torch.Tensor:
 
 @wp.func
 def may_touch(p: wp.vec2, radius: float, box_row: int, boxes: wp.array2d(dtype=float)) -> bool:
-    """Broad phase: can a disc of ``radius`` at ``p`` touch the bounding circle of :func:`box_table` row
-    ``box_row``? ``||p - c||^2 < (r + R)^2``."""
-    d = p - wp.vec2(boxes[box_row, 0], boxes[box_row, 1])
-    reach = radius + boxes[box_row, 6]
+    """Broad phase: can a disc of ``radius`` at ``p`` touch the :func:`box_table` row ``box_row``? True when
+    ``p`` lies in the box inflated by ``radius`` (``|q_x| < h_x + r`` and ``|q_y| < h_y + r`` in the box
+    frame); tighter than a bounding circle for long walls."""
+    q = unrotate_by(
+        p - wp.vec2(boxes[box_row, 0], boxes[box_row, 1]), wp.vec2(boxes[box_row, 2], boxes[box_row, 3])
+    )
+    return wp.abs(q[0]) < boxes[box_row, 4] + radius and wp.abs(q[1]) < boxes[box_row, 5] + radius
+
+
+@wp.func
+def circle_may_touch(p: wp.vec2, radius: float, circle: wp.vec3) -> bool:
+    """Broad phase: ``||p - c||^2 < (r + r_c)^2`` for a disc (or bounding circle) of ``radius`` at ``p``."""
+    d = p - wp.vec2(circle[0], circle[1])
+    reach = radius + circle[2]
     return wp.dot(d, d) < reach * reach

@@ -58,6 +58,7 @@ from physics.contact import (
     box_table,
     box_vs_box,
     box_vs_circle,
+    circle_may_touch,
     clip_norm,
     disc_box_contact,
     disc_circle_contact,
@@ -241,6 +242,8 @@ def robot_obstacle_contact(
     """Obstacle ``i`` (circles first, then ``box_table`` rows) on the robot: (wrench, |F|)."""
     n_circles = circles.shape[0]
     if i < n_circles:
+        if not circle_may_touch(wp.vec2(rq[0], rq[1]), b.robot_radius, circles[i]):
+            return wp.vec3(0.0, 0.0, 0.0), 0.0
         return disc_vs_circle(
             rq, rqd, b.robot_radius, b.inv_mass_robot, b.inv_inertia_robot, circles[i],
             c.stiffness, c.damping, b.obstacle_friction, c.h,
@@ -269,6 +272,8 @@ def object_obstacle_contact(
     """Obstacle ``i`` on the object (box or sphere): (wrench, |F|)."""
     n_circles = circles.shape[0]
     if i < n_circles:
+        if not circle_may_touch(wp.vec2(oq[0], oq[1]), b.object_bound, circles[i]):
+            return wp.vec3(0.0, 0.0, 0.0), 0.0
         if c.object_shape == SHAPE_BOX:
             return box_vs_circle(
                 oq, orot, oqd, b.object_half, b.inv_mass_object, b.inv_inertia_object, circles[i],

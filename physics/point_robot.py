@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from physics.contact import box_table, clip_norm, disc_vs_box, disc_vs_circle, may_touch
+from physics.contact import box_table, circle_may_touch, clip_norm, disc_vs_box, disc_vs_circle, may_touch
 from physics.simulator import Randomisation, WarpSimulator
 
 MASS = wp.constant(0)
@@ -69,6 +69,8 @@ def _obstacle_wrench(
     """Wrench and ``|F|`` on the robot from obstacle ``i`` (circles first, then :func:`box_table` rows)."""
     n_circles = circles.shape[0]
     if i < n_circles:
+        if not circle_may_touch(wp.vec2(q[0], q[1]), radius, circles[i]):
+            return wp.vec3(0.0, 0.0, 0.0), 0.0
         return disc_vs_circle(q, qd, radius, inv_mass, 0.0, circles[i], c.stiffness, c.damping, friction, c.h)
     b = i - n_circles
     if not may_touch(wp.vec2(q[0], q[1]), radius, b, boxes):

@@ -34,7 +34,8 @@ def box_box_kernel(
     fixed_rot = wp.vec2(wp.cos(fixed[i, 2]), wp.sin(fixed[i, 2]))
     wrench, magnitude = box_vs_box(
         q, rot, wp.vec3(0.0, 0.0, 0.0), wp.vec2(moving[i, 3], moving[i, 4]), 1.0, 1.0,
-        wp.vec2(fixed[i, 0], fixed[i, 1]), fixed_rot, wp.vec2(fixed[i, 3], fixed[i, 4]), 1000.0, 0.0, 0.0, 0.01,
+        wp.vec2(fixed[i, 0], fixed[i, 1]), fixed_rot, wp.vec2(fixed[i, 3], fixed[i, 4]),
+        1000.0, 0.0, 0.0, 0.01,
     )  # fmt: skip
     out[i, 0] = wrench[0]
     out[i, 1] = wrench[1]

@@ -11,7 +11,10 @@ pushing a box / a sphere between two walls with one box and one circle obstacle 
 differential drive pushing the box in the same scene. The last line times the differentiable (``wp.Tape``)
 rollout with its backward pass.
 
-Run: ``PYTHONPATH=. python benchmarks/physics_rollout.py [--repeats N]``
+``--accuracy`` first prints, for the omni push, the object position error after 2 s of random driving with
+2-8 sub-steps per control step against 16 sub-steps, and the rollout time at each sub-step count.
+
+Run: ``PYTHONPATH=. python benchmarks/physics_rollout.py [--repeats N] [--accuracy]``
 """
 
 from __future__ import annotations
@@ -84,13 +87,41 @@ def time_calls(fn, repeats: int) -> list[float]:
     return samples
 
 
+def substep_accuracy() -> None:
+    """Object position error after 2 s (50 steps) of random driving vs 16 sub-steps, for fewer sub-steps."""
+    header = f"{'object':<8}{'substeps':>9}{'median err m':>14}{'p90 err m':>11}{'max speed m/s':>15}"
+    print(header + f"{'ms K500 T8':>12}")
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(200, 50, 3, generator=g) + torch.tensor([0.5, 0.0, 0.0])
+    for shape in ("box", "sphere"):
+        reference = None
+        for substeps in (16, 8, 4, 3, 2):
+            sim = PlanarPush(200, shape, PUSH_CIRCLES, WALLS + PUSH_OBSTACLES, substeps=substeps)
+            sim.reset(push_start())
+            out = sim.rollout(u)
+            final = out.states["object_pos"][:, -1]
+            reference = final if reference is None else reference
+            error = (final - reference).norm(dim=-1)
+            speed = out.states["object_vel"][..., :2].norm(dim=-1).max().item()
+            timed = PlanarPush(500, shape, PUSH_CIRCLES, WALLS + PUSH_OBSTACLES, substeps=substeps,
+                               randomisation=PUSH_RANDOMISATION)  # fmt: skip
+            timed.reset(push_start())
+            controls = controls_for(timed, 500, 8)
+            best = min(time_calls(lambda timed=timed, controls=controls: timed.rollout(controls), 50))
+            print(f"{shape:<8}{substeps:>9}{error.median().item():>14.4f}{error.quantile(0.9).item():>11.4f}"
+                  f"{speed:>15.2f}{best * 1e3:>12.3f}")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--accuracy", action="store_true", help="also print the sub-step accuracy table")
     args = parser.parse_args()
     torch.set_num_threads(1)
     wp.config.quiet = True
     wp.init()
+    if args.accuracy:
+        substep_accuracy()
     print("one CPU core: Warp CPU kernels are single-threaded; torch.set_num_threads(1)")
     print(f"{'model':<22}{'K':>6}{'T':>4}{'best ms':>10}{'median ms':>11}{'ns/world-step':>15}")
     models = [("point_robot", point_robot), ("omni_push_box", planar_push("box")),

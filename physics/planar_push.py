@@ -541,6 +541,16 @@ class PlanarPush(WarpSimulator):
         for name, value in positive.items():
             if not value > 0.0:
                 raise ValueError(f"{name} must be positive, got {value!r}")
+        for name, value in (
+            ("time_constant", time_constant),
+            ("lateral_time_constant", lateral_time_constant),
+        ):
+            if (
+                isinstance(substeps, int) and substeps >= 1 and value < dt / substeps
+            ):  # explicit velocity tracking overshoots (and can diverge) below h
+                raise ValueError(
+                    f"{name} must be at least the sub-step dt / substeps = {dt / substeps}, got {value}"
+                )
         for name, value in (("ground_friction", ground_friction), ("damping", damping),
                             ("robot_object_friction", robot_object_friction),
                             ("obstacle_friction", obstacle_friction)):  # fmt: skip

@@ -264,6 +264,12 @@ class PointRobot(WarpSimulator):
         ):
             if not value > 0.0:
                 raise ValueError(f"{name} must be positive, got {value!r}")
+        if (
+            isinstance(substeps, int) and substeps >= 1 and time_constant < dt / substeps
+        ):  # explicit velocity tracking overshoots (and can diverge) below h
+            raise ValueError(
+                f"time_constant must be at least dt / substeps = {dt / substeps}, got {time_constant}"
+            )
         if not damping >= 0.0 or not obstacle_friction >= 0.0:
             raise ValueError("damping and obstacle_friction must be non-negative")
         self._config = dict(

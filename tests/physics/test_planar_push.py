@@ -210,3 +210,8 @@ def test_random_controls_keep_the_state_finite_and_penetration_shallow(seed, sha
     # the walls at |y| = 0.75 - 0.05 keep the object centre inside the corridor (penetration < 2 cm)
     size = sim.params["object_size_x"][:, None] if shape == "sphere" else 0.0
     assert (out.states["object_pos"][..., 1].abs() - size).max() < 0.7 + 0.02
+
+
+def test_time_constant_shorter_than_the_substep_is_rejected():
+    with pytest.raises(ValueError, match="lateral_time_constant"):
+        DiffDrivePush(1, dt=0.04, substeps=2, lateral_time_constant=0.01)

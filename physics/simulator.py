@@ -4,9 +4,8 @@ step, and the differentiable (``wp.Tape``) rollout wrapped as a ``torch.autograd
 Data-oriented split (Newton / Warp style):
 
 * *model*: per-world parameters ``world_params`` ``(K, P)`` (masses, frictions, sizes; named by
-``param_names``,
-  viewable as a TensorDict through :attr:`WarpSimulator.params`) plus constants fixed at construction (time
-  step, gains, obstacles);
+  ``param_names``, viewable as a TensorDict through :attr:`WarpSimulator.params`) plus constants fixed at
+  construction (time step, gains, obstacles);
 * *state*: ``(K, D)`` rows laid out by ``state_layout`` (e.g. ``robot_pos`` 2, ``robot_vel`` 2);
 * *control*: ``(K, T, m)`` input sequences handed to :meth:`WarpSimulator.rollout`.
 
@@ -20,7 +19,8 @@ re-drawn by :meth:`WarpSimulator.resample`. A "real world" is the same class bui
 
 Subclasses provide the kernels: ``_rollout_inputs`` (the fused kernel: the whole time loop in one launch, one
 thread per world, forward only) and ``_record_substep`` (one sub-step as differentiable launches, recorded on
-a tape by :meth:`WarpSimulator.rollout_differentiable`)."""
+a tape by :meth:`WarpSimulator.rollout_differentiable`).
+"""
 
 from __future__ import annotations
 

@@ -47,7 +47,8 @@ Quick start::
     sim.reset(TensorDict({"robot_pos": torch.tensor([-0.6, 0.0]), "robot_yaw": torch.zeros(1),
                           "object_pos": torch.zeros(2), "object_yaw": torch.zeros(1)}, batch_size=()))
     out = sim.rollout(torch.randn(500, 8, 3))    # out.contact_forces: (500, 8, 2)
-    real = sim.clone()                            # nominal one-world "real world": real.step(u)
+    real = sim.clone()                            # nominal one-world "real world": reset, then step
+    real.reset(observed_state); state = real.step(torch.tensor([0.3, 0.0, 0.0]))
 """
 
 from __future__ import annotations

@@ -3,10 +3,11 @@
 Control ``u`` ``(K, T, 2)``: commanded planar velocity (world frame, m/s). Each control step of length ``dt``
 is integrated in ``substeps`` semi-implicit Euler sub-steps of ``h = dt / substeps``:
 
-    v_cmd = clip(u, v_max)                                   (norm clip) a     = clip((v_cmd - v) / tau,
-    a_max)                   (first-order velocity tracking, acceleration limit) F     = sum over obstacles of
-    the penalty contact force  (:mod:`physics.contact`, exact shapes) v'    = v + h (a + F / m) p'    = p + h
-    v'
+    v_cmd = clip(u, v_max)                        (norm clip)
+    a     = clip((v_cmd - v) / tau, a_max)        (first-order velocity tracking, acceleration limit)
+    F     = sum over obstacles of the penalty contact force (:mod:`physics.contact`, exact shapes)
+    v'    = v + h (a + F / m)
+    p'    = p + h v'
 
 State (TensorDict keys): ``robot_pos`` (2), ``robot_vel`` (2). Contact forces ``(K, T, 1)``: sum over obstacle
 contacts of ``|F|``, averaged over the sub-steps of the control step. Per-world parameters: ``robot_mass``,
@@ -17,8 +18,8 @@ Quick start::
     sim = PointRobot(500, circles=torch.tensor([[1.0, 0.0, 0.3]]), randomisation=DEFAULT_RANDOMISATION)
     sim.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
     out = sim.rollout(torch.randn(500, 20, 2))      # out.states["robot_pos"]: (500, 20, 2)
-    real = sim.clone(num_worlds=1, randomisation=None)   # the nominal "real world", advanced with
-    real.step(u)
+    real = sim.clone(num_worlds=1, randomisation=None)   # nominal "real world": reset it, then step it
+    real.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=())); state = real.step(u[0, 0])
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ Quick start::
     sim.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
     out = sim.rollout(torch.randn(500, 20, 2))      # out.states["robot_pos"]: (500, 20, 2)
     real = sim.clone(num_worlds=1, randomisation=None)   # nominal "real world": reset it, then step it
-    real.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=())); state = real.step(u[0, 0])
+    real.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
+    state = real.step(torch.tensor([0.5, 0.0]))                # TensorDict, batch ()
 """
 
 from __future__ import annotations

@@ -215,3 +215,27 @@ def test_random_controls_keep_the_state_finite_and_penetration_shallow(seed, sha
 def test_time_constant_shorter_than_the_substep_is_rejected():
     with pytest.raises(ValueError, match="lateral_time_constant"):
         DiffDrivePush(1, dt=0.04, substeps=2, lateral_time_constant=0.01)
+
+
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_sliding_object_stops_where_coulomb_friction_says(shape):
+    # v0 = 0.8 m/s, mu = 0.3: stops after v0 / (mu g) = 0.272 s having slid v0^2 / (2 mu g) = 0.1087 m
+    sim = PlanarPush(1, shape, ground_friction=0.3, **CONSTANTS)
+    sim.reset(start(robot=(-3.0, 0.0), obj_vel=(0.8, 0.0, 0.0)))
+    out = sim.rollout(torch.zeros(1, 20, 3))
+    mu_g = 0.3 * 9.81
+    assert abs(out.states["object_pos"][0, -1, 0].item() - 0.8**2 / (2 * mu_g)) < 0.8 * 0.01  # one sub-step
+    speed = out.states["object_vel"][0, :, 0]
+    stop_step = int(torch.nonzero(speed == 0)[0])  # first control step (of 40 ms) at rest
+    assert abs((stop_step + 1) * 0.04 - 0.8 / mu_g) <= 0.04
+
+
+def test_spinning_box_stops_where_torsional_friction_says():
+    # omega0 = 3 rad/s, radius of gyration rho = sqrt((0.2^2 + 0.2^2) / 3): stops after omega0 rho / (mu g)
+    sim = PlanarPush(1, "box", ground_friction=0.3, **CONSTANTS)
+    sim.reset(start(robot=(-3.0, 0.0), obj_vel=(0.0, 0.0, 3.0)))
+    out = sim.rollout(torch.zeros(1, 20, 3))
+    rho = (0.08 / 3) ** 0.5
+    expected_angle = 3.0**2 * rho / (2 * 0.3 * 9.81)
+    assert abs(out.states["object_yaw"][0, -1, 0].item() - expected_angle) < 3.0 * 0.01
+    assert torch.all(out.states["object_pos"][0, -1] == 0)

@@ -1,0 +1,228 @@
+"""Cost modules of named terms whose weights are (log-parameterised) tunable parameters.
+
+A :class:`WeightedCost` computes ``c_t = sum_i w_i phi_i(x_t, v_t)`` over named terms ``phi_i``, each a small
+``nn.Module`` mapping a rollout (states TensorDict ``(B, K, T)``, contact forces ``(B, K, T, C)``) and the
+inputs
+``(B, K, T, m)`` to an unweighted term ``(B, K, T)``. Weights are stored as ``log_weights`` ``(B, I)`` (one
+row
+per problem, so a tuner can evaluate B candidate weight sets in one batched rollout) or ``(I,)`` shared.
+
+Terms of the thesis push task (spec mppi.md section 3):
+``C_dist = w_t ||p_R - p_O|| + w_Op ||p_G - p_O|| + w_Or |psi_O - psi_G|``,
+``C_push_align = w_a (cos alpha + 1)``, ``cos alpha = (p_R - p_O).(p_G - p_O) / (||.|| ||.||)``,
+``C_coll = w_c sum |F_obstacle|``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from physics.protocol import Rollout
+
+_EPS = 1e-9
+
+
+def wrap_angle(angle: torch.Tensor, symmetry: int = 1) -> torch.Tensor:
+    """``angle`` wrapped to ``[-pi/n, pi/n)`` for an object with n-fold rotational symmetry (n = 1: no
+    symmetry)."""
+    period = 2 * math.pi / symmetry
+    return torch.remainder(angle + period / 2, period) - period / 2
+
+
+class CostTerm(nn.Module):
+    """An unweighted cost term ``phi(rollout, controls) -> (B, K, T)``."""
+
+    def forward(
+        self, rollout: Rollout, controls: torch.Tensor
+    ) -> torch.Tensor:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class _GoalTerm(CostTerm):
+    def __init__(self, goal: torch.Tensor):
+        super().__init__()
+        self.register_buffer("goal", torch.as_tensor(goal, dtype=torch.float32))
+
+    def set_goal(self, goal: torch.Tensor) -> None:
+        """Replace the goal (shape ``(d,)`` or ``(B, d)``)."""
+        self.goal = torch.as_tensor(goal, dtype=self.goal.dtype, device=self.goal.device)
+
+    def _goal(self, like: torch.Tensor) -> torch.Tensor:
+        goal = self.goal
+        if goal.ndim == 2:  # one goal per problem
+            return goal[:, None, None]
+        return goal
+
+
+class PositionToGoal(_GoalTerm):
+    """``||p - p_G||`` for the state entry ``key`` (e.g. the robot in motion planning, the object in
+    pushing)."""
+
+    def __init__(self, key: str, goal: torch.Tensor):
+        super().__init__(goal)
+        self.key = key
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        position = rollout.states[self.key]
+        return (position - self._goal(position)).norm(dim=-1)
+
+
+class OrientationToGoal(_GoalTerm):
+    """``|wrap(psi_O - psi_G)|`` with the object's n-fold symmetry."""
+
+    def __init__(self, goal_yaw: float, key: str = "object_yaw", symmetry: int = 1):
+        super().__init__(torch.tensor(goal_yaw))
+        self.key, self.symmetry = key, symmetry
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        yaw = rollout.states[self.key]
+        if yaw.shape[-1:] == (1,):
+            yaw = yaw[..., 0]
+        goal = self.goal[:, None, None] if self.goal.ndim == 1 else self.goal
+        return wrap_angle(yaw - goal, self.symmetry).abs()
+
+
+class RobotToObject(CostTerm):
+    """``||p_R - p_O||``."""
+
+    def __init__(self, robot_key: str = "robot_pos", object_key: str = "object_pos"):
+        super().__init__()
+        self.robot_key, self.object_key = robot_key, object_key
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        return (rollout.states[self.robot_key] - rollout.states[self.object_key]).norm(dim=-1)
+
+
+class PushAlignment(_GoalTerm):
+    """``cos(alpha) + 1``, ``cos alpha = (p_R - p_O).(p_G - p_O) / (||p_R - p_O|| ||p_G - p_O||)``: zero
+    when the
+    robot is right behind the object as seen from the goal."""
+
+    def __init__(self, goal: torch.Tensor, robot_key: str = "robot_pos", object_key: str = "object_pos"):
+        super().__init__(goal)
+        self.robot_key, self.object_key = robot_key, object_key
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        robot, obj = rollout.states[self.robot_key], rollout.states[self.object_key]
+        to_robot, to_goal = robot - obj, self._goal(obj) - obj
+        cosine = (to_robot * to_goal).sum(-1) / (to_robot.norm(dim=-1) * to_goal.norm(dim=-1) + _EPS)
+        return cosine + 1
+
+
+class ContactForce(CostTerm):
+    """``sum_c |F_c|`` over the selected contact groups (default all) of ``rollout.contact_forces``."""
+
+    def __init__(self, groups: tuple[int, ...] | None = None):
+        super().__init__()
+        self.groups = groups
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        forces = rollout.contact_forces.abs()
+        if self.groups is not None:
+            forces = forces[..., list(self.groups)]
+        return forces.sum(-1)
+
+
+class ControlEffort(CostTerm):
+    """``||v_t||^2``."""
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        return (controls**2).sum(-1)
+
+
+class WeightedCost(nn.Module):
+    """``c_t = sum_i exp(log_w_i) phi_i``; weights are parameters stored as logs (a zero weight is floored
+    at 1e-6
+    so that its log stays finite and a tuner can switch the term back on).
+
+    Parameters
+    ----------
+    terms : dict name -> CostTerm.
+    weights : dict name -> initial weight (>= 0).
+    terminal_weight : the terminal cost is ``terminal_weight * c`` evaluated at the last step (0: none).
+    """
+
+    def __init__(self, terms: dict[str, CostTerm], weights: dict[str, float], terminal_weight: float = 0.0):
+        super().__init__()
+        if set(terms) != set(weights):
+            raise ValueError(f"weights: expected one weight per term {sorted(terms)}, got {sorted(weights)}")
+        if any(not math.isfinite(w) or w < 0 for w in weights.values()):
+            raise ValueError("weights: expected finite non-negative weights")
+        self.names = list(terms)
+        self.terms = nn.ModuleDict(terms)
+        self.log_weights = nn.Parameter(torch.log(torch.tensor([max(weights[n], 1e-6) for n in self.names])))
+        self.terminal_weight = terminal_weight
+
+    @property
+    def weights(self) -> dict[str, torch.Tensor]:
+        """Current weights by name (scalars or ``(B,)``)."""
+        w = self.log_weights.exp()
+        return {name: w[..., i] for i, name in enumerate(self.names)}
+
+    def set_weights(self, log_weights: torch.Tensor) -> None:
+        """Replace the log-weights by ``(I,)`` or ``(B, I)`` values (e.g. B candidates of a tuner)."""
+        log_weights = torch.as_tensor(log_weights, dtype=self.log_weights.dtype)
+        if log_weights.shape[-1] != len(self.names) or log_weights.ndim > 2:
+            raise ValueError(f"log_weights: expected (I,) or (B, I) with I={len(self.names)}")
+        if not torch.all(torch.isfinite(log_weights)):
+            raise ValueError("log_weights: contains NaN or inf")
+        self.log_weights = nn.Parameter(log_weights.clone())
+
+    def term_values(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        """Unweighted terms stacked ``(B, K, T, I)``."""
+        return torch.stack([self.terms[name](rollout, controls) for name in self.names], dim=-1)
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        """Step costs ``(B, K, T)``."""
+        values = self.term_values(rollout, controls)
+        weights = self.log_weights.exp()
+        if weights.ndim == 2:
+            weights = weights[:, None, None, :]
+        return (values * weights).sum(-1)
+
+    def terminal(self, rollout: Rollout) -> torch.Tensor:
+        """``terminal_weight * c_{T-1}`` ``(B, K)`` (the last step's cost again, weighted)."""
+        last = Rollout(states=rollout.states[..., -1:], contact_forces=rollout.contact_forces[..., -1:, :])
+        batch, samples = rollout.contact_forces.shape[:2]
+        zeros = torch.zeros(batch, samples, 1, 0, device=rollout.contact_forces.device)
+        if self.terminal_weight == 0:
+            return torch.zeros(batch, samples, device=rollout.contact_forces.device)
+        return self.terminal_weight * self.forward(last, zeros)[..., 0]
+
+
+def push_cost(
+    goal_pos,
+    goal_yaw: float,
+    w_t: float,
+    w_Op: float,
+    w_Or: float,
+    w_a: float,
+    w_c: float,
+    symmetry: int = 1,
+    obstacle_groups: tuple[int, ...] = (0, 1),
+) -> WeightedCost:
+    """Thesis push cost ``C_dist + C_push_align + C_coll`` (spec mppi.md section 3) as a
+    :class:`WeightedCost`.
+
+    ``obstacle_groups`` selects the contact-force groups that count as collisions (planar push: obstacle force
+    on the robot and on the object).
+    """
+    goal = torch.as_tensor(goal_pos, dtype=torch.float32)
+    terms = {
+        "robot_to_object": RobotToObject(),
+        "object_to_goal": PositionToGoal("object_pos", goal),
+        "object_orientation": OrientationToGoal(goal_yaw, symmetry=symmetry),
+        "push_alignment": PushAlignment(goal),
+        "collision": ContactForce(obstacle_groups),
+    }
+    weights = {
+        "robot_to_object": w_t,
+        "object_to_goal": w_Op,
+        "object_orientation": w_Or,
+        "push_alignment": w_a,
+        "collision": w_c,
+    }
+    return WeightedCost(terms, weights)

@@ -1,0 +1,96 @@
+"""The two ways into MPPI: plain torch callables or a batched physics simulator (``physics.protocol``).
+
+A rollout model maps the observed state and the sampled inputs ``V (B, K, T, m)`` to per-step costs
+``c (B, K, T)`` and a terminal cost ``(B, K)``; MPPI discounts and sums them. B independent problems share one
+batched call (candidates of a tuner, modes of M3P2I); with B = 1 it is plain MPPI.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from physics.protocol import BatchedSimulator, Rollout
+
+
+class CallableModel(nn.Module):
+    """Roll out ``x_{t+1} = dynamics(x_t, v_t)`` and cost ``c_t = running_cost(x_{t+1}, v_t)`` (pytorch_mppi
+    order).
+
+    ``dynamics`` maps ``(N, n), (N, m) -> (N, n)`` and ``running_cost`` ``(N, n), (N, m) -> (N,)`` with
+    ``N = B * K``; ``terminal_cost`` (optional) maps the final states ``(N, n) -> (N,)``.
+    The time loop is sequential by nature; every call is batched over all B * K samples.
+    """
+
+    def __init__(self, dynamics: Callable, running_cost: Callable, terminal_cost: Callable | None = None):
+        super().__init__()
+        if not callable(dynamics) or not callable(running_cost):
+            raise ValueError("dynamics and running_cost must be callables (x, u) -> x' and (x, u) -> cost")
+        self.dynamics, self.running_cost, self.terminal_cost = dynamics, running_cost, terminal_cost
+        self.last_states: torch.Tensor | None = None
+
+    def forward(self, state: torch.Tensor, controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``state`` ``(B, n)``, ``controls`` ``(B, K, T, m)`` -> step costs ``(B, K, T)``, terminal ``(B,
+        K)``.
+
+        The visited states ``(B, K, T, n)`` are kept in ``last_states`` for plotting.
+        """
+        batch, samples, horizon, control_dim = controls.shape
+        x = state[:, None, :].expand(batch, samples, state.shape[-1]).reshape(batch * samples, -1)
+        flat = controls.reshape(batch * samples, horizon, control_dim)
+        costs, states = [], []
+        for t in range(horizon):
+            x = self.dynamics(x, flat[:, t])
+            costs.append(self.running_cost(x, flat[:, t]).reshape(batch * samples))
+            states.append(x)
+        step_costs = torch.stack(costs, dim=1).view(batch, samples, horizon)
+        self.last_states = torch.stack(states, dim=1).view(batch, samples, horizon, -1)
+        if self.terminal_cost is None:
+            terminal = torch.zeros(batch, samples, dtype=step_costs.dtype, device=step_costs.device)
+        else:
+            terminal = self.terminal_cost(x).reshape(batch, samples)
+        return step_costs, terminal
+
+
+class SimulatorModel(nn.Module):
+    """Reset all ``B * K`` simulated worlds to the observed state, roll out ``V``, cost the simulated rollout.
+
+    ``cost(rollout, controls)`` receives the :class:`~physics.protocol.Rollout` reshaped to ``(B, K, T)``
+    (states TensorDict, contact forces ``(B, K, T, C)``) and ``controls (B, K, T, m)`` and returns step costs
+    ``(B, K, T)``; if it has a ``terminal(rollout)`` method, that gives the terminal cost ``(B, K)``.
+    """
+
+    def __init__(self, simulator: BatchedSimulator, cost: nn.Module):
+        super().__init__()
+        if not isinstance(simulator, BatchedSimulator):
+            raise ValueError("simulator: expected an object following physics.protocol.BatchedSimulator")
+        self.simulator, self.cost = simulator, cost
+        self.last_rollout: Rollout | None = None
+
+    def forward(self, state: TensorDict, controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``state`` TensorDict with batch_size ``()`` or ``(B,)``; ``controls`` ``(B, K, T, m)``."""
+        batch, samples, horizon, control_dim = controls.shape
+        if self.simulator.num_worlds != batch * samples:
+            raise ValueError(
+                f"simulator.num_worlds={self.simulator.num_worlds} must equal B*K={batch * samples}"
+            )
+        if state.batch_size == torch.Size([batch]) and batch > 1:
+            state = state.unsqueeze(1).expand(batch, samples).reshape(batch * samples)
+        elif state.batch_size == torch.Size([1]):
+            state = state[0]
+        self.simulator.reset(state)
+        result = self.simulator.rollout(controls.reshape(batch * samples, horizon, control_dim))
+        rollout = Rollout(
+            states=result.states.reshape(batch, samples, horizon),
+            contact_forces=result.contact_forces.reshape(batch, samples, horizon, -1),
+        )
+        self.last_rollout = rollout
+        step_costs = self.cost(rollout, controls)
+        if hasattr(self.cost, "terminal"):
+            terminal = self.cost.terminal(rollout)
+        else:
+            terminal = torch.zeros(batch, samples, dtype=step_costs.dtype, device=step_costs.device)
+        return step_costs, terminal

@@ -1,0 +1,270 @@
+"""Noise samplers for MPPI: i.i.d. Gaussian and Halton splines.
+
+Both draw perturbations ``E`` of shape ``(B, K, T, m)`` with zero mean and per-step covariance ``Sigma`` (m
+x m):
+B independent problems (candidates of a tuner, modes of M3P2I), K samples, T steps, m inputs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def _covariance_factor(noise_sigma: torch.Tensor | float, control_dim: int, dtype, device) -> torch.Tensor:
+    """Cholesky factor L of Sigma (m, m); accepts a scalar std, an (m,) vector of stds or an (m, m)
+    covariance."""
+    sigma = torch.as_tensor(noise_sigma, dtype=dtype, device=device)
+    if sigma.ndim == 0:
+        sigma = sigma.expand(control_dim)
+    if sigma.ndim == 1:
+        if sigma.shape != (control_dim,):
+            raise ValueError(
+                f"noise_sigma: expected {control_dim} standard deviations, got shape {tuple(sigma.shape)}"
+            )
+        if not torch.all(torch.isfinite(sigma)) or torch.any(sigma <= 0):
+            raise ValueError("noise_sigma: standard deviations must be finite and > 0")
+        return torch.diag(sigma)
+    if sigma.shape != (control_dim, control_dim):
+        raise ValueError(
+            f"noise_sigma: expected a ({control_dim}, {control_dim}) covariance, got {tuple(sigma.shape)}"
+        )
+    try:
+        return torch.linalg.cholesky(sigma)
+    except RuntimeError as error:
+        raise ValueError("noise_sigma: covariance must be symmetric positive definite") from error
+
+
+class GaussianSampler(nn.Module):
+    """i.i.d. Gaussian noise ``E[b, k, t] = L z``, ``z ~ N(0, I_m)``, so ``cov(E[b, k, t]) = Sigma = L L^T``.
+
+    Parameters
+    ----------
+    control_dim : int
+        m.
+    noise_sigma : float | Tensor
+        scalar std, ``(m,)`` stds or ``(m, m)`` covariance Sigma.
+    """
+
+    def __init__(
+        self, control_dim: int, noise_sigma: torch.Tensor | float, dtype=torch.float32, device="cpu"
+    ):
+        super().__init__()
+        if control_dim < 1:
+            raise ValueError(f"control_dim: expected >= 1, got {control_dim}")
+        self.control_dim = control_dim
+        self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        """Sigma ``(m, m)``."""
+        return self.scale_tril @ self.scale_tril.T
+
+    def forward(
+        self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Draw ``E`` ``(batch, samples, horizon, m)``."""
+        z = torch.randn(
+            batch,
+            samples,
+            horizon,
+            self.control_dim,
+            generator=generator,
+            dtype=self.scale_tril.dtype,
+            device=self.scale_tril.device,
+        )
+        return z @ self.scale_tril.T
+
+
+_PRIMES = (
+    2,
+    3,
+    5,
+    7,
+    11,
+    13,
+    17,
+    19,
+    23,
+    29,
+    31,
+    37,
+    41,
+    43,
+    47,
+    53,
+    59,
+    61,
+    67,
+    71,
+    73,
+    79,
+    83,
+    89,
+    97,
+    101,
+    103,
+    107,
+    109,
+    113,
+    127,
+    131,
+    137,
+    139,
+    149,
+    151,
+    157,
+    163,
+    167,
+    173,
+    179,
+    181,
+    191,
+    193,
+    197,
+    199,
+)
+
+
+def halton(indices: torch.Tensor, dims: int) -> torch.Tensor:
+    """Halton points ``h_d(i) = sum_j digit_j(i; p_d) p_d^-(j+1)`` (radical inverse in prime base p_d).
+
+    Parameters
+    ----------
+    indices : Tensor
+        ``(N,)`` non-negative integer indices i.
+    dims : int
+        number of dimensions (at most ``len(_PRIMES)``).
+
+    Returns
+    -------
+    Tensor ``(N, dims)`` in [0, 1), float64.
+    """
+    if dims > len(_PRIMES):
+        raise ValueError(f"dims: at most {len(_PRIMES)} Halton dimensions are supported, got {dims}")
+    i = indices.to(torch.int64)
+    out = torch.zeros(i.shape[0], dims, dtype=torch.float64, device=i.device)
+    max_index = int(i.max().item()) if i.numel() else 0
+    for d in range(dims):  # loop over dimensions and digits, never over points
+        base = _PRIMES[d]
+        n = i.clone()
+        factor = 1.0 / base
+        for _ in range(max(1, int(math.log(max_index + 1, base)) + 2)):
+            out[:, d] += (n % base).to(torch.float64) * factor
+            n = n // base
+            factor /= base
+    return out
+
+
+def natural_cubic_spline_basis(knot_times: torch.Tensor, eval_times: torch.Tensor) -> torch.Tensor:
+    """Matrix ``A`` ``(T, n)`` with ``s(eval_times) = A y`` for the natural cubic spline through
+    ``(knot_times, y)``.
+
+    The spline is linear in the knot values y, so interpolating each unit vector gives one column of A.
+    Second derivatives M solve the tridiagonal system ``h_{j-1} M_{j-1} + 2 (h_{j-1} + h_j) M_j + h_j
+    M_{j+1} =
+    6 ((y_{j+1} - y_j) / h_j - (y_j - y_{j-1}) / h_{j-1})`` with ``M_0 = M_{n-1} = 0``.
+    """
+    x = knot_times.to(torch.float64)
+    n = x.shape[0]
+    eye = torch.eye(n, dtype=torch.float64)
+    if n == 1:
+        return torch.ones(eval_times.shape[0], 1, dtype=torch.float64)
+    h = x[1:] - x[:-1]
+    second = torch.zeros(n, n, dtype=torch.float64)  # M = second @ y
+    if n > 2:
+        system = torch.zeros(n - 2, n - 2, dtype=torch.float64)
+        rhs = torch.zeros(n - 2, n, dtype=torch.float64)
+        for j in range(1, n - 1):
+            r = j - 1
+            system[r, r] = 2 * (h[j - 1] + h[j])
+            if r > 0:
+                system[r, r - 1] = h[j - 1]
+            if r < n - 3:
+                system[r, r + 1] = h[j]
+            rhs[r] = 6 * ((eye[j + 1] - eye[j]) / h[j] - (eye[j] - eye[j - 1]) / h[j - 1])
+        second[1:-1] = torch.linalg.solve(system, rhs)
+    t = eval_times.to(torch.float64)
+    seg = torch.clamp(torch.searchsorted(x, t, right=True) - 1, 0, n - 2)
+    x0, x1, hs = x[seg], x[seg + 1], h[seg]
+    a, b = (x1 - t) / hs, (t - x0) / hs
+    y0, y1 = eye[seg], eye[seg + 1]
+    m0, m1 = second[seg], second[seg + 1]
+    return (
+        a[:, None] * y0
+        + b[:, None] * y1
+        + ((a**3 - a)[:, None] * m0 + (b**3 - b)[:, None] * m1) * (hs**2)[:, None] / 6
+    )
+
+
+class HaltonSplineSampler(nn.Module):
+    """Smooth noise: Halton knots mapped to Gaussians, interpolated by a natural cubic spline over the
+    horizon.
+
+    ``z = sqrt(2) erfinv(2 u - 1)`` maps Halton points u (randomly shifted modulo 1 every call,
+    Cranley-Patterson rotation, so successive iterations differ) to standard-normal knot values
+    ``Z (B, K, n, m)``; the noise is ``E = A Z L^T`` with the spline basis A ``(T, n)`` precomputed once and
+    its
+    rows normalised to unit norm, so every step has ``cov(E[b, k, t]) = Sigma`` exactly in expectation while
+    neighbouring steps are strongly correlated. Drawing noise for all samples is one matrix product.
+
+    Parameters
+    ----------
+    control_dim : int
+        m.
+    noise_sigma : float | Tensor
+        scalar std, ``(m,)`` stds or ``(m, m)`` covariance Sigma.
+    horizon : int
+        T.
+    num_knots : int
+        n; at most T (and ``n * m <= 46``, the Halton dimensions available).
+    """
+
+    def __init__(
+        self,
+        control_dim: int,
+        noise_sigma: torch.Tensor | float,
+        horizon: int,
+        num_knots: int = 4,
+        dtype=torch.float32,
+        device="cpu",
+        seed: int = 0,
+    ):
+        super().__init__()
+        if not 1 <= num_knots <= horizon:
+            raise ValueError(f"num_knots: expected 1 <= num_knots <= horizon={horizon}, got {num_knots}")
+        if num_knots * control_dim > len(_PRIMES):
+            raise ValueError(
+                f"num_knots * control_dim must be <= {len(_PRIMES)}, got {num_knots * control_dim}"
+            )
+        self.control_dim, self.horizon, self.num_knots = control_dim, horizon, num_knots
+        self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
+        knots = torch.linspace(0, horizon - 1, num_knots, dtype=torch.float64)
+        basis = natural_cubic_spline_basis(knots, torch.arange(horizon, dtype=torch.float64))
+        basis = basis / basis.norm(dim=1, keepdim=True)
+        self.register_buffer("basis", basis.to(dtype=dtype, device=device))
+        self._next_index = 1  # Halton index 0 is the all-zero point
+        self._seed = seed
+
+    def forward(
+        self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Draw ``E`` ``(batch, samples, horizon, m)``; ``horizon`` must equal the T given at construction."""
+        if horizon != self.horizon:
+            raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
+        count, dims = batch * samples, self.num_knots * self.control_dim
+        indices = torch.arange(self._next_index, self._next_index + count)
+        self._next_index += count
+        shift = torch.rand(dims, generator=generator, dtype=torch.float64)
+        u = torch.remainder(halton(indices, dims) + shift, 1.0)
+        u = u.clamp(1e-12, 1 - 1e-12)
+        z = (math.sqrt(2.0) * torch.erfinv(2 * u - 1)).to(self.basis)
+        z = z.view(batch, samples, self.num_knots, self.control_dim)
+        return torch.einsum("tn,bknm,jm->bktj", self.basis, z, self.scale_tril)
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        """Per-step Sigma ``(m, m)``."""
+        return self.scale_tril @ self.scale_tril.T

@@ -1,0 +1,138 @@
+"""Importance weights, effective sample size and inverse-temperature adaptation of MPPI.
+
+All functions are batched over a leading problem dimension B (tuner candidates, M3P2I modes): costs ``(B,
+K)``,
+beta ``(B,)``. Non-finite costs (inf, NaN: infeasible rollouts) get weight zero; a problem with no finite cost
+is reported as infeasible and gets all-zero weights (the caller keeps its previous plan).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def _finite_costs(costs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Shifted costs ``S - rho`` (inf where not finite), ``rho = min_k S_k`` over finite costs, feasibility
+    (B,)."""
+    finite = torch.isfinite(costs)
+    masked = torch.where(finite, costs, torch.full_like(costs, math.inf))
+    rho = masked.min(dim=-1).values
+    feasible = finite.any(dim=-1)
+    shifted = masked - torch.where(feasible, rho, torch.zeros_like(rho))[..., None]
+    return shifted, rho, feasible
+
+
+def log_normaliser(costs: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """``ln eta = ln sum_k exp(-(S_k - rho) / beta)`` ``(B,)``; ``-inf`` for a problem without finite costs.
+
+    eta lies in ``[n_min, n_finite]``: the number of samples tied at the minimum cost (beta -> 0) up to the
+    number
+    of finite samples (beta -> inf), and is increasing in beta.
+    """
+    shifted, _, _ = _finite_costs(costs)
+    return torch.logsumexp(-shifted / beta[..., None], dim=-1)
+
+
+def effective_sample_size(costs: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """``eta = sum_k exp(-(S_k - rho) / beta)`` ``(B,)``, the effective number of samples (0 if
+    infeasible)."""
+    return torch.exp(log_normaliser(costs, beta))
+
+
+def importance_weights(
+    costs: torch.Tensor, beta: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """MPPI weights ``w_k = exp(-(S_k - rho) / beta) / eta``.
+
+    Parameters
+    ----------
+    costs : Tensor ``(B, K)``
+        trajectory costs S (may contain inf / NaN).
+    beta : Tensor ``(B,)``
+        inverse temperature (> 0).
+
+    Returns
+    -------
+    weights ``(B, K)`` (rows sum to 1 for feasible problems, all zeros otherwise), eta ``(B,)``,
+    feasible ``(B,)`` bool.
+    """
+    shifted, _, feasible = _finite_costs(costs)
+    logits = -shifted / beta[..., None]
+    logits = torch.where(feasible[..., None], logits, torch.zeros_like(logits))
+    weights = torch.softmax(logits, dim=-1)
+    weights = torch.where(feasible[..., None] & torch.isfinite(shifted), weights, torch.zeros_like(weights))
+    eta = torch.where(feasible, torch.exp(torch.logsumexp(logits, dim=-1)), torch.zeros_like(beta))
+    return weights, eta, feasible
+
+
+def adapt_temperature_multiplicative(
+    costs: torch.Tensor,
+    beta: torch.Tensor,
+    eta_min: float,
+    eta_max: float,
+    max_iterations: int = 20,
+    decrease: float = 0.9,
+    increase: float = 1.2,
+    beta_min: float = 1e-8,
+    beta_max: float = 1e8,
+) -> torch.Tensor:
+    """Thesis rule, repeated until eta is in bounds: ``beta <- 0.9 beta`` if ``eta > eta_max``, ``1.2 beta``
+    if
+    ``eta < eta_min``.
+
+    Terminates after at most ``max_iterations`` rounds whatever the costs (ties at the minimum, where eta
+    cannot
+    drop below the tie count; inf / NaN costs; a single finite sample, where eta is 1 for every beta), and
+    keeps
+    ``beta`` in ``[beta_min, beta_max]``; infeasible problems keep their beta. Returns the new beta ``(B,)``.
+    """
+    beta = beta.clone()
+    _, _, feasible = _finite_costs(costs)
+    for _ in range(max_iterations):
+        eta = effective_sample_size(costs, beta)
+        too_wide, too_narrow = (eta > eta_max) & feasible, (eta < eta_min) & feasible
+        if not bool((too_wide | too_narrow).any()):
+            break
+        factor = torch.where(
+            too_wide,
+            torch.full_like(beta, decrease),
+            torch.where(too_narrow, torch.full_like(beta, increase), torch.ones_like(beta)),
+        )
+        beta = (beta * factor).clamp(beta_min, beta_max)
+    return beta
+
+
+def adapt_temperature_bisection(
+    costs: torch.Tensor,
+    beta: torch.Tensor,
+    eta_min: float,
+    eta_max: float,
+    iterations: int = 30,
+    beta_min: float = 1e-8,
+    beta_max: float = 1e8,
+) -> torch.Tensor:
+    """Solve ``eta(beta) = sqrt(eta_min eta_max)`` for ln beta by bisection on ``[ln beta_min, ln beta_max]``.
+
+    eta is increasing in beta, so a fixed number of bisection steps (no data-dependent loop) always
+    terminates;
+    where the target is unreachable (ties above eta_max, fewer finite samples than eta_min) the result is
+    pushed to
+    the nearest end of the bracket. Problems whose eta is already in bounds, and infeasible ones, keep their
+    beta.
+    Returns the new beta ``(B,)``.
+    """
+    _, _, feasible = _finite_costs(costs)
+    eta_now = effective_sample_size(costs, beta)
+    in_bounds = (eta_now >= eta_min) & (eta_now <= eta_max)
+    target = math.log(math.sqrt(eta_min * eta_max))
+    low = torch.full_like(beta, math.log(beta_min))
+    high = torch.full_like(beta, math.log(beta_max))
+    for _ in range(iterations):
+        mid = 0.5 * (low + high)
+        above = log_normaliser(costs, torch.exp(mid)) > target
+        high = torch.where(above, mid, high)
+        low = torch.where(above, low, mid)
+    solved = torch.exp(0.5 * (low + high))
+    return torch.where(feasible & ~in_bounds, solved, beta)

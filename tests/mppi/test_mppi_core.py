@@ -1,0 +1,205 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from aiflow.mppi import MPPI, control_cost, discounted_costs, shift_plan
+from physics.protocol import Rollout
+
+DT = 0.1
+
+
+def double_integrator(x, u):
+    return torch.cat([x[:, :1] + DT * x[:, 1:], x[:, 1:] + DT * u], dim=1)
+
+
+def quadratic_cost(x, u):
+    return 10 * x[:, 0] ** 2 + x[:, 1] ** 2 + 0.01 * u[:, 0] ** 2
+
+
+@pytest.mark.parametrize("sampler", ["gaussian", "halton"])
+def test_callable_path_drives_a_double_integrator_to_the_origin(sampler):
+    ctrl = MPPI(
+        double_integrator,
+        quadratic_cost,
+        control_dim=1,
+        noise_sigma=1.0,
+        num_samples=200,
+        horizon=20,
+        u_min=-2,
+        u_max=2,
+        sampler=sampler,
+        eta_bounds=(5, 30),
+        seed=0,
+    )
+    x = torch.tensor([1.0, 0.0])
+    for _ in range(60):
+        x = double_integrator(x[None], ctrl.command(x)[None])[0]
+    assert x.abs().max() < 0.05
+
+
+def test_warm_start_shifts_the_plan_and_repeats_the_last_input():
+    plan = torch.arange(6.0).view(1, 3, 2)
+    assert torch.equal(shift_plan(plan), torch.tensor([[[2.0, 3.0], [4.0, 5.0], [4.0, 5.0]]]))
+
+
+def test_command_stores_the_shifted_optimal_plan():
+    ctrl = MPPI(double_integrator, quadratic_cost, control_dim=1, num_samples=50, horizon=5, seed=1)
+    state = torch.tensor([[1.0, 0.0]])
+    torch.manual_seed(0)
+    generator_state = ctrl.generator.get_state()
+    optimal = ctrl.optimise(state)
+    ctrl.generator.set_state(generator_state)
+    ctrl.reset()
+    action = ctrl.command(state)
+    assert torch.allclose(action, optimal[0, 0])
+    assert torch.allclose(ctrl.plan, shift_plan(optimal))
+
+
+def test_all_infeasible_costs_keep_the_previous_plan():
+    ctrl = MPPI(
+        double_integrator,
+        lambda x, u: torch.full((x.shape[0],), math.nan),
+        control_dim=1,
+        num_samples=20,
+        horizon=4,
+        u_init=torch.tensor([0.7]),
+    )
+    action = ctrl.command(torch.tensor([1.0, 0.0]))
+    assert torch.allclose(action, torch.tensor([0.7]))
+    assert torch.allclose(ctrl.plan, torch.full((1, 4, 1), 0.7))
+    assert not ctrl.info["feasible"].item()
+
+
+def test_beta_is_kept_between_calls_and_stays_positive():
+    ctrl = MPPI(
+        double_integrator,
+        quadratic_cost,
+        control_dim=1,
+        num_samples=100,
+        horizon=10,
+        beta=100.0,
+        eta_bounds=(5, 10),
+        seed=0,
+    )
+    ctrl.command(torch.tensor([1.0, 0.0]))
+    first = ctrl.beta.clone()
+    assert first.item() != 100.0 and first.item() > 0
+    ctrl.eta_bounds = None
+    ctrl.command(torch.tensor([1.0, 0.0]))
+    assert torch.equal(ctrl.beta, first)
+    assert len(ctrl.history) == 2 and "eta" in ctrl.history[0]
+
+
+def test_zero_noise_sample_is_the_current_plan():
+    ctrl = MPPI(
+        double_integrator,
+        quadratic_cost,
+        control_dim=1,
+        num_samples=10,
+        horizon=4,
+        u_init=torch.tensor([0.3]),
+    )
+    assert torch.allclose(ctrl.sample_controls()[0, 0], torch.full((4, 1), 0.3))
+
+
+def test_previous_plan_sample_is_the_last_best_sample_shifted():
+    ctrl = MPPI(double_integrator, quadratic_cost, control_dim=1, num_samples=30, horizon=6, seed=0)
+    ctrl.command(torch.tensor([1.0, 0.0]))
+    costs = ctrl.info["costs"][0]
+    controls_before = ctrl.model.last_states  # states of the rollout, only to check it ran
+    assert controls_before is not None
+    assert torch.allclose(ctrl.sample_controls()[0, 1], ctrl.best_sample[0])
+    assert torch.isfinite(costs[costs.argmin()])
+
+
+def test_discounted_costs_weight_step_t_by_gamma_to_the_t():
+    costs = discounted_costs(torch.ones(1, 1, 3), torch.ones(1, 1), 0.5)
+    assert math.isclose(costs.item(), 1 + 0.5 + 0.25 + 0.125)
+
+
+def test_control_cost_matches_its_formula():
+    plan, noise = torch.tensor([[[1.0, 2.0]]]), torch.tensor([[[[0.5, -1.0]]]])
+    precision = torch.diag(torch.tensor([2.0, 1.0]))
+    value = control_cost(plan, noise, precision, torch.tensor([3.0]))
+    expected = 1.5 * ((2 * 1 + 4) + 2 * (0.5 * 2 * 1 + (-1.0) * 1 * 2))
+    assert math.isclose(value.item(), expected)
+
+
+def test_batched_problems_are_solved_independently():
+    ctrl = MPPI(
+        double_integrator,
+        quadratic_cost,
+        control_dim=1,
+        num_samples=100,
+        horizon=15,
+        batch=2,
+        eta_bounds=(5, 20),
+        seed=0,
+    )
+    x = torch.tensor([[1.0, 0.0], [-1.0, 0.0]])
+    action = ctrl.command(x)
+    assert action.shape == (2, 1)
+    assert action[0, 0] < 0 < action[1, 0]
+    assert ctrl.beta.shape == (2,)
+
+
+def test_nan_state_is_rejected():
+    ctrl = MPPI(double_integrator, quadratic_cost, control_dim=1, num_samples=10, horizon=3)
+    with pytest.raises(ValueError, match="state"):
+        ctrl.command(torch.tensor([math.nan, 0.0]))
+
+
+def test_invalid_settings_are_rejected():
+    with pytest.raises(ValueError, match="beta"):
+        MPPI(double_integrator, quadratic_cost, control_dim=1, beta=0.0)
+    with pytest.raises(ValueError, match="eta_bounds"):
+        MPPI(double_integrator, quadratic_cost, control_dim=1, eta_bounds=(10, 5))
+
+
+class ShiftSimulator:
+    """A minimal protocol simulator (x_{t+1} = x_t + dt u_t) to test the simulator path."""
+
+    control_dim, dt, device = 2, 0.1, "cpu"
+
+    def __init__(self, num_worlds):
+        self.num_worlds = num_worlds
+        self.start = None
+
+    def reset(self, state):
+        self.start = state["robot_pos"].expand(self.num_worlds, 2)
+
+    def rollout(self, controls):
+        positions = self.start[:, None] + self.dt * controls.cumsum(1)
+        states = TensorDict({"robot_pos": positions}, batch_size=controls.shape[:2])
+        return Rollout(states=states, contact_forces=torch.zeros(*controls.shape[:2], 1))
+
+
+class GoalCost(torch.nn.Module):
+    def forward(self, rollout, controls):
+        return (rollout.states["robot_pos"] - torch.tensor([1.0, -1.0])).norm(dim=-1)
+
+
+def test_simulator_path_moves_toward_the_goal():
+    ctrl = MPPI(
+        ShiftSimulator(100),
+        GoalCost(),
+        control_dim=2,
+        num_samples=100,
+        horizon=5,
+        noise_sigma=1.0,
+        u_min=-1,
+        u_max=1,
+        beta=0.05,
+        seed=0,
+    )
+    state = TensorDict({"robot_pos": torch.zeros(2)}, batch_size=())
+    action = ctrl.command(state)
+    assert action[0] > 0.3 and action[1] < -0.3
+
+
+def test_simulator_with_the_wrong_number_of_worlds_is_rejected():
+    ctrl = MPPI(ShiftSimulator(50), GoalCost(), control_dim=2, num_samples=100, horizon=5)
+    with pytest.raises(ValueError, match="num_worlds"):
+        ctrl.command(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))

@@ -8,6 +8,7 @@ Quick start (three lines, as with pytorch_mppi)::
 """
 
 from aiflow.mppi.costs import (
+    CircleClearance,
     ContactForce,
     ControlEffort,
     CostTerm,
@@ -52,6 +53,7 @@ __all__ = [
     "OrientationToGoal",
     "RobotToObject",
     "PushAlignment",
+    "CircleClearance",
     "ContactForce",
     "ControlEffort",
     "push_cost",

@@ -126,6 +126,32 @@ class ContactForce(CostTerm):
         return forces.sum(-1)
 
 
+class CircleClearance(CostTerm):
+    """Obstacle penalty from exact clearances ``d_j = ||p - c_j|| - r_j - r`` to circles ``[x, y, r_j]``:
+    ``sum_j relu(margin - d_j) / margin + 1[d_j < 0]`` (a graded margin plus a step for actual collisions).
+
+    Works on positions only, so the same term scores a Warp rollout and a torch-dynamics rollout.
+    """
+
+    def __init__(
+        self, circles: torch.Tensor, robot_radius: float, margin: float = 0.1, key: str = "robot_pos"
+    ):
+        super().__init__()
+        if margin <= 0 or robot_radius < 0:
+            raise ValueError("margin must be > 0 and robot_radius >= 0")
+        self.register_buffer("circles", torch.as_tensor(circles, dtype=torch.float32).reshape(-1, 3))
+        self.robot_radius, self.margin, self.key = robot_radius, margin, key
+
+    def clearance(self, position: torch.Tensor) -> torch.Tensor:
+        """``d`` ``(..., J)`` for positions ``(..., 2)``."""
+        centres, radii = self.circles[:, :2], self.circles[:, 2]
+        return (position[..., None, :] - centres).norm(dim=-1) - radii - self.robot_radius
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        d = self.clearance(rollout.states[self.key])
+        return (torch.relu(self.margin - d) / self.margin + (d < 0).to(d.dtype)).sum(-1)
+
+
 class ControlEffort(CostTerm):
     """``||v_t||^2``."""
 

@@ -1,0 +1,291 @@
+"""Motion-planning benchmark (thesis ch. 6): a holonomic point robot reaches a random goal among 5 random
+circles.
+
+Both controllers steer the same nominal "real world" (a one-world Warp
+:class:`~physics.point_robot.PointRobot`)
+with the same cost ``c = w_goal ||p - p_G|| + w_obs sum_j (relu(m - d_j) / m + 1[d_j < 0])`` on the predicted
+positions (d_j the exact clearance to obstacle j, m a margin):
+
+* **aiflow**: :class:`aiflow.mppi.MPPI` whose model is a batched Warp point-robot simulator (K randomised
+worlds,
+  contact included), reset to the observed state at every step;
+* **pytorch_mppi**: ``pytorch_mppi.MPPI`` on the same robot equations written as torch dynamics (no contact
+model).
+
+Metrics per controller: ``success_rate`` (goal within tolerance, no collision, before the time limit),
+``time_to_goal`` (s, mean over successes), ``path_length`` (m, mean over successes), ``solver_time_ms`` (mean
+per control step after the first), ``min_clearance`` (m, mean over runs of each run's minimum),
+``collisions`` (runs with a
+collision).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from aiflow.mppi import MPPI, CircleClearance, PositionToGoal, WeightedCost
+from physics.protocol import Rollout
+
+NAME = "motion-planning"
+DESCRIPTION = "point robot to a random goal among 5 random obstacles: aiflow MPPI (Warp) vs pytorch_mppi"
+
+ARENA = (0.0, 5.0, 0.0, 5.0)
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    trials: int = 100
+    out: str | None = None
+    num_samples: int = 500
+    horizon: int = 20
+    dt: float = 0.05
+    noise_sigma: float = 1.0
+    beta: float = 0.05
+    max_time_s: float = 12.0
+    goal_tolerance: float = 0.1
+    robot_radius: float = 0.2
+    w_goal: float = 1.0
+    w_obstacle: float = 20.0
+    baseline: bool = True
+    device: str = "cpu"
+
+
+def random_world(
+    generator: torch.Generator, robot_radius: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Start ``(2,)`` on the left, goal ``(2,)`` on the right and 5 non-overlapping circles ``(5, 3)``
+    between,
+    each at least 0.3 m clear of start and goal (rejection sampling, a few draws per obstacle)."""
+
+    def uniform(low, high):
+        low, high = torch.tensor(low), torch.tensor(high)
+        return low + (high - low) * torch.rand(2, generator=generator)
+
+    start, goal = uniform([0.4, 0.4], [1.0, 4.6]), uniform([4.0, 0.4], [4.6, 4.6])
+    circles: list[torch.Tensor] = []
+    while len(circles) < 5:
+        centre = uniform([1.4, 0.4], [3.6, 4.6])
+        radius = 0.2 + 0.3 * torch.rand((), generator=generator)
+        clear_of_ends = all((centre - p).norm() > radius + robot_radius + 0.3 for p in (start, goal))
+        clear_of_others = all((centre - c[:2]).norm() > radius + c[2] + 0.05 for c in circles)
+        if clear_of_ends and clear_of_others:
+            circles.append(torch.cat([centre, radius[None]]))
+    return start, goal, torch.stack(circles)
+
+
+def motion_cost(goal: torch.Tensor, circles: torch.Tensor, config: Config) -> WeightedCost:
+    """The shared cost module (goal distance + clearance penalty) on ``robot_pos``."""
+    terms = {
+        "goal": PositionToGoal("robot_pos", goal),
+        "obstacles": CircleClearance(circles, config.robot_radius),
+    }
+    return WeightedCost(terms, {"goal": config.w_goal, "obstacles": config.w_obstacle})
+
+
+def torch_point_robot(
+    dt: float, substeps: int = 4, max_speed: float = 1.5, max_accel: float = 5.0, time_constant: float = 0.1
+):
+    """The point-robot equations of :mod:`physics.point_robot` without contact, as a torch callable
+    ``x (N, 4) = [p, v], u (N, 2) -> x'``: ``a = clip((clip(u, v_max) - v) / tau, a_max)``, ``v' = v + h a``,
+    ``p' = p + h v'`` over ``substeps`` sub-steps ``h = dt / substeps``."""
+    h = dt / substeps
+
+    def clip_norm(v, limit):
+        return v * torch.clamp(limit / (v.norm(dim=-1, keepdim=True) + 1e-9), max=1.0)
+
+    def dynamics(x, u):
+        p, v = x[:, :2], x[:, 2:]
+        command = clip_norm(u, max_speed)
+        for _ in range(substeps):
+            v = v + h * clip_norm((command - v) / time_constant, max_accel)
+            p = p + h * v
+        return torch.cat([p, v], dim=1)
+
+    return dynamics
+
+
+def state_cost_callable(cost: WeightedCost):
+    """Wrap the rollout cost module as pytorch_mppi's ``running_cost(x (N, 4), u (N, 2)) -> (N,)``."""
+
+    def running_cost(x, u):
+        states = TensorDict({"robot_pos": x[:, :2]}, batch_size=x.shape[:1])
+        return cost(Rollout(states, torch.zeros(x.shape[0], 1)), u)
+
+    return running_cost
+
+
+def _episode(controller, real, start: torch.Tensor, goal: torch.Tensor, clearance, config: Config) -> dict:
+    """Close the loop on the real world until the goal or the time limit; returns the run's record."""
+    real.reset(TensorDict({"robot_pos": start, "robot_vel": torch.zeros(2)}, batch_size=()))
+    positions, solver_times = [start.clone()], []
+    steps = int(round(config.max_time_s / config.dt))
+    reached_at = None
+    for step in range(steps):
+        state = real.state
+        began = time.perf_counter()
+        action = controller(state)
+        solver_times.append(time.perf_counter() - began)
+        state = real.step(action.reshape(2).float())
+        positions.append(state["robot_pos"].clone())
+        if (state["robot_pos"] - goal).norm() < config.goal_tolerance:
+            reached_at = step + 1
+            break
+    path = torch.stack(positions)
+    min_clearance = clearance.clearance(path).min().item()
+    collided = min_clearance < 0
+    return {
+        "success": reached_at is not None and not collided,
+        "time": None if reached_at is None else reached_at * config.dt,
+        "path_length": (path[1:] - path[:-1]).norm(dim=-1).sum().item(),
+        # the first call loads the Warp module / builds pytorch_mppi's buffers: excluded as warm-up
+        "solver_time_ms": 1e3 * float(np.mean(solver_times[1:] if len(solver_times) > 1 else solver_times)),
+        "min_clearance": min_clearance,
+        "collided": collided,
+        "path": path.numpy(),
+    }
+
+
+def _aiflow_controller(circles, goal, config: Config, seed: int):
+    from physics.point_robot import DEFAULT_RANDOMISATION, PointRobot
+
+    planner_worlds = PointRobot(
+        config.num_samples,
+        circles=circles,
+        dt=config.dt,
+        robot_radius=config.robot_radius,
+        randomisation=DEFAULT_RANDOMISATION,
+        device=config.device,
+        seed=seed,
+    )
+    mppi = MPPI(
+        planner_worlds,
+        motion_cost(goal, circles, config),
+        control_dim=2,
+        num_samples=config.num_samples,
+        horizon=config.horizon,
+        noise_sigma=config.noise_sigma,
+        beta=config.beta,
+        u_min=-1.5,
+        u_max=1.5,
+        device=config.device,
+        seed=seed,
+        record=False,
+    )
+    return lambda state: mppi.command(state)
+
+
+def _pytorch_mppi_controller(circles, goal, config: Config, seed: int):
+    import pytorch_mppi
+
+    torch.manual_seed(seed)
+    mppi = pytorch_mppi.MPPI(
+        torch_point_robot(config.dt),
+        state_cost_callable(motion_cost(goal, circles, config)),
+        nx=4,
+        noise_sigma=config.noise_sigma**2 * torch.eye(2),
+        num_samples=config.num_samples,
+        horizon=config.horizon,
+        lambda_=config.beta,
+        u_min=torch.full((2,), -1.5),
+        u_max=torch.full((2,), 1.5),
+        device=config.device,
+    )
+
+    def command(state):
+        x = torch.cat([state["robot_pos"], state["robot_vel"]])
+        with torch.no_grad():
+            return mppi.command(x)
+
+    return command
+
+
+def _summary(records: list[dict]) -> dict:
+    successes = [r for r in records if r["success"]]
+
+    def mean(values):
+        return float(np.mean(values)) if values else math.nan
+
+    return {
+        "success_rate": len(successes) / len(records),
+        "time_to_goal": mean([r["time"] for r in successes]),
+        "path_length": mean([r["path_length"] for r in successes]),
+        "solver_time_ms": mean([r["solver_time_ms"] for r in records]),
+        "min_clearance": mean([r["min_clearance"] for r in records]),
+        "collisions": int(sum(r["collided"] for r in records)),
+    }
+
+
+def run(config: Config) -> dict:
+    """Run ``config.trials`` random worlds with each controller; returns per-controller metrics."""
+    from physics.point_robot import PointRobot
+
+    torch.set_num_threads(1)
+    generator = torch.Generator().manual_seed(config.seed)
+    controllers = {"aiflow": _aiflow_controller}
+    if config.baseline:
+        controllers["pytorch_mppi"] = _pytorch_mppi_controller
+    records: dict[str, list[dict]] = {name: [] for name in controllers}
+    worlds = []
+    for trial in range(config.trials):  # independent experiments, each timed on its own
+        start, goal, circles = random_world(generator, config.robot_radius)
+        worlds.append((start, goal, circles))
+        real = PointRobot(
+            1, circles=circles, dt=config.dt, robot_radius=config.robot_radius, device=config.device
+        )
+        clearance = CircleClearance(circles, config.robot_radius)
+        for name, make in controllers.items():
+            controller = make(circles, goal, config, config.seed * 1000 + trial)
+            records[name].append(_episode(controller, real, start, goal, clearance, config))
+    metrics = {name: _summary(runs) for name, runs in records.items()}
+    if config.out:
+        _figures(Path(config.out), worlds[0], {name: runs[0] for name, runs in records.items()}, config)
+    return metrics
+
+
+def _figures(out: Path, world, first_runs: dict, config: Config) -> None:
+    from tasks._figures import trajectory_figure, trajectory_gif
+
+    out.mkdir(parents=True, exist_ok=True)
+    start, goal, circles = world
+    import matplotlib.pyplot as plt
+
+    from tasks._figures import draw_scene
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    draw_scene(ax, circles.numpy(), np.zeros((0, 5)), ARENA)
+    for (name, record), colour in zip(first_runs.items(), ("b", "m"), strict=False):
+        ax.plot(record["path"][:, 0], record["path"][:, 1], colour + "-", label=name)
+    ax.plot(goal[0], goal[1], "g*", ms=14, label="goal")
+    ax.plot(start[0], start[1], "ko", label="start")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("motion planning: run 1")
+    fig.savefig(out / "trajectory.png", dpi=100)
+    plt.close(fig)
+    aiflow_path = first_runs["aiflow"]["path"]
+    trajectory_figure(
+        out / "trajectory_aiflow.png",
+        aiflow_path,
+        config.robot_radius,
+        circles.numpy(),
+        np.zeros((0, 5)),
+        ARENA,
+        goal.numpy(),
+        "aiflow MPPI (Warp model)",
+    )
+    trajectory_gif(
+        out / "run.gif",
+        aiflow_path,
+        config.robot_radius,
+        circles.numpy(),
+        np.zeros((0, 5)),
+        ARENA,
+        goal.numpy(),
+    )

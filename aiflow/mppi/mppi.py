@@ -134,8 +134,8 @@ class MPPI(nn.Module):
         if not (beta > 0 and math.isfinite(beta)):
             raise ValueError(f"beta: expected a finite inverse temperature > 0, got {beta}")
         if eta_bounds is not None:
-            eta_min, eta_max = eta_bounds
-            if not 1 <= eta_min <= eta_max:
+            eta_min, eta_max = (torch.as_tensor(v, dtype=torch.float64) for v in eta_bounds)
+            if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max))):
                 raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max, got {eta_bounds}")
         if adaptation not in ("multiplicative", "bisection"):
             raise ValueError(f"adaptation: expected 'multiplicative' or 'bisection', got {adaptation!r}")
@@ -196,12 +196,31 @@ class MPPI(nn.Module):
         )
         self.register_buffer("plan", self.u_init.expand(batch, horizon, control_dim).clone())
         self.register_buffer("best_sample", self.plan.clone())
+        self.register_buffer("noise_scale", torch.ones(batch, dtype=dtype, device=device))
         self.register_buffer("log_beta", torch.full((batch,), math.log(beta), dtype=dtype, device=device))
         self.generator = torch.Generator(device=device)
         if seed is not None:
             self.generator.manual_seed(seed)
         self.info: dict[str, torch.Tensor] = {}
         self.history: list[dict[str, torch.Tensor]] = []
+
+    def set_exploration(
+        self,
+        noise_scale: torch.Tensor | float | None = None,
+        eta_bounds: tuple[torch.Tensor | float, torch.Tensor | float] | None = None,
+    ) -> None:
+        """Per-problem exploration: noise ``E_b <- s_b E_b`` (``noise_scale`` ``(B,)`` or scalar, > 0) and eta
+        bounds (floats or ``(B,)`` tensors), e.g. one setting per candidate of a tuner."""
+        if noise_scale is not None:
+            scale = torch.as_tensor(noise_scale, dtype=self.dtype, device=self.device).expand(self.batch)
+            if not bool(torch.all(torch.isfinite(scale) & (scale > 0))):
+                raise ValueError("noise_scale: expected finite values > 0")
+            self.noise_scale.copy_(scale)
+        if eta_bounds is not None:
+            eta_min, eta_max = (torch.as_tensor(v, dtype=self.dtype, device=self.device) for v in eta_bounds)
+            if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max))):
+                raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max, got {eta_bounds}")
+            self.eta_bounds = (eta_min, eta_max)
 
     @property
     def beta(self) -> torch.Tensor:
@@ -230,6 +249,7 @@ class MPPI(nn.Module):
         if self.null_sample:
             special.append(torch.zeros(batch, 1, horizon, m, dtype=self.dtype, device=self.device))
         noise = self.sampler(batch, self.num_samples - len(special), horizon, generator=self.generator)
+        noise = noise * self.noise_scale[:, None, None, None]
         return self._clip(torch.cat([*special, self.plan[:, None] + noise], dim=1))
 
     def _adapt(self, costs: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
@@ -246,7 +266,7 @@ class MPPI(nn.Module):
         step_costs, terminal = self.model(state, controls)
         beta = self.beta
         if self.use_control_cost:
-            precision = torch.cholesky_inverse(self.sampler.scale_tril)
+            precision = torch.cholesky_inverse(self.sampler.scale_tril) / self.noise_scale[:, None, None] ** 2
             step_costs = step_costs + control_cost(self.plan, controls - self.plan[:, None], precision, beta)
         costs = discounted_costs(step_costs, terminal, self.gamma)
         beta = self._adapt(costs.detach(), beta.detach())

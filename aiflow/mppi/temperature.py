@@ -70,8 +70,8 @@ def importance_weights(
 def adapt_temperature_multiplicative(
     costs: torch.Tensor,
     beta: torch.Tensor,
-    eta_min: float,
-    eta_max: float,
+    eta_min: float | torch.Tensor,
+    eta_max: float | torch.Tensor,
     max_iterations: int = 20,
     decrease: float = 0.9,
     increase: float = 1.2,
@@ -107,8 +107,8 @@ def adapt_temperature_multiplicative(
 def adapt_temperature_bisection(
     costs: torch.Tensor,
     beta: torch.Tensor,
-    eta_min: float,
-    eta_max: float,
+    eta_min: float | torch.Tensor,
+    eta_max: float | torch.Tensor,
     iterations: int = 30,
     beta_min: float = 1e-8,
     beta_max: float = 1e8,
@@ -126,7 +126,10 @@ def adapt_temperature_bisection(
     _, _, feasible = _finite_costs(costs)
     eta_now = effective_sample_size(costs, beta)
     in_bounds = (eta_now >= eta_min) & (eta_now <= eta_max)
-    target = math.log(math.sqrt(eta_min * eta_max))
+    target = 0.5 * (
+        torch.log(torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device))
+        + torch.log(torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device))
+    )
     low = torch.full_like(beta, math.log(beta_min))
     high = torch.full_like(beta, math.log(beta_max))
     for _ in range(iterations):

@@ -203,3 +203,23 @@ def test_simulator_with_the_wrong_number_of_worlds_is_rejected():
     ctrl = MPPI(ShiftSimulator(50), GoalCost(), control_dim=2, num_samples=100, horizon=5)
     with pytest.raises(ValueError, match="num_worlds"):
         ctrl.command(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
+
+
+def test_per_problem_noise_scale_scales_the_sampled_perturbations():
+    ctrl = MPPI(
+        double_integrator,
+        quadratic_cost,
+        control_dim=1,
+        num_samples=4000,
+        horizon=5,
+        batch=2,
+        noise_sigma=1.0,
+        zero_noise_sample=False,
+        previous_plan_sample=False,
+        seed=0,
+    )
+    ctrl.set_exploration(noise_scale=torch.tensor([0.5, 2.0]))
+    std = ctrl.sample_controls().std(dim=(1, 2, 3))
+    assert torch.allclose(std, torch.tensor([0.5, 2.0]), rtol=0.05)
+    with pytest.raises(ValueError, match="noise_scale"):
+        ctrl.set_exploration(noise_scale=torch.tensor([1.0, -1.0]))

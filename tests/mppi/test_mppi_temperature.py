@@ -94,3 +94,11 @@ def test_adaptation_is_independent_per_problem():
     eta = effective_sample_size(costs, beta)
     assert torch.all((eta >= 10) & (eta <= 20))
     assert beta[1] > 100 * beta[0]
+
+
+def test_bisection_accepts_one_pair_of_eta_bounds_per_problem():
+    costs = torch.linspace(0, 100, 400, dtype=torch.float64).expand(2, 400)
+    eta_min, eta_max = torch.tensor([5.0, 100.0], dtype=torch.float64), torch.tensor([10.0, 200.0])
+    beta = adapt_temperature_bisection(costs, torch.ones(2, dtype=torch.float64), eta_min, eta_max.double())
+    eta = effective_sample_size(costs, beta)
+    assert torch.all((eta >= eta_min) & (eta <= eta_max))

@@ -3,8 +3,10 @@
 Two tuners:
 
 * :func:`tune_cmaes` - black-box CMA-ES (optuna's ``CmaEsSampler``, ask-and-tell). Every generation's C
-  candidates are evaluated by **one** call of a batched objective ``f(theta (C, P)) -> (C,)``: the objective runs
-  the candidates as an extra batch dimension of worlds (one MPPI problem per candidate, C * K simulated worlds in
+  candidates are evaluated by **one** call of a batched objective ``f(theta (C, P)) -> (C,)``: the objective
+  runs
+  the candidates as an extra batch dimension of worlds (one MPPI problem per candidate, C * K simulated
+  worlds in
   one rollout), not one after another. Given an optuna ``storage`` URL (e.g. ``sqlite:///sweep.db`` or a
   journal file) and a ``study_name``, several processes on several machines can share one sweep.
 * :class:`GradientTuner` - gradient descent on the log-weights through the MPPI softmax and a differentiable
@@ -64,7 +66,8 @@ def tune_cmaes(
     storage: str | None = None,
     study_name: str | None = None,
 ) -> TuningResult:
-    """CMA-ES over ``parameters``: each generation asks ``population`` candidates, evaluates them in one batched
+    """CMA-ES over ``parameters``: each generation asks ``population`` candidates, evaluates them in one
+    batched
     call ``objective(theta (C, P)) -> (C,)`` (lower is better; theta in natural units, columns ordered as
     ``parameters``) and tells the values back.
 
@@ -80,7 +83,10 @@ def tune_cmaes(
         p.name: optuna.distributions.FloatDistribution(p.low, p.high, log=p.log) for p in parameters
     }
     sampler = optuna.samplers.CmaEsSampler(
-        x0={p.name: p.initial for p in parameters}, sigma0=sigma0, seed=seed, popsize=population,
+        x0={p.name: p.initial for p in parameters},
+        sigma0=sigma0,
+        seed=seed,
+        popsize=population,
         n_startup_trials=0,
     )
     study = optuna.create_study(
@@ -89,7 +95,9 @@ def tune_cmaes(
     began, history, evaluations = time.perf_counter(), [], 0
     for _ in range(generations):
         trials = [study.ask(distributions) for _ in range(population)]  # bookkeeping only
-        theta = torch.tensor([[trial.params[p.name] for p in parameters] for trial in trials], dtype=torch.float64)
+        theta = torch.tensor(
+            [[trial.params[p.name] for p in parameters] for trial in trials], dtype=torch.float64
+        )
         values = objective(theta)
         evaluations += population
         if values.shape != (population,):
@@ -97,8 +105,9 @@ def tune_cmaes(
         for trial, value in zip(trials, values.tolist(), strict=True):
             study.tell(trial, value if math.isfinite(value) else 1e12)
         history.append(float(values.min()))
-    return TuningResult(study.best_params, float(study.best_value), history, time.perf_counter() - began,
-                        evaluations)
+    return TuningResult(
+        study.best_params, float(study.best_value), history, time.perf_counter() - began, evaluations
+    )
 
 
 class GradientTuner:

@@ -25,31 +25,40 @@ class CallableModel(nn.Module):
     The time loop is sequential by nature; every call is batched over all B * K samples.
     """
 
-    def __init__(self, dynamics: Callable, running_cost: Callable, terminal_cost: Callable | None = None):
+    def __init__(
+        self,
+        dynamics: Callable,
+        running_cost: Callable,
+        terminal_cost: Callable | None = None,
+        keep_states: bool = False,
+    ):
         super().__init__()
         if not callable(dynamics) or not callable(running_cost):
             raise ValueError("dynamics and running_cost must be callables (x, u) -> x' and (x, u) -> cost")
         self.dynamics, self.running_cost, self.terminal_cost = dynamics, running_cost, terminal_cost
+        self.keep_states = keep_states
         self.last_states: torch.Tensor | None = None
 
     def forward(self, state: torch.Tensor, controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``state`` ``(B, n)``, ``controls`` ``(B, K, T, m)`` -> step costs ``(B, K, T)``, terminal ``(B,
         K)``.
 
-        The visited states ``(B, K, T, n)`` are kept in ``last_states`` for plotting.
+        With ``keep_states`` the visited states ``(B, K, T, n)`` are kept in ``last_states`` for plotting.
         """
         batch, samples, horizon, control_dim = controls.shape
         x = state[:, None, :].expand(batch, samples, state.shape[-1]).reshape(batch * samples, -1)
         flat = controls.reshape(batch * samples, horizon, control_dim)
-        costs, states = [], []
+        costs, states = [], [] if self.keep_states else None
         for t in range(horizon):
             x = self.dynamics(x, flat[:, t])
             costs.append(self.running_cost(x, flat[:, t]).reshape(batch * samples))
-            states.append(x)
+            if states is not None:
+                states.append(x)
         step_costs = torch.stack(costs, dim=1).view(batch, samples, horizon)
-        self.last_states = torch.stack(states, dim=1).view(batch, samples, horizon, -1)
+        if states is not None:
+            self.last_states = torch.stack(states, dim=1).view(batch, samples, horizon, -1)
         if self.terminal_cost is None:
-            terminal = torch.zeros(batch, samples, dtype=step_costs.dtype, device=step_costs.device)
+            terminal = None
         else:
             terminal = self.terminal_cost(x).reshape(batch, samples)
         return step_costs, terminal

@@ -37,9 +37,13 @@ def shift_plan(plan: torch.Tensor) -> torch.Tensor:
     return torch.cat([plan[:, 1:], plan[:, -1:]], dim=1)
 
 
-def discounted_costs(step_costs: torch.Tensor, terminal: torch.Tensor, gamma: float) -> torch.Tensor:
+def discounted_costs(step_costs: torch.Tensor, terminal: torch.Tensor | None, gamma: float) -> torch.Tensor:
     """``S = sum_t gamma^t c_t + gamma^T c_T`` from ``step_costs`` ``(B, K, T)`` and ``terminal`` ``(B,
     K)``."""
+    if terminal is None:
+        terminal = torch.zeros((), dtype=step_costs.dtype, device=step_costs.device)
+    if gamma == 1.0:
+        return step_costs.sum(-1) + terminal
     horizon = step_costs.shape[-1]
     discount = gamma ** torch.arange(horizon + 1, dtype=step_costs.dtype, device=step_costs.device)
     return (step_costs * discount[:horizon]).sum(-1) + discount[horizon] * terminal
@@ -197,6 +201,7 @@ class MPPI(nn.Module):
         self.register_buffer("plan", self.u_init.expand(batch, horizon, control_dim).clone())
         self.register_buffer("best_sample", self.plan.clone())
         self.register_buffer("noise_scale", torch.ones(batch, dtype=dtype, device=device))
+        self._scaled_noise = False
         self.register_buffer("log_beta", torch.full((batch,), math.log(beta), dtype=dtype, device=device))
         self.generator = torch.Generator(device=device)
         if seed is not None:
@@ -216,6 +221,7 @@ class MPPI(nn.Module):
             if not bool(torch.all(torch.isfinite(scale) & (scale > 0))):
                 raise ValueError("noise_scale: expected finite values > 0")
             self.noise_scale.copy_(scale)
+            self._scaled_noise = not bool(torch.all(scale == 1))
         if eta_bounds is not None:
             eta_min, eta_max = (torch.as_tensor(v, dtype=self.dtype, device=self.device) for v in eta_bounds)
             if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max))):
@@ -239,18 +245,23 @@ class MPPI(nn.Module):
         return controls
 
     def sample_controls(self) -> torch.Tensor:
-        """Draw ``V`` ``(B, K, T, m)``: special samples first, then ``clip(U + E)``."""
-        batch, horizon, m = self.batch, self.horizon, self.control_dim
-        special = []
+        """Draw ``V`` ``(B, K, T, m)``: special samples first, then ``clip(U + s_b E)``."""
+        controls = self.sampler(self.batch, self.num_samples, self.horizon, generator=self.generator)
+        if self._scaled_noise:
+            controls.mul_(self.noise_scale[:, None, None, None])
+        controls.add_(self.plan[:, None])
+        index = 0
         if self.zero_noise_sample:
-            special.append(self.plan[:, None])
+            controls[:, index] = self.plan
+            index += 1
         if self.previous_plan_sample:
-            special.append(self.best_sample[:, None])
+            controls[:, index] = self.best_sample
+            index += 1
         if self.null_sample:
-            special.append(torch.zeros(batch, 1, horizon, m, dtype=self.dtype, device=self.device))
-        noise = self.sampler(batch, self.num_samples - len(special), horizon, generator=self.generator)
-        noise = noise * self.noise_scale[:, None, None, None]
-        return self._clip(torch.cat([*special, self.plan[:, None] + noise], dim=1))
+            controls[:, index] = 0
+        if self.u_min is not None or self.u_max is not None:
+            controls.clamp_(self.u_min, self.u_max)
+        return controls
 
     def _adapt(self, costs: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
         if self.eta_bounds is None:
@@ -271,19 +282,25 @@ class MPPI(nn.Module):
         costs = discounted_costs(step_costs, terminal, self.gamma)
         beta = self._adapt(costs.detach(), beta.detach())
         weights, eta, feasible = importance_weights(costs, beta)
-        optimal = torch.einsum("bk,bktm->btm", weights, controls)
-        optimal = torch.where(feasible[:, None, None], optimal, self.plan)
+        batch, samples, horizon, m = controls.shape
+        optimal = torch.bmm(weights[:, None, :], controls.reshape(batch, samples, horizon * m))
+        optimal = optimal.view(batch, horizon, m)
+        all_feasible = bool(feasible.all())
+        if not all_feasible:
+            optimal = torch.where(feasible[:, None, None], optimal, self.plan)
         with torch.no_grad():
             self.log_beta.copy_(beta.log())
-            finite = torch.where(torch.isfinite(costs), costs, torch.full_like(costs, math.inf))
+            finite = costs.masked_fill(~torch.isfinite(costs), math.inf)
             best = finite.argmin(dim=1)
-            picked = controls[torch.arange(self.batch, device=controls.device), best]
-            self.best_sample.copy_(torch.where(feasible[:, None, None], shift_plan(picked), self.best_sample))
+            picked = shift_plan(controls[torch.arange(batch, device=controls.device), best])
+            if not all_feasible:
+                picked = torch.where(feasible[:, None, None], picked, self.best_sample)
+            self.best_sample.copy_(picked)
         self.info = {
             "eta": eta.detach(),
             "beta": beta.detach(),
             "feasible": feasible,
-            "min_cost": finite.min(dim=1).values.detach(),
+            "min_cost": finite.amin(dim=1),
             "costs": costs.detach(),
             "weights": weights.detach(),
         }

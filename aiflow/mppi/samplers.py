@@ -56,6 +56,9 @@ class GaussianSampler(nn.Module):
             raise ValueError(f"control_dim: expected >= 1, got {control_dim}")
         self.control_dim = control_dim
         self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
+        diagonal = torch.diagonal(self.scale_tril)
+        self._diagonal = bool(torch.equal(self.scale_tril, torch.diag(diagonal)))
+        self.register_buffer("_stds", diagonal.clone())
 
     @property
     def covariance(self) -> torch.Tensor:
@@ -75,6 +78,8 @@ class GaussianSampler(nn.Module):
             dtype=self.scale_tril.dtype,
             device=self.scale_tril.device,
         )
+        if self._diagonal:  # independent inputs: a scale instead of a matrix product
+            return z.mul_(self._stds)
         return z @ self.scale_tril.T
 
 

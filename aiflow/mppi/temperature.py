@@ -58,12 +58,18 @@ def importance_weights(
     weights ``(B, K)`` (rows sum to 1 for feasible problems, all zeros otherwise), eta ``(B,)``,
     feasible ``(B,)`` bool.
     """
-    shifted, _, feasible = _finite_costs(costs)
-    logits = -shifted / beta[..., None]
-    logits = torch.where(feasible[..., None], logits, torch.zeros_like(logits))
-    weights = torch.softmax(logits, dim=-1)
-    weights = torch.where(feasible[..., None] & torch.isfinite(shifted), weights, torch.zeros_like(weights))
-    eta = torch.where(feasible, torch.exp(torch.logsumexp(logits, dim=-1)), torch.zeros_like(beta))
+    if bool(torch.isfinite(costs).all()):  # fast path; the minimum-cost sample has weight 1 / eta
+        shifted = costs - costs.amin(dim=-1, keepdim=True)  # before dividing: keeps float32 precision
+        weights = torch.softmax(shifted / -beta[..., None], dim=-1)
+        return weights, weights.amax(dim=-1).reciprocal(), torch.ones_like(beta, dtype=torch.bool)
+    finite = torch.isfinite(costs)
+    masked = costs.masked_fill(~finite, math.inf)
+    rho = masked.amin(dim=-1, keepdim=True)
+    feasible = torch.isfinite(rho)
+    logits = ((rho - masked) / beta[..., None]).masked_fill(~feasible, 0.0)  # -inf where not finite
+    weights = torch.softmax(logits, dim=-1) * feasible
+    eta = torch.logsumexp(logits, dim=-1).exp() * feasible[..., 0]
+    feasible = feasible[..., 0]
     return weights, eta, feasible
 
 

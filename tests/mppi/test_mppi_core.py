@@ -108,8 +108,6 @@ def test_previous_plan_sample_is_the_last_best_sample_shifted():
     ctrl = MPPI(double_integrator, quadratic_cost, control_dim=1, num_samples=30, horizon=6, seed=0)
     ctrl.command(torch.tensor([1.0, 0.0]))
     costs = ctrl.info["costs"][0]
-    controls_before = ctrl.model.last_states  # states of the rollout, only to check it ran
-    assert controls_before is not None
     assert torch.allclose(ctrl.sample_controls()[0, 1], ctrl.best_sample[0])
     assert torch.isfinite(costs[costs.argmin()])
 

@@ -16,9 +16,7 @@ from typing import Any
 def _coerce(value: str, annotation: Any, name: str) -> Any:
     """Convert the text of a ``key=value`` override to the type of the config field."""
     if isinstance(annotation, str):  # postponed annotations
-        annotation = {"int": int, "float": float, "bool": bool, "str": str}.get(
-            annotation.split("|")[0].strip(), str
-        )
+        annotation = {"int": int, "float": float, "bool": bool, "str": str}.get(annotation.split("|")[0].strip(), str)
     origin = typing.get_origin(annotation)
     if origin in (tuple, list):
         inner = typing.get_args(annotation)[0] if typing.get_args(annotation) else float
@@ -32,9 +30,7 @@ def _coerce(value: str, annotation: Any, name: str) -> Any:
     try:
         return annotation(value)
     except (TypeError, ValueError) as error:
-        raise SystemExit(
-            f"override {name}={value!r}: expected {getattr(annotation, '__name__', annotation)}"
-        ) from error
+        raise SystemExit(f"override {name}={value!r}: expected {getattr(annotation, '__name__', annotation)}") from error
 
 
 def build_config(module: Any, seed: int | None, trials: int | None, out: Path, overrides: list[str]) -> Any:
@@ -47,9 +43,7 @@ def build_config(module: Any, seed: int | None, trials: int | None, out: Path, o
             raise SystemExit(f"override {item!r}: expected key=value")
         key, value = item.split("=", 1)
         if key not in fields:
-            raise SystemExit(
-                f"override {key!r}: unknown key for task {module.NAME}; known: {', '.join(fields)}"
-            )
+            raise SystemExit(f"override {key!r}: unknown key for task {module.NAME}; known: {', '.join(fields)}")
         values[key] = _coerce(value, hints.get(key, str), key)
     if seed is not None:
         values["seed"] = seed
@@ -121,12 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     metrics = module.run(config)
     wall = time.perf_counter() - start
-    record = {
-        "task": module.NAME,
-        "config": dataclasses.asdict(config),
-        "wall_time_s": wall,
-        "metrics": metrics,
-    }
+    record = {"task": module.NAME, "config": dataclasses.asdict(config), "wall_time_s": wall, "metrics": metrics}
     (out / "metrics.json").write_text(json.dumps(record, indent=2))
     print(summary_table(metrics))
     print(f"\nwrote {out / 'metrics.json'} ({wall:.1f} s)")

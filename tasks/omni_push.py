@@ -1,0 +1,153 @@
+"""Omnidirectional base pushing a box (start poses A and B) and rolling a sphere between two walls (thesis
+ch. 6).
+
+MPPI's model is a batched Warp :class:`~physics.planar_push.PlanarPush` (K randomised worlds per episode,
+``frame="world"`` velocity commands ``(v_x, v_y, omega)``), the real world a nominal instance. Cost (spec
+mppi.md
+section 3; sphere: thesis tuning, box: thesis tuning with a stronger goal term, see BOX_WEIGHTS): ``w_t
+||p_R - p_O|| + w_Op ||p_G - p_O|| + w_Or |psi_O - psi_G| + w_a (cos alpha + 1)
++ w_c sum |F_obstacle|``. Box: obstacle contact of robot or box fails the episode; sphere: the ball may roll
+along the walls (w_c = 0.001, as in the thesis) and only the robot must not touch them.
+
+Metrics per case (``box_A``, ``box_B``, ``sphere_A``, ``sphere_B``): ``success_rate``, ``time_s``,
+``final_pos_error``, ``final_ori_error`` (NaN for the sphere), ``contact_rate``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from tasks._push import PushCase, initial_state, make_controller, push_figures, run_episodes, summarise
+
+NAME = "omni-push"
+DESCRIPTION = (
+    "omni base pushes a box from poses A and B and rolls a sphere between walls (MPPI on Warp worlds)"
+)
+
+THESIS_BOX_WEIGHTS = {"w_t": 0.2, "w_Op": 2.0, "w_Or": 3.0, "w_a": 0.6, "w_c": 10.0}
+# Thesis tuning with w_Op 2 -> 6 and w_Or 3 -> 2: with the thesis values the box from pose B stalls 6-7 cm
+# from
+# the goal (robot at a corner, where pushing would rotate the box), 0 / 4 episodes reached it in 20 s; with
+# these 4 / 4 for A and B (measured while building this task, 4 episodes each, seed 0).
+BOX_WEIGHTS = {"w_t": 0.2, "w_Op": 6.0, "w_Or": 2.0, "w_a": 0.6, "w_c": 10.0}
+SPHERE_WEIGHTS = {"w_t": 0.2, "w_Op": 0.1, "w_Or": 0.0, "w_a": 0.1, "w_c": 0.001}
+BOX_OBSTACLES = [[0.3, -0.9, 0.25], [0.4, 1.35, 0.2]]
+WALLS = [[0.0, 0.55, 0.0, 1.8, 0.05], [0.0, -0.55, 0.0, 1.8, 0.05]]
+
+
+def cases(box_weights: dict | None = None, sphere_weights: dict | None = None) -> dict[str, PushCase]:
+    """The four scenes (box weights / sphere weights default to the thesis tunings)."""
+    box_weights, sphere_weights = box_weights or BOX_WEIGHTS, sphere_weights or SPHERE_WEIGHTS
+    box = dict(
+        object_shape="box",
+        object_size=(0.2, 0.2),
+        goal=(1.0, 0.0, 0.0),
+        weights=box_weights,
+        circles=BOX_OBSTACLES,
+        symmetry=4,
+    )
+    sphere = dict(
+        object_shape="sphere",
+        object_size=(0.1, 0.1),
+        weights=sphere_weights,
+        boxes=WALLS,
+        symmetry=1,
+        orientation_matters=False,
+        contact_groups=(0,),
+        limits=(-2.0, 2.0, -1.0, 1.0),
+    )
+    return {
+        "box_A": PushCase("box_A", robot_start=(-1.1, 0.0, 0.0), object_start=(-0.5, 0.0, 0.0), **box),
+        "box_B": PushCase("box_B", robot_start=(-1.0, -0.9, 0.0), object_start=(-0.4, -0.5, 0.35), **box),
+        "sphere_A": PushCase(
+            "sphere_A",
+            robot_start=(-1.2, 0.0, 0.0),
+            object_start=(-0.6, 0.0, 0.0),
+            goal=(0.9, 0.0, 0.0),
+            **sphere,
+        ),
+        "sphere_B": PushCase(
+            "sphere_B",
+            robot_start=(-1.2, 0.2, 0.0),
+            object_start=(-0.6, 0.1, 0.0),
+            goal=(0.9, -0.25, 0.0),
+            **sphere,
+        ),
+    }
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    trials: int = 10
+    out: str | None = None
+    cases: str = "box_A,box_B,sphere_A,sphere_B"
+    num_samples: int = 300
+    horizon: int = 8
+    dt: float = 0.04
+    noise_sigma: tuple[float, ...] = (0.4, 0.4, 0.8)
+    eta_min_fraction: float = 0.05
+    eta_max_fraction: float = 0.10
+    max_time_s: float = 30.0
+    jitter: float = 0.02
+    device: str = "cpu"
+
+
+def simulators(case: PushCase, batch: int, config, drive: str = "omni"):
+    """Planner worlds (``B * K``, randomised) and the nominal real worlds (``B``) for ``case``."""
+    from physics.planar_push import DEFAULT_RANDOMISATION, PlanarPush
+
+    if drive == "omni":
+        cls, kwargs = PlanarPush, {"frame": "world"}
+    else:
+        from physics.diffdrive import DiffDrivePush
+
+        cls, kwargs = DiffDrivePush, {}
+    scene = dict(
+        object_shape=case.object_shape,
+        circles=case.circles or None,
+        boxes=case.boxes or None,
+        object_size=case.object_size,
+        dt=config.dt,
+        device=config.device,
+        **kwargs,
+    )
+    planner = cls(batch * config.num_samples, randomisation=DEFAULT_RANDOMISATION, seed=config.seed, **scene)
+    real = cls(batch, randomisation=None, **scene)
+    return planner, real
+
+
+def run_case(case: PushCase, config, drive: str = "omni") -> dict:
+    """All ``config.trials`` episodes of ``case`` in one batch; returns the raw per-episode result."""
+    planner, real = simulators(case, config.trials, config, drive)
+    controller = make_controller(
+        case,
+        planner,
+        config.trials,
+        config.num_samples,
+        config.horizon,
+        tuple(config.noise_sigma),
+        (config.eta_min_fraction, config.eta_max_fraction),
+        config.seed,
+        config.device,
+    )
+    generator = torch.Generator().manual_seed(config.seed)
+    start = initial_state(case, config.trials, config.jitter, generator)
+    return run_episodes(case, controller, real, start, config.max_time_s)
+
+
+def run(config: Config) -> dict:
+    torch.set_num_threads(1)
+    metrics = {}
+    for name in config.cases.split(","):
+        case = cases()[name]
+        result = run_case(case, config)
+        metrics[name] = summarise(result, case)
+        if config.out:
+            out = Path(config.out)
+            out.mkdir(parents=True, exist_ok=True)
+            push_figures(out, case, result, f"omni push {name}")
+    return metrics

@@ -1,0 +1,67 @@
+import json
+import math
+
+import pytest
+
+pytest.importorskip(
+    "physics.planar_push", reason="needs the Warp planar push simulator of the physics branch"
+)
+
+import torch  # noqa: E402
+
+from aiflow import cli  # noqa: E402
+from tasks import _push, omni_push  # noqa: E402
+
+KEYS = {"success_rate", "time_s", "final_pos_error", "final_ori_error", "contact_rate"}
+
+
+def test_pose_errors_use_the_box_symmetry():
+    case = omni_push.cases()["box_A"]
+    start = _push.initial_state(case, 2, 0.0, torch.Generator().manual_seed(0))
+    start["object_pos"] = torch.tensor([[1.0, 0.0], [1.0, 0.03]])
+    start["object_yaw"] = torch.tensor([[math.pi / 2], [0.1]])
+    position, orientation = _push.pose_errors(start, case)
+    assert torch.allclose(position, torch.tensor([0.0, 0.03]), atol=1e-6)
+    assert torch.allclose(orientation, torch.tensor([0.0, 0.1]), atol=1e-6)
+
+
+def test_an_episode_that_starts_at_the_goal_succeeds_at_once():
+    case = omni_push.cases()["box_A"]
+    config = omni_push.Config(trials=2, num_samples=16, horizon=4)
+    planner, real = omni_push.simulators(case, 2, config)
+    controller = _push.make_controller(case, planner, 2, 16, 4, (0.4, 0.4, 0.8), (0.05, 0.1), 0, "cpu")
+    start = _push.initial_state(case, 2, 0.0, torch.Generator().manual_seed(0))
+    start["object_pos"] = torch.tensor([1.0, 0.0]).expand(2, 2).clone()
+    start["robot_pos"] = torch.tensor([0.4, 0.0]).expand(2, 2).clone()
+    result = _push.run_episodes(case, controller, real, start, max_time_s=0.2)
+    assert result["success"].all()
+    assert torch.allclose(result["time_s"], torch.full((2,), config.dt))
+
+
+@pytest.mark.slow
+def test_omni_push_cli_writes_sane_metrics_and_figures(tmp_path):
+    code = cli.main(
+        [
+            "run",
+            "omni-push",
+            "num_samples=32",
+            "max_time_s=1.0",
+            "cases=box_A,sphere_A",
+            "--trials",
+            "2",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())["metrics"]
+    assert set(metrics) == {"box_A", "sphere_A"}
+    for name, values in metrics.items():
+        assert set(values) == KEYS
+        assert 0 <= values["success_rate"] <= 1 and 0 <= values["contact_rate"] <= 1
+        assert 0 <= values["final_pos_error"] < 3
+    assert math.isnan(metrics["sphere_A"]["final_ori_error"])
+    assert metrics["box_A"]["final_pos_error"] < 1.5 + 0.1  # it started 1.5 m away and cannot be pushed back
+    for name in ("box_A", "sphere_A"):
+        assert (tmp_path / f"trajectory_{name}.png").stat().st_size > 0
+        assert (tmp_path / f"run_{name}.gif").stat().st_size > 0

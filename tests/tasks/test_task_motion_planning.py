@@ -24,8 +24,9 @@ def test_random_worlds_keep_start_and_goal_clear_of_obstacles():
 
 def test_torch_point_robot_matches_the_warp_kernel_without_obstacles():
     import torch
-    from physics.point_robot import PointRobot
     from tensordict import TensorDict
+
+    from physics.point_robot import PointRobot
 
     sim = PointRobot(8, dt=0.05)
     sim.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))

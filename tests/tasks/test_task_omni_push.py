@@ -56,7 +56,7 @@ def test_omni_push_cli_writes_sane_metrics_and_figures(tmp_path):
     assert code == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())["metrics"]
     assert set(metrics) == {"box_A", "sphere_A"}
-    for name, values in metrics.items():
+    for values in metrics.values():
         assert set(values) == KEYS
         assert 0 <= values["success_rate"] <= 1 and 0 <= values["contact_rate"] <= 1
         assert 0 <= values["final_pos_error"] < 3

@@ -91,6 +91,7 @@ class Config:
     noise_sigma: tuple[float, ...] = (0.4, 0.4, 0.8)
     eta_min_fraction: float = 0.05
     eta_max_fraction: float = 0.10
+    max_speed: float = 0.5
     max_time_s: float = 30.0
     jitter: float = 0.02
     device: str = "cpu"

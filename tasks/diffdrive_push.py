@@ -1,0 +1,77 @@
+"""A differential-drive robot pushes the box to a goal pose among obstacles (thesis ch. 6, 18.3 s).
+
+Same scene, cost terms, success rule and metrics as ``omni-push`` (:mod:`tasks._push`), with the Warp
+:class:`~physics.diffdrive.DiffDrivePush` (inputs ``(v, omega)``, no sideways motion) as the model and real
+world.
+Thesis tuning w_t 0.1, w_Op 2, w_Or 3, w_a 0.6, w_c 100, T 12, K 400; the goal term is strengthened as for the
+omni base (see :data:`WEIGHTS`).
+
+Metrics for the case ``box_A``: ``success_rate``, ``time_s``, ``final_pos_error``, ``final_ori_error``,
+``contact_rate``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from tasks import omni_push
+from tasks._push import PushCase, initial_state, make_controller, push_figures, run_episodes, summarise
+
+NAME = "diffdrive-push"
+DESCRIPTION = "differential-drive robot pushes a box to a goal pose (MPPI on Warp worlds)"
+
+THESIS_WEIGHTS = {"w_t": 0.1, "w_Op": 2.0, "w_Or": 3.0, "w_a": 0.6, "w_c": 100.0}
+WEIGHTS = {"w_t": 0.1, "w_Op": 6.0, "w_Or": 2.0, "w_a": 0.6, "w_c": 100.0}
+
+
+def cases(weights: dict | None = None) -> dict[str, PushCase]:
+    """The box scene of ``omni-push`` pose A, pushed by the differential drive."""
+    box = omni_push.cases()["box_A"]
+    return {"box_A": PushCase(**{**box.__dict__, "weights": weights or WEIGHTS})}
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    trials: int = 10
+    out: str | None = None
+    num_samples: int = 400
+    horizon: int = 12
+    dt: float = 0.04
+    noise_sigma: tuple[float, ...] = (0.4, 0.8)
+    eta_min_fraction: float = 0.05
+    eta_max_fraction: float = 0.10
+    max_speed: float = 0.35
+    max_time_s: float = 40.0
+    jitter: float = 0.02
+    device: str = "cpu"
+
+
+def run(config: Config) -> dict:
+    torch.set_num_threads(1)
+    metrics = {}
+    for name, case in cases().items():
+        planner, real = omni_push.simulators(case, config.trials, config, drive="diffdrive")
+        controller = make_controller(
+            case,
+            planner,
+            config.trials,
+            config.num_samples,
+            config.horizon,
+            tuple(config.noise_sigma),
+            (config.eta_min_fraction, config.eta_max_fraction),
+            config.seed,
+            config.device,
+            max_speed=config.max_speed,
+        )
+        start = initial_state(case, config.trials, config.jitter, torch.Generator().manual_seed(config.seed))
+        result = run_episodes(case, controller, real, start, config.max_time_s)
+        metrics[name] = summarise(result, case)
+        if config.out:
+            out = Path(config.out)
+            out.mkdir(parents=True, exist_ok=True)
+            push_figures(out, case, result, f"differential drive push {name}")
+    return metrics

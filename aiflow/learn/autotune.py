@@ -151,7 +151,7 @@ class GradientTuner:
         costs = discounted_costs(step_costs, torch.zeros_like(step_costs[..., 0]), mppi.gamma)
         beta = mppi._adapt(costs.detach(), mppi.beta)
         weights, _, feasible = importance_weights(costs, beta)
-        optimal = torch.einsum("bk,bktm->btm", weights, controls)
+        optimal = (weights[..., None, None] * controls).sum(1)  # sum_k w_k V_k (1, T, m)
         self.simulator.reset(state)
         loss = self.loss(self.simulator.rollout_differentiable(optimal))
         self.optimiser.zero_grad()

@@ -25,6 +25,14 @@ from physics.protocol import Rollout
 _EPS = 1e-9
 
 
+def euclidean_norm(vector: torch.Tensor) -> torch.Tensor:
+    """``||v||`` over the last dimension (``torch.hypot`` for planar vectors: much cheaper than ``norm`` on a
+    last dimension of 2)."""
+    if vector.shape[-1] == 2:
+        return torch.hypot(vector[..., 0], vector[..., 1])
+    return torch.linalg.vector_norm(vector, dim=-1)
+
+
 def wrap_angle(angle: torch.Tensor, symmetry: int = 1) -> torch.Tensor:
     """``angle`` wrapped to ``[-pi/n, pi/n)`` for an object with n-fold rotational symmetry (n = 1: no
     symmetry)."""
@@ -67,7 +75,7 @@ class PositionToGoal(_GoalTerm):
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         position = rollout.states[self.key]
-        return (position - self._goal(position)).norm(dim=-1)
+        return euclidean_norm(position - self._goal(position))
 
 
 class OrientationToGoal(_GoalTerm):
@@ -93,7 +101,7 @@ class RobotToObject(CostTerm):
         self.robot_key, self.object_key = robot_key, object_key
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        return (rollout.states[self.robot_key] - rollout.states[self.object_key]).norm(dim=-1)
+        return euclidean_norm(rollout.states[self.robot_key] - rollout.states[self.object_key])
 
 
 class PushAlignment(_GoalTerm):
@@ -108,7 +116,7 @@ class PushAlignment(_GoalTerm):
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         robot, obj = rollout.states[self.robot_key], rollout.states[self.object_key]
         to_robot, to_goal = robot - obj, self._goal(obj) - obj
-        cosine = (to_robot * to_goal).sum(-1) / (to_robot.norm(dim=-1) * to_goal.norm(dim=-1) + _EPS)
+        cosine = (to_robot * to_goal).sum(-1) / (euclidean_norm(to_robot) * euclidean_norm(to_goal) + _EPS)
         return cosine + 1
 
 
@@ -120,10 +128,10 @@ class ContactForce(CostTerm):
         self.groups = groups
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        forces = rollout.contact_forces.abs()
-        if self.groups is not None:
+        forces = rollout.contact_forces
+        if self.groups is not None and len(self.groups) < forces.shape[-1]:
             forces = forces[..., list(self.groups)]
-        return forces.sum(-1)
+        return forces.abs().sum(-1)
 
 
 class CircleClearance(CostTerm):
@@ -145,7 +153,7 @@ class CircleClearance(CostTerm):
     def clearance(self, position: torch.Tensor) -> torch.Tensor:
         """``d`` ``(..., J)`` for positions ``(..., 2)``."""
         centres, radii = self.circles[:, :2], self.circles[:, 2]
-        return (position[..., None, :] - centres).norm(dim=-1) - radii - self.robot_radius
+        return euclidean_norm(position[..., None, :] - centres) - radii - self.robot_radius
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         d = self.clearance(rollout.states[self.key])
@@ -202,20 +210,22 @@ class WeightedCost(nn.Module):
         return torch.stack([self.terms[name](rollout, controls) for name in self.names], dim=-1)
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        """Step costs ``(B, K, T)``."""
-        values = self.term_values(rollout, controls)
+        """Step costs ``(B, K, T)``, accumulated term by term (no stacked ``(B, K, T, I)`` intermediate)."""
         weights = self.log_weights.exp()
-        if weights.ndim == 2:
-            weights = weights[:, None, None, :]
-        return (values * weights).sum(-1)
+        total = None
+        for i, name in enumerate(self.names):
+            weight = weights[:, i, None, None] if weights.ndim == 2 else weights[i]
+            term = self.terms[name](rollout, controls) * weight
+            total = term if total is None else total.add_(term)
+        return total
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """``terminal_weight * c_{T-1}`` ``(B, K)`` (the last step's cost again, weighted)."""
-        last = Rollout(states=rollout.states[..., -1:], contact_forces=rollout.contact_forces[..., -1:, :])
         batch, samples = rollout.contact_forces.shape[:2]
-        zeros = torch.zeros(batch, samples, 1, 0, device=rollout.contact_forces.device)
         if self.terminal_weight == 0:
             return torch.zeros(batch, samples, device=rollout.contact_forces.device)
+        last = Rollout(states=rollout.states[..., -1:], contact_forces=rollout.contact_forces[..., -1:, :])
+        zeros = torch.zeros(batch, samples, 1, 0, device=rollout.contact_forces.device)
         return self.terminal_weight * self.forward(last, zeros)[..., 0]
 
 

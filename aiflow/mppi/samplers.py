@@ -225,6 +225,8 @@ class HaltonSplineSampler(nn.Module):
         T.
     num_knots : int
         n; at most T (and ``n * m <= 46``, the Halton dimensions available).
+    table_size : int
+        number of precomputed Halton points, used in turn.
     """
 
     def __init__(
@@ -236,6 +238,7 @@ class HaltonSplineSampler(nn.Module):
         dtype=torch.float32,
         device="cpu",
         seed: int = 0,
+        table_size: int = 1 << 15,
     ):
         super().__init__()
         if not 1 <= num_knots <= horizon:
@@ -246,11 +249,19 @@ class HaltonSplineSampler(nn.Module):
             )
         self.control_dim, self.horizon, self.num_knots = control_dim, horizon, num_knots
         self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
+        diagonal = torch.diagonal(self.scale_tril)
+        self._diagonal = bool(torch.equal(self.scale_tril, torch.diag(diagonal)))
+        self.register_buffer("_stds", diagonal.clone())
         knots = torch.linspace(0, horizon - 1, num_knots, dtype=torch.float64)
         basis = natural_cubic_spline_basis(knots, torch.arange(horizon, dtype=torch.float64))
         basis = basis / basis.norm(dim=1, keepdim=True)
         self.register_buffer("basis", basis.to(dtype=dtype, device=device))
-        self._next_index = 1  # Halton index 0 is the all-zero point
+        # Halton points are precomputed once and used in turn (index 0, the all-zero point, is skipped); each
+        # call adds a fresh random shift modulo 1, so reusing the table after it wraps still gives new
+        # samples.
+        points = halton(torch.arange(1, table_size + 1), num_knots * control_dim)
+        self.register_buffer("points", points.to(device=device))
+        self._next_index = 0
         self._seed = seed
 
     def forward(
@@ -260,14 +271,18 @@ class HaltonSplineSampler(nn.Module):
         if horizon != self.horizon:
             raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
         count, dims = batch * samples, self.num_knots * self.control_dim
-        indices = torch.arange(self._next_index, self._next_index + count)
-        self._next_index += count
+        table = self.points.shape[0]
+        indices = torch.arange(self._next_index, self._next_index + count) % table
+        self._next_index = (self._next_index + count) % table
         shift = torch.rand(dims, generator=generator, dtype=torch.float64)
-        u = torch.remainder(halton(indices, dims) + shift, 1.0)
-        u = u.clamp(1e-12, 1 - 1e-12)
-        z = (math.sqrt(2.0) * torch.erfinv(2 * u - 1)).to(self.basis)
+        u = torch.remainder(self.points[indices] + shift, 1.0).to(self.basis.dtype)
+        u = u.clamp_(1e-7, 1 - 1e-7)
+        z = u.mul_(2).sub_(1).erfinv_().mul_(math.sqrt(2.0))
         z = z.view(batch, samples, self.num_knots, self.control_dim)
-        return torch.einsum("tn,bknm,jm->bktj", self.basis, z, self.scale_tril)
+        smooth = torch.matmul(self.basis, z)  # (T, n) @ (B, K, n, m) -> (B, K, T, m)
+        if self._diagonal:
+            return smooth.mul_(self._stds)
+        return smooth @ self.scale_tril.T
 
     @property
     def covariance(self) -> torch.Tensor:

@@ -94,18 +94,15 @@ def adapt_temperature_multiplicative(
     keeps
     ``beta`` in ``[beta_min, beta_max]``; infeasible problems keep their beta. Returns the new beta ``(B,)``.
     """
+    shifted, _, feasible = _finite_costs(costs)
+    negative = -shifted
     beta = beta.clone()
-    _, _, feasible = _finite_costs(costs)
     for _ in range(max_iterations):
-        eta = effective_sample_size(costs, beta)
+        eta = torch.logsumexp(negative / beta[..., None], dim=-1).exp()
         too_wide, too_narrow = (eta > eta_max) & feasible, (eta < eta_min) & feasible
         if not bool((too_wide | too_narrow).any()):
             break
-        factor = torch.where(
-            too_wide,
-            torch.full_like(beta, decrease),
-            torch.where(too_narrow, torch.full_like(beta, increase), torch.ones_like(beta)),
-        )
+        factor = torch.where(too_wide, decrease, torch.where(too_narrow, increase, 1.0))
         beta = (beta * factor).clamp(beta_min, beta_max)
     return beta
 
@@ -115,32 +112,39 @@ def adapt_temperature_bisection(
     beta: torch.Tensor,
     eta_min: float | torch.Tensor,
     eta_max: float | torch.Tensor,
-    iterations: int = 30,
+    iterations: int = 14,
+    bracket: float = 8.0,
     beta_min: float = 1e-8,
     beta_max: float = 1e8,
 ) -> torch.Tensor:
-    """Solve ``eta(beta) = sqrt(eta_min eta_max)`` for ln beta by bisection on ``[ln beta_min, ln beta_max]``.
+    """Solve ``eta(beta) = sqrt(eta_min eta_max)`` for ln beta by bisection on
+    ``[ln beta - bracket, ln beta + bracket]`` (clipped to ``[ln beta_min, ln beta_max]``).
 
     eta is increasing in beta, so a fixed number of bisection steps (no data-dependent loop) always
-    terminates;
-    where the target is unreachable (ties above eta_max, fewer finite samples than eta_min) the result is
-    pushed to
-    the nearest end of the bracket. Problems whose eta is already in bounds, and infeasible ones, keep their
-    beta.
-    Returns the new beta ``(B,)``.
+    terminates.
+    Where the target lies outside the bracket, or is unreachable (ties above eta_max, fewer finite samples
+    than
+    eta_min), the result is the nearest end of the bracket; beta is stored between MPPI calls, so the next
+    call
+    continues from there (a factor e^8 per call). Problems whose eta is already in bounds, and infeasible
+    ones,
+    keep their beta. Returns the new beta ``(B,)``.
     """
-    _, _, feasible = _finite_costs(costs)
-    eta_now = effective_sample_size(costs, beta)
-    in_bounds = (eta_now >= eta_min) & (eta_now <= eta_max)
-    target = 0.5 * (
-        torch.log(torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device))
-        + torch.log(torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device))
-    )
-    low = torch.full_like(beta, math.log(beta_min))
-    high = torch.full_like(beta, math.log(beta_max))
+    shifted, _, feasible = _finite_costs(costs)
+    negative = -shifted
+    log_eta_now = torch.logsumexp(negative / beta[..., None], dim=-1)
+    log_eta_min = torch.log(torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device))
+    log_eta_max = torch.log(torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device))
+    in_bounds = (log_eta_now >= log_eta_min - 1e-6) & (log_eta_now <= log_eta_max + 1e-6)
+    if bool((in_bounds | ~feasible).all()):
+        return beta
+    target = 0.5 * (log_eta_min + log_eta_max)
+    log_beta = beta.log()
+    low = (log_beta - bracket).clamp(math.log(beta_min), math.log(beta_max))
+    high = (log_beta + bracket).clamp(math.log(beta_min), math.log(beta_max))
     for _ in range(iterations):
         mid = 0.5 * (low + high)
-        above = log_normaliser(costs, torch.exp(mid)) > target
+        above = torch.logsumexp(negative / mid.exp()[..., None], dim=-1) > target
         high = torch.where(above, mid, high)
         low = torch.where(above, low, mid)
     solved = torch.exp(0.5 * (low + high))

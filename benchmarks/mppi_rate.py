@@ -66,9 +66,8 @@ def main() -> None:
     iteration = statistics.median(iteration_times)
     print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {args.steps} control steps")
     print(f"{'median iteration':>22}: {1e3 * iteration:.3f} ms  ->  {1 / iteration:.0f} Hz")
-    print(
-        f"{'median Warp rollout':>22}: {1e3 * rollout:.3f} ms  ({100 * rollout / iteration:.0f} % of the iteration)"
-    )
+    share = 100 * rollout / iteration
+    print(f"{'median Warp rollout':>22}: {1e3 * rollout:.3f} ms  ({share:.0f} % of the iteration)")
     print(f"{'MPPI + cost (torch)':>22}: {1e3 * (iteration - rollout):.3f} ms")
 
 

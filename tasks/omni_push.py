@@ -152,3 +152,79 @@ def run(config: Config) -> dict:
             out.mkdir(parents=True, exist_ok=True)
             push_figures(out, case, result, f"omni push {name}")
     return metrics
+
+
+# --------------------------------------------------------------------------------------------- tuning
+# objective
+TUNED = ("w_t", "w_Op", "w_Or", "w_a", "w_c", "noise_scale", "eta_fraction")
+
+
+def episode_score(result: dict, max_time_s: float) -> torch.Tensor:
+    """Per-episode score (lower is better) ``(B,)``: the time to success, or for a failure the time limit plus
+    ``10 * final_pos_error + 2 * final_ori_error``; obstacle contact adds the time limit."""
+    failed = max_time_s + 10 * result["final_pos_error"] + 2 * result["final_ori_error"]
+    score = torch.where(result["success"], result["time_s"], failed)
+    return score + max_time_s * result["contact"].float()
+
+
+def run_with_parameters(
+    theta: torch.Tensor,
+    episodes: int = 2,
+    case_name: str = "box_A",
+    num_samples: int = 100,
+    max_time_s: float = 12.0,
+    seed: int = 0,
+) -> dict:
+    """Run ``episodes`` episodes for each of the C parameter rows ``theta (C, 7)`` (columns :data:`TUNED`: the
+    five push weights, a noise scale times ``Config.noise_sigma``, the eta fraction f with eta bounds
+    ``[f K, 2 f K]``) as **one** batch of ``C * episodes`` MPPI problems (``C * episodes * K`` planner
+    worlds per
+    rollout call). Returns the per-episode result of :func:`tasks._push.run_episodes` (candidate-major order).
+    """
+    config = Config(trials=1, num_samples=num_samples, max_time_s=max_time_s, seed=seed)
+    candidates = theta.shape[0]
+    batch = candidates * episodes
+    case = cases()[case_name]
+    planner, real = simulators(case, batch, config)
+    controller = make_controller(
+        case,
+        planner,
+        batch,
+        num_samples,
+        config.horizon,
+        tuple(config.noise_sigma),
+        (config.eta_min_fraction, config.eta_max_fraction),
+        seed,
+        config.device,
+        max_speed=config.max_speed,
+    )
+    per_episode = theta.to(torch.float32).repeat_interleave(episodes, dim=0)  # (B, 7)
+    controller.model.cost.set_weights(per_episode[:, :5].clamp_min(1e-6).log())
+    fraction = per_episode[:, 6]
+    controller.set_exploration(
+        noise_scale=per_episode[:, 5],
+        eta_bounds=((fraction * num_samples).clamp_min(1.0), (2 * fraction * num_samples).clamp_min(1.0)),
+    )
+    controller.record = False
+    start = initial_state(case, batch, config.jitter, torch.Generator().manual_seed(seed))
+    return run_episodes(case, controller, real, start, max_time_s)
+
+
+def tuning_objective(
+    case_name: str = "box_A",
+    episodes: int = 2,
+    num_samples: int = 100,
+    max_time_s: float = 12.0,
+    seed: int = 0,
+):
+    """Batched objective ``f(theta (C, 7)) -> (C,)`` for :func:`aiflow.learn.autotune.tune_cmaes`: the mean
+    :func:`episode_score` of each candidate's episodes, all candidates in one batched run
+    (:func:`run_with_parameters`). Each generation gets new episode noise (seed + generation)."""
+    calls = [0]
+
+    def objective(theta: torch.Tensor) -> torch.Tensor:
+        result = run_with_parameters(theta, episodes, case_name, num_samples, max_time_s, seed + calls[0])
+        calls[0] += 1
+        return episode_score(result, max_time_s).view(theta.shape[0], episodes).mean(1).double()
+
+    return objective

@@ -69,7 +69,7 @@ def tune_cmaes(
     """CMA-ES over ``parameters``: each generation asks ``population`` candidates, evaluates them in one
     batched
     call ``objective(theta (C, P)) -> (C,)`` (lower is better; theta in natural units, columns ordered as
-    ``parameters``) and tells the values back.
+    ``parameters``) and tells the values back. The initial point is evaluated once first (a batch of one).
 
     With ``storage`` (an optuna storage URL) and ``study_name`` the study persists and can be shared: run this
     function on several machines with the same storage and name to spread the sweep.
@@ -88,11 +88,21 @@ def tune_cmaes(
         seed=seed,
         popsize=population,
         n_startup_trials=0,
+        warn_independent_sampling=False,
     )
     study = optuna.create_study(
         sampler=sampler, storage=storage, study_name=study_name, load_if_exists=storage is not None
     )
     began, history, evaluations = time.perf_counter(), [], 0
+    if not study.trials:
+        # optuna's CMA-ES learns the search space from a finished trial, so the initial point is evaluated
+        # first
+        # (otherwise the first generation would be drawn at random)
+        study.enqueue_trial({p.name: p.initial for p in parameters})
+        trial = study.ask(distributions)
+        value = float(objective(torch.tensor([[p.initial for p in parameters]], dtype=torch.float64))[0])
+        study.tell(trial, value if math.isfinite(value) else 1e12)
+        evaluations += 1
     for _ in range(generations):
         trials = [study.ask(distributions) for _ in range(population)]  # bookkeeping only
         theta = torch.tensor(
@@ -120,9 +130,20 @@ class GradientTuner:
         ``rollout_differentiable(controls (1, T, m)) -> Rollout`` (gradients to the controls).
     loss : ``Rollout (1, T) -> scalar`` task loss of the plan (e.g. final object-to-goal distance).
     learning_rate : Adam step size on the log-weights.
+    fix_scale : keep the mean log-weight at its initial value after every step. With eta-bounded temperature
+        adaptation MPPI is invariant to a common scale of all weights (beta follows it), so only the ratios
+        are
+        identifiable; fixing the scale stops the weights from drifting together.
     """
 
-    def __init__(self, mppi, differentiable_simulator, loss: Callable, learning_rate: float = 0.05):
+    def __init__(
+        self,
+        mppi,
+        differentiable_simulator,
+        loss: Callable,
+        learning_rate: float = 0.05,
+        fix_scale: bool = True,
+    ):
         from aiflow.mppi.costs import WeightedCost
 
         if not isinstance(mppi.model.cost, WeightedCost):
@@ -132,6 +153,8 @@ class GradientTuner:
         self.mppi, self.simulator, self.loss = mppi, differentiable_simulator, loss
         self.cost: nn.Module = mppi.model.cost
         self.optimiser = torch.optim.Adam([self.cost.log_weights], lr=learning_rate)
+        self.fix_scale = fix_scale
+        self._mean_log_weight = float(self.cost.log_weights.detach().mean())
 
     def step(self, state) -> tuple[torch.Tensor, float]:
         """One MPPI iteration from ``state`` with one gradient step on the log-weights.
@@ -158,6 +181,9 @@ class GradientTuner:
         if bool(feasible.all()) and torch.isfinite(loss):
             loss.backward()
             self.optimiser.step()
+            if self.fix_scale:
+                with torch.no_grad():
+                    self.cost.log_weights.sub_(self.cost.log_weights.mean() - self._mean_log_weight)
         with torch.no_grad():
             mppi.log_beta.copy_(beta.log())
             mppi.plan.copy_(shift_plan(optimal.detach()))

@@ -156,9 +156,8 @@ def main() -> None:
         f"(limit {args.max_time} s); CMA-ES {args.generations} x {args.population} candidates x "
         f"{args.episodes} episodes; gradient {args.gradient_episodes} episodes"
     )
-    print(
-        f"{'weights':>14} | {'success':>7} | {'time_s':>6} | {'pos_err':>7} | {'tuner wall s':>12} | parameters"
-    )
+    header = ("weights", "success", "time_s", "pos_err", "tuner wall s")
+    print(" | ".join(f"{h:>{w}}" for h, w in zip(header, (14, 7, 6, 7, 12), strict=True)) + " | parameters")
     for name, (metrics, wall, params) in rows.items():
         wall_text = "-" if wall is None else f"{wall:.1f}"
         shown = ", ".join(f"{k}={v:.3g}" for k, v in params.items())

@@ -221,3 +221,44 @@ def test_per_problem_noise_scale_scales_the_sampled_perturbations():
     assert torch.allclose(std, torch.tensor([0.5, 2.0]), rtol=0.05)
     with pytest.raises(ValueError, match="noise_scale"):
         ctrl.set_exploration(noise_scale=torch.tensor([1.0, -1.0]))
+
+
+class FixedNoise(torch.nn.Module):
+    """A sampler returning known perturbations: sample k moves by 0.1 k."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("scale_tril", torch.eye(1))
+
+    def forward(self, batch, samples, horizon, generator=None):
+        return (
+            0.1
+            * torch.arange(samples, dtype=torch.float32)
+            .view(1, samples, 1, 1)
+            .expand(batch, samples, horizon, 1)
+            .clone()
+        )
+
+
+def test_previous_plan_sample_is_the_best_sample_of_the_last_call_shifted():
+    def integrator(x, u):
+        return x + u
+
+    def distance_to_half(x, u):
+        return (x[:, 0] - 0.5) ** 2
+
+    ctrl = MPPI(
+        integrator,
+        distance_to_half,
+        control_dim=1,
+        num_samples=10,
+        horizon=3,
+        sampler=FixedNoise(),
+        zero_noise_sample=False,
+        previous_plan_sample=True,
+        beta=1.0,
+    )
+    ctrl.command(torch.zeros(1))
+    # sample k (k >= 1) applies 0.1 k at every step; 0.2 per step gives x = 0.2, 0.4, 0.6: the lowest cost
+    assert torch.allclose(ctrl.best_sample, torch.full((1, 3, 1), 0.2))
+    assert torch.allclose(ctrl.sample_controls()[0, 0], ctrl.best_sample[0])

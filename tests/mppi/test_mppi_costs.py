@@ -1,0 +1,92 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from aiflow.mppi import (
+    CircleClearance,
+    ContactForce,
+    PushAlignment,
+    WeightedCost,
+    push_cost,
+    wrap_angle,
+)
+from aiflow.mppi.costs import OrientationToGoal, PositionToGoal
+from physics.protocol import Rollout
+
+
+def _rollout(robot, obj, yaw=0.0, forces=(0.0, 0.0)):
+    """One problem, one sample, one step."""
+    states = TensorDict(
+        {
+            "robot_pos": torch.tensor(robot).view(1, 1, 1, 2),
+            "object_pos": torch.tensor(obj).view(1, 1, 1, 2),
+            "object_yaw": torch.tensor([yaw]).view(1, 1, 1, 1),
+        },
+        batch_size=(1, 1, 1),
+    )
+    return Rollout(states, torch.tensor(forces).view(1, 1, 1, -1))
+
+
+def test_push_alignment_is_zero_behind_the_object_and_two_in_front():
+    goal = torch.tensor([1.0, 0.0])
+    behind = PushAlignment(goal)(_rollout([-0.5, 0.0], [0.0, 0.0]), None)
+    in_front = PushAlignment(goal)(_rollout([0.5, 0.0], [0.0, 0.0]), None)
+    assert math.isclose(behind.item(), 0.0, abs_tol=1e-6)
+    assert math.isclose(in_front.item(), 2.0, abs_tol=1e-6)
+
+
+def test_orientation_term_respects_the_symmetry():
+    term = OrientationToGoal(0.0, symmetry=4)
+    assert math.isclose(term(_rollout([0, 0], [0, 0], yaw=math.pi / 2 + 0.1), None).item(), 0.1, abs_tol=1e-5)
+    assert torch.allclose(wrap_angle(torch.tensor([3 * math.pi / 2])), torch.tensor([-math.pi / 2]))
+
+
+def test_contact_force_term_sums_the_selected_groups():
+    rollout = _rollout([0, 0], [0, 0], forces=(2.0, 3.0))
+    assert ContactForce((1,))(rollout, None).item() == 3.0
+    assert ContactForce()(rollout, None).item() == 5.0
+
+
+def test_push_cost_is_the_weighted_sum_of_the_thesis_terms():
+    cost = push_cost([1.0, 0.0], 0.0, w_t=0.2, w_Op=2.0, w_Or=3.0, w_a=0.6, w_c=10.0)
+    rollout = _rollout([-0.5, 0.0], [0.0, 0.0], yaw=0.1, forces=(0.5, 0.0))
+    expected = 0.2 * 0.5 + 2.0 * 1.0 + 3.0 * 0.1 + 0.6 * 0.0 + 10.0 * 0.5
+    assert math.isclose(cost(rollout, None).item(), expected, rel_tol=1e-5)
+
+
+def test_batched_log_weights_give_one_cost_per_problem():
+    goal = torch.tensor([1.0, 0.0])
+    cost = WeightedCost({"goal": PositionToGoal("robot_pos", goal)}, {"goal": 1.0})
+    cost.set_weights(torch.log(torch.tensor([[1.0], [3.0]])))
+    states = TensorDict({"robot_pos": torch.zeros(2, 4, 5, 2)}, batch_size=(2, 4, 5))
+    values = cost(Rollout(states, torch.zeros(2, 4, 5, 1)), None)
+    assert values.shape == (2, 4, 5)
+    assert torch.allclose(values[1], 3 * values[0])
+
+
+def test_weights_are_stored_as_logs_and_gradients_reach_them():
+    goal = torch.tensor([1.0, 0.0])
+    cost = WeightedCost({"goal": PositionToGoal("robot_pos", goal)}, {"goal": 2.0})
+    assert math.isclose(cost.log_weights.item(), math.log(2.0), rel_tol=1e-6)
+    states = TensorDict({"robot_pos": torch.zeros(1, 1, 1, 2)}, batch_size=(1, 1, 1))
+    cost(Rollout(states, torch.zeros(1, 1, 1, 1)), None).sum().backward()
+    assert math.isclose(cost.log_weights.grad.item(), 2.0, rel_tol=1e-6)  # d(e^l * 1)/dl
+
+
+def test_invalid_weights_are_rejected():
+    goal = torch.tensor([1.0, 0.0])
+    with pytest.raises(ValueError, match="weights"):
+        WeightedCost({"goal": PositionToGoal("robot_pos", goal)}, {"goal": -1.0})
+    with pytest.raises(ValueError, match="weights"):
+        WeightedCost({"goal": PositionToGoal("robot_pos", goal)}, {"other": 1.0})
+
+
+def test_circle_clearance_penalises_the_margin_and_collisions():
+    term = CircleClearance(torch.tensor([[0.0, 0.0, 0.5]]), robot_radius=0.2, margin=0.1)
+    states = TensorDict(
+        {"robot_pos": torch.tensor([[[[2.0, 0.0], [0.75, 0.0], [0.6, 0.0]]]])}, batch_size=(1, 1, 3)
+    )
+    values = term(Rollout(states, torch.zeros(1, 1, 3, 1)), None)[0, 0]
+    assert torch.allclose(values, torch.tensor([0.0, 0.5, 3.0]), atol=1e-5)

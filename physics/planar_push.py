@@ -47,7 +47,8 @@ Quick start::
     sim.reset(TensorDict({"robot_pos": torch.tensor([-0.6, 0.0]), "robot_yaw": torch.zeros(1),
                           "object_pos": torch.zeros(2), "object_yaw": torch.zeros(1)}, batch_size=()))
     out = sim.rollout(torch.randn(500, 8, 3))    # out.contact_forces: (500, 8, 2)
-    real = sim.clone()                            # nominal one-world "real world": real.step(u)
+    real = sim.clone()                            # nominal one-world "real world": reset, then step
+    real.reset(observed_state); state = real.step(torch.tensor([0.3, 0.0, 0.0]))
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ from physics.contact import (
     box_table,
     box_vs_box,
     box_vs_circle,
+    circle_may_touch,
     clip_norm,
     disc_box_contact,
     disc_circle_contact,
@@ -199,9 +201,12 @@ def robot_object_contact(
     """Robot-object contact: ``(wrench on robot, wrench on object)``."""
     p = wp.vec2(rq[0], rq[1])
     o = wp.vec2(oq[0], oq[1])
-    depth, normal = disc_circle_contact(p, b.robot_radius, o, b.object_half[0])
+    depth = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    normal = wp.vec2(0.0, 0.0)
     if c.object_shape == SHAPE_BOX:
         depth, normal = disc_box_contact(p, b.robot_radius, o, orot, b.object_half)
+    else:
+        depth, normal = disc_circle_contact(p, b.robot_radius, o, b.object_half[0])
     wrench_r = wp.vec3(0.0, 0.0, 0.0)
     wrench_o = wp.vec3(0.0, 0.0, 0.0)
     if depth > 0.0:
@@ -238,6 +243,8 @@ def robot_obstacle_contact(
     """Obstacle ``i`` (circles first, then ``box_table`` rows) on the robot: (wrench, |F|)."""
     n_circles = circles.shape[0]
     if i < n_circles:
+        if not circle_may_touch(wp.vec2(rq[0], rq[1]), b.robot_radius, circles[i]):
+            return wp.vec3(0.0, 0.0, 0.0), 0.0
         return disc_vs_circle(
             rq, rqd, b.robot_radius, b.inv_mass_robot, b.inv_inertia_robot, circles[i],
             c.stiffness, c.damping, b.obstacle_friction, c.h,
@@ -266,6 +273,8 @@ def object_obstacle_contact(
     """Obstacle ``i`` on the object (box or sphere): (wrench, |F|)."""
     n_circles = circles.shape[0]
     if i < n_circles:
+        if not circle_may_touch(wp.vec2(oq[0], oq[1]), b.object_bound, circles[i]):
+            return wp.vec3(0.0, 0.0, 0.0), 0.0
         if c.object_shape == SHAPE_BOX:
             return box_vs_circle(
                 oq, orot, oqd, b.object_half, b.inv_mass_object, b.inv_inertia_object, circles[i],
@@ -533,6 +542,16 @@ class PlanarPush(WarpSimulator):
         for name, value in positive.items():
             if not value > 0.0:
                 raise ValueError(f"{name} must be positive, got {value!r}")
+        for name, value in (
+            ("time_constant", time_constant),
+            ("lateral_time_constant", lateral_time_constant),
+        ):
+            if (
+                isinstance(substeps, int) and substeps >= 1 and value < dt / substeps
+            ):  # explicit velocity tracking overshoots (and can diverge) below h
+                raise ValueError(
+                    f"{name} must be at least the sub-step dt / substeps = {dt / substeps}, got {value}"
+                )
         for name, value in (("ground_friction", ground_friction), ("damping", damping),
                             ("robot_object_friction", robot_object_friction),
                             ("obstacle_friction", obstacle_friction)):  # fmt: skip
@@ -586,14 +605,10 @@ class PlanarPush(WarpSimulator):
             num_worlds, randomisation=randomisation, seed=seed, frame=self.frame, **self._config
         )
 
-    def _launch_rollout(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int) -> None:
-        wp.launch(
-            planar_push_rollout_kernel,
-            dim=self.num_worlds,
-            inputs=[controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
-                    self.constants, horizon, states, contacts],
-            device=self.device,
-        )  # fmt: skip
+    def _rollout_inputs(self, controls, states, contacts, horizon):
+        inputs = [controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
+                  self.constants, horizon, states, contacts]  # fmt: skip
+        return planar_push_rollout_kernel, inputs
 
     def _record_substep(self, j, controls, params, substates, subcontacts) -> None:
         if j == 0:

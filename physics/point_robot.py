@@ -3,10 +3,11 @@
 Control ``u`` ``(K, T, 2)``: commanded planar velocity (world frame, m/s). Each control step of length ``dt``
 is integrated in ``substeps`` semi-implicit Euler sub-steps of ``h = dt / substeps``:
 
-    v_cmd = clip(u, v_max)                                   (norm clip) a     = clip((v_cmd - v) / tau,
-    a_max)                   (first-order velocity tracking, acceleration limit) F     = sum over obstacles of
-    the penalty contact force  (:mod:`physics.contact`, exact shapes) v'    = v + h (a + F / m) p'    = p + h
-    v'
+    v_cmd = clip(u, v_max)                        (norm clip)
+    a     = clip((v_cmd - v) / tau, a_max)        (first-order velocity tracking, acceleration limit)
+    F     = sum over obstacles of the penalty contact force (:mod:`physics.contact`, exact shapes)
+    v'    = v + h (a + F / m)
+    p'    = p + h v'
 
 State (TensorDict keys): ``robot_pos`` (2), ``robot_vel`` (2). Contact forces ``(K, T, 1)``: sum over obstacle
 contacts of ``|F|``, averaged over the sub-steps of the control step. Per-world parameters: ``robot_mass``,
@@ -17,8 +18,9 @@ Quick start::
     sim = PointRobot(500, circles=torch.tensor([[1.0, 0.0, 0.3]]), randomisation=DEFAULT_RANDOMISATION)
     sim.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
     out = sim.rollout(torch.randn(500, 20, 2))      # out.states["robot_pos"]: (500, 20, 2)
-    real = sim.clone(num_worlds=1, randomisation=None)   # the nominal "real world", advanced with
-    real.step(u)
+    real = sim.clone(num_worlds=1, randomisation=None)   # nominal "real world": reset it, then step it
+    real.reset(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
+    state = real.step(torch.tensor([0.5, 0.0]))                # TensorDict, batch ()
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from physics.contact import box_table, clip_norm, disc_vs_box, disc_vs_circle, may_touch
+from physics.contact import box_table, circle_may_touch, clip_norm, disc_vs_box, disc_vs_circle, may_touch
 from physics.simulator import Randomisation, WarpSimulator
 
 MASS = wp.constant(0)
@@ -69,6 +71,8 @@ def _obstacle_wrench(
     """Wrench and ``|F|`` on the robot from obstacle ``i`` (circles first, then :func:`box_table` rows)."""
     n_circles = circles.shape[0]
     if i < n_circles:
+        if not circle_may_touch(wp.vec2(q[0], q[1]), radius, circles[i]):
+            return wp.vec3(0.0, 0.0, 0.0), 0.0
         return disc_vs_circle(q, qd, radius, inv_mass, 0.0, circles[i], c.stiffness, c.damping, friction, c.h)
     b = i - n_circles
     if not may_touch(wp.vec2(q[0], q[1]), radius, b, boxes):
@@ -262,6 +266,12 @@ class PointRobot(WarpSimulator):
         ):
             if not value > 0.0:
                 raise ValueError(f"{name} must be positive, got {value!r}")
+        if (
+            isinstance(substeps, int) and substeps >= 1 and time_constant < dt / substeps
+        ):  # explicit velocity tracking overshoots (and can diverge) below h
+            raise ValueError(
+                f"time_constant must be at least dt / substeps = {dt / substeps}, got {time_constant}"
+            )
         if not damping >= 0.0 or not obstacle_friction >= 0.0:
             raise ValueError("damping and obstacle_friction must be non-negative")
         self._config = dict(
@@ -306,23 +316,10 @@ class PointRobot(WarpSimulator):
         """A new simulator with the same obstacles and constants (default: one nominal "real world")."""
         return PointRobot(num_worlds, randomisation=randomisation, seed=seed, **self._config)
 
-    def _launch_rollout(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int) -> None:
-        wp.launch(
-            point_robot_rollout_kernel,
-            dim=self.num_worlds,
-            inputs=[
-                controls,
-                self._params_wp,
-                self._initial_wp,
-                self._circles_wp,
-                self._boxes_wp,
-                self.constants,
-                horizon,
-                states,
-                contacts,
-            ],
-            device=self.device,
-        )
+    def _rollout_inputs(self, controls, states, contacts, horizon):
+        inputs = [controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
+                  self.constants, horizon, states, contacts]  # fmt: skip
+        return point_robot_rollout_kernel, inputs
 
     def _record_substep(self, j, controls, params, substates, subcontacts) -> None:
         if j == 0:

@@ -4,9 +4,8 @@ step, and the differentiable (``wp.Tape``) rollout wrapped as a ``torch.autograd
 Data-oriented split (Newton / Warp style):
 
 * *model*: per-world parameters ``world_params`` ``(K, P)`` (masses, frictions, sizes; named by
-``param_names``,
-  viewable as a TensorDict through :attr:`WarpSimulator.params`) plus constants fixed at construction (time
-  step, gains, obstacles);
+  ``param_names``, viewable as a TensorDict through :attr:`WarpSimulator.params`) plus constants fixed at
+  construction (time step, gains, obstacles);
 * *state*: ``(K, D)`` rows laid out by ``state_layout`` (e.g. ``robot_pos`` 2, ``robot_vel`` 2);
 * *control*: ``(K, T, m)`` input sequences handed to :meth:`WarpSimulator.rollout`.
 
@@ -18,12 +17,14 @@ Randomisation (``../shared/spec/mppi.md`` section 2): per world and per paramete
 re-drawn by :meth:`WarpSimulator.resample`. A "real world" is the same class built with ``num_worlds=1`` and
 ``randomisation=None`` (nominal parameters), advanced with :meth:`WarpSimulator.step`.
 
-Subclasses provide the kernels: ``_launch_rollout`` (the fused kernel: the whole time loop in one launch, one
+Subclasses provide the kernels: ``_rollout_inputs`` (the fused kernel: the whole time loop in one launch, one
 thread per world, forward only) and ``_record_substep`` (one sub-step as differentiable launches, recorded on
-a tape by :meth:`WarpSimulator.rollout_differentiable`)."""
+a tape by :meth:`WarpSimulator.rollout_differentiable`).
+"""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -49,6 +50,14 @@ class Randomisation:
 
 def _torch_device(device: str) -> torch.device:
     return torch.device(str(wp.device_to_torch(device)))
+
+
+def torch_stream(device: torch.device):
+    """Context that runs Warp launches on torch's current CUDA stream (so kernels and torch ops on the shared
+    buffers are ordered); a no-op on the CPU."""
+    if device.type != "cuda":
+        return contextlib.nullcontext()
+    return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device)))
 
 
 class WarpSimulator:
@@ -126,6 +135,7 @@ class WarpSimulator:
         self.state_dim = sum(size for _, size in self.state_layout)
         self._initial = torch.zeros(num_worlds, self.state_dim, dtype=torch.float32, device=self.torch_device)
         self._initial_wp = wp.from_torch(self._initial)
+        self._recorded_launch = None
         if randomisation is not None:
             self.resample()
 
@@ -231,7 +241,8 @@ class WarpSimulator:
         k, horizon, _ = controls.shape
         states = torch.empty(k, horizon, self.state_dim, device=self.torch_device)
         contacts = torch.empty(k, horizon, self.num_contact_groups, device=self.torch_device)
-        self._launch_rollout(wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts), horizon)
+        with torch_stream(self.torch_device):
+            self._launch_fused(controls, states, contacts, horizon)
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
 
     def step(self, control: torch.Tensor) -> TensorDict:
@@ -281,8 +292,39 @@ class WarpSimulator:
         contacts = subcontacts.reshape(horizon, s, k, self.num_contact_groups).mean(dim=1).transpose(0, 1)
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
 
+    def _launch_fused(
+        self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int
+    ) -> None:
+        """Launch the fused rollout kernel. The launch is recorded once (``wp.launch(record_cmd=True)``) and
+        replayed with only the per-call arguments (controls, outputs, horizon) swapped in as ctypes, which
+        removes most of Warp's Python launch overhead."""
+        per_call = (
+            wp.from_torch(controls, return_ctype=True),
+            wp.from_torch(states, return_ctype=True),
+            wp.from_torch(contacts, return_ctype=True),
+        )
+        if self._recorded_launch is None:
+            arrays = (wp.from_torch(controls), wp.from_torch(states), wp.from_torch(contacts))
+            kernel, inputs = self._rollout_inputs(*arrays, horizon)
+            if inputs[-3] != horizon or inputs[-2] is not arrays[1] or inputs[-1] is not arrays[2]:
+                raise RuntimeError("_rollout_inputs must end with (horizon, states, contacts)")
+            self._controls_index = next(i for i, x in enumerate(inputs) if x is arrays[0])
+            self._recorded_launch = wp.launch(
+                kernel, dim=self.num_worlds, inputs=inputs, device=self.device, record_cmd=True
+            )
+            self._horizon_index = len(inputs) - 3
+        launch = self._recorded_launch
+        launch.set_param_at_index_from_ctype(self._controls_index, per_call[0])
+        launch.set_param_at_index_from_ctype(self._horizon_index, horizon)
+        launch.set_param_at_index_from_ctype(self._horizon_index + 1, per_call[1])
+        launch.set_param_at_index_from_ctype(self._horizon_index + 2, per_call[2])
+        cuda = self.torch_device.type == "cuda"
+        launch.launch(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)) if cuda else None)
+
     # ------------------------------------------------------------ subclasses
-    def _launch_rollout(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int) -> None:
+    def _rollout_inputs(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int):
+        """``(kernel, inputs)`` of the fused rollout kernel; ``inputs`` end with ``(horizon, states,
+        contacts)``."""
         raise NotImplementedError
 
     def _record_substep(
@@ -314,24 +356,27 @@ class _TapeRollout(torch.autograd.Function):
         subcontacts = wp.zeros(
             (n, k, sim.num_contact_groups), dtype=float, device=sim.device, requires_grad=True
         )
-        wp.copy(substates, sim._initial_wp, count=k * sim.state_dim)
         tape = wp.Tape()
-        with tape:
-            for j in range(n):
-                sim._record_substep(j, controls_wp, params_wp, substates, subcontacts)
+        with torch_stream(sim.torch_device):
+            wp.copy(substates, sim._initial_wp, count=k * sim.state_dim)
+            with tape:
+                for j in range(n):
+                    sim._record_substep(j, controls_wp, params_wp, substates, subcontacts)
         ctx.tape = tape
+        ctx.torch_device = sim.torch_device
         ctx.arrays = (controls_wp, params_wp, substates, subcontacts)
         return wp.to_torch(substates).clone(), wp.to_torch(subcontacts).clone()
 
     @staticmethod
     def backward(ctx, grad_substates: torch.Tensor, grad_subcontacts: torch.Tensor):
         controls_wp, params_wp, substates, subcontacts = ctx.arrays
-        ctx.tape.backward(
-            grads={
-                substates: wp.from_torch(grad_substates.float().contiguous()),
-                subcontacts: wp.from_torch(grad_subcontacts.float().contiguous()),
-            }
-        )
+        with torch_stream(ctx.torch_device):
+            ctx.tape.backward(
+                grads={
+                    substates: wp.from_torch(grad_substates.float().contiguous()),
+                    subcontacts: wp.from_torch(grad_subcontacts.float().contiguous()),
+                }
+            )
         grad_controls = wp.to_torch(controls_wp.grad).clone()
         grad_params = wp.to_torch(params_wp.grad).clone()
         ctx.tape.zero()

@@ -30,7 +30,8 @@ def _coerce(value: str, annotation: Any, name: str) -> Any:
     try:
         return annotation(value)
     except (TypeError, ValueError) as error:
-        raise SystemExit(f"override {name}={value!r}: expected {getattr(annotation, '__name__', annotation)}") from error
+        expected = getattr(annotation, "__name__", annotation)
+        raise SystemExit(f"override {name}={value!r}: expected {expected}") from error
 
 
 def build_config(module: Any, seed: int | None, trials: int | None, out: Path, overrides: list[str]) -> Any:

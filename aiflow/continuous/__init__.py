@@ -1,0 +1,54 @@
+"""Continuous Active Inference for robot arms: free energies, generative-model pieces, AIC, u-AIC, faults.
+
+Quick start::
+
+    from aiflow.continuous import UAIC
+    controller = UAIC()                      # 2 joints, 1 kHz, authors' PID prior
+    controller.reset(q0)                     # q0 (B, 2)
+    torque = controller.step({"q": y_q, "qd": y_qd}, goal)   # (B, 2)
+"""
+
+from aiflow.continuous.aic import AIC
+from aiflow.continuous.estimator import StateEstimator
+from aiflow.continuous.free_energy import (
+    aic_free_energy,
+    aic_prediction_errors,
+    biased_belief,
+    euler_prediction,
+    gaussian_energy,
+    uaic_free_energy,
+)
+from aiflow.continuous.observation import GPCameraModel, JointObservation, ObservationModel, fit_gp_camera
+from aiflow.continuous.priors import (
+    ActionPrior,
+    ControlCostPrior,
+    EulerPrediction,
+    FeedForwardPrior,
+    GoalPrior,
+    PIDPrior,
+    SmoothingPrior,
+)
+from aiflow.continuous.uaic import UAIC
+
+__all__ = [
+    "AIC",
+    "UAIC",
+    "ActionPrior",
+    "ControlCostPrior",
+    "EulerPrediction",
+    "FeedForwardPrior",
+    "GPCameraModel",
+    "GoalPrior",
+    "JointObservation",
+    "ObservationModel",
+    "PIDPrior",
+    "SmoothingPrior",
+    "StateEstimator",
+    "aic_free_energy",
+    "aic_prediction_errors",
+    "biased_belief",
+    "euler_prediction",
+    "fit_gp_camera",
+    "gaussian_energy",
+    "uaic_free_energy",
+]

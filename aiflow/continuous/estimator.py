@@ -1,0 +1,216 @@
+"""Perception half of the unbiased AIC: a free-energy state estimator with an explicit prediction model.
+
+Beliefs ``mu_x = [mu, mu']`` ``(B, 2, n)``; sensors ``s`` with observation models ``g_s`` and diagonal
+precisions ``P_s``; a prediction ``x_hat`` of the state from the previous belief (default :class:`EulerPrediction`).
+The perceptual free energy is
+
+    F_x = 1/2 (sum_s eps_s^T P_s eps_s + eps_x^T P_x eps_x - ln|P_x prod_s P_s|),
+    eps_s = y_s - g_s(mu_x),  eps_x = mu_x - x_hat.
+
+It is used for control (inside :class:`~aiflow.continuous.uaic.UAIC`) and, with a subset of the sensors, as the
+proprioceptive and visual estimators that isolate faults (:class:`~aiflow.continuous.fault.FaultMonitor`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+from aiflow.continuous._validation import batch_tensor, positive_float, positive_tensor
+from aiflow.continuous.free_energy import gaussian_energy
+from aiflow.continuous.observation import JointObservation, ObservationModel
+from aiflow.continuous.priors import EulerPrediction
+
+
+class StateEstimator(nn.Module):
+    """Belief update ``d mu_x / dt = -k_mu dF_x / d mu_x`` (``iterations`` Euler steps per control period).
+
+    Parameters
+    ----------
+    sensors : name -> observation model; default ``{'q': encoders, 'qd': velocity sensors}``.
+    sensor_precision : name -> precision (scalar or ``(m_s,)``); default 1 for every sensor.
+    state_precision : scalar, ``(n,)`` or ``(2, n)`` precision ``P_x`` of the prediction.
+    prediction : module ``(belief (B, 2, n), action (B, n)) -> x_hat (B, 2, n)``; default EulerPrediction(dt).
+    belief_rate : k_mu. iterations : inner gradient steps per control period.
+    belief_step : ``"gradient"`` (``mu_x -= dt k_mu dF/dmu_x``) or ``"newton"`` (the same gradient divided by the
+        diagonal Gauss-Newton curvature ``P_x + sum_s diag(J_s^T P_s J_s)``, with step ``k_mu dt`` capped at 1;
+        it is the exact minimiser for identity sensors and makes the step independent of the precision scale).
+    gradient : ``"closed_form"`` (Jacobian-vector products of the observation models) or ``"autograd"``.
+    """
+
+    def __init__(
+        self,
+        num_joints: int = 2,
+        dt: float = 1e-3,
+        sensors: Mapping[str, ObservationModel] | None = None,
+        sensor_precision: Mapping[str, float | Sequence[float] | torch.Tensor] | None = None,
+        state_precision: float | Sequence | torch.Tensor = 1.0,
+        prediction: nn.Module | None = None,
+        belief_rate: float = 1000.0,
+        iterations: int = 1,
+        belief_step: str = "newton",
+        gradient: str = "closed_form",
+    ) -> None:
+        super().__init__()
+        if not isinstance(num_joints, int) or num_joints < 1:
+            raise ValueError(f"num_joints: expected a positive int, got {num_joints!r}")
+        if belief_step not in ("gradient", "newton"):
+            raise ValueError(f"belief_step: expected 'gradient' or 'newton', got {belief_step!r}")
+        if gradient not in ("closed_form", "autograd"):
+            raise ValueError(f"gradient: expected 'closed_form' or 'autograd', got {gradient!r}")
+        if not isinstance(iterations, int) or iterations < 1:
+            raise ValueError(f"iterations: expected an int >= 1, got {iterations!r}")
+        self.num_joints = num_joints
+        self.dt = positive_float(dt, "dt")
+        self.belief_rate = positive_float(belief_rate, "belief_rate")
+        self.iterations, self.belief_step, self.gradient_mode = iterations, belief_step, gradient
+        if sensors is None:
+            sensors = {"q": JointObservation(num_joints, 0), "qd": JointObservation(num_joints, 1)}
+        if len(sensors) == 0:
+            raise ValueError("sensors: expected at least one sensor")
+        self.sensors = nn.ModuleDict(dict(sensors))
+        self.sensor_names = tuple(self.sensors.keys())
+        sensor_precision = dict(sensor_precision or {})
+        unknown = set(sensor_precision) - set(self.sensor_names)
+        if unknown:
+            raise ValueError(f"sensor_precision: unknown sensors {sorted(unknown)}; known {list(self.sensor_names)}")
+        self.log_sensor_precision = nn.ParameterDict(
+            {
+                name: nn.Parameter(
+                    positive_tensor(
+                        sensor_precision.get(name, 1.0), (model.reading_dim,), f"sensor_precision[{name!r}]"
+                    ).log()
+                )
+                for name, model in self.sensors.items()
+            }
+        )
+        self.log_state_precision = nn.Parameter(
+            positive_tensor(state_precision, (2, num_joints), "state_precision").log()
+        )
+        self.prediction = prediction if prediction is not None else EulerPrediction(dt)
+        self.register_buffer("belief", torch.zeros(1, 2, num_joints, dtype=torch.float64))
+        self.register_buffer("predicted", torch.zeros(1, 2, num_joints, dtype=torch.float64))
+        self.register_buffer("sensor_mask", torch.ones(1, len(self.sensor_names), dtype=torch.float64))
+        self.register_buffer("nonfinite", torch.zeros(1, len(self.sensor_names), dtype=torch.bool))
+        self.to(torch.float64)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, position: torch.Tensor, velocity: torch.Tensor | None = None) -> None:
+        """Start every arm with ``mu = position`` ``(B, n)`` and ``mu' = velocity`` (default 0)."""
+        position = batch_tensor(position, self.num_joints, "position")
+        belief = torch.zeros(position.shape[0], 2, self.num_joints, dtype=position.dtype, device=position.device)
+        belief[:, 0] = position
+        if velocity is not None:
+            belief[:, 1] = batch_tensor(velocity, self.num_joints, "velocity", position.shape[0])
+        self.to(dtype=position.dtype, device=position.device)
+        self.belief = belief
+        self.predicted = belief.clone()
+        self.sensor_mask = torch.ones(
+            position.shape[0], len(self.sensor_names), dtype=position.dtype, device=position.device
+        )
+        self.nonfinite = torch.zeros(
+            position.shape[0], len(self.sensor_names), dtype=torch.bool, device=position.device
+        )
+
+    def disable_sensor(self, name: str, arms: torch.Tensor | None = None) -> None:
+        """Recovery: set the precision of sensor ``name`` to zero (``P_fs = 0``) for ``arms`` ``(B,)`` bool."""
+        index = self.sensor_names.index(name)
+        mask = self.sensor_mask.clone()
+        mask[:, index] = 0.0 if arms is None else torch.where(arms, 0.0, mask[:, index])
+        self.sensor_mask = mask
+
+    # ------------------------------------------------------------------ maths
+    def sensory_errors(
+        self, readings: Mapping[str, torch.Tensor], belief: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """``{s: y_s - g_s(mu_x)}`` ``(B, m_s)`` at ``belief`` (default: the current one)."""
+        belief = self.belief if belief is None else belief
+        return {name: readings[name] - model(belief) for name, model in self.sensors.items()}
+
+    def perception_energy(
+        self,
+        readings: Mapping[str, torch.Tensor],
+        belief: torch.Tensor | None = None,
+        predicted: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``F_x`` ``(B,)`` (sensory and state-prior factors) at ``belief`` given the prediction ``x_hat``."""
+        belief = self.belief if belief is None else belief
+        predicted = self.predicted if predicted is None else predicted
+        energy = gaussian_energy(belief - predicted, self.log_state_precision)
+        for index, (name, error) in enumerate(self.sensory_errors(readings, belief).items()):
+            energy = energy + gaussian_energy(error, self.log_sensor_precision[name], self.sensor_mask[:, index])
+        return energy
+
+    def belief_gradient(
+        self, readings: Mapping[str, torch.Tensor], belief: torch.Tensor, mode: str | None = None
+    ) -> torch.Tensor:
+        """``dF_x / d mu_x`` ``(B, 2, n)``: ``P_x eps_x - sum_s J_s^T P_s eps_s`` (closed form) or by autograd."""
+        mode = mode or self.gradient_mode
+        if mode == "autograd":
+            create_graph = torch.is_grad_enabled()
+            with torch.enable_grad():
+                belief = belief.detach().requires_grad_(True) if not belief.requires_grad else belief
+                energy = self.perception_energy(readings, belief).sum()
+                (grad,) = torch.autograd.grad(energy, belief, create_graph=create_graph)
+            return grad
+        grad = torch.exp(self.log_state_precision) * (belief - self.predicted)
+        for index, (name, model) in enumerate(self.sensors.items()):
+            weighted = torch.exp(self.log_sensor_precision[name]) * (readings[name] - model(belief))
+            grad = grad - model.vjp(belief, weighted * self.sensor_mask[:, index : index + 1])
+        return grad
+
+    def curvature(self, belief: torch.Tensor) -> torch.Tensor:
+        """Diagonal Gauss-Newton curvature ``P_x + sum_s diag(J_s^T P_s J_s)`` ``(B, 2, n)``."""
+        curvature = torch.exp(self.log_state_precision).expand_as(belief)
+        for index, (name, model) in enumerate(self.sensors.items()):
+            precision = torch.exp(self.log_sensor_precision[name]) * self.sensor_mask[:, index : index + 1]
+            if isinstance(model, JointObservation):
+                curvature = curvature.clone()
+                curvature[:, model.order] = curvature[:, model.order] + precision
+            else:
+                jacobian = model.jacobian(belief[:, 0])  # (B, m, n)
+                curvature = curvature.clone()
+                curvature[:, 0] = curvature[:, 0] + torch.einsum("bm,bmj->bj", precision, jacobian.square())
+        return curvature
+
+    # ------------------------------------------------------------------ update
+    def _clean(self, readings: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Check shapes; replace non-finite readings by the prediction (zero error) and flag them."""
+        batch = self.belief.shape[0]
+        clean, flags = {}, []
+        for name, model in self.sensors.items():
+            if name not in readings:
+                raise ValueError(f"readings: expected an entry {name!r} of shape ({batch}, {model.reading_dim})")
+            value = readings[name]
+            if tuple(value.shape) != (batch, model.reading_dim):
+                raise ValueError(
+                    f"readings[{name!r}]: expected shape ({batch}, {model.reading_dim}), got {tuple(value.shape)}"
+                )
+            finite = torch.isfinite(value).all(-1, keepdim=True)
+            clean[name] = torch.where(finite, value, model(self.predicted).detach())
+            flags.append(~finite[:, 0])
+        self.nonfinite = torch.stack(flags, -1)
+        return clean
+
+    def update(self, readings: Mapping[str, torch.Tensor], action: torch.Tensor | None = None) -> torch.Tensor:
+        """Predict ``x_hat`` from the previous belief (and ``action``), then descend ``F_x``; returns the belief."""
+        self.predicted = self.prediction(self.belief, action)
+        readings = self._clean(readings)
+        belief = self.belief
+        for _ in range(self.iterations):
+            grad = self.belief_gradient(readings, belief)
+            if self.belief_step == "newton":
+                belief = belief - min(self.belief_rate * self.dt, 1.0) * grad / self.curvature(belief)
+            else:
+                belief = belief - self.dt * self.belief_rate * grad
+        self.belief = belief
+        self.clean_readings = readings
+        return belief
+
+    def residuals(self, readings: Mapping[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Residuals ``r_s = y_s - g_s(mu_x)`` ``(B, m_s)`` after the last update (non-finite readings are NaN)."""
+        if readings is None:
+            readings = self.clean_readings
+        return self.sensory_errors(readings)

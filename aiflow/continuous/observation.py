@@ -1,0 +1,182 @@
+"""Observation models ``g(mu_x)``: what each sensor should read given a belief about the joint state.
+
+All models map a belief ``(B, 2, n)`` = ``[mu, mu']`` to a predicted reading ``(B, m)`` and provide ``vjp``, the
+closed-form product ``J^T v`` with their Jacobian ``J = dg/dmu_x``; this is the fast path of the belief update,
+checked against autograd in the tests.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ObservationModel(nn.Module):
+    """Base class: ``forward(belief (B, 2, n)) -> (B, m)``; ``vjp(belief, v (B, m)) -> J^T v (B, 2, n)``."""
+
+    reading_dim: int
+
+    def vjp(self, belief: torch.Tensor, cotangent: torch.Tensor) -> torch.Tensor:
+        """``J^T v`` by autograd (subclasses override with a closed form)."""
+        with torch.enable_grad():
+            belief = belief.detach().requires_grad_(True)
+            (grad,) = torch.autograd.grad(self(belief), belief, cotangent)
+        return grad
+
+
+class JointObservation(ObservationModel):
+    """Identity encoder of one order of the belief: ``g(mu_x) = mu^(order)`` (0 = position, 1 = velocity)."""
+
+    def __init__(self, num_joints: int, order: int = 0) -> None:
+        super().__init__()
+        if order not in (0, 1):
+            raise ValueError(f"order: expected 0 (position) or 1 (velocity), got {order}")
+        if num_joints < 1:
+            raise ValueError(f"num_joints: expected >= 1, got {num_joints}")
+        self.order = order
+        self.reading_dim = num_joints
+
+    def forward(self, belief: torch.Tensor) -> torch.Tensor:
+        return belief[:, self.order]
+
+    def vjp(self, belief: torch.Tensor, cotangent: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros_like(belief)
+        out[:, self.order] = cotangent
+        return out
+
+
+class GPCameraModel(ObservationModel):
+    """Predictive mean of an exact GP per camera coordinate, as a function of the believed joint position.
+
+        g_v(q)_c = m_c + sum_i k_c(q, q_i) alpha_{i,c},   k_c(q, q') = s_c^2 exp(-1/2 sum_j (q_j - q'_j)^2 / l_{c,j}^2),
+        alpha_c = (K_c + sigma_c^2 I)^-1 (y_c - m_c),
+
+    i.e. the squared-exponential kernel with ARD length scales ``l_c`` ``(n,)``, signal variance ``s_c^2`` and
+    noise variance ``sigma_c^2`` per output ``c``. Build it with :func:`fit_gp_camera` (gpytorch, marginal
+    likelihood); the mean is plain torch, differentiable in q, with a closed-form Jacobian.
+
+    Buffers: ``inputs`` ``(N, n)``, ``weights`` (alpha) ``(N, m)``, ``mean`` ``(m,)``, ``lengthscale`` ``(m, n)``,
+    ``outputscale`` ``(m,)``.
+    """
+
+    def __init__(
+        self,
+        inputs: torch.Tensor,
+        weights: torch.Tensor,
+        mean: torch.Tensor,
+        lengthscale: torch.Tensor,
+        outputscale: torch.Tensor,
+    ) -> None:
+        super().__init__()
+        if inputs.ndim != 2:
+            raise ValueError(f"inputs: expected (N, n), got {tuple(inputs.shape)}")
+        n_points, n_joints = inputs.shape
+        m = weights.shape[-1]
+        if weights.shape != (n_points, m) or mean.shape != (m,) or lengthscale.shape != (m, n_joints):
+            raise ValueError(
+                "weights/mean/lengthscale: expected (N, m)/(m,)/(m, n), got "
+                f"{tuple(weights.shape)}/{tuple(mean.shape)}/{tuple(lengthscale.shape)}"
+            )
+        if (lengthscale <= 0).any() or (outputscale <= 0).any():
+            raise ValueError("lengthscale and outputscale: expected positive values")
+        self.register_buffer("inputs", inputs)
+        self.register_buffer("weights", weights)
+        self.register_buffer("mean", mean)
+        self.register_buffer("lengthscale", lengthscale)
+        self.register_buffer("outputscale", outputscale)
+        self.reading_dim = m
+
+    def _kernel(self, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # difference (B, m, N, n) scaled by the length scales of each output
+        difference = (position[:, None, None, :] - self.inputs[None, None]) / self.lengthscale[None, :, None, :]
+        kernel = self.outputscale[None, :, None] * torch.exp(-0.5 * difference.square().sum(-1))  # (B, m, N)
+        return kernel, difference
+
+    def predict_position(self, position: torch.Tensor) -> torch.Tensor:
+        """Predictive mean ``(B, m)`` at joint positions ``(B, n)``."""
+        kernel, _ = self._kernel(position)
+        return self.mean + torch.einsum("bmn,nm->bm", kernel, self.weights)
+
+    def forward(self, belief: torch.Tensor) -> torch.Tensor:
+        return self.predict_position(belief[:, 0])
+
+    def jacobian(self, position: torch.Tensor) -> torch.Tensor:
+        """``d g_v / d q`` ``(B, m, n)``: ``-sum_i alpha_i k(q, q_i) (q - q_i) / l^2``."""
+        kernel, difference = self._kernel(position)
+        weighted = kernel * self.weights.T[None]  # (B, m, N)
+        return -torch.einsum("bmn,bmnj->bmj", weighted, difference) / self.lengthscale[None]
+
+    def vjp(self, belief: torch.Tensor, cotangent: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros_like(belief)
+        out[:, 0] = torch.einsum("bm,bmj->bj", cotangent, self.jacobian(belief[:, 0]))
+        return out
+
+
+def fit_gp_camera(
+    positions: torch.Tensor, readings: torch.Tensor, iterations: int = 150, learning_rate: float = 0.1
+) -> GPCameraModel:
+    """Fit an exact GP (gpytorch, ARD squared-exponential kernel) per camera coordinate by maximising the exact
+    marginal likelihood ``log p(y | q, theta)`` with Adam, then freeze its predictive mean into a
+    :class:`GPCameraModel`.
+
+    Parameters
+    ----------
+    positions : ``(N, n)`` joint configurations ``q_i``; readings : ``(N, m)`` camera readings ``y_v,i``.
+    """
+    import gpytorch
+
+    if positions.ndim != 2 or readings.ndim != 2 or positions.shape[0] != readings.shape[0]:
+        raise ValueError(
+            f"positions/readings: expected (N, n) and (N, m), got {tuple(positions.shape)}/{tuple(readings.shape)}"
+        )
+    if not (torch.isfinite(positions).all() and torch.isfinite(readings).all()):
+        raise ValueError("positions/readings: expected finite values")
+    n_points, n_joints = positions.shape
+    m = readings.shape[1]
+    batch = torch.Size([m])
+    x = positions.detach()
+    y = readings.detach().T.contiguous()  # (m, N)
+
+    class _ExactGP(gpytorch.models.ExactGP):
+        def __init__(self, likelihood):
+            super().__init__(x, y, likelihood)
+            self.mean_module = gpytorch.means.ConstantMean(batch_shape=batch)
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(ard_num_dims=n_joints, batch_shape=batch), batch_shape=batch
+            )
+
+        def forward(self, inputs):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(inputs), self.covar_module(inputs))
+
+    likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch).to(x.dtype)
+    model = _ExactGP(likelihood).to(x.dtype)
+    with torch.no_grad():
+        model.mean_module.constant.copy_(y.mean(-1))
+        model.covar_module.outputscale = y.var(-1).clamp_min(1e-6)
+    model.train()
+    likelihood.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=learning_rate)
+    marginal = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
+    with torch.enable_grad():
+        for _ in range(iterations):
+            optimizer.zero_grad()
+            loss = -marginal(model(x), y).sum()
+            loss.backward()
+            optimizer.step()
+    model.eval()
+    likelihood.eval()
+    with torch.no_grad():
+        lengthscale = model.covar_module.base_kernel.lengthscale.reshape(m, n_joints).clone()
+        outputscale = model.covar_module.outputscale.reshape(m).clone()
+        noise = likelihood.noise.reshape(m).clone()
+        mean = model.mean_module.constant.reshape(m).clone()
+        difference = (x[None, :, None, :] - x[None, None, :, :]) / lengthscale[:, None, None, :]
+        gram = outputscale[:, None, None] * torch.exp(-0.5 * difference.square().sum(-1))
+        gram = gram + noise[:, None, None] * torch.eye(n_points, dtype=x.dtype)
+        weights = torch.cholesky_solve((y - mean[:, None])[..., None], torch.linalg.cholesky(gram))[..., 0]
+    camera = GPCameraModel(x.clone(), weights.T.contiguous(), mean, lengthscale, outputscale)
+    # kept (not as a sub-module) for comparison with gpytorch's own predictive mean
+    object.__setattr__(camera, "gpytorch_model", model)
+    camera.noise_variance = noise
+    camera.log_marginal_likelihood = -float(loss) * y.shape[0]
+    return camera

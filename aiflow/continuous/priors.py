@@ -1,0 +1,185 @@
+"""Priors of the generative models: state priors (AIC goal prior, u-AIC prediction) and action priors (u-AIC).
+
+State priors
+    :class:`GoalPrior` ``f(mu) = (mu_d - mu) / tau`` (the AIC's attractor towards the goal) and
+    :class:`EulerPrediction` ``x_hat_{k+1} = [[I, I dt], [0, I]] mu_x_k`` (the u-AIC's constant-velocity model).
+    Any module with the same ``forward`` signature can be plugged in (gradients then come from autograd).
+
+Action priors (u-AIC)
+    Every action factor is Gaussian, ``p(u) = N(target_j, P_j^-1)``, with error ``eps_u,j = mu_u - target_j``:
+    :class:`PIDPrior` (``f*``), :class:`FeedForwardPrior` (``f_ol``), :class:`ControlCostPrior` (0) and
+    :class:`SmoothingPrior` (``u_prev``). Their product has the minimiser ``mu_u = sum_j P_j target_j / sum_j P_j``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import nn
+
+
+def _log_precision(value: float | Sequence[float] | torch.Tensor, shape: tuple[int, ...], name: str) -> torch.Tensor:
+    precision = torch.as_tensor(value, dtype=torch.float64)
+    if precision.ndim == 0:
+        precision = precision.expand(shape)
+    if tuple(precision.shape) != shape:
+        raise ValueError(f"{name}: expected a scalar or shape {shape}, got {tuple(precision.shape)}")
+    if not torch.isfinite(precision).all() or (precision <= 0).any():
+        raise ValueError(f"{name}: expected finite positive precisions, got {precision.tolist()}")
+    return precision.log().clone()
+
+
+def _matrix(value: float | Sequence | torch.Tensor, n: int, name: str) -> torch.Tensor:
+    gain = torch.as_tensor(value, dtype=torch.float64)
+    if gain.ndim == 0:
+        gain = gain * torch.eye(n, dtype=torch.float64)
+    elif gain.ndim == 1:
+        gain = torch.diag(gain)
+    if tuple(gain.shape) != (n, n) or not torch.isfinite(gain).all():
+        raise ValueError(f"{name}: expected a finite scalar, ({n},) or ({n}, {n}) gain, got {tuple(gain.shape)}")
+    return gain.clone()
+
+
+class GoalPrior(nn.Module):
+    """AIC state prior ``f(mu) = (mu_d - mu) / tau`` in generalised coordinates.
+
+    ``forward(belief (B, n_d + 1, n), goal (B, n)) -> eps_x (B, n_d, n)`` with
+    ``eps_x^(i) = mu^(i+1) + (mu^(i) - [i = 0] mu_d) / tau``.
+    """
+
+    def __init__(self, tau: float = 1.0) -> None:
+        super().__init__()
+        if not tau > 0:
+            raise ValueError(f"tau: expected a positive time constant, got {tau}")
+        self.tau = float(tau)
+
+    def forward(self, belief: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        target = torch.zeros_like(belief[:, :-1])
+        target[:, 0] = goal
+        return belief[:, 1:] + (belief[:, :-1] - target) / self.tau
+
+
+class EulerPrediction(nn.Module):
+    """u-AIC state prior: ``x_hat_{k+1} = [[I, I dt], [0, I]] mu_x_k``.
+
+    ``forward(belief (B, 2, n), action (B, n)) -> x_hat (B, 2, n)``; the action is unused by this model (a
+    model-based prediction may use it).
+    """
+
+    def __init__(self, dt: float) -> None:
+        super().__init__()
+        if not dt > 0:
+            raise ValueError(f"dt: expected a positive control period, got {dt}")
+        self.dt = float(dt)
+
+    def forward(self, belief: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        return torch.stack((belief[:, 0] + self.dt * belief[:, 1], belief[:, 1]), dim=1)
+
+
+class ActionPrior(nn.Module):
+    """A Gaussian factor ``N(mu_u; target, P^-1)`` on the action belief; ``log_precision`` ``(n,)``."""
+
+    log_precision: torch.Tensor
+
+    def target(self, belief: torch.Tensor, goal: torch.Tensor, previous_action: torch.Tensor) -> torch.Tensor:
+        """``(B, n)`` the mean of the factor given belief ``(B, 2, n)``, goal ``(B, n)``, ``u_prev`` ``(B, n)``."""
+        raise NotImplementedError
+
+    def reset(self, batch_size: int, dtype: torch.dtype, device: torch.device | str) -> None:
+        """Clear any internal state (integrators) for a batch of arms."""
+
+
+class PIDPrior(ActionPrior):
+    """The reference controller ``f*`` of the u-AIC, a PID on the belief:
+
+        f*(mu_x, mu_g) = K_p (mu_g - mu) + K_i' I_k + K_d (mu'_g - mu'),
+        I_k = clip(I_{k-1} + (mu_g - mu_k), -I_max, I_max)      (anti-windup: only the integral state is clamped)
+
+    The integral is a *sum over control steps* (not times dt) and ``K_i' = integral_gain``; with the authors'
+    ``K_i' = 0.1 K_i`` this reproduces their first command ``u = (342.7676, 75.015)`` (see tests). ``mu'_g`` is the
+    velocity reference (0 by default). Gains are ``(n, n)`` matrices (a scalar or ``(n,)`` means diagonal).
+    """
+
+    def __init__(
+        self,
+        num_joints: int = 2,
+        proportional_gain: float | Sequence | torch.Tensor = 250.0,
+        integral_gain: float | Sequence | torch.Tensor = 0.05,
+        derivative_gain: float | Sequence | torch.Tensor = ((100.0, 0.0), (20.0, 0.0)),
+        integral_limit: float | Sequence[float] | torch.Tensor = (1000.0, 100.0),
+        precision: float | Sequence[float] | torch.Tensor = 1.0,
+    ) -> None:
+        super().__init__()
+        n = num_joints
+        self.proportional_gain = nn.Parameter(_matrix(proportional_gain, n, "proportional_gain"))
+        self.integral_gain = nn.Parameter(_matrix(integral_gain, n, "integral_gain"))
+        self.derivative_gain = nn.Parameter(_matrix(derivative_gain, n, "derivative_gain"))
+        limit = torch.as_tensor(integral_limit, dtype=torch.float64).expand(n).clone()
+        if not torch.isfinite(limit).all() or (limit < 0).any():
+            raise ValueError(f"integral_limit: expected non-negative finite values, got {limit.tolist()}")
+        self.register_buffer("integral_limit", limit)
+        self.log_precision = nn.Parameter(_log_precision(precision, (n,), "precision"))
+        self.register_buffer("integral", torch.zeros(1, n, dtype=torch.float64))
+
+    def reset(self, batch_size: int, dtype: torch.dtype, device: torch.device | str) -> None:
+        self.integral = torch.zeros(batch_size, self.integral_limit.shape[0], dtype=dtype, device=device)
+
+    def integrate(self, belief: torch.Tensor, goal: torch.Tensor) -> None:
+        """Advance the (clamped) integral state with the error of belief ``(B, 2, n)`` to goal ``(B, n)``."""
+        total = self.integral.detach() + (goal - belief[:, 0]).detach()
+        self.integral = torch.maximum(torch.minimum(total, self.integral_limit), -self.integral_limit)
+
+    def target(
+        self,
+        belief: torch.Tensor,
+        goal: torch.Tensor,
+        previous_action: torch.Tensor | None = None,
+        velocity_goal: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        position_error = goal - belief[:, 0]
+        velocity_error = -belief[:, 1] if velocity_goal is None else velocity_goal - belief[:, 1]
+        return (
+            position_error @ self.proportional_gain.T
+            + self.integral @ self.integral_gain.T
+            + velocity_error @ self.derivative_gain.T
+        )
+
+
+class FeedForwardPrior(ActionPrior):
+    """Feed-forward prior ``p(u) = N(f_ol(mu_x), s_ol)``; ``f_ol(belief (B, 2, n), goal (B, n)) -> (B, n)``."""
+
+    def __init__(
+        self,
+        feedforward: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        num_joints: int = 2,
+        precision: float | Sequence[float] | torch.Tensor = 1.0,
+    ) -> None:
+        super().__init__()
+        self.feedforward = feedforward
+        self.log_precision = nn.Parameter(_log_precision(precision, (num_joints,), "precision"))
+
+    def target(self, belief, goal, previous_action=None):
+        return self.feedforward(belief, goal)
+
+
+class ControlCostPrior(ActionPrior):
+    """Control-cost prior ``p(u) = N(0, s_cc)``: penalises large torques."""
+
+    def __init__(self, num_joints: int = 2, precision: float | Sequence[float] | torch.Tensor = 1.0) -> None:
+        super().__init__()
+        self.log_precision = nn.Parameter(_log_precision(precision, (num_joints,), "precision"))
+
+    def target(self, belief, goal, previous_action=None):
+        return torch.zeros_like(goal)
+
+
+class SmoothingPrior(ActionPrior):
+    """Smoothing prior ``p(u) = N(u_prev, s_p)``: penalises torque changes between control steps."""
+
+    def __init__(self, num_joints: int = 2, precision: float | Sequence[float] | torch.Tensor = 1.0) -> None:
+        super().__init__()
+        self.log_precision = nn.Parameter(_log_precision(precision, (num_joints,), "precision"))
+
+    def target(self, belief, goal, previous_action):
+        return previous_action

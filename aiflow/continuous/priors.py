@@ -99,6 +99,7 @@ class PIDPrior(ActionPrior):
     The integral is a *sum over control steps* (not times dt) and ``K_i' = integral_gain``; with the authors'
     ``K_i' = 0.1 K_i`` this reproduces their first command ``u = (342.7676, 75.015)`` (see tests). ``mu'_g`` is the
     velocity reference (0 by default). Gains are ``(n, n)`` matrices (a scalar or ``(n,)`` means diagonal).
+    Defaults (2 joints): ``K_p = 250 I``, ``K_d = [[100, 0], [20, 0]]``, ``K_i' = 0.05 I``, ``I_max = (1000, 100)``.
     """
 
     def __init__(
@@ -106,12 +107,16 @@ class PIDPrior(ActionPrior):
         num_joints: int = 2,
         proportional_gain: float | Sequence | torch.Tensor = 250.0,
         integral_gain: float | Sequence | torch.Tensor = 0.05,
-        derivative_gain: float | Sequence | torch.Tensor = ((100.0, 0.0), (20.0, 0.0)),
-        integral_limit: float | Sequence[float] | torch.Tensor = (1000.0, 100.0),
+        derivative_gain: float | Sequence | torch.Tensor | None = None,
+        integral_limit: float | Sequence[float] | torch.Tensor | None = None,
         precision: float | Sequence[float] | torch.Tensor = 1.0,
     ) -> None:
         super().__init__()
         n = num_joints
+        if derivative_gain is None:  # the authors' 2-DOF gains, else 100 I
+            derivative_gain = ((100.0, 0.0), (20.0, 0.0)) if n == 2 else 100.0
+        if integral_limit is None:
+            integral_limit = (1000.0, 100.0) if n == 2 else 1000.0
         self.proportional_gain = nn.Parameter(_matrix(proportional_gain, n, "proportional_gain"))
         self.integral_gain = nn.Parameter(_matrix(integral_gain, n, "integral_gain"))
         self.derivative_gain = nn.Parameter(_matrix(derivative_gain, n, "derivative_gain"))

@@ -10,6 +10,7 @@ Quick start::
 
 from aiflow.continuous.aic import AIC
 from aiflow.continuous.estimator import StateEstimator
+from aiflow.continuous.fault import FaultMonitor, ResidualDetector, chebyshev_threshold, mahalanobis
 from aiflow.continuous.free_energy import (
     aic_free_energy,
     aic_prediction_errors,
@@ -19,12 +20,14 @@ from aiflow.continuous.free_energy import (
     uaic_free_energy,
 )
 from aiflow.continuous.observation import GPCameraModel, JointObservation, ObservationModel, fit_gp_camera
+from aiflow.continuous.precision_learning import OnlineVarianceLearner, variance_update
 from aiflow.continuous.priors import (
     ActionPrior,
     ControlCostPrior,
     EulerPrediction,
     FeedForwardPrior,
     GoalPrior,
+    OdometryPrediction,
     PIDPrior,
     SmoothingPrior,
 )
@@ -33,6 +36,13 @@ from aiflow.continuous.uaic import UAIC
 __all__ = [
     "AIC",
     "UAIC",
+    "FaultMonitor",
+    "OnlineVarianceLearner",
+    "variance_update",
+    "OdometryPrediction",
+    "ResidualDetector",
+    "chebyshev_threshold",
+    "mahalanobis",
     "ActionPrior",
     "ControlCostPrior",
     "EulerPrediction",

@@ -32,7 +32,7 @@ class StateEstimator(nn.Module):
     sensors : name -> observation model; default ``{'q': encoders, 'qd': velocity sensors}``.
     sensor_precision : name -> precision (scalar or ``(m_s,)``); default 1 for every sensor.
     state_precision : scalar, ``(n,)`` or ``(2, n)`` precision ``P_x`` of the prediction.
-    prediction : module ``(belief (B, 2, n), action (B, n)) -> x_hat (B, 2, n)``; default EulerPrediction(dt).
+    prediction : module ``(belief (B, 2, n), action (B, n), readings) -> x_hat (B, 2, n)``; default EulerPrediction(dt).
     belief_rate : k_mu. iterations : inner gradient steps per control period.
     belief_step : ``"gradient"`` (``mu_x -= dt k_mu dF/dmu_x``) or ``"newton"`` (the same gradient divided by the
         diagonal Gauss-Newton curvature ``P_x + sum_s diag(J_s^T P_s J_s)``, with step ``k_mu dt`` capped at 1;
@@ -170,9 +170,9 @@ class StateEstimator(nn.Module):
                 curvature = curvature.clone()
                 curvature[:, model.order] = curvature[:, model.order] + precision
             else:
-                jacobian = model.jacobian(belief[:, 0])  # (B, m, n)
+                jacobian = model.jacobian(belief[:, 0], belief)  # (B, m, n)
                 curvature = curvature.clone()
-                curvature[:, 0] = curvature[:, 0] + torch.einsum("bm,bmj->bj", precision, jacobian.square())
+                curvature[:, 0] = curvature[:, 0] + (precision[..., None] * jacobian.square()).sum(1)
         return curvature
 
     # ------------------------------------------------------------------ update
@@ -189,14 +189,16 @@ class StateEstimator(nn.Module):
                     f"readings[{name!r}]: expected shape ({batch}, {model.reading_dim}), got {tuple(value.shape)}"
                 )
             finite = torch.isfinite(value).all(-1, keepdim=True)
-            clean[name] = torch.where(finite, value, model(self.predicted).detach())
+            if not bool(finite.all()):
+                value = torch.where(finite, value, model(self.predicted).detach())
+            clean[name] = value
             flags.append(~finite[:, 0])
         self.nonfinite = torch.stack(flags, -1)
         return clean
 
     def update(self, readings: Mapping[str, torch.Tensor], action: torch.Tensor | None = None) -> torch.Tensor:
         """Predict ``x_hat`` from the previous belief (and ``action``), then descend ``F_x``; returns the belief."""
-        self.predicted = self.prediction(self.belief, action)
+        self.predicted = self.prediction(self.belief, action, readings)
         readings = self._clean(readings)
         belief = self.belief
         for _ in range(self.iterations):

@@ -86,29 +86,43 @@ class GPCameraModel(ObservationModel):
         self.register_buffer("outputscale", outputscale)
         self.reading_dim = m
 
-    def _kernel(self, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _evaluate(self, belief: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean ``(B, m)`` and Jacobian ``(B, m, n)`` from one kernel evaluation, cached for the same belief
+        tensor (the estimator asks for ``g``, ``J^T v`` and ``diag(J^T P J)`` at one belief in one step)."""
+        key = (id(belief), belief._version, belief.requires_grad)
+        cache = self.__dict__.setdefault("_cache", [])
+        for entry in cache:
+            if entry[0] == key and entry[1] is belief:
+                return entry[2], entry[3]
+        position = belief[:, 0]
         # difference (B, m, N, n) scaled by the length scales of each output
         difference = (position[:, None, None, :] - self.inputs[None, None]) / self.lengthscale[None, :, None, :]
         kernel = self.outputscale[None, :, None] * torch.exp(-0.5 * difference.square().sum(-1))  # (B, m, N)
-        return kernel, difference
+        weighted = kernel * self.weights.T[None]  # (B, m, N)
+        mean = self.mean + weighted.sum(-1)
+        jacobian = -(weighted[..., None] * difference).sum(-2) / self.lengthscale[None]
+        if not torch.is_grad_enabled() or not belief.requires_grad:
+            cache.insert(0, (key, belief, mean, jacobian))
+            del cache[4:]  # several estimators may share one camera model
+        return mean, jacobian
 
     def predict_position(self, position: torch.Tensor) -> torch.Tensor:
         """Predictive mean ``(B, m)`` at joint positions ``(B, n)``."""
-        kernel, _ = self._kernel(position)
-        return self.mean + torch.einsum("bmn,nm->bm", kernel, self.weights)
+        return self._evaluate(torch.stack((position, torch.zeros_like(position)), 1))[0]
 
     def forward(self, belief: torch.Tensor) -> torch.Tensor:
-        return self.predict_position(belief[:, 0])
+        return self._evaluate(belief)[0]
 
-    def jacobian(self, position: torch.Tensor) -> torch.Tensor:
-        """``d g_v / d q`` ``(B, m, n)``: ``-sum_i alpha_i k(q, q_i) (q - q_i) / l^2``."""
-        kernel, difference = self._kernel(position)
-        weighted = kernel * self.weights.T[None]  # (B, m, N)
-        return -torch.einsum("bmn,bmnj->bmj", weighted, difference) / self.lengthscale[None]
+    def jacobian(self, position: torch.Tensor, belief: torch.Tensor | None = None) -> torch.Tensor:
+        """``d g_v / d q`` ``(B, m, n)``: ``-sum_i alpha_i k(q, q_i) (q - q_i) / l^2`` (pass ``belief`` to reuse
+        the cached evaluation)."""
+        if belief is None:
+            belief = torch.stack((position, torch.zeros_like(position)), 1)
+        return self._evaluate(belief)[1]
 
     def vjp(self, belief: torch.Tensor, cotangent: torch.Tensor) -> torch.Tensor:
         out = torch.zeros_like(belief)
-        out[:, 0] = torch.einsum("bm,bmj->bj", cotangent, self.jacobian(belief[:, 0]))
+        out[:, 0] = (cotangent[..., None] * self._evaluate(belief)[1]).sum(1)
         return out
 
 
@@ -178,5 +192,5 @@ def fit_gp_camera(
     # kept (not as a sub-module) for comparison with gpytorch's own predictive mean
     object.__setattr__(camera, "gpytorch_model", model)
     camera.noise_variance = noise
-    camera.log_marginal_likelihood = -float(loss) * y.shape[0]
+    camera.log_marginal_likelihood = -float(loss.detach()) * y.shape[0]
     return camera

@@ -2,7 +2,8 @@
 
 State priors
     :class:`GoalPrior` ``f(mu) = (mu_d - mu) / tau`` (the AIC's attractor towards the goal) and
-    :class:`EulerPrediction` ``x_hat_{k+1} = [[I, I dt], [0, I]] mu_x_k`` (the u-AIC's constant-velocity model).
+    :class:`EulerPrediction` ``x_hat_{k+1} = [[I, I dt], [0, I]] mu_x_k`` (the u-AIC's constant-velocity model),
+    :class:`OdometryPrediction` (driven by measured velocities).
     Any module with the same ``forward`` signature can be plugged in (gradients then come from autograd).
 
 Action priors (u-AIC)
@@ -63,8 +64,8 @@ class GoalPrior(nn.Module):
 class EulerPrediction(nn.Module):
     """u-AIC state prior: ``x_hat_{k+1} = [[I, I dt], [0, I]] mu_x_k``.
 
-    ``forward(belief (B, 2, n), action (B, n)) -> x_hat (B, 2, n)``; the action is unused by this model (a
-    model-based prediction may use it).
+    ``forward(belief (B, 2, n), action (B, n), readings) -> x_hat (B, 2, n)``; action and readings are unused by
+    this model (a model-based prediction may use them).
     """
 
     def __init__(self, dt: float) -> None:
@@ -73,8 +74,30 @@ class EulerPrediction(nn.Module):
             raise ValueError(f"dt: expected a positive control period, got {dt}")
         self.dt = float(dt)
 
-    def forward(self, belief: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, belief: torch.Tensor, action: torch.Tensor | None = None, readings=None) -> torch.Tensor:
         return torch.stack((belief[:, 0] + self.dt * belief[:, 1], belief[:, 1]), dim=1)
+
+
+class OdometryPrediction(nn.Module):
+    """State prior driven by measured velocities (odometry): ``x_hat_{k+1} = [mu_k + dt y_qd, y_qd]``.
+
+    Used by estimators without a velocity factor of their own (the visual isolation estimator), so that the belief
+    follows the motion and the camera residual measures only the camera's inconsistency with it. Non-finite
+    velocity readings fall back to the belief's velocity. ``forward(belief (B, 2, n), action, readings) -> (B, 2, n)``.
+    """
+
+    def __init__(self, dt: float, sensor: str = "qd") -> None:
+        super().__init__()
+        if not dt > 0:
+            raise ValueError(f"dt: expected a positive control period, got {dt}")
+        self.dt, self.sensor = float(dt), sensor
+
+    def forward(self, belief: torch.Tensor, action: torch.Tensor | None = None, readings=None) -> torch.Tensor:
+        if readings is None or self.sensor not in readings:
+            raise ValueError(f"readings: OdometryPrediction needs the {self.sensor!r} velocity readings")
+        velocity = readings[self.sensor]
+        velocity = torch.where(torch.isfinite(velocity), velocity, belief[:, 1])
+        return torch.stack((belief[:, 0] + self.dt * velocity, velocity), dim=1)
 
 
 class ActionPrior(nn.Module):

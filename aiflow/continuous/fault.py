@@ -1,0 +1,270 @@
+"""Fault detection, isolation and recovery for the u-AIC (spec section 4).
+
+Detection
+    Residuals ``r_k = y_k - g(mu_k)`` of the controller (optionally low-pass filtered,
+    ``r_f <- (1 - beta) r_f + beta r``) are compared with their statistics ``r_bar``, ``C_r`` from a healthy run
+    through the Mahalanobis distance ``d_M = sqrt((r - r_bar)^T C_r^-1 (r - r_bar))``; an alarm is raised when
+    ``d_M > n / alpha`` (``n`` residual dimension, ``alpha`` tolerated false-alarm probability; by the multivariate
+    Chebyshev inequality ``Pr[d_M^2 >= n / alpha] <= alpha``, so the spec's threshold on ``d_M`` itself is a
+    conservative one). Distances are reported normalised, ``d_M / (n / alpha)`` (alarm above 1).
+Isolation
+    Two extra estimators, proprioceptive (``F_p``: encoders, velocity sensors, own prediction) and visual
+    (``F_v``: camera, own prediction), not used for control, each with its own calibrated residual distance. When
+    the controller's alarm has lasted ``confirm_steps`` control steps, the estimator with the larger normalised
+    distance (accumulated over those steps) is the faulty one -- the other "stays healthy" -- and within it the
+    sensor with the largest per-sensor normalised distance is isolated. A non-finite reading isolates its sensor
+    at once.
+Recovery
+    The isolated sensor's precision is set to zero in the controller (``P_fs = 0``; ``disable_sensor``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import nn
+
+from aiflow.continuous.estimator import StateEstimator
+
+
+def mahalanobis(residual: torch.Tensor, mean: torch.Tensor, inverse_covariance: torch.Tensor) -> torch.Tensor:
+    """``d_M = sqrt((r - r_bar)^T C^-1 (r - r_bar))``: residual ``(B, m)``, mean ``(m,)``, ``C^-1`` ``(m, m)`` or
+    ``(B, m, m)``; returns ``(B,)``."""
+    deviation = residual - mean
+    if inverse_covariance.ndim == 2:
+        quadratic = ((deviation @ inverse_covariance) * deviation).sum(-1)
+    else:
+        quadratic = (torch.bmm(deviation[:, None], inverse_covariance)[:, 0] * deviation).sum(-1)
+    return quadratic.clamp_min(0).sqrt()
+
+
+def chebyshev_threshold(dimension: int, alpha: float) -> float:
+    """Alarm threshold ``n / alpha`` on ``d_M`` (spec section 4)."""
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha: expected a false-alarm probability in (0, 1), got {alpha}")
+    return dimension / alpha
+
+
+class ResidualDetector(nn.Module):
+    """Calibrated Mahalanobis detector for the residuals of one estimator over its sensors ``(name, width)``.
+
+    After :meth:`calibrate`, :meth:`distance` returns ``d_M / threshold`` ``(B,)`` for the whole residual (over the
+    sensors still in use, per arm) and per sensor ``(B, S)``.
+    """
+
+    def __init__(self, sensors: Sequence[tuple[str, int]], alpha: float = 0.05, ridge: float = 1e-9) -> None:
+        super().__init__()
+        if not sensors:
+            raise ValueError("sensors: expected at least one (name, width) pair")
+        chebyshev_threshold(1, alpha)
+        self.sensors = tuple(sensors)
+        self.alpha, self.ridge = float(alpha), float(ridge)
+        widths = [w for _, w in self.sensors]
+        self.slices = []
+        start = 0
+        for w in widths:
+            self.slices.append(slice(start, start + w))
+            start += w
+        self.dimension = start
+        self.calibrated = False
+
+    def flatten(self, residuals: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Concatenate per-sensor residuals into ``(B, m)``."""
+        return torch.cat([residuals[name] for name, _ in self.sensors], -1)
+
+    def calibrate(self, samples: torch.Tensor) -> None:
+        """Estimate ``r_bar`` and ``C_r`` from healthy residual samples ``(N, m)`` (time x arms flattened)."""
+        if samples.ndim != 2 or samples.shape[1] != self.dimension or samples.shape[0] < self.dimension + 1:
+            raise ValueError(f"samples: expected (N > {self.dimension}, {self.dimension}), got {tuple(samples.shape)}")
+        if not torch.isfinite(samples).all():
+            raise ValueError("samples: expected finite residuals from a healthy run")
+        mean = samples.mean(0)
+        deviation = samples - mean
+        covariance = deviation.T @ deviation / (samples.shape[0] - 1)
+        covariance = (
+            covariance + self.ridge * torch.eye(self.dimension, dtype=samples.dtype) * covariance.diagonal().mean()
+        )
+        self.register_buffer("mean", mean)
+        self.register_buffer("covariance", covariance)
+        # inverse of the marginal covariance with each single sensor left out (index S = none left out)
+        inverses = []
+        for left_out in [*range(len(self.sensors)), None]:
+            keep = torch.ones(self.dimension, dtype=torch.bool)
+            if left_out is not None:
+                keep[self.slices[left_out]] = False
+            inverse = torch.zeros_like(covariance)
+            index = keep.nonzero()[:, 0]
+            inverse[index[:, None], index[None, :]] = torch.linalg.inv(covariance[index][:, index])
+            inverses.append(inverse)
+        self.register_buffer("inverses", torch.stack(inverses))
+        self._sensor_inverses = [torch.linalg.inv(covariance[s, s]) for s in self.slices]
+        self.calibrated = True
+
+    def distance(
+        self, residual: torch.Tensor, left_out: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised distances: whole residual ``(B,)`` (sensor ``left_out`` ``(B,)`` long, -1 = none, excluded)
+        and per sensor ``(B, S)``. Non-finite residual entries give ``inf``."""
+        if not self.calibrated:
+            raise RuntimeError("calibrate the detector on a healthy run before use")
+        finite = torch.isfinite(residual)
+        clean = torch.where(finite, residual, self.mean)
+        if left_out is None:
+            total = mahalanobis(clean, self.mean, self.inverses[-1])
+            n_active = torch.full_like(total, float(self.dimension))
+        else:
+            index = torch.where(left_out < 0, len(self.sensors), left_out)
+            total = mahalanobis(clean, self.mean, self.inverses[index])
+            widths = torch.tensor([w for _, w in self.sensors] + [0], dtype=total.dtype, device=total.device)
+            n_active = self.dimension - widths[index]
+        total = total / (n_active / self.alpha)
+        per_sensor = []
+        for (_, width), part, inverse in zip(self.sensors, self.slices, self._sensor_inverses, strict=True):
+            d = mahalanobis(clean[:, part], self.mean[part], inverse) / chebyshev_threshold(width, self.alpha)
+            per_sensor.append(torch.where(finite[:, part].all(-1), d, torch.inf))
+        per_sensor = torch.stack(per_sensor, -1)
+        if left_out is not None:
+            excluded = torch.arange(len(self.sensors))[None] == left_out[:, None]
+            nonfinite_used = (~torch.isfinite(per_sensor) & ~excluded).any(-1)
+        else:
+            nonfinite_used = ~torch.isfinite(per_sensor).all(-1)
+        total = torch.where(nonfinite_used, torch.inf, total)
+        return total, per_sensor
+
+
+class FaultMonitor(nn.Module):
+    """Detection, isolation and recovery around a u-AIC (see the module docstring).
+
+    Parameters
+    ----------
+    controller : the u-AIC (any :class:`StateEstimator` with the sensors named below).
+    proprioceptive, visual : the isolation estimators (their own free energies; not used for control).
+    proprioceptive_sensors, visual_sensors : sensor names of each group.
+    alpha : tolerated false-alarm probability. residual_filter : ``beta`` of the residual low-pass (1 = none).
+    confirm_steps : alarm steps before isolation. recover : apply ``P_fs = 0`` to the isolated sensor.
+    """
+
+    def __init__(
+        self,
+        controller: StateEstimator,
+        proprioceptive: StateEstimator,
+        visual: StateEstimator,
+        proprioceptive_sensors: Sequence[str] = ("q", "qd"),
+        visual_sensors: Sequence[str] = ("camera",),
+        alpha: float = 0.05,
+        residual_filter: float = 1.0,
+        confirm_steps: int = 20,
+        recover: bool = True,
+    ) -> None:
+        super().__init__()
+        if not 0 < residual_filter <= 1:
+            raise ValueError(f"residual_filter: expected beta in (0, 1], got {residual_filter}")
+        if not isinstance(confirm_steps, int) or confirm_steps < 1:
+            raise ValueError(f"confirm_steps: expected an int >= 1, got {confirm_steps!r}")
+        for group, estimator, label in (
+            (proprioceptive_sensors, proprioceptive, "proprioceptive"),
+            (visual_sensors, visual, "visual"),
+        ):
+            missing = [s for s in group if s not in controller.sensor_names or s not in estimator.sensor_names]
+            if missing:
+                raise ValueError(
+                    f"{label}_sensors: {missing} not sensors of both the controller and the {label} estimator"
+                )
+        self.controller, self.proprioceptive, self.visual = controller, proprioceptive, visual
+        self.groups = (tuple(proprioceptive_sensors), tuple(visual_sensors))
+        widths = {name: model.reading_dim for name, model in controller.sensors.items()}
+        self.detectors = nn.ModuleDict(
+            {
+                "controller": ResidualDetector([(s, widths[s]) for s in controller.sensor_names], alpha),
+                "proprioceptive": ResidualDetector([(s, widths[s]) for s in self.groups[0]], alpha),
+                "visual": ResidualDetector([(s, widths[s]) for s in self.groups[1]], alpha),
+            }
+        )
+        self.alpha, self.beta, self.confirm_steps, self.recover = (
+            float(alpha),
+            float(residual_filter),
+            confirm_steps,
+            recover,
+        )
+        self.reset_monitor(1)
+
+    def reset_monitor(self, batch: int) -> None:
+        """Clear alarms, isolation and filtered residuals for ``batch`` arms."""
+        self.filtered: dict[str, torch.Tensor | None] = {"controller": None, "proprioceptive": None, "visual": None}
+        self.alarm_steps = torch.zeros(batch, dtype=torch.long)
+        self.evidence = torch.zeros(batch, 2, dtype=torch.float64)
+        self.isolated = torch.full((batch,), -1, dtype=torch.long)  # index into controller.sensor_names, -1 = none
+
+    def residuals(self, readings: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Filtered residual vectors ``(B, m)`` of the controller and of both isolation estimators."""
+        raw = {
+            "controller": self.controller.residuals(readings),
+            "proprioceptive": self.proprioceptive.residuals(readings),
+            "visual": self.visual.residuals(readings),
+        }
+        out = {}
+        for key, detector in self.detectors.items():
+            residual = detector.flatten(raw[key])
+            previous = self.filtered[key]
+            finite = torch.isfinite(residual)
+            if previous is None:
+                filtered = residual
+            else:
+                filtered = torch.where(finite, (1 - self.beta) * previous + self.beta * residual, residual)
+            self.filtered[key] = torch.where(finite, filtered, previous if previous is not None else filtered)
+            out[key] = filtered
+        return out
+
+    def update_estimators(self, readings: Mapping[str, torch.Tensor], action: torch.Tensor | None = None) -> None:
+        """Advance the two isolation estimators with this step's readings."""
+        self.proprioceptive.update(readings, action)
+        self.visual.update(readings, action)
+
+    def calibrate(self, samples: Mapping[str, torch.Tensor]) -> None:
+        """Calibrate the three detectors on healthy filtered residuals ``{key: (N, m)}`` (from :meth:`residuals`)."""
+        for key, detector in self.detectors.items():
+            detector.calibrate(samples[key])
+
+    def step(self, readings: Mapping[str, torch.Tensor], action: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Monitor one control step (call after ``controller.step``). Returns ``distance`` (controller, normalised,
+        ``(B,)``), ``proprioceptive`` / ``visual`` ``(B,)``, ``alarm`` ``(B,)`` bool, ``isolated`` ``(B,)`` long
+        (index into ``controller.sensor_names``, -1 none)."""
+        self.update_estimators(readings, action)
+        residuals = self.residuals(readings)
+        distance, _ = self.detectors["controller"].distance(residuals["controller"], self.isolated)
+        proprioceptive, proprioceptive_sensors = self.detectors["proprioceptive"].distance(residuals["proprioceptive"])
+        visual, visual_sensors = self.detectors["visual"].distance(residuals["visual"])
+        alarm = distance > 1
+        self.alarm_steps = torch.where(alarm, self.alarm_steps + 1, torch.zeros_like(self.alarm_steps))
+        evidence = torch.stack((proprioceptive, visual), -1).nan_to_num(posinf=1e12)
+        self.evidence = torch.where(alarm[:, None], self.evidence + evidence, torch.zeros_like(self.evidence))
+        names = self.controller.sensor_names
+        # non-finite readings isolate their sensor at once
+        nonfinite = torch.stack([~torch.isfinite(readings[s]).all(-1) for s in names], -1)
+        first_nonfinite = torch.where(nonfinite.any(-1), nonfinite.float().argmax(-1), -1)
+        decide = (self.alarm_steps >= self.confirm_steps) & (self.isolated < 0)
+        group = self.evidence.argmax(-1)  # 0 proprioceptive, 1 visual
+        proprio_choice = torch.tensor([names.index(s) for s in self.groups[0]])[
+            proprioceptive_sensors.nan_to_num(posinf=1e12).argmax(-1)
+        ]
+        visual_choice = torch.tensor([names.index(s) for s in self.groups[1]])[
+            visual_sensors.nan_to_num(posinf=1e12).argmax(-1)
+        ]
+        choice = torch.where(group == 0, proprio_choice, visual_choice)
+        newly = torch.where(decide, choice, -1)
+        newly = torch.where((self.isolated < 0) & (first_nonfinite >= 0), first_nonfinite, newly)
+        if (newly >= 0).any():
+            self.isolated = torch.where(newly >= 0, newly, self.isolated)
+            if self.recover:
+                for index, name in enumerate(names):
+                    arms = newly == index
+                    if arms.any():
+                        self.controller.disable_sensor(name, arms)
+        return {
+            "distance": distance,
+            "proprioceptive": proprioceptive,
+            "visual": visual,
+            "alarm": alarm,
+            "isolated": self.isolated.clone(),
+        }

@@ -1,0 +1,174 @@
+"""Fault scenario of the 2-DOF arm (spec section 6, thesis Table 3.1): encoder freeze and camera bias under the
+u-AIC with fault detection, isolation and recovery, with and without recovery."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from aiflow.continuous import FaultMonitor
+from physics.arm2dof import ArmSensors, SensorFault, TwoLinkArm
+from tasks._arm import fault_tolerant_uaic, fit_camera, initial_state
+
+NAME = "arm-fault"
+DESCRIPTION = "2-DOF arm, u-AIC: encoder freeze and camera bias detected, isolated and recovered (or not)"
+
+GOALS = ((-0.2, 0.5), (-0.6, 0.2))
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    trials: int = 4
+    out: str | None = None
+    #: each goal is held for ``segment`` s: mu_d1, mu_d2, mu_d1, mu_d2; the fault starts at 2 * segment (8 s)
+    segment: float = 4.0
+    dt: float = 1e-3
+    alpha: float = 0.2
+    residual_filter: float = 0.05
+    camera_points: int = 120
+    camera_bias: float = 0.04
+
+
+def _goal(time: float, segment: float) -> torch.Tensor:
+    return torch.tensor(GOALS[int(time // segment) % 2], dtype=torch.float64)
+
+
+def _faults(config: Config) -> dict[str, SensorFault]:
+    start = 2 * config.segment
+    return {
+        "encoder_freeze": SensorFault("q", "freeze", start, channels=(0,)),
+        "camera_bias": SensorFault("camera", "bias", start, value=config.camera_bias),
+    }
+
+
+def simulate(config: Config, camera, fault: SensorFault | None, recover: bool, calibration=None, seed: int = 0):
+    """Run the scenario for ``config.trials`` arms. Without ``calibration`` (a healthy run) the monitor's filtered
+    residuals are collected; with it (``{key: (N, m)}``) the monitor detects, isolates and (maybe) recovers.
+    Returns the logged time series ``{name: (T, B, ...)}``."""
+    generator = torch.Generator().manual_seed(seed)
+    arm = TwoLinkArm(config.trials, dt=config.dt)
+    sensors = ArmSensors(faults=[fault] if fault else [], generator=generator)
+    controller, proprioceptive, visual = fault_tolerant_uaic(camera, config.dt)
+    monitor = FaultMonitor(
+        controller, proprioceptive, visual, alpha=config.alpha, residual_filter=config.residual_filter, recover=recover
+    )
+    if calibration is not None:
+        monitor.calibrate(calibration)
+    state = initial_state(config.trials)
+    for estimator in (controller, proprioceptive, visual):
+        estimator.reset(state.q.clone())
+    monitor.reset_monitor(config.trials)
+    steps = int(round(4 * config.segment / config.dt))
+    log: dict[str, list] = {k: [] for k in ("q", "belief", "goal", "distance", "proprioceptive", "visual", "alarm")}
+    residuals: dict[str, list] = {key: [] for key in monitor.detectors}
+    with torch.no_grad():
+        for k in range(steps):
+            time = k * config.dt
+            goal = _goal(time, config.segment)
+            readings = sensors.read(arm, state, time)
+            torque = controller.step(readings, goal)
+            if calibration is None:
+                monitor.update_estimators(readings, torque)
+                for key, value in monitor.residuals(readings).items():
+                    residuals[key].append(value)
+            else:
+                report = monitor.step(readings, torque)
+                for key in ("distance", "proprioceptive", "visual", "alarm"):
+                    log[key].append(report[key])
+                log.setdefault("isolated", []).append(report["isolated"])
+            state = arm.step(state, torque)
+            log["q"].append(state.q)
+            log["belief"].append(controller.belief[:, 0].clone())
+            log["goal"].append(goal.expand(config.trials, 2))
+    out = {key: torch.stack(value) for key, value in log.items() if value}
+    out["time"] = torch.arange(steps, dtype=torch.float64) * config.dt
+    if calibration is None:
+        out["calibration"] = {key: torch.cat(value) for key, value in residuals.items()}
+    return out
+
+
+def _metrics(run: dict, config: Config) -> dict:
+    time, q, goal, belief = run["time"], run["q"], run["goal"], run["belief"]
+    fault_time = 2 * config.segment
+    tail = time >= time[-1] - 1.0
+    e_ss = (goal[tail] - q[tail]).mean(0).mean(0)  # signed, averaged over the last second and the arms
+    rmse = (belief - q).square().mean(0).mean(0).sqrt()
+    alarm = run["alarm"]  # (T, B)
+    onsets = alarm & ~torch.cat((torch.zeros_like(alarm[:1]), alarm[:-1]))
+    before = time < fault_time
+    false_alarms = int(onsets[before].sum())
+    after = alarm & (time >= fault_time)[:, None]
+    detected = after.any(0)
+    first = torch.where(after, time[:, None], torch.inf).amin(0)
+    delay = (first - fault_time)[detected]
+    isolated = run["isolated"][-1]
+    return {
+        "e_ss": e_ss.tolist(),
+        "rmse": rmse.tolist(),
+        "detection_delay_s": float(delay.mean()) if len(delay) else None,
+        "detected_fraction": float(detected.double().mean()),
+        "false_alarms": false_alarms,
+        "isolated_sensor": [int(i) for i in isolated],
+    }
+
+
+def _figures(runs: dict, config: Config, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(runs) // 2, figsize=(12, 6), sharex=True, squeeze=False)
+    for column, (name, run) in enumerate(runs.items()):
+        ax = axes[column % 2][column // 2]
+        t = run["time"].numpy()
+        for joint in range(2):
+            ax.plot(t, run["q"][:, 0, joint].numpy(), label=f"q{joint + 1}")
+            ax.plot(t, run["goal"][:, 0, joint].numpy(), "k--", lw=0.8)
+        ax.axvline(2 * config.segment, color="r", lw=0.8)
+        ax.set_title(name, fontsize=9)
+        ax.set_ylabel("rad")
+    axes[0][0].legend()
+    fig.supxlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(out / "joint_response.png", dpi=100)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(runs) // 2, figsize=(12, 3.5), squeeze=False)
+    for column, (name, run) in enumerate(runs.items()):
+        if not name.endswith("/recovery"):
+            continue
+        ax = axes[0][column // 2]
+        t = run["time"].numpy()
+        for key in ("distance", "proprioceptive", "visual"):
+            ax.semilogy(t, run[key][:, 0].clamp(1e-4, 1e4).numpy(), label=key)
+        ax.axhline(1.0, color="k", lw=0.8, ls="--")
+        ax.axvline(2 * config.segment, color="r", lw=0.8)
+        ax.set_title(f"{name}: d_M / threshold", fontsize=9)
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "normalised_distance.png", dpi=100)
+    plt.close(fig)
+
+
+def run(config: Config) -> dict:
+    """Metrics per fault type and mode: ``e_ss`` and ``rmse`` per joint, ``detection_delay_s``, ``false_alarms``."""
+    generator = torch.Generator().manual_seed(config.seed)
+    arm = TwoLinkArm(1, dt=config.dt)
+    camera = fit_camera(arm, ArmSensors(), config.camera_points, generator)
+    healthy = simulate(config, camera, None, recover=False, seed=config.seed + 1)
+    metrics, runs = {}, {}
+    for index, (fault_name, fault) in enumerate(_faults(config).items()):
+        metrics[fault_name] = {}
+        for mode in ("recovery", "no_recovery"):
+            fault_copy = SensorFault(fault.sensor, fault.kind, fault.start, value=fault.value, channels=fault.channels)
+            run_log = simulate(
+                config, camera, fault_copy, mode == "recovery", healthy["calibration"], seed=config.seed + 2 + index
+            )
+            metrics[fault_name][mode] = _metrics(run_log, config)
+            runs[f"{fault_name}/{mode}"] = run_log
+    metrics["sensor_names"] = ["q", "qd", "camera"]
+    if config.out:
+        out = Path(config.out)
+        out.mkdir(parents=True, exist_ok=True)
+        _figures(runs, config, out)
+    return metrics

@@ -1,0 +1,98 @@
+"""Online learning of the encoder variance with the AIC and the u-AIC from a start away from the goal
+(spec section 6): the u-AIC's estimate converges near the true sensor variance, the AIC's does not."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from aiflow.continuous import AIC, UAIC, OnlineVarianceLearner
+from physics.arm2dof import ArmSensors, TwoLinkArm
+from tasks._arm import NOISE, initial_state
+
+NAME = "precision-learning"
+DESCRIPTION = "2-DOF arm: encoder variance learned online by the AIC and the u-AIC vs the true variance"
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    trials: int = 8
+    out: str | None = None
+    duration: float = 10.0
+    dt: float = 1e-3
+    goal: tuple[float, ...] = (-0.2, 0.5)
+    #: initial belief about the encoder variance (far from the true 1e-6)
+    initial_variance: float = 1.0
+
+
+def controllers(config: Config) -> dict[str, torch.nn.Module]:
+    """AIC with the authors' settings; u-AIC whose prediction is trusted (position prior precision 1e8) and whose
+    velocity sensor precision matches its noise, so that its belief is a smoothed, unbiased state estimate."""
+    velocity_precision = 1.0 / NOISE["qd"] ** 2
+    return {
+        "aic": AIC(dt=config.dt, sensor_precision=((1 / config.initial_variance,) * 2, (1.0, 1.0))),
+        "uaic": UAIC(
+            dt=config.dt,
+            sensor_precision={"q": 1 / config.initial_variance, "qd": velocity_precision},
+            state_precision=((1e8, 1e8), (velocity_precision, velocity_precision)),
+        ),
+    }
+
+
+def simulate(config: Config, name: str, controller: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Run ``config.trials`` arms from the start towards the goal while learning; returns the variance history
+    ``(T, 2)`` and the trajectories."""
+    generator = torch.Generator().manual_seed(config.seed)
+    arm = TwoLinkArm(config.trials, dt=config.dt)
+    sensors = ArmSensors(generator=generator)
+    state = initial_state(config.trials)
+    controller.reset(state.q.clone())
+    learner = OnlineVarianceLearner(controller, ("q",))
+    goal = torch.tensor(config.goal, dtype=torch.float64)
+    history, positions = [], []
+    with torch.no_grad():
+        for k in range(int(round(config.duration / config.dt))):
+            readings = sensors.read(arm, state, k * config.dt)
+            torque = controller.step(readings, goal)
+            history.append(learner.update(readings)["q"].clone())
+            state = arm.step(state, torque)
+            positions.append(state.q)
+    return {"variance": torch.stack(history), "q": torch.stack(positions)}
+
+
+def run(config: Config) -> dict:
+    """Per controller: learned encoder variance per joint, its ratio to the true variance, final position error."""
+    true_variance = NOISE["q"] ** 2
+    metrics: dict = {"true_variance": true_variance}
+    runs = {}
+    for name, controller in controllers(config).items():
+        result = simulate(config, name, controller)
+        runs[name] = result
+        learned = result["variance"][-1]
+        goal = torch.tensor(config.goal, dtype=torch.float64)
+        metrics[name] = {
+            "learned_variance": learned.tolist(),
+            "ratio_to_true": (learned / true_variance).tolist(),
+            "final_position_error": (goal - result["q"][-1]).abs().mean(0).tolist(),
+        }
+    if config.out:
+        import matplotlib.pyplot as plt
+
+        out = Path(config.out)
+        out.mkdir(parents=True, exist_ok=True)
+        fig, ax = plt.subplots(figsize=(7, 4))
+        t = torch.arange(len(runs["aic"]["variance"])) * config.dt
+        for name, result in runs.items():
+            for joint in range(2):
+                ax.loglog(t[1:].numpy(), result["variance"][1:, joint].numpy(), label=f"{name} joint {joint + 1}")
+        ax.axhline(true_variance, color="k", ls="--", label="true variance")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("learned encoder variance s_y")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "learned_variance.png", dpi=100)
+        plt.close(fig)
+    return metrics

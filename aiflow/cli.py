@@ -96,7 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--trials", type=int, default=None)
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/TASK)")
     run.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
-    args = parser.parse_args(argv)
+    # key=value overrides after an option (``run T --out D k=v``) are not taken by argparse's ``nargs="*"``
+    args, extra = parser.parse_known_args(argv)
+    if extra and (args.command != "run" or any(item.startswith("-") for item in extra)):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if extra:
+        args.overrides = [*args.overrides, *extra]
 
     if args.command == "list":
         entries = tasks.available()

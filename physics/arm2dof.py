@@ -194,21 +194,18 @@ class TwoLinkArm:
         ``q``, ``qd``, ``end_effector`` ``(K, T, 2)``; contact forces ``(K, T, 1)`` (holding torque when blocked)."""
         if controls.ndim != 3 or controls.shape[0] != self.num_worlds or controls.shape[2] != 2:
             raise ValueError(f"controls: expected ({self.num_worlds}, T, 2), got {tuple(controls.shape)}")
-        state, qs, qds, forces = self.initial, [], [], []
+        state, qs, qds, effectors, forces = self.initial, [], [], [], []
         for t in range(controls.shape[1]):
             held = None if blocked is None else blocked[:, t]
             new = self.step(state, controls[:, t], held)
-            force = (
-                torch.zeros_like(new.q[:, 0])
-                if held is None
-                else torch.where(held, self.holding_torque(state, controls[:, t]), 0.0)
-            )
-            qs.append(new.q), qds.append(new.qd), forces.append(force)
+            force = torch.zeros_like(new.q[:, 0])
+            if held is not None:
+                force = torch.where(held, self.holding_torque(state, controls[:, t]), force)
+            qs.append(new.q), qds.append(new.qd), effectors.append(self.end_effector(new.q)), forces.append(force)
             state = new
         q = torch.stack(qs, 1)
         states = TensorDict(
-            {"q": q, "qd": torch.stack(qds, 1), "end_effector": self.end_effector(q.reshape(-1, 2)).reshape(q.shape)},
-            batch_size=q.shape[:2],
+            {"q": q, "qd": torch.stack(qds, 1), "end_effector": torch.stack(effectors, 1)}, batch_size=q.shape[:2]
         )
         return Rollout(states, torch.stack(forces, 1)[..., None])
 

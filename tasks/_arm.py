@@ -35,10 +35,13 @@ def fault_tolerant_uaic(camera: GPCameraModel, dt: float) -> tuple[UAIC, StateEs
     """u-AIC fusing encoders, velocity sensors and camera, plus the proprioceptive and visual estimators."""
     sensors = {"q": JointObservation(2, 0), "qd": JointObservation(2, 1), "camera": camera}
     precisions = sensor_precisions()
-    # PID prior: the authors' K_p, K_d with a faster integral (0.1 K_i = 0.5, continuous-time gain 500 /s) so
-    # that the 4 s goal segments settle, and an integral limit that can hold gravity on both joints
-    pid = PIDPrior(2, integral_gain=0.5, integral_limit=(1000.0, 300.0))
-    controller = UAIC(sensors=sensors, sensor_precision=precisions, state_precision=(1e6, 1e6), dt=dt, controller=pid)
+    # the camera is trusted as much as the encoders (the authors use equal precisions), so a camera fault does
+    # degrade control when it is not isolated; the prediction (odometry-accurate) is trusted 10x more
+    control_precisions = {"q": precisions["q"], "qd": precisions["qd"], "camera": precisions["q"]}
+    # PID prior: K_d of the authors, a stiffer K_p = 1000 and 0.1 K_i = 1 so that every 4 s goal segment settles
+    # (with K_p = 250 the loop through the arm's friction D ~ 100 needs > 10 s); integral clamped to (300, 100)
+    pid = PIDPrior(2, proportional_gain=1000.0, integral_gain=1.0, integral_limit=(300.0, 100.0))
+    controller = UAIC(sensors=sensors, sensor_precision=control_precisions, state_precision=1e7, dt=dt, controller=pid)
     # proprioceptive: dead reckoning from the velocity sensors, slowly corrected by the encoders (time constant
     # ~ P_x / P_q steps), so that an encoder inconsistent with the measured motion shows in its residual
     proprioceptive = StateEstimator(

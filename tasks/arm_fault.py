@@ -23,8 +23,10 @@ class Config:
     seed: int = 0
     trials: int = 4
     out: str | None = None
-    #: each goal is held for ``segment`` s: mu_d1, mu_d2, mu_d1, mu_d2; the fault starts at 2 * segment (8 s)
+    #: goals mu_d1 on [0, segment), mu_d2 on [segment, 2 segment), then mu_d1 for ``final_segment`` s; the fault
+    #: starts at 2 * segment (8 s), with the goal switch that makes the arm move
     segment: float = 4.0
+    final_segment: float = 8.0
     dt: float = 1e-3
     alpha: float = 0.2
     residual_filter: float = 0.05
@@ -33,7 +35,7 @@ class Config:
 
 
 def _goal(time: float, segment: float) -> torch.Tensor:
-    return torch.tensor(GOALS[int(time // segment) % 2], dtype=torch.float64)
+    return torch.tensor(GOALS[min(int(time // segment), 2) % 2], dtype=torch.float64)
 
 
 def _faults(config: Config) -> dict[str, SensorFault]:
@@ -61,7 +63,7 @@ def simulate(config: Config, camera, fault: SensorFault | None, recover: bool, c
     for estimator in (controller, proprioceptive, visual):
         estimator.reset(state.q.clone())
     monitor.reset_monitor(config.trials)
-    steps = int(round(4 * config.segment / config.dt))
+    steps = int(round((2 * config.segment + config.final_segment) / config.dt))
     log: dict[str, list] = {k: [] for k in ("q", "belief", "goal", "distance", "proprioceptive", "visual", "alarm")}
     residuals: dict[str, list] = {key: [] for key in monitor.detectors}
     with torch.no_grad():

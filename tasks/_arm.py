@@ -38,9 +38,10 @@ def fault_tolerant_uaic(camera: GPCameraModel, dt: float) -> tuple[UAIC, StateEs
     # the camera is trusted as much as the encoders (the authors use equal precisions), so a camera fault does
     # degrade control when it is not isolated; the prediction (odometry-accurate) is trusted 10x more
     control_precisions = {"q": precisions["q"], "qd": precisions["qd"], "camera": precisions["q"]}
-    # PID prior: K_d of the authors, a stiffer K_p = 1000 and 0.1 K_i = 1 so that every 4 s goal segment settles
-    # (with K_p = 250 the loop through the arm's friction D ~ 100 needs > 10 s); integral clamped to (300, 100)
-    pid = PIDPrior(2, proportional_gain=1000.0, integral_gain=1.0, integral_limit=(300.0, 100.0))
+    # PID prior: K_d of the authors, a stiffer K_p = 1000 and 0.1 K_i = 2 so that every goal segment settles in
+    # ~2 s (with K_p = 250 the loop through the arm's friction D ~ 100 needs > 10 s); the integral is clamped to
+    # (60, 25), i.e. at most (120, 50) N m, above the largest gravity torques (34, 11) N m (anti-windup)
+    pid = PIDPrior(2, proportional_gain=1000.0, integral_gain=2.0, integral_limit=(60.0, 25.0))
     controller = UAIC(sensors=sensors, sensor_precision=control_precisions, state_precision=1e7, dt=dt, controller=pid)
     # proprioceptive: dead reckoning from the velocity sensors, slowly corrected by the encoders (time constant
     # ~ P_x / P_q steps), so that an encoder inconsistent with the measured motion shows in its residual

@@ -208,11 +208,12 @@ class FaultMonitor(nn.Module):
             residual = detector.flatten(raw[key])
             previous = self.filtered[key]
             finite = torch.isfinite(residual)
-            if previous is None:
-                filtered = residual
+            if previous is None:  # the filter starts from zero residual (a healthy start), not from one sample
+                previous = torch.zeros_like(residual)
+                filtered = torch.where(finite, self.beta * residual, residual)
             else:
                 filtered = torch.where(finite, (1 - self.beta) * previous + self.beta * residual, residual)
-            self.filtered[key] = torch.where(finite, filtered, previous if previous is not None else filtered)
+            self.filtered[key] = torch.where(finite, filtered, previous)
             out[key] = filtered
         return out
 

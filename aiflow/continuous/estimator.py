@@ -95,6 +95,7 @@ class StateEstimator(nn.Module):
         self.register_buffer("sensor_mask", torch.ones(1, len(self.sensor_names), dtype=torch.float64))
         self.register_buffer("nonfinite", torch.zeros(1, len(self.sensor_names), dtype=torch.bool))
         self.to(torch.float64)
+        self._fast = self._fast_path_applies()
 
     # ------------------------------------------------------------------ state
     def reset(self, position: torch.Tensor, velocity: torch.Tensor | None = None) -> None:
@@ -196,8 +197,50 @@ class StateEstimator(nn.Module):
         self.nonfinite = torch.stack(flags, -1)
         return clean
 
+    def _fast_path_applies(self) -> bool:
+        """The default model (encoders on order 0, velocity sensors on order 1, Euler prediction, closed-form
+        Newton step) has a fused update with a handful of tensor operations."""
+        models = list(self.sensors.values())
+        return (
+            self.gradient_mode == "closed_form"
+            and self.belief_step == "newton"
+            and isinstance(self.prediction, EulerPrediction)
+            and len(models) == 2
+            and all(isinstance(m, JointObservation) and m.order == i for i, m in enumerate(models))
+        )
+
+    def _fast_update(self, readings: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
+        """Fused closed-form update for the default model; None when a reading is non-finite or misshaped (the
+        general path then handles it). Same maths as the general path (tested to 1e-12)."""
+        names = self.sensor_names
+        first, second = readings[names[0]], readings[names[1]]
+        belief = self.belief
+        if first.shape != belief[:, 0].shape or second.shape != first.shape:
+            return None
+        reading = torch.stack((first, second), 1)  # (B, 2, n): [y_q, y_qd] aligned with [mu, mu']
+        if not bool(torch.isfinite(reading).all()):
+            return None
+        dt = self.prediction.dt
+        self.predicted = predicted = torch.stack((belief[:, 0] + dt * belief[:, 1], belief[:, 1]), 1)
+        sensor_precision = torch.stack([self.log_sensor_precision[name] for name in names]).exp() * self.sensor_mask[
+            :, :, None
+        ]
+        state_precision = self.log_state_precision.exp()
+        step = min(self.belief_rate * self.dt, 1.0)
+        for _ in range(self.iterations):
+            grad = state_precision * (belief - predicted) - sensor_precision * (reading - belief)
+            belief = belief - step * grad / (state_precision + sensor_precision)
+        self.nonfinite = torch.zeros_like(self.nonfinite)
+        self.belief = belief
+        self.clean_readings = readings
+        return belief
+
     def update(self, readings: Mapping[str, torch.Tensor], action: torch.Tensor | None = None) -> torch.Tensor:
         """Predict ``x_hat`` from the previous belief (and ``action``), then descend ``F_x``; returns the belief."""
+        if self._fast and all(name in readings for name in self.sensor_names):
+            belief = self._fast_update(readings)
+            if belief is not None:
+                return belief
         self.predicted = self.prediction(self.belief, action, readings)
         readings = self._clean(readings)
         belief = self.belief

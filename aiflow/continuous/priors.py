@@ -156,7 +156,7 @@ class PIDPrior(ActionPrior):
     def integrate(self, belief: torch.Tensor, goal: torch.Tensor) -> None:
         """Advance the (clamped) integral state with the error of belief ``(B, 2, n)`` to goal ``(B, n)``."""
         total = self.integral.detach() + (goal - belief[:, 0]).detach()
-        self.integral = torch.maximum(torch.minimum(total, self.integral_limit), -self.integral_limit)
+        self.integral = torch.clamp(total, -self.integral_limit, self.integral_limit)
 
     def target(
         self,

@@ -145,8 +145,11 @@ class UAIC(StateEstimator):
         belief = self.update(readings, self.action)
         self.controller.integrate(belief, goal)
         targets = self._targets(belief, goal, velocity_goal)
-        total_precision = sum(torch.exp(prior.log_precision) for prior in self.factors())
-        action = self.action - self.action_step * self.action_gradient(targets) / total_precision
+        if not self.action_priors and self.action_step == 1.0 and self.gradient_mode == "closed_form":
+            action = targets[0]  # the Newton step on the single factor lands exactly on f*
+        else:
+            total_precision = sum(torch.exp(prior.log_precision) for prior in self.factors())
+            action = self.action - self.action_step * self.action_gradient(targets) / total_precision
         if self.torque_limit is not None:
             action = torch.maximum(torch.minimum(action, self.torque_limit), -self.torque_limit)
         self.action = action

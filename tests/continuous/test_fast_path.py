@@ -89,3 +89,20 @@ def test_uaic_belief_has_no_goal_bias():
         controller.step({"q": y, "qd": torch.zeros_like(y)}, torch.tensor([[-5.0]], dtype=torch.float64))
     # x_hat = 0, s_y = 1/4, s_x = 1: mu = (1 * 1 + 0.25 * 0) / 1.25 = 0.8
     assert float(controller.belief[0, 0, 0]) == pytest.approx(0.8, abs=1e-12)
+
+
+def test_fused_default_update_equals_the_general_update():
+    fused, general = UAIC(sensor_precision={"q": 3.0, "qd": 0.5}), UAIC(sensor_precision={"q": 3.0, "qd": 0.5})
+    general._fast = False
+    assert fused._fast
+    start = _random(0, 3, 2)
+    for controller in (fused, general):
+        controller.reset(start)
+        controller.disable_sensor("qd", torch.tensor([False, True, False]))
+    goal = _random(1, 3, 2)
+    with torch.no_grad():
+        for k in range(50):
+            readings = {"q": start + 0.01 * _random(10 + k, 3, 2), "qd": 0.1 * _random(100 + k, 3, 2)}
+            a, b = fused.step(readings, goal), general.step(readings, goal)
+            assert torch.allclose(a, b, atol=1e-10, rtol=0)
+    assert torch.allclose(fused.belief, general.belief, atol=1e-12, rtol=0)

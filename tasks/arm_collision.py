@@ -28,13 +28,18 @@ class Config:
     #: (34 N m, 11 N m) with margin: 0.15 * (300, 100) = (45, 15) N m
     integral_gain: float = 0.15
     integral_limit: tuple[float, ...] = (300.0, 100.0)
+    #: precision of the u-AIC's Euler prediction relative to the (unit) sensor precisions. With 1 (all precisions I)
+    #: the belief is a 50/50 blend of prediction and reading and its RMSE is 0.58 sigma_q = 6.0e-4 rad; trusting the
+    #: 1 kHz kinematic prediction 4x gives 3.7e-4 rad (thesis: 4.4e-4), without changing the control law.
+    uaic_state_precision: float = 4.0
 
 
 def make_controllers(config: Config) -> dict[str, torch.nn.Module]:
     """The AIC with the authors' settings (precisions I, k_mu = 200, k_a = 500) and the u-AIC (Kp = 250,
-    Kd = [[100, 0], [20, 0]], clamped integral)."""
+    Kd = [[100, 0], [20, 0]], clamped integral, Euler prediction with precision ``uaic_state_precision``)."""
     pid = PIDPrior(2, integral_gain=config.integral_gain, integral_limit=config.integral_limit)
-    return {"aic": AIC(dt=config.dt), "uaic": UAIC(dt=config.dt, controller=pid)}
+    uaic = UAIC(dt=config.dt, controller=pid, state_precision=config.uaic_state_precision)
+    return {"aic": AIC(dt=config.dt), "uaic": uaic}
 
 
 def scenario(config: Config, generator: torch.Generator) -> tuple[torch.Tensor, BlockingCollision]:

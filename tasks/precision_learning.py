@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from aiflow.continuous import AIC, UAIC, OnlineVarianceLearner
+from aiflow.continuous import AIC, UAIC, OnlineVarianceLearner, PIDPrior
 from physics.arm2dof import ArmSensors, TwoLinkArm
 from tasks._arm import NOISE, initial_state
 
@@ -38,6 +38,8 @@ def controllers(config: Config) -> dict[str, torch.nn.Module]:
             dt=config.dt,
             sensor_precision={"q": 1 / config.initial_variance, "qd": velocity_precision},
             state_precision=((1e8, 1e8), (velocity_precision, velocity_precision)),
+            # the randomised study's integral (0.1 K_i, K_i = 1.5) removes the gravity offset within the run
+            controller=PIDPrior(2, integral_gain=0.15, integral_limit=(300.0, 100.0)),
         ),
     }
 

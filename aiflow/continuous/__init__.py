@@ -19,7 +19,13 @@ from aiflow.continuous.free_energy import (
     gaussian_energy,
     uaic_free_energy,
 )
-from aiflow.continuous.observation import GPCameraModel, JointObservation, ObservationModel, fit_gp_camera
+from aiflow.continuous.observation import (
+    CameraGPRegression,
+    GPCameraModel,
+    JointObservation,
+    ObservationModel,
+    fit_gp_camera,
+)
 from aiflow.continuous.precision_learning import OnlineVarianceLearner, variance_update
 from aiflow.continuous.priors import (
     ActionPrior,
@@ -47,6 +53,7 @@ __all__ = [
     "ControlCostPrior",
     "EulerPrediction",
     "FeedForwardPrior",
+    "CameraGPRegression",
     "GPCameraModel",
     "GoalPrior",
     "JointObservation",

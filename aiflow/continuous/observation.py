@@ -126,71 +126,122 @@ class GPCameraModel(ObservationModel):
         return out
 
 
+class CameraGPRegression(nn.Module):
+    """Exact GP regression of the camera readings on the joint positions, one independent GP per coordinate ``c``
+    (a gpytorch batch of ``m`` GPs): constant mean ``m_c``, ARD squared-exponential kernel ``s_c^2, l_c`` ``(n,)``
+    and Gaussian noise ``sigma_c^2``. Hyper-parameters ``theta`` are fitted by maximising
+
+        log p(Y | Q, theta) = sum_c log N(y_c; m_c 1, K_c + sigma_c^2 I)
+
+    (:meth:`negative_log_likelihood` is the objective, :func:`fit_gp_camera` a plain Adam fit and
+    :class:`aiflow.learn.GPCameraFit` the same fit under a Lightning Trainer); :meth:`freeze` returns the
+    predictive mean as a :class:`GPCameraModel`.
+
+    Parameters
+    ----------
+    positions : ``(N, n)`` joint configurations ``q_i``; readings : ``(N, m)`` camera readings ``y_v,i``.
+    Initialisation: ``m_c`` = mean of ``y_c``, ``s_c^2`` = variance of ``y_c``, gpytorch defaults otherwise.
+    """
+
+    def __init__(self, positions: torch.Tensor, readings: torch.Tensor) -> None:
+        super().__init__()
+        import gpytorch
+
+        if not isinstance(positions, torch.Tensor) or not isinstance(readings, torch.Tensor):
+            raise ValueError("positions/readings: expected torch tensors (N, n) and (N, m)")
+        if positions.ndim != 2 or readings.ndim != 2 or positions.shape[0] != readings.shape[0]:
+            raise ValueError(
+                "positions/readings: expected (N, n) and (N, m), got "
+                f"{tuple(positions.shape)}/{tuple(readings.shape)}"
+            )
+        if positions.shape[0] < 2:
+            raise ValueError(f"positions/readings: expected at least 2 points, got {positions.shape[0]}")
+        if not (torch.isfinite(positions).all() and torch.isfinite(readings).all()):
+            raise ValueError("positions/readings: expected finite values")
+        n_joints, m = positions.shape[1], readings.shape[1]
+        batch = torch.Size([m])
+        x = positions.detach().clone()
+        y = readings.detach().to(x.dtype).T.contiguous()  # (m, N)
+
+        class _ExactGP(gpytorch.models.ExactGP):
+            def __init__(self, likelihood):
+                super().__init__(x, y, likelihood)
+                self.mean_module = gpytorch.means.ConstantMean(batch_shape=batch)
+                self.covar_module = gpytorch.kernels.ScaleKernel(
+                    gpytorch.kernels.RBFKernel(ard_num_dims=n_joints, batch_shape=batch), batch_shape=batch
+                )
+
+            def forward(self, inputs):
+                return gpytorch.distributions.MultivariateNormal(self.mean_module(inputs), self.covar_module(inputs))
+
+        self.likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch).to(x.dtype)
+        self.model = _ExactGP(self.likelihood).to(x.dtype)
+        with torch.no_grad():
+            self.model.mean_module.constant.copy_(y.mean(-1))
+            self.model.covar_module.outputscale = y.var(-1).clamp_min(1e-6)
+        self.marginal = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
+        self.register_buffer("positions", x)
+        self.register_buffer("targets", y)
+
+    def negative_log_likelihood(self) -> torch.Tensor:
+        """The fitting objective, 0-d: ``-(1/N) log p(Y | Q, theta)`` (gpytorch's exact marginal log likelihood
+        per data point, summed over the ``m`` coordinates)."""
+        self.model.train()
+        self.likelihood.train()
+        return -self.marginal(self.model(self.positions), self.targets).sum()
+
+    def log_marginal_likelihood(self) -> float:
+        """``log p(Y | Q, theta)`` at the current hyper-parameters (total over points and coordinates)."""
+        with torch.no_grad():
+            return -float(self.negative_log_likelihood()) * self.positions.shape[0]
+
+    def freeze(self) -> GPCameraModel:
+        """The predictive mean at the current hyper-parameters as a :class:`GPCameraModel` (weights
+        ``alpha_c = (K_c + sigma_c^2 I)^-1 (y_c - m_c)`` by Cholesky); the gpytorch model is kept on it as
+        ``gpytorch_model`` (eval mode), with ``noise_variance`` ``(m,)`` and ``log_marginal_likelihood``."""
+        log_marginal_likelihood = self.log_marginal_likelihood()
+        model, x, y = self.model, self.positions, self.targets
+        n_points, n_joints = x.shape
+        m = y.shape[0]
+        model.eval()
+        self.likelihood.eval()
+        with torch.no_grad():
+            lengthscale = model.covar_module.base_kernel.lengthscale.reshape(m, n_joints).clone()
+            outputscale = model.covar_module.outputscale.reshape(m).clone()
+            noise = self.likelihood.noise.reshape(m).clone()
+            mean = model.mean_module.constant.reshape(m).clone()
+            difference = (x[None, :, None, :] - x[None, None, :, :]) / lengthscale[:, None, None, :]
+            gram = outputscale[:, None, None] * torch.exp(-0.5 * difference.square().sum(-1))
+            gram = gram + noise[:, None, None] * torch.eye(n_points, dtype=x.dtype, device=x.device)
+            weights = torch.cholesky_solve((y - mean[:, None])[..., None], torch.linalg.cholesky(gram))[..., 0]
+        camera = GPCameraModel(x.clone(), weights.T.contiguous(), mean, lengthscale, outputscale)
+        # kept (not as a sub-module) for comparison with gpytorch's own predictive mean
+        object.__setattr__(camera, "gpytorch_model", model)
+        camera.noise_variance = noise
+        camera.log_marginal_likelihood = log_marginal_likelihood
+        return camera
+
+
 def fit_gp_camera(
     positions: torch.Tensor, readings: torch.Tensor, iterations: int = 150, learning_rate: float = 0.1
 ) -> GPCameraModel:
     """Fit an exact GP (gpytorch, ARD squared-exponential kernel) per camera coordinate by maximising the exact
-    marginal likelihood ``log p(y | q, theta)`` with Adam, then freeze its predictive mean into a
-    :class:`GPCameraModel`.
+    marginal likelihood ``log p(y | q, theta)`` (:class:`CameraGPRegression`) with ``iterations`` Adam steps of
+    size ``learning_rate``, then freeze its predictive mean into a :class:`GPCameraModel`.
 
     Parameters
     ----------
     positions : ``(N, n)`` joint configurations ``q_i``; readings : ``(N, m)`` camera readings ``y_v,i``.
     """
-    import gpytorch
-
-    if positions.ndim != 2 or readings.ndim != 2 or positions.shape[0] != readings.shape[0]:
-        raise ValueError(
-            f"positions/readings: expected (N, n) and (N, m), got {tuple(positions.shape)}/{tuple(readings.shape)}"
-        )
-    if not (torch.isfinite(positions).all() and torch.isfinite(readings).all()):
-        raise ValueError("positions/readings: expected finite values")
-    n_points, n_joints = positions.shape
-    m = readings.shape[1]
-    batch = torch.Size([m])
-    x = positions.detach()
-    y = readings.detach().T.contiguous()  # (m, N)
-
-    class _ExactGP(gpytorch.models.ExactGP):
-        def __init__(self, likelihood):
-            super().__init__(x, y, likelihood)
-            self.mean_module = gpytorch.means.ConstantMean(batch_shape=batch)
-            self.covar_module = gpytorch.kernels.ScaleKernel(
-                gpytorch.kernels.RBFKernel(ard_num_dims=n_joints, batch_shape=batch), batch_shape=batch
-            )
-
-        def forward(self, inputs):
-            return gpytorch.distributions.MultivariateNormal(self.mean_module(inputs), self.covar_module(inputs))
-
-    likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch).to(x.dtype)
-    model = _ExactGP(likelihood).to(x.dtype)
-    with torch.no_grad():
-        model.mean_module.constant.copy_(y.mean(-1))
-        model.covar_module.outputscale = y.var(-1).clamp_min(1e-6)
-    model.train()
-    likelihood.train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=learning_rate)
-    marginal = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
+    if not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations: expected a non-negative int, got {iterations!r}")
+    if not learning_rate > 0:
+        raise ValueError(f"learning_rate: expected > 0, got {learning_rate!r}")
+    regression = CameraGPRegression(positions, readings)
+    optimizer = torch.optim.Adam(regression.parameters(), lr=learning_rate)
     with torch.enable_grad():
         for _ in range(iterations):
             optimizer.zero_grad()
-            loss = -marginal(model(x), y).sum()
-            loss.backward()
+            regression.negative_log_likelihood().backward()
             optimizer.step()
-    model.eval()
-    likelihood.eval()
-    with torch.no_grad():
-        lengthscale = model.covar_module.base_kernel.lengthscale.reshape(m, n_joints).clone()
-        outputscale = model.covar_module.outputscale.reshape(m).clone()
-        noise = likelihood.noise.reshape(m).clone()
-        mean = model.mean_module.constant.reshape(m).clone()
-        difference = (x[None, :, None, :] - x[None, None, :, :]) / lengthscale[:, None, None, :]
-        gram = outputscale[:, None, None] * torch.exp(-0.5 * difference.square().sum(-1))
-        gram = gram + noise[:, None, None] * torch.eye(n_points, dtype=x.dtype)
-        weights = torch.cholesky_solve((y - mean[:, None])[..., None], torch.linalg.cholesky(gram))[..., 0]
-    camera = GPCameraModel(x.clone(), weights.T.contiguous(), mean, lengthscale, outputscale)
-    # kept (not as a sub-module) for comparison with gpytorch's own predictive mean
-    object.__setattr__(camera, "gpytorch_model", model)
-    camera.noise_variance = noise
-    camera.log_marginal_likelihood = -float(loss.detach()) * y.shape[0]
-    return camera
+    return regression.freeze()

@@ -170,12 +170,17 @@ def reaching_loss(
     tracking = error.square().mean()
     peak = torch.relu(torch.sign(goal - start) * error).amax(0)  # (B, n)
     overshoot = peak.square().mean()
-    # sqrt'(0) is infinite: keep the gradient finite when there is no overshoot at all
     return {
-        "tracking_rmse": tracking.clamp_min(1e-300).sqrt(),
-        "overshoot": overshoot.clamp_min(1e-300).sqrt(),
+        "tracking_rmse": _safe_sqrt(tracking),
+        "overshoot": _safe_sqrt(overshoot),
         "loss": tracking + overshoot_weight * overshoot,
     }
+
+
+def _safe_sqrt(value: torch.Tensor) -> torch.Tensor:
+    """``sqrt`` with value and gradient 0 at 0 (``sqrt'(0)`` is infinite: no overshoot at all is common)."""
+    positive = value > 0
+    return torch.where(positive, torch.where(positive, value, torch.ones_like(value)).sqrt(), torch.zeros_like(value))
 
 
 def uniform_box(count: int, low: Sequence[float], high: Sequence[float], generator: torch.Generator) -> torch.Tensor:

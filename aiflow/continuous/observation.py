@@ -182,6 +182,9 @@ class CameraGPRegression(nn.Module):
         self.marginal = gpytorch.mlls.ExactMarginalLogLikelihood(self.likelihood, self.model)
         self.register_buffer("positions", x)
         self.register_buffer("targets", y)
+        # gpytorch shares constraint transforms between models: a frozen (eval) model elsewhere must not leave
+        # this one half in eval mode
+        self.train()
 
     def negative_log_likelihood(self) -> torch.Tensor:
         """The fitting objective, 0-d: ``-(1/N) log p(Y | Q, theta)`` (gpytorch's exact marginal log likelihood

@@ -173,3 +173,24 @@ def test_bad_episode_inputs_raise():
         ReachingGoals(train_size=0)
     with pytest.raises(ValueError, match="reference"):
         SignedLogGain(torch.zeros(2, 2))
+
+
+def test_backprop_through_the_episode_matches_finite_differences():
+    data = ReachingGoals(train_size=2, held_out_size=1, batch_size=2, seed=5)
+    tuner = UAICTuner(_default_uaic(), duration=0.15, noise_position=0.0, noise_velocity=0.0)
+    tuned = list(tuner.tuned_parameters().values())
+    terms, _ = tuner.episode(*data.train)
+    gradients = torch.autograd.grad(terms["loss"], tuned)
+    generator = torch.Generator().manual_seed(0)
+    directions = [torch.randn(p.shape, dtype=p.dtype, generator=generator) for p in tuned]
+    analytic = sum((g * d).sum() for g, d in zip(gradients, directions, strict=True))
+    step, values = 1e-5, []
+    with torch.no_grad():
+        for sign in (1.0, -1.0):
+            for parameter, direction in zip(tuned, directions, strict=True):
+                parameter.add_(sign * step * direction)
+            values.append(float(tuner.episode(*data.train)[0]["loss"]))
+            for parameter, direction in zip(tuned, directions, strict=True):
+                parameter.sub_(sign * step * direction)
+    numeric = (values[0] - values[1]) / (2 * step)
+    assert math.isclose(float(analytic), numeric, rel_tol=1e-5)

@@ -1,0 +1,279 @@
+"""Batched torque-controlled Franka Emika Panda (7 DOF), simulated with Newton on any Warp device (CPU by default).
+
+Dynamics of every world (fixed base, the joint-space manipulator equation of the URDF ``physics/assets/panda.urdf``:
+Franka's DH kinematics, the inertial parameters and viscous friction identified by Gaz et al., RA-L 2019)
+
+    M(q) qdd + C(q, qd) qd + D qd + g(q) = tau + tau_ext,      tau = clip(u + [g(q) if gravity_compensation], tau_max)
+
+with ``D = diag(F_v)`` the joint damping. Newton's :class:`newton.solvers.SolverFeatherstone` integrates it:
+it forms the exact joint-space mass matrix ``M(q)`` (composite rigid bodies), the bias forces by RNEA, and solves
+``M qdd = ...`` by Cholesky every sub-step, then advances ``qd``, ``q`` by semi-implicit Euler. It is chosen
+because it runs on the CPU with no extra dependency (SolverMuJoCo needs the ``mujoco`` packages, not installed),
+its reduced coordinates keep the chain exactly jointed (no drift) and it takes the torque input
+``Control.joint_f`` directly; the accuracy check is a pure function of the physics (``tests/physics/test_panda.py``:
+zero torque falls under gravity, the gravity torque holds the arm still, batch = per world). Featherstone does not
+apply ``joint_effort_limit``, so the torque limits of the URDF are applied here (clamp) before the torque enters.
+
+Gravity compensation (option, on by default as on the real robot, where the Franka Control Interface adds it to
+every commanded torque): ``g(q)`` from Newton's inverse dynamics :func:`newton.eval_inverse_dynamics_passive`
+(``g = dU/dq``, ``U`` the gravitational potential of the model's own links). Forward kinematics and Jacobians
+for controllers come from pytorch-kinematics (:meth:`PandaArm.forward_kinematics`, :meth:`PandaArm.jacobian`).
+
+Interaction: :meth:`PandaArm.step` takes an external joint torque ``tau_ext`` ``(B, 7)`` (a push) and a ``hold``
+mask ``(B,)`` with ``hold_position`` ``(B, 7)``: held worlds are moved to and held at ``hold_position`` with zero
+velocity (a hand that is stiff compared with the controller), as the 2-DOF plant's blocking collision; the
+generalised force the hand exerts in a held world is reported as ``g(q) - tau`` (static balance).
+
+Data-oriented split (conventions.md): :class:`PandaModel` holds the parameters, the Newton ``Model`` is built
+once per simulator (``num_worlds`` replicated worlds), the Newton ``State`` pair holds ``joint_q``/``joint_qd``
+(read as zero-copy torch views, :class:`PandaState` is a snapshot) and the Newton ``Control`` holds
+``joint_f``. Warp compiles its kernels once per process (and caches them on disk); a simulator is reused across
+episodes with :meth:`PandaArm.reset`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+PANDA_URDF = Path(__file__).parent / "assets" / "panda.urdf"
+#: joint names of the URDF, in chain order
+JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
+#: a comfortable configuration inside the joint limits (Franka's "ready" pose)
+READY = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
+
+
+@dataclass
+class PandaModel:
+    """Parameters of the simulated Panda: the URDF, gravity [m/s^2], the control period ``dt`` [s] and
+    ``substeps`` Featherstone steps per period, gravity compensation, sensor noise standard deviations
+    ``noise_position`` [rad], ``noise_velocity`` [rad/s]."""
+
+    urdf: str | Path = PANDA_URDF
+    gravity: float = 9.81
+    dt: float = 1e-3
+    substeps: int = 2
+    gravity_compensation: bool = True
+    noise_position: float = 0.0
+    noise_velocity: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not Path(self.urdf).is_file():
+            raise ValueError(f"urdf: expected an existing URDF file, got {self.urdf!r}")
+        if not self.dt > 0:
+            raise ValueError(f"dt: expected a positive control period, got {self.dt}")
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"substeps: expected an int >= 1, got {self.substeps!r}")
+        for name in ("noise_position", "noise_velocity", "gravity"):
+            value = getattr(self, name)
+            if not (value >= 0 and value < float("inf")):
+                raise ValueError(f"{name}: expected a finite non-negative value, got {value}")
+
+
+@dataclass
+class PandaState:
+    """Snapshot of joint positions ``q`` [rad] and velocities ``qd`` [rad/s], each ``(B, 7)`` float64."""
+
+    q: torch.Tensor
+    qd: torch.Tensor
+
+
+def _check_batch(value: torch.Tensor, shape: tuple[int, ...], name: str) -> torch.Tensor:
+    value = torch.as_tensor(value)
+    if tuple(value.shape) != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(value.shape)}")
+    if value.is_floating_point() and not torch.isfinite(value).all():
+        raise ValueError(f"{name}: expected finite values")
+    return value
+
+
+def _joint_batch(q: torch.Tensor) -> torch.Tensor:
+    q = torch.as_tensor(q)
+    if q.ndim != 2 or q.shape[1] != 7 or not torch.isfinite(q).all():
+        raise ValueError(f"q: expected finite joint positions (B, 7), got {tuple(q.shape)}")
+    return q.double()
+
+
+class PandaArm:
+    """``num_worlds`` torque-controlled Panda arms in one Newton model (one articulation per world).
+
+    Parameters
+    ----------
+    num_worlds : B. model : :class:`PandaModel`. device : Warp device (``"cpu"``, ``"cuda:0"``).
+    generator : torch generator for the sensor noise.
+
+    Attributes
+    ----------
+    lower, upper, velocity_limit, torque_limit : ``(7,)`` float64 joint limits from the URDF.
+    """
+
+    num_joints = 7
+    control_dim = 7
+
+    def __init__(
+        self,
+        num_worlds: int = 1,
+        model: PandaModel | None = None,
+        device: str = "cpu",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        import newton
+        import warp as wp
+
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ValueError(f"num_worlds: expected a positive int, got {num_worlds!r}")
+        wp.config.quiet = True
+        wp.init()
+        self._wp, self._newton = wp, newton
+        self.num_worlds, self.device = num_worlds, device
+        self.model = model or PandaModel()
+        self.dt = self.model.dt
+        self.generator = generator
+
+        arm = newton.ModelBuilder(gravity=(0.0, 0.0, -self.model.gravity))
+        # fixed joints collapse: the base joins the world, the massless flange joins link 7
+        arm.add_urdf(str(self.model.urdf), floating=False, collapse_fixed_joints=True, enable_self_collisions=False)
+        if arm.joint_dof_count != 7:
+            raise ValueError(f"urdf: expected 7 joint DOFs, got {arm.joint_dof_count}")
+        builder = newton.ModelBuilder(gravity=(0.0, 0.0, -self.model.gravity))
+        builder.replicate(arm, num_worlds)
+        self.sim_model = builder.finalize(device=device)
+        self.solver = newton.solvers.SolverFeatherstone(self.sim_model, angular_damping=0.0)
+        self.states = (self.sim_model.state(), self.sim_model.state())
+        self.control = self.sim_model.control()
+        self._gravity_force = wp.zeros(self.sim_model.joint_dof_count, dtype=wp.float32, device=device)
+
+        to_torch = wp.to_torch
+        b = num_worlds
+        self._joint_f = to_torch(self.control.joint_f).view(b, 7)
+        self._gravity_view = to_torch(self._gravity_force).view(b, 7)
+        first = slice(0, 7)
+        self.lower = to_torch(self.sim_model.joint_limit_lower)[first].double().cpu()
+        self.upper = to_torch(self.sim_model.joint_limit_upper)[first].double().cpu()
+        self.velocity_limit = to_torch(self.sim_model.joint_velocity_limit)[first].double().cpu()
+        self.torque_limit = to_torch(self.sim_model.joint_effort_limit)[first].double().cpu()
+        self.reset(torch.tensor(READY, dtype=torch.float64))
+        self._chain = None
+
+    # ------------------------------------------------------------------ state access
+    def _views(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero-copy ``(B, 7)`` float32 views of the current Newton state's ``joint_q``, ``joint_qd``."""
+        state = self.states[0]
+        to_torch = self._wp.to_torch
+        return to_torch(state.joint_q).view(self.num_worlds, 7), to_torch(state.joint_qd).view(self.num_worlds, 7)
+
+    @property
+    def state(self) -> PandaState:
+        """Current :class:`PandaState` (float64 copies, on the CPU)."""
+        q, qd = self._views()
+        return PandaState(q.double().cpu(), qd.double().cpu())
+
+    def reset(self, position: torch.Tensor, velocity: torch.Tensor | None = None) -> None:
+        """Set every world to ``position`` ``(7,)`` or ``(B, 7)`` [rad] and ``velocity`` (default 0)."""
+        b = self.num_worlds
+        position = torch.as_tensor(position, dtype=torch.float64)
+        if position.shape not in ((7,), (b, 7)) or not torch.isfinite(position).all():
+            raise ValueError(f"position: expected finite (7,) or ({b}, 7), got {tuple(position.shape)}")
+        velocity = torch.zeros(7, dtype=torch.float64) if velocity is None else torch.as_tensor(velocity).double()
+        if velocity.shape not in ((7,), (b, 7)) or not torch.isfinite(velocity).all():
+            raise ValueError(f"velocity: expected finite (7,) or ({b}, 7), got {tuple(velocity.shape)}")
+        for state in self.states:
+            q = self._wp.to_torch(state.joint_q).view(b, 7)
+            qd = self._wp.to_torch(state.joint_qd).view(b, 7)
+            q.copy_(position.expand(b, 7))
+            qd.copy_(velocity.expand(b, 7))
+            self._newton.eval_fk(self.sim_model, state.joint_q, state.joint_qd, state)
+        self._joint_f.zero_()
+
+    # ------------------------------------------------------------------ model terms
+    def gravity_torque(self) -> torch.Tensor:
+        """``g(q) = dU/dq`` ``(B, 7)`` float64 at the current state (Newton inverse dynamics): the torque that
+        holds the arm still under gravity."""
+        self._newton.eval_inverse_dynamics_passive(self.sim_model, self.states[0], gravity_force=self._gravity_force)
+        return self._gravity_view.double().cpu()
+
+    def _kinematic_chain(self):
+        if self._chain is None:
+            import pytorch_kinematics as pk
+
+            self._chain = pk.build_serial_chain_from_urdf(
+                Path(self.model.urdf).read_bytes(), "panda_link8"
+            ).to(dtype=torch.float64)
+        return self._chain
+
+    def forward_kinematics(self, q: torch.Tensor) -> torch.Tensor:
+        """Flange pose ``T_0,8(q)`` ``(B, 4, 4)`` for joint positions ``q`` ``(B, 7)`` (pytorch-kinematics)."""
+        return self._kinematic_chain().forward_kinematics(_joint_batch(q)).get_matrix()
+
+    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """Geometric Jacobian of the flange ``(B, 6, 7)`` (linear rows first) at ``q`` ``(B, 7)``."""
+        return self._kinematic_chain().jacobian(_joint_batch(q))
+
+    # ------------------------------------------------------------------ sensors
+    def read(self) -> dict[str, torch.Tensor]:
+        """Encoder and velocity readings ``{'q', 'qd'}`` ``(B, 7)`` float64: ``y = x + N(0, sigma^2)``."""
+        state = self.state
+        readings = {}
+        for name, value, sigma in (
+            ("q", state.q, self.model.noise_position),
+            ("qd", state.qd, self.model.noise_velocity),
+        ):
+            if sigma > 0:
+                noise = torch.randn(value.shape, dtype=value.dtype, generator=self.generator)
+                value = value + sigma * noise
+            readings[name] = value
+        return readings
+
+    # ------------------------------------------------------------------ stepping
+    def applied_torque(self, torque: torch.Tensor) -> torch.Tensor:
+        """The joint torque that enters the dynamics, ``clip(u + g(q), -tau_max, tau_max)`` ``(B, 7)`` float64
+        (``g`` only with gravity compensation), for the commanded ``u`` ``(B, 7)`` at the current state."""
+        torque = _check_batch(torque, (self.num_worlds, 7), "torque").double()
+        if self.model.gravity_compensation:
+            torque = torque + self.gravity_torque()
+        limit = self.torque_limit
+        return torch.maximum(torch.minimum(torque, limit), -limit)
+
+    def step(
+        self,
+        torque: torch.Tensor,
+        external_torque: torch.Tensor | None = None,
+        hold: torch.Tensor | None = None,
+        hold_position: torch.Tensor | None = None,
+    ) -> PandaState:
+        """Advance one control period ``dt`` with the commanded torque ``u`` ``(B, 7)`` held constant.
+
+        ``external_torque`` ``(B, 7)``: a joint torque from the environment (a push) added to the motors'.
+        ``hold`` ``(B,)`` bool with ``hold_position`` ``(B, 7)``: those worlds end the period at
+        ``hold_position`` with zero velocity (held by a hand). Returns the new :class:`PandaState`.
+        """
+        b = self.num_worlds
+        applied = self.applied_torque(torque)
+        if external_torque is not None:
+            applied = applied + _check_batch(external_torque, (b, 7), "external_torque").double()
+        if hold is not None:
+            hold = _check_batch(hold, (b,), "hold").bool()
+            if hold_position is None:
+                raise ValueError("hold_position: expected a (B, 7) tensor when hold is given")
+            hold_position = _check_batch(hold_position, (b, 7), "hold_position")
+        self._joint_f.copy_(applied.to(self._joint_f))
+        h = self.dt / self.model.substeps
+        for _ in range(self.model.substeps):
+            state_in, state_out = self.states
+            self.solver.step(state_in, state_out, self.control, None, h)
+            self.states = (state_out, state_in)
+        if hold is not None and bool(hold.any()):
+            q, qd = self._views()
+            where = hold.to(q.device)[:, None]
+            q.copy_(torch.where(where, hold_position.to(q), q))
+            qd.copy_(torch.where(where, torch.zeros_like(qd), qd))
+            state = self.states[0]
+            self._newton.eval_fk(self.sim_model, state.joint_q, state.joint_qd, state)
+        return self.state
+
+    def holding_torque(self, torque: torch.Tensor) -> torch.Tensor:
+        """Generalised force a hand exerts to hold a world still, ``g(q) - tau`` ``(B, 7)`` (static balance), for
+        the commanded ``u`` ``(B, 7)`` at the current state."""
+        return self.gravity_torque() - self.applied_torque(torque)

@@ -20,8 +20,8 @@ every commanded torque): ``g(q)`` from Newton's inverse dynamics :func:`newton.e
 for controllers come from pytorch-kinematics (:meth:`PandaArm.forward_kinematics`, :meth:`PandaArm.jacobian`).
 
 Interaction: :meth:`PandaArm.step` takes an external joint torque ``tau_ext`` ``(B, 7)`` (a push) and a ``hold``
-mask ``(B,)`` with ``hold_position`` ``(B, 7)``: held worlds are moved to and held at ``hold_position`` with zero
-velocity (a hand that is stiff compared with the controller), as the 2-DOF plant's blocking collision; the
+mask ``(B,)`` with ``hold_position`` ``(B, 7)``: held worlds are moved along / held at ``hold_position`` (a hand
+that is stiff compared with the controller), as the 2-DOF plant's blocking collision; the
 generalised force the hand exerts in a held world is reported as ``g(q) - tau`` (static balance).
 
 Data-oriented split (conventions.md): :class:`PandaModel` holds the parameters, the Newton ``Model`` is built
@@ -198,9 +198,9 @@ class PandaArm:
         if self._chain is None:
             import pytorch_kinematics as pk
 
-            self._chain = pk.build_serial_chain_from_urdf(
-                Path(self.model.urdf).read_bytes(), "panda_link8"
-            ).to(dtype=torch.float64)
+            self._chain = pk.build_serial_chain_from_urdf(Path(self.model.urdf).read_bytes(), "panda_link8").to(
+                dtype=torch.float64
+            )
         return self._chain
 
     def forward_kinematics(self, q: torch.Tensor) -> torch.Tensor:
@@ -242,12 +242,14 @@ class PandaArm:
         external_torque: torch.Tensor | None = None,
         hold: torch.Tensor | None = None,
         hold_position: torch.Tensor | None = None,
+        hold_velocity: torch.Tensor | None = None,
     ) -> PandaState:
         """Advance one control period ``dt`` with the commanded torque ``u`` ``(B, 7)`` held constant.
 
         ``external_torque`` ``(B, 7)``: a joint torque from the environment (a push) added to the motors'.
         ``hold`` ``(B,)`` bool with ``hold_position`` ``(B, 7)``: those worlds end the period at
-        ``hold_position`` with zero velocity (held by a hand). Returns the new :class:`PandaState`.
+        ``hold_position`` with velocity ``hold_velocity`` ``(B, 7)`` (default 0): moved and held by a hand.
+        Returns the new :class:`PandaState`.
         """
         b = self.num_worlds
         applied = self.applied_torque(torque)
@@ -258,6 +260,11 @@ class PandaArm:
             if hold_position is None:
                 raise ValueError("hold_position: expected a (B, 7) tensor when hold is given")
             hold_position = _check_batch(hold_position, (b, 7), "hold_position")
+            hold_velocity = (
+                torch.zeros_like(hold_position)
+                if hold_velocity is None
+                else _check_batch(hold_velocity, (b, 7), "hold_velocity")
+            )
         self._joint_f.copy_(applied.to(self._joint_f))
         h = self.dt / self.model.substeps
         for _ in range(self.model.substeps):
@@ -268,7 +275,7 @@ class PandaArm:
             q, qd = self._views()
             where = hold.to(q.device)[:, None]
             q.copy_(torch.where(where, hold_position.to(q), q))
-            qd.copy_(torch.where(where, torch.zeros_like(qd), qd))
+            qd.copy_(torch.where(where, hold_velocity.to(qd), qd))
             state = self.states[0]
             self._newton.eval_fk(self.sim_model, state.joint_q, state.joint_qd, state)
         return self.state

@@ -32,7 +32,7 @@ class AIC(nn.Module):
     Parameters
     ----------
     num_joints : n. order : n_d (beliefs up to ``mu^(n_d)``; 2 by default).
-    dt : control period [s]. belief_rate : k_mu. action_rate : k_a.
+    dt : control period [s]. belief_rate : k_mu. action_rate : k_a, a scalar or one rate per joint ``(n,)``.
     sensor_precision : scalar, ``(n,)`` or ``(2, n)`` precisions of ``y_q`` (row 0) and ``y_qd`` (row 1).
     state_precision : scalar, ``(n,)`` or ``(n_d, n)`` precisions of the state-prior errors.
     state_prior : module ``(belief (B, n_d+1, n), goal (B, n)) -> eps_x (B, n_d, n)``; default GoalPrior(tau).
@@ -47,7 +47,7 @@ class AIC(nn.Module):
         order: int = 2,
         dt: float = 1e-3,
         belief_rate: float = 200.0,
-        action_rate: float = 500.0,
+        action_rate: float | Sequence[float] | torch.Tensor = 500.0,
         sensor_precision: float | Sequence | torch.Tensor = 1.0,
         state_precision: float | Sequence | torch.Tensor = 1.0,
         tau: float = 1.0,
@@ -65,7 +65,10 @@ class AIC(nn.Module):
         self.num_joints, self.order = num_joints, order
         self.dt = positive_float(dt, "dt")
         self.belief_rate = positive_float(belief_rate, "belief_rate")
-        self.action_rate = positive_float(action_rate, "action_rate")
+        if isinstance(action_rate, (int, float)):
+            self.action_rate = positive_float(action_rate, "action_rate")
+        else:  # one rate per joint (arms whose joints differ by orders of magnitude in inertia)
+            self.register_buffer("action_rate", positive_tensor(action_rate, (num_joints,), "action_rate"))
         self.state_prior = state_prior if state_prior is not None else GoalPrior(tau)
         if gradient == "closed_form" and not isinstance(self.state_prior, GoalPrior):
             raise ValueError("gradient: 'closed_form' needs the default GoalPrior; use 'autograd' for other priors")

@@ -124,8 +124,6 @@ class PandaArm:
 
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: expected a positive int, got {num_worlds!r}")
-        wp.config.quiet = True
-        wp.init()
         self._wp, self._newton = wp, newton
         self.num_worlds, self.device = num_worlds, device
         self.model = model or PandaModel()

@@ -128,6 +128,11 @@ def _smooth_step(x: float) -> tuple[float, float]:
 def simulate(config: Config) -> dict[str, torch.Tensor]:
     """Closed loop of the ``4 trials`` worlds; returns time ``(T,)`` and logs ``(T, 4 trials, 7)``: ``q``, ``qd``,
     ``belief``, ``torque``, ``reference``, ``velocity_reference`` (plus the scenario)."""
+    import warp as wp
+
+    wp.config.quiet = True  # the experiment's output is its metrics, not Warp's banner and module-load lines
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
     trials = config.trials
     generator = torch.Generator().manual_seed(config.seed)
     scene = scenario(config, generator)

@@ -8,6 +8,8 @@ Warp kernel launch (one thread per world, the time loop inside the kernel) and r
 * :class:`physics.planar_push.PlanarPush` omnidirectional base pushing a box or a sphere among walls and
   obstacles, ``m = 3`` (world or body frame), ``C = 2`` (obstacle force on robot, on object).
 * :class:`physics.diffdrive.DiffDrivePush` the same with a differential-drive robot, ``m = 2``.
+* :class:`physics.panda.PandaArm` torque-controlled 7-DOF Franka Emika Panda in Newton (Featherstone),
+  ``m = 7``, URDF in ``physics/assets/panda.urdf``.
 * :mod:`physics.contact` planar contact geometry and penalty contact with Coulomb friction (Warp functions).
 * :mod:`physics.simulator` shared machinery: per-world randomisation (:class:`Randomisation`), reset, ``step``
   for the nominal "real world" (``sim.clone()``), and ``rollout_differentiable`` (``wp.Tape`` -> torch
@@ -23,6 +25,7 @@ import importlib
 _EXPORTS = {
     "PointRobot": "physics.point_robot",
     "PlanarPush": "physics.planar_push",
+    "PandaArm": "physics.panda",
     "DiffDrivePush": "physics.diffdrive",
     "Randomisation": "physics.simulator",
     "WarpSimulator": "physics.simulator",

@@ -193,9 +193,7 @@ def pair_contact(
     inv_mass_tangent = inverse_mass_along(tangent, arm_a, inv_mass_a, inv_inertia_a) + inverse_mass_along(
         tangent, arm_b, inv_mass_b, inv_inertia_b
     )
-    f = penalty_force(
-        depth, normal, v_a - v_b, inv_mass_normal, inv_mass_tangent, stiffness, damping, friction, h
-    )
+    f = penalty_force(depth, normal, v_a - v_b, inv_mass_normal, inv_mass_tangent, stiffness, damping, friction, h)
     wrench_a = wp.vec3(f[0], f[1], cross2(arm_a, f))
     wrench_b = wp.vec3(-f[0], -f[1], -cross2(arm_b, f))
     return wrench_a, wrench_b, wp.length(f)
@@ -441,23 +439,15 @@ def box_vs_box(
         if overlap_a < 0.95 * overlap_b - 0.0005:
             axis = wp.where(overlap_a0 <= overlap_a1, 0, 1)
             n, depth1, p1, depth2, p2 = box_manifold(p, rot, half, axis, box_pos, box_rot, box_half)
-            w1, m1 = static_contact(
-                depth1, -n, p1, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
-            )
-            w2, m2 = static_contact(
-                depth2, -n, p2, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
-            )
+            w1, m1 = static_contact(depth1, -n, p1, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h)
+            w2, m2 = static_contact(depth2, -n, p2, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h)
             wrench = w1 + w2
             magnitude = m1 + m2
         else:
             axis = wp.where(overlap_b0 <= overlap_b1, 0, 1)
             n, depth1, p1, depth2, p2 = box_manifold(box_pos, box_rot, box_half, axis, p, rot, half)
-            w1, m1 = static_contact(
-                depth1, n, p1, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
-            )
-            w2, m2 = static_contact(
-                depth2, n, p2, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h
-            )
+            w1, m1 = static_contact(depth1, n, p1, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h)
+            w2, m2 = static_contact(depth2, n, p2, q, qd, inv_mass, inv_inertia, stiffness, damping, friction, h)
             wrench = w1 + w2
             magnitude = m1 + m2
     return wrench, magnitude
@@ -476,9 +466,7 @@ def may_touch(p: wp.vec2, radius: float, box_row: int, boxes: wp.array2d(dtype=f
     """Broad phase: can a disc of ``radius`` at ``p`` touch the :func:`box_table` row ``box_row``? True when
     ``p`` lies in the box inflated by ``radius`` (``|q_x| < h_x + r`` and ``|q_y| < h_y + r`` in the box
     frame); tighter than a bounding circle for long walls."""
-    q = unrotate_by(
-        p - wp.vec2(boxes[box_row, 0], boxes[box_row, 1]), wp.vec2(boxes[box_row, 2], boxes[box_row, 3])
-    )
+    q = unrotate_by(p - wp.vec2(boxes[box_row, 0], boxes[box_row, 1]), wp.vec2(boxes[box_row, 2], boxes[box_row, 3]))
     return wp.abs(q[0]) < boxes[box_row, 4] + radius and wp.abs(q[1]) < boxes[box_row, 5] + radius
 
 

@@ -29,8 +29,6 @@ class DiffDrivePush(PlanarPush):
     control_dim = 2
     _drives = {"differential": 2}
 
-    def __init__(
-        self, num_worlds: int = 1, object_shape: str = "box", circles=None, boxes=None, **kwargs
-    ) -> None:
+    def __init__(self, num_worlds: int = 1, object_shape: str = "box", circles=None, boxes=None, **kwargs) -> None:
         kwargs.setdefault("frame", "differential")
         super().__init__(num_worlds, object_shape, circles, boxes, **kwargs)

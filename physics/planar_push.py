@@ -428,9 +428,7 @@ def planar_push_integrate_kernel(
     b = body_constants(params, w, c)
     rq, rqd, oq, oqd = load_state(substates[j], w)
     accel = robot_acceleration(read_control(controls, w, t, c), rq, rqd, c)
-    rq1, rqd1, oq1, oqd1 = integrate(
-        rq, rqd, oq, oqd, accel, robot_wrenches[j, w], object_wrenches[j, w], b, c
-    )
+    rq1, rqd1, oq1, oqd1 = integrate(rq, rqd, oq, oqd, accel, robot_wrenches[j, w], object_wrenches[j, w], b, c)
     for d in range(3):
         substates[j + 1, w, d] = rq1[d]
         substates[j + 1, w, 3 + d] = rqd1[d]
@@ -549,9 +547,7 @@ class PlanarPush(WarpSimulator):
             if (
                 isinstance(substeps, int) and substeps >= 1 and value < dt / substeps
             ):  # explicit velocity tracking overshoots (and can diverge) below h
-                raise ValueError(
-                    f"{name} must be at least the sub-step dt / substeps = {dt / substeps}, got {value}"
-                )
+                raise ValueError(f"{name} must be at least the sub-step dt / substeps = {dt / substeps}, got {value}")
         for name, value in (("ground_friction", ground_friction), ("damping", damping),
                             ("robot_object_friction", robot_object_friction),
                             ("obstacle_friction", obstacle_friction)):  # fmt: skip
@@ -601,9 +597,7 @@ class PlanarPush(WarpSimulator):
 
     def clone(self, num_worlds: int = 1, randomisation: Randomisation | None = None, seed: int = 0):
         """A new simulator with the same scene and constants (default: one nominal "real world")."""
-        return type(self)(
-            num_worlds, randomisation=randomisation, seed=seed, frame=self.frame, **self._config
-        )
+        return type(self)(num_worlds, randomisation=randomisation, seed=seed, frame=self.frame, **self._config)
 
     def _rollout_inputs(self, controls, states, contacts, horizon):
         inputs = [controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,

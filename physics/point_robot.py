@@ -269,9 +269,7 @@ class PointRobot(WarpSimulator):
         if (
             isinstance(substeps, int) and substeps >= 1 and time_constant < dt / substeps
         ):  # explicit velocity tracking overshoots (and can diverge) below h
-            raise ValueError(
-                f"time_constant must be at least dt / substeps = {dt / substeps}, got {time_constant}"
-            )
+            raise ValueError(f"time_constant must be at least dt / substeps = {dt / substeps}, got {time_constant}")
         if not damping >= 0.0 or not obstacle_friction >= 0.0:
             raise ValueError("damping and obstacle_friction must be non-negative")
         self._config = dict(
@@ -310,9 +308,7 @@ class PointRobot(WarpSimulator):
         c.damping = damping
         self.constants = c
 
-    def clone(
-        self, num_worlds: int = 1, randomisation: Randomisation | None = None, seed: int = 0
-    ) -> PointRobot:
+    def clone(self, num_worlds: int = 1, randomisation: Randomisation | None = None, seed: int = 0) -> PointRobot:
         """A new simulator with the same obstacles and constants (default: one nominal "real world")."""
         return PointRobot(num_worlds, randomisation=randomisation, seed=seed, **self._config)
 

@@ -112,14 +112,8 @@ class WarpSimulator:
             for table in (randomisation.relative_uniform, randomisation.additive_gaussian):
                 for name, value in table.items():
                     if name not in self.param_names:
-                        raise ValueError(
-                            f"randomisation names unknown parameter {name!r}; known {self.param_names}"
-                        )
-                    if (
-                        not 0.0
-                        <= float(value)
-                        < (1.0 if table is randomisation.relative_uniform else float("inf"))
-                    ):
+                        raise ValueError(f"randomisation names unknown parameter {name!r}; known {self.param_names}")
+                    if not 0.0 <= float(value) < (1.0 if table is randomisation.relative_uniform else float("inf")):
                         raise ValueError(f"randomisation of {name} must be in [0, 1) / >= 0, got {value!r}")
         self.num_worlds = num_worlds
         self.dt = float(dt)
@@ -185,13 +179,9 @@ class WarpSimulator:
             elif name.endswith("_vel"):
                 value = torch.zeros(*batch, size, device=self.torch_device)
             else:
-                raise ValueError(
-                    f"state is missing {name!r} (expected keys {[n for n, _ in self.state_layout]})"
-                )
+                raise ValueError(f"state is missing {name!r} (expected keys {[n for n, _ in self.state_layout]})")
             if tuple(value.shape) != (*batch, size):
-                raise ValueError(
-                    f"state[{name!r}] must have shape {(*batch, size)}, got {tuple(value.shape)}"
-                )
+                raise ValueError(f"state[{name!r}] must have shape {(*batch, size)}, got {tuple(value.shape)}")
             parts.append(value)
         rows = torch.cat(parts, dim=-1)
         if not torch.isfinite(rows).all():
@@ -213,14 +203,9 @@ class WarpSimulator:
     def _check_controls(self, controls: torch.Tensor) -> torch.Tensor:
         if not isinstance(controls, torch.Tensor):
             raise ValueError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
-        if (
-            controls.dim() != 3
-            or controls.shape[0] != self.num_worlds
-            or controls.shape[2] != self.control_dim
-        ):
+        if controls.dim() != 3 or controls.shape[0] != self.num_worlds or controls.shape[2] != self.control_dim:
             raise ValueError(
-                f"controls must have shape (K={self.num_worlds}, T, m={self.control_dim}), "
-                f"got {tuple(controls.shape)}"
+                f"controls must have shape (K={self.num_worlds}, T, m={self.control_dim}), got {tuple(controls.shape)}"
             )
         if controls.shape[1] < 1:
             raise ValueError("controls must have a horizon T >= 1")
@@ -262,9 +247,7 @@ class WarpSimulator:
         self._initial.copy_(rows)
         return self.state
 
-    def rollout_differentiable(
-        self, controls: torch.Tensor, world_params: torch.Tensor | None = None
-    ) -> Rollout:
+    def rollout_differentiable(self, controls: torch.Tensor, world_params: torch.Tensor | None = None) -> Rollout:
         """Roll out with one recorded launch per sub-step on a ``wp.Tape``; gradients of any scalar function
         of the returned states and contact forces flow back to ``controls`` ``(K, T, m)`` and ``world_params``
         ``(K, P)`` (default: this simulator's parameters, as a leaf without gradient).
@@ -272,11 +255,7 @@ class WarpSimulator:
         Same equations and outputs as :meth:`rollout` (up to float rounding); slower (``2 T substeps``
         launches).
         """
-        if (
-            not isinstance(controls, torch.Tensor)
-            or controls.dim() != 3
-            or controls.shape[0] != self.num_worlds
-        ):
+        if not isinstance(controls, torch.Tensor) or controls.dim() != 3 or controls.shape[0] != self.num_worlds:
             raise ValueError(f"controls must have shape (K={self.num_worlds}, T, m={self.control_dim})")
         self._check_controls(controls)
         if world_params is None:
@@ -292,9 +271,7 @@ class WarpSimulator:
         contacts = subcontacts.reshape(horizon, s, k, self.num_contact_groups).mean(dim=1).transpose(0, 1)
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
 
-    def _launch_fused(
-        self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int
-    ) -> None:
+    def _launch_fused(self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int) -> None:
         """Launch the fused rollout kernel. The launch is recorded once (``wp.launch(record_cmd=True)``) and
         replayed with only the per-call arguments (controls, outputs, horizon) swapped in as ctypes, which
         removes most of Warp's Python launch overhead."""
@@ -353,9 +330,7 @@ class _TapeRollout(torch.autograd.Function):
         controls_wp = wp.from_torch(controls.detach().float().contiguous().clone(), requires_grad=True)
         params_wp = wp.from_torch(world_params.detach().float().contiguous().clone(), requires_grad=True)
         substates = wp.zeros((n + 1, k, sim.state_dim), dtype=float, device=sim.device, requires_grad=True)
-        subcontacts = wp.zeros(
-            (n, k, sim.num_contact_groups), dtype=float, device=sim.device, requires_grad=True
-        )
+        subcontacts = wp.zeros((n, k, sim.num_contact_groups), dtype=float, device=sim.device, requires_grad=True)
         tape = wp.Tape()
         with torch_stream(sim.torch_device):
             wp.copy(substates, sim._initial_wp, count=k * sim.state_dim)

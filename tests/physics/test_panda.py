@@ -222,3 +222,30 @@ def test_bad_construction_and_reset_raise_value_error(arm):
         arm.reset(torch.zeros(3, 6))
     with pytest.raises(ValueError, match="hold_position"):
         arm.step(torch.zeros(3, 7, dtype=torch.float64), hold=torch.ones(3, dtype=torch.bool))
+
+
+def test_external_torque_acts_like_the_same_motor_torque():
+    generator = torch.Generator().manual_seed(5)
+    push = torch.randn(2, 7, dtype=torch.float64, generator=generator)
+    pushed, driven = PandaArm(2), PandaArm(2)
+    for _ in range(50):
+        by_hand = pushed.step(torch.zeros(2, 7, dtype=torch.float64), external_torque=push)
+        by_motor = driven.step(push)
+    assert torch.allclose(by_hand.q, by_motor.q, atol=1e-7)
+    assert (by_hand.q - torch.tensor(READY, dtype=torch.float64)).abs().max() > 1e-3
+
+
+def test_rollout_follows_the_protocol_and_matches_stepping(arm):
+    from physics.protocol import BatchedSimulator
+
+    assert isinstance(arm, BatchedSimulator)
+    controls = 2.0 * torch.randn(3, 20, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    arm.reset({"q": torch.tensor(READY, dtype=torch.float64)})
+    rollout = arm.rollout(controls)
+    assert rollout.states.batch_size == torch.Size([3, 20])
+    assert rollout.states["flange"].shape == (3, 20, 3) and rollout.contact_forces.shape == (3, 20, 0)
+    arm.reset(torch.tensor(READY))
+    for t in range(20):
+        state = arm.step(controls[:, t])
+    assert torch.allclose(rollout.states["q"][:, -1], state.q)
+    arm.reset(torch.tensor(READY))

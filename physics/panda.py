@@ -8,11 +8,13 @@ Franka's DH kinematics, the inertial parameters and viscous friction identified 
 with ``D = diag(F_v)`` the joint damping. Newton's :class:`newton.solvers.SolverFeatherstone` integrates it:
 it forms the exact joint-space mass matrix ``M(q)`` (composite rigid bodies), the bias forces by RNEA, and solves
 ``M qdd = ...`` by Cholesky every sub-step, then advances ``qd``, ``q`` by semi-implicit Euler. It is chosen
-because it runs on the CPU with no extra dependency (SolverMuJoCo needs the ``mujoco`` packages, not installed),
-its reduced coordinates keep the chain exactly jointed (no drift) and it takes the torque input
-``Control.joint_f`` directly; the accuracy check is a pure function of the physics (``tests/physics/test_panda.py``:
-zero torque falls under gravity, the gravity torque holds the arm still, batch = per world). Featherstone does not
-apply ``joint_effort_limit``, so the torque limits of the URDF are applied here (clamp) before the torque enters.
+because it runs on the CPU with no extra dependency (SolverMuJoCo needs the ``mujoco`` / ``mujoco_warp``
+packages, not installed), its reduced coordinates keep the chain exactly jointed (no drift) and it takes the torque
+input ``Control.joint_f`` directly. ``tests/physics/test_panda.py`` checks it: link frames equal Franka's DH product,
+Newton's ``g(q)`` equals the gradient of the potential computed independently with pytorch-kinematics, zero torque
+falls under gravity, ``g(q)`` holds the arm still, a batch equals its worlds run one by one. Featherstone does not
+apply ``joint_effort_limit``, so the torque limits of the URDF are applied here (clamp) before the torque enters;
+joint position limits act as Newton's penalty springs (``joint_limit_ke``/``joint_limit_kd``).
 Sub-steps: with the default 2 per 1 ms control period, a 2 s closed-loop sinusoid (PD at 20 rad/s on every joint)
 ends within 8e-6 rad of the same run with 16 sub-steps (1 sub-step: 2e-5 rad), i.e. at float32 resolution.
 
@@ -22,9 +24,9 @@ every commanded torque): ``g(q)`` from Newton's inverse dynamics :func:`newton.e
 for controllers come from pytorch-kinematics (:meth:`PandaArm.forward_kinematics`, :meth:`PandaArm.jacobian`).
 
 Interaction: :meth:`PandaArm.step` takes an external joint torque ``tau_ext`` ``(B, 7)`` (a push) and a ``hold``
-mask ``(B,)`` with ``hold_position`` ``(B, 7)``: held worlds are moved along / held at ``hold_position`` (a hand
-that is stiff compared with the controller), as the 2-DOF plant's blocking collision; the
-hand is kinematic (it overrides the state), so it needs no stiffness and cannot destabilise the integration.
+mask ``(B,)`` with ``hold_position`` ``(B, 7)``: held worlds are moved along / held at ``hold_position``, as the
+2-DOF plant's blocking collision. The hand is kinematic (it overrides ``q``, ``qd`` after the step, a hand much
+stiffer than the controller), so it needs no contact stiffness that could destabilise the explicit integration.
 
 Data-oriented split (conventions.md): :class:`PandaModel` holds the parameters, the Newton ``Model`` is built
 once per simulator (``num_worlds`` replicated worlds), the Newton ``State`` pair holds ``joint_q``/``joint_qd``

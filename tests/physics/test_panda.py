@@ -9,7 +9,7 @@ import torch
 pytest.importorskip("newton")
 pk = pytest.importorskip("pytorch_kinematics")
 
-from physics.panda import PANDA_URDF, READY, PandaArm, PandaModel  # noqa: E402
+from physics.panda import JOINT_NAMES, PANDA_URDF, READY, PandaArm, PandaModel  # noqa: E402
 
 # Franka's modified DH table (a_{i-1}, d_i, alpha_{i-1}), joints 1-7 and the flange
 DH = [
@@ -69,7 +69,7 @@ def random_configurations(count: int, seed: int = 0) -> torch.Tensor:
 
 
 def test_pytorch_kinematics_parses_seven_joints_with_franka_limits(chain):
-    assert chain.get_joint_parameter_names() == [f"panda_joint{i}" for i in range(1, 8)]
+    assert tuple(chain.get_joint_parameter_names()) == JOINT_NAMES == tuple(f"panda_joint{i}" for i in range(1, 8))
     assert torch.allclose(chain.low.double(), torch.tensor(Q_MIN, dtype=torch.float64))
     assert torch.allclose(chain.high.double(), torch.tensor(Q_MAX, dtype=torch.float64))
 

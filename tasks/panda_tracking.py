@@ -11,6 +11,9 @@ Two episodes run in one batch of ``4 * trials`` Newton worlds and one time loop 
 * Interaction: the arm rests at a random set point; from ``push_start`` a hand moves every joint by a random
   displacement ``d`` (``push_duration``, smooth-step), holds it until ``release`` and lets go.
 
+Both controllers command ``u`` on top of the plant's gravity compensation (the applied torque is
+``clip(u + g(q), tau_max)``); the logged ``torque`` is ``u``.
+
 Metrics per controller (``aic``, ``uaic``): ``tracking_rmse`` and ``velocity_rmse`` (``q - q_ref``, ``qd - qd_ref``
 after ``transient``), ``belief_rmse`` (``mu - q``, tracking), ``overshoot_after_release`` [%] (largest excursion
 past the set point after release, opposite to the push, relative to ``|d|``), ``settling_time_after_release``

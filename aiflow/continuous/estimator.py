@@ -13,6 +13,7 @@ proprioceptive and visual estimators that isolate faults (:class:`~aiflow.contin
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -211,28 +212,34 @@ class StateEstimator(nn.Module):
 
     def _fast_update(self, readings: Mapping[str, torch.Tensor]) -> torch.Tensor | None:
         """Fused closed-form update for the default model; None when a reading is non-finite or misshaped (the
-        general path then handles it). Same maths as the general path (tested to 1e-12)."""
+        general path then handles it). Same maths as the general path (tested to 1e-10).
+
+        With ``P = P_x + P_y`` (mask applied) the Newton step is ``mu <- mu - s (P mu - P_x x_hat - P_y y) / P =
+        lerp(mu, m, s)`` towards the fixed point ``m = (P_x x_hat + P_y y) / P``; ``k`` iterations are one ``lerp``
+        with weight ``1 - (1 - s)^k``."""
         names = self.sensor_names
         first, second = readings[names[0]], readings[names[1]]
         belief = self.belief
-        if first.shape != belief[:, 0].shape or second.shape != first.shape:
+        shape = (belief.shape[0], belief.shape[2])
+        if first.shape != shape or second.shape != shape:
             return None
         reading = torch.stack((first, second), 1)  # (B, 2, n): [y_q, y_qd] aligned with [mu, mu']
-        if not bool(torch.isfinite(reading).all()):
+        if not math.isfinite(float(reading.sum())):  # one reduction: any NaN or inf makes the sum non-finite
             return None
-        dt = self.prediction.dt
-        self.predicted = predicted = torch.stack((belief[:, 0] + dt * belief[:, 1], belief[:, 1]), 1)
+        predicted = belief.clone()
+        predicted[:, 0].add_(belief[:, 1], alpha=self.prediction.dt)
         sensor_precision = torch.stack([self.log_sensor_precision[name] for name in names]).exp() * self.sensor_mask[
             :, :, None
         ]
         state_precision = self.log_state_precision.exp()
-        step = min(self.belief_rate * self.dt, 1.0)
-        for _ in range(self.iterations):
-            grad = state_precision * (belief - predicted) - sensor_precision * (reading - belief)
-            belief = belief - step * grad / (state_precision + sensor_precision)
-        self.nonfinite = torch.zeros_like(self.nonfinite)
-        self.belief = belief
-        self.clean_readings = readings
+        fixed_point = (state_precision * predicted + sensor_precision * reading) / (state_precision + sensor_precision)
+        weight = 1.0 - (1.0 - min(self.belief_rate * self.dt, 1.0)) ** self.iterations
+        belief = fixed_point if weight == 1.0 else torch.lerp(belief, fixed_point, weight)
+        if self.nonfinite.any():
+            self.nonfinite = torch.zeros_like(self.nonfinite)
+        # straight into the buffer table: nn.Module.__setattr__ costs more than the maths at batch 1
+        self._buffers["predicted"], self._buffers["belief"] = predicted, belief
+        self.__dict__["clean_readings"] = readings
         return belief
 
     def update(self, readings: Mapping[str, torch.Tensor], action: torch.Tensor | None = None) -> torch.Tensor:

@@ -156,7 +156,7 @@ class PIDPrior(ActionPrior):
     def integrate(self, belief: torch.Tensor, goal: torch.Tensor) -> None:
         """Advance the (clamped) integral state with the error of belief ``(B, 2, n)`` to goal ``(B, n)``."""
         total = self.integral.detach() + (goal - belief[:, 0]).detach()
-        self.integral = torch.clamp(total, -self.integral_limit, self.integral_limit)
+        self._buffers["integral"] = torch.clamp(total, -self.integral_limit, self.integral_limit)  # no __setattr__
 
     def target(
         self,
@@ -165,13 +165,11 @@ class PIDPrior(ActionPrior):
         previous_action: torch.Tensor | None = None,
         velocity_goal: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        position_error = goal - belief[:, 0]
         velocity_error = -belief[:, 1] if velocity_goal is None else velocity_goal - belief[:, 1]
-        return (
-            position_error @ self.proportional_gain.T
-            + self.integral @ self.integral_gain.T
-            + velocity_error @ self.derivative_gain.T
-        )
+        # one product [e, I, e'] [K_p, K_i', K_d]^T instead of three (fewer kernel launches on the 1 kHz path)
+        errors = torch.cat((goal - belief[:, 0], self.integral, velocity_error), 1)
+        gains = torch.cat((self.proportional_gain, self.integral_gain, self.derivative_gain), 1)
+        return errors @ gains.T
 
 
 class FeedForwardPrior(ActionPrior):

@@ -141,7 +141,7 @@ class UAIC(StateEstimator):
         """One control period from ``readings`` (name -> ``(B, m_s)``) towards ``goal`` ``(B, n)`` or ``(n,)``
         (optional velocity reference ``(B, n)``). Returns the torque ``mu_u`` ``(B, n)``."""
         goal = goal.expand_as(self.belief[:, 0])
-        self._goal, self._velocity_goal = goal, velocity_goal
+        self.__dict__["_goal"], self.__dict__["_velocity_goal"] = goal, velocity_goal  # plain attributes, fast
         belief = self.update(readings, self.action)
         self.controller.integrate(belief, goal)
         targets = self._targets(belief, goal, velocity_goal)
@@ -152,5 +152,5 @@ class UAIC(StateEstimator):
             action = self.action - self.action_step * self.action_gradient(targets) / total_precision
         if self.torque_limit is not None:
             action = torch.maximum(torch.minimum(action, self.torque_limit), -self.torque_limit)
-        self.action = action
+        self._buffers["action"] = action  # the buffer, without nn.Module.__setattr__ (hot 1 kHz path)
         return action

@@ -134,6 +134,7 @@ def run_case(case: PushCase, config, drive: str = "omni") -> dict:
         (config.eta_min_fraction, config.eta_max_fraction),
         config.seed,
         config.device,
+        max_speed=config.max_speed,
     )
     generator = torch.Generator().manual_seed(config.seed)
     start = initial_state(case, config.trials, config.jitter, generator)

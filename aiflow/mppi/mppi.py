@@ -310,6 +310,9 @@ class MPPI(nn.Module):
 
     def _check_state(self, state):
         if isinstance(state, TensorDict):
+            for key, value in state.items(include_nested=True, leaves_only=True):
+                if torch.is_floating_point(value) and not bool(torch.isfinite(value).all()):
+                    raise ValueError(f"state[{key!r}]: contains NaN or inf")
             return state
         state = torch.as_tensor(state, dtype=self.dtype, device=self.device)
         if state.ndim == 1:

@@ -262,3 +262,106 @@ def test_previous_plan_sample_is_the_best_sample_of_the_last_call_shifted():
     # sample k (k >= 1) applies 0.1 k at every step; 0.2 per step gives x = 0.2, 0.4, 0.6: the lowest cost
     assert torch.allclose(ctrl.best_sample, torch.full((1, 3, 1), 0.2))
     assert torch.allclose(ctrl.sample_controls()[0, 0], ctrl.best_sample[0])
+
+
+def test_nan_in_a_state_tensordict_is_rejected():
+    ctrl = MPPI(ShiftSimulator(20), GoalCost(), control_dim=2, num_samples=20, horizon=3)
+    with pytest.raises(ValueError, match="robot_pos"):
+        ctrl.command(TensorDict({"robot_pos": torch.tensor([0.0, math.inf])}, batch_size=()))
+
+
+def nan_above_inf_below(x, u):
+    """Finite only while |u| <= 0.5: NaN above, inf below (an adversarial, partly infeasible cost)."""
+    cost = quadratic_cost(x, u)
+    cost = torch.where(u[:, 0] > 0.5, torch.full_like(cost, math.nan), cost)
+    return torch.where(u[:, 0] < -0.5, torch.full_like(cost, math.inf), cost)
+
+
+@pytest.mark.parametrize("adaptation", ["multiplicative", "bisection"])
+def test_nan_and_inf_costs_never_reach_the_command(adaptation):
+    ctrl = MPPI(
+        double_integrator,
+        nan_above_inf_below,
+        control_dim=1,
+        num_samples=200,
+        horizon=6,
+        noise_sigma=1.0,
+        eta_bounds=(5, 10),
+        adaptation=adaptation,
+        seed=0,
+    )
+    x = torch.tensor([1.0, 0.0])
+    for _ in range(10):
+        u = ctrl.command(x)
+        assert torch.isfinite(u).all() and u.abs().item() <= 0.5
+        assert torch.isfinite(ctrl.plan).all() and torch.isfinite(ctrl.beta).all() and (ctrl.beta > 0).all()
+        x = double_integrator(x[None], u[None])[0]
+    assert ctrl.info["feasible"].item()
+
+
+class BlowUpSimulator(ShiftSimulator):
+    """Worlds whose first input exceeds 0.5 in x return NaN states (a simulator that diverged)."""
+
+    def rollout(self, controls):
+        result = super().rollout(controls)
+        diverged = controls[:, 0, 0] > 0.5
+        positions = result.states["robot_pos"].masked_fill(diverged[:, None, None], math.nan)
+        states = TensorDict({"robot_pos": positions}, batch_size=controls.shape[:2])
+        return Rollout(states=states, contact_forces=result.contact_forces)
+
+
+def test_diverged_simulated_worlds_never_reach_the_command():
+    ctrl = MPPI(
+        BlowUpSimulator(100),
+        GoalCost(),
+        control_dim=2,
+        num_samples=100,
+        horizon=5,
+        noise_sigma=1.0,
+        u_min=-1,
+        u_max=1,
+        eta_bounds=(5, 10),
+        seed=0,
+    )
+    action = ctrl.command(TensorDict({"robot_pos": torch.zeros(2)}, batch_size=()))
+    assert torch.isfinite(action).all() and action[0] <= 0.5
+    assert not torch.isfinite(ctrl.info["costs"]).all()  # some worlds did diverge
+
+
+def test_a_single_finite_sample_is_followed_and_adaptation_terminates():
+    def integrator(x, u):
+        return x + u
+
+    def only_the_unperturbed_sample(x, u):
+        return torch.where(u[:, 0] < 0.05, x[:, 0] ** 2, torch.full_like(x[:, 0], math.inf))
+
+    ctrl = MPPI(
+        integrator,
+        only_the_unperturbed_sample,
+        control_dim=1,
+        num_samples=10,
+        horizon=3,
+        sampler=FixedNoise(),
+        zero_noise_sample=False,
+        previous_plan_sample=False,
+        eta_bounds=(5, 10),
+        max_adaptation_iterations=50,
+    )
+    action = ctrl.command(torch.ones(1))
+    assert action.item() == 0.0 and ctrl.info["eta"].item() == 1.0
+    assert torch.isfinite(ctrl.beta).all() and (ctrl.beta > 0).all()
+
+
+def test_tied_costs_give_uniform_weights_and_adaptation_terminates():
+    ctrl = MPPI(
+        double_integrator,
+        lambda x, u: torch.zeros(x.shape[0]),
+        control_dim=1,
+        num_samples=50,
+        horizon=4,
+        eta_bounds=(5, 10),
+        seed=0,
+    )
+    ctrl.command(torch.tensor([1.0, 0.0]))
+    assert torch.allclose(ctrl.info["weights"], torch.full((1, 50), 1 / 50))
+    assert math.isclose(ctrl.info["eta"].item(), 50.0, rel_tol=1e-5)

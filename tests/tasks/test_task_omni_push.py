@@ -65,3 +65,22 @@ def test_omni_push_cli_writes_sane_metrics_and_figures(tmp_path):
     for name in ("box_A", "sphere_A"):
         assert (tmp_path / f"trajectory_{name}.png").stat().st_size > 0
         assert (tmp_path / f"run_{name}.gif").stat().st_size > 0
+
+
+def test_each_control_step_rolls_out_all_worlds_in_one_warp_launch(monkeypatch):
+    import warp as wp
+
+    case = omni_push.cases()["box_A"]
+    config = omni_push.Config(trials=2, num_samples=16, horizon=8)
+    planner, _ = omni_push.simulators(case, 2, config)
+    controller = _push.make_controller(case, planner, 2, 16, 8, (0.4, 0.4, 0.8), (0.05, 0.1), 0, "cpu")
+    state = _push.initial_state(case, 2, 0.0, torch.Generator().manual_seed(0))
+    controller.command(state)  # records the launch
+    launches, replays = [], []
+    monkeypatch.setattr(wp, "launch", lambda *args, **kwargs: launches.append(args))
+    recorded = planner._recorded_launch
+    replay = recorded.launch
+    monkeypatch.setattr(recorded, "launch", lambda *args: (replays.append(args), replay(*args)))
+    for _ in range(3):
+        controller.command(state)
+    assert replays and len(replays) == 3 and not launches  # T = 8 steps of 32 worlds: one launch per step

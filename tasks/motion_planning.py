@@ -12,6 +12,11 @@ worlds,
 * **pytorch_mppi**: ``pytorch_mppi.MPPI`` on the same robot equations written as torch dynamics (no contact
 model).
 
+Both use K = 500, a 3 s horizon (T = 60, dt = 0.05) and noise std 1.5. aiflow samples Halton-spline noise
+(4 knots), pytorch_mppi its own white Gaussian noise. With T = 20 and white noise of std 1 both reached the goal in
+only 64-65 / 100 worlds (seed 0): the robot drives into a pocket between two obstacles whose inflated discs
+touch and stays there; the long horizon with smooth noise samples the detour out of it.
+
 Metrics per controller: ``success_rate`` (goal within tolerance, no collision, before the time limit),
 ``time_to_goal`` (s, mean over successes), ``path_length`` (m, mean over successes), ``solver_time_ms`` (mean
 per control step after the first), ``min_clearance`` (m, mean over runs of each run's minimum),
@@ -45,9 +50,11 @@ class Config:
     trials: int = 100
     out: str | None = None
     num_samples: int = 500
-    horizon: int = 20
+    horizon: int = 60  # 3 s: long enough to back out of a pocket between two obstacles and go around
     dt: float = 0.05
-    noise_sigma: float = 1.0
+    noise_sigma: float = 1.5
+    sampler: str = "halton"  # aiflow's noise; pytorch_mppi keeps its own Gaussian noise of the same sigma
+    num_knots: int = 4
     beta: float = 0.05
     max_time_s: float = 12.0
     goal_tolerance: float = 0.1
@@ -172,6 +179,8 @@ def _aiflow_controller(circles, goal, config: Config, seed: int):
         num_samples=config.num_samples,
         horizon=config.horizon,
         noise_sigma=config.noise_sigma,
+        sampler=config.sampler,
+        num_knots=config.num_knots,
         beta=config.beta,
         u_min=-1.5,
         u_max=1.5,

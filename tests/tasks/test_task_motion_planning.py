@@ -67,3 +67,27 @@ def test_motion_planning_cli_writes_sane_metrics_and_figures(tmp_path):
         assert math.isfinite(values["min_clearance"])
     assert (tmp_path / "trajectory.png").stat().st_size > 0
     assert (tmp_path / "run.gif").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_default_controller_backs_out_of_a_pocket_that_traps_the_short_horizon():
+    """World 5 of seed 0: the straight line to the goal ends in a pocket between two obstacles whose inflated
+    discs touch. T = 20 with white noise stays trapped; the default (T = 60, Halton splines) goes around."""
+    import dataclasses
+
+    import torch
+
+    from aiflow.mppi import CircleClearance
+    from physics.point_robot import PointRobot
+
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(6):
+        start, goal, circles = motion_planning.random_world(generator, 0.2)
+    short = dataclasses.replace(motion_planning.Config(), horizon=20, noise_sigma=1.0, sampler="gaussian")
+    outcomes = {}
+    for name, config in {"default": motion_planning.Config(), "short": short}.items():
+        real = PointRobot(1, circles=circles, dt=config.dt, robot_radius=config.robot_radius)
+        controller = motion_planning._aiflow_controller(circles, goal, config, 5)
+        record = motion_planning._episode(controller, real, start, goal, CircleClearance(circles, 0.2), config)
+        outcomes[name] = record["success"]
+    assert outcomes == {"default": True, "short": False}

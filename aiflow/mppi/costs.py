@@ -33,6 +33,14 @@ def euclidean_norm(vector: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(vector, dim=-1)
 
 
+def euclidean_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``||a - b||`` over the last dimension, broadcasting ``a`` and ``b``; for planar points coordinate by
+    coordinate (no ``(..., 2)`` difference of strided state views)."""
+    if a.shape[-1] == 2 and b.shape[-1] == 2:
+        return torch.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1])
+    return euclidean_norm(a - b)
+
+
 def wrap_angle(angle: torch.Tensor, symmetry: int = 1) -> torch.Tensor:
     """``angle`` wrapped to ``[-pi/n, pi/n)`` for an object with n-fold rotational symmetry (n = 1: no
     symmetry)."""
@@ -75,7 +83,7 @@ class PositionToGoal(_GoalTerm):
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         position = rollout.states[self.key]
-        return euclidean_norm(position - self._goal(position))
+        return euclidean_distance(position, self._goal(position))
 
 
 class OrientationToGoal(_GoalTerm):
@@ -101,7 +109,7 @@ class RobotToObject(CostTerm):
         self.robot_key, self.object_key = robot_key, object_key
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        return euclidean_norm(rollout.states[self.robot_key] - rollout.states[self.object_key])
+        return euclidean_distance(rollout.states[self.robot_key], rollout.states[self.object_key])
 
 
 class PushAlignment(_GoalTerm):
@@ -152,12 +160,15 @@ class CircleClearance(CostTerm):
 
     def clearance(self, position: torch.Tensor) -> torch.Tensor:
         """``d`` ``(..., J)`` for positions ``(..., 2)``."""
-        centres, radii = self.circles[:, :2], self.circles[:, 2]
-        return euclidean_norm(position[..., None, :] - centres) - radii - self.robot_radius
+        # per coordinate: a broadcast (..., J, 2) difference of a strided state view is several times slower
+        dx = position[..., 0, None] - self.circles[:, 0]
+        dy = position[..., 1, None] - self.circles[:, 1]
+        return torch.hypot(dx, dy) - (self.circles[:, 2] + self.robot_radius)
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         d = self.clearance(rollout.states[self.key])
-        return (torch.relu(self.margin - d) / self.margin + (d < 0).to(d.dtype)).sum(-1)
+        graded = (self.margin - d).clamp_(min=0.0).mul_(1.0 / self.margin)
+        return graded.add_(d < 0).sum(-1)
 
 
 class ControlEffort(CostTerm):

@@ -280,6 +280,7 @@ class MPPI(nn.Module):
             precision = torch.cholesky_inverse(self.sampler.scale_tril) / self.noise_scale[:, None, None] ** 2
             step_costs = step_costs + control_cost(self.plan, controls - self.plan[:, None], precision, beta)
         costs = discounted_costs(step_costs, terminal, self.gamma)
+        all_finite_costs = bool(torch.isfinite(costs).all())
         beta = self._adapt(costs.detach(), beta.detach())
         weights, eta, feasible = importance_weights(costs, beta)
         batch, samples, horizon, m = controls.shape
@@ -290,7 +291,7 @@ class MPPI(nn.Module):
             optimal = torch.where(feasible[:, None, None], optimal, self.plan)
         with torch.no_grad():
             self.log_beta.copy_(beta.log())
-            finite = costs.masked_fill(~torch.isfinite(costs), math.inf)
+            finite = costs if all_finite_costs else costs.masked_fill(~torch.isfinite(costs), math.inf)
             best = finite.argmin(dim=1)
             picked = shift_plan(controls[torch.arange(batch, device=controls.device), best])
             if not all_feasible:

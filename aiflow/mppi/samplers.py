@@ -210,10 +210,10 @@ class HaltonSplineSampler(nn.Module):
 
     ``z = sqrt(2) erfinv(2 u - 1)`` maps Halton points u (randomly shifted modulo 1 every call,
     Cranley-Patterson rotation, so successive iterations differ) to standard-normal knot values
-    ``Z (B, K, n, m)``; the noise is ``E = A Z L^T`` with the spline basis A ``(T, n)`` precomputed once and
-    its
-    rows normalised to unit norm, so every step has ``cov(E[b, k, t]) = Sigma`` exactly in expectation while
-    neighbouring steps are strongly correlated. Drawing noise for all samples is one matrix product.
+    ``Z`` ``(B, K, m, n)`` (n knot values of each of the m inputs); the noise is ``E = A Z L^T`` with the
+    spline basis A ``(T, n)`` precomputed once and its rows normalised to unit norm, so every step has
+    ``cov(E[b, k, t]) = Sigma`` exactly in expectation while neighbouring steps are strongly correlated.
+    Drawing noise for all samples is one matrix product ``(B K m, n) @ (n, T)``.
 
     Parameters
     ----------
@@ -272,14 +272,22 @@ class HaltonSplineSampler(nn.Module):
             raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
         count, dims = batch * samples, self.num_knots * self.control_dim
         table = self.points.shape[0]
-        indices = torch.arange(self._next_index, self._next_index + count) % table
-        self._next_index = (self._next_index + count) % table
+        first = self._next_index
+        if first + count <= table:  # a view of the table; gather only where it wraps around
+            points = self.points[first : first + count]
+        else:
+            points = self.points[torch.arange(first, first + count, device=self.points.device) % table]
+        self._next_index = (first + count) % table
         shift = torch.rand(dims, generator=generator, dtype=torch.float64)
-        u = torch.remainder(self.points[indices] + shift, 1.0).to(self.basis.dtype)
+        u = (points + shift.to(self.points.device)).remainder_(1.0).to(self.basis.dtype)
         u = u.clamp_(1e-7, 1 - 1e-7)
         z = u.mul_(2).sub_(1).erfinv_().mul_(math.sqrt(2.0))
-        z = z.view(batch, samples, self.num_knots, self.control_dim)
-        smooth = torch.matmul(self.basis, z)  # (T, n) @ (B, K, n, m) -> (B, K, T, m)
+        # Halton dimension j * n + i is knot i of input j: one 2-D product (B K m, n) @ (n, T) (a broadcast
+        # (T, n) @ (B, K, n, m) would run B K small products)
+        smooth = (z.view(count * self.control_dim, self.num_knots) @ self.basis.T).view(
+            batch, samples, self.control_dim, horizon
+        )
+        smooth = smooth.transpose(-1, -2).contiguous()  # (B, K, T, m)
         if self._diagonal:
             return smooth.mul_(self._stds)
         return smooth @ self.scale_tril.T

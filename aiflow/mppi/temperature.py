@@ -112,40 +112,49 @@ def adapt_temperature_bisection(
     beta: torch.Tensor,
     eta_min: float | torch.Tensor,
     eta_max: float | torch.Tensor,
-    iterations: int = 14,
+    iterations: int = 3,
     bracket: float = 8.0,
     beta_min: float = 1e-8,
     beta_max: float = 1e8,
+    points: int = 16,
 ) -> torch.Tensor:
-    """Solve ``eta(beta) = sqrt(eta_min eta_max)`` for ln beta by bisection on
-    ``[ln beta - bracket, ln beta + bracket]`` (clipped to ``[ln beta_min, ln beta_max]``).
+    """Solve ``eta(beta) = sqrt(eta_min eta_max)`` for ln beta on ``[ln beta - bracket, ln beta + bracket]``
+    (clipped to ``[ln beta_min, ln beta_max]``) by a ``points``-ary search, bisection generalised: every round
+    evaluates eta at the ``points - 1`` interior points of the bracket at once (one batched exp-sum over
+    ``(B, points - 1, K)``) and keeps the cell in which eta crosses the target. ``points = 2`` is plain
+    bisection; the default (16 points, 3 rounds) narrows the bracket by 16^3 = 2^12 in three batched calls
+    instead of twelve sequential ones.
 
-    eta is increasing in beta, so a fixed number of bisection steps (no data-dependent loop) always
-    terminates.
+    eta is increasing in beta, so a fixed number of rounds (no data-dependent loop) always terminates.
     Where the target lies outside the bracket, or is unreachable (ties above eta_max, fewer finite samples
-    than
-    eta_min), the result is the nearest end of the bracket; beta is stored between MPPI calls, so the next
-    call
-    continues from there (a factor e^8 per call). Problems whose eta is already in bounds, and infeasible
-    ones,
-    keep their beta. Returns the new beta ``(B,)``.
+    than eta_min), the result is the nearest end of the bracket; beta is stored between MPPI calls, so the next
+    call continues from there (a factor e^8 per call). Problems whose eta is already in bounds, and infeasible
+    ones, keep their beta. ``costs`` ``(B, K)``, ``beta`` ``(B,)``; returns the new beta ``(B,)``.
     """
+    if points < 2 or iterations < 1:
+        raise ValueError(f"points and iterations: expected >= 2 and >= 1, got {points} and {iterations}")
     shifted, _, feasible = _finite_costs(costs)
+    # S - rho >= 0 with one zero per feasible row: eta = sum_k exp(-(S_k - rho) / beta) lies in [1, K] and
+    # needs no log-sum-exp guard (non-finite costs are inf here and contribute exp(-inf) = 0).
     negative = -shifted
-    log_eta_now = torch.logsumexp(negative / beta[..., None], dim=-1)
-    log_eta_min = torch.log(torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device))
-    log_eta_max = torch.log(torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device))
-    in_bounds = (log_eta_now >= log_eta_min - 1e-6) & (log_eta_now <= log_eta_max + 1e-6)
+    eta_now = torch.exp(negative / beta[..., None]).sum(-1)
+    eta_min = torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device)
+    eta_max = torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device)
+    in_bounds = (eta_now >= eta_min * (1 - 1e-6)) & (eta_now <= eta_max * (1 + 1e-6))
     if bool((in_bounds | ~feasible).all()):
         return beta
-    target = 0.5 * (log_eta_min + log_eta_max)
+    target = torch.sqrt(eta_min * eta_max).expand_as(beta)[..., None]
     log_beta = beta.log()
     low = (log_beta - bracket).clamp(math.log(beta_min), math.log(beta_max))
     high = (log_beta + bracket).clamp(math.log(beta_min), math.log(beta_max))
+    fractions = torch.arange(1, points, dtype=beta.dtype, device=beta.device) / points  # (points - 1,)
+    negative = negative[..., None, :]
     for _ in range(iterations):
-        mid = 0.5 * (low + high)
-        above = torch.logsumexp(negative / mid.exp()[..., None], dim=-1) > target
-        high = torch.where(above, mid, high)
-        low = torch.where(above, low, mid)
+        width = high - low
+        inverse_beta = torch.exp(-(low[..., None] + width[..., None] * fractions))  # (B, points - 1)
+        eta = torch.exp(negative * inverse_beta[..., None]).sum(-1)
+        below = (eta <= target).sum(-1).to(beta.dtype)  # eta increases with beta: a prefix is below
+        low = low + width * (below / points)
+        high = low + width / points
     solved = torch.exp(0.5 * (low + high))
     return torch.where(feasible & ~in_bounds, solved, beta)

@@ -90,3 +90,12 @@ def test_circle_clearance_penalises_the_margin_and_collisions():
     )
     values = term(Rollout(states, torch.zeros(1, 1, 3, 1)), None)[0, 0]
     assert torch.allclose(values, torch.tensor([0.0, 0.5, 3.0]), atol=1e-5)
+
+
+def test_euclidean_distance_equals_the_norm_of_the_difference():
+    from aiflow.mppi.costs import euclidean_distance
+
+    generator = torch.Generator().manual_seed(0)
+    for dim in (2, 3):
+        a, b = torch.randn(4, 5, dim, generator=generator), torch.randn(5, dim, generator=generator)
+        assert torch.allclose(euclidean_distance(a, b), (a - b).norm(dim=-1), atol=1e-6)

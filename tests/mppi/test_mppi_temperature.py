@@ -102,3 +102,13 @@ def test_bisection_accepts_one_pair_of_eta_bounds_per_problem():
     beta = adapt_temperature_bisection(costs, torch.ones(2, dtype=torch.float64), eta_min, eta_max.double())
     eta = effective_sample_size(costs, beta)
     assert torch.all((eta >= eta_min) & (eta <= eta_max))
+
+
+def test_sixteen_point_search_lands_in_the_same_cell_as_twelve_bisection_steps():
+    costs = torch.rand(6, 300, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * torch.tensor(
+        [[0.01], [1.0], [10.0], [100.0], [1e3], [1e5]], dtype=torch.float64
+    )
+    beta = torch.ones(6, dtype=torch.float64)
+    fast = adapt_temperature_bisection(costs, beta, 10.0, 20.0)
+    plain = adapt_temperature_bisection(costs, beta, 10.0, 20.0, iterations=12, points=2)
+    assert torch.allclose(fast.log(), plain.log(), atol=1e-9)

@@ -69,7 +69,6 @@ def test_motion_planning_cli_writes_sane_metrics_and_figures(tmp_path):
     assert (tmp_path / "run.gif").stat().st_size > 0
 
 
-@pytest.mark.slow
 def test_default_controller_backs_out_of_a_pocket_that_traps_the_short_horizon():
     """World 5 of seed 0: the straight line to the goal ends in a pocket between two obstacles whose inflated
     discs touch. T = 20 with white noise stays trapped; the default (T = 60, Halton splines) goes around."""

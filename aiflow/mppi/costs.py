@@ -134,11 +134,14 @@ class ContactForce(CostTerm):
     def __init__(self, groups: tuple[int, ...] | None = None):
         super().__init__()
         self.groups = groups
+        # consecutive groups are a slice (a view), not a gather
+        consecutive = bool(groups) and list(groups) == list(range(groups[0], groups[0] + len(groups)))
+        self._slice = slice(groups[0], groups[0] + len(groups)) if consecutive else None
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         forces = rollout.contact_forces
         if self.groups is not None and len(self.groups) < forces.shape[-1]:
-            forces = forces[..., list(self.groups)]
+            forces = forces[..., self._slice] if self._slice is not None else forces[..., list(self.groups)]
         return forces.abs().sum(-1)
 
 

@@ -92,10 +92,12 @@ class SimulatorModel(nn.Module):
             state = state[0]
         self.simulator.reset(state)
         result = self.simulator.rollout(controls.reshape(batch * samples, horizon, control_dim))
-        rollout = Rollout(
-            states=result.states.reshape(batch, samples, horizon),
-            contact_forces=result.contact_forces.reshape(batch, samples, horizon, -1),
+        # views of the (B K, T) leaves as (B, K, T): cheaper than TensorDict.reshape on the control-rate path
+        states = TensorDict(
+            {key: value.view(batch, samples, *value.shape[1:]) for key, value in result.states.items()},
+            batch_size=(batch, samples, horizon),
         )
+        rollout = Rollout(states=states, contact_forces=result.contact_forces.view(batch, samples, horizon, -1))
         self.last_rollout = rollout
         step_costs = self.cost(rollout, controls)
         if hasattr(self.cost, "terminal"):

@@ -311,9 +311,15 @@ class MPPI(nn.Module):
 
     def _check_state(self, state):
         if isinstance(state, TensorDict):
-            for key, value in state.items(include_nested=True, leaves_only=True):
-                if torch.is_floating_point(value) and not bool(torch.isfinite(value).all()):
-                    raise ValueError(f"state[{key!r}]: contains NaN or inf")
+            leaves = [
+                (key, value)
+                for key, value in state.items(include_nested=True, leaves_only=True)
+                if torch.is_floating_point(value)
+            ]
+            # one reduction over all leaves on the hot path; name the offending key only when it fails
+            if leaves and not bool(torch.isfinite(torch.cat([value.reshape(-1) for _, value in leaves])).all()):
+                key = next(key for key, value in leaves if not bool(torch.isfinite(value).all()))
+                raise ValueError(f"state[{key!r}]: contains NaN or inf")
             return state
         state = torch.as_tensor(state, dtype=self.dtype, device=self.device)
         if state.ndim == 1:

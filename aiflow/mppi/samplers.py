@@ -260,7 +260,7 @@ class HaltonSplineSampler(nn.Module):
         # call adds a fresh random shift modulo 1, so reusing the table after it wraps still gives new
         # samples.
         points = halton(torch.arange(1, table_size + 1), num_knots * control_dim)
-        self.register_buffer("points", points.to(device=device))
+        self.register_buffer("points", points.to(dtype=dtype, device=device))  # float32: 2^-24 is fine for u
         self._next_index = 0
         self._seed = seed
 
@@ -278,8 +278,8 @@ class HaltonSplineSampler(nn.Module):
         else:
             points = self.points[torch.arange(first, first + count, device=self.points.device) % table]
         self._next_index = (first + count) % table
-        shift = torch.rand(dims, generator=generator, dtype=torch.float64)
-        u = (points + shift.to(self.points.device)).remainder_(1.0).to(self.basis.dtype)
+        shift = torch.rand(dims, generator=generator, dtype=torch.float64).to(self.points.dtype)
+        u = (points + shift.to(self.points.device)).remainder_(1.0)
         u = u.clamp_(1e-7, 1 - 1e-7)
         z = u.mul_(2).sub_(1).erfinv_().mul_(math.sqrt(2.0))
         # Halton dimension j * n + i is knot i of input j: one 2-D product (B K m, n) @ (n, T) (a broadcast

@@ -17,6 +17,9 @@ def _finite_costs(costs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     """Shifted costs ``S - rho`` (inf where not finite), ``rho = min_k S_k`` over finite costs, feasibility
     (B,)."""
     finite = torch.isfinite(costs)
+    if bool(finite.all()):  # the common case: no masking needed
+        rho = costs.amin(dim=-1)
+        return costs - rho[..., None], rho, torch.ones_like(rho, dtype=torch.bool)
     masked = torch.where(finite, costs, torch.full_like(costs, math.inf))
     rho = masked.min(dim=-1).values
     feasible = finite.any(dim=-1)

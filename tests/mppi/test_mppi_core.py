@@ -365,3 +365,10 @@ def test_tied_costs_give_uniform_weights_and_adaptation_terminates():
     ctrl.command(torch.tensor([1.0, 0.0]))
     assert torch.allclose(ctrl.info["weights"], torch.full((1, 50), 1 / 50))
     assert math.isclose(ctrl.info["eta"].item(), 50.0, rel_tol=1e-5)
+
+
+def test_the_first_non_finite_leaf_of_a_state_is_named():
+    ctrl = MPPI(ShiftSimulator(20), GoalCost(), control_dim=2, num_samples=20, horizon=3)
+    state = TensorDict({"robot_pos": torch.zeros(2), "robot_vel": torch.tensor([math.nan, 0.0])}, batch_size=())
+    with pytest.raises(ValueError, match="robot_vel"):
+        ctrl.command(state)

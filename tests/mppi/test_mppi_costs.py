@@ -99,3 +99,12 @@ def test_euclidean_distance_equals_the_norm_of_the_difference():
     for dim in (2, 3):
         a, b = torch.randn(4, 5, dim, generator=generator), torch.randn(5, dim, generator=generator)
         assert torch.allclose(euclidean_distance(a, b), (a - b).norm(dim=-1), atol=1e-6)
+
+
+def test_contact_force_groups_as_slice_or_gather_sum_the_same_columns():
+    forces = torch.rand(2, 5, 4, 3)
+    rollout = Rollout(states=TensorDict({}, batch_size=(2, 5, 4)), contact_forces=forces)
+    assert torch.equal(ContactForce((0, 1))(rollout, None), forces[..., :2].abs().sum(-1))
+    assert torch.equal(ContactForce((1, 2))(rollout, None), forces[..., 1:].abs().sum(-1))
+    assert torch.allclose(ContactForce((0, 2))(rollout, None), forces[..., [0, 2]].abs().sum(-1))
+    assert torch.equal(ContactForce(())(rollout, None), torch.zeros(2, 5, 4))

@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/aiflow run retail-bt --trials 100 --out runs/retail-bt
+	$(VENV)/bin/aiflow run omni-push --out runs/omni-push
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

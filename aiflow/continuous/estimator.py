@@ -224,7 +224,7 @@ class StateEstimator(nn.Module):
         if first.shape != shape or second.shape != shape:
             return None
         reading = torch.stack((first, second), 1)  # (B, 2, n): [y_q, y_qd] aligned with [mu, mu']
-        if not math.isfinite(float(reading.sum())):  # one reduction: any NaN or inf makes the sum non-finite
+        if not math.isfinite(float(reading.detach().sum())):  # one reduction: NaN or inf makes the sum non-finite
             return None
         predicted = belief.clone()
         predicted[:, 0].add_(belief[:, 1], alpha=self.prediction.dt)

@@ -11,6 +11,10 @@ Terms of the thesis push task (spec mppi.md section 3):
 ``C_dist = w_t ||p_R - p_O|| + w_Op ||p_G - p_O|| + w_Or |psi_O - psi_G|``,
 ``C_push_align = w_a (cos alpha + 1)``, ``cos alpha = (p_R - p_O).(p_G - p_O) / (||.|| ||.||)``,
 ``C_coll = w_c sum |F_obstacle|``.
+
+:func:`push_cost` also attaches a :class:`FusedPushTerms` (all five terms in one Warp launch,
+:mod:`physics.push_terms`) that :class:`WeightedCost` uses wherever no gradient must flow into the rollout
+(the control path of MPPI); the torch terms stay the reference and the autograd path.
 """
 
 from __future__ import annotations
@@ -181,6 +185,69 @@ class ControlEffort(CostTerm):
         return (controls**2).sum(-1)
 
 
+class FusedPushTerms(nn.Module):
+    """The five push terms of :func:`push_cost` in one Warp launch: ``phi`` ``(B, K, T, 5)`` in the order
+    ``[||p_R - p_O||, ||p_G - p_O||, |wrap_n(psi_O - psi_G)|, cos(alpha) + 1, sum_groups |F|]``
+    (equations in :mod:`physics.push_terms`), equal to the torch terms to float32 rounding; forward only.
+
+    Built from the five torch term modules (in that order: :class:`RobotToObject`, :class:`PositionToGoal`
+    of the object, :class:`OrientationToGoal`, :class:`PushAlignment`, :class:`ContactForce`) and reads
+    their state keys, goals (``(d,)`` shared or ``(B, d)`` per problem), symmetry and contact groups on
+    every call, so ``set_goal`` on a term (or an in-place change of its goal) is seen here too.
+    """
+
+    def __init__(self, terms: dict[str, CostTerm]):
+        super().__init__()
+        kinds = (RobotToObject, PositionToGoal, OrientationToGoal, PushAlignment, ContactForce)
+        modules = list(terms.values())
+        if len(modules) != len(kinds) or any(not isinstance(m, k) for m, k in zip(modules, kinds, strict=True)):
+            raise ValueError(
+                "terms: expected RobotToObject, PositionToGoal, OrientationToGoal, PushAlignment, ContactForce "
+                f"in this order, got {[type(m).__name__ for m in modules]}"
+            )
+        reach, goal, orientation, alignment, _ = modules
+        if (alignment.robot_key, alignment.object_key) != (reach.robot_key, reach.object_key) or (
+            goal.key != reach.object_key
+        ):
+            raise ValueError("terms: robot and object keys of the five terms must agree")
+        self.names = list(terms)
+        self.robot_key, self.object_key, self.yaw_key = reach.robot_key, reach.object_key, orientation.key
+        self._sources = tuple(modules)  # a tuple: read, not registered twice as submodules
+        self._model = None
+        self._model_key = None
+
+    def _terms_model(self, contact_groups: int):
+        from physics.push_terms import PushTermsModel
+
+        _, goal, orientation, alignment, contact = self._sources
+        groups = tuple(range(contact_groups)) if contact.groups is None else tuple(contact.groups)
+        key = (id(goal.goal), id(orientation.goal), id(alignment.goal), groups, orientation.symmetry)
+        if key != self._model_key:
+            self._model = PushTermsModel(
+                goal.goal, orientation.goal, orientation.symmetry, groups, alignment.goal, device=str(goal.goal.device)
+            )
+            self._model_key = key
+        return self._model
+
+    def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
+        """``phi`` ``(B, K, T, 5)`` of a rollout ``(B, K, T)`` (``controls`` unused)."""
+        from physics.push_terms import push_terms
+
+        states = rollout.states
+        model = self._terms_model(rollout.contact_forces.shape[-1])
+        return push_terms(
+            model, states[self.robot_key], states[self.object_key], states[self.yaw_key], rollout.contact_forces
+        )
+
+
+def _rollout_requires_grad(rollout: Rollout, controls: torch.Tensor) -> bool:
+    if not torch.is_grad_enabled():
+        return False
+    if controls.requires_grad or rollout.contact_forces.requires_grad:
+        return True
+    return any(value.requires_grad for value in rollout.states.values(include_nested=True, leaves_only=True))
+
+
 class WeightedCost(nn.Module):
     """``c_t = sum_i exp(log_w_i) phi_i``; weights are parameters stored as logs (a zero weight is floored
     at 1e-6
@@ -191,18 +258,32 @@ class WeightedCost(nn.Module):
     terms : dict name -> CostTerm.
     weights : dict name -> initial weight (>= 0).
     terminal_weight : the terminal cost is ``terminal_weight * c`` evaluated at the last step (0: none).
+    fused : optional module ``(rollout, controls) -> (B, K, T, I)`` that computes all terms at once (the
+        columns in the order of ``terms``, e.g. :class:`FusedPushTerms`), used in place of the term modules
+        whenever no gradient must flow into the rollout or the controls; the step cost is then one product
+        ``c = phi @ exp(log_w)`` (per problem for ``(B, I)`` weights). Gradients with respect to the
+        log-weights flow on both paths.
     """
 
-    def __init__(self, terms: dict[str, CostTerm], weights: dict[str, float], terminal_weight: float = 0.0):
+    def __init__(
+        self,
+        terms: dict[str, CostTerm],
+        weights: dict[str, float],
+        terminal_weight: float = 0.0,
+        fused: nn.Module | None = None,
+    ):
         super().__init__()
         if set(terms) != set(weights):
             raise ValueError(f"weights: expected one weight per term {sorted(terms)}, got {sorted(weights)}")
+        if fused is not None and list(getattr(fused, "names", terms)) != list(terms):
+            raise ValueError(f"fused: its columns {fused.names} must be the terms {list(terms)} in order")
         if any(not math.isfinite(w) or w < 0 for w in weights.values()):
             raise ValueError("weights: expected finite non-negative weights")
         self.names = list(terms)
         self.terms = nn.ModuleDict(terms)
         self.log_weights = nn.Parameter(torch.log(torch.tensor([max(weights[n], 1e-6) for n in self.names])))
         self.terminal_weight = terminal_weight
+        self.fused = fused
 
     @property
     def weights(self) -> dict[str, torch.Tensor]:
@@ -219,13 +300,24 @@ class WeightedCost(nn.Module):
             raise ValueError("log_weights: contains NaN or inf")
         self.log_weights = nn.Parameter(log_weights.clone())
 
+    def _use_fused(self, rollout: Rollout, controls: torch.Tensor) -> bool:
+        return self.fused is not None and not _rollout_requires_grad(rollout, controls)
+
     def term_values(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        """Unweighted terms stacked ``(B, K, T, I)``."""
+        """Unweighted terms stacked ``(B, K, T, I)`` (from ``fused`` where no gradient flows into the rollout)."""
+        if self._use_fused(rollout, controls):
+            return self.fused(rollout, controls)
         return torch.stack([self.terms[name](rollout, controls) for name in self.names], dim=-1)
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        """Step costs ``(B, K, T)``, accumulated term by term (no stacked ``(B, K, T, I)`` intermediate)."""
+        """Step costs ``c = sum_i w_i phi_i`` ``(B, K, T)``: with ``fused`` one product ``phi @ w``
+        (``(B, K T, I) @ (B or 1, I, 1)``), otherwise accumulated term by term (no stacked intermediate)."""
         weights = self.log_weights.exp()
+        if self._use_fused(rollout, controls):
+            terms = self.fused(rollout, controls)
+            batch, samples, horizon, count = terms.shape
+            product = terms.view(batch, samples * horizon, count) @ weights.view(-1, count, 1)
+            return product.view(batch, samples, horizon)
         total = None
         for i, name in enumerate(self.names):
             weight = weights[:, i, None, None] if weights.ndim == 2 else weights[i]
@@ -253,12 +345,14 @@ def push_cost(
     w_c: float,
     symmetry: int = 1,
     obstacle_groups: tuple[int, ...] = (0, 1),
+    fused: bool = True,
 ) -> WeightedCost:
     """Thesis push cost ``C_dist + C_push_align + C_coll`` (spec mppi.md section 3) as a
     :class:`WeightedCost`.
 
     ``obstacle_groups`` selects the contact-force groups that count as collisions (planar push: obstacle force
-    on the robot and on the object).
+    on the robot and on the object). ``fused`` attaches :class:`FusedPushTerms` (one Warp launch for the five
+    terms on the no-grad control path; the torch terms remain the autograd path).
     """
     goal = torch.as_tensor(goal_pos, dtype=torch.float32)
     terms = {
@@ -268,6 +362,7 @@ def push_cost(
         "push_alignment": PushAlignment(goal),
         "collision": ContactForce(obstacle_groups),
     }
+    fused = FusedPushTerms(terms) if fused else None
     weights = {
         "robot_to_object": w_t,
         "object_to_goal": w_Op,
@@ -275,4 +370,4 @@ def push_cost(
         "push_alignment": w_a,
         "collision": w_c,
     }
-    return WeightedCost(terms, weights)
+    return WeightedCost(terms, weights, fused=fused)

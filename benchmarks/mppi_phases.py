@@ -1,0 +1,78 @@
+"""Per-phase timing of one ``omni-push`` (box, pose A) MPPI control iteration at K = 500, T = 8, one CPU thread.
+
+Wraps the phases of :meth:`aiflow.mppi.MPPI.command` with ``perf_counter``: the noise sampler
+(``sampler.forward``), the Warp rollout (``planner.rollout``: reset excluded), the push cost
+(``model.cost.forward``) and the temperature adaptation (``adapt_temperature_bisection``); "rest" is the
+median iteration minus the medians of the phases (sample bookkeeping, reset, importance weights, weighted
+mean, warm start, Python and TensorDict overhead).
+
+Usage: ``python benchmarks/mppi_phases.py [--samples 500] [--horizon 8] [--steps 300]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+import aiflow.mppi.mppi as mppi_module
+from tasks import omni_push
+from tasks._push import initial_state, make_controller
+
+
+def _timed(function, times: list[float]):
+    def wrapper(*args, **kwargs):
+        began = time.perf_counter()
+        out = function(*args, **kwargs)
+        times.append(time.perf_counter() - began)
+        return out
+
+    return wrapper
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--horizon", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=300)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    config = omni_push.Config(trials=1, num_samples=args.samples, horizon=args.horizon)
+    case = omni_push.cases()["box_A"]
+    planner, real = omni_push.simulators(case, 1, config)
+    controller = make_controller(
+        case, planner, 1, args.samples, args.horizon, config.noise_sigma,
+        (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu",
+    )  # fmt: skip
+    controller.record = False
+    phases: dict[str, list[float]] = {"sampler": [], "rollout": [], "cost": [], "temperature": []}
+    sampler, cost = controller.sampler, controller.model.cost
+    sampler.forward = _timed(sampler.forward, phases["sampler"])
+    cost.forward = _timed(cost.forward, phases["cost"])
+    planner.rollout = _timed(planner.rollout, phases["rollout"])
+    mppi_module.adapt_temperature_bisection = _timed(mppi_module.adapt_temperature_bisection, phases["temperature"])
+    real.reset(initial_state(case, 1, 0.0, torch.Generator())[0])
+    iteration_times = []
+    for step in range(args.steps + 10):
+        state = real.state
+        began = time.perf_counter()
+        action = controller.command(state)
+        elapsed = time.perf_counter() - began
+        real.step(action)
+        if step >= 10:
+            iteration_times.append(elapsed)
+    iteration = statistics.median(iteration_times)
+    print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {args.steps} control steps")
+    print(f"{'iteration':>12}: {1e3 * iteration:.3f} ms  ({1 / iteration:.0f} Hz)")
+    accounted = 0.0
+    for name, times in phases.items():
+        median = statistics.median(times[10:]) if len(times) > 10 else 0.0
+        accounted += median
+        print(f"{name:>12}: {1e3 * median:.3f} ms")
+    print(f"{'rest':>12}: {1e3 * (iteration - accounted):.3f} ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,238 @@
+"""The five unweighted terms of the thesis push cost for every rollout step in one Warp launch.
+
+For each problem b, sample k and step t of a rollout (positions ``p_R``, ``p_O``, object yaw ``psi_O``,
+contact forces ``F`` ``(C,)`` per step) and the goal of problem b (``p_G``, ``psi_G``; an alignment goal
+``p_A``, the same point in the push cost) the kernel writes ``phi[b, k, t]`` ``(5,)``:
+
+    phi_0 = ||p_R - p_O||                                       robot to object
+    phi_1 = ||p_G - p_O||                                       object to goal
+    phi_2 = |wrap_n(psi_O - psi_G)|,  wrap_n(a) = ((a + pi/n) mod 2pi/n) - pi/n     (n-fold symmetry)
+    phi_3 = cos(alpha) + 1,  cos(alpha) = (p_R - p_O).(p_A - p_O) / (||p_R - p_O|| ||p_A - p_O|| + 1e-9)
+    phi_4 = sum_{c in groups} |F_c|                             obstacle contact
+
+(the definitions of :mod:`aiflow.mppi.costs`; ``mod`` has the sign of the divisor, as ``torch.remainder``).
+Non-finite rollout entries give non-finite terms, as in the torch terms: MPPI reads a non-finite cost as an
+infeasible sample.
+
+Data-oriented split: :class:`PushTermsModel` holds what is fixed while a batch of rollouts is scored (goals,
+symmetry n, the counted contact groups); the rollout arrays are the state; :func:`push_terms` is the pure
+evaluation. Inputs are read zero-copy from torch (``wp.from_torch`` of the possibly strided state views of a
+rollout); the launch is recorded once per model and replayed with the per-call arrays swapped in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from physics.simulator import _torch_device
+
+NUM_PUSH_TERMS = 5
+ALIGNMENT_EPS = 1.0e-9
+
+
+@wp.func
+def wrap_symmetric(angle: float, period: float) -> float:
+    """``((angle + period / 2) mod period) - period / 2`` with a floored modulo (as ``torch.remainder``)."""
+    shifted = angle + 0.5 * period
+    return shifted - period * wp.floor(shifted / period) - 0.5 * period
+
+
+@wp.kernel(enable_backward=False)
+def push_terms_kernel(
+    robot_pos: wp.array4d(dtype=float),
+    object_pos: wp.array4d(dtype=float),
+    object_yaw: wp.array4d(dtype=float),
+    contact_forces: wp.array4d(dtype=float),
+    goal_pos: wp.array2d(dtype=float),
+    alignment_goal: wp.array2d(dtype=float),
+    goal_yaw: wp.array(dtype=float),
+    groups: wp.array(dtype=int),
+    period: float,
+    terms: wp.array4d(dtype=float),
+):
+    """Thread ``(b, k)``: the five terms (module docstring) of every step t of sample k of problem b."""
+    b, k = wp.tid()
+    g = wp.min(b, goal_pos.shape[0] - 1)  # one goal row shared by all problems, or one per problem
+    a = wp.min(b, alignment_goal.shape[0] - 1)
+    y = wp.min(b, goal_yaw.shape[0] - 1)
+    gx = goal_pos[g, 0]
+    gy = goal_pos[g, 1]
+    ax = alignment_goal[a, 0]
+    ay = alignment_goal[a, 1]
+    psi_goal = goal_yaw[y]
+    for t in range(robot_pos.shape[2]):
+        ox = object_pos[b, k, t, 0]
+        oy = object_pos[b, k, t, 1]
+        rx = robot_pos[b, k, t, 0] - ox
+        ry = robot_pos[b, k, t, 1] - oy
+        to_robot = wp.sqrt(rx * rx + ry * ry)
+        terms[b, k, t, 0] = to_robot
+        dx = gx - ox
+        dy = gy - oy
+        terms[b, k, t, 1] = wp.sqrt(dx * dx + dy * dy)
+        terms[b, k, t, 2] = wp.abs(wrap_symmetric(object_yaw[b, k, t, 0] - psi_goal, period))
+        ux = ax - ox
+        uy = ay - oy
+        cosine = (rx * ux + ry * uy) / (to_robot * wp.sqrt(ux * ux + uy * uy) + ALIGNMENT_EPS)
+        terms[b, k, t, 3] = cosine + 1.0
+        force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+        for i in range(groups.shape[0]):
+            force += wp.abs(contact_forces[b, k, t, groups[i]])
+        terms[b, k, t, 4] = force
+
+
+def _goal_rows(value, width: int, name: str, device: torch.device) -> torch.Tensor:
+    """``(R, width)`` float32 rows (R = 1 shared, or one per problem) from ``(width,)`` or ``(R, width)``."""
+    rows = torch.as_tensor(value, dtype=torch.float32, device=device)
+    if width == 1 and rows.ndim <= 1:
+        rows = rows.reshape(-1, 1)
+    elif rows.ndim == 1:
+        rows = rows[None]
+    if rows.ndim != 2 or rows.shape[1] != width or rows.shape[0] < 1:
+        shapes = "() or (B,)" if width == 1 else f"({width},) or (B, {width})"
+        raise ValueError(f"{name}: expected shape {shapes}, got {tuple(torch.as_tensor(value).shape)}")
+    if not bool(torch.isfinite(rows).all()):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return rows.contiguous()
+
+
+class PushTermsModel:
+    """What stays fixed while rollouts are scored: goals, symmetry and the counted contact groups.
+
+    Parameters
+    ----------
+    goal_pos : ``(2,)`` or ``(B, 2)`` goal position ``p_G`` (one row per problem, or shared).
+    goal_yaw : ``()`` or ``(B,)`` goal yaw ``psi_G`` (rad).
+    symmetry : n >= 1, the object's rotational symmetry (4 for a square box, 1: none).
+    contact_groups : indices of the contact-force groups summed by ``phi_4`` (e.g. ``(0, 1)``).
+    alignment_goal : ``(2,)`` or ``(B, 2)`` point ``p_A`` of the alignment term (default ``goal_pos``).
+    device : Warp device of the rollouts.
+    """
+
+    def __init__(
+        self,
+        goal_pos,
+        goal_yaw,
+        symmetry: int = 1,
+        contact_groups: tuple[int, ...] = (0, 1),
+        alignment_goal=None,
+        device: str = "cpu",
+    ) -> None:
+        if not isinstance(symmetry, int) or symmetry < 1:
+            raise ValueError(f"symmetry: expected an int >= 1, got {symmetry!r}")
+        groups = tuple(contact_groups)
+        if any(not isinstance(g, int) or g < 0 for g in groups):
+            raise ValueError(f"contact_groups: expected non-negative ints, got {contact_groups!r}")
+        self.device = str(wp.get_device(device))
+        self.torch_device = _torch_device(self.device)
+        self.symmetry, self.contact_groups = symmetry, groups
+        self.period = 2 * math.pi / symmetry
+        self._groups = torch.tensor(groups, dtype=torch.int32, device=self.torch_device)
+        self._groups_ctype = wp.from_torch(self._groups, dtype=wp.int32, return_ctype=True)
+        self._recorded_launch = None
+        self.set_goal(goal_pos, goal_yaw, alignment_goal)
+
+    def set_goal(self, goal_pos, goal_yaw, alignment_goal=None) -> None:
+        """Replace the goals (shapes as in the constructor)."""
+        self.goal_pos = _goal_rows(goal_pos, 2, "goal_pos", self.torch_device)
+        self.goal_yaw = _goal_rows(goal_yaw, 1, "goal_yaw", self.torch_device)[:, 0].contiguous()
+        self.alignment_goal = (
+            self.goal_pos
+            if alignment_goal is None
+            else _goal_rows(alignment_goal, 2, "alignment_goal", self.torch_device)
+        )
+        self._goal_ctypes = tuple(
+            wp.from_torch(x, return_ctype=True) for x in (self.goal_pos, self.alignment_goal, self.goal_yaw)
+        )
+
+    @property
+    def num_problems(self) -> int:
+        """Rows of the goals: 1 (shared) or B."""
+        return max(self.goal_pos.shape[0], self.alignment_goal.shape[0], self.goal_yaw.shape[0])
+
+
+_ARRAY_DESCRIPTOR = None
+
+
+def _float_array(tensor: torch.Tensor):
+    """Warp array descriptor of a float32 tensor (any strides), without ``wp.from_torch``'s gradient handling
+    (this path is forward only); the caller keeps ``tensor`` alive while the launch runs."""
+    global _ARRAY_DESCRIPTOR
+    if _ARRAY_DESCRIPTOR is None:  # the descriptor class of Warp's public return_ctype path
+        _ARRAY_DESCRIPTOR = type(wp.from_torch(torch.zeros(1), return_ctype=True))
+    strides = [4 * s for s in tensor.stride()]
+    return _ARRAY_DESCRIPTOR(tensor.data_ptr(), 0, tensor.dim(), tensor.shape, strides)
+
+
+def _check(name: str, value: torch.Tensor, shape: tuple[int, ...], device: torch.device) -> None:
+    if not isinstance(value, torch.Tensor) or value.dtype != torch.float32 or value.device != device:
+        raise ValueError(f"{name}: expected a float32 tensor on {device}, got {getattr(value, 'dtype', type(value))}")
+    if tuple(value.shape) != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(value.shape)}")
+
+
+def push_terms(
+    model: PushTermsModel,
+    robot_pos: torch.Tensor,
+    object_pos: torch.Tensor,
+    object_yaw: torch.Tensor,
+    contact_forces: torch.Tensor,
+) -> torch.Tensor:
+    """The five push terms ``phi`` ``(B, K, T, 5)`` (module docstring) in one launch.
+
+    Parameters
+    ----------
+    model : goals (``(1, .)`` shared or ``(B, .)`` rows), symmetry, contact groups.
+    robot_pos, object_pos : ``(B, K, T, 2)`` float32 (views with any strides, e.g. of a rollout's rows).
+    object_yaw : ``(B, K, T, 1)`` or ``(B, K, T)``.
+    contact_forces : ``(B, K, T, C)`` with every counted group ``< C``.
+    """
+    if not isinstance(robot_pos, torch.Tensor) or robot_pos.ndim != 4:
+        raise ValueError(f"robot_pos: expected a (B, K, T, 2) tensor, got {getattr(robot_pos, 'shape', robot_pos)}")
+    batch, samples, horizon, _ = robot_pos.shape
+    device = model.torch_device
+    if object_yaw.ndim == 3:
+        object_yaw = object_yaw[..., None]
+    _check("robot_pos", robot_pos, (batch, samples, horizon, 2), device)
+    _check("object_pos", object_pos, (batch, samples, horizon, 2), device)
+    _check("object_yaw", object_yaw, (batch, samples, horizon, 1), device)
+    if not isinstance(contact_forces, torch.Tensor) or contact_forces.ndim != 4:
+        raise ValueError("contact_forces: expected a (B, K, T, C) tensor")
+    groups = contact_forces.shape[-1]
+    _check("contact_forces", contact_forces, (batch, samples, horizon, groups), device)
+    if model.contact_groups and max(model.contact_groups) >= groups:
+        raise ValueError(f"contact_forces: has {groups} groups, the model counts groups {model.contact_groups}")
+    if model.num_problems not in (1, batch):
+        raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
+    terms = torch.empty(batch, samples, horizon, NUM_PUSH_TERMS, device=device)
+    if batch * samples == 0:
+        return terms
+    arrays = (robot_pos, object_pos, object_yaw, contact_forces)
+    ctypes = [_float_array(x) for x in arrays]
+    if model._recorded_launch is None:
+        inputs = [wp.from_torch(x.detach()) for x in arrays]
+        inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
+        inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
+        model._recorded_launch = wp.launch(
+            push_terms_kernel,
+            dim=(batch, samples),
+            inputs=inputs,
+            outputs=[wp.from_torch(terms)],
+            device=model.device,
+            record_cmd=True,
+        )
+        model._launch_dim = (batch, samples)
+    launch = model._recorded_launch
+    if model._launch_dim != (batch, samples):
+        launch.set_dim((batch, samples))
+        model._launch_dim = (batch, samples)
+    for index, value in enumerate((*ctypes, *model._goal_ctypes, model._groups_ctype)):
+        launch.set_param_at_index_from_ctype(index, value)
+    launch.set_param_at_index_from_ctype(8, model.period)
+    launch.set_param_at_index_from_ctype(9, _float_array(terms))
+    cuda = device.type == "cuda"
+    launch.launch(wp.stream_from_torch(torch.cuda.current_stream(device)) if cuda else None)
+    return terms

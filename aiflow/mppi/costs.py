@@ -240,10 +240,10 @@ class FusedPushTerms(nn.Module):
         )
 
 
-def _rollout_requires_grad(rollout: Rollout, controls: torch.Tensor) -> bool:
+def _rollout_requires_grad(rollout: Rollout, controls: torch.Tensor | None) -> bool:
     if not torch.is_grad_enabled():
         return False
-    if controls.requires_grad or rollout.contact_forces.requires_grad:
+    if (controls is not None and controls.requires_grad) or rollout.contact_forces.requires_grad:
         return True
     return any(value.requires_grad for value in rollout.states.values(include_nested=True, leaves_only=True))
 

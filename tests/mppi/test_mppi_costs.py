@@ -108,3 +108,74 @@ def test_contact_force_groups_as_slice_or_gather_sum_the_same_columns():
     assert torch.equal(ContactForce((1, 2))(rollout, None), forces[..., 1:].abs().sum(-1))
     assert torch.allclose(ContactForce((0, 2))(rollout, None), forces[..., [0, 2]].abs().sum(-1))
     assert torch.equal(ContactForce(())(rollout, None), torch.zeros(2, 5, 4))
+
+
+def _random_rollout(batch, samples=32, horizon=6, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    rows = torch.randn(batch * samples, horizon, 12, generator=generator)
+    flat = {"robot_pos": rows[..., 0:2], "object_pos": rows[..., 6:8], "object_yaw": 5 * rows[..., 8:9]}
+    states = TensorDict(
+        {key: value.view(batch, samples, horizon, -1) for key, value in flat.items()},
+        batch_size=(batch, samples, horizon),
+    )
+    return Rollout(states, torch.rand(batch, samples, horizon, 2, generator=generator))
+
+
+def _pair(**kwargs):
+    """The same push cost with and without the fused terms."""
+    args = ([1.0, 0.0], 0.2, 0.2, 6.0, 2.0, 0.6, 10.0)
+    return push_cost(*args, **kwargs), push_cost(*args, fused=False, **kwargs)
+
+
+@pytest.mark.parametrize("symmetry", [4, 1])
+def test_fused_push_cost_equals_the_torch_weighted_cost_with_per_problem_weights_and_goals(symmetry):
+    fused, reference = _pair(symmetry=symmetry)
+    batch = 3
+    rollout = _random_rollout(batch)
+    log_weights = torch.randn(batch, 5, generator=torch.Generator().manual_seed(2))
+    goals = torch.randn(batch, 2, generator=torch.Generator().manual_seed(3))
+    for cost in (fused, reference):
+        cost.set_weights(log_weights)
+        cost.terms["object_to_goal"].set_goal(goals)
+        cost.terms["push_alignment"].set_goal(goals)
+        cost.terms["object_orientation"].set_goal(torch.tensor([0.0, 1.0, -2.0]))
+    with torch.no_grad():
+        assert torch.allclose(fused.term_values(rollout, None), reference.term_values(rollout, None), atol=2e-5)
+        assert torch.allclose(fused(rollout, None), reference(rollout, None), rtol=1e-5, atol=1e-4)
+    shared = _pair(symmetry=symmetry)
+    assert torch.allclose(shared[0](rollout, None), shared[1](rollout, None), rtol=1e-5, atol=1e-4)
+
+
+def test_fused_push_terms_follow_a_new_goal():
+    fused, reference = _pair(symmetry=4)
+    rollout = _random_rollout(1)
+    fused(rollout, None)
+    for cost in (fused, reference):
+        cost.terms["object_to_goal"].set_goal(torch.tensor([-1.0, 0.5]))
+        cost.terms["push_alignment"].set_goal(torch.tensor([-1.0, 0.5]))
+        cost.terms["object_orientation"].goal.fill_(0.7)  # in place
+    assert torch.allclose(fused(rollout, None), reference(rollout, None), rtol=1e-5, atol=1e-4)
+
+
+def test_log_weight_gradients_are_the_same_on_the_fused_and_the_torch_path():
+    fused, reference = _pair(symmetry=4)
+    rollout = _random_rollout(1)
+    for cost in (fused, reference):
+        cost(rollout, None).sum().backward()
+    assert torch.allclose(fused.log_weights.grad, reference.log_weights.grad, rtol=1e-4)
+
+
+def test_a_rollout_that_requires_grad_takes_the_torch_terms():
+    fused, _ = _pair(symmetry=4)
+    rollout = _random_rollout(1)
+    position = rollout.states["object_pos"].clone().requires_grad_(True)
+    rollout.states.set("object_pos", position)
+    fused(rollout, None).sum().backward()
+    assert position.grad is not None and torch.isfinite(position.grad).all()
+
+
+def test_fused_push_terms_reject_other_terms():
+    from aiflow.mppi.costs import FusedPushTerms
+
+    with pytest.raises(ValueError, match="terms"):
+        FusedPushTerms({"goal": PositionToGoal("robot_pos", torch.zeros(2))})

@@ -25,6 +25,7 @@ a tape by :meth:`WarpSimulator.rollout_differentiable`).
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -184,7 +185,8 @@ class WarpSimulator:
                 raise ValueError(f"state[{name!r}] must have shape {(*batch, size)}, got {tuple(value.shape)}")
             parts.append(value)
         rows = torch.cat(parts, dim=-1)
-        if not torch.isfinite(rows).all():
+        # one sum on the hot path (NaN / inf propagate into it); the exact test only where the sum is not finite
+        if not math.isfinite(float(rows.sum())) and not bool(torch.isfinite(rows).all()):
             raise ValueError("state contains NaN or infinite values")
         return rows
 

@@ -27,6 +27,7 @@ from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import (
     adapt_temperature_bisection,
     adapt_temperature_multiplicative,
+    all_finite,
     importance_weights,
 )
 from physics.protocol import BatchedSimulator
@@ -280,7 +281,7 @@ class MPPI(nn.Module):
             precision = torch.cholesky_inverse(self.sampler.scale_tril) / self.noise_scale[:, None, None] ** 2
             step_costs = step_costs + control_cost(self.plan, controls - self.plan[:, None], precision, beta)
         costs = discounted_costs(step_costs, terminal, self.gamma)
-        all_finite_costs = bool(torch.isfinite(costs).all())
+        all_finite_costs = all_finite(costs)
         beta = self._adapt(costs.detach(), beta.detach())
         weights, eta, feasible = importance_weights(costs, beta)
         batch, samples, horizon, m = controls.shape
@@ -317,7 +318,7 @@ class MPPI(nn.Module):
                 if torch.is_floating_point(value)
             ]
             # one reduction over all leaves on the hot path; name the offending key only when it fails
-            if leaves and not bool(torch.isfinite(torch.cat([value.reshape(-1) for _, value in leaves])).all()):
+            if leaves and not all_finite(torch.cat([value.reshape(-1) for _, value in leaves])):
                 key = next(key for key, value in leaves if not bool(torch.isfinite(value).all()))
                 raise ValueError(f"state[{key!r}]: contains NaN or inf")
             return state

@@ -13,13 +13,20 @@ import math
 import torch
 
 
+def all_finite(values: torch.Tensor) -> bool:
+    """Whether every entry of ``values`` is finite: one sum (NaN and inf propagate into it) and, only where the
+    sum is not finite (a non-finite entry, or finite entries whose float sum overflows), the exact elementwise
+    test. On the control-rate path this is one cheap reduction instead of ``isfinite(x).all()``'s four ops."""
+    return math.isfinite(float(values.sum())) or bool(torch.isfinite(values).all())
+
+
 def _finite_costs(costs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Shifted costs ``S - rho`` (inf where not finite), ``rho = min_k S_k`` over finite costs, feasibility
     (B,)."""
-    finite = torch.isfinite(costs)
-    if bool(finite.all()):  # the common case: no masking needed
+    if all_finite(costs):  # the common case: no masking needed
         rho = costs.amin(dim=-1)
         return costs - rho[..., None], rho, torch.ones_like(rho, dtype=torch.bool)
+    finite = torch.isfinite(costs)
     masked = torch.where(finite, costs, torch.full_like(costs, math.inf))
     rho = masked.min(dim=-1).values
     feasible = finite.any(dim=-1)
@@ -61,7 +68,7 @@ def importance_weights(
     weights ``(B, K)`` (rows sum to 1 for feasible problems, all zeros otherwise), eta ``(B,)``,
     feasible ``(B,)`` bool.
     """
-    if bool(torch.isfinite(costs).all()):  # fast path; the minimum-cost sample has weight 1 / eta
+    if all_finite(costs):  # fast path; the minimum-cost sample has weight 1 / eta
         shifted = costs - costs.amin(dim=-1, keepdim=True)  # before dividing: keeps float32 precision
         weights = torch.softmax(shifted / -beta[..., None], dim=-1)
         return weights, weights.amax(dim=-1).reciprocal(), torch.ones_like(beta, dtype=torch.bool)
@@ -140,7 +147,7 @@ def adapt_temperature_bisection(
     # S - rho >= 0 with one zero per feasible row: eta = sum_k exp(-(S_k - rho) / beta) lies in [1, K] and
     # needs no log-sum-exp guard (non-finite costs are inf here and contribute exp(-inf) = 0).
     negative = -shifted
-    eta_now = torch.exp(negative / beta[..., None]).sum(-1)
+    eta_now = _exp_sum(negative / beta[..., None])
     eta_min = torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device)
     eta_max = torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device)
     in_bounds = (eta_now >= eta_min * (1 - 1e-6)) & (eta_now <= eta_max * (1 + 1e-6))
@@ -149,15 +156,26 @@ def adapt_temperature_bisection(
     target = torch.sqrt(eta_min * eta_max).expand_as(beta)[..., None]
     log_beta = beta.log()
     low = (log_beta - bracket).clamp(math.log(beta_min), math.log(beta_max))
-    high = (log_beta + bracket).clamp(math.log(beta_min), math.log(beta_max))
+    width = (log_beta + bracket).clamp(math.log(beta_min), math.log(beta_max)) - low
     fractions = torch.arange(1, points, dtype=beta.dtype, device=beta.device) / points  # (points - 1,)
     negative = negative[..., None, :]
     for _ in range(iterations):
-        width = high - low
-        inverse_beta = torch.exp(-(low[..., None] + width[..., None] * fractions))  # (B, points - 1)
-        eta = torch.exp(negative * inverse_beta[..., None]).sum(-1)
-        below = (eta <= target).sum(-1).to(beta.dtype)  # eta increases with beta: a prefix is below
-        low = low + width * (below / points)
-        high = low + width / points
-    solved = torch.exp(0.5 * (low + high))
+        # ln beta at the interior points low + width j / points, j = 1 .. points - 1: (B, points - 1)
+        inverse_beta = torch.addcmul(low[..., None], width[..., None], fractions).neg_().exp_()
+        eta = _exp_sum(negative * inverse_beta[..., None])
+        below = (eta <= target).sum(-1, dtype=beta.dtype)  # eta increases with beta: a prefix is below
+        width = width / points
+        low = torch.addcmul(low, width, below)  # the cell [low + width below, low + width (below + 1)]
+    solved = torch.exp(low + 0.5 * width)
     return torch.where(feasible & ~in_bounds, solved, beta)
+
+
+# exp(-87) = 1.6e-38 is still a normal float32. Exponents below it are floored there before exp: CPU exp is
+# tens of times slower on inputs whose result underflows, and every floored term adds at most 1.6e-38 to an
+# eta >= 1, below float32 (and far below float64) resolution, so eta and the chosen cell do not change.
+_EXP_FLOOR = -87.0
+
+
+def _exp_sum(exponents: torch.Tensor) -> torch.Tensor:
+    """``sum_k exp(x_k)`` over the last dimension with ``x`` floored at ``_EXP_FLOOR`` (consumes ``x``)."""
+    return exponents.clamp_(min=_EXP_FLOOR).exp_().sum(-1)

@@ -213,7 +213,7 @@ class WarpSimulator:
             raise ValueError("controls must have a horizon T >= 1")
         # One reduction instead of an elementwise mask: the sum is finite iff no entry is NaN or infinite
         # (or the entries are so large that the float32 sum overflows, which is rejected too).
-        if not torch.isfinite(controls.sum()):
+        if not math.isfinite(float(controls.sum())):
             raise ValueError("controls contain NaN or infinite values (or magnitudes near float32 overflow)")
         return controls.detach().to(device=self.torch_device, dtype=torch.float32).contiguous()
 

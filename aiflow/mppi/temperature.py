@@ -8,6 +8,7 @@ is reported as infeasible and gets all-zero weights (the caller keeps its previo
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -148,16 +149,20 @@ def adapt_temperature_bisection(
     # needs no log-sum-exp guard (non-finite costs are inf here and contribute exp(-inf) = 0).
     negative = -shifted
     eta_now = _exp_sum(negative / beta[..., None])
-    eta_min = torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device)
-    eta_max = torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device)
+    if not (isinstance(eta_min, float | int) and isinstance(eta_max, float | int)):  # per-problem bounds (B,)
+        eta_min = torch.as_tensor(eta_min, dtype=beta.dtype, device=beta.device)
+        eta_max = torch.as_tensor(eta_max, dtype=beta.dtype, device=beta.device)
     in_bounds = (eta_now >= eta_min * (1 - 1e-6)) & (eta_now <= eta_max * (1 + 1e-6))
     if bool((in_bounds | ~feasible).all()):
         return beta
-    target = torch.sqrt(eta_min * eta_max).expand_as(beta)[..., None]
+    if isinstance(eta_min, torch.Tensor):
+        target = torch.sqrt(eta_min * eta_max).expand_as(beta)[..., None]
+    else:
+        target = math.sqrt(eta_min * eta_max)
     log_beta = beta.log()
     low = (log_beta - bracket).clamp(math.log(beta_min), math.log(beta_max))
     width = (log_beta + bracket).clamp(math.log(beta_min), math.log(beta_max)) - low
-    fractions = torch.arange(1, points, dtype=beta.dtype, device=beta.device) / points  # (points - 1,)
+    fractions = _fractions(points, beta.dtype, beta.device)  # j / points, j = 1 .. points - 1
     negative = negative[..., None, :]
     for _ in range(iterations):
         # ln beta at the interior points low + width j / points, j = 1 .. points - 1: (B, points - 1)
@@ -174,6 +179,12 @@ def adapt_temperature_bisection(
 # tens of times slower on inputs whose result underflows, and every floored term adds at most 1.6e-38 to an
 # eta >= 1, below float32 (and far below float64) resolution, so eta and the chosen cell do not change.
 _EXP_FLOOR = -87.0
+
+
+@functools.lru_cache(maxsize=8)
+def _fractions(points: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``j / points`` for ``j = 1 .. points - 1`` ``(points - 1,)`` (read only, cached)."""
+    return torch.arange(1, points, dtype=dtype, device=device) / points
 
 
 def _exp_sum(exponents: torch.Tensor) -> torch.Tensor:

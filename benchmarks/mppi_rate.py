@@ -2,8 +2,8 @@
 
 Runs the closed loop (MPPI on the batched Warp planar-push worlds, nominal real world stepped with each input)
 for a number of control steps after a warm-up and reports the median iteration time, the control rate and the
-fraction of the iteration spent inside the simulator's fused rollout (reset + kernel launch) versus the MPPI
-machinery and the cost in torch.
+fraction of the iteration spent inside the simulator's fused rollout (kernel launch) versus the rest: the MPPI
+machinery (sampling, temperature, weights) and the push cost (one fused Warp launch for the five terms).
 
 Usage: ``python benchmarks/mppi_rate.py [--samples 500] [--horizon 8] [--steps 200]``.
 """
@@ -68,7 +68,7 @@ def main() -> None:
     print(f"{'median iteration':>22}: {1e3 * iteration:.3f} ms  ->  {1 / iteration:.0f} Hz")
     share = 100 * rollout / iteration
     print(f"{'median Warp rollout':>22}: {1e3 * rollout:.3f} ms  ({share:.0f} % of the iteration)")
-    print(f"{'MPPI + cost (torch)':>22}: {1e3 * (iteration - rollout):.3f} ms")
+    print(f"{'MPPI + cost':>22}: {1e3 * (iteration - rollout):.3f} ms")
 
 
 if __name__ == "__main__":

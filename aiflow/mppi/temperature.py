@@ -18,7 +18,7 @@ def all_finite(values: torch.Tensor) -> bool:
     """Whether every entry of ``values`` is finite: one sum (NaN and inf propagate into it) and, only where the
     sum is not finite (a non-finite entry, or finite entries whose float sum overflows), the exact elementwise
     test. On the control-rate path this is one cheap reduction instead of ``isfinite(x).all()``'s four ops."""
-    return math.isfinite(float(values.sum())) or bool(torch.isfinite(values).all())
+    return math.isfinite(float(values.detach().sum())) or bool(torch.isfinite(values).all())
 
 
 def _finite_costs(costs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

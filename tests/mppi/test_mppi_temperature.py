@@ -112,3 +112,27 @@ def test_sixteen_point_search_lands_in_the_same_cell_as_twelve_bisection_steps()
     fast = adapt_temperature_bisection(costs, beta, 10.0, 20.0)
     plain = adapt_temperature_bisection(costs, beta, 10.0, 20.0, iterations=12, points=2)
     assert torch.allclose(fast.log(), plain.log(), atol=1e-9)
+
+
+def _reference_search(costs, beta, eta_min, eta_max, iterations=3, points=16, bracket=8.0):
+    """The 16-point search with the exact log-sum-exp eta (no exponent floor), in float64."""
+    costs, log_beta = costs.double(), beta.double().log()
+    shifted = costs - costs.amin(-1, keepdim=True)
+    low, width = log_beta - bracket, torch.full_like(log_beta, 2 * bracket)
+    target = math.log(math.sqrt(eta_min * eta_max))
+    for _ in range(iterations):
+        grid = low[:, None] + width[:, None] * torch.arange(1, points, dtype=torch.float64) / points
+        log_eta = torch.logsumexp(-shifted[:, None, :] / grid.exp()[..., None], dim=-1)
+        width = width / points
+        low = low + width * (log_eta <= target).sum(-1)
+    return (low + 0.5 * width).exp()
+
+
+def test_floored_exponents_choose_the_same_cell_as_the_exact_search():
+    """Exponents below -87 are floored before exp (CPU exp is slow on underflow); eta >= 1 cannot see it."""
+    scales = torch.tensor([[1.0], [50.0], [1e3], [1e5]])
+    costs = torch.rand(4, 500, generator=torch.Generator().manual_seed(1)) * scales
+    beta = torch.tensor([1e-3, 0.5, 1.0, 1e6])  # all out of the eta bounds
+    fast = adapt_temperature_bisection(costs, beta, 25.0, 50.0)
+    reference = _reference_search(costs, beta, 25.0, 50.0)
+    assert torch.allclose(fast.double().log(), reference.log(), atol=1e-4)

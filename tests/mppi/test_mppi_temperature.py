@@ -132,7 +132,7 @@ def test_floored_exponents_choose_the_same_cell_as_the_exact_search():
     """Exponents below -87 are floored before exp (CPU exp is slow on underflow); eta >= 1 cannot see it."""
     scales = torch.tensor([[1.0], [50.0], [1e3], [1e5]])
     costs = torch.rand(4, 500, generator=torch.Generator().manual_seed(1)) * scales
-    beta = torch.tensor([1e-3, 0.5, 1.0, 1e6])  # all out of the eta bounds
+    beta = torch.tensor([1e-3, 0.5, 1.0, 1e3])  # all out of the eta bounds, brackets inside [1e-8, 1e8]
     fast = adapt_temperature_bisection(costs, beta, 25.0, 50.0)
     reference = _reference_search(costs, beta, 25.0, 50.0)
     assert torch.allclose(fast.double().log(), reference.log(), atol=1e-4)

@@ -221,8 +221,11 @@ class FusedPushTerms(nn.Module):
 
         _, goal, orientation, alignment, contact = self._sources
         groups = tuple(range(contact_groups)) if contact.groups is None else tuple(contact.groups)
-        key = (id(goal.goal), id(orientation.goal), id(alignment.goal), groups, orientation.symmetry)
-        if key != self._model_key:
+        # the goal tensors themselves are part of the key (compared by identity; the model reads them as views,
+        # so in-place changes need no rebuild, a replaced goal does)
+        key = (goal.goal, orientation.goal, alignment.goal, groups, orientation.symmetry)
+        cached = self._model_key
+        if cached is None or any(a is not b for a, b in zip(key[:3], cached[:3], strict=True)) or key[3:] != cached[3:]:
             self._model = PushTermsModel(
                 goal.goal, orientation.goal, orientation.symmetry, groups, alignment.goal, device=str(goal.goal.device)
             )
@@ -301,7 +304,13 @@ class WeightedCost(nn.Module):
         self.log_weights = nn.Parameter(log_weights.clone())
 
     def _use_fused(self, rollout: Rollout, controls: torch.Tensor) -> bool:
-        return self.fused is not None and not _rollout_requires_grad(rollout, controls)
+        # the fused kernel reads float32 rollouts (Warp simulators); others (e.g. float64 torch dynamics) and
+        # rollouts that need gradients take the torch terms
+        return (
+            self.fused is not None
+            and rollout.contact_forces.dtype == torch.float32
+            and not _rollout_requires_grad(rollout, controls)
+        )
 
     def term_values(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         """Unweighted terms stacked ``(B, K, T, I)`` (from ``fused`` where no gradient flows into the rollout)."""

@@ -179,3 +179,11 @@ def test_fused_push_terms_reject_other_terms():
 
     with pytest.raises(ValueError, match="terms"):
         FusedPushTerms({"goal": PositionToGoal("robot_pos", torch.zeros(2))})
+
+
+def test_a_float64_rollout_takes_the_torch_terms():
+    fused, reference = _pair(symmetry=4)
+    rollout = _random_rollout(1)
+    double = Rollout(rollout.states.apply(lambda x: x.double()), rollout.contact_forces.double())
+    assert fused(double, None).dtype == torch.float64
+    assert torch.allclose(fused(double, None), reference(double, None))

@@ -25,6 +25,7 @@ a tape by :meth:`WarpSimulator.rollout_differentiable`).
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -184,7 +185,8 @@ class WarpSimulator:
                 raise ValueError(f"state[{name!r}] must have shape {(*batch, size)}, got {tuple(value.shape)}")
             parts.append(value)
         rows = torch.cat(parts, dim=-1)
-        if not torch.isfinite(rows).all():
+        # one sum on the hot path (NaN / inf propagate into it); the exact test only where the sum is not finite
+        if not math.isfinite(float(rows.sum())) and not bool(torch.isfinite(rows).all()):
             raise ValueError("state contains NaN or infinite values")
         return rows
 
@@ -211,7 +213,7 @@ class WarpSimulator:
             raise ValueError("controls must have a horizon T >= 1")
         # One reduction instead of an elementwise mask: the sum is finite iff no entry is NaN or infinite
         # (or the entries are so large that the float32 sum overflows, which is rejected too).
-        if not torch.isfinite(controls.sum()):
+        if not math.isfinite(float(controls.sum())):
             raise ValueError("controls contain NaN or infinite values (or magnitudes near float32 overflow)")
         return controls.detach().to(device=self.torch_device, dtype=torch.float32).contiguous()
 

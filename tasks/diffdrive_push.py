@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from tasks import omni_push
-from tasks._push import PushCase, initial_state, make_controller, push_figures, run_episodes, summarise
+from tasks._push import PushCase, push_figures, summarise
 
 NAME = "diffdrive-push"
 DESCRIPTION = "differential-drive robot pushes a box to a goal pose (MPPI on Warp worlds)"
@@ -54,21 +54,7 @@ def run(config: Config) -> dict:
     torch.set_num_threads(1)
     metrics = {}
     for name, case in cases().items():
-        planner, real = omni_push.simulators(case, config.trials, config, drive="diffdrive")
-        controller = make_controller(
-            case,
-            planner,
-            config.trials,
-            config.num_samples,
-            config.horizon,
-            tuple(config.noise_sigma),
-            (config.eta_min_fraction, config.eta_max_fraction),
-            config.seed,
-            config.device,
-            max_speed=config.max_speed,
-        )
-        start = initial_state(case, config.trials, config.jitter, torch.Generator().manual_seed(config.seed))
-        result = run_episodes(case, controller, real, start, config.max_time_s)
+        result = omni_push.run_case(case, config, drive="diffdrive")
         metrics[name] = summarise(result, case)
         if config.out:
             out = Path(config.out)

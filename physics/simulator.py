@@ -186,7 +186,7 @@ class WarpSimulator:
             parts.append(value)
         rows = torch.cat(parts, dim=-1)
         # one sum on the hot path (NaN / inf propagate into it); the exact test only where the sum is not finite
-        if not math.isfinite(float(rows.sum())) and not bool(torch.isfinite(rows).all()):
+        if not math.isfinite(float(rows.detach().sum())) and not bool(torch.isfinite(rows).all()):
             raise ValueError("state contains NaN or infinite values")
         return rows
 
@@ -213,7 +213,7 @@ class WarpSimulator:
             raise ValueError("controls must have a horizon T >= 1")
         # One reduction instead of an elementwise mask: the sum is finite iff no entry is NaN or infinite
         # (or the entries are so large that the float32 sum overflows, which is rejected too).
-        if not math.isfinite(float(controls.sum())):
+        if not math.isfinite(float(controls.detach().sum())):
             raise ValueError("controls contain NaN or infinite values (or magnitudes near float32 overflow)")
         return controls.detach().to(device=self.torch_device, dtype=torch.float32).contiguous()
 

@@ -33,5 +33,5 @@ def test_tuned_controller_beats_the_default_on_held_out_goals(metrics):
 
 def test_default_controller_is_the_collision_study_uaic():
     controller = uaic_tuning.default_controller(uaic_tuning.Config())
-    assert float(controller.controller.proportional_gain[0, 0]) == 250.0
+    assert float(controller.controller.proportional_gain[0, 0].detach()) == 250.0
     assert controller.controller.integral_limit.tolist() == [300.0, 100.0]

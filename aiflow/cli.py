@@ -85,6 +85,8 @@ def summary_table(metrics: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``aiflow list`` | ``aiflow run TASK [--seed N] [--trials N] [--out DIR] [--threads N] [key=value ...]``;
+    returns the exit status (0 on success, 2 for an unknown task)."""
     import tasks
 
     parser = argparse.ArgumentParser(prog="aiflow", description=__doc__)

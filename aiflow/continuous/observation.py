@@ -37,9 +37,11 @@ class JointObservation(ObservationModel):
         self.reading_dim = num_joints
 
     def forward(self, belief: torch.Tensor) -> torch.Tensor:
+        """``g(mu_x) = mu^(order)`` ``(B, n)`` from the belief ``(B, 2, n)``."""
         return belief[:, self.order]
 
     def vjp(self, belief: torch.Tensor, cotangent: torch.Tensor) -> torch.Tensor:
+        """``v^T dg/dmu_x`` ``(B, 2, n)``: the cotangent ``v`` ``(B, n)`` placed on the observed order."""
         out = torch.zeros_like(belief)
         out[:, self.order] = cotangent
         return out
@@ -111,6 +113,7 @@ class GPCameraModel(ObservationModel):
         return self._evaluate(torch.stack((position, torch.zeros_like(position)), 1))[0]
 
     def forward(self, belief: torch.Tensor) -> torch.Tensor:
+        """GP predictive mean ``g_v(mu) = k(mu, Q) alpha`` ``(B, m)`` at the belief's position ``mu`` ``(B, 2, n)``."""
         return self._evaluate(belief)[0]
 
     def jacobian(self, position: torch.Tensor, belief: torch.Tensor | None = None) -> torch.Tensor:
@@ -121,6 +124,7 @@ class GPCameraModel(ObservationModel):
         return self._evaluate(belief)[1]
 
     def vjp(self, belief: torch.Tensor, cotangent: torch.Tensor) -> torch.Tensor:
+        """``v^T dg_v/dmu_x`` ``(B, 2, n)``: ``v`` ``(B, m)`` times the GP Jacobian, on the position order only."""
         out = torch.zeros_like(belief)
         out[:, 0] = (cotangent[..., None] * self._evaluate(belief)[1]).sum(1)
         return out

@@ -56,6 +56,8 @@ class GoalPrior(nn.Module):
         self.tau = float(tau)
 
     def forward(self, belief: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """State prediction errors ``eps_x^(i) = mu^(i+1) - f^(i)(mu)``, ``f = (mu_d - mu) / tau``, ``(B, n_d, n)``
+        for the generalised belief ``(B, n_d + 1, n)`` and goal ``(B, n)``."""
         target = torch.zeros_like(belief[:, :-1])
         target[:, 0] = goal
         return belief[:, 1:] + (belief[:, :-1] - target) / self.tau
@@ -165,6 +167,7 @@ class PIDPrior(ActionPrior):
         previous_action: torch.Tensor | None = None,
         velocity_goal: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """``f* = K_p (mu_g - mu) + K_i' I_k + K_d (mu'_g - mu')`` ``(B, n)`` (``mu'_g = 0`` unless given)."""
         velocity_error = -belief[:, 1] if velocity_goal is None else velocity_goal - belief[:, 1]
         # one product [e, I, e'] [K_p, K_i', K_d]^T instead of three (fewer kernel launches on the 1 kHz path)
         errors = torch.cat((goal - belief[:, 0], self.integral, velocity_error), 1)

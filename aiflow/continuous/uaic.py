@@ -64,6 +64,8 @@ class UAIC(StateEstimator):
     def reset(
         self, position: torch.Tensor, velocity: torch.Tensor | None = None, action: torch.Tensor | None = None
     ) -> None:
+        """Start every arm at ``mu = position`` ``(B, n)``, ``mu' = velocity`` (default 0), ``mu_u = action``
+        (default 0), and clear the action priors' integrators."""
         super().reset(position, velocity)
         batch = self.belief.shape[0]
         self.action = (
@@ -125,6 +127,7 @@ class UAIC(StateEstimator):
         return grad
 
     def belief_gradient(self, readings, belief, mode=None):
+        """``dF_x/dmu_x`` ``(B, 2, n)``, plus ``d/dmu_x 1/2 P_u |mu_u - f*(mu_x)|^2`` when ``action_informs_belief``."""
         grad = super().belief_gradient(readings, belief, mode)
         if not self.action_informs_belief:
             return grad

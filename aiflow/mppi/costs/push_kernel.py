@@ -158,7 +158,7 @@ class PushTermsModel:
 _ARRAY_DESCRIPTOR = None
 
 
-def _float_array(tensor: torch.Tensor):
+def float_array(tensor: torch.Tensor):
     """Warp array descriptor of a float32 tensor (any strides), without ``wp.from_torch``'s gradient handling
     (this path is forward only); the caller keeps ``tensor`` alive while the launch runs."""
     global _ARRAY_DESCRIPTOR
@@ -212,7 +212,7 @@ def push_terms(
     if batch * samples == 0:
         return terms
     arrays = (robot_pos, object_pos, object_yaw, contact_forces)
-    ctypes = [_float_array(x) for x in arrays]
+    ctypes = [float_array(x) for x in arrays]
     if model._recorded_launch is None:
         inputs = [wp.from_torch(x.detach()) for x in arrays]
         inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
@@ -233,7 +233,7 @@ def push_terms(
     for index, value in enumerate((*ctypes, *model._goal_ctypes, model._groups_ctype)):
         launch.set_param_at_index_from_ctype(index, value)
     launch.set_param_at_index_from_ctype(8, model.period)
-    launch.set_param_at_index_from_ctype(9, _float_array(terms))
+    launch.set_param_at_index_from_ctype(9, float_array(terms))
     cuda = device.type == "cuda"
     launch.launch(wp.stream_from_torch(torch.cuda.current_stream(device)) if cuda else None)
     return terms

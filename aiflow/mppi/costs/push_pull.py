@@ -34,6 +34,7 @@ import torch
 import warp as wp
 from torch import nn
 
+from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 
 __all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "PushPullCost", "StackedPushPullCost", "push_pull_kernel"]
@@ -107,20 +108,36 @@ def push_pull_kernel(
         )
 
 
+#: one recorded launch of :func:`push_pull_kernel` per Warp device, replayed with every argument set per call
+_RECORDED: dict[str, wp.Launch] = {}
+
+
 def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt, margin, gate) -> torch.Tensor:
+    """The kernel over a rollout ``(B, K, T)``. The launch is recorded once per device and replayed with all its
+    arguments swapped in as ctypes (array descriptors of the possibly strided state views), which removes most of
+    Warp's per-launch Python cost (a dozen ``wp.from_torch`` calls) from the control-rate path."""
     wp.init()  # no-op once Warp is initialised (a cost may run before any simulator was built)
     states = rollout.states
     robot = states["robot_pos"]
     batch, samples, horizon = robot.shape[:3]
     out = torch.empty(batch, samples, horizon, dtype=torch.float32, device=robot.device)
-    arrays = [wp.from_torch(x.float()) for x in (robot, states["object_pos"], states["object_yaw"],
-                                                 rollout.contact_forces, controls)]  # fmt: skip
+    arrays = [x.float() for x in (robot, states["object_pos"], states["object_yaw"], rollout.contact_forces,
+                                  controls, weights, goal, obstacle)]  # fmt: skip
     device = str(wp.device_from_torch(robot.device))
-    wp.launch(
-        push_pull_kernel, dim=(batch, samples),
-        inputs=[*arrays, wp.from_torch(weights), wp.from_torch(goal), wp.from_torch(obstacle), dt, margin, gate],
-        outputs=[wp.from_torch(out)], device=device,
-    )  # fmt: skip
+    launch = _RECORDED.get(device)
+    if launch is None:
+        inputs = [wp.from_torch(x.detach()) for x in arrays]
+        launch = wp.launch(push_pull_kernel, dim=(batch, samples), inputs=[*inputs, dt, margin, gate],
+                           outputs=[wp.from_torch(out)], device=device, record_cmd=True)  # fmt: skip
+        _RECORDED[device] = launch
+    launch.set_dim((batch, samples))
+    for index, value in enumerate(arrays):
+        launch.set_param_at_index_from_ctype(index, float_array(value.detach()))
+    for index, value in enumerate((dt, margin, gate), start=len(arrays)):
+        launch.set_param_at_index_from_ctype(index, float(value))
+    launch.set_param_at_index_from_ctype(len(arrays) + 3, float_array(out))
+    cuda = robot.device.type == "cuda"
+    launch.launch(wp.stream_from_torch(torch.cuda.current_stream(robot.device)) if cuda else None)
     return out
 
 

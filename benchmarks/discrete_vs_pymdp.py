@@ -135,7 +135,10 @@ def pymdp_step(problem: Problem, batch: int, repeats: int):
         state["prior"], action, _ = one_step(state["prior"])
         action.block_until_ready()
 
-    return _timeit(step, repeats), first, np.asarray(agent.policies)
+    # pymdp 1.0.4 wraps the plans in a Policies object whose item access rebuilds the whole array per item
+    # (np.asarray over it ran for minutes); take the array itself where it has one
+    policies = getattr(agent.policies, "policy_arr", agent.policies)
+    return _timeit(step, repeats), first, np.asarray(policies)
 
 
 def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, np.ndarray]:
@@ -143,9 +146,9 @@ def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[
 
     model = from_pymdp(problem.A, problem.B, problem.C, problem.D, A_dependencies=problem.A_dependencies,
                        B_dependencies=problem.B_dependencies, policy_len=problem.policy_len, policies=policies)
-    observation = model.observation_from_indices(torch.tensor([problem.observation] * batch))
-    initial = model.initial_state.expand(batch, -1, -1).contiguous()
-    with torch.inference_mode():
+    with torch.inference_mode():  # every input an inference tensor, as the steps' outputs (one compiled graph)
+        observation = model.observation_from_indices(torch.tensor([problem.observation] * batch))
+        initial = model.initial_state.expand(batch, -1, -1).contiguous()
         first = model(observation, initial)["plan_posterior"].numpy()
     state = {"prior": initial}
 

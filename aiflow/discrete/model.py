@@ -86,6 +86,10 @@ def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[li
     return lists
 
 
+#: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
+LEAN_RECOMPILE_LIMIT = 64
+
+
 class CategoricalModel(nn.Module):
     """POMDP generative model ``(A, B, C, D, E)`` with batched inference, expected free energy and plan selection.
 
@@ -904,26 +908,27 @@ class CategoricalModel(nn.Module):
         joint = torch.softmax(log_joint, dim=-1).reshape(batch, *self.state_sizes)
         marginals = [joint.sum(dim=[1 + i for i in range(F) if i != f]) for f in range(F)]
         posterior = self._pad_marginals(marginals)
-        # the product of the marginals, rolled out along every plan factor by factor
-        state = marginals[0]
-        for f in range(1, F):
-            state = (state.unsqueeze(-1) * marginals[f].reshape(batch, *[1] * f, -1))
-        state = state.unsqueeze(1).expand(batch, self.num_plans, *self.state_sizes)
+        # Along a plan the predicted state stays the product of its factor marginals (the transitions act factor by
+        # factor), so each factor's marginal is rolled out alone, plan-major (P, B, m_f): one batched product per
+        # factor and step, and only the outcome prediction forms the joint (P, B, S).
         log_c = self.log_preference  # (G, R)
+        plans = self.plans.shape[0]
+        rolled = [m.unsqueeze(0).expand(plans, batch, m.shape[-1]) for m in marginals]
         total = 0.0
         for tau in range(self.plans.shape[1]):
             for f in range(F):
                 matrices = self.factor_transition(f)[self.plans[:, tau, f]]  # (P, m', m)
-                state = torch.movedim(
-                    torch.einsum("pij,bp...j->bp...i", matrices, torch.movedim(state, 2 + f, -1)), -1, 2 + f
-                )
-            flat = state.reshape(batch, self.num_plans, -1)  # (B, P, S)
-            o = torch.einsum("grs,bps->bpgr", A, flat)
+                rolled[f] = torch.bmm(rolled[f], matrices.transpose(1, 2))
+            flat = rolled[0]
+            for f in range(1, F):
+                flat = (flat.unsqueeze(-1) * rolled[f].unsqueeze(-2)).reshape(plans, batch, -1)
+            o = (flat.reshape(plans * batch, -1) @ A.reshape(-1, A.shape[-1]).T).reshape(plans, batch, *A.shape[:2])
             risk = (o * (log_stable(o) - log_c)).sum(dim=(-2, -1))
             value = risk + flat @ entropy
             if self.novelty:
-                value = value - (o * torch.einsum("grs,bps->bpgr", W, flat)).sum(dim=(-2, -1))
-            total = total + value
+                predicted = (flat.reshape(plans * batch, -1) @ W.reshape(-1, W.shape[-1]).T).reshape(o.shape)
+                value = value - (o * predicted).sum(dim=(-2, -1))
+            total = total + value.T  # (B, P)
         q_pi = plan_posterior(total, torch.zeros_like(total), torch.log_softmax(self.log_habits, -1),
                               self.log_policy_precision.exp())
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
@@ -947,10 +952,21 @@ class CategoricalModel(nn.Module):
         step costs is then the work, not the count of small tensor operations. Shapes as in :meth:`forward`
         (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per batch size
         compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.
+
+        torch.compile keeps one compiled graph per model, batch size and kind of input tensor (inference or not)
+        for the one code object of this method, and stops at ``torch._dynamo.config.recompile_limit`` (8) graphs
+        in all; a process with several models (e.g. a benchmark over models and batch sizes) passes it quickly.
+        The returned step raises that limit to :data:`LEAN_RECOMPILE_LIMIT` for its own calls only.
         """
         if not compile:
             return self._lean_forward
-        return torch.compile(self._lean_forward, fullgraph=True, dynamic=False)
+        compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False)
+
+        def step(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            with torch._dynamo.config.patch(recompile_limit=LEAN_RECOMPILE_LIMIT):
+                return compiled(observation, prior)
+
+        return step
 
 
 class ActiveInferenceAgent(nn.Module):

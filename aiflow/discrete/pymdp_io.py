@@ -82,7 +82,7 @@ def from_pymdp(
             A_dependencies = [list(range(a.ndim - 1)) for a in likelihoods]
     preferences = None if C is None else _arrays(C, "C", allow_none=True)
     initial = None if D is None else _arrays(D, "D")
-    plans = None if policies is None else torch.as_tensor(np.asarray(policies), dtype=torch.long)
+    plans = None if policies is None else torch.tensor(np.array(policies), dtype=torch.long)  # a copy: may be read-only
     habits = None if E is None else torch.as_tensor(np.asarray(E, dtype=np.float64))
     return CategoricalModel(
         likelihoods, transitions, preferences, initial, plans=plans, policy_len=policy_len, habits=habits,

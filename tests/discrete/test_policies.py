@@ -95,3 +95,20 @@ def test_compiled_lean_step_equals_forward():
     assert torch.equal(action, reference["action"])
     torch.testing.assert_close(q_pi, reference["plan_posterior"], atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(prior_next, reference["prior_next"], atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_lean_steps_of_several_models_pass_torch_recompile_limit(monkeypatch):
+    # torch.compile keeps one graph per input shape for the one code object of lean_step, over all models; with
+    # the global limit at 1 the second batch size would be a hard failure (fullgraph=True) unless lean_step raises
+    # the limit for its own calls
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+    with torch.inference_mode():
+        for batch in (1, 2, 3):
+            model = random_model(batch, policy_len=1)
+            observation = random_observation(model, batch, batch)
+            prior = model.initial_state.expand(batch, -1, -1).contiguous()
+            action, _, _, q_pi = model.lean_step()(observation, prior)
+            reference = model(observation, prior)
+            assert torch.equal(action, reference["action"])
+            torch.testing.assert_close(q_pi, reference["plan_posterior"], atol=1e-6, rtol=1e-5)

@@ -37,7 +37,7 @@ from .dirichlet import (
     update_transition_concentration,
 )
 from .expected_free_energy import expected_free_energy
-from .inference import free_energy, log_likelihood
+from .inference import log_likelihood
 from .maths import log_stable, masked_softmax
 from .planning import (
     bayesian_model_average,
@@ -803,11 +803,14 @@ class CategoricalModel(nn.Module):
         states, matrices, G = self._plan_expected_free_energy(posterior, preferences)  # (B, F, U, T, M), (B, P)
         batch, _, num_sequences, steps, _ = states.shape
 
-        # free energy of each factor's sequence; a missing observation contributes ln(e^-16) per modality and state
+        # Free energy of each factor's sequence, F = sum_tau s_tau^T [ln s_tau - ln(B s_{tau-1}) - ln(A^T o_tau)]
+        # (:func:`free_energy`). Along a sequence s_tau = B_{u_tau} s_{tau-1} exactly (predict_sequences), so
+        # the transition terms vanish and a missing future observation contributes -ln(e^-16) per modality:
+        # F_f(u) = s_0^T [ln s_0 - ln D - ln A^T o_0] - ln(e^-16) n_f sum_{tau >= 1} 1^T s_tau, computed without
+        # the O(U L M^2) plan-specific predictions (which dominated large state spaces).
         missing = log_stable(torch.zeros((), dtype=ll_now.dtype)) * self.modality_to_factor.sum(0)  # (F,)
-        future = missing[None, :, None, None].expand(batch, -1, steps - 1, ll_now.shape[-1])
-        ll_window = torch.cat([ll_now.unsqueeze(2), future], dim=2).unsqueeze(2)  # (B, F, 1, T, M)
-        F_sequence = free_energy(states, log_prior.unsqueeze(2), ll_window, matrices)  # (B, F, U)
+        now = (posterior * (log_stable(posterior) - log_prior - ll_now)).sum(-1)  # (B, F)
+        F_sequence = now.unsqueeze(-1) - states[:, :, :, 1:].sum(dim=(-2, -1)) * missing[:, None]  # (B, F, U)
         F = F_sequence.reshape(batch, -1) @ self.factor_incidence
         return {"posterior": posterior, "sequence_states": states, "expected_free_energy": G, "free_energy": F}
 

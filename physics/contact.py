@@ -412,7 +412,7 @@ def box_vs_box(
     static box's axis is preferred unless the moving box's overlap is clearly smaller, 0.95 x - 0.5 mm, so the
     normal does not flicker between parallel faces), and :func:`box_manifold` gives up to two contact points
     sharing that normal. An exact test of the moving box's bounding circle against the static box first skips
-    boxes far apart (long walls pass the :func:`may_touch` broad phase).
+    boxes far apart (long walls pass the ``may_touch`` broad phase).
     """
     wrench = wp.vec3(0.0, 0.0, 0.0)
     magnitude = float(0.0)  # noqa: UP018 (a Warp dynamic variable, not a constant)
@@ -447,7 +447,7 @@ def box_vs_box(
 
 def box_table(boxes: torch.Tensor) -> torch.Tensor:
     """``(N_b, 5)`` rows ``[x, y, yaw, h_x, h_y]`` -> ``(N_b, 7)`` rows ``[x, y, cos, sin, h_x, h_y, R]`` with
-    ``R = ||(h_x, h_y)||`` the bounding-circle radius (used by :func:`may_touch` to skip far boxes)."""
+    ``R = ||(h_x, h_y)||`` the bounding-circle radius (used by ``may_touch`` to skip far boxes)."""
     yaw = boxes[:, 2:3]
     bound = torch.linalg.vector_norm(boxes[:, 3:5], dim=1, keepdim=True)
     return torch.cat([boxes[:, :2], torch.cos(yaw), torch.sin(yaw), boxes[:, 3:5], bound], dim=1).contiguous()

@@ -73,7 +73,7 @@ def step_response_metrics(
     time: torch.Tensor, position: torch.Tensor, goal: torch.Tensor, start_time: torch.Tensor, band: float = 0.02
 ) -> dict[str, torch.Tensor]:
     """Per-arm step metrics after ``start_time`` ``(B,)``: trajectories ``position`` ``(T, B, n)`` towards
-    ``goal`` ``(B, n)``. ``e_ss`` (|error| averaged over the last 5 % of the run), ``t_s`` (time after start until
+    ``goal`` ``(B, n)``. ``e_ss`` (``|error|`` averaged over the last 5 % of the run), ``t_s`` (time after start until
     the error stays within ``band`` of the step size), ``os`` [%] (max excursion beyond the goal, relative to the step
     size). Returns tensors ``(B, n)``."""
     after = time[:, None] >= start_time[None, :]  # (T, B)

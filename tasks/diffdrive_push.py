@@ -3,7 +3,7 @@
 Same scene, cost terms, success rule and metrics as ``omni-push`` (:mod:`tasks._push`), with the Warp
 :class:`~physics.diffdrive.DiffDrivePush` (inputs ``(v, omega)``, no sideways motion) as the model and real world.
 Thesis tuning w_t 0.1, w_Op 2, w_Or 3, w_a 0.6, w_c 100, T 12, K 400; the goal term is strengthened as for the
-omni base (see :data:`WEIGHTS`).
+omni base (see ``WEIGHTS``).
 
 Metrics for the case ``box_A``: ``success_rate``, ``time_s``, ``final_pos_error``, ``final_ori_error``,
 ``contact_rate``.

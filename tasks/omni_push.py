@@ -203,7 +203,7 @@ def run_with_parameters(
     max_time_s: float = 12.0,
     seed: int = 0,
 ) -> dict:
-    """Run ``episodes`` episodes for each of the C parameter rows ``theta (C, 7)`` (columns :data:`TUNED`: the
+    """Run ``episodes`` episodes for each of the C parameter rows ``theta (C, 7)`` (columns ``TUNED``: the
     five push weights, a noise scale times ``Config.noise_sigma``, the eta fraction f with eta bounds
     ``[f K, 2 f K]``) as **one** batch of ``C * episodes`` MPPI problems (``C * episodes * K`` planner worlds per
     rollout call). Returns the per-episode result of :func:`tasks._push.run_episodes` (candidate-major order).

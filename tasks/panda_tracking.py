@@ -57,7 +57,7 @@ class Config:
     amplitude: tuple[float, float] = (0.1, 0.25)
     centre_spread: float = 0.1
     transient: float = 1.0
-    #: interaction: set points around the ready pose, |push| range [rad], timing [s]
+    #: interaction: set points around the ready pose, ``|push|`` range [rad], timing [s]
     set_point_spread: float = 0.2
     push: tuple[float, float] = (0.15, 0.3)
     push_start: float = 0.5

@@ -40,12 +40,15 @@ class UAIC(StateEstimator):
     With the default f* (``PIDPrior`` with the authors' gains), ``q = mu = (-pi/2, 0)`` and goal ``(-0.2, 0.3)``, the
     first command is ``u = (342.7676, 75.015)``.
 
-    Parameters (beyond :class:`StateEstimator`)
+    Parameters
     ----------
-    controller : the f* prior (default :class:`PIDPrior`). action_priors : extra :class:`ActionPrior` factors
-    (feed-forward, control cost, smoothing). action_step : see above. torque_limit : scalar or ``(n,)``.
+    controller : the f* prior (default :class:`PIDPrior`).
+    action_priors : extra :class:`ActionPrior` factors (feed-forward, control cost, smoothing).
+    action_step : see above.
+    torque_limit : scalar or ``(n,)``.
     action_informs_belief : if True the f* factor also enters the belief gradient (off by default: it would pull
-    the belief towards configurations that explain the current action).
+        the belief towards configurations that explain the current action).
+    **estimator_options : the parameters of :class:`StateEstimator`.
     """
 
     def __init__(

@@ -644,7 +644,7 @@ class CategoricalModel(nn.Module):
 
         With the plan's future unobserved this is the exact marginal of the whole window (see
         :func:`aiflow.discrete.inference.infer_states`), so it is shared by all plans. With dependency lists see
-        :meth:`_joint_posterior`.
+        ``_joint_posterior``.
         """
         observation = self.check_observation(observation)
         prior = self.check_belief(prior, "prior", observation.shape[0])
@@ -891,7 +891,7 @@ class CategoricalModel(nn.Module):
 
     def _lean_joint(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The step of :meth:`forward` over the joint state space (dependency lists, self-dependent transitions):
-        the posterior as in :meth:`_joint_posterior`, plans rolled out from the product of its marginals through
+        the posterior as in ``_joint_posterior``, plans rolled out from the product of its marginals through
         ``B_1[u_1] ⊗ .. ⊗ B_F[u_F]``, and G from all modalities at once; a few large operations."""
         batch, F = observation.shape[0], self.num_factors
         A, entropy, W = self._joint_tables()  # (G, R, S), (S,), (G, R, S)

@@ -297,7 +297,7 @@ class M3P2I(MPPI):
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """One M3P2I iteration from the observed ``state`` (``(n,)`` / ``(E, n)`` or a TensorDict of batch ``()`` /
         ``(E,)``) and the applied input ``U_0``: ``(m,)`` if E = 1 else ``(E, m)``. Per-mode means and the
-        blended plan are back-shifted; :attr:`info` holds per-mode ``eta``, ``beta`` ``(N E,)`` and the global
+        blended plan are back-shifted; ``info`` holds per-mode ``eta``, ``beta`` ``(N E,)`` and the global
         ``global_beta``, ``global_eta``, ``mode_share`` ``(E, N)``."""
         state = self._check_state(self._stack_state(state))
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples

@@ -436,7 +436,7 @@ class NewtonWorlds(Simulator):
         return TensorDict(entries, batch_size=batch)
 
     def reset(self, state: TensorDict) -> None:
-        """Set every world to ``state`` (batch ``()`` or ``(K,)``; keys of :attr:`state_spec`, extra keys such as
+        """Set every world to ``state`` (batch ``()`` or ``(K,)``; keys of ``state_spec``, extra keys such as
         ``ee_pos`` ignored)."""
         entries = self.state_spec.validate(state, self.num_worlds)
         for name, value in entries.items():

@@ -29,7 +29,7 @@ class GoalTerm(CostTerm):
 
     The goal is set the same way on every such term: at construction or by :meth:`set_goal` (or by assigning
     :attr:`goal`), as ``goal_shape`` (shared by all problems) or ``(B, *goal_shape)`` (one row per problem). Each
-    change increments :attr:`goal_version`, so a module that caches something derived from the goal (the fused
+    change increments ``goal_version``, so a module that caches something derived from the goal (the fused
     push kernel) sees every update; in-place edits of :attr:`goal` are seen by modules that read it as a view.
     """
 

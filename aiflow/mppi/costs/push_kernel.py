@@ -2,7 +2,7 @@
 
 For each problem b, sample k and step t of a rollout (positions ``p_R``, ``p_O``, object yaw ``psi_O``,
 contact forces ``F`` ``(C,)`` per step) and the goal of problem b (``p_G``, ``psi_G``; an alignment goal
-``p_A``, the same point in the push cost) the kernel writes ``phi[b, k, t]`` ``(5,)``:
+``p_A``, the same point in the push cost) the kernel writes ``phi[b, k, t]`` ``(5,)``::
 
     phi_0 = ||p_R - p_O||                                       robot to object
     phi_1 = ||p_G - p_O||                                       object to goal

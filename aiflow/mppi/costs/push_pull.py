@@ -2,7 +2,7 @@
 
 With robot, object and goal positions ``p_R``, ``p_O``, ``p_G``, the object yaw ``psi_O``, the goal yaw
 ``psi_G``, the commanded planar velocity ``u = (v_x, v_y)`` and ``cos theta = (p_R - p_O).(p_G - p_O) /
-(||p_R - p_O|| ||p_G - p_O||)``, one step costs
+(||p_R - p_O|| ||p_G - p_O||)``, one step costs::
 
     C = w_ro ||p_R - p_O|| + w_og ||p_G - p_O|| + w_ori phi(psi_O, psi_G)              distances, orientation
         + w_push h(cos theta + m) + w_pull h(m - cos theta)                              alignment
@@ -138,8 +138,8 @@ class PushPullCost(nn.Module):
     Parameters
     ----------
     goal : ``(x, y, yaw)`` of the object's goal.
-    weights : ``{term: weight}`` over :data:`TERMS` (missing terms weigh 0 and are not computed), e.g.
-        :data:`PUSH_WEIGHTS` or :data:`PULL_WEIGHTS`.
+    weights : ``{term: weight}`` over ``TERMS`` (missing terms weigh 0 and are not computed), e.g.
+        ``PUSH_WEIGHTS`` or ``PULL_WEIGHTS``.
     dt : control period of the rollout (s), for the obstacle prediction.
     """
 

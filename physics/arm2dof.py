@@ -75,7 +75,9 @@ class TwoLinkArm(Simulator):
 
     Parameters
     ----------
-    num_worlds : B. dt : control period [s]. substeps : plant steps per control period.
+    num_worlds : B.
+    dt : control period [s].
+    substeps : plant steps per control period.
     model : :class:`ArmModel` (authors' parameters by default).
     """
 

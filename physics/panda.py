@@ -114,7 +114,9 @@ class PandaArm(Simulator):
 
     Parameters
     ----------
-    num_worlds : B. model : :class:`PandaModel`. device : Warp device (``"cpu"``, ``"cuda:0"``).
+    num_worlds : B.
+    model : :class:`PandaModel`.
+    device : Warp device (``"cpu"``, ``"cuda:0"``).
     generator : torch generator for the sensor noise.
 
     Attributes

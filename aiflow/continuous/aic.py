@@ -49,8 +49,11 @@ class AIC(nn.Module):
 
     Parameters
     ----------
-    num_joints : n. order : n_d (beliefs up to ``mu^(n_d)``; 2 by default).
-    dt : control period [s]. belief_rate : k_mu. action_rate : k_a, a scalar or one rate per joint ``(n,)``.
+    num_joints : n.
+    order : n_d (beliefs up to ``mu^(n_d)``; 2 by default).
+    dt : control period [s].
+    belief_rate : k_mu.
+    action_rate : k_a, a scalar or one rate per joint ``(n,)``.
     sensor_precision : scalar, ``(n,)`` or ``(2, n)`` precisions of ``y_q`` (row 0) and ``y_qd`` (row 1).
     state_precision : scalar, ``(n,)`` or ``(n_d, n)`` precisions of the state-prior errors.
     state_prior : module ``(belief (B, n_d+1, n), goal (B, n)) -> eps_x (B, n_d, n)``; default GoalPrior(tau).

@@ -50,7 +50,8 @@ class StateEstimator(nn.Module):
     sensor_precision : name -> precision (scalar or ``(m_s,)``); default 1 for every sensor.
     state_precision : scalar, ``(n,)`` or ``(2, n)`` precision ``P_x`` of the prediction.
     prediction : module ``(belief (B, 2, n), action (B, n), readings) -> x_hat (B, 2, n)``; default EulerPrediction(dt).
-    belief_rate : k_mu. iterations : inner gradient steps per control period.
+    belief_rate : k_mu.
+    iterations : inner gradient steps per control period.
     belief_step : ``"gradient"`` (``mu_x -= dt k_mu dF/dmu_x``) or ``"newton"`` (the same gradient divided by the
         diagonal Gauss-Newton curvature ``P_x + sum_s diag(J_s^T P_s J_s)``, with step ``k_mu dt`` capped at 1;
         it is the exact minimiser for identity sensors and makes the step independent of the precision scale).

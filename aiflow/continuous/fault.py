@@ -149,8 +149,10 @@ class FaultMonitor(nn.Module):
     controller : the u-AIC (any :class:`StateEstimator` with the sensors named below).
     proprioceptive, visual : the isolation estimators (their own free energies; not used for control).
     proprioceptive_sensors, visual_sensors : sensor names of each group.
-    alpha : tolerated false-alarm probability. residual_filter : ``beta`` of the residual low-pass (1 = none).
-    confirm_steps : alarm steps before isolation. recover : apply ``P_fs = 0`` to the isolated sensor.
+    alpha : tolerated false-alarm probability.
+    residual_filter : ``beta`` of the residual low-pass (1 = none).
+    confirm_steps : alarm steps before isolation.
+    recover : apply ``P_fs = 0`` to the isolated sensor.
     """
 
     def __init__(

@@ -166,7 +166,8 @@ class CameraGPRegression(nn.Module):
 
     Parameters
     ----------
-    positions : ``(N, n)`` joint configurations ``q_i``; readings : ``(N, m)`` camera readings ``y_v,i``.
+    positions : ``(N, n)`` joint configurations ``q_i``
+    readings : ``(N, m)`` camera readings ``y_v,i``.
     Initialisation: ``m_c`` = mean of ``y_c``, ``s_c^2`` = variance of ``y_c``, gpytorch defaults otherwise.
     """
 
@@ -261,7 +262,8 @@ def fit_gp_camera(
 
     Parameters
     ----------
-    positions : ``(N, n)`` joint configurations ``q_i``; readings : ``(N, m)`` camera readings ``y_v,i``.
+    positions : ``(N, n)`` joint configurations ``q_i``
+    readings : ``(N, m)`` camera readings ``y_v,i``.
     """
     if not isinstance(iterations, int) or iterations < 0:
         raise ValueError(f"iterations: expected a non-negative int, got {iterations!r}")

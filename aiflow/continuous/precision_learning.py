@@ -30,7 +30,8 @@ class OnlineVarianceLearner:
 
     Parameters
     ----------
-    controller : the AIC or u-AIC. sensors : names of the learned sensors (AIC: ``'q'``, ``'qd'``).
+    controller : the AIC or u-AIC.
+    sensors : names of the learned sensors (AIC: ``'q'``, ``'qd'``).
     rate : constant learning rate in (0, 1], or None for the running mean ``1 / k``.
     minimum_variance : floor that keeps the precision finite if an error is exactly zero.
     """

@@ -65,7 +65,8 @@ def update_transition_concentration(
     Parameters
     ----------
     concentration : ``(n, m, *m_deps)`` Dirichlet parameters of ``B_f`` (control first).
-    action : ``(B,)`` long, the control each agent took. next_marginal : ``(B, m)`` posterior after the step.
+    action : ``(B,)`` long, the control each agent took.
+    next_marginal : ``(B, m)`` posterior after the step.
     previous_marginals : posterior marginals ``(B, m_d)`` of the transition's factors before the step.
 
     Returns

@@ -39,7 +39,9 @@ def expected_free_energy(
 
     Parameters
     ----------
-    likelihood : ``(..., r, m)``; states : ``(..., m)``; log_preference : ``(..., r)`` ``ln(C + e^-16)``.
+    likelihood : ``(..., r, m)``
+    states : ``(..., m)``
+    log_preference : ``(..., r)`` ``ln(C + e^-16)``.
     has_preference : bool or bool tensor broadcastable to ``(...,)``. False means *no* preference: ``ln C`` is
         flat, the risk reduces to ``-H[o]`` and ``G = -(H[o] - E_s H[A])`` is minus the epistemic value (the
         information the outcome carries about the state), which is kept.

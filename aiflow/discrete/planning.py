@@ -82,8 +82,10 @@ def plan_posterior(
 
     Parameters
     ----------
-    expected_free_energy, free_energy : ``(..., P)``; log_habits : ``(P,)`` or ``(..., P)`` ``ln E``;
-    precision : policy precision gamma (1 in the research); plan_mask : ``(..., P)`` bool, False excludes a plan.
+    expected_free_energy, free_energy : ``(..., P)``
+    log_habits : ``(P,)`` or ``(..., P)`` ``ln E``;
+    precision : policy precision gamma (1 in the research)
+    plan_mask : ``(..., P)`` bool, False excludes a plan.
 
     Returns
     -------

@@ -105,7 +105,9 @@ def infer_policies(
     transition_dependencies : factors of each factor's transition (default ``[[0], [1], ...]``).
     has_preference : per modality; False reads a flat ``ln C`` (no preference): the risk reduces to ``-H[o_g]``, so
         the epistemic value ``H[o_g] - E_q H[A_g]`` is kept.
-    log_habits : ``(P,)`` ``ln E`` (default uniform); precision : gamma; plan_mask : ``(B, P)`` bool.
+    log_habits : ``(P,)`` ``ln E`` (default uniform)
+    precision : gamma
+    plan_mask : ``(B, P)`` bool.
     plan_states : the output of :func:`predict_plan_states`, if already computed.
     likelihood_novelty : G tensors ``W_g`` shaped like ``A_g`` (:func:`aiflow.discrete.dirichlet.novelty_weights`);
         adds ``-o_g^T W_g q(s_deps)`` (the expected information gain about ``A_g``) to ``G``.

@@ -64,8 +64,11 @@ def from_pymdp(
 
     Parameters
     ----------
-    A : G arrays ``(r_g, *m_deps(g))``. B : F arrays ``(m_f, *m_deps(f), n_f)`` (pymdp's layout).
-    C : G log-preference vectors ``(r_g,)`` (``None`` = none). D : F priors ``(m_f,)``. E : ``(P,)`` habits.
+    A : G arrays ``(r_g, *m_deps(g))``.
+    B : F arrays ``(m_f, *m_deps(f), n_f)`` (pymdp's layout).
+    C : G log-preference vectors ``(r_g,)`` (``None`` = none).
+    D : F priors ``(m_f,)``.
+    E : ``(P,)`` habits.
     A_dependencies, B_dependencies : pymdp v1 dependency lists; default each modality g on factor g when G == F
         (as pymdp), or on all factors otherwise; each factor on itself.
     policy_len, policies : the plans (pymdp's ``(P, L, F)`` array, or all of length ``policy_len``).

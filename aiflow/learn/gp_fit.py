@@ -57,7 +57,9 @@ class GPCameraFit(L.LightningModule):
 
     Parameters
     ----------
-    positions : ``(N, n)`` joint configurations; readings : ``(N, m)`` camera readings. learning_rate : Adam step.
+    positions : ``(N, n)`` joint configurations
+    readings : ``(N, m)`` camera readings.
+    learning_rate : Adam step.
     """
 
     def __init__(self, positions: torch.Tensor, readings: torch.Tensor, learning_rate: float = 0.1) -> None:

@@ -243,10 +243,12 @@ class UAICTuner(L.LightningModule):
         Its own torque clamp must be off (the actuator saturation ``torque_limit`` replaces it).
     duration : episode length [s]; ``T = round(duration / dt)`` control steps at the controller's ``dt``.
     torque_limit : actuator saturation ``u_max`` [N m], scalar or ``(n,)``; None = no saturation.
-    overshoot_weight : lambda. learning_rate : Adam step on the logs.
+    overshoot_weight : lambda.
+    learning_rate : Adam step on the logs.
     tune_gains / tune_precisions : which groups are tuned (the others are frozen).
     noise_position / noise_velocity : sensor noise standard deviations (the authors' simulation: 1e-3).
-    arm_model : plant parameters (authors' by default); the controller never sees them. seed : training noise.
+    arm_model : plant parameters (authors' by default); the controller never sees them.
+    seed : training noise.
     """
 
     def __init__(

@@ -181,7 +181,33 @@ def index_fields_once(app, what, name, obj, options, lines):
             lines.insert(index + 1, f"{match.group(1)}   :no-index:")
 
 
+_FIELD_SECTIONS = ("Parameters", "Other Parameters", "Attributes", "Keyword Arguments")
+_FIELD = re.compile(r"^(\s*)(\*{0,2}[A-Za-z_]\w*(?:(?:, | / )\*{0,2}[A-Za-z_]\w*)*) : (.+)$")
+_TYPE = re.compile(r"^[A-Za-z_][\w.]*(\[[^\]]*\])?((\s*\|\s*|\s+or\s+)[A-Za-z_][\w.]*(\[[^\]]*\])?)*(, optional)?$")
+
+
+def descriptions_after_colons(app, what, name, obj, options, lines):
+    """This code base writes numpy fields as ``name : what it is`` (a shape, a sentence) more often than
+    ``name : type``: napoleon would print the whole first line as the type, so a field whose text after the colon is
+    not a plain type name becomes ``name`` with that text as its description (the docstring itself is unchanged)."""
+    section, base, index = None, "", 0
+    while index < len(lines):
+        line = lines[index]
+        following = lines[index + 1].strip() if index + 1 < len(lines) else ""
+        if following and set(following) == {"-"}:
+            section, base = line.strip(), line[: len(line) - len(line.lstrip())]
+        else:
+            match = _FIELD.match(line)
+            if (section in _FIELD_SECTIONS and match and match.group(1) == base
+                    and not _TYPE.match(match.group(3).strip())):
+                indent = match.group(1)
+                lines[index:index + 1] = [f"{indent}{match.group(2)}", f"{indent}    {match.group(3)}"]
+                index += 1
+        index += 1
+
+
 def setup(app):
+    app.connect("autodoc-process-docstring", descriptions_after_colons, priority=450)
     app.connect("autodoc-process-docstring", index_fields_once, priority=600)
     app.connect("autodoc-skip-member", skip_named_tuple_fields)
     app.connect("missing-reference", resolve_short_names)

@@ -1,4 +1,4 @@
-# Two commands for a fresh machine: `make demo` (main job) and `make test` (the test suite).
+# Two commands for a fresh machine: `make demo` (main job) and `make test` (the test suite); `make docs` builds the site.
 # Each creates .venv if missing, installs torch 2.13.0 (CPU) first and then the project with its extras.
 PYTHON ?= python3
 VENV := .venv
@@ -7,13 +7,13 @@ STAMP := $(VENV)/.aiflow-installed
 export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test bench lint install
+.PHONY: demo test bench lint install docs
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,bench]'
+	$(PY) -m pip install -q -e '.[dev,bench,docs]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -32,6 +32,11 @@ bench: $(STAMP)
 		PYTHONPATH=. $(PY) benchmarks/$$script.py || exit 1; done
 	PYTHONPATH=. $(PY) benchmarks/mppi_vs_pytorch_mppi.py --quick
 	PYTHONPATH=. $(PY) benchmarks/mujoco_anchor.py --quick
+
+# the documentation site, notebooks executed, warnings as errors: open docs/_build/html/index.html
+docs: $(STAMP)
+	AIFLOW_DOCS_EXECUTE=force $(PY) -m sphinx -W --keep-going -E -b html docs docs/_build/html
+	@echo "site: docs/_build/html/index.html"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -18,7 +18,7 @@ os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
 
 project = "aiflow"
 author = "The aiflow developers"
-copyright = "2026, The aiflow developers"  # noqa: A001
+copyright = "2026, The aiflow developers"
 release = version = "0.1.0"
 
 extensions = [

@@ -125,56 +125,91 @@ def make_controller(
     )
 
 
+class PushEpisodes:
+    """The closed loop of :func:`run_episodes` one control step at a time, so that a caller (the live view of
+    ``aiflow view``) can drive it, pause it and look at the controller between steps.
+
+    ``step()`` applies one MPPI command to the B real worlds and updates the per-episode bookkeeping; it returns
+    False (and does nothing) once every episode is done or the time is up. ``state`` is the real worlds' state
+    ``(B,)`` after the last step, ``steps`` the number of steps taken; ``result()`` is :func:`run_episodes`'s
+    return value for the steps taken so far.
+    """
+
+    def __init__(self, case: PushCase, controller: MPPI, real, start: TensorDict, max_time_s: float):
+        self.case, self.controller, self.real, self.max_time_s = case, controller, real, max_time_s
+        self.batch, self.dt = start.batch_size[0], real.dt
+        real.reset(start if self.batch > 1 else start[0])
+        self.max_steps = int(round(max_time_s / self.dt))
+        batch = self.batch
+        self.done = torch.zeros(batch, dtype=torch.bool)
+        self.success = torch.zeros(batch, dtype=torch.bool)
+        self.contact = torch.zeros(batch, dtype=torch.bool)
+        self.time_s = torch.full((batch,), max_time_s)
+        self.pos_error, self.ori_error = pose_errors(start, case)
+        self.trajectory = [_pose_row(start[0])]
+        self.state = start
+        self.steps = 0
+
+    @property
+    def finished(self) -> bool:
+        """Whether every episode is done or the time limit is reached."""
+        return self.steps >= self.max_steps or bool(self.done.all())
+
+    def step(self) -> bool:
+        """One control step of all B episodes; False (nothing done) once :attr:`finished`."""
+        if self.finished:
+            return False
+        case, batch, done = self.case, self.batch, self.done
+        action = self.controller.command(self.real.state).reshape(batch, -1)
+        new_state, forces = self.real.step(action if batch > 1 else action[0])
+        new_state, forces = new_state.reshape(batch), forces.reshape(batch, -1)
+        touching = (forces[:, list(case.contact_groups)] > CONTACT_THRESHOLD).any(-1)
+        self.contact |= touching & ~done
+        position, orientation = pose_errors(new_state, case)
+        reached = (position < POSITION_TOLERANCE) & (
+            (orientation < ORIENTATION_TOLERANCE) if case.orientation_matters else torch.ones_like(done)
+        )
+        running = ~done
+        self.pos_error = torch.where(running, position, self.pos_error)
+        self.ori_error = torch.where(running, orientation, self.ori_error)
+        newly = reached & running
+        self.time_s = torch.where(newly, torch.full_like(self.time_s, (self.steps + 1) * self.dt), self.time_s)
+        self.success |= newly & ~self.contact
+        done |= newly
+        if not bool(done[0]):
+            self.trajectory.append(_pose_row(new_state[0]))
+        self.state = new_state
+        self.steps += 1
+        return True
+
+    def result(self) -> dict:
+        """The per-episode result of :func:`run_episodes` for the steps taken so far."""
+        history = self.controller.history
+        return {
+            "success": self.success,
+            "time_s": self.time_s,
+            "final_pos_error": self.pos_error,
+            "final_ori_error": self.ori_error,
+            "contact": self.contact,
+            "trajectory": np.stack(self.trajectory),
+            "eta": np.array([h["eta"][0].item() for h in history]),
+            "beta": np.array([h["beta"][0].item() for h in history]),
+        }
+
+
 def run_episodes(case: PushCase, controller: MPPI, real, start: TensorDict, max_time_s: float) -> dict:
-    """Close the loop for all B episodes at once until each succeeds or the time runs out.
+    """Close the loop for all B episodes at once until each succeeds or the time runs out (:class:`PushEpisodes`
+    stepped to the end).
 
     Returns per-episode tensors ``(B,)``: ``success``, ``time_s`` (time of success, or the limit),
     ``final_pos_error``, ``final_ori_error`` (at success, or at the end), ``contact`` (counted obstacle contact
     before the end of the episode), and the trajectory of episode 0 (``robot`` / ``object`` ``(N, 3)``) with the
     per-step eta and beta of its controller.
     """
-    batch, dt = start.batch_size[0], real.dt
-    real.reset(start if batch > 1 else start[0])
-    steps = int(round(max_time_s / dt))
-    done = torch.zeros(batch, dtype=torch.bool)
-    success = torch.zeros(batch, dtype=torch.bool)
-    contact = torch.zeros(batch, dtype=torch.bool)
-    time_s = torch.full((batch,), max_time_s)
-    pos_error, ori_error = pose_errors(start, case)
-    trajectory = [_pose_row(start[0])]
-    for step in range(steps):
-        state = real.state
-        action = controller.command(state).reshape(batch, -1)
-        new_state, forces = real.step(action if batch > 1 else action[0])
-        new_state, forces = new_state.reshape(batch), forces.reshape(batch, -1)
-        touching = (forces[:, list(case.contact_groups)] > CONTACT_THRESHOLD).any(-1)
-        contact |= touching & ~done
-        position, orientation = pose_errors(new_state, case)
-        reached = (position < POSITION_TOLERANCE) & (
-            (orientation < ORIENTATION_TOLERANCE) if case.orientation_matters else torch.ones_like(done)
-        )
-        running = ~done
-        pos_error = torch.where(running, position, pos_error)
-        ori_error = torch.where(running, orientation, ori_error)
-        newly = reached & running
-        time_s = torch.where(newly, torch.full_like(time_s, (step + 1) * dt), time_s)
-        success |= newly & ~contact
-        done |= newly
-        if not bool(done[0]):
-            trajectory.append(_pose_row(new_state[0]))
-        if bool(done.all()):
-            break
-    history = controller.history
-    return {
-        "success": success,
-        "time_s": time_s,
-        "final_pos_error": pos_error,
-        "final_ori_error": ori_error,
-        "contact": contact,
-        "trajectory": np.stack(trajectory),
-        "eta": np.array([h["eta"][0].item() for h in history]),
-        "beta": np.array([h["beta"][0].item() for h in history]),
-    }
+    episodes = PushEpisodes(case, controller, real, start, max_time_s)
+    while episodes.step():
+        pass
+    return episodes.result()
 
 
 def _pose_row(state: TensorDict) -> np.ndarray:

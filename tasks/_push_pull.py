@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from aiflow.bt import ActionTemplate
-from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
+from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, TERMS, PushPullCost
 from aiflow.mppi.m3p2i import M3P2I
 from aiflow.tamp import PlannerControllerLoop, Skill, SkillRegistry
 
@@ -121,6 +121,17 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
     return SkillRegistry([skills[name] for name in names])
 
 
+def configured_weights(config) -> dict[str, dict[str, float]]:
+    """The weights of the skills ``{"push": {term: w}, "pull": {term: w}}``: ``config.push_weights`` /
+    ``config.pull_weights`` (one value per term of ``TERMS``) where given, else ``PUSH_WEIGHTS`` / ``PULL_WEIGHTS``."""
+    weights = {"push": dict(PUSH_WEIGHTS), "pull": dict(PULL_WEIGHTS)}
+    for skill in weights:
+        values = getattr(config, f"{skill}_weights", ())
+        if values:
+            weights[skill] = {name: float(w) for name, w in zip(TERMS, values, strict=True)}
+    return weights
+
+
 def simulators(trials: int, modes: int, samples: int, dt: float, seed: int):
     """Planner worlds (``modes * trials * samples``, randomised) and the nominal real worlds (``trials``)."""
     from physics.planar_push import DEFAULT_RANDOMISATION, PlanarPush
@@ -135,7 +146,8 @@ def simulators(trials: int, modes: int, samples: int, dt: float, seed: int):
 def make_loop(config, configuration: Configuration, skill_set: str, trials: int) -> tuple:
     """The planner-controller loop of one case and its real worlds."""
     names = SKILL_SETS[skill_set]
-    skills = registry(configuration.goal, config.tolerance, config.dt, names, margin=config.alignment_margin)
+    skills = registry(configuration.goal, config.tolerance, config.dt, names, weights=configured_weights(config),
+                      margin=config.alignment_margin)  # fmt: skip
     samples = config.samples_per_mode if len(names) > 1 else config.samples_per_mode * config.single_mode_factor
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
     limits = torch.tensor([config.max_speed, config.max_speed, config.max_yaw_rate])
@@ -151,61 +163,79 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
     return loop, real
 
 
-def run_episodes(config, configuration: Configuration, skill_set: str, trials: int, disturbance: bool = False):
-    """All ``trials`` episodes of one case in one batch.
+class PushPullEpisodes:
+    """The closed loop of :func:`run_episodes` one control step at a time, so that a caller (the live view of
+    ``aiflow view``) can drive it, pause it and look at the planner and the controller between steps.
 
-    Success: the object within ``config.tolerance`` of the goal before the time limit; the final errors are
-    measured ``config.settle_s`` after success (the controller keeps running) or at the time-out. With
-    ``disturbance`` the box is moved to ``configuration.disturbed_object`` ``config.disturb_after_s`` after the
-    first success; success then needs the goal to be reached again, and the recovery time is measured from the
-    disturbance.
+    ``step()`` runs one planner-controller step for the E trials (a planner tick when one is due, one M3P2I
+    command), steps the real worlds and the dynamic obstacles and updates the bookkeeping; it returns False (and
+    does nothing) once no trial is running. ``state`` is the real worlds' state ``(E,)`` after the last step,
+    ``obstacle_pos`` the dynamic obstacles ``(E, 2)``, ``loop`` the :class:`~aiflow.tamp.PlannerControllerLoop`;
+    ``result()`` is :func:`run_episodes`'s return value for the steps taken so far.
     """
-    generator = torch.Generator().manual_seed(config.seed)
-    start = start_states(configuration, trials, generator)
-    obstacle_pos, obstacle_vel = dynamic_obstacles(trials, generator)
-    loop, real = make_loop(config, configuration, skill_set, trials)
-    real.reset(start)
-    goal, dt = torch.tensor(configuration.goal), config.dt
-    steps = int(round(config.max_time_s / dt))
-    settle = int(round(config.settle_s / dt))
-    reached_at = torch.full((trials,), -1)  # step of (re-)success
-    first_at = torch.full((trials,), -1)
-    disturbed_at = torch.full((trials,), -1)
-    end_at = torch.full((trials,), steps)
-    pos_error, ori_error = pose_errors(start, goal)
-    hits = torch.zeros(trials, dtype=torch.bool)
-    contact = torch.zeros(trials, dtype=torch.bool)
-    dominant = []  # (E,) index into SKILL_SETS[skill_set] per step
-    names = list(SKILL_SETS[skill_set])
-    trajectory, obstacles, planner_status = [], [], []
-    for step in range(steps):
+
+    def __init__(self, config, configuration: Configuration, skill_set: str, trials: int, disturbance: bool = False):
+        self.config, self.configuration, self.trials, self.disturbance = config, configuration, trials, disturbance
+        generator = torch.Generator().manual_seed(config.seed)
+        self.start = start_states(configuration, trials, generator)
+        self.obstacle_pos, self.obstacle_vel = dynamic_obstacles(trials, generator)
+        self.loop, self.real = make_loop(config, configuration, skill_set, trials)
+        self.real.reset(self.start)
+        self.goal, self.dt = torch.tensor(configuration.goal), config.dt
+        self.max_steps = int(round(config.max_time_s / self.dt))
+        self.settle = int(round(config.settle_s / self.dt))
+        self.reached_at = torch.full((trials,), -1)  # step of (re-)success
+        self.first_at = torch.full((trials,), -1)
+        self.disturbed_at = torch.full((trials,), -1)
+        self.end_at = torch.full((trials,), self.max_steps)
+        self.pos_error, self.ori_error = pose_errors(self.start, self.goal)
+        self.hits = torch.zeros(trials, dtype=torch.bool)
+        self.contact = torch.zeros(trials, dtype=torch.bool)
+        self.dominant = []  # (E,) index into SKILL_SETS[skill_set] per step
+        self.names = list(SKILL_SETS[skill_set])
+        self.trajectory, self.obstacles, self.planner_status = [], [], []
+        self.state = self.start
+        self.steps = 0
+
+    @property
+    def finished(self) -> bool:
+        """Whether no trial is running any more (every one ended or the time limit is reached)."""
+        return self.steps >= self.max_steps or not bool((self.steps < self.end_at).any())
+
+    def step(self) -> bool:
+        """One control step of all E trials; False (nothing done) once :attr:`finished`."""
+        if self.finished:
+            return False
+        config, configuration, trials, loop, real = self.config, self.configuration, self.trials, self.loop, self.real
+        step, dt, names = self.steps, self.dt, self.names
         state = _batched(real.state, trials)
-        running = step < end_at
-        if not bool(running.any()):
-            break
+        running = step < self.end_at
         for cost in loop.registry.costs():
-            cost.set_obstacle(obstacle_pos, obstacle_vel)
+            cost.set_obstacle(self.obstacle_pos, self.obstacle_vel)
         action = loop.step(state)
         action = torch.where(running[:, None], action, torch.zeros_like(action))
         real.set_behaviour("suction", loop.behaviours(("suction",))["suction"] * running)
         new_state, forces = real.step(action)
         new_state, forces = _batched(new_state, trials), forces.reshape(trials, -1)
-        obstacle_pos, obstacle_vel = advance_obstacles(obstacle_pos, obstacle_vel, dt)
+        self.obstacle_pos, self.obstacle_vel = advance_obstacles(self.obstacle_pos, self.obstacle_vel, dt)
         share_names = loop.controller.mode_names
         winner = loop.controller.mode_share.argmax(-1)
-        dominant.append(torch.tensor([names.index(share_names[int(i)]) for i in winner]).masked_fill(~running, -1))
-        position, orientation = pose_errors(new_state, goal)
-        clearance = (new_state["robot_pos"] - obstacle_pos).norm(dim=-1) - ROBOT_RADIUS - OBSTACLE_RADIUS
-        hits |= (clearance < 0) & running
-        contact |= (forces[:, 0] > 1e-3) & running
+        self.dominant.append(
+            torch.tensor([names.index(share_names[int(i)]) for i in winner]).masked_fill(~running, -1)
+        )
+        position, orientation = pose_errors(new_state, self.goal)
+        clearance = (new_state["robot_pos"] - self.obstacle_pos).norm(dim=-1) - ROBOT_RADIUS - OBSTACLE_RADIUS
+        self.hits |= (clearance < 0) & running
+        self.contact |= (forces[:, 0] > 1e-3) & running
+        reached_at, first_at, disturbed_at = self.reached_at, self.first_at, self.disturbed_at
         newly = (position <= config.tolerance) & (reached_at < 0) & running
         reached_at = torch.where(newly, torch.full_like(reached_at, step + 1), reached_at)
         first_at = torch.where(newly & (first_at < 0), torch.full_like(first_at, step + 1), first_at)
-        final = newly & (disturbed_at >= 0) if disturbance else newly  # a disturbed run ends after re-success
-        end_at = torch.where(final, torch.full_like(end_at, step + 1 + settle), end_at)
-        pos_error = torch.where(running, position, pos_error)
-        ori_error = torch.where(running, orientation, ori_error)
-        if disturbance:
+        final = newly & (disturbed_at >= 0) if self.disturbance else newly  # a disturbed run ends after re-success
+        self.end_at = torch.where(final, torch.full_like(self.end_at, step + 1 + self.settle), self.end_at)
+        self.pos_error = torch.where(running, position, self.pos_error)
+        self.ori_error = torch.where(running, orientation, self.ori_error)
+        if self.disturbance:
             due = (first_at >= 0) & (disturbed_at < 0) & (step + 1 - first_at >= round(config.disturb_after_s / dt))
             if bool(due.any()):
                 moved = new_state.clone()
@@ -217,33 +247,57 @@ def run_episodes(config, configuration: Configuration, skill_set: str, trials: i
                 new_state = moved
                 disturbed_at = torch.where(due, torch.full_like(disturbed_at, step + 1), disturbed_at)
                 reached_at = torch.where(due, torch.full_like(reached_at, -1), reached_at)
-        trajectory.append(_pose_rows(new_state))
-        obstacles.append(obstacle_pos.numpy().copy())
-        planner_status.append(loop.statuses[0].name)
-    success = reached_at >= 0
-    if disturbance:
-        success &= disturbed_at >= 0
-    time_s = torch.where(success, (reached_at if not disturbance else first_at).float() * dt,
-                         torch.full((trials,), config.max_time_s))  # fmt: skip
-    recovery_s = torch.where(success & (disturbed_at >= 0), (reached_at - disturbed_at).float() * dt,
-                             torch.full((trials,), math.nan))  # fmt: skip
-    return {
-        "success": success,
-        "time_s": time_s,
-        "recovery_s": recovery_s,
-        "pos_error": pos_error,
-        "ori_error": ori_error,
-        "dynamic_hits": hits,
-        "contact": contact,
-        "dominant": torch.stack(dominant) if dominant else torch.zeros(0, trials),
-        "names": names,
-        "trajectory": np.stack(trajectory),  # (steps, E, 6)
-        "obstacles": np.stack(obstacles),  # (steps, E, 2)
-        "start": _pose_rows(start),
-        "planner_ticks": loop.ticks,
-        "planner_status": planner_status,
-        "disturbed_at": disturbed_at,
-    }
+        self.reached_at, self.first_at, self.disturbed_at = reached_at, first_at, disturbed_at
+        self.trajectory.append(_pose_rows(new_state))
+        self.obstacles.append(self.obstacle_pos.numpy().copy())
+        self.planner_status.append(loop.statuses[0].name)
+        self.state = new_state
+        self.steps += 1
+        return True
+
+    def result(self) -> dict:
+        """The per-episode result of :func:`run_episodes` for the steps taken so far."""
+        config, trials, disturbance = self.config, self.trials, self.disturbance
+        reached_at, first_at, disturbed_at, dt = self.reached_at, self.first_at, self.disturbed_at, self.dt
+        success = reached_at >= 0
+        if disturbance:
+            success &= disturbed_at >= 0
+        time_s = torch.where(success, (reached_at if not disturbance else first_at).float() * dt,
+                             torch.full((trials,), config.max_time_s))  # fmt: skip
+        recovery_s = torch.where(success & (disturbed_at >= 0), (reached_at - disturbed_at).float() * dt,
+                                 torch.full((trials,), math.nan))  # fmt: skip
+        return {
+            "success": success,
+            "time_s": time_s,
+            "recovery_s": recovery_s,
+            "pos_error": self.pos_error,
+            "ori_error": self.ori_error,
+            "dynamic_hits": self.hits,
+            "contact": self.contact,
+            "dominant": torch.stack(self.dominant) if self.dominant else torch.zeros(0, trials),
+            "names": self.names,
+            "trajectory": np.stack(self.trajectory),  # (steps, E, 6)
+            "obstacles": np.stack(self.obstacles),  # (steps, E, 2)
+            "start": _pose_rows(self.start),
+            "planner_ticks": self.loop.ticks,
+            "planner_status": self.planner_status,
+            "disturbed_at": disturbed_at,
+        }
+
+
+def run_episodes(config, configuration: Configuration, skill_set: str, trials: int, disturbance: bool = False):
+    """All ``trials`` episodes of one case in one batch (:class:`PushPullEpisodes` stepped to the end).
+
+    Success: the object within ``config.tolerance`` of the goal before the time limit; the final errors are
+    measured ``config.settle_s`` after success (the controller keeps running) or at the time-out. With
+    ``disturbance`` the box is moved to ``configuration.disturbed_object`` ``config.disturb_after_s`` after the
+    first success; success then needs the goal to be reached again, and the recovery time is measured from the
+    disturbance.
+    """
+    episodes = PushPullEpisodes(config, configuration, skill_set, trials, disturbance)
+    while episodes.step():
+        pass
+    return episodes.result()
 
 
 def _batched(state: TensorDict, trials: int) -> TensorDict:

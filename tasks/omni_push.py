@@ -11,7 +11,9 @@ along the walls (w_c = 0.001, as in the thesis) and only the robot must not touc
 Metrics per case (``box_A``, ``box_B``, ``sphere_A``, ``sphere_B``): ``success_rate``, ``time_s``,
 ``final_pos_error``, ``final_ori_error`` (not defined for the sphere), ``contact_rate``. ``rollout_threads``
 splits the K planning worlds over that many CPU threads (the same results, see
-:meth:`physics.simulator.WarpSimulator.set_threads`).
+:meth:`physics.simulator.WarpSimulator.set_threads`). ``weights`` (five numbers ``w_t, w_Op, w_Or, w_a, w_c``,
+e.g. saved by the live view ``aiflow view omni-push``) replaces the tuned weights of every case run; empty (the
+default): each case's own tuning.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ THESIS_BOX_WEIGHTS = {"w_t": 0.2, "w_Op": 2.0, "w_Or": 3.0, "w_a": 0.6, "w_c": 1
 # these 4 / 4 for A and B (measured while building this task, 4 episodes each, seed 0).
 BOX_WEIGHTS = {"w_t": 0.2, "w_Op": 6.0, "w_Or": 2.0, "w_a": 0.6, "w_c": 10.0}
 SPHERE_WEIGHTS = {"w_t": 0.2, "w_Op": 0.1, "w_Or": 0.0, "w_a": 0.1, "w_c": 0.001}
+WEIGHT_NAMES = ("w_t", "w_Op", "w_Or", "w_a", "w_c")  # the order of Config.weights
 BOX_OBSTACLES = [[0.3, -0.9, 0.25], [0.4, 1.35, 0.2]]
 WALLS = [[0.0, 0.55, 0.0, 1.8, 0.05], [0.0, -0.55, 0.0, 1.8, 0.05]]
 
@@ -97,6 +100,7 @@ class Config:
     jitter: float = 0.02
     device: str = "cpu"
     rollout_threads: int = 1
+    weights: tuple[float, ...] = ()
 
 
 def validate(config) -> None:
@@ -116,6 +120,8 @@ def validate(config) -> None:
     _checks.positive(config, "dt", "max_speed", "max_time_s")
     _checks.non_negative(config, "jitter")
     _checks.numbers_tuple(config, "noise_sigma", 3 if hasattr(config, "cases") else 2, minimum=0.0)
+    if getattr(config, "weights", ()):
+        _checks.numbers_tuple(config, "weights", len(WEIGHT_NAMES), minimum=0.0)
     _checks.in_interval(config, "eta_min_fraction", 0.0, 1.0)
     _checks.in_interval(config, "eta_max_fraction", 0.0, 1.0)
     if config.eta_min_fraction > config.eta_max_fraction:
@@ -167,12 +173,20 @@ def run_case(case: PushCase, config, drive: str = "omni") -> dict:
     return run_episodes(case, controller, real, start, config.max_time_s)
 
 
+def configured_cases(config: Config) -> dict[str, PushCase]:
+    """:func:`cases` with ``config.weights`` (if given) in place of every case's tuned weights."""
+    if not config.weights:
+        return cases()
+    weights = dict(zip(WEIGHT_NAMES, (float(w) for w in config.weights), strict=True))
+    return cases(box_weights=weights, sphere_weights=weights)
+
+
 def run(config: Config) -> dict:
     validate(config)
     torch.set_num_threads(1)
     metrics = {}
     for name in config.cases.split(","):
-        case = cases()[name]
+        case = configured_cases(config)[name]
         result = run_case(case, config)
         metrics[name] = summarise(result, case)
         if config.out:

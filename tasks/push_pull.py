@@ -12,6 +12,10 @@ Metrics per configuration and skill set (``<configuration>/<skill set>``): ``suc
 (fraction of time each mode held the largest share of the global weight). With ``disturbance=true`` only the
 multimodal set runs and the box is moved after it first reaches the goal; ``recovery_s`` is the time from the
 disturbance to the goal again.
+
+``push_weights`` / ``pull_weights`` (one number per term of :data:`aiflow.mppi.costs.push_pull.TERMS`, 0 switches
+a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
+(``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tasks import _checks
 from tasks._push_pull import CONFIGURATIONS, SKILL_SETS, run_episodes, summarise
 
 NAME = "push-pull"
@@ -53,6 +58,23 @@ class Config:
     max_time_s: float = 40.0
     disturb_after_s: float = 1.5
     gif: bool = True
+    push_weights: tuple[float, ...] = ()
+    pull_weights: tuple[float, ...] = ()
+
+
+def validate(config: Config) -> None:
+    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (``aiflow run`` calls it before
+    any work): unknown configurations or skill sets, weight tuples of the wrong length or with negative values."""
+    from aiflow.mppi.costs.push_pull import TERMS
+
+    for field, known in (("configurations", CONFIGURATIONS), ("skills", SKILL_SETS)):
+        names = [name for name in str(getattr(config, field)).split(",") if name]
+        unknown = [name for name in names if name not in known]
+        if not names or unknown:
+            raise ValueError(f"{field}: unknown {unknown or names}; expected a comma-separated subset of {list(known)}")
+    for field in ("push_weights", "pull_weights"):
+        if getattr(config, field):
+            _checks.numbers_tuple(config, field, len(TERMS), minimum=0.0)
 
 
 def run(config: Config) -> dict:

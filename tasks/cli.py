@@ -1,11 +1,13 @@
-"""Command line of the task layer: ``aiflow list`` and ``aiflow run TASK [--seed N] [--trials N] [--out DIR] ...``.
+"""Command line of the task layer: ``aiflow list``, ``aiflow run TASK [--seed N] [--trials N] [--out DIR] ...`` and
+``aiflow view TASK [key=value ...]`` (the live view in the browser, :mod:`tasks._view`; needs ``aiflow[view]``).
 
 It lives with the tasks (the console script ``aiflow`` is ``tasks.cli:main``) so that the library ``aiflow`` never
 imports the task layer.
 
 A run checks everything before any work, so a bad call costs nothing and leaves nothing behind: the flags
 (``--seed`` in ``[0, 2^31)``, ``--trials`` and ``--threads`` >= 1), every ``key=value`` override against the
-task's ``Config`` (known key, type, finite numbers, the item count of fixed-length tuples), then the task's own
+task's ``Config`` (known key, type, finite numbers, the item count of fixed-length tuples; ``--config FILE`` adds
+the ``key=value`` lines of FILE before the command line's, e.g. weights saved by ``aiflow view``), then the task's own
 ``validate(config)`` hook when the module defines one (it raises ``ValueError`` naming the field; e.g. unknown case
 names), then ``--out`` (a writable folder that no other run is writing to). Errors print one ``aiflow: error:``
 line and return exit status 2, without a traceback.
@@ -96,6 +98,24 @@ def _coerce(value: str, annotation: Any, name: str) -> Any:
     if annotation is str:
         return value
     raise ConfigError(f"override {name}={value!r}: fields of type {annotation!r} cannot be set from the command line")
+
+
+def read_config_file(path: Path) -> list[str]:
+    """The ``key=value`` overrides of a config file: one per line; blank lines and lines starting with ``#`` are
+    skipped. Raises :class:`ConfigError` naming the file and line of anything else."""
+    try:
+        text = Path(path).read_text()
+    except OSError as error:
+        raise ConfigError(f"--config {path}: cannot be read ({error.strerror or error})") from error
+    overrides = []
+    for number, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if "=" not in line:
+            raise ConfigError(f"--config {path}, line {number}: expected key=value, got {line!r}")
+        overrides.append(line)
+    return overrides
 
 
 def _check_common(config: Any) -> None:
@@ -341,19 +361,36 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/TASK)")
     run.add_argument("--threads", type=int, default=1,
                      help="torch CPU threads (default 1: control loops on small tensors lose to threading overhead)")
+    run.add_argument("--config", type=Path, default=None,
+                     help="file of key=value lines (e.g. saved by aiflow view), read before the overrides")
     run.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
+    view = sub.add_parser("view", help="run one trial of a task live in the browser (needs aiflow[view])")
+    view.add_argument("task")
+    view.add_argument("--seed", type=int, default=None, help=f"random seed in [0, {SEED_LIMIT})")
+    view.add_argument("--config", type=Path, default=None, help="file of key=value lines, read before the overrides")
+    view.add_argument("--host", default="127.0.0.1", help="address to serve the page on (default 127.0.0.1)")
+    view.add_argument("--port", type=int, default=8080, help="port of the page (default 8080)")
+    view.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second (default 1: real time)")
+    view.add_argument("--paused", action="store_true", help="start paused (step with the page's Step button)")
+    view.add_argument("--rollouts", type=int, default=32, help="sampled rollouts drawn per mode (default 32)")
+    view.add_argument("--update-hz", type=float, default=10.0, help="page updates per second (default 10)")
+    view.add_argument("--save", type=Path, default=None,
+                      help="where the Save button writes the config (default runs/TASK/view.conf)")
+    view.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    view.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``aiflow list`` | ``aiflow run TASK [--seed N] [--trials N] [--out DIR] [--threads N] [key=value ...]``;
+    """``aiflow list`` | ``aiflow run TASK [--seed N] [--trials N] [--out DIR] [--threads N] [--config FILE]
+    [key=value ...]`` | ``aiflow view TASK [--port N] ... [key=value ...]``;
     returns the exit status (0 on success, 2 for a call that cannot run: unknown task, bad flag, config or
     ``--out``; nothing has run and nothing is written then)."""
     parser = _parser()
     # overrides may come before or after the flags: collect the leftovers of a first pass
     args, extra = parser.parse_known_args(argv)
     if extra:
-        if args.command != "run" or any(item.startswith("-") for item in extra):
+        if args.command not in ("run", "view") or any(item.startswith("-") for item in extra):
             parser.error(f"unrecognized arguments: {' '.join(extra)}")
         args.overrides = [*args.overrides, *extra]
 
@@ -369,11 +406,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError as error:
         print(f"aiflow: error: {error.args[0]}", file=sys.stderr)
         return 2
+    if args.command == "view":
+        return _view(args, module)
     try:
         if args.threads < 1:
             raise ConfigError(f"--threads: expected an integer >= 1, got {args.threads}")
         out = args.out or Path("runs") / args.task
-        config = build_config(module, args.seed, args.trials, out, args.overrides)
+        overrides = [*(read_config_file(args.config) if args.config else []), *args.overrides]
+        config = build_config(module, args.seed, args.trials, out, overrides)
         folder = OutputFolder(out).open()
     except ConfigError as error:
         print(f"aiflow: error: {error}", file=sys.stderr)
@@ -393,6 +433,48 @@ def main(argv: list[str] | None = None) -> int:
     if previous is not None:
         print(f"\nreplaced the previous run in {out} (task {previous.get('task')})")
     print(f"\nwrote {out / 'metrics.json'} ({wall:.1f} s)")
+    return 0
+
+
+def _view(args: argparse.Namespace, module: Any) -> int:
+    """``aiflow view``: check everything, then serve the live view until interrupted (Ctrl-C)."""
+    try:
+        if args.threads < 1:
+            raise ConfigError(f"--threads: expected an integer >= 1, got {args.threads}")
+        if not 0 < args.port < 65536:
+            raise ConfigError(f"--port: expected a port in [1, 65535], got {args.port}")
+        if not args.rollouts >= 1:
+            raise ConfigError(f"--rollouts: expected an integer >= 1, got {args.rollouts}")
+        if not (math.isfinite(args.update_hz) and args.update_hz > 0):
+            raise ConfigError(f"--update-hz: expected a number > 0, got {args.update_hz}")
+        if not args.speed > 0:
+            raise ConfigError(f"--speed: expected a number > 0 (inf: as fast as possible), got {args.speed}")
+        overrides = [*(read_config_file(args.config) if args.config else []), *args.overrides]
+        config = build_config(module, args.seed, 1, Path("runs") / args.task, overrides)
+        from tasks._view import adapters
+
+        adapter = adapters.for_task(module, config)
+    except (ConfigError, ValueError) as error:
+        print(f"aiflow: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        from tasks._view.server import LiveView
+    except ImportError as error:
+        print(f"aiflow: error: the live view needs its extra: pip install 'aiflow[view]' ({error})", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(args.threads)
+    save = args.save or Path("runs") / args.task / "view.conf"
+    view = LiveView(adapter, host=args.host, port=args.port, speed=args.speed, paused=args.paused,
+                    rollouts=args.rollouts, update_hz=args.update_hz, save_path=save)  # fmt: skip
+    print(f"aiflow view {module.NAME}: open {view.url} (Ctrl-C to stop)")
+    try:
+        view.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        view.close()
     return 0
 
 

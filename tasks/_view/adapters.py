@@ -1,0 +1,477 @@
+"""Task adapters of the live view: one trial of a task as a stepping loop, its sliders, and what the page shows.
+
+An adapter (:class:`TaskView`) builds the task's stepping loop for a single trial (``omni-push``:
+:class:`tasks._push.PushEpisodes` of the first case in ``config.cases``; ``push-pull``:
+:class:`tasks._push_pull.PushPullEpisodes` of the first configuration and skill set), applies slider values to the
+running controller (:meth:`TaskView.apply`, between control steps) and takes a :class:`Snapshot` of it
+(:meth:`TaskView.snapshot`) that the page draws. Nothing here imports a GUI library.
+
+Slider -> controller mapping:
+
+* a cost weight ``w`` -> the cost module's weight (``omni-push``: ``log_weights = log max(w, 1e-6)`` of the
+  :class:`~aiflow.mppi.costs.WeightedCost`, as ``push_cost`` floors a zero weight; ``push-pull``: the weight row of
+  the skill's :class:`~aiflow.mppi.costs.push_pull.PushPullCost` and of the stacked M3P2I cost built from it);
+* ``noise_scale`` s -> the sampler's noise ``Sigma^(1/2) <- s Sigma_0^(1/2)``, the same as running with
+  ``noise_sigma = s * config.noise_sigma`` (saved that way);
+* ``eta_min_fraction`` / ``eta_max_fraction`` f -> eta bounds ``max(1, f K)`` (per mode; M3P2I's global bounds
+  follow as N times those), as the tasks build them; the two are saved sorted so that ``aiflow run`` accepts them.
+
+A snapshot reads the last MPPI iteration: the rollouts of the planner worlds (``SimulatorModel.last_rollout``,
+``(B, K, T)``), the weights ``w (B, K)`` and costs of :attr:`MPPI.info`, the sampled inputs (kept by a tap on
+``sample_controls``), and draws ``R`` of the K samples per mode: the ``R // 4`` heaviest and an even stride of
+the others (one gather, no loop over samples). The plan is the warm-started mean ``U`` (MPPI's ``plan``, M3P2I's
+``blend``) integrated as world-frame velocities from the robot's position, ``p_t = p_0 + dt sum_{s<t} u_s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from tasks._view.control import Parameter, weight_parameter
+
+EXPLORATION = ("noise_scale", "eta_min_fraction", "eta_max_fraction")
+
+
+@dataclass
+class Scene:
+    """What does not move: ``limits`` ``(x_min, x_max, y_min, y_max)``, obstacle ``circles`` ``(N, 3)`` rows
+    ``[x, y, r]`` and ``boxes`` ``(M, 5)`` rows ``[x, y, yaw, h_x, h_y]``, the ``goal`` ``[x, y, yaw]``, the
+    robot's radius, the object's shape (``"box"`` / ``"sphere"``) and half extents."""
+
+    limits: tuple[float, float, float, float]
+    circles: np.ndarray
+    boxes: np.ndarray
+    goal: np.ndarray
+    robot_radius: float
+    object_shape: str
+    object_size: tuple[float, float]
+    obstacle_radius: float = 0.0
+
+
+@dataclass
+class Snapshot:
+    """One frame of the page, numpy only (taken on the control loop's thread, drawn on another).
+
+    ``robot``, ``object`` ``[x, y, yaw]``; ``rollouts`` ``(S, T + 1, 2)`` robot paths of the drawn samples (from
+    the current position), ``rollout_weights`` ``(S,)`` normalised to the heaviest of their mode (in [0, 1]),
+    ``rollout_modes`` ``(S,)`` the mode index of each; ``best_object`` ``(T + 1, 2)`` the object's path in the
+    heaviest sample; ``plan`` ``(T + 1, 2)`` the robot path of the plan; ``scalars`` named values for the plots
+    (cost terms ``cost/<term>``, ``eta``, ``beta``, per mode ``eta/<mode>``, ``beta/<mode>``, ``share/<mode>``,
+    ``belief/<factor>``, ``posterior/<action>``); ``obstacle`` ``[x, y]`` of the dynamic obstacle (or None).
+    """
+
+    step: int
+    time_s: float
+    robot: np.ndarray
+    object: np.ndarray
+    rollouts: np.ndarray
+    rollout_weights: np.ndarray
+    rollout_modes: np.ndarray
+    best_object: np.ndarray
+    plan: np.ndarray
+    scalars: dict[str, float] = field(default_factory=dict)
+    modes: list[str] = field(default_factory=list)
+    obstacle: np.ndarray | None = None
+    status: str = ""
+
+
+def select_samples(weights: torch.Tensor, count: int) -> torch.Tensor:
+    """Indices ``(B, S)`` of the samples to draw from ``weights`` ``(B, K)``: the ``count // 4`` heaviest (at least
+    one) and an even stride over all K for the rest (``S = min(count, K)``; indices may repeat when they meet)."""
+    if count < 1:
+        raise ValueError(f"count: expected >= 1 samples to draw, got {count}")
+    batch, samples = weights.shape
+    count = min(count, samples)
+    heaviest = max(1, count // 4)
+    top = weights.topk(heaviest, dim=1).indices
+    stride = torch.linspace(0, samples - 1, count - heaviest).round().long() if count > heaviest else top[:0, :0]
+    return torch.cat([top, stride.expand(batch, -1)], dim=1) if stride.numel() else top
+
+
+def integrate_plan(position: np.ndarray, plan: np.ndarray, dt: float) -> np.ndarray:
+    """Robot path ``(T + 1, 2)`` of world-frame velocity inputs ``plan`` ``(T, m >= 2)`` from ``position`` ``(2,)``:
+    ``p_t = p_0 + dt sum_{s < t} u_s``."""
+    steps = np.cumsum(np.asarray(plan)[:, :2] * dt, axis=0)
+    return np.concatenate([np.asarray(position)[None, :2], np.asarray(position)[None, :2] + steps])
+
+
+class TaskView:
+    """One trial of a task for the live view (base class; mapping and snapshot in the module docstring).
+
+    Subclasses set :attr:`name`, :attr:`scene`, the parameters and implement :meth:`_build`, :meth:`_apply`,
+    :meth:`_snapshot` and :meth:`config_values`.
+    """
+
+    name = ""
+
+    def __init__(self, config: Any, parameters: list[Parameter]):
+        self.config = config
+        self.parameters = {parameter.name: parameter for parameter in parameters}
+        self.values = {parameter.name: parameter.value for parameter in parameters}
+        self.episodes = None
+        self.controls: torch.Tensor | None = None
+        self.reset()
+
+    # ---------------------------------------------------------------- loop
+    @property
+    def controller(self):
+        """The running MPPI / M3P2I controller."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Build the trial anew (start state, controller, worlds) and apply the current slider values."""
+        self.episodes, self.controls = self._build(), None
+        controller = self.controller
+        sample_controls = controller.sample_controls
+
+        def tapped() -> torch.Tensor:  # keep the sampled inputs of the last iteration for the snapshot
+            self.controls = sample_controls()
+            return self.controls
+
+        controller.sample_controls = tapped
+        self._base_noise = (controller.sampler.scale_tril.clone(), controller.sampler._stds.clone())
+        self._apply(set(self.values))
+
+    def step(self) -> bool:
+        """One control step of the trial; False once it has ended."""
+        return self.episodes.step()
+
+    @property
+    def steps(self) -> int:
+        """Control steps taken since the last reset."""
+        return self.episodes.steps
+
+    @property
+    def finished(self) -> bool:
+        """Whether the trial has ended (goal reached, or the time limit)."""
+        return self.episodes.finished
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return float(self.config.dt)
+
+    # ---------------------------------------------------------------- sliders
+    def apply(self, changes: Mapping[str, float]) -> None:
+        """Set slider values ``{name: value}`` on the running controller (all are validated first: an unknown name
+        or a value outside its slider's range raises ``ValueError`` naming it, and nothing changes)."""
+        checked = {}
+        for name, value in changes.items():
+            if name not in self.parameters:
+                raise ValueError(f"{name}: not a parameter of {self.name}; known: {', '.join(self.parameters)}")
+            checked[name] = self.parameters[name].check(value)
+        self.values.update(checked)
+        self._apply(set(checked))
+
+    def _apply_exploration(self, names: set[str]) -> None:
+        if not names & set(EXPLORATION):
+            return
+        controller = self.controller
+        scale_tril, stds = self._base_noise
+        scale = self.values["noise_scale"]
+        # scaling the sampler's factor is the same as building it with noise_sigma * scale (the saved value);
+        # MPPI.set_exploration's per-problem scale would not reach modes that M3P2I adds later
+        controller.sampler.scale_tril.copy_(scale_tril * scale)
+        controller.sampler._stds.copy_(stds * scale)
+        low, high = self.eta_fractions()
+        samples = controller.num_samples
+        controller.eta_bounds = (max(1.0, low * samples), max(1.0, high * samples))
+        if hasattr(controller, "global_eta_bounds") and controller._global_bounds_given is None:
+            controller.global_eta_bounds = controller._global_bounds(controller.num_modes)
+
+    def eta_fractions(self) -> tuple[float, float]:
+        """The eta-bound fractions in order ``(low, high)`` (the sliders may cross)."""
+        a, b = self.values["eta_min_fraction"], self.values["eta_max_fraction"]
+        return min(a, b), max(a, b)
+
+    def _exploration_values(self) -> dict[str, Any]:
+        low, high = self.eta_fractions()
+        scale = self.values["noise_scale"]
+        return {
+            "noise_sigma": tuple(float(s) * scale for s in self.config.noise_sigma),
+            "eta_min_fraction": low,
+            "eta_max_fraction": high,
+        }
+
+    def config_values(self) -> dict[str, Any]:
+        """The ``key=value`` fields of a config that ``aiflow run`` runs with the current slider values (the
+        config's fields that differ from the task's defaults, except ``out`` and ``trials``, plus the tuned
+        ones)."""
+        defaults = type(self.config)()
+        values = {
+            f.name: getattr(self.config, f.name)
+            for f in dataclasses.fields(self.config)
+            if f.name not in ("out", "trials") and getattr(self.config, f.name) != getattr(defaults, f.name)
+        }
+        values = {key: value for key, value in values.items() if value not in ((), None)}
+        values.update(self._exploration_values())
+        values.update(self._weight_values())
+        return values
+
+    # ---------------------------------------------------------------- snapshot
+    def snapshot(self, rollouts: int = 32) -> Snapshot:
+        """The current frame (see :class:`Snapshot`) with ``rollouts`` drawn samples per mode; before the first
+        control step only the poses (no rollouts yet)."""
+        if isinstance(rollouts, bool) or not isinstance(rollouts, int) or rollouts < 1:
+            raise ValueError(f"rollouts: expected an integer >= 1, got {rollouts!r}")
+        with torch.no_grad():
+            return self._snapshot(rollouts)
+
+    def _rollout_frame(self, rollouts: int, rows: slice, state) -> dict[str, np.ndarray]:
+        """Drawn samples of the problem ``rows`` of the last iteration (robot paths, weights, mode index)."""
+        controller = self.controller
+        rollout = controller.model.last_rollout
+        weights = controller.info["weights"][rows].float().nan_to_num(0.0)  # (N, K); an inactive mode weighs 0
+        index = select_samples(weights, rollouts)  # (N, S)
+        robot = rollout.states["robot_pos"][rows]  # (N, K, T, 2)
+        picked = torch.gather(robot, 1, index[:, :, None, None].expand(-1, -1, *robot.shape[2:]))
+        start = state["robot_pos"].reshape(1, 1, 1, 2).expand(picked.shape[0], picked.shape[1], 1, 2)
+        paths = torch.cat([start, picked], dim=2)
+        heaviest = weights.max(dim=1, keepdim=True).values.clamp_min(1e-30)
+        drawn = torch.gather(weights, 1, index) / heaviest
+        best = int(weights.max(dim=1).values.argmax())
+        best_sample = int(weights[best].argmax())
+        obj = rollout.states["object_pos"][rows][best, best_sample]
+        best_object = torch.cat([state["object_pos"].reshape(1, 2), obj])
+        modes = torch.arange(paths.shape[0])[:, None].expand_as(index)
+        return {
+            "rollouts": paths.reshape(-1, *paths.shape[2:]).numpy(),
+            "rollout_weights": drawn.reshape(-1).numpy(),
+            "rollout_modes": modes.reshape(-1).numpy(),
+            "best_object": best_object.numpy(),
+        }
+
+    def _empty_frame(self, state) -> dict[str, np.ndarray]:
+        here = state["robot_pos"].reshape(1, 1, 2).numpy()
+        return {"rollouts": np.zeros((0, 1, 2)), "rollout_weights": np.zeros(0), "rollout_modes": np.zeros(0, int),
+                "best_object": state["object_pos"].reshape(1, 2).numpy(), "plan": here[0]}  # fmt: skip
+
+    @staticmethod
+    def _pose(state, prefix: str) -> np.ndarray:
+        return torch.cat([state[f"{prefix}_pos"].reshape(2), state[f"{prefix}_yaw"].reshape(1)]).numpy()
+
+
+# ---------------------------------------------------------------------------------------------------- omni-push
+class OmniPushView(TaskView):
+    """``omni-push``: the first case of ``config.cases`` (one trial), sliders ``w_t, w_Op, w_Or, w_a, w_c`` and the
+    exploration ones."""
+
+    name = "omni-push"
+
+    def __init__(self, config: Any):
+        from tasks import omni_push
+
+        self.module = omni_push
+        self.case = omni_push.configured_cases(config)[config.cases.split(",")[0]]
+        weights = [weight_parameter(name, self.case.weights[name]) for name in omni_push.WEIGHT_NAMES]
+        super().__init__(config, [*weights, *exploration_parameters(config)])
+        case = self.case
+        size = tuple(case.object_size)
+        self.scene = Scene(case.limits, np.asarray(case.circles, float).reshape(-1, 3),
+                           np.asarray(case.boxes, float).reshape(-1, 5), np.asarray(case.goal, float), 0.25,
+                           case.object_shape, (size[0], size[-1]))  # fmt: skip
+
+    @property
+    def controller(self):
+        return self.episodes.controller
+
+    def _build(self):
+        from tasks import _push
+
+        config = dataclasses.replace(self.config, trials=1)
+        planner, real = self.module.simulators(self.case, 1, config)
+        controller = _push.make_controller(
+            self.case, planner, 1, config.num_samples, config.horizon, tuple(config.noise_sigma),
+            (config.eta_min_fraction, config.eta_max_fraction), config.seed, config.device, max_speed=config.max_speed,
+        )  # fmt: skip
+        controller.record = False  # the page keeps its own history
+        start = _push.initial_state(self.case, 1, config.jitter, torch.Generator().manual_seed(config.seed))
+        return _push.PushEpisodes(self.case, controller, real, start, config.max_time_s)
+
+    def _apply(self, names: set[str]) -> None:
+        weights = [self.values[name] for name in self.module.WEIGHT_NAMES]
+        if names & set(self.module.WEIGHT_NAMES):
+            self.controller.model.cost.set_weights(torch.tensor(weights).clamp_min(1e-6).log())
+        self._apply_exploration(names)
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {"cases": self.case.name, "weights": tuple(self.values[name] for name in self.module.WEIGHT_NAMES)}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        episodes, controller = self.episodes, self.controller
+        state = episodes.state[0] if episodes.state.batch_size else episodes.state
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            frame = self._rollout_frame(rollouts, slice(0, 1), state)
+            frame["plan"] = integrate_plan(state["robot_pos"].numpy(), controller.plan[0].numpy(), self.dt)
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            best = int(info["costs"][0].argmin())
+            cost = controller.model.cost
+            rollout = controller.model.last_rollout
+            one = type(rollout)(rollout.states[:1, best : best + 1], rollout.contact_forces[:1, best : best + 1])
+            terms = cost.term_values(one, self.controls[:1, best : best + 1]).sum(2)[0, 0]  # (I,) over the horizon
+            weighted = terms * cost.log_weights.exp().reshape(-1)
+            for name, value in zip(cost.names, weighted.tolist(), strict=True):
+                scalars[f"cost/{name}"] = value
+        else:
+            frame = self._empty_frame(state)
+        status = "goal reached" if bool(episodes.success[0]) else ("time is up" if episodes.finished else "running")
+        return Snapshot(episodes.steps, episodes.steps * self.dt, self._pose(state, "robot"),
+                        self._pose(state, "object"), scalars=scalars, modes=["mppi"], status=status,
+                        **frame)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------------- push-pull
+class PushPullView(TaskView):
+    """``push-pull``: the first configuration and skill set of the config (one trial), sliders per skill and term
+    (``push.<term>``, ``pull.<term>``), the exploration ones; snapshots add per-mode temperatures and shares, the
+    dynamic obstacle, the planner's belief ``q(isAt(goal) = true)`` and its plan posterior ``q(a)``."""
+
+    name = "push-pull"
+
+    def __init__(self, config: Any):
+        from tasks import _push_pull
+
+        self.module = _push_pull
+        self.configuration = _push_pull.CONFIGURATIONS[config.configurations.split(",")[0]]
+        self.skill_set = "multimodal" if config.disturbance else config.skills.split(",")[0]
+        self.skills = _push_pull.SKILL_SETS[self.skill_set]
+        defaults = _push_pull.configured_weights(config)
+        weights = [weight_parameter(f"{skill}.{term}", defaults[skill].get(term, 0.0))
+                   for skill in self.skills for term in _push_pull.TERMS]  # fmt: skip
+        super().__init__(config, [*weights, *exploration_parameters(config)])
+        half = _push_pull.HALF
+        self.scene = Scene((-half - 0.1, half + 0.1, -half - 0.1, half + 0.1), np.asarray(_push_pull.CIRCLES, float),
+                           np.asarray(_push_pull.WALLS, float), np.asarray(self.configuration.goal, float),
+                           _push_pull.ROBOT_RADIUS, "box", (_push_pull.OBJECT_HALF, _push_pull.OBJECT_HALF),
+                           _push_pull.OBSTACLE_RADIUS)  # fmt: skip
+        self._unit_costs = None
+
+    @property
+    def controller(self):
+        return self.episodes.loop.controller
+
+    def _build(self):
+        config = dataclasses.replace(self.config, trials=1)
+        return self.module.PushPullEpisodes(config, self.configuration, self.skill_set, 1, config.disturbance)
+
+    def _skill_weights(self, skill: str) -> dict[str, float]:
+        return {term: self.values[f"{skill}.{term}"] for term in self.module.TERMS}
+
+    def _apply(self, names: set[str]) -> None:
+        from aiflow.mppi.costs.push_pull import StackedPushPullCost
+
+        registry = self.episodes.loop.registry
+        changed = {name.split(".")[0] for name in names if "." in name}
+        for skill in changed:
+            cost = registry.mode(skill).cost  # built once per skill and kept, so the change persists
+            weights = self._skill_weights(skill)
+            cost.weights = {term: w for term, w in weights.items() if w > 0}
+            cost.weight_row.copy_(torch.tensor([[weights[term] for term in self.module.TERMS]]))
+        if changed:  # M3P2I scores all modes with one stacked module built from the skills' rows: refresh it
+            for module in self.controller.model.cost.costs:
+                if isinstance(module, StackedPushPullCost):
+                    rows = torch.cat([c.weight_row.expand(module.rows, -1) for c in module.members])
+                    module.weights.copy_(rows)
+        self._apply_exploration(names)
+
+    def _weight_values(self) -> dict[str, Any]:
+        values: dict[str, Any] = {"configurations": self.configuration.name, "skills": self.skill_set}
+        for skill in self.skills:
+            weights = self._skill_weights(skill)
+            values[f"{skill}_weights"] = tuple(weights[term] for term in self.module.TERMS)
+        return values
+
+    def _term_costs(self, skill: str, rollout, controls: torch.Tensor) -> dict[str, float]:
+        """Weighted cost of every term of ``skill`` summed over the horizon, for a rollout ``(1, 1, T)`` (the
+        skill cost's torch reference, one unit-weight term at a time)."""
+        from aiflow.mppi.costs.push_pull import PushPullCost
+
+        cost = self.episodes.loop.registry.mode(skill).cost
+        if self._unit_costs is None:
+            self._unit_costs = {term: PushPullCost(cost.goal, {term: 1.0}, cost.dt, cost.margin,
+                                                   cost.actuation_distance) for term in self.module.TERMS}  # fmt: skip
+        result = {}
+        for term, unit in self._unit_costs.items():
+            weight = float(cost.weight_row[0, self.module.TERMS.index(term)])
+            if weight > 0:
+                unit.obstacle_pos, unit.obstacle_vel = cost.obstacle_pos, cost.obstacle_vel
+                result[term] = weight * float(unit.reference(rollout, controls).sum())
+        return result
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from aiflow.bt.adaptive import GOAL_PREFERENCE
+        from aiflow.bt.templates import TRUE
+
+        episodes, controller, loop = self.episodes, self.controller, self.episodes.loop
+        state = episodes.state[0]
+        scalars: dict[str, float] = {}
+        modes = list(controller.mode_names)
+        if controller.info and self.controls is not None and "mode_share" in controller.info:
+            frame = self._rollout_frame(rollouts, slice(0, controller.batch), state)
+            frame["plan"] = integrate_plan(state["robot_pos"].numpy(), controller.blend[0].numpy(), self.dt)
+            info = controller.info
+            share = info["mode_share"][0]
+            for n, mode in enumerate(modes):
+                scalars[f"eta/{mode}"], scalars[f"beta/{mode}"] = float(info["eta"][n]), float(info["beta"][n])
+                scalars[f"share/{mode}"] = float(share[n])
+            scalars["eta"], scalars["beta"] = float(info["global_eta"][0]), float(info["global_beta"][0])
+            dominant = int(share.argmax())
+            best = int(info["costs"][dominant].argmin())
+            rollout = controller.model.last_rollout
+            one = type(rollout)(rollout.states[dominant : dominant + 1, best : best + 1],
+                                rollout.contact_forces[dominant : dominant + 1, best : best + 1])  # fmt: skip
+            controls = self.controls[dominant : dominant + 1, best : best + 1]
+            for term, value in self._term_costs(modes[dominant], one, controls).items():
+                scalars[f"cost/{term}"] = value
+        else:
+            frame = self._empty_frame(state)
+        selector = loop.selectors[0]
+        for f, factor in enumerate(selector.symbolic.factors):
+            scalars[f"belief/{factor}"] = float(selector.belief[f, TRUE])
+        preferences = {name: {value: GOAL_PREFERENCE} for name, value in loop.goal.items()}
+        C = selector.symbolic.preference_vector(preferences)
+        posterior, _ = selector.symbolic.model.infer_policies(selector.belief.unsqueeze(0), C, modalities=C.sum(-1) > 0)
+        for action, probability in zip(selector.symbolic.actions, posterior[0].tolist(), strict=False):
+            scalars[f"posterior/{action.name}"] = probability
+        status = loop.statuses[0].name.lower()
+        if episodes.finished:
+            status = "goal reached" if bool(episodes.reached_at[0] >= 0) else "time is up"
+        return Snapshot(episodes.steps, episodes.steps * self.dt, self._pose(state, "robot"),
+                        self._pose(state, "object"), scalars=scalars, modes=modes,
+                        obstacle=episodes.obstacle_pos[0].numpy().copy(), status=status, **frame)  # fmt: skip
+
+
+def exploration_parameters(config: Any) -> list[Parameter]:
+    """Sliders ``noise_scale`` (x ``config.noise_sigma``, in [0.1, 3]) and ``eta_min_fraction`` /
+    ``eta_max_fraction`` (in [0.005, 0.5], at least the config's values)."""
+    fractions = [float(config.eta_min_fraction), float(config.eta_max_fraction)]
+    top = max(0.5, *fractions)
+    return [
+        Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+        Parameter("eta_min_fraction", "exploration", fractions[0], min(0.005, fractions[0]), top, 0.005),
+        Parameter("eta_max_fraction", "exploration", fractions[1], min(0.005, fractions[1]), top, 0.005),
+    ]
+
+
+VIEWS = {"omni-push": OmniPushView, "push-pull": PushPullView}
+
+
+def for_task(module: Any, config: Any) -> TaskView:
+    """The adapter of task ``module`` (by its ``NAME``) for ``config``; raises ``ValueError`` naming the tasks the
+    view supports."""
+    name = getattr(module, "NAME", module)
+    if name not in VIEWS:
+        raise ValueError(f"task: the live view supports {', '.join(VIEWS)}, not {name!r}")
+    return VIEWS[name](config)
+
+
+__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "for_task", "select_samples",
+           "integrate_plan", "exploration_parameters"]  # fmt: skip

@@ -125,6 +125,11 @@ class ViewControl:
             self._reset_requested = True
         self._wake.set()
 
+    @property
+    def reset_requested(self) -> bool:
+        """Whether a reset is queued (not consumed by reading it)."""
+        return self._reset_requested
+
     def set_speed(self, speed: float) -> None:
         """Simulated seconds per wall-clock second (> 0; ``math.inf``: no pacing)."""
         speed = self._checked_speed(speed)

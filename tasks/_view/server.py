@@ -337,7 +337,8 @@ class LiveView:
             pending = control.take_pending()
             if pending:
                 adapter.apply(pending)
-            action = control.next_action()
+            # an ended trial takes no step (nor uses up a Step request) until Reset
+            action = "wait" if adapter.finished and not control.reset_requested else control.next_action()
             if action == "reset":
                 adapter.reset()
                 for plot in self.plots:
@@ -345,7 +346,7 @@ class LiveView:
                 pacer.restart()
                 self._offer(adapter.snapshot(self.rollouts))
                 continue
-            if action == "wait" or adapter.finished:
+            if action == "wait":
                 control.wait(0.05)
                 pacer.restart()
                 now = time.perf_counter()

@@ -7,13 +7,13 @@ STAMP := $(VENV)/.aiflow-installed
 export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test bench lint install
+.PHONY: demo test bench lint install browser
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,bench]'
+	$(PY) -m pip install -q -e '.[dev,bench,view]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -23,7 +23,15 @@ demo: $(STAMP)
 	$(VENV)/bin/aiflow run push-pull skills=multimodal samples_per_mode=100 max_time_s=20 --trials 2 --out runs/push-pull
 	@echo "GIF: runs/push-pull/push_pull_corner-corner_multimodal.gif"
 
-test: $(STAMP)
+# the browser test of `aiflow view` drives Debian's chromium with playwright; where it cannot be installed (no apt,
+# no root) that test is skipped and says so
+browser:
+	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || \
+		( (apt-get update -qq && apt-get install -y -qq chromium chromium-driver) >/dev/null 2>&1 || \
+		  (sudo -n apt-get update -qq && sudo -n apt-get install -y -qq chromium chromium-driver) >/dev/null 2>&1 || \
+		  echo "make test: could not install chromium; the browser test of aiflow view will be skipped" )
+
+test: $(STAMP) browser
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 

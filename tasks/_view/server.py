@@ -326,13 +326,16 @@ class LiveView:
         return write_config_file(self.save_path, self.adapter.name, self.adapter.config_values())
 
     # ------------------------------------------------------------------ control loop
-    def run(self, max_steps: int | None = None, until: threading.Event | None = None) -> None:
-        """The control loop (returns after ``max_steps`` control steps, when ``until`` is set, or on
-        :meth:`close`; a finished trial waits, paused, for Reset)."""
+    def run(
+        self, max_steps: int | None = None, until: threading.Event | None = None, end_with_trial: bool = False
+    ) -> int:
+        """The control loop; returns the number of control steps taken, after ``max_steps`` of them, when
+        ``until`` is set, on :meth:`close`, or (``end_with_trial``) when the trial ends; otherwise an ended trial
+        waits for Reset."""
         adapter, control = self.adapter, self.control
         pacer, last_frame, taken, speed = Pacer(adapter.dt), 0.0, 0, control.speed
         while not control.stopped and not (until is not None and until.is_set()):
-            if max_steps is not None and taken >= max_steps:
+            if (max_steps is not None and taken >= max_steps) or (end_with_trial and adapter.finished):
                 break
             pending = control.take_pending()
             if pending:
@@ -367,6 +370,7 @@ class LiveView:
                 speed = control.speed
                 pacer.restart()
             pacer.wait(speed, control)
+        return taken
 
     def close(self) -> None:
         """Stop the loop, the publisher and the server."""

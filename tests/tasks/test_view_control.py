@@ -180,3 +180,18 @@ def test_the_view_supports_only_its_tasks():
 
     with pytest.raises(ValueError, match="supports omni-push, push-pull"):
         adapters.for_task(arm_push, None)
+
+
+def test_aiflow_view_rejects_a_task_it_does_not_support_before_any_work(capsys):
+    assert cli.main(["view", "arm-push"]) == 2
+    assert "supports omni-push, push-pull" in capsys.readouterr().err
+
+
+def test_aiflow_view_rejects_a_bad_port(capsys):
+    assert cli.main(["view", "omni-push", "--port", "0"]) == 2
+    assert "--port" in capsys.readouterr().err
+
+
+def test_aiflow_run_reports_a_missing_config_file(tmp_path, capsys):
+    assert cli.main(["run", "omni-push", "--config", str(tmp_path / "none.conf"), "--out", str(tmp_path)]) == 2
+    assert "--config" in capsys.readouterr().err

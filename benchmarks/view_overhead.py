@@ -12,8 +12,10 @@ one process (the same seed, so the same trajectory):
   really sent and drawn (on a machine without a GPU the browser renders WebGL in software on the same cores).
 
 It prints the median wall-clock time per step, the median CPU time of the control thread per step
-(``time.thread_time``: what other processes on a shared machine do not inflate) and the overhead of the view on
-the wall-clock median.
+(``time.thread_time``: what other processes on a shared machine do not inflate), the CPU time of the whole process
+per step (``time.process_time``: the control thread plus the publisher and viser's server threads) and the overhead
+of the view: the median over the rounds of the ratio of its wall-clock time per step to the bare loop's in the same
+round (paired, so that the drift of a shared machine cancels).
 
 Usage: ``python benchmarks/view_overhead.py [--steps 100] [--repeats 3] [--update-hz 10] [--browser]``.
 """
@@ -40,19 +42,19 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--enable-unsafe-swiftshader"]  # fmt: skip
 
 
-def bare(module, config, steps: int, warmup: int) -> tuple[float, float, int]:
-    """(wall s, thread CPU s, steps) of ``steps`` control steps of the stepping loop alone."""
+def bare(module, config, steps: int, warmup: int) -> tuple[float, float, float, int]:
+    """(wall s, thread CPU s, process CPU s, steps) of ``steps`` control steps of the stepping loop alone."""
     episodes = adapters.for_task(module, config)._build()
     for _ in range(warmup):
         episodes.step()
-    wall, cpu, taken = time.perf_counter(), time.thread_time(), 0
+    wall, cpu, process, taken = time.perf_counter(), time.thread_time(), time.process_time(), 0
     while taken < steps and episodes.step():
         taken += 1
-    return time.perf_counter() - wall, time.thread_time() - cpu, taken
+    return time.perf_counter() - wall, time.thread_time() - cpu, time.process_time() - process, taken
 
 
-def viewed(module, config, steps: int, warmup: int, update_hz: float, browser=None) -> tuple[float, float, int]:
-    """(wall s, thread CPU s, steps) of ``steps`` control steps driven by the live view (a page open if
+def viewed(module, config, steps: int, warmup: int, update_hz: float, browser=None) -> tuple[float, float, float, int]:
+    """(wall s, thread CPU s, process CPU s, steps) of ``steps`` control steps driven by the live view (a page open if
     ``browser``)."""
     from tasks._view.server import LiveView
 
@@ -67,9 +69,9 @@ def viewed(module, config, steps: int, warmup: int, update_hz: float, browser=No
             page.goto(view.url)
             page.wait_for_selector("canvas", timeout=60_000)
             time.sleep(2.0)  # the page's first frames
-        wall, cpu = time.perf_counter(), time.thread_time()
+        wall, cpu, process = time.perf_counter(), time.thread_time(), time.process_time()
         taken = view.run(max_steps=steps, end_with_trial=True)
-        return time.perf_counter() - wall, time.thread_time() - cpu, taken
+        return time.perf_counter() - wall, time.thread_time() - cpu, time.process_time() - process, taken
     finally:
         if page is not None:
             page.close()
@@ -99,29 +101,30 @@ def main() -> None:
         for name in args.tasks.split(","):
             module, fields = TASKS[name]
             config = module.Config(**fields)
-            samples = {way: ([], []) for way in ways}
+            samples = {way: ([], [], [], []) for way in ways}  # wall, thread CPU, process CPU, ratio to bare
             for _ in range(args.repeats):
                 for way in ways:
                     if way == "bare":
-                        wall, cpu, taken = bare(module, config, args.steps, args.warmup)
+                        wall, cpu, process, taken = bare(module, config, args.steps, args.warmup)
                     else:
                         page_browser = browser if way == "view+browser" else None
-                        wall, cpu, taken = viewed(module, config, args.steps, args.warmup, args.update_hz, page_browser)
+                        wall, cpu, process, taken = viewed(module, config, args.steps, args.warmup, args.update_hz,
+                                                           page_browser)  # fmt: skip
                     samples[way][0].append(wall / taken * 1e3)
                     samples[way][1].append(cpu / taken * 1e3)
-            base = statistics.median(samples["bare"][0])
+                    samples[way][2].append(process / taken * 1e3)
+                    samples[way][3].append(samples[way][0][-1] / samples["bare"][0][-1])
             for way in ways:
-                wall, cpu = statistics.median(samples[way][0]), statistics.median(samples[way][1])
-                rows.append((name, way, wall, cpu, 100 * (wall / base - 1)))
+                wall, cpu, process, ratio = (statistics.median(values) for values in samples[way])
+                rows.append((name, way, wall, cpu, process, 100 * (ratio - 1)))
     finally:
         if browser is not None:
             browser.close()
             playwright.stop()
     print(f"\nlive view overhead: {args.steps} steps x {args.repeats} rounds, page updates at {args.update_hz:g} Hz")
-    print(f"{'task':<10} {'way':<13} {'wall ms/step':>12} {'cpu ms/step':>12} {'overhead':>9}")
-    for name, way, wall, cpu, overhead in rows:
-        print(f"{name:<10} {way:<13} {wall:>12.2f} {cpu:>12.2f} {overhead:>8.1f}%")
-
+    print(f"{'task':<10} {'way':<13} {'wall ms/step':>12} {'thread cpu':>11} {'process cpu':>12} {'overhead':>9}")
+    for name, way, wall, cpu, process, overhead in rows:
+        print(f"{name:<10} {way:<13} {wall:>12.2f} {cpu:>11.2f} {process:>12.2f} {overhead:>8.1f}%")
 
 if __name__ == "__main__":
     main()

@@ -2,9 +2,9 @@
 
 An adapter (:class:`TaskView`) builds the task's stepping loop for a single trial (``omni-push``:
 :class:`tasks._push.PushEpisodes` of the first case in ``config.cases``; ``push-pull``:
-:class:`tasks._push_pull.PushPullEpisodes` of the first configuration and skill set), applies slider values to the
-running controller (:meth:`TaskView.apply`, between control steps) and takes a :class:`Snapshot` of it
-(:meth:`TaskView.snapshot`) that the page draws. Nothing here imports a GUI library.
+:class:`tasks._push_pull.PushPullEpisodes` of the first configuration, multimodal where listed), applies slider
+values to the running controller (:meth:`TaskView.apply`, between control steps) and takes a :class:`Snapshot` of
+it (:meth:`TaskView.snapshot`) that the page draws. Nothing here imports a GUI library.
 
 Slider -> controller mapping:
 
@@ -330,7 +330,8 @@ class OmniPushView(TaskView):
 
 # ---------------------------------------------------------------------------------------------------- push-pull
 class PushPullView(TaskView):
-    """``push-pull``: the first configuration and skill set of the config (one trial), sliders per skill and term
+    """``push-pull``: the first configuration of the config and its multimodal skill set if listed (else the first;
+    ``disturbance=true``: multimodal), one trial; sliders per skill and term
     (``push.<term>``, ``pull.<term>``), the exploration ones; snapshots add per-mode temperatures and shares, the
     dynamic obstacle, the planner's belief ``q(isAt(goal) = true)`` and its plan posterior ``q(a)``."""
 
@@ -341,7 +342,8 @@ class PushPullView(TaskView):
 
         self.module = _push_pull
         self.configuration = _push_pull.CONFIGURATIONS[config.configurations.split(",")[0]]
-        self.skill_set = "multimodal" if config.disturbance else config.skills.split(",")[0]
+        skill_sets = config.skills.split(",")
+        self.skill_set = "multimodal" if config.disturbance or "multimodal" in skill_sets else skill_sets[0]
         self.skills = _push_pull.SKILL_SETS[self.skill_set]
         defaults = _push_pull.configured_weights(config)
         weights = [weight_parameter(f"{skill}.{term}", defaults[skill].get(term, 0.0))

@@ -7,11 +7,12 @@ of recorded streams, but its controls are the viewer's own: sending a slider val
 process is not what it is made for.
 
 Threads: :meth:`LiveView.run` is the control loop (the caller's thread). Before each control step it applies the
-slider values queued by the page and asks :class:`~tasks._view.control.ViewControl` whether to step, wait or
-reset; at most ``update_hz`` times per second it takes a :class:`~tasks._view.adapters.Snapshot` (a few small numpy
-copies) and hands it to a publisher thread that draws it (scene nodes, rollout lines, plots). The controller is
-only touched by the control loop, and a frame that is not drawn yet is replaced by the newer one, so a slow page
-never slows the controller (measured by ``benchmarks/view_overhead.py``).
+slider values queued by the page (viser calls the sliders' callbacks on its own thread; they only queue) and asks
+:class:`~tasks._view.control.ViewControl` whether to step, wait or reset; at most ``update_hz`` times per second,
+after a control step, it takes a :class:`~tasks._view.adapters.Snapshot` (a few small numpy copies) and draws it
+(pose and line updates, plots; viser's server thread sends them). Drawing on the control thread costs about 1-3 ms
+per frame; a separate drawing thread was tried first and slowed the controller more (10-30 % at 10 Hz on a 2-core
+machine), as the two threads handed CPython's GIL back and forth. ``benchmarks/view_overhead.py`` measures it.
 
 Colours: rollouts of the first mode (push / MPPI) in blue, of the second (pull) in orange, the darker the heavier
 (weight relative to the heaviest of its mode); the plan in crimson; the object's path in the heaviest sample in
@@ -158,14 +159,9 @@ class LiveView:
         self.url = f"http://{host}:{self.server.get_port()}"
         self.frames_drawn = 0
         self.step_ms = math.nan
-        self._latest: Snapshot | None = None
-        self._fresh = threading.Condition()
-        self._closed = False
         self._draw_lock = threading.Lock()
         self._build_scene()
         self._build_gui(history)
-        self._publisher = threading.Thread(target=self._publish_loop, name="aiflow-view-publisher", daemon=True)
-        self._publisher.start()
         self._offer(adapter.snapshot(rollouts))
 
     # ------------------------------------------------------------------ page
@@ -207,6 +203,11 @@ class LiveView:
         if geometry.obstacle_radius > 0:
             self.obstacle = scene.add_cylinder("/dynamic_obstacle", radius=geometry.obstacle_radius, height=0.15,
                                                color=(250, 170, 30), position=(0.0, 0.0, 0.075))  # fmt: skip
+        # the lines are updated in place (their points and colours), cheaper than a new node per frame
+        empty, black = np.zeros((1, 2, 3), np.float32), np.zeros((1, 2, 3), np.uint8)
+        self.rollout_lines = scene.add_line_segments("/rollouts", empty, colors=black, thickness=0.008)
+        self.plan_line = scene.add_line_segments("/plan", empty, colors=PLAN_COLOUR, thickness=0.025)
+        self.object_line = scene.add_line_segments("/best_object", empty, colors=BEST_OBJECT_COLOUR, thickness=0.015)
 
     def _build_gui(self, history: int) -> None:
         gui, control = self.server.gui, self.control
@@ -216,11 +217,12 @@ class LiveView:
             self.pause_button = gui.add_button("Resume" if control.paused else "Pause")
             self.step_button = gui.add_button("Step")
             self.reset_button = gui.add_button("Reset")
-            initial = next((label for label, speed in SPEEDS.items() if speed == control.speed), None)
-            if initial is None:
+            self.speeds = dict(SPEEDS)
+            initial = next((label for label, speed in self.speeds.items() if speed == control.speed), None)
+            if initial is None:  # a --speed that is not one of the choices
                 initial = f"{control.speed:g}x"
-                SPEEDS.setdefault(initial, control.speed)
-            self.speed = gui.add_dropdown("speed", tuple(SPEEDS), initial_value=initial)
+                self.speeds[initial] = control.speed
+            self.speed = gui.add_dropdown("speed", tuple(self.speeds), initial_value=initial)
             self.save_button = gui.add_button("Save config")
             self.saved = gui.add_markdown(f"saves to `{self.save_path}`")
 
@@ -243,7 +245,7 @@ class LiveView:
 
         @self.speed.on_update
         def _(_event) -> None:
-            control.set_speed(SPEEDS[self.speed.value])
+            control.set_speed(self.speeds[self.speed.value])
 
         @self.save_button.on_click
         def _(_event) -> None:
@@ -274,22 +276,10 @@ class LiveView:
 
     # ------------------------------------------------------------------ publishing
     def _offer(self, snapshot: Snapshot) -> None:
-        with self._fresh:
-            self._latest = snapshot
-            self._fresh.notify()
-
-    def _publish_loop(self) -> None:
-        while True:
-            with self._fresh:
-                while self._latest is None and not self._closed:
-                    self._fresh.wait()
-                if self._closed:
-                    return
-                snapshot, self._latest = self._latest, None
-            try:
-                self.draw(snapshot)
-            except Exception as error:  # a page problem must not end the publisher (the loop goes on)
-                print(f"aiflow view: drawing failed: {error!r}")
+        try:
+            self.draw(snapshot)
+        except Exception as error:  # a page problem must not end the control loop
+            print(f"aiflow view: drawing failed: {error!r}")
 
     def draw(self, snapshot: Snapshot) -> None:
         """Send one frame to the page (scene poses, rollouts, plan, plots, status)."""
@@ -301,14 +291,11 @@ class LiveView:
             if self.obstacle is not None and snapshot.obstacle is not None:
                 self.obstacle.position = (float(snapshot.obstacle[0]), float(snapshot.obstacle[1]), 0.075)
             segments, colours = rollout_segments(snapshot)
-            scene = self.server.scene
-            if len(segments):  # a node of the same name replaces the previous frame's
-                scene.add_line_segments("/rollouts", segments, colors=colours, thickness=0.008)
-            elif self.frames_drawn:
-                scene.add_line_segments("/rollouts", np.zeros((1, 2, 3)), colors=(0, 0, 0), visible=False)
-            scene.add_line_segments("/plan", _path_segments(snapshot.plan, 0.18), colors=PLAN_COLOUR, thickness=0.025)
-            scene.add_line_segments("/best_object", _path_segments(snapshot.best_object, 0.17),
-                                    colors=BEST_OBJECT_COLOUR, thickness=0.015)  # fmt: skip
+            if len(segments):
+                self.rollout_lines.points, self.rollout_lines.colors = segments, colours
+            self.rollout_lines.visible = bool(len(segments))
+            self.plan_line.points = _path_segments(snapshot.plan, 0.18)
+            self.object_line.points = _path_segments(snapshot.best_object, 0.17)
         scalars = snapshot.scalars
         for plot in self.plots:
             plot.add(snapshot.time_s, scalars)
@@ -373,10 +360,6 @@ class LiveView:
         return taken
 
     def close(self) -> None:
-        """Stop the loop, the publisher and the server."""
+        """Stop the loop and the server."""
         self.control.stop()
-        with self._fresh:
-            self._closed = True
-            self._fresh.notify()
-        self._publisher.join(timeout=2.0)
         self.server.stop()

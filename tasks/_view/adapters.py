@@ -360,6 +360,11 @@ class PushPullView(TaskView):
     def controller(self):
         return self.episodes.loop.controller
 
+    def reset(self) -> None:
+        """Build the trial anew (see :meth:`TaskView.reset`) and forget the planner's cached scalars."""
+        self._planner_cache = None
+        super().reset()
+
     def _build(self):
         config = dataclasses.replace(self.config, trials=1)
         return self.module.PushPullEpisodes(config, self.configuration, self.skill_set, 1, config.disturbance)
@@ -408,6 +413,23 @@ class PushPullView(TaskView):
                 result[term] = weight * float(unit.reference(rollout, controls).sum())
         return result
 
+    def _planner_scalars(self, preference: float, true: int) -> dict[str, float]:
+        """Belief ``q(factor = true)`` and plan posterior ``q(a)`` of trial 0's planner under the BT goal's
+        preferences; recomputed only after a planner tick (they change at ticks only)."""
+        loop = self.episodes.loop
+        if self._planner_cache is not None and self._planner_cache[0] == (id(loop), loop.ticks):
+            return self._planner_cache[1]
+        selector = loop.selectors[0]
+        scalars = {f"belief/{factor}": float(selector.belief[f, true]) for f, factor in
+                   enumerate(selector.symbolic.factors)}  # fmt: skip
+        preferences = {name: {value: preference} for name, value in loop.goal.items()}
+        C = selector.symbolic.preference_vector(preferences)
+        posterior, _ = selector.symbolic.model.infer_policies(selector.belief.unsqueeze(0), C, modalities=C.sum(-1) > 0)
+        for action, probability in zip(selector.symbolic.actions, posterior[0].tolist(), strict=False):
+            scalars[f"posterior/{action.name}"] = probability
+        self._planner_cache = ((id(loop), loop.ticks), scalars)
+        return scalars
+
     def _snapshot(self, rollouts: int) -> Snapshot:
         from aiflow.bt.adaptive import GOAL_PREFERENCE
         from aiflow.bt.templates import TRUE
@@ -435,14 +457,7 @@ class PushPullView(TaskView):
                 scalars[f"cost/{term}"] = value
         else:
             frame = self._empty_frame(state)
-        selector = loop.selectors[0]
-        for f, factor in enumerate(selector.symbolic.factors):
-            scalars[f"belief/{factor}"] = float(selector.belief[f, TRUE])
-        preferences = {name: {value: GOAL_PREFERENCE} for name, value in loop.goal.items()}
-        C = selector.symbolic.preference_vector(preferences)
-        posterior, _ = selector.symbolic.model.infer_policies(selector.belief.unsqueeze(0), C, modalities=C.sum(-1) > 0)
-        for action, probability in zip(selector.symbolic.actions, posterior[0].tolist(), strict=False):
-            scalars[f"posterior/{action.name}"] = probability
+        scalars.update(self._planner_scalars(GOAL_PREFERENCE, TRUE))
         status = loop.statuses[0].name.lower()
         if episodes.finished:
             status = "goal reached" if bool(episodes.reached_at[0] >= 0) else "time is up"

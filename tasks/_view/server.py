@@ -300,6 +300,9 @@ class LiveView:
         for plot in self.plots:
             plot.add(snapshot.time_s, scalars)
         state = "paused" if self.control.paused else "running"
+        label = "Resume" if self.control.paused else "Pause"
+        if self.pause_button.label != label:  # also after a Step, or a pause / resume from Python
+            self.pause_button.label = label
         shares = ", ".join(f"{key[6:]} {value:.2f}" for key, value in scalars.items() if key.startswith("share/"))
         self.status.content = (
             f"**t = {snapshot.time_s:.2f} s** (step {snapshot.step}), {state}; trial: {snapshot.status}  \n"

@@ -279,6 +279,7 @@ class OmniPushView(TaskView):
 
     @property
     def controller(self):
+        """The trial's :class:`~aiflow.mppi.MPPI`."""
         return self.episodes.controller
 
     def _build(self):
@@ -358,6 +359,7 @@ class PushPullView(TaskView):
 
     @property
     def controller(self):
+        """The trial's :class:`~aiflow.mppi.M3P2I` (inside the planner-controller loop)."""
         return self.episodes.loop.controller
 
     def reset(self) -> None:

@@ -399,21 +399,26 @@ class PushPullView(TaskView):
         return values
 
     def _term_costs(self, skill: str, rollout, controls: torch.Tensor) -> dict[str, float]:
-        """Weighted cost of every term of ``skill`` summed over the horizon, for a rollout ``(1, 1, T)`` (the
-        skill cost's torch reference, one unit-weight term at a time)."""
+        """Weighted cost of every term of ``skill`` summed over the horizon, for a rollout ``(1, 1, T)``: the skill
+        cost's kernel once over the rollout repeated for each of the I terms, row i weighted by the one-hot row i
+        (one launch, no loop over terms)."""
         from aiflow.mppi.costs.push_pull import PushPullCost
 
         cost = self.episodes.loop.registry.mode(skill).cost
+        terms = self.module.TERMS
         if self._unit_costs is None:
-            self._unit_costs = {term: PushPullCost(cost.goal, {term: 1.0}, cost.dt, cost.margin,
-                                                   cost.actuation_distance) for term in self.module.TERMS}  # fmt: skip
-        result = {}
-        for term, unit in self._unit_costs.items():
-            weight = float(cost.weight_row[0, self.module.TERMS.index(term)])
-            if weight > 0:
-                unit.obstacle_pos, unit.obstacle_vel = cost.obstacle_pos, cost.obstacle_vel
-                result[term] = weight * float(unit.reference(rollout, controls).sum())
-        return result
+            self._unit_costs = PushPullCost(cost.goal, dict.fromkeys(terms, 1.0), cost.dt, cost.margin,
+                                            cost.actuation_distance)  # fmt: skip
+            self._unit_costs.weight_row = torch.eye(len(terms))
+        unit = self._unit_costs
+        unit.set_obstacle(cost.obstacle_pos, cost.obstacle_vel)
+        count = len(terms)
+        repeated = type(rollout)(rollout.states.expand(count, *rollout.states.batch_size[1:]).contiguous(),
+                                 rollout.contact_forces.expand(count, -1, -1, -1).contiguous())  # fmt: skip
+        values = unit(repeated, controls.expand(count, -1, -1, -1).contiguous()).sum(-1)[:, 0]  # (I,)
+        weights = cost.weight_row[0]
+        return {term: float(w * v) for term, w, v in zip(terms, weights.tolist(), values.tolist(), strict=True)
+                if w > 0}  # fmt: skip
 
     def _planner_scalars(self, preference: float, true: int) -> dict[str, float]:
         """Belief ``q(factor = true)`` and plan posterior ``q(a)`` of trial 0's planner under the BT goal's

@@ -195,3 +195,16 @@ def test_aiflow_view_rejects_a_bad_port(capsys):
 def test_aiflow_run_reports_a_missing_config_file(tmp_path, capsys):
     assert cli.main(["run", "omni-push", "--config", str(tmp_path / "none.conf"), "--out", str(tmp_path)]) == 2
     assert "--config" in capsys.readouterr().err
+
+
+def test_the_plotted_push_pull_cost_terms_add_up_to_the_skill_cost():
+    view = adapters.for_task(push_pull, push_pull.Config(**SMALL_PUSH_PULL))
+    for _ in range(3):
+        view.step()
+    rollout = view.controller.model.last_rollout
+    one = type(rollout)(rollout.states[:1, 2:3], rollout.contact_forces[:1, 2:3])
+    controls = view.controls[:1, 2:3]
+    terms = view._term_costs("push", one, controls)
+    total = float(view.episodes.loop.registry.mode("push").cost(one, controls).sum())
+    assert set(terms) == set(view.episodes.loop.registry.mode("push").cost.weights)
+    assert sum(terms.values()) == pytest.approx(total, rel=1e-5)

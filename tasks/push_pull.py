@@ -13,7 +13,7 @@ Metrics per configuration and skill set (``<configuration>/<skill set>``): ``suc
 multimodal set runs and the box is moved after it first reaches the goal; ``recovery_s`` is the time from the
 disturbance to the goal again.
 
-``push_weights`` / ``pull_weights`` (one number per term of :data:`aiflow.mppi.costs.push_pull.TERMS`, 0 switches
+``push_weights`` / ``pull_weights`` (one number per term of ``aiflow.mppi.costs.push_pull.TERMS``, 0 switches
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
 """

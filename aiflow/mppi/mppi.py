@@ -271,7 +271,7 @@ class MPPI(nn.Module):
     ) -> torch.Tensor:
         """Stage 4: ``U* = sum_k w_k V_k`` (the previous plan where no sample is feasible), returned ``(B, T, m)``
         (differentiable in ``weights``); stores beta, the shifted best sample and ``info``. The caller
-        warm-starts :attr:`plan` (as :meth:`command` does)."""
+        warm-starts ``plan`` (as :meth:`command` does)."""
         optimal = stages.weighted_plan(controls, weights, feasible, self.plan)
         with torch.no_grad():
             self.log_beta.copy_(beta.log())

@@ -17,7 +17,7 @@ Slider -> controller mapping:
   follow as N times those), as the tasks build them; the two are saved sorted so that ``aiflow run`` accepts them.
 
 A snapshot reads the last MPPI iteration: the rollouts of the planner worlds (``SimulatorModel.last_rollout``,
-``(B, K, T)``), the weights ``w (B, K)`` and costs of :attr:`MPPI.info`, the sampled inputs (kept by a tap on
+``(B, K, T)``), the weights ``w (B, K)`` and costs of ``MPPI.info``, the sampled inputs (kept by a tap on
 ``sample_controls``), and draws ``R`` of the K samples per mode: the ``R // 4`` heaviest and an even stride of
 the others (one gather, no loop over samples). The plan is the warm-started mean ``U`` (MPPI's ``plan``, M3P2I's
 ``blend``) integrated as world-frame velocities from the robot's position, ``p_t = p_0 + dt sum_{s<t} u_s``.
@@ -104,8 +104,8 @@ def integrate_plan(position: np.ndarray, plan: np.ndarray, dt: float) -> np.ndar
 class TaskView:
     """One trial of a task for the live view (base class; mapping and snapshot in the module docstring).
 
-    Subclasses set :attr:`name`, :attr:`scene`, the parameters and implement :meth:`_build`, :meth:`_apply`,
-    :meth:`_snapshot` and :meth:`config_values`.
+    Subclasses set :attr:`name`, ``scene``, the parameters and implement ``_build``, ``_apply``,
+    ``_snapshot`` and :meth:`config_values`.
     """
 
     name = ""

@@ -125,7 +125,7 @@ class LiveView:
     Parameters
     ----------
     adapter : the task's :class:`~tasks._view.adapters.TaskView` (one trial).
-    host, port : where the page is served (``port=0``: a free port, see :attr:`url`).
+    host, port : where the page is served (``port=0``: a free port, see ``url``).
     speed : simulated seconds per wall-clock second (``math.inf``: as fast as the controller runs).
     paused : start paused (the Step button advances one control step).
     rollouts : sampled rollouts drawn per mode.
@@ -312,7 +312,7 @@ class LiveView:
         self.frames_drawn += 1
 
     def save(self) -> Path:
-        """Write the current slider values as an ``aiflow run --config`` file to :attr:`save_path`."""
+        """Write the current slider values as an ``aiflow run --config`` file to ``save_path``."""
         return write_config_file(self.save_path, self.adapter.name, self.adapter.config_values())
 
     # ------------------------------------------------------------------ control loop

@@ -524,6 +524,17 @@ class NewtonWorlds(Simulator):
         )
         self._tick("contact sensing", clock)
         self.states = [following, current]
+        self._after_substep(step, h)
+
+    # hooks of a subclass that adds state of its own to the captured rollout (e.g. a grasp, physics.newton.gripper)
+    def _begin_extra(self) -> None:
+        """Launched at the start of every rollout, after the observed state is copied in."""
+
+    def _after_substep(self, step: int, h: float) -> None:
+        """Launched after every sub-step (``self.states[0]`` is the new state) of control step ``step``."""
+
+    def _record_extra(self, step: int, record) -> None:
+        """Launched after control step ``step`` is recorded, to write the subclass's columns of ``record``."""
 
     def _simulate(self, controls, record, forces, horizon: int) -> None:
         """Launch the whole rollout of ``horizon`` control steps (captured or not)."""
@@ -539,6 +550,7 @@ class NewtonWorlds(Simulator):
             ],
             device=self.device,
         )
+        self._begin_extra()
         substeps = self.scene.substeps
         h = self.dt / substeps
         offset = wp.vec3(*self.scene.robot.end_effector_offset)
@@ -555,12 +567,13 @@ class NewtonWorlds(Simulator):
                 ],
                 device=self.device,
             )
+            self._record_extra(t, record)
 
     def _buffers_for(self, horizon: int):
         if horizon not in self._buffers:
             wp = self._wp
-            k, m = self.num_worlds, self.control_dim
-            controls = wp.zeros((k, horizon, m), dtype=wp.float32, device=self.device)
+            k = self.num_worlds
+            controls = wp.zeros((k, horizon, self.joint_count), dtype=wp.float32, device=self.device)
             record = wp.zeros((k, horizon, self.record_width), dtype=wp.float32, device=self.device)
             forces = wp.zeros((k, horizon, len(self.contact_groups)), dtype=wp.float32, device=self.device)
             graph = None

@@ -113,6 +113,26 @@ def _newton_push_states() -> list[TensorDict]:
     ]
 
 
+def _newton_gripper(k: int, randomised: bool) -> Simulator:
+    from physics.newton import Box
+    from physics.newton.gripper import GripperScene, GripperWorlds
+    from physics.protocol import Randomisation
+
+    scene = GripperScene(table=Box((0.5, 0.0, -0.02), (0.4, 0.5, 0.02)), obstacles=(Box((0.5, -0.2, 0.03),
+                         (0.03, 0.03, 0.03)),))  # fmt: skip
+    spread = Randomisation({"object_mass": 0.3, "object_friction": 0.3})
+    return GripperWorlds(k, scene, randomisation=spread if randomised else None, seed=1)
+
+
+def _newton_gripper_states() -> list[TensorDict]:
+    # the fingertip centre at the cube's centre, fingers open; then holding it (grasp pose in the hand frame)
+    at_cube = [0.2349, 0.4741, -0.0316, -2.3320, 0.0440, 2.8054, 1.1559, 0.04, 0.04]
+    cube = dict(object_quat=[0.0, 0.0, 0.0, 1.0], object_pos=[0.5, 0.1, 0.03])
+    held = [1.0, 0.0, 0.0, 0.21, 0.0, 0.0, 0.0, 1.0]
+    closed = [*at_cube[:7], 0.03, 0.03]
+    return [_td(q=at_cube, **cube), _td(q=closed, qd=[0.0, 0.3, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0], grasp=held, **cube)]
+
+
 CASES: dict[str, Case] = {
     "point_robot": Case(
         _point_robot,
@@ -131,6 +151,7 @@ CASES: dict[str, Case] = {
     ),
     "panda": Case(_panda, _panda_states, control_scale=2.0),
     "newton_push": Case(_newton_push, _newton_push_states, control_scale=0.3),
+    "newton_gripper": Case(_newton_gripper, _newton_gripper_states, control_scale=0.1),
 }
 
 _built: dict[tuple[str, int, bool], Simulator] = {}

@@ -1,0 +1,331 @@
+<?xml version="1.0"?>
+<!--
+  Franka Emika Panda with the Franka Hand (9 DOF): the arm of panda.urdf (7 revolute joints and the flange, copied
+  unchanged: kinematics, limits, inertias and collision shapes with the sources cited there) and the parallel-jaw
+  hand of panda_mobile.urdf (copied unchanged), authored for aiflow (no meshes), for the reactive cube stacking of
+  C. Pezzato's thesis (ch. 7; Zhang, Pezzato, Trevisan, Salmi et al., RA-L 2024).
+
+  * Hand: panda_hand fixed to the flange panda_link8 with Franka's -pi/4 about z; a collision box 0.05 x 0.2 x
+    0.06 m centred 3 cm below the flange (merged into panda_link7 when fixed joints are collapsed).
+  * Fingers panda_leftfinger / panda_rightfinger: prismatic along +y / -y of the hand, 0 - 0.04 m each (Franka Hand
+    stroke 0.08 m, so the finger distance is 0 - 0.08 m), 0.05 m/s each, origin 0.0584 m below the flange; each a
+    0.02 x 0.02 x 0.045 m box. The fingertip centre point (Franka's TCP) lies 0.1034 m below the flange along
+    panda_link7's z axis.
+-->
+<robot name="panda_gripper">
+  <link name="panda_link0">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="0"/>
+      <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 0.1" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.09" length="0.08"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.09"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0.14" rpy="0 0 0"/>
+      <geometry><sphere radius="0.09"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link1">
+    <inertial>
+      <origin xyz="0.003875 0.002081 0" rpy="0 0 0"/>
+      <mass value="4.970684"/>
+      <inertia ixx="0.70337" ixy="-0.000139" ixz="0.006772" iyy="0.70661" iyz="0.019169" izz="0.009117"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 -0.11" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.16"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.19" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.03" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link2">
+    <inertial>
+      <origin xyz="-0.003141 -0.02872 0.003495" rpy="0 0 0"/>
+      <mass value="0.646926"/>
+      <inertia ixx="0.007962" ixy="-0.003925" ixz="0.010254" iyy="0.02811" iyz="0.000704" izz="0.025995"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.12"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 -0.075 0" rpy="1.5707963267949 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.09"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 -0.03 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 -0.12 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link3">
+    <inertial>
+      <origin xyz="0.027518 0.039252 -0.066502" rpy="0 0 0"/>
+      <mass value="3.228604"/>
+      <inertia ixx="0.037242" ixy="-0.004761" ixz="-0.011396" iyy="0.036155" iyz="-0.012805" izz="0.01083"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 -0.085" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.11"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.14" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.03" rpy="0 0 0"/>
+      <geometry><sphere radius="0.06"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.0825 0 0" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.055" length="0.12"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.0825 0 -0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.055"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.0825 0 0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.055"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link4">
+    <inertial>
+      <origin xyz="-0.05317 0.104419 0.027454" rpy="0 0 0"/>
+      <mass value="3.587895"/>
+      <inertia ixx="0.025853" ixy="0.007796" ixz="-0.001332" iyy="0.019552" iyz="0.008641" izz="0.028323"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.055" length="0.12"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.055"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0.06" rpy="0 0 0"/>
+      <geometry><sphere radius="0.055"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="-0.0825 0.075 0" rpy="1.5707963267949 0 0"/>
+      <geometry><cylinder radius="0.055" length="0.09"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="-0.0825 0.03 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.055"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="-0.0825 0.12 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.055"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link5">
+    <inertial>
+      <origin xyz="-0.011953 0.041065 -0.038437" rpy="0 0 0"/>
+      <mass value="1.225946"/>
+      <inertia ixx="0.035549" ixy="-0.002117" ixz="-0.004037" iyy="0.029474" iyz="0.000229" izz="0.008627"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 -0.18" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.16"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.26" rpy="0 0 0"/>
+      <geometry><sphere radius="0.05"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.1" rpy="0 0 0"/>
+      <geometry><sphere radius="0.05"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0.06 -0.1" rpy="1.5707963267949 0 0"/>
+      <geometry><cylinder radius="0.045" length="0.04"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0.04 -0.1" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0.08 -0.1" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link6">
+    <inertial>
+      <origin xyz="0.060149 -0.014117 -0.010517" rpy="0 0 0"/>
+      <mass value="1.666555"/>
+      <inertia ixx="0.001964" ixy="0.000109" ixz="-0.001158" iyy="0.004354" iyz="0.000341" izz="0.005433"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 -0.015" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.05"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.04" rpy="0 0 0"/>
+      <geometry><sphere radius="0.05"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0.01" rpy="0 0 0"/>
+      <geometry><sphere radius="0.05"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.044 0 0" rpy="0 1.5707963267949 0"/>
+      <geometry><cylinder radius="0.045" length="0.088"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.088 0 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link7">
+    <inertial>
+      <origin xyz="0.010517 -0.004252 0.061597" rpy="0 0 0"/>
+      <mass value="0.735522"/>
+      <inertia ixx="0.012516" ixy="-0.000428" ixz="-0.001196" iyy="0.010027" iyz="-0.000741" izz="0.004815"/>
+    </inertial>
+    <collision>
+      <origin xyz="0 0 0.015" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.045" length="0.13"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 -0.05" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0 0 0.08" rpy="0 0 0"/>
+      <geometry><sphere radius="0.045"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_link8">
+  </link>
+  <joint name="panda_joint1" type="revolute">
+    <parent link="panda_link0"/>
+    <child link="panda_link1"/>
+    <origin xyz="0 0 0.333" rpy="0 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.8973" upper="2.8973" velocity="2.175" effort="87"/>
+    <dynamics damping="0.0665" friction="0"/>
+  </joint>
+  <joint name="panda_joint2" type="revolute">
+    <parent link="panda_link1"/>
+    <child link="panda_link2"/>
+    <origin xyz="0 0 0" rpy="-1.5707963267949 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-1.7628" upper="1.7628" velocity="2.175" effort="87"/>
+    <dynamics damping="0.1987" friction="0"/>
+  </joint>
+  <joint name="panda_joint3" type="revolute">
+    <parent link="panda_link2"/>
+    <child link="panda_link3"/>
+    <origin xyz="0 -0.316 0" rpy="1.5707963267949 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.8973" upper="2.8973" velocity="2.175" effort="87"/>
+    <dynamics damping="0.0399" friction="0"/>
+  </joint>
+  <joint name="panda_joint4" type="revolute">
+    <parent link="panda_link3"/>
+    <child link="panda_link4"/>
+    <origin xyz="0.0825 0 0" rpy="1.5707963267949 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-3.0718" upper="-0.0698" velocity="2.175" effort="87"/>
+    <dynamics damping="0.2257" friction="0"/>
+  </joint>
+  <joint name="panda_joint5" type="revolute">
+    <parent link="panda_link4"/>
+    <child link="panda_link5"/>
+    <origin xyz="-0.0825 0.384 0" rpy="-1.5707963267949 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.8973" upper="2.8973" velocity="2.61" effort="12"/>
+    <dynamics damping="0.1023" friction="0"/>
+  </joint>
+  <joint name="panda_joint6" type="revolute">
+    <parent link="panda_link5"/>
+    <child link="panda_link6"/>
+    <origin xyz="0 0 0" rpy="1.5707963267949 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-0.0175" upper="3.7525" velocity="2.61" effort="12"/>
+    <dynamics damping="0.0" friction="0"/>
+  </joint>
+  <joint name="panda_joint7" type="revolute">
+    <parent link="panda_link6"/>
+    <child link="panda_link7"/>
+    <origin xyz="0.088 0 0" rpy="1.5707963267949 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.8973" upper="2.8973" velocity="2.61" effort="12"/>
+    <dynamics damping="0.0638" friction="0"/>
+  </joint>
+  <joint name="panda_joint8" type="fixed">
+    <parent link="panda_link7"/>
+    <child link="panda_link8"/>
+    <origin xyz="0 0 0.107" rpy="0 0 0"/>
+  </joint>
+  <link name="panda_hand">
+    <inertial><origin xyz="0 0 0.03" rpy="0 0 0"/><mass value="0.73"/><inertia ixx="0.001" ixy="0" ixz="0" iyy="0.0025" iyz="0" izz="0.0017"/></inertial>
+    <collision>
+      <origin xyz="0 0 0.03" rpy="0 0 0"/>
+      <geometry><box size="0.05 0.2 0.06"/></geometry>
+    </collision>
+  </link>
+  <joint name="panda_hand_joint" type="fixed">
+    <parent link="panda_link8"/>
+    <child link="panda_hand"/>
+    <origin xyz="0 0 0" rpy="0 0 -0.785398163397448"/>
+  </joint>
+  <link name="panda_leftfinger">
+    <inertial><origin xyz="0 0 0.0225" rpy="0 0 0"/><mass value="0.015"/><inertia ixx="2.4e-6" ixy="0" ixz="0" iyy="2.4e-6" iyz="0" izz="1e-6"/></inertial>
+    <collision>
+      <origin xyz="0 0.01 0.0225" rpy="0 0 0"/>
+      <geometry><box size="0.02 0.02 0.045"/></geometry>
+    </collision>
+  </link>
+  <link name="panda_rightfinger">
+    <inertial><origin xyz="0 0 0.0225" rpy="0 0 0"/><mass value="0.015"/><inertia ixx="2.4e-6" ixy="0" ixz="0" iyy="2.4e-6" iyz="0" izz="1e-6"/></inertial>
+    <collision>
+      <origin xyz="0 -0.01 0.0225" rpy="0 0 0"/>
+      <geometry><box size="0.02 0.02 0.045"/></geometry>
+    </collision>
+  </link>
+  <joint name="panda_finger_joint1" type="prismatic">
+    <parent link="panda_hand"/>
+    <child link="panda_leftfinger"/>
+    <origin xyz="0 0 0.0584" rpy="0 0 0"/>
+    <axis xyz="0 1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.05" effort="70"/>
+  </joint>
+  <joint name="panda_finger_joint2" type="prismatic">
+    <parent link="panda_hand"/>
+    <child link="panda_rightfinger"/>
+    <origin xyz="0 0 0.0584" rpy="0 0 0"/>
+    <axis xyz="0 -1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.05" effort="70"/>
+  </joint>
+</robot>

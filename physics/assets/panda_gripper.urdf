@@ -6,7 +6,9 @@
   C. Pezzato's thesis (ch. 7; Zhang, Pezzato, Trevisan, Salmi et al., RA-L 2024).
 
   * Hand: panda_hand fixed to the flange panda_link8 with Franka's -pi/4 about z; a collision box 0.05 x 0.2 x
-    0.06 m centred 3 cm below the flange (merged into panda_link7 when fixed joints are collapsed).
+    0.06 m centred 3 cm below the flange (merged into panda_link7 when fixed joints are collapsed). panda_link7's
+    own capsule of panda.urdf is left out: the hand is the robot's only collision shape in the stacking worlds,
+    so a side grasp of a cube on the table is not blocked by the wrist (a modelling simplification).
   * Fingers panda_leftfinger / panda_rightfinger: prismatic along +y / -y of the hand, 0 - 0.04 m each (Franka Hand
     stroke 0.08 m, so the finger distance is 0 - 0.08 m), 0.05 m/s each, origin 0.0584 m below the flange; each a
     0.02 x 0.02 x 0.045 m box. The fingertip centre point (Franka's TCP) lies 0.1034 m below the flange along
@@ -212,18 +214,7 @@
       <mass value="0.735522"/>
       <inertia ixx="0.012516" ixy="-0.000428" ixz="-0.001196" iyy="0.010027" iyz="-0.000741" izz="0.004815"/>
     </inertial>
-    <collision>
-      <origin xyz="0 0 0.015" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.045" length="0.13"/></geometry>
-    </collision>
-    <collision>
-      <origin xyz="0 0 -0.05" rpy="0 0 0"/>
-      <geometry><sphere radius="0.045"/></geometry>
-    </collision>
-    <collision>
-      <origin xyz="0 0 0.08" rpy="0 0 0"/>
-      <geometry><sphere radius="0.045"/></geometry>
-    </collision>
+    <!-- no collision shapes of its own here: only the hand (merged into panda_link7) collides -->
   </link>
   <link name="panda_link8">
   </link>

@@ -218,7 +218,8 @@ class GripperWorlds(NewtonWorlds):
             grasp_step, dim=self.num_worlds,
             inputs=[
                 self.kinematic_state.joint_q, self.kinematic_state.joint_qd, self.kinematic_state.body_q,
-                self.joint_count, 7, self.end_effector_link, self.links_per_world, wp.vec3(*scene.robot.end_effector_offset),
+                self.joint_count, 7, self.end_effector_link, self.links_per_world,
+                wp.vec3(*scene.robot.end_effector_offset),
                 self.object_body, self.bodies_per_world, scene.object_width, scene.width_tolerance,
                 scene.capture_radius, scene.release_width, h, self.states[0].body_q, self.states[0].body_qd,
                 self._grasp,

@@ -1,0 +1,392 @@
+"""Scene, skills, observers and batched closed loop of the ``stacking`` task (C. Pezzato's thesis, ch. 7, Table
+7.3; Zhang, Pezzato, Trevisan, Salmi et al., RA-L 2024).
+
+The Panda with the Franka Hand (:mod:`physics.newton.gripper`) stacks cube A (free, 0.06 m edge, XPBD) on cube B
+(static, 0.06 m edge) on a table. Skills (symbolic action, cost of :mod:`aiflow.mppi.costs.stacking`, observer):
+
+=================  ====================  =================  =======================================================
+action             preconditions         postconditions     cost
+=================  ====================  =================  =======================================================
+``reach(A)``       --                    isReachable(A)     ``C_reach``, ``psi = 1`` (top grasp)
+``reachSide(A)``   --                    isReachable(A)     ``C_reach``, ``psi = 0`` (side grasp; shelf case only)
+``pick(A)``        isReachable(A)        isHolding(A)       ``C_pick``
+``prePlace(A)``    isHolding(A)          atPreplace(A)      ``C_preplace`` to ``P`` (0.02 m above the stacked pose)
+``place(A)``       atPreplace(A)         isPlaced(A)        ``C_place``
+=================  ====================  =================  =======================================================
+
+Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012``;
+``isHolding <=> 0.058 < q_8 + q_9 < 0.065``; ``atPreplace <=> ||p_A - p_P|| + phi(R_A, R_P) < 0.01``;
+``isPlaced <=> ||p_A - p_T|| + phi(R_A, R_T) < 0.01`` with the cube released (``T`` = on top of B). The behaviour
+tree's goal is ``isPlaced(A) = True``.
+
+Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots* in registry order;
+the cost of a slot is :class:`SkillSwitchCost`, which scores each episode's rows with that episode's current skill
+(one batched evaluation of every skill cost, then a per-row selection), so the number of modes is the number of
+alternatives of one episode, not the union over the E episodes. A slot an episode does not use is inactive there.
+
+All trials of a case run as one batch: ``N * E * K`` planner worlds (cube mass and friction +-30 %) in one rollout
+call per control step and ``E`` nominal real worlds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from aiflow.bt import ActionTemplate
+from aiflow.mppi.costs.stacking import (
+    pick_cost,
+    place_cost,
+    preplace_cost,
+    reach_cost,
+    symmetric_orientation_error,
+)
+from aiflow.mppi.m3p2i import M3P2I, Mode
+from aiflow.tamp import PlannerControllerLoop, Skill, SkillRegistry
+from physics.newton import Box
+from physics.newton.gripper import READY_OPEN, GripperScene, GripperWorlds
+from physics.protocol import Randomisation
+
+EDGE = 0.06
+HALF = EDGE / 2
+TABLE = Box((0.5, 0.0, -0.02), (0.4, 0.5, 0.02), friction=0.5)
+CUBE_A = (0.5, 0.15, HALF)
+CUBE_B = (0.5, -0.15, HALF)
+#: the stacked pose of A (on top of B) and the pre-place pose 0.02 m above it, [x, y, z, qx, qy, qz, qw]
+TARGET = (CUBE_B[0], CUBE_B[1], CUBE_B[2] + EDGE, 0.0, 0.0, 0.0, 1.0)
+PREPLACE = (TARGET[0], TARGET[1], TARGET[2] + 0.02, 0.0, 0.0, 0.0, 1.0)
+#: a plate above cube A in the shelf case: its underside 0.07 m above A's top, lower than the hand in a top grasp
+SHELF = Box((CUBE_A[0], CUBE_A[1], EDGE + 0.05), (0.07, 0.07, 0.01))
+PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3})
+
+REACHABLE, HOLDING, AT_PREPLACE, PLACED = "isReachable(A)", "isHolding(A)", "atPreplace(A)", "isPlaced(A)"
+GOAL = {PLACED: True}
+#: plan order of the actions; a switch to an earlier one is a re-plan
+ORDER = {"reach(A)": 0, "reachSide(A)": 0, "pick(A)": 1, "prePlace(A)": 2, "place(A)": 3}
+REACH_RADIUS, HOLD_RANGE, POSE_TOLERANCE = 0.012, (0.058, 0.065), 0.01
+THESIS = {"vanilla": {"position_error": 0.0075}, "disturbed": {"position_error": 0.0117}, "trials": 50}
+
+
+def pose_cost(state: TensorDict, pose: torch.Tensor) -> torch.Tensor:
+    """``||p_A - p|| + phi(R_A, R)`` ``(E,)`` to a pose ``(7,)``."""
+    position = (state["object_pos"] - pose[:3]).norm(dim=-1)
+    return position + symmetric_orientation_error(state["object_quat"], pose[3:])
+
+
+def observe(state: TensorDict) -> dict[str, torch.Tensor]:
+    """The logical state ``{factor: (E,) bool}`` of the module docstring from the continuous ``state`` (E,)."""
+    distance = state["q"][..., -2] + state["q"][..., -1]
+    released = state["grasp"][..., 0] < 0.5
+    return {
+        REACHABLE: (state["ee_pos"] - state["object_pos"]).norm(dim=-1) <= REACH_RADIUS,
+        HOLDING: (distance > HOLD_RANGE[0]) & (distance < HOLD_RANGE[1]),
+        AT_PREPLACE: pose_cost(state, torch.tensor(PREPLACE)) < POSE_TOLERANCE,
+        PLACED: (pose_cost(state, torch.tensor(TARGET)) < POSE_TOLERANCE) & released,
+    }
+
+
+def templates(multimodal: bool) -> list[ActionTemplate]:
+    """The action templates (with ``reachSide(A)`` when ``multimodal``)."""
+    actions = [ActionTemplate("reach(A)", postconditions={REACHABLE: True})]
+    if multimodal:
+        actions.append(ActionTemplate("reachSide(A)", postconditions={REACHABLE: True}))
+    return actions + [
+        ActionTemplate("pick(A)", {REACHABLE: True}, {HOLDING: True}),
+        ActionTemplate("prePlace(A)", {HOLDING: True}, {AT_PREPLACE: True}),
+        ActionTemplate("place(A)", {AT_PREPLACE: True}, {PLACED: True}),
+    ]
+
+
+def skill_costs(robot_column: int, object_column: int, weights: dict | None = None) -> dict[str, nn.Module]:
+    """Action name -> cost module (``robot_column``, ``object_column``: the contact-force columns)."""
+    return {
+        "reach(A)": reach_cost(1.0, (robot_column,), weights),
+        "reachSide(A)": reach_cost(0.0, (robot_column,), weights),
+        "pick(A)": pick_cost(weights),
+        "prePlace(A)": preplace_cost(PREPLACE, (robot_column, object_column), weights),
+        "place(A)": place_cost(weights),
+    }
+
+
+class SkillSwitchCost(nn.Module):
+    """The cost of one M3P2I slot: row ``e`` of a rollout ``(E, K, T)`` is scored by the cost of skill
+    ``skill[e]``, ``c[e] = C_{skill[e]}(rollout[e])``; every skill's cost is evaluated on the whole batch once
+    ``(S, E, K, T)`` and the rows selected by a gather (no loop over episodes).
+
+    ``costs``: the S skill cost modules, in a fixed order; :meth:`set_skills` takes ``(E,)`` indices into it.
+    """
+
+    def __init__(self, costs: list[nn.Module], episodes: int):
+        super().__init__()
+        if not costs or episodes < 1:
+            raise ValueError("costs, episodes: expected at least one cost module and episodes >= 1")
+        self.costs = nn.ModuleList(costs)
+        self.register_buffer("skill", torch.zeros(episodes, dtype=torch.long))
+
+    def set_skills(self, skill: torch.Tensor) -> None:
+        """Per-episode skill indices ``(E,)`` in ``[0, S)``."""
+        skill = torch.as_tensor(skill, dtype=torch.long)
+        if skill.shape != self.skill.shape or bool((skill < 0).any() | (skill >= len(self.costs)).any()):
+            raise ValueError(f"skill: expected {tuple(self.skill.shape)} indices in [0, {len(self.costs)})")
+        self.skill.copy_(skill)
+
+    def forward(self, rollout, controls):
+        used = torch.unique(self.skill).tolist()  # evaluate only the skills some episode runs (at most S)
+        out = None
+        for index in used:
+            cost = self.costs[index](rollout, controls)
+            mask = (self.skill == index).view(-1, 1, 1)
+            out = torch.where(mask, cost, out if out is not None else cost)
+        return out
+
+
+class SlotLoop(PlannerControllerLoop):
+    """:class:`~aiflow.tamp.PlannerControllerLoop` whose M3P2I modes are fixed slots filled per episode (module
+    docstring): slot ``j`` of episode ``e`` runs that episode's ``j``-th alternative in registry order, inactive
+    where the episode has fewer alternatives."""
+
+    def __init__(self, registry: SkillRegistry, controller: M3P2I, slots: list[SkillSwitchCost], names: list[str],
+                 planner_period: int):  # fmt: skip
+        super().__init__(registry, controller, GOAL, planner_period=planner_period)
+        self.slots, self.skill_names = slots, names
+        self.chosen: list[list[str]] = [[] for _ in range(self.episodes)]  # each episode's sequence of first actions
+        self.replans = torch.zeros(self.episodes, dtype=torch.long)
+
+    def plan(self, state: TensorDict) -> list[list[str]]:
+        observed = self.registry.observe(state)
+        slots = len(self.slots)
+        skills = torch.zeros(slots, self.episodes, dtype=torch.long)
+        active = torch.zeros(self.episodes, slots, dtype=torch.bool)
+        for e, (selector, tree, node) in enumerate(zip(self.selectors, self.trees, self.nodes, strict=True)):
+            selector.observe({name: bool(values[e]) for name, values in observed.items()})
+            tree.tick()
+            self.statuses[e] = node.status
+            if node.alternatives or not self.alternatives[e]:
+                self.alternatives[e] = list(node.alternatives)
+            ordered = [name for name in self.skill_names if name in self.alternatives[e]][:slots]
+            for j, name in enumerate(ordered):
+                skills[j, e] = self.skill_names.index(name)
+                active[e, j] = True
+            if ordered:
+                first = ordered[0]
+                history = self.chosen[e]
+                if history and ORDER[first] < ORDER[history[-1]]:
+                    self.replans[e] += 1
+                if not history or history[-1] != first:
+                    history.append(first)
+        active[:, 0] |= ~active.any(1)  # an episode that is done keeps slot 0 (its last skill) active
+        for j, slot in enumerate(self.slots):
+            keep = ~active[:, j]
+            slot.set_skills(torch.where(keep, slot.skill, skills[j]))
+        self.controller.set_modes(self.controller.modes, active)
+        self.ticks += 1
+        return self.alternatives
+
+
+def registry(multimodal: bool) -> SkillRegistry:
+    """The skills' templates and observer (their costs live in the slots)."""
+
+    def no_cost() -> nn.Module:  # pragma: no cover - the slots carry the costs
+        raise RuntimeError("stacking skills are scored through SkillSwitchCost slots")
+
+    return SkillRegistry([Skill(template, no_cost, observe) for template in templates(multimodal)])
+
+
+@dataclass(frozen=True)
+class Case:
+    """A case: the multi-modal grasp (reach top and side in parallel), the shelf, the disturbances."""
+
+    name: str
+    multimodal: bool = False
+    shelf: bool = False
+    disturbed: bool = False
+
+
+CASES = {
+    "vanilla": Case("vanilla"),
+    "disturbed": Case("disturbed", disturbed=True),
+    "shelf": Case("shelf", multimodal=True, shelf=True),
+    "shelf-top": Case("shelf-top", shelf=True),
+}
+
+
+def scene(case: Case, dt: float) -> GripperScene:
+    """The table, cube B (static) and, in the shelf cases, the plate above cube A."""
+    cube_b = Box(CUBE_B, (HALF, HALF, HALF), friction=0.6)
+    obstacles = (cube_b, SHELF) if case.shelf else (cube_b,)
+    return GripperScene(table=TABLE, obstacles=obstacles, dt=dt)
+
+
+def start_states(trials: int, generator: torch.Generator) -> TensorDict:
+    """Start states ``(E,)``: the arm at READY with the hand open, cube A at its place with +-0.02 m, +-0.2 rad
+    jitter."""
+    u = 2 * torch.rand(trials, 3, generator=generator) - 1
+    position = torch.tensor(CUBE_A).repeat(trials, 1)
+    position[:, :2] += 0.02 * u[:, :2]
+    yaw = 0.2 * u[:, 2]
+    quat = torch.stack([torch.zeros(trials), torch.zeros(trials), (yaw / 2).sin(), (yaw / 2).cos()], -1)
+    return TensorDict(
+        {"q": torch.tensor(READY_OPEN).repeat(trials, 1), "object_pos": position, "object_quat": quat},
+        batch_size=(trials,),
+    )
+
+
+def make_loop(config, case: Case, trials: int):
+    """The slot loop, the M3P2I controller and the real worlds of one case."""
+    names = [t.name for t in templates(case.multimodal)]
+    slots_count = 2 if case.multimodal else 1
+    samples = config.samples_per_mode if case.multimodal else config.samples_per_mode * config.single_mode_factor
+    world = scene(case, config.dt)
+    planner = GripperWorlds(slots_count * trials * samples, world, PLANNER_RANDOMISATION, seed=config.seed)
+    real = GripperWorlds(trials, world)
+    robot_column, object_column = planner.contact_group_indices(("robot", "object"))
+    slots = []
+    for j in range(slots_count):
+        costs = skill_costs(robot_column, object_column, config.weights)
+        slot = SkillSwitchCost([costs[name] for name in names], trials)
+        slot.set_skills(torch.full((trials,), j, dtype=torch.long))
+        slots.append(slot)
+    modes = [Mode(f"slot{j}", slot) for j, slot in enumerate(slots)]
+    lower, upper = planner.control_spec.bounds()
+    sigma = torch.tensor([config.joint_sigma] * 7 + [config.finger_sigma])
+    controller = M3P2I(
+        planner, modes, control_dim=8, num_samples=samples, horizon=config.horizon, noise_sigma=sigma,
+        sampler="halton", num_knots=min(4, config.horizon),
+        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)), adaptation="bisection", u_min=lower,
+        u_max=upper, alpha_u=config.alpha_u, episodes=trials, seed=config.seed, record=False,
+    )  # fmt: skip
+    period = max(1, round(1.0 / (config.planner_hz * config.dt)))
+    loop = SlotLoop(registry(case.multimodal), controller, slots, names, period)
+    return loop, real
+
+
+def run_episodes(config, case: Case, trials: int) -> dict:
+    """All ``trials`` episodes of one case in one batch.
+
+    An episode succeeds when its cube A is observed placed (released on B within the pose tolerance) before
+    ``config.max_time_s`` without the hand having hit the shelf (real-world robot contact force above
+    ``config.collision_force`` against an obstacle); the position error is ``||p_A - p_T||`` at that instant (at
+    the time-out otherwise). Disturbances (``case.disturbed``): cube A is moved once, 0.10 m in a random
+    direction on the table, at a random time in ``[0.5, 2.0]`` s while it is not held; and taken out of the hand
+    once, 0.5 s after it is first held: put back on the table at a random place near its start, the grasp
+    cleared and the fingers closed to 0.04 m (a force-controlled hand closing on nothing).
+    """
+    generator = torch.Generator().manual_seed(config.seed)
+    start = start_states(trials, generator)
+    loop, real = make_loop(config, case, trials)
+    real.reset(start)
+    dt, steps = config.dt, int(round(config.max_time_s / config.dt))
+    target = torch.tensor(TARGET)
+    done_at = torch.full((trials,), -1)
+    error = pose_cost(start, target)
+    position_error = (start["object_pos"] - target[:3]).norm(dim=-1)
+    hit = torch.zeros(trials, dtype=torch.bool)
+    move_at = (torch.rand(trials, generator=generator) * 1.5 + 0.5) / dt if case.disturbed else None
+    moved = torch.zeros(trials, dtype=torch.bool)
+    held_at = torch.full((trials,), -1)
+    taken = torch.zeros(trials, dtype=torch.bool)
+    angle = 2 * math.pi * torch.rand(trials, generator=generator)
+    shift = 0.10 * torch.stack([angle.cos(), angle.sin()], -1)
+    drop = torch.tensor(CUBE_A[:2]) + 0.04 * (2 * torch.rand(trials, 2, generator=generator) - 1)
+    trajectory, actions, share = [], [], []
+    obstacle_column = real.contact_group_indices(("obstacles",))[0] if case.shelf else None
+    for step in range(steps):
+        state = real.state if trials > 1 else real.state.unsqueeze(0)
+        running = done_at < 0
+        if not bool(running.any()):
+            break
+        command = loop.step(state)
+        command = torch.where(running[:, None], command, torch.zeros_like(command))
+        new_state, forces = real.step(command)
+        new_state = new_state if trials > 1 else new_state.unsqueeze(0)
+        forces = forces.reshape(trials, -1)
+        if obstacle_column is not None:
+            # the shelf's contact with the robot (cube B is an obstacle too but only the cube touches it)
+            shelf_contact = forces[:, obstacle_column] > config.collision_force
+            hit |= shelf_contact & running & (new_state["ee_pos"][:, 1] > 0)
+        if case.disturbed:
+            new_state = _disturb(real, new_state, step, move_at, moved, held_at, taken, shift, drop, running)
+        observed = observe(new_state)
+        placed = observed[PLACED] & running
+        done_at = torch.where(placed, torch.full_like(done_at, step + 1), done_at)
+        error = torch.where(running, pose_cost(new_state, target), error)
+        position_error = torch.where(running, (new_state["object_pos"] - target[:3]).norm(dim=-1), position_error)
+        trajectory.append(torch.cat([new_state["ee_pos"], new_state["object_pos"], new_state["q"][:, -2:].sum(-1,
+                                     keepdim=True), new_state["grasp"][:, :1]], -1).numpy())  # fmt: skip
+        actions.append([alts[0] if alts and running[e] else "" for e, alts in enumerate(_ordered(loop))])
+        share.append(loop.controller.mode_share.clone() if case.multimodal else torch.ones(trials, 1))
+    success = (done_at >= 0) & ~hit
+    time_s = torch.where(done_at >= 0, done_at.float() * dt, torch.full((trials,), config.max_time_s))
+    return {
+        "success": success,
+        "time_s": time_s,
+        "position_error": position_error,
+        "pose_cost": error,
+        "hit": hit,
+        "replans": loop.replans.clone(),
+        "plans": [list(sequence) for sequence in loop.chosen],
+        "trajectory": np.stack(trajectory),  # (steps, E, 8): ee (3), cube (3), finger distance, held
+        "actions": actions,  # (steps, E) first alternative
+        "share": torch.stack(share),  # (steps, E, N)
+        "start": start,
+        "moved": moved.clone(),
+        "taken": taken.clone(),
+    }
+
+
+def _ordered(loop: SlotLoop) -> list[list[str]]:
+    return [[name for name in loop.skill_names if name in alts] for alts in loop.alternatives]
+
+
+def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, running) -> TensorDict:
+    """Apply the due disturbances to the real worlds (in place on the masks); returns the new state."""
+    held = state["grasp"][:, 0] > 0.5
+    first_held = held & (held_at < 0)
+    held_at[first_held] = step
+    move = running & ~moved & ~held & (step >= move_at)
+    take = running & ~taken & held & (held_at >= 0) & (step - held_at >= 12)
+    if not bool((move | take).any()):
+        return state
+    state = state.clone()
+    position = state["object_pos"]
+    position[:, :2] = torch.where(move[:, None], position[:, :2] + shift, position[:, :2])
+    position[:, :2] = torch.where(take[:, None], drop, position[:, :2])
+    position[:, 2] = torch.where(take, torch.full_like(position[:, 2], HALF), position[:, 2])
+    state["object_quat"] = torch.where(take[:, None], torch.tensor([0.0, 0.0, 0.0, 1.0]), state["object_quat"])
+    state["object_vel"] = torch.where((move | take)[:, None], 0.0, state["object_vel"])
+    state["grasp"] = torch.where(take[:, None], 0.0, state["grasp"])
+    state["q"][:, -2:] = torch.where(take[:, None], 0.02, state["q"][:, -2:])
+    real.reset(state)
+    moved |= move
+    taken |= take
+    new = real.state
+    return new if new.batch_size else new.unsqueeze(0)
+
+
+def summarise(result: dict, multimodal: bool) -> dict:
+    """``success_rate``, ``position_error`` (mean over successes, m), ``time_s`` (mean over successes),
+    ``replans`` (mean per trial), ``trials``; ``mode_share`` ``{top, side}`` (fraction of reach steps each
+    slot held most of the global weight) when ``multimodal``."""
+    success = result["success"]
+    metrics = {
+        "success_rate": float(success.float().mean()),
+        "position_error": float(result["position_error"][success].mean()) if bool(success.any()) else math.nan,
+        "position_error_all": float(result["position_error"].mean()),
+        "time_s": float(result["time_s"][success].mean()) if bool(success.any()) else math.nan,
+        "replans": float(result["replans"].float().mean()),
+        "shelf_hits": int(result["hit"].sum()),
+        "trials": int(success.numel()),
+    }
+    if multimodal:
+        reach = np.array([[a in ("reach(A)", "reachSide(A)") for a in row] for row in result["actions"]])
+        winner = result["share"].argmax(-1).numpy()
+        counted = max(int(reach.sum()), 1)
+        metrics["mode_share"] = {"top": float(((winner == 0) & reach).sum() / counted),
+                                 "side": float(((winner == 1) & reach).sum() / counted)}  # fmt: skip
+    return metrics
+

@@ -19,6 +19,12 @@ Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE -
 ``isPlaced <=> ||p_A - p_T|| + phi(R_A, R_T) < 0.01`` with the cube released (``T`` = on top of B). The behaviour
 tree's goal is ``isPlaced(A) = True``.
 
+Hand: each skill drives the gripper as a discrete command (the ``gripper`` behaviour of
+:mod:`physics.newton.gripper`: reach and place open it, pick and pre-place close it, at the full 0.1 m/s), in the
+planner worlds of its slot and, for the slot holding most of the global weight, in the real world; M3P2I samples
+the 7 joint velocities (the opening-rate input is overridden), so the opening terms of ``C_pick`` and ``C_place``
+rank no samples here and are kept for the equations' sake.
+
 Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots* in registry order;
 the cost of a slot is :class:`SkillSwitchCost`, which scores each episode's rows with that episode's current skill
 (one batched evaluation of every skill cost, then a per-row selection), so the number of modes is the number of
@@ -69,6 +75,10 @@ GOAL = {PLACED: True}
 #: plan order of the actions; a switch to an earlier one is a re-plan
 ORDER = {"reach(A)": 0, "reachSide(A)": 0, "pick(A)": 1, "prePlace(A)": 2, "place(A)": 3}
 REACH_RADIUS, HOLD_RANGE, POSE_TOLERANCE = 0.012, (0.058, 0.065), 0.01
+#: each skill's hand command (gripper behaviour of physics.newton.gripper): 1 open, -1 close at the full rate
+GRIPPER = {"reach(A)": 1.0, "reachSide(A)": 1.0, "pick(A)": -1.0, "prePlace(A)": -1.0, "place(A)": 1.0}
+#: the planner's observation error and idle drift: beliefs stay off 0 and 1, one contradicting reading flips them
+OBSERVATION_ERROR, IDLE_DRIFT = 0.01, 0.05
 THESIS = {"vanilla": {"position_error": 0.0075}, "disturbed": {"position_error": 0.0117}, "trials": 50}
 
 
@@ -152,10 +162,11 @@ class SlotLoop(PlannerControllerLoop):
 
     def __init__(self, registry: SkillRegistry, controller: M3P2I, slots: list[SkillSwitchCost], names: list[str],
                  planner_period: int):  # fmt: skip
-        super().__init__(registry, controller, GOAL, planner_period=planner_period)
+        super().__init__(registry, controller, GOAL, planner_period, OBSERVATION_ERROR, IDLE_DRIFT)
         self.slots, self.skill_names = slots, names
         self.chosen: list[list[str]] = [[] for _ in range(self.episodes)]  # each episode's sequence of first actions
         self.replans = torch.zeros(self.episodes, dtype=torch.long)
+        self.gripper_drive = torch.tensor([GRIPPER[name] for name in names])
 
     def plan(self, state: TensorDict) -> list[list[str]]:
         observed = self.registry.observe(state)
@@ -168,7 +179,7 @@ class SlotLoop(PlannerControllerLoop):
             self.statuses[e] = node.status
             if node.alternatives or not self.alternatives[e]:
                 self.alternatives[e] = list(node.alternatives)
-            ordered = [name for name in self.skill_names if name in self.alternatives[e]][:slots]
+            ordered = self.alternatives[e][:slots]  # best first
             for j, name in enumerate(ordered):
                 skills[j, e] = self.skill_names.index(name)
                 active[e, j] = True
@@ -184,8 +195,16 @@ class SlotLoop(PlannerControllerLoop):
             keep = ~active[:, j]
             slot.set_skills(torch.where(keep, slot.skill, skills[j]))
         self.controller.set_modes(self.controller.modes, active)
+        drive = self.gripper_drive[torch.stack([slot.skill for slot in self.slots])]  # (N, E)
+        self.controller.model.simulator.set_behaviour("gripper", drive.repeat_interleave(self.controller.num_samples))
         self.ticks += 1
         return self.alternatives
+
+    def dominant_skills(self) -> torch.Tensor:
+        """Per episode, the skill index ``(E,)`` of the slot holding most of the global weight in the last
+        command."""
+        skills = torch.stack([slot.skill for slot in self.slots], 1)  # (E, N)
+        return torch.gather(skills, 1, self.controller.mode_share.argmax(-1, keepdim=True))[:, 0]
 
 
 def registry(multimodal: bool) -> SkillRegistry:
@@ -293,7 +312,7 @@ def run_episodes(config, case: Case, trials: int) -> dict:
     angle = 2 * math.pi * torch.rand(trials, generator=generator)
     shift = 0.10 * torch.stack([angle.cos(), angle.sin()], -1)
     drop = torch.tensor(CUBE_A[:2]) + 0.04 * (2 * torch.rand(trials, 2, generator=generator) - 1)
-    trajectory, actions, share = [], [], []
+    trajectory, actions, dominant = [], [], []
     obstacle_column = real.contact_group_indices(("obstacles",))[0] if case.shelf else None
     for step in range(steps):
         state = real.state if trials > 1 else real.state.unsqueeze(0)
@@ -302,6 +321,8 @@ def run_episodes(config, case: Case, trials: int) -> dict:
             break
         command = loop.step(state)
         command = torch.where(running[:, None], command, torch.zeros_like(command))
+        skill = loop.dominant_skills()
+        real.set_behaviour("gripper", loop.gripper_drive[skill] * running)
         new_state, forces = real.step(command)
         new_state = new_state if trials > 1 else new_state.unsqueeze(0)
         forces = forces.reshape(trials, -1)
@@ -318,8 +339,8 @@ def run_episodes(config, case: Case, trials: int) -> dict:
         position_error = torch.where(running, (new_state["object_pos"] - target[:3]).norm(dim=-1), position_error)
         trajectory.append(torch.cat([new_state["ee_pos"], new_state["object_pos"], new_state["q"][:, -2:].sum(-1,
                                      keepdim=True), new_state["grasp"][:, :1]], -1).numpy())  # fmt: skip
-        actions.append([alts[0] if alts and running[e] else "" for e, alts in enumerate(_ordered(loop))])
-        share.append(loop.controller.mode_share.clone() if case.multimodal else torch.ones(trials, 1))
+        actions.append([alts[0] if alts and running[e] else "" for e, alts in enumerate(loop.alternatives)])
+        dominant.append(skill.masked_fill(~running, -1))
     success = (done_at >= 0) & ~hit
     time_s = torch.where(done_at >= 0, done_at.float() * dt, torch.full((trials,), config.max_time_s))
     return {
@@ -332,15 +353,12 @@ def run_episodes(config, case: Case, trials: int) -> dict:
         "plans": [list(sequence) for sequence in loop.chosen],
         "trajectory": np.stack(trajectory),  # (steps, E, 8): ee (3), cube (3), finger distance, held
         "actions": actions,  # (steps, E) first alternative
-        "share": torch.stack(share),  # (steps, E, N)
+        "dominant": torch.stack(dominant),  # (steps, E) skill index of the mode holding most global weight
+        "skill_names": list(loop.skill_names),
         "start": start,
         "moved": moved.clone(),
         "taken": taken.clone(),
     }
-
-
-def _ordered(loop: SlotLoop) -> list[list[str]]:
-    return [[name for name in loop.skill_names if name in alts] for alts in loop.alternatives]
 
 
 def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, running) -> TensorDict:
@@ -369,9 +387,10 @@ def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, run
 
 
 def summarise(result: dict, multimodal: bool) -> dict:
-    """``success_rate``, ``position_error`` (mean over successes, m), ``time_s`` (mean over successes),
-    ``replans`` (mean per trial), ``trials``; ``mode_share`` ``{top, side}`` (fraction of reach steps each
-    slot held most of the global weight) when ``multimodal``."""
+    """``success_rate``, ``position_error`` (mean over successes, m; ``position_error_all`` over all trials),
+    ``time_s`` (mean over successes), ``replans`` (mean per trial), ``shelf_hits``, ``trials``; with
+    ``multimodal`` the ``mode_share`` ``{top, side}``: of the running steps in which a reach mode held most of the
+    global weight, the fraction for the top and for the side reach."""
     success = result["success"]
     metrics = {
         "success_rate": float(success.float().mean()),
@@ -383,10 +402,9 @@ def summarise(result: dict, multimodal: bool) -> dict:
         "trials": int(success.numel()),
     }
     if multimodal:
-        reach = np.array([[a in ("reach(A)", "reachSide(A)") for a in row] for row in result["actions"]])
-        winner = result["share"].argmax(-1).numpy()
-        counted = max(int(reach.sum()), 1)
-        metrics["mode_share"] = {"top": float(((winner == 0) & reach).sum() / counted),
-                                 "side": float(((winner == 1) & reach).sum() / counted)}  # fmt: skip
+        names, dominant = result["skill_names"], result["dominant"]
+        top, side = dominant == names.index("reach(A)"), dominant == names.index("reachSide(A)")
+        counted = max(int((top | side).sum()), 1)
+        metrics["mode_share"] = {"top": float(top.sum()) / counted, "side": float(side.sum()) / counted}
     return metrics
 

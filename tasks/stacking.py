@@ -71,3 +71,95 @@ def run(config: Config) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         figures(out, results, config)
     return metrics
+
+
+def figures(out: Path, results: dict, config: Config) -> None:
+    """Per case: the 3-D trajectory of the fingertip centre and cube A (trial 0), the planner's action over time
+    (trial 0, and the fraction of running trials per action); a GIF of trial 0 of ``disturbed`` (else the first
+    case)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tasks._stacking import CUBE_B, HALF, SHELF, TARGET
+
+    order = ["reach(A)", "reachSide(A)", "pick(A)", "prePlace(A)", "place(A)"]
+    for name, result in results.items():
+        rows = result["trajectory"][:, 0]
+        fig = plt.figure(figsize=(5, 4.5))
+        ax = fig.add_subplot(projection="3d")
+        ax.plot(rows[:, 0], rows[:, 1], rows[:, 2], "b-", lw=1, label="fingertip centre")
+        ax.plot(rows[:, 3], rows[:, 4], rows[:, 5], "r-", lw=1.5, label="cube A")
+        ax.scatter(*CUBE_B, marker="s", s=60, color="0.4", label="cube B")
+        ax.scatter(*TARGET[:3], marker="*", s=100, color="tab:green", label="target")
+        if CASES[name].shelf:
+            ax.scatter(*SHELF.position, marker="_", s=400, color="k", label="shelf")
+        ax.set_xlim(0.2, 0.8)
+        ax.set_ylim(-0.3, 0.3)
+        ax.set_zlim(0.0, 0.5)
+        ok = bool(result["success"][0])
+        ax.set_title(f"{name}: {'placed' if ok else 'not placed'} in {float(result['time_s'][0]):.1f} s", fontsize=9)
+        ax.legend(fontsize=7, loc="upper left")
+        fig.tight_layout()
+        fig.savefig(out / f"trajectory_{name}.png", dpi=90)
+        plt.close(fig)
+
+        actions = np.array(result["actions"])  # (steps, E)
+        time_axis = np.arange(len(actions)) * config.dt
+        fig, (top, bottom) = plt.subplots(2, 1, figsize=(6, 4), sharex=True)
+        level = np.array([order.index(a) if a in order else np.nan for a in actions[:, 0]], dtype=float)
+        top.step(time_axis, level, where="post")
+        top.set_yticks(range(len(order)), order, fontsize=7)
+        top.set_title(f"{name}: planner action (trial 0)", fontsize=9)
+        for action in order:
+            fraction = (actions == action).mean(1)
+            if fraction.any():
+                bottom.plot(time_axis, fraction, label=action)
+        bottom.set_xlabel("time (s)")
+        bottom.set_ylabel("fraction of trials")
+        bottom.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"actions_{name}.png", dpi=90)
+        plt.close(fig)
+    if config.gif and results:
+        name = "disturbed" if "disturbed" in results else next(iter(results))
+        _gif(out / f"stacking_{name}.gif", results[name], name, HALF, config.dt)
+
+
+def _gif(path: Path, result: dict, name: str, half: float, dt: float, max_frames: int = 60) -> None:
+    """3-D GIF of trial 0: the fingertip centre's path so far, cube A (box outline) and cube B."""
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    from tasks._newton_arm import _box_edges
+    from tasks._stacking import CUBE_B
+
+    rows = result["trajectory"][:, 0]
+    end = int(np.argmax(np.array(result["actions"])[:, 0] == "")) or len(rows)
+    rows = rows[:end]
+    fig = plt.figure(figsize=(4.5, 4.5))
+    ax = fig.add_subplot(projection="3d")
+    for edge in _box_edges(CUBE_B, 0.0, (half, half, half)):
+        ax.plot(edge[:, 0], edge[:, 1], edge[:, 2], color="0.4")
+    ax.set_xlim(0.2, 0.8)
+    ax.set_ylim(-0.3, 0.3)
+    ax.set_zlim(0.0, 0.5)
+    artists = []
+    frames = np.unique(np.linspace(0, len(rows) - 1, min(max_frames, len(rows))).astype(int))
+
+    def update(i):
+        for artist in artists:
+            artist.remove()
+        artists.clear()
+        artists.extend(ax.plot(rows[: i + 1, 0], rows[: i + 1, 1], rows[: i + 1, 2], "b-", lw=1))
+        artists.extend(ax.plot([rows[i, 0]], [rows[i, 1]], [rows[i, 2]], "bo", ms=4))
+        colour = "tab:orange" if rows[i, 7] > 0.5 else "tab:red"
+        for edge in _box_edges(rows[i, 3:6], 0.0, (half, half, half)):
+            artists.extend(ax.plot(edge[:, 0], edge[:, 1], edge[:, 2], color=colour))
+        ax.set_title(f"{name}: t = {i * dt:.2f} s, {result['actions'][i][0]}", fontsize=9)
+        return artists
+
+    movie = animation.FuncAnimation(fig, update, frames=frames, blit=False)
+    movie.save(path, writer=animation.PillowWriter(fps=10))
+    plt.close(fig)

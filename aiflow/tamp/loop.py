@@ -57,6 +57,9 @@ class PlannerControllerLoop:
     goal : the desired logical state of the BT, e.g. ``{"isAt(goal)": True}``.
     planner_period : control steps per planner tick (25 at 25 Hz: 1 Hz).
     observation_error : the planner's assumed observation error (:class:`aiflow.bt.SymbolicModel`).
+    idle_drift : the planner's assumed probability per tick that a factor flips on its own (an external agent
+        moves the cube); with ``observation_error > 0`` it keeps beliefs off 0 and 1, so one reading that
+        contradicts a long run of others flips the logical state at once.
     """
 
     def __init__(
@@ -66,13 +69,14 @@ class PlannerControllerLoop:
         goal: Mapping[str, bool],
         planner_period: int = 25,
         observation_error: float = 0.0,
+        idle_drift: float = 0.0,
     ):
         if planner_period < 1:
             raise ValueError(f"planner_period: expected >= 1, got {planner_period}")
         self.registry, self.controller, self.goal = registry, controller, dict(goal)
         self.planner_period, self.episodes = planner_period, controller.episodes
         self.selectors = [
-            AdaptiveActionSelector(registry.symbolic_model(observation_error)) for _ in range(self.episodes)
+            AdaptiveActionSelector(registry.symbolic_model(observation_error, idle_drift)) for _ in range(self.episodes)
         ]
         self.nodes = [AlternativesNode("goal", selector, goal) for selector in self.selectors]
         self.trees = [py_trees.trees.BehaviourTree(node) for node in self.nodes]

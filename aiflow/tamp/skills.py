@@ -66,9 +66,11 @@ class SkillRegistry:
             raise KeyError(f"no skill {name!r}; registered: {self.names}")
         return self.skills[name]
 
-    def symbolic_model(self, observation_error: float = 0.0) -> SymbolicModel:
-        """The planner's model over the skills' factors and action templates."""
-        return SymbolicModel(self.factors, [skill.template for skill in self.skills.values()], observation_error)
+    def symbolic_model(self, observation_error: float = 0.0, idle_drift: float = 0.0) -> SymbolicModel:
+        """The planner's model over the skills' factors and action templates (``observation_error``,
+        ``idle_drift``: :class:`aiflow.bt.SymbolicModel`)."""
+        templates = [skill.template for skill in self.skills.values()]
+        return SymbolicModel(self.factors, templates, observation_error, idle_drift)
 
     def observe(self, state: TensorDict) -> dict[str, torch.Tensor]:
         """Logical observations ``{factor: (E,) bool}`` from the continuous ``state`` (every distinct observer

@@ -19,13 +19,19 @@ sub-step ``d^-``, ``d``:
 * between the fingers: ``b = ||p_O - p_EE|| < r_c`` (capture radius);
 * the fingers stop on the object: if ``(held or b)`` and ``d^- >= w - eps`` and ``d < w``, then
   ``q_8 = q_9 = w / 2``, ``qd_8 = qd_9 = 0`` (closed fingers moved onto an object do not grasp it);
-* attach: not held, ``b`` and ``d <= w + eps``: ``held = 1``, ``X_rel = H^-1 X_O`` (the pose it has in the hand);
-* release: held and ``d > d_release`` (the top of the "holding" range, 0.065 m): ``held = 0``;
+* attach: not held, ``b`` and ``|d - w| <= eps`` (the fingers rest on it): ``held = 1``,
+  ``X_rel = (r_TCP, R_H^T R_O)``: the orientation it has in the hand, its centre moved to the fingertip centre
+  ``r_TCP`` (the fingers centre it; a jump of at most ``r_c``);
+* release: held and ``d > d_release`` (the top of the "holding" range, 0.065 m): ``held = 0``, twist zeroed;
 * while held: ``X_O = H X_rel`` and the object's twist is zero (it falls from rest when released).
 
+Gripper behaviour (a skill's discrete hand command, as suction is for pulling in :mod:`physics.planar_push`):
+``set_behaviour("gripper", g)`` per world, ``g = 1`` opens and ``g = -1`` closes the hand at the full rate
+(``u_8 = g * 0.1`` m/s, the input ignored), ``g = 0`` (default) follows the input ``u_8``.
+
 So closing the hand on a 0.06 m cube leaves ``d = 0.06``, inside the holding range ``(0.058, 0.065)`` of the
-task's observer, and opening it past 0.065 m lets the cube go. The cube is squared to the fingers' pose it had at
-the grasp instant (no slip, no re-alignment).
+task's observer, and opening it past 0.065 m lets the cube go. The cube keeps the orientation relative to the hand
+it had at the grasp instant (no slip, no re-alignment of its faces with the fingers).
 
 State (float32): ``q`` ``(9,)``, ``qd`` ``(9,)`` (optional), ``object_pos`` ``(3,)``, ``object_quat`` ``(4,)``,
 ``object_vel`` ``(6,)`` (optional), ``grasp`` ``(8,)`` = ``[held, p_rel (3), q_rel (4, x y z w)]`` (optional,
@@ -71,7 +77,7 @@ class GripperScene(Scene):
 
     robot: Robot = field(default_factory=lambda: GRIPPER_ROBOT)
     obj: FreeObject | None = field(default_factory=lambda: FreeObject("box", (0.03, 0.03, 0.03), 0.2, 0.6))
-    capture_radius: float = 0.02
+    capture_radius: float = 0.015
     release_width: float = 0.065
     width_tolerance: float = 1e-3
 
@@ -144,10 +150,11 @@ def grasp_step(
     if held and distance > release_width:
         held = False
         grasp[w, 0] = 0.0
-    elif (not held) and between and distance <= width + tolerance:
+        body_qd[body] = wp.spatial_vector()
+    elif (not held) and between and wp.abs(distance - width) <= tolerance:
         held = True
         relative = wp.transform_multiply(wp.transform_inverse(hand), pose)
-        p = wp.transform_get_translation(relative)
+        p = tcp_offset  # the fingers centre the object at the fingertip centre
         r = wp.transform_get_rotation(relative)
         grasp[w, 0] = 1.0
         for k in range(3):
@@ -206,6 +213,7 @@ class GripperWorlds(NewtonWorlds):
         self._grasp0 = torch.zeros(k, GRASP_WIDTH)
         self._grasp0_wp = wp.from_torch(self._grasp0)
         self._grasp = wp.zeros((k, GRASP_WIDTH), dtype=wp.float32, device=device)
+        self._gripper = torch.zeros(k)
         self._q0.copy_(torch.tensor(READY_OPEN))
 
     # ------------------------------------------------------------------ hooks of the captured rollout
@@ -232,9 +240,27 @@ class GripperWorlds(NewtonWorlds):
                   device=self.device)  # fmt: skip
 
     # ------------------------------------------------------------------ contract
+    behaviours = ("gripper",)
+
+    def set_behaviour(self, name: str, values) -> None:
+        """Drive the hand per world: ``"gripper"`` with ``values`` (scalar or ``(K,)``) in ``{-1, 0, 1}``: 1 opens and
+        -1 closes it at the full rate whatever the opening-rate input says, 0 (the default) follows the input."""
+        if name not in self.behaviours:
+            raise ValueError(f"name: expected one of {self.behaviours}, got {name!r}")
+        values = torch.as_tensor(values, dtype=torch.float32)
+        if values.ndim > 1 or (values.ndim == 1 and values.shape[0] != self.num_worlds):
+            raise ValueError(f"values: expected a scalar or ({self.num_worlds},), got {tuple(values.shape)}")
+        values = values.expand(self.num_worlds)
+        if not bool(((values == -1) | (values == 0) | (values == 1)).all()):
+            raise ValueError("values: expected -1 (close), 0 (follow the input) or 1 (open)")
+        self._gripper.copy_(values)
+
     def _run(self, controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Map the 8 inputs ``(K, T, 8)`` to the 9 joint velocities (each finger at half the opening rate)."""
-        finger = 0.5 * controls[..., 7:8]
+        """Map the 8 inputs ``(K, T, 8)`` to the 9 joint velocities (each finger at half the opening rate, or at
+        the full rate where the gripper behaviour drives the hand)."""
+        drive = self._gripper.view(-1, 1, 1)
+        rate = torch.where(drive != 0, drive * self.control_spec.upper[7], controls[..., 7:8])
+        finger = 0.5 * rate
         return super()._run(torch.cat([controls[..., :7], finger, finger], dim=-1))
 
     def reset(self, state: TensorDict) -> None:

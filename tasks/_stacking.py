@@ -14,10 +14,12 @@ action             preconditions         postconditions     cost
 ``place(A)``       atPreplace(A)         isPlaced(A)        ``C_place``
 =================  ====================  =================  =======================================================
 
-Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012``;
-``isHolding <=> 0.058 < q_8 + q_9 < 0.065``; ``atPreplace <=> ||p_A - p_P|| + phi(R_A, R_P) < 0.01``;
-``isPlaced <=> ||p_A - p_T|| + phi(R_A, R_T) < 0.01`` with the cube released (``T`` = on top of B). The behaviour
-tree's goal is ``isPlaced(A) = True``.
+Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012`` (then true up
+to 0.02 m, the grasp's capture radius: hysteresis, :class:`Observer`);
+``isHolding <=> 0.058 < q_8 + q_9 < 0.065`` with the fingers at rest (``qd_8 + qd_9 = 0``: a hand
+passing through that range while it opens or closes holds nothing);
+``atPreplace <=> ||p_A - p_P|| < 0.01 and phi(R_A, R_P) < 0.01``; ``isPlaced <=>`` the same to ``T`` (on top of
+B) with the cube released. The behaviour tree's goal is ``isPlaced(A) = True``.
 
 Hand: each skill drives the gripper as a discrete command (the ``gripper`` behaviour of
 :mod:`physics.newton.gripper`: reach and place open it, pick and pre-place close it, at the full 0.1 m/s), in the
@@ -25,7 +27,7 @@ planner worlds of its slot and, for the slot holding most of the global weight, 
 the 7 joint velocities (the opening-rate input is overridden), so the opening terms of ``C_pick`` and ``C_place``
 rank no samples here and are kept for the equations' sake.
 
-Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots* in registry order;
+Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots*, best first;
 the cost of a slot is :class:`SkillSwitchCost`, which scores each episode's rows with that episode's current skill
 (one batched evaluation of every skill cost, then a per-row selection), so the number of modes is the number of
 alternatives of one episode, not the union over the E episodes. A slot an episode does not use is inactive there.
@@ -74,7 +76,7 @@ REACHABLE, HOLDING, AT_PREPLACE, PLACED = "isReachable(A)", "isHolding(A)", "atP
 GOAL = {PLACED: True}
 #: plan order of the actions; a switch to an earlier one is a re-plan
 ORDER = {"reach(A)": 0, "reachSide(A)": 0, "pick(A)": 1, "prePlace(A)": 2, "place(A)": 3}
-REACH_RADIUS, HOLD_RANGE, POSE_TOLERANCE = 0.012, (0.058, 0.065), 0.01
+REACH_RADIUS, REACH_RELEASE, HOLD_RANGE, POSE_TOLERANCE = 0.012, 0.02, (0.058, 0.065), 0.01
 #: each skill's hand command (gripper behaviour of physics.newton.gripper): 1 open, -1 close at the full rate
 GRIPPER = {"reach(A)": 1.0, "reachSide(A)": 1.0, "pick(A)": -1.0, "prePlace(A)": -1.0, "place(A)": 1.0}
 #: the planner's observation error and idle drift: beliefs stay off 0 and 1, one contradicting reading flips them
@@ -88,16 +90,46 @@ def pose_cost(state: TensorDict, pose: torch.Tensor) -> torch.Tensor:
     return position + symmetric_orientation_error(state["object_quat"], pose[3:])
 
 
-def observe(state: TensorDict) -> dict[str, torch.Tensor]:
-    """The logical state ``{factor: (E,) bool}`` of the module docstring from the continuous ``state`` (E,)."""
+def at_pose(state: TensorDict, pose: torch.Tensor) -> torch.Tensor:
+    """``||p_A - p|| < 0.01 and phi(R_A, R) < 0.01`` ``(E,)`` for a pose ``(7,)``."""
+    position = (state["object_pos"] - pose[:3]).norm(dim=-1)
+    orientation = symmetric_orientation_error(state["object_quat"], pose[3:])
+    return (position < POSE_TOLERANCE) & (orientation < POSE_TOLERANCE)
+
+
+def observe(state: TensorDict, reached: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The logical state ``{factor: (E,) bool}`` of the module docstring from the continuous ``state`` (E,);
+    ``reached`` ``(E,)`` the previous reading of isReachable(A) (hysteresis, :class:`Observer`)."""
     distance = state["q"][..., -2] + state["q"][..., -1]
+    resting = (state["qd"][..., -2] + state["qd"][..., -1]).abs() < 1e-4
     released = state["grasp"][..., 0] < 0.5
+    hand = (state["ee_pos"] - state["object_pos"]).norm(dim=-1)
+    reachable = hand <= REACH_RADIUS
+    if reached is not None:
+        reachable |= reached & (hand <= REACH_RELEASE)
     return {
-        REACHABLE: (state["ee_pos"] - state["object_pos"]).norm(dim=-1) <= REACH_RADIUS,
-        HOLDING: (distance > HOLD_RANGE[0]) & (distance < HOLD_RANGE[1]),
-        AT_PREPLACE: pose_cost(state, torch.tensor(PREPLACE)) < POSE_TOLERANCE,
-        PLACED: (pose_cost(state, torch.tensor(TARGET)) < POSE_TOLERANCE) & released,
+        REACHABLE: reachable,
+        HOLDING: (distance > HOLD_RANGE[0]) & (distance < HOLD_RANGE[1]) & resting,
+        AT_PREPLACE: at_pose(state, torch.tensor(PREPLACE)),
+        PLACED: at_pose(state, torch.tensor(TARGET)) & released,
     }
+
+
+class Observer:
+    """:func:`observe` with isReachable(A)'s hysteresis: once within 0.012 m it stays true up to
+    ``REACH_RELEASE`` (the grasp's capture radius, 0.02 m), so the hand's jitter of a few mm while the fingers close
+    does not flip the plan back to reach. Keeps the last reading ``(E,)``; :meth:`reset` forgets it."""
+
+    def __init__(self) -> None:
+        self.reached: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self.reached = None
+
+    def __call__(self, state: TensorDict) -> dict[str, torch.Tensor]:
+        observed = observe(state, self.reached)
+        self.reached = observed[REACHABLE].clone()
+        return observed
 
 
 def templates(multimodal: bool) -> list[ActionTemplate]:
@@ -213,7 +245,8 @@ def registry(multimodal: bool) -> SkillRegistry:
     def no_cost() -> nn.Module:  # pragma: no cover - the slots carry the costs
         raise RuntimeError("stacking skills are scored through SkillSwitchCost slots")
 
-    return SkillRegistry([Skill(template, no_cost, observe) for template in templates(multimodal)])
+    observer = Observer()
+    return SkillRegistry([Skill(template, no_cost, observer) for template in templates(multimodal)])
 
 
 @dataclass(frozen=True)
@@ -273,11 +306,11 @@ def make_loop(config, case: Case, trials: int):
     modes = [Mode(f"slot{j}", slot) for j, slot in enumerate(slots)]
     lower, upper = planner.control_spec.bounds()
     sigma = torch.tensor([config.joint_sigma] * 7 + [config.finger_sigma])
+    eta_bounds = tuple(max(1.0, fraction * samples) for fraction in config.eta_fractions)
     controller = M3P2I(
         planner, modes, control_dim=8, num_samples=samples, horizon=config.horizon, noise_sigma=sigma,
-        sampler="halton", num_knots=min(4, config.horizon),
-        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)), adaptation="bisection", u_min=lower,
-        u_max=upper, alpha_u=config.alpha_u, episodes=trials, seed=config.seed, record=False,
+        sampler="halton", num_knots=min(4, config.horizon), eta_bounds=eta_bounds, adaptation="bisection",
+        u_min=lower, u_max=upper, alpha_u=config.alpha_u, episodes=trials, seed=config.seed, record=False,
     )  # fmt: skip
     period = max(1, round(1.0 / (config.planner_hz * config.dt)))
     loop = SlotLoop(registry(case.multimodal), controller, slots, names, period)

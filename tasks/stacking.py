@@ -43,6 +43,7 @@ class Config:
     planner_hz: float = 5.0
     joint_sigma: float = 0.25
     finger_sigma: float = 0.1
+    eta_fractions: tuple[float, float] = (0.1, 0.2)
     alpha_u: float = 0.98
     max_time_s: float = 15.0
     collision_force: float = 5.0

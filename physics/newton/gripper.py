@@ -9,7 +9,9 @@ Robot (``physics/assets/panda_gripper.urdf``): 7 arm joints and the two finger j
 ``[0, 0.04]`` m, so the finger distance is ``d = q_8 + q_9`` in ``[0, 0.08]`` m. Control (``m = 8``): the 7 joint
 velocities and the finger **opening rate** ``u_8`` [m/s], bounded by ``+-2 qd_max,finger`` (0.1 m/s); each finger
 moves at ``u_8 / 2``, so ``d <- clip(d + h u_8)``. The end-effector point is the fingertip centre ``p_EE``
-(Franka's TCP, 0.1034 m below the flange); the fingers carry no collision shapes (link 7 with the hand does).
+(Franka's TCP, 0.1034 m below the flange); the fingers carry no collision shapes and the hand's box (the robot's
+only one) collides with the table and the obstacles but not with the cube (``Scene.robot_touches_object =
+False``): a kinematic hand brushing the cube it is about to grasp would shove it with infinite inertia.
 
 Grasp model (XPBD is not asked to hold a cube squeezed between two kinematic fingers; equations per world, after
 every sub-step, inside the captured graph). With the hand pose ``H`` (link 7), the object pose ``X_O`` and centre
@@ -72,12 +74,14 @@ GRASP_WIDTH = 8
 @dataclass(frozen=True)
 class GripperScene(Scene):
     """A :class:`~physics.newton.worlds.Scene` with the Franka Hand robot, a free cube of ``object_width`` (default
-    0.06 m edge), and the grasp model's capture radius ``capture_radius`` [m], release distance
-    ``release_width`` [m] and contact tolerance ``width_tolerance`` [m] (module docstring)."""
+    0.06 m edge, 0.2 kg) that the hand does not collide with, and the grasp model's capture radius
+    ``capture_radius`` [m], release distance ``release_width`` [m] and contact tolerance ``width_tolerance`` [m]
+    (module docstring)."""
 
     robot: Robot = field(default_factory=lambda: GRIPPER_ROBOT)
     obj: FreeObject | None = field(default_factory=lambda: FreeObject("box", (0.03, 0.03, 0.03), 0.2, 0.6))
-    capture_radius: float = 0.015
+    capture_radius: float = 0.02
+    robot_touches_object: bool = False
     release_width: float = 0.065
     width_tolerance: float = 1e-3
 

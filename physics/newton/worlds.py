@@ -134,7 +134,9 @@ class FreeObject:
 class Scene:
     """One world: robot, table (static box, or None), obstacles (static boxes and spheres), the free object (or
     None); gravity [m/s^2]; control period ``dt`` [s], ``substeps`` XPBD steps per period with ``iterations``
-    constraint iterations; the penalty stiffness [N/m] of contacts the solver does not resolve."""
+    constraint iterations; the penalty stiffness [N/m] of contacts the solver does not resolve;
+    ``robot_touches_object = False`` takes the robot-object pairs out of collision detection (a grasped object
+    carried by an attachment rule)."""
 
     robot: Robot = field(default_factory=Robot)
     table: Box | None = None
@@ -145,6 +147,7 @@ class Scene:
     substeps: int = 2
     iterations: int = 6
     contact_stiffness: float = 1.0e4
+    robot_touches_object: bool = True
 
     def __post_init__(self) -> None:
         if not self.dt > 0 or not isinstance(self.substeps, int) or self.substeps < 1:
@@ -238,7 +241,9 @@ class NewtonWorlds(Simulator):
             self.object_body = world.add_body(
                 xform=wp.transform((0.5, 0.0, z), wp.quat_identity()), label="object", lock_inertia=False
             )
-            config = newton.ModelBuilder.ShapeConfig(collision_group=-1, mu=obj.friction, density=1.0)
+            # a positive group of its own keeps the object off the robot's (positive) groups, on every other shape
+            group = -1 if scene.robot_touches_object else 1
+            config = newton.ModelBuilder.ShapeConfig(collision_group=group, mu=obj.friction, density=1.0)
             if obj.shape == "box":
                 self.object_shape = world.add_shape_box(self.object_body, hx=obj.size[0], hy=obj.size[1],
                                                         hz=obj.size[2], cfg=config)

@@ -19,9 +19,10 @@ GOAL = _stacking.GOAL
 def _state(ee, obj, fingers=0.04, quat=(0.0, 0.0, 0.0, 1.0), held=0.0) -> TensorDict:
     q = torch.zeros(1, 9)
     q[:, -2:] = fingers
+    qd = torch.zeros(1, 9)
     grasp = torch.zeros(1, 8)
     grasp[:, 0] = held
-    return TensorDict({"ee_pos": torch.tensor([ee]), "object_pos": torch.tensor([obj]), "q": q,
+    return TensorDict({"ee_pos": torch.tensor([ee]), "object_pos": torch.tensor([obj]), "q": q, "qd": qd,
                        "object_quat": torch.tensor([quat]), "grasp": grasp}, batch_size=(1,))  # fmt: skip
 
 
@@ -40,6 +41,12 @@ def test_reach_is_observed_within_12_mm():
 def test_hold_is_the_finger_distance_in_its_range(finger, holding):
     observed = _stacking.observe(_state((0.5, 0.15, 0.03), (0.5, 0.15, 0.03), fingers=finger))
     assert bool(observed[_stacking.HOLDING]) is holding
+
+
+def test_fingers_passing_through_the_hold_range_hold_nothing():
+    moving = _state((0.5, 0.15, 0.03), (0.5, 0.15, 0.03), fingers=0.03)
+    moving["qd"][:, -2:] = -0.05
+    assert not bool(_stacking.observe(moving)[_stacking.HOLDING])
 
 
 def test_placed_needs_the_pose_within_tolerance_and_the_cube_released():
@@ -92,14 +99,14 @@ def test_skill_costs_follow_their_equations():
     controls = torch.zeros(1, 1, 1, 8)
     controls[..., 0] = 0.5
     reach = costs.reach_cost(1.0, (0,))(rollout, controls)
-    assert float(reach) == pytest.approx(w["w_d"] * 0.1 + w["w_g"] * 0.5, rel=1e-5)
+    assert float(reach) == pytest.approx(w["w_d"] * 0.1 + w["w_g"] * 0.5 + w["w_v"] * 0.25, rel=1e-5)
     pick = costs.pick_cost()(rollout, controls)
     assert float(pick) == pytest.approx(w["w_close"] * 0.5 + w["w_d"] * 0.1 + w["w_u"] * 0.25, rel=1e-5)
     place = costs.place_cost()(rollout, controls)
     assert float(place) == pytest.approx(w["w_close"] * 0.5 + w["w_u"] * 0.25, rel=1e-5)
     pose = (0.5, 0.15, 0.0, 0.0, 0.0, 0.0, 1.0)
     preplace = costs.preplace_cost(pose, (0, 1))(rollout, controls)
-    assert float(preplace) == pytest.approx(w["w_p"] * 0.03 + w["w_g"] * 0.5, rel=1e-5)
+    assert float(preplace) == pytest.approx(w["w_p"] * 0.03 + w["w_g"] * 0.5 + w["w_v"] * 0.25, rel=1e-5)
 
 
 def test_bad_weights_and_psi_raise_named_errors():

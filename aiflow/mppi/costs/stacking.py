@@ -7,11 +7,14 @@ T, 3)`` (fingertip centre), ``ee_quat`` ``(B, K, T, 4)`` (x, y, z, w), ``object_
 With the gripper opening ``o = (q_8 + q_9) / d_max`` in ``[0, 1]`` (``d_max = 0.08`` m), the tool axis ``z_EE`` and
 the cube's axes ``a_i`` (columns of ``R_O``), the skills' step costs are
 
-* reach: ``C_reach = w_d ||p_EE - p_O|| + w_tilt | |z_EE . z_O| - psi | + w_g (1 - o) + w_c F_robot``, ``psi = 1``
-  for a top grasp (tool axis along the cube's vertical axis), ``psi = 0`` for a side grasp; the opening term
-  opens the hand on the way (a closed hand cannot grasp), the contact term keeps the hand off the shelf;
-* pick: ``C_pick = w_close o + w_d ||p_EE - p_O|| + w_u ||u_arm||^2`` (close, while staying at the cube);
-* pre-place: ``C_preplace = w_p ||p_O - p_P|| + w_o phi(R_O, R_P) + w_g o + w_c (F_robot + F_object)``, the
+* reach: ``C_reach = w_d ||p_EE - p_O|| + w_tilt | |z_EE . z_O| - psi | + w_g (1 - o) + w_c F_robot +
+  w_v ||u_arm||^2``, ``psi = 1`` for a top grasp (tool axis along the cube's vertical axis), ``psi = 0`` for a
+  side grasp; the opening term opens the hand on the way (a closed hand cannot grasp), the contact term keeps the
+  hand off the shelf, the small effort term damps the jitter of the weighted mean near the cube;
+* pick: ``C_pick = w_close o + w_d ||p_EE,t - p_O,0|| + w_u ||u_arm||^2`` (close, while staying at the cube
+  where it is at the first step of the horizon);
+* pre-place: ``C_preplace = w_p ||p_O - p_P|| + w_o phi(R_O, R_P) + w_g o + w_c (F_robot + F_object) +
+  w_v ||u_arm||^2``, the
   symmetric orientation error ``phi = sum_j (1 - max_i |a_i . t_j|)`` (zero iff the cube's axes are a signed
   permutation of the target's ``t_j``: a cube looks the same after any of its 24 rotations);
 * place: ``C_place = w_close (1 - o) + w_u ||u_arm||^2`` (open, and hold the arm still while the cube drops).
@@ -72,6 +75,15 @@ class HandToObject(CostTerm):
         return (rollout.states["ee_pos"] - rollout.states["object_pos"]).norm(dim=-1)
 
 
+class HandToInitialObject(CostTerm):
+    """``||p_EE,t - p_O,0||`` ``(B, K, T)``: the hand to where the object is at the first step of the horizon, so
+    that a grasp predicted inside the horizon (the object then moves with the hand) does not make drifting away
+    from it free while the fingers close."""
+
+    def forward(self, rollout, controls):
+        return (rollout.states["ee_pos"] - rollout.states["object_pos"][..., :1, :]).norm(dim=-1)
+
+
 class GraspTilt(CostTerm):
     """``| |z_EE . z_O| - psi |`` ``(B, K, T)``: ``psi = 1`` top grasp (tool along the cube's vertical axis),
     ``psi = 0`` side grasp (tool horizontal to it)."""
@@ -130,7 +142,8 @@ class ArmEffort(CostTerm):
 
 #: default weights (mine: the thesis does not publish its stacking weights)
 STACKING_WEIGHTS = {
-    "w_d": 10.0, "w_tilt": 2.0, "w_g": 1.0, "w_close": 10.0, "w_c": 0.05, "w_p": 6.0, "w_o": 1.0, "w_u": 0.05,
+    "w_d": 10.0, "w_tilt": 2.0, "w_g": 1.0, "w_close": 10.0, "w_c": 0.05, "w_p": 10.0, "w_o": 10.0, "w_u": 1.0,
+    "w_v": 0.1,
 }  # fmt: skip
 
 
@@ -147,14 +160,15 @@ def reach_cost(psi: float, contact_groups: tuple[int, ...], weights: dict | None
     robot's contact force in the rollout."""
     w = _weights(weights)
     terms = {"distance": HandToObject(), "tilt": GraspTilt(psi), "open": GripperOpening(penalise_closed=True),
-             "contact": ContactForce(contact_groups)}  # fmt: skip
-    return WeightedCost(terms, {"distance": w["w_d"], "tilt": w["w_tilt"], "open": w["w_g"], "contact": w["w_c"]})
+             "contact": ContactForce(contact_groups), "effort": ArmEffort()}  # fmt: skip
+    weights = {"distance": w["w_d"], "tilt": w["w_tilt"], "open": w["w_g"], "contact": w["w_c"], "effort": w["w_v"]}
+    return WeightedCost(terms, weights)
 
 
 def pick_cost(weights: dict | None = None) -> WeightedCost:
-    """``C_pick = w_close o + w_d ||p_EE - p_O|| + w_u ||u_arm||^2``."""
+    """``C_pick = w_close o + w_d ||p_EE,t - p_O,0|| + w_u ||u_arm||^2``."""
     w = _weights(weights)
-    terms = {"close": GripperOpening(), "distance": HandToObject(), "still": ArmEffort()}
+    terms = {"close": GripperOpening(), "distance": HandToInitialObject(), "still": ArmEffort()}
     return WeightedCost(terms, {"close": w["w_close"], "distance": w["w_d"], "still": w["w_u"]})
 
 
@@ -163,8 +177,10 @@ def preplace_cost(pose, contact_groups: tuple[int, ...], weights: dict | None = 
     the columns of the robot's and the object's contact forces."""
     w = _weights(weights)
     terms = {"position": ObjectToPose(pose), "orientation": ObjectOrientation(pose), "close": GripperOpening(),
-             "contact": ContactForce(contact_groups)}  # fmt: skip
-    return WeightedCost(terms, {"position": w["w_p"], "orientation": w["w_o"], "close": w["w_g"], "contact": w["w_c"]})
+             "contact": ContactForce(contact_groups), "effort": ArmEffort()}  # fmt: skip
+    weights = {"position": w["w_p"], "orientation": w["w_o"], "close": w["w_g"], "contact": w["w_c"],
+               "effort": w["w_v"]}  # fmt: skip
+    return WeightedCost(terms, weights)
 
 
 def place_cost(weights: dict | None = None) -> WeightedCost:

@@ -70,6 +70,9 @@ TARGET = (CUBE_B[0], CUBE_B[1], CUBE_B[2] + EDGE, 0.0, 0.0, 0.0, 1.0)
 PREPLACE = (TARGET[0], TARGET[1], TARGET[2] + 0.02, 0.0, 0.0, 0.0, 1.0)
 #: a plate above cube A in the shelf case: its underside 0.07 m above A's top, lower than the hand in a top grasp
 SHELF = Box((CUBE_A[0], CUBE_A[1], EDGE + 0.05), (0.07, 0.07, 0.01))
+#: the shelf cases' start: the hand low in front of the shelf, tool axis along +x, fingers horizontal (fingertip
+#: centre at (0.33, 0.15, 0.06); damped least squares on physics/assets/panda_gripper.urdf), fingers open
+SIDE_START = (-0.4093, -1.6927, 2.2904, -2.738, -1.4886, 2.9616, 1.4114, 0.04, 0.04)
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3})
 
 REACHABLE, HOLDING, AT_PREPLACE, PLACED = "isReachable(A)", "isHolding(A)", "atPreplace(A)", "isPlaced(A)"
@@ -258,6 +261,11 @@ class Case:
     shelf: bool = False
     disturbed: bool = False
 
+    @property
+    def start_q(self) -> tuple[float, ...]:
+        """READY with the hand open; in the shelf cases :data:`SIDE_START`."""
+        return SIDE_START if self.shelf else READY_OPEN
+
 
 CASES = {
     "vanilla": Case("vanilla"),
@@ -274,16 +282,15 @@ def scene(case: Case, dt: float) -> GripperScene:
     return GripperScene(table=TABLE, obstacles=obstacles, dt=dt)
 
 
-def start_states(trials: int, generator: torch.Generator) -> TensorDict:
-    """Start states ``(E,)``: the arm at READY with the hand open, cube A at its place with +-0.02 m, +-0.2 rad
-    jitter."""
+def start_states(trials: int, generator: torch.Generator, q: tuple[float, ...] = READY_OPEN) -> TensorDict:
+    """Start states ``(E,)``: the arm at ``q`` (9,), cube A at its place with +-0.02 m, +-0.2 rad jitter."""
     u = 2 * torch.rand(trials, 3, generator=generator) - 1
     position = torch.tensor(CUBE_A).repeat(trials, 1)
     position[:, :2] += 0.02 * u[:, :2]
     yaw = 0.2 * u[:, 2]
     quat = torch.stack([torch.zeros(trials), torch.zeros(trials), (yaw / 2).sin(), (yaw / 2).cos()], -1)
     return TensorDict(
-        {"q": torch.tensor(READY_OPEN).repeat(trials, 1), "object_pos": position, "object_quat": quat},
+        {"q": torch.tensor(q).repeat(trials, 1), "object_pos": position, "object_quat": quat},
         batch_size=(trials,),
     )
 
@@ -329,7 +336,7 @@ def run_episodes(config, case: Case, trials: int) -> dict:
     cleared and the fingers closed to 0.04 m (a force-controlled hand closing on nothing).
     """
     generator = torch.Generator().manual_seed(config.seed)
-    start = start_states(trials, generator)
+    start = start_states(trials, generator, case.start_q)
     loop, real = make_loop(config, case, trials)
     real.reset(start)
     dt, steps = config.dt, int(round(config.max_time_s / config.dt))

@@ -36,6 +36,14 @@ def test_reach_is_observed_within_12_mm():
     assert bool(near[_stacking.REACHABLE]) and not bool(far[_stacking.REACHABLE])
 
 
+def test_reach_stays_observed_up_to_the_capture_radius_once_reached():
+    observer = _stacking.Observer()
+    assert bool(observer(_state((0.5, 0.15, 0.04), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
+    assert bool(observer(_state((0.5, 0.15, 0.048), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
+    assert not bool(observer(_state((0.5, 0.15, 0.052), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
+    assert not bool(observer(_state((0.5, 0.15, 0.048), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
+
+
 @pytest.mark.parametrize(("finger", "holding"), [(0.0295, True), (0.03, True), (0.0322, True), (0.0285, False),
                                                  (0.0330, False), (0.04, False)])  # fmt: skip
 def test_hold_is_the_finger_distance_in_its_range(finger, holding):
@@ -91,6 +99,7 @@ def test_symmetric_orientation_error_ignores_the_cubes_symmetry():
     assert float(costs.symmetric_orientation_error(eighth, target)) == pytest.approx(expected, abs=1e-5)
 
 
+@torch.no_grad()
 def test_skill_costs_follow_their_equations():
     w = costs.STACKING_WEIGHTS
     q = [0.0] * 7 + [0.02, 0.02]  # opening o = 0.5
@@ -118,8 +127,7 @@ def test_bad_weights_and_psi_raise_named_errors():
 
 def _first_action(selector, observed):
     selector.observe(observed)
-    alternatives = selector.alternatives(GOAL)
-    return alternatives
+    return selector.alternatives(GOAL)
 
 
 def _observed(reach=False, hold=False, preplace=False, placed=False):
@@ -128,7 +136,7 @@ def _observed(reach=False, hold=False, preplace=False, placed=False):
 
 
 def test_the_planner_chains_reach_pick_preplace_place_by_preconditions():
-    selector = AdaptiveActionSelector(_stacking.registry(False).symbolic_model())
+    selector = AdaptiveActionSelector(_stacking.registry(False).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT))
     assert _first_action(selector, _observed()) == ["reach(A)"]
     assert _first_action(selector, _observed(reach=True)) == ["pick(A)"]
     assert _first_action(selector, _observed(reach=True, hold=True)) == ["prePlace(A)"]
@@ -137,14 +145,14 @@ def test_the_planner_chains_reach_pick_preplace_place_by_preconditions():
 
 
 def test_the_multimodal_planner_offers_top_and_side_reach():
-    selector = AdaptiveActionSelector(_stacking.registry(True).symbolic_model())
+    selector = AdaptiveActionSelector(_stacking.registry(True).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT))
     assert sorted(_first_action(selector, _observed())) == ["reach(A)", "reachSide(A)"]
     assert _first_action(selector, _observed(reach=True)) == ["pick(A)"]
 
 
 def test_a_disturbed_runs_plan_sequence_is_replayed():
     """Cube moved while reaching (reach again), then taken from the hand while pre-placing (reach, pick again)."""
-    selector = AdaptiveActionSelector(_stacking.registry(False).symbolic_model())
+    selector = AdaptiveActionSelector(_stacking.registry(False).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT))
     observations = [_observed(), _observed(), _observed(reach=True), _observed(reach=True, hold=True),
                     _observed(), _observed(reach=True), _observed(reach=True, hold=True),
                     _observed(reach=True, hold=True, preplace=True), _observed(placed=True)]  # fmt: skip

@@ -30,7 +30,9 @@ rank no samples here and are kept for the equations' sake.
 Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots*, best first;
 the cost of a slot is :class:`SkillSwitchCost`, which scores each episode's rows with that episode's current skill
 (one batched evaluation of every skill cost, then a per-row selection), so the number of modes is the number of
-alternatives of one episode, not the union over the E episodes. A slot an episode does not use is inactive there.
+alternatives of one episode, not the union over the E episodes. A slot an episode does not use is inactive there;
+a slot whose skill changes starts from a zero plan (and slot 0 resets the blended plan), so a new skill starts
+from rest instead of carrying on the previous skill's motion.
 
 All trials of a case run as one batch: ``N * E * K`` planner worlds (cube mass and friction +-30 %) in one rollout
 call per control step and ``E`` nominal real worlds.
@@ -226,9 +228,16 @@ class SlotLoop(PlannerControllerLoop):
                 if not history or history[-1] != first:
                     history.append(first)
         active[:, 0] |= ~active.any(1)  # an episode that is done keeps slot 0 (its last skill) active
+        controller = self.controller
+        plans = controller.plan.view(slots, self.episodes, *controller.plan.shape[1:])
         for j, slot in enumerate(self.slots):
-            keep = ~active[:, j]
-            slot.set_skills(torch.where(keep, slot.skill, skills[j]))
+            new = torch.where(~active[:, j], slot.skill, skills[j])
+            changed = new != slot.skill
+            # a new skill starts from rest: the previous skill's motion (e.g. the approach) is not carried on
+            plans[j, changed] = 0.0
+            if j == 0:
+                controller.blend[changed] = 0.0
+            slot.set_skills(new)
         self.controller.set_modes(self.controller.modes, active)
         drive = self.gripper_drive[torch.stack([slot.skill for slot in self.slots])]  # (N, E)
         self.controller.model.simulator.set_behaviour("gripper", drive.repeat_interleave(self.controller.num_samples))

@@ -45,7 +45,7 @@ class Config:
     finger_sigma: float = 0.1
     eta_fractions: tuple[float, float] = (0.1, 0.2)
     alpha_u: float = 0.98
-    max_time_s: float = 15.0
+    max_time_s: float = 20.0
     collision_force: float = 5.0
     weights: dict = field(default_factory=dict)
     gif: bool = True

@@ -125,6 +125,12 @@ def test_bad_weights_and_psi_raise_named_errors():
         costs.GraspTilt(2.0)
 
 
+def _selector(multimodal: bool) -> AdaptiveActionSelector:
+    """The planner of one episode, as the task's loop builds it."""
+    model = _stacking.registry(multimodal).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT)
+    return AdaptiveActionSelector(model)
+
+
 def _first_action(selector, observed):
     selector.observe(observed)
     return selector.alternatives(GOAL)
@@ -136,7 +142,7 @@ def _observed(reach=False, hold=False, preplace=False, placed=False):
 
 
 def test_the_planner_chains_reach_pick_preplace_place_by_preconditions():
-    selector = AdaptiveActionSelector(_stacking.registry(False).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT))
+    selector = _selector(False)
     assert _first_action(selector, _observed()) == ["reach(A)"]
     assert _first_action(selector, _observed(reach=True)) == ["pick(A)"]
     assert _first_action(selector, _observed(reach=True, hold=True)) == ["prePlace(A)"]
@@ -145,14 +151,14 @@ def test_the_planner_chains_reach_pick_preplace_place_by_preconditions():
 
 
 def test_the_multimodal_planner_offers_top_and_side_reach():
-    selector = AdaptiveActionSelector(_stacking.registry(True).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT))
+    selector = _selector(True)
     assert sorted(_first_action(selector, _observed())) == ["reach(A)", "reachSide(A)"]
     assert _first_action(selector, _observed(reach=True)) == ["pick(A)"]
 
 
 def test_a_disturbed_runs_plan_sequence_is_replayed():
     """Cube moved while reaching (reach again), then taken from the hand while pre-placing (reach, pick again)."""
-    selector = AdaptiveActionSelector(_stacking.registry(False).symbolic_model(_stacking.OBSERVATION_ERROR, _stacking.IDLE_DRIFT))
+    selector = _selector(False)
     observations = [_observed(), _observed(), _observed(reach=True), _observed(reach=True, hold=True),
                     _observed(), _observed(reach=True), _observed(reach=True, hold=True),
                     _observed(reach=True, hold=True, preplace=True), _observed(placed=True)]  # fmt: skip

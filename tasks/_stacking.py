@@ -323,10 +323,16 @@ def make_loop(config, case: Case, trials: int):
     lower, upper = planner.control_spec.bounds()
     sigma = torch.tensor([config.joint_sigma] * 7 + [config.finger_sigma])
     eta_bounds = tuple(max(1.0, fraction * samples) for fraction in config.eta_fractions)
+    # several modes: a sharper global blend, so the real robot follows the winning mode rather than an average
+    # of a top and a side approach (one mode: the global blend is the mode's own, M3P2I's default bounds)
+    global_eta = None
+    if slots_count > 1:
+        global_eta = tuple(max(1.0, fraction * slots_count * samples) for fraction in config.global_eta_fractions)
     controller = M3P2I(
         planner, modes, control_dim=8, num_samples=samples, horizon=config.horizon, noise_sigma=sigma,
         sampler="halton", num_knots=min(4, config.horizon), eta_bounds=eta_bounds, adaptation="bisection",
-        u_min=lower, u_max=upper, alpha_u=config.alpha_u, episodes=trials, seed=config.seed, record=False,
+        u_min=lower, u_max=upper, alpha_u=config.alpha_u, global_eta_bounds=global_eta, episodes=trials,
+        seed=config.seed, record=False,
     )  # fmt: skip
     period = max(1, round(1.0 / (config.planner_hz * config.dt)))
     loop = SlotLoop(registry(case.multimodal), controller, slots, names, period)

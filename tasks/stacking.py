@@ -44,6 +44,7 @@ class Config:
     joint_sigma: float = 0.25
     finger_sigma: float = 0.1
     eta_fractions: tuple[float, float] = (0.1, 0.2)
+    global_eta_fractions: tuple[float, float] = (0.02, 0.05)
     alpha_u: float = 0.98
     max_time_s: float = 20.0
     collision_force: float = 5.0

@@ -196,7 +196,7 @@ def test_a_short_cli_run_writes_the_metrics(tmp_path):
     code = cli.main(["run", "stacking", "--trials", "2", "--out", str(tmp_path), "case=shelf", "samples_per_mode=4",
                      "horizon=2", "max_time_s=0.4", "gif=false"])  # fmt: skip
     assert code == 0
-    metrics = json.loads((tmp_path / "metrics.json").read_text())["shelf"]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())["metrics"]["shelf"]
     assert {"success_rate", "position_error", "time_s", "replans", "mode_share", "trials"} <= set(metrics)
     assert metrics["trials"] == 2
     assert (tmp_path / "trajectory_shelf.png").exists() and (tmp_path / "actions_shelf.png").exists()

@@ -343,8 +343,9 @@ def run_episodes(config, case: Case, trials: int) -> dict:
     """All ``trials`` episodes of one case in one batch.
 
     An episode succeeds when its cube A is observed placed (released on B within the pose tolerance) before
-    ``config.max_time_s`` without the hand having hit the shelf (real-world robot contact force above
-    ``config.collision_force`` against an obstacle); the position error is ``||p_A - p_T||`` at that instant (at
+    ``config.max_time_s`` without the hand having hit the shelf (real-world contact force of the obstacles group
+    above ``config.collision_force`` N while the hand is on the shelf's side of the table, y > 0: the group counts
+    cube B, on the other side, too); the position error is ``||p_A - p_T||`` at that instant (at
     the time-out otherwise). Disturbances (``case.disturbed``): cube A is moved once, 0.10 m in a random
     direction on the table, at a random time in ``[0.5, 2.0]`` s while it is not held; and taken out of the hand
     once, 0.5 s after it is first held: put back on the table at a random place near its start, the grasp

@@ -32,6 +32,11 @@ DESCRIPTION = "reactive cube stacking: Active Inference planner + M3P2I, Panda w
 
 @dataclass
 class Config:
+    """``case``: a case name, a comma-separated list or ``all``; ``samples_per_mode`` K per M3P2I mode (single-mode
+    cases use ``single_mode_factor`` times as many); noise std of the joint velocities [rad/s] and of the (here
+    overridden) opening rate [m/s]; per-mode and, with several modes, global eta bounds as fractions of the
+    samples; ``weights`` overrides of :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS`."""
+
     seed: int = 0
     trials: int = 50
     out: str | None = None
@@ -53,6 +58,8 @@ class Config:
 
 
 def run(config: Config) -> dict:
+    """Run the cases of ``config`` (``config.trials`` episodes each, batched) and return ``{case: metrics}``;
+    figures and the GIF go to ``config.out``."""
     torch.set_num_threads(1)
     names = list(CASES) if config.case == "all" else config.case.split(",")
     unknown = [name for name in names if name not in CASES]

@@ -444,7 +444,8 @@ def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, run
 
 def summarise(result: dict, multimodal: bool) -> dict:
     """``success_rate``, ``position_error`` (mean over successes, m; ``position_error_all`` over all trials),
-    ``time_s`` (mean over successes), ``replans`` (mean per trial), ``shelf_hits``, ``trials``; with
+    ``time_s`` (mean over successes), ``replans`` (mean per trial), ``shelf_hits``, ``trials``, with disturbances
+    ``cube_moved`` and ``cube_taken`` (trials in which they happened); with
     ``multimodal`` the ``mode_share`` ``{top, side}``: of the running steps in which a reach mode held most of the
     global weight, the fraction for the top and for the side reach."""
     success = result["success"]
@@ -457,6 +458,9 @@ def summarise(result: dict, multimodal: bool) -> dict:
         "shelf_hits": int(result["hit"].sum()),
         "trials": int(success.numel()),
     }
+    if bool(result["moved"].any() | result["taken"].any()):
+        metrics["cube_moved"] = int(result["moved"].sum())
+        metrics["cube_taken"] = int(result["taken"].sum())
     if multimodal:
         names, dominant = result["skill_names"], result["dominant"]
         top, side = dominant == names.index("reach(A)"), dominant == names.index("reachSide(A)")

@@ -134,7 +134,9 @@ class FreeObject:
 class Scene:
     """One world: robot, table (static box, or None), obstacles (static boxes and spheres), the free object (or
     None); gravity [m/s^2]; control period ``dt`` [s], ``substeps`` XPBD steps per period with ``iterations``
-    constraint iterations; the penalty stiffness [N/m] of contacts the solver does not resolve."""
+    constraint iterations; the penalty stiffness [N/m] of contacts the solver does not resolve;
+    ``robot_touches_object = False`` takes the robot-object pairs out of collision detection (a grasped object
+    carried by an attachment rule)."""
 
     robot: Robot = field(default_factory=Robot)
     table: Box | None = None
@@ -145,6 +147,7 @@ class Scene:
     substeps: int = 2
     iterations: int = 6
     contact_stiffness: float = 1.0e4
+    robot_touches_object: bool = True
 
     def __post_init__(self) -> None:
         if not self.dt > 0 or not isinstance(self.substeps, int) or self.substeps < 1:
@@ -238,7 +241,9 @@ class NewtonWorlds(Simulator):
             self.object_body = world.add_body(
                 xform=wp.transform((0.5, 0.0, z), wp.quat_identity()), label="object", lock_inertia=False
             )
-            config = newton.ModelBuilder.ShapeConfig(collision_group=-1, mu=obj.friction, density=1.0)
+            # a positive group of its own keeps the object off the robot's (positive) groups, on every other shape
+            group = -1 if scene.robot_touches_object else 1
+            config = newton.ModelBuilder.ShapeConfig(collision_group=group, mu=obj.friction, density=1.0)
             if obj.shape == "box":
                 self.object_shape = world.add_shape_box(self.object_body, hx=obj.size[0], hy=obj.size[1],
                                                         hz=obj.size[2], cfg=config)
@@ -524,6 +529,17 @@ class NewtonWorlds(Simulator):
         )
         self._tick("contact sensing", clock)
         self.states = [following, current]
+        self._after_substep(step, h)
+
+    # hooks of a subclass that adds state of its own to the captured rollout (e.g. a grasp, physics.newton.gripper)
+    def _begin_extra(self) -> None:
+        """Launched at the start of every rollout, after the observed state is copied in."""
+
+    def _after_substep(self, step: int, h: float) -> None:
+        """Launched after every sub-step (``self.states[0]`` is the new state) of control step ``step``."""
+
+    def _record_extra(self, step: int, record) -> None:
+        """Launched after control step ``step`` is recorded, to write the subclass's columns of ``record``."""
 
     def _simulate(self, controls, record, forces, horizon: int) -> None:
         """Launch the whole rollout of ``horizon`` control steps (captured or not)."""
@@ -539,6 +555,7 @@ class NewtonWorlds(Simulator):
             ],
             device=self.device,
         )
+        self._begin_extra()
         substeps = self.scene.substeps
         h = self.dt / substeps
         offset = wp.vec3(*self.scene.robot.end_effector_offset)
@@ -555,12 +572,13 @@ class NewtonWorlds(Simulator):
                 ],
                 device=self.device,
             )
+            self._record_extra(t, record)
 
     def _buffers_for(self, horizon: int):
         if horizon not in self._buffers:
             wp = self._wp
-            k, m = self.num_worlds, self.control_dim
-            controls = wp.zeros((k, horizon, m), dtype=wp.float32, device=self.device)
+            k = self.num_worlds
+            controls = wp.zeros((k, horizon, self.joint_count), dtype=wp.float32, device=self.device)
             record = wp.zeros((k, horizon, self.record_width), dtype=wp.float32, device=self.device)
             forces = wp.zeros((k, horizon, len(self.contact_groups)), dtype=wp.float32, device=self.device)
             graph = None

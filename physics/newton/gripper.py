@@ -268,7 +268,8 @@ class GripperWorlds(NewtonWorlds):
         return super()._run(torch.cat([controls[..., :7], finger, finger], dim=-1))
 
     def reset(self, state: TensorDict) -> None:
-        """Set every world to ``state`` (keys of :attr:`state_spec`; ``grasp`` defaults to not held)."""
+        """Set every world to ``state`` (keys of :attr:`~physics.protocol.Simulator.state_spec`; ``grasp``
+        defaults to not held)."""
         super().reset(state)
         grasp = self.state_spec.validate(state, self.num_worlds)["grasp"]
         self._grasp0.copy_(grasp)

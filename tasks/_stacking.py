@@ -206,16 +206,11 @@ class SlotLoop(PlannerControllerLoop):
         self.gripper_drive = torch.tensor([GRIPPER[name] for name in names])
 
     def plan(self, state: TensorDict) -> list[list[str]]:
-        observed = self.registry.observe(state)
+        self.tick_planners(state)
         slots = len(self.slots)
         skills = torch.zeros(slots, self.episodes, dtype=torch.long)
         active = torch.zeros(self.episodes, slots, dtype=torch.bool)
-        for e, (selector, tree, node) in enumerate(zip(self.selectors, self.trees, self.nodes, strict=True)):
-            selector.observe({name: bool(values[e]) for name, values in observed.items()})
-            tree.tick()
-            self.statuses[e] = node.status
-            if node.alternatives or not self.alternatives[e]:
-                self.alternatives[e] = list(node.alternatives)
+        for e in range(self.episodes):
             ordered = self.alternatives[e][:slots]  # best first
             for j, name in enumerate(ordered):
                 skills[j, e] = self.skill_names.index(name)

@@ -85,8 +85,9 @@ class PlannerControllerLoop:
         self.steps = 0
         self.ticks = 0
 
-    def plan(self, state: TensorDict) -> list[list[str]]:
-        """One planner tick from ``state`` (batch ``(E,)``): beliefs, alternatives, M3P2I's modes."""
+    def tick_planners(self, state: TensorDict) -> list[list[str]]:
+        """Every episode's planner from ``state`` (batch ``(E,)``): the observers' logical state into its beliefs,
+        one BT tick, its alternatives (the last non-empty ones are kept while the goal holds)."""
         observed = self.registry.observe(state)
         for e, (selector, tree, node) in enumerate(zip(self.selectors, self.trees, self.nodes, strict=True)):
             selector.observe({name: bool(values[e]) for name, values in observed.items()})
@@ -94,6 +95,11 @@ class PlannerControllerLoop:
             self.statuses[e] = node.status
             if node.alternatives or not self.alternatives[e]:
                 self.alternatives[e] = list(node.alternatives)
+        return self.alternatives
+
+    def plan(self, state: TensorDict) -> list[list[str]]:
+        """One planner tick from ``state`` (batch ``(E,)``): beliefs, alternatives, M3P2I's modes."""
+        self.tick_planners(state)
         names = [name for name in self.registry.names if any(name in alts for alts in self.alternatives)]
         if names:
             active = torch.tensor([[name in alts or not alts for name in names] for alts in self.alternatives])

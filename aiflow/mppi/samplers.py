@@ -35,7 +35,31 @@ def _covariance_factor(noise_sigma: torch.Tensor | float, control_dim: int, dtyp
         raise ValueError("noise_sigma: covariance must be symmetric positive definite") from error
 
 
-class GaussianSampler(nn.Module):
+class NoiseSampler(nn.Module):
+    """The per-step noise covariance shared by the samplers: ``Sigma = L L^T`` with the Cholesky factor
+    ``scale_tril`` L ``(m, m)`` (buffer), kept as the stds ``diag(L)`` where Sigma is diagonal (a scale instead of
+    a matrix product when drawing)."""
+
+    def _init_noise(self, noise_sigma: torch.Tensor | float, control_dim: int, dtype, device) -> None:
+        self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
+        self.register_buffer("_stds", torch.diagonal(self.scale_tril).clone())
+        self._diagonal = bool(torch.equal(self.scale_tril, torch.diag(self._stds)))
+
+    def set_noise_sigma(self, noise_sigma: torch.Tensor | float) -> None:
+        """Replace Sigma in place (a scalar std, ``(m,)`` stds or an ``(m, m)`` covariance, as at construction;
+        validated the same way), e.g. from a tuner or a live slider; the next draw uses it."""
+        factor = _covariance_factor(noise_sigma, self.control_dim, self.scale_tril.dtype, self.scale_tril.device)
+        self.scale_tril.copy_(factor)
+        self._stds.copy_(torch.diagonal(factor))
+        self._diagonal = bool(torch.equal(factor, torch.diag(self._stds)))
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        """Per-step Sigma ``(m, m)``."""
+        return self.scale_tril @ self.scale_tril.T
+
+
+class GaussianSampler(NoiseSampler):
     """i.i.d. Gaussian noise ``E[b, k, t] = L z``, ``z ~ N(0, I_m)``, so ``cov(E[b, k, t]) = Sigma = L L^T``.
 
     Parameters
@@ -53,15 +77,7 @@ class GaussianSampler(nn.Module):
         if control_dim < 1:
             raise ValueError(f"control_dim: expected >= 1, got {control_dim}")
         self.control_dim = control_dim
-        self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
-        diagonal = torch.diagonal(self.scale_tril)
-        self._diagonal = bool(torch.equal(self.scale_tril, torch.diag(diagonal)))
-        self.register_buffer("_stds", diagonal.clone())
-
-    @property
-    def covariance(self) -> torch.Tensor:
-        """Sigma ``(m, m)``."""
-        return self.scale_tril @ self.scale_tril.T
+        self._init_noise(noise_sigma, control_dim, dtype, device)
 
     def forward(
         self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None
@@ -200,7 +216,7 @@ def natural_cubic_spline_basis(knot_times: torch.Tensor, eval_times: torch.Tenso
     )
 
 
-class HaltonSplineSampler(nn.Module):
+class HaltonSplineSampler(NoiseSampler):
     """Smooth noise: Halton knots mapped to Gaussians, interpolated by a natural cubic spline over the horizon.
 
     ``z = sqrt(2) erfinv(2 u - 1)`` maps Halton points u (randomly shifted modulo 1 every call,
@@ -243,10 +259,7 @@ class HaltonSplineSampler(nn.Module):
                 f"num_knots * control_dim must be <= {len(_PRIMES)}, got {num_knots * control_dim}"
             )
         self.control_dim, self.horizon, self.num_knots = control_dim, horizon, num_knots
-        self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
-        diagonal = torch.diagonal(self.scale_tril)
-        self._diagonal = bool(torch.equal(self.scale_tril, torch.diag(diagonal)))
-        self.register_buffer("_stds", diagonal.clone())
+        self._init_noise(noise_sigma, control_dim, dtype, device)
         knots = torch.linspace(0, horizon - 1, num_knots, dtype=torch.float64)
         basis = natural_cubic_spline_basis(knots, torch.arange(horizon, dtype=torch.float64))
         basis = basis / basis.norm(dim=1, keepdim=True)
@@ -287,7 +300,3 @@ class HaltonSplineSampler(nn.Module):
             return smooth.mul_(self._stds)
         return smooth @ self.scale_tril.T
 
-    @property
-    def covariance(self) -> torch.Tensor:
-        """Per-step Sigma ``(m, m)``."""
-        return self.scale_tril @ self.scale_tril.T

@@ -135,7 +135,6 @@ class TaskView:
             return self.controls
 
         controller.sample_controls = tapped
-        self._base_noise = (controller.sampler.scale_tril.clone(), controller.sampler._stds.clone())
         self._apply(set(self.values))
 
     def step(self) -> bool:
@@ -173,12 +172,10 @@ class TaskView:
         if not names & set(EXPLORATION):
             return
         controller = self.controller
-        scale_tril, stds = self._base_noise
         scale = self.values["noise_scale"]
-        # scaling the sampler's factor is the same as building it with noise_sigma * scale (the saved value);
+        # the sampler rebuilt with noise_sigma * s (the saved value; s = 1 is bit for bit the task's own noise);
         # MPPI.set_exploration's per-problem scale would not reach modes that M3P2I adds later
-        controller.sampler.scale_tril.copy_(scale_tril * scale)
-        controller.sampler._stds.copy_(stds * scale)
+        controller.sampler.set_noise_sigma(torch.tensor(self.config.noise_sigma) * scale)
         low, high = self.eta_fractions()
         samples = controller.num_samples
         controller.eta_bounds = (max(1.0, low * samples), max(1.0, high * samples))

@@ -87,3 +87,20 @@ def test_non_positive_definite_covariance_is_rejected():
         GaussianSampler(2, torch.tensor([[1.0, 2.0], [2.0, 1.0]]))
     with pytest.raises(ValueError, match="noise_sigma"):
         GaussianSampler(2, torch.tensor([1.0, 0.0]))
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "halton"])
+def test_set_noise_sigma_draws_as_a_sampler_built_with_it(kind):
+    def build(sigma):
+        if kind == "gaussian":
+            return GaussianSampler(2, sigma)
+        return HaltonSplineSampler(2, sigma, horizon=6)
+
+    changed, built = build(torch.tensor([0.5, 1.0])), build(torch.tensor([[2.0, 0.3], [0.3, 1.0]]))
+    changed.set_noise_sigma(torch.tensor([[2.0, 0.3], [0.3, 1.0]]))
+    torch.testing.assert_close(changed.covariance, built.covariance)
+    a = changed(3, 4, 6, generator=torch.Generator().manual_seed(1))
+    b = built(3, 4, 6, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="noise_sigma"):
+        changed.set_noise_sigma(torch.tensor([1.0, -1.0]))

@@ -45,6 +45,7 @@ from .planning import (
     factor_sequences,
     plan_posterior,
     select_action,
+    sequence_prefixes,
 )
 from .policies import expectation, infer_policies, predict_plan_states
 from .validation import (
@@ -327,6 +328,12 @@ class CategoricalModel(nn.Module):
             sequences, plan_index = factor_sequences(plans)
             self.register_buffer("sequences", sequences)
             self.register_buffer("plan_index", plan_index)
+            self._prefix_names = []
+            for tau, level in enumerate(sequence_prefixes(sequences), start=1):
+                names = tuple(f"_prefix_{part}_{tau}" for part in ("parent", "control", "index"))
+                for name, value in zip(names, level, strict=True):
+                    self.register_buffer(name, value)
+                self._prefix_names.append(names)
             # incidence matrices turn "sum over factors of the sequence each plan uses" into one matrix product
             num_sequences = sequences.shape[1]
             factor_incidence = torch.zeros(num_factors, num_sequences, num_plans, dtype=dtype)
@@ -667,6 +674,28 @@ class CategoricalModel(nn.Module):
                for f, deps in enumerate(self.transition_dependencies)]
         return self._pad_marginals(nxt)
 
+    def _prefix_levels(self, posterior: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Beliefs at every distinct sequence prefix (:func:`~aiflow.discrete.planning.sequence_prefixes`): per
+        depth tau = 1 .. L, ``(s_tau (B, F, W_tau, M), index (F, U))``, ``s_tau[w] = B_{u_w} s_{tau-1}[parent_w]``
+        (one batched product per depth over the prefixes, not over the U sequences)."""
+        factor = torch.arange(self.num_factors, device=posterior.device)[:, None]
+        level, levels = posterior.unsqueeze(2), []
+        for parent_name, control_name, index_name in self._prefix_names:
+            parent, control = getattr(self, parent_name), getattr(self, control_name)
+            previous = level.gather(2, parent[None, :, :, None].expand(level.shape[0], -1, -1, level.shape[-1]))
+            level = torch.einsum("fwij,bfwj->bfwi", self.transition[factor, control], previous)
+            levels.append((level, getattr(self, index_name)))
+        return levels
+
+    @staticmethod
+    def _gather_sequences(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """Per-prefix ``values`` ``(B, X, W, ...)`` gathered to per-sequence ``(B, X, U, ...)`` by ``index``
+        ``(X, U)``."""
+        index = index[None].expand(values.shape[0], -1, -1)
+        if values.ndim == 4:
+            index = index[..., None].expand(-1, -1, -1, values.shape[-1])
+        return values.gather(2, index)
+
     def predict_sequences(self, posterior: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Beliefs along every factor's control sequence: ``s_{tau+1} = B_{u_tau} s_tau`` (independent factors).
 
@@ -675,34 +704,38 @@ class CategoricalModel(nn.Module):
         """
         factor = torch.arange(self.num_factors, device=self.sequences.device)[:, None, None]
         matrices = self.transition[factor, self.sequences]  # (F, U, L, M, M)
-        state = posterior.unsqueeze(2).expand(-1, -1, self.sequences.shape[1], -1)
-        states = [state]
-        for tau in range(self.sequences.shape[2]):
-            state = torch.einsum("fuij,bfuj->bfui", matrices[:, :, tau], state)
-            states.append(state)
-        return torch.stack(states, dim=3), matrices
+        return self._sequence_states(posterior, self._prefix_levels(posterior)), matrices
+
+    def _sequence_states(self, posterior: torch.Tensor, levels) -> torch.Tensor:
+        now = posterior.unsqueeze(2).expand(-1, -1, self.sequences.shape[1], -1)
+        return torch.stack([now] + [self._gather_sequences(level, index) for level, index in levels], dim=3)
 
     def _plan_expected_free_energy(
         self, belief: torch.Tensor, preferences: torch.Tensor | None, modalities: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Beliefs along every factor's sequence and ``G(pi)`` ``(B, P)``, from the current belief ``(B, F, M)``."""
-        states, matrices = self.predict_sequences(belief)  # (B, F, U, T, M)
-        log_c = self.log_preference_of(preferences)
-        A = self.likelihood[:, None, None]  # (G, 1, 1, R, M)
-        modality_states = states[:, self.modality_factor, :, 1:]  # (B, G, U, L, M)
-        G_step = expected_free_energy(A, modality_states, log_c[..., None, None, :])
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Beliefs along every factor's sequence ``(B, F, U, L + 1, M)`` and ``G(pi)`` ``(B, P)`` from the current
+        belief ``(B, F, M)``; the expected free energy is evaluated once per distinct prefix and summed along each
+        sequence's path."""
+        levels = self._prefix_levels(belief)
+        log_c = self.log_preference_of(preferences)[..., None, :]  # (G | B G, 1, R)
+        A = self.likelihood[:, None]  # (G, 1, R, M)
         novelty = self.likelihood_novelty()
-        if novelty is not None:  # G -= o^T W s, the expected information gain about A
+        if novelty is not None:
             W = torch.zeros_like(self.likelihood)
             for g, w in enumerate(novelty):
                 W[g, : w.shape[0], : w.shape[1]] = w
-            o = torch.einsum("grm,bgulm->bgulr", self.likelihood, modality_states)
-            G_step = G_step - torch.einsum("bgulr,grm,bgulm->bgul", o, W, modality_states)
-        G_sequence = G_step.sum(-1)  # (B, G, U)
+        G_sequence = 0.0
+        for level, index in levels:
+            modality_states = level[:, self.modality_factor]  # (B, G, W, M)
+            G_step = expected_free_energy(A, modality_states, log_c)  # (B, G, W)
+            if novelty is not None:  # G -= o^T W s, the expected information gain about A
+                o = torch.einsum("grm,bgwm->bgwr", self.likelihood, modality_states)
+                G_step = G_step - torch.einsum("bgwr,grm,bgwm->bgw", o, W, modality_states)
+            G_sequence = G_sequence + self._gather_sequences(G_step, index[self.modality_factor])  # (B, G, U)
         if modalities is not None:
             G_sequence = G_sequence * modalities.to(G_sequence.dtype).expand(belief.shape[0], -1).unsqueeze(-1)
         G = G_sequence.reshape(belief.shape[0], -1) @ self.modality_incidence  # G(pi) = sum_g G_g(u_f(g)(pi))
-        return states, matrices, G
+        return self._sequence_states(belief, levels), G
 
     def _general_expected_free_energy(
         self, belief: torch.Tensor, preferences: torch.Tensor | None, modalities: torch.Tensor | None = None
@@ -764,7 +797,7 @@ class CategoricalModel(nn.Module):
                     f"modalities: expected (..., {self.num_modalities}) bool, got {tuple(modalities.shape)}"
                 )
         if self.independent:
-            G = self._plan_expected_free_energy(belief, preferences, modalities)[2]
+            G = self._plan_expected_free_energy(belief, preferences, modalities)[1]
         else:
             G = self._general_expected_free_energy(belief, preferences, modalities)[1]
         if plan_mask is not None:
@@ -800,7 +833,7 @@ class CategoricalModel(nn.Module):
         ll_now = self.state_log_likelihood(observation)  # (B, F, M)
         log_prior = log_stable(prior)
         posterior = masked_softmax(log_prior + ll_now, self.state_mask, dim=-1)
-        states, matrices, G = self._plan_expected_free_energy(posterior, preferences)  # (B, F, U, T, M), (B, P)
+        states, G = self._plan_expected_free_energy(posterior, preferences)  # (B, F, U, T, M), (B, P)
         batch, _, num_sequences, steps, _ = states.shape
 
         # Free energy of each factor's sequence, F = sum_tau s_tau^T [ln s_tau - ln(B s_{tau-1}) - ln(A^T o_tau)]

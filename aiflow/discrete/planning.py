@@ -71,6 +71,38 @@ def factor_sequences(plans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return sequences, torch.stack(inverses, dim=1)
 
 
+
+def sequence_prefixes(sequences: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """The prefix tree of every factor's control sequences, so beliefs along them are predicted once per distinct
+    prefix: sequences sharing their first tau controls share ``s_tau``.
+
+    Parameters
+    ----------
+    sequences : ``(F, U, L)`` long (:func:`factor_sequences`).
+
+    Returns
+    -------
+    For each depth tau = 1 .. L: ``parent`` ``(F, W_tau)`` (the index of a prefix's first tau - 1 controls among
+    depth tau - 1's prefixes; 0 at depth 1), ``control`` ``(F, W_tau)`` (its last control) and ``index``
+    ``(F, U)`` (the prefix of sequence u at depth tau), with ``W_tau`` the largest count of distinct prefixes of
+    a factor (padded with copies of prefix 0). ``s_tau[w] = B_{control[w]} s_{tau-1}[parent[w]]``.
+    """
+    num_factors, num_sequences, length = sequences.shape
+    levels = []
+    previous = torch.zeros(num_factors, num_sequences, dtype=torch.long, device=sequences.device)
+    for tau in range(1, length + 1):
+        inverses = [torch.unique(sequences[f, :, :tau], dim=0, return_inverse=True)[1] for f in range(num_factors)]
+        index = torch.stack(inverses)  # (F, U)
+        width = int(index.max()) + 1
+        parent = torch.zeros(num_factors, width, dtype=torch.long, device=sequences.device)
+        control = torch.zeros(num_factors, width, dtype=torch.long, device=sequences.device)
+        parent.scatter_(1, index, previous)  # every sequence of a prefix writes the same parent and control
+        control.scatter_(1, index, sequences[:, :, tau - 1])
+        levels.append((parent, control, index))
+        previous = index
+    return levels
+
+
 def plan_posterior(
     expected_free_energy: torch.Tensor,
     free_energy: torch.Tensor,

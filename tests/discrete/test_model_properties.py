@@ -111,3 +111,14 @@ def test_model_marginals_match_the_pure_function():
     marginals = sequence_marginals(out["plan_posterior"], model.plan_index, model.sequences.shape[1])
     states, _ = model.predict_sequences(out["posterior"])
     torch.testing.assert_close(out["average_states"], torch.einsum("bfu,bfutm->bftm", marginals, states))
+
+
+def test_prefix_shared_predictions_equal_stepping_every_sequence():
+    model = random_model(5, policy_len=3)
+    posterior = model(random_observation(model, 2, 5))["posterior"]
+    states, matrices = model.predict_sequences(posterior)  # (B, F, U, L + 1, M), (F, U, L, M, M)
+    state = posterior.unsqueeze(2).expand(-1, -1, matrices.shape[1], -1)
+    for tau in range(matrices.shape[2]):
+        torch.testing.assert_close(states[:, :, :, tau], state)
+        state = torch.einsum("fuij,bfuj->bfui", matrices[:, :, tau], state)
+    torch.testing.assert_close(states[:, :, :, -1], state)

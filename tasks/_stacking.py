@@ -112,6 +112,9 @@ def observe(state: TensorDict, reached: torch.Tensor | None = None) -> dict[str,
     reachable = hand <= REACH_RADIUS
     if reached is not None:
         reachable |= reached & (hand <= REACH_RELEASE)
+    # a hand closed past the cube's width cannot grasp it (closed fingers moved onto it do not): not reachable,
+    # so a missed or emptied grasp goes back to reach (which opens the hand) instead of closing on nothing
+    reachable &= distance >= HOLD_RANGE[0]
     return {
         REACHABLE: reachable,
         HOLDING: (distance > HOLD_RANGE[0]) & (distance < HOLD_RANGE[1]) & resting,

@@ -41,7 +41,7 @@ class Config:
     trials: int = 50
     out: str | None = None
     case: str = "vanilla"
-    samples_per_mode: int = 24
+    samples_per_mode: int = 48
     single_mode_factor: int = 2
     horizon: int = 6
     dt: float = 0.04

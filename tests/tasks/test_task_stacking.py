@@ -44,6 +44,14 @@ def test_reach_stays_observed_up_to_the_capture_radius_once_reached():
     assert not bool(observer(_state((0.5, 0.15, 0.048), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
 
 
+def test_a_hand_closed_past_the_cube_is_not_reachable():
+    # fingers at 0.02 m each (0.04 m apart, the disturbed case's emptied hand): closing cannot grasp, reach again
+    closed = _state((0.5, 0.15, 0.035), (0.5, 0.15, 0.03), fingers=0.02)
+    assert not bool(_stacking.observe(closed)[_stacking.REACHABLE])
+    holding = _state((0.5, 0.15, 0.035), (0.5, 0.15, 0.03), fingers=0.03)
+    assert bool(_stacking.observe(holding)[_stacking.REACHABLE])
+
+
 @pytest.mark.parametrize(("finger", "holding"), [(0.0295, True), (0.03, True), (0.0322, True), (0.0285, False),
                                                  (0.0330, False), (0.04, False)])  # fmt: skip
 def test_hold_is_the_finger_distance_in_its_range(finger, holding):

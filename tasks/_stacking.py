@@ -15,7 +15,8 @@ action             preconditions         postconditions     cost
 =================  ====================  =================  =======================================================
 
 Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012`` (then true up
-to 0.02 m, the grasp's capture radius: hysteresis, :class:`Observer`);
+to 0.02 m, the grasp's capture radius: hysteresis, :class:`Observer`) and ``q_8 + q_9 >= 0.058`` (a hand closed
+past the cube cannot grasp it);
 ``isHolding <=> 0.058 < q_8 + q_9 < 0.065`` with the fingers at rest (``qd_8 + qd_9 = 0``: a hand
 passing through that range while it opens or closes holds nothing);
 ``atPreplace <=> ||p_A - p_P|| < 0.01 and phi(R_A, R_P) < 0.01``; ``isPlaced <=>`` the same to ``T`` (on top of

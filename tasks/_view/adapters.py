@@ -372,20 +372,10 @@ class PushPullView(TaskView):
         return {term: self.values[f"{skill}.{term}"] for term in self.module.TERMS}
 
     def _apply(self, names: set[str]) -> None:
-        from aiflow.mppi.costs.push_pull import StackedPushPullCost
-
         registry = self.episodes.loop.registry
-        changed = {name.split(".")[0] for name in names if "." in name}
-        for skill in changed:
-            cost = registry.mode(skill).cost  # built once per skill and kept, so the change persists
-            weights = self._skill_weights(skill)
-            cost.weights = {term: w for term, w in weights.items() if w > 0}
-            cost.weight_row.copy_(torch.tensor([[weights[term] for term in self.module.TERMS]]))
-        if changed:  # M3P2I scores all modes with one stacked module built from the skills' rows: refresh it
-            for module in self.controller.model.cost.costs:
-                if isinstance(module, StackedPushPullCost):
-                    rows = torch.cat([c.weight_row.expand(module.rows, -1) for c in module.members])
-                    module.weights.copy_(rows)
+        for skill in {name.split(".")[0] for name in names if "." in name}:
+            # the skill's cost is built once and kept (the change persists); M3P2I's stacked cost follows it
+            registry.mode(skill).cost.set_weights(self._skill_weights(skill))
         self._apply_exploration(names)
 
     def _weight_values(self) -> dict[str, Any]:

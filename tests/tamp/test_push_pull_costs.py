@@ -109,3 +109,17 @@ def test_stacked_modes_are_scored_in_one_call_as_each_mode_alone():
     torch.testing.assert_close(stacked(rollout, controls), expected, atol=1e-4, rtol=1e-4)
     with pytest.raises(ValueError, match="share"):
         PushPullCost.stack([push, PushPullCost((0.0, 0.0, 0.0), PULL_WEIGHTS)], rows=2)
+
+
+def test_new_weights_of_a_member_reach_the_stacked_cost_and_are_validated():
+    push, pull = PushPullCost(GOAL, PUSH_WEIGHTS), PushPullCost(GOAL, PULL_WEIGHTS)
+    stacked = PushPullCost.stack([push, pull], rows=2)
+    rollout, controls = random_rollout(4, 16, 5, seed=2)
+    stacked(rollout, controls)
+    pull.set_weights({**PULL_WEIGHTS, "object_to_goal": 9.0})
+    assert pull.weights["object_to_goal"] == 9.0
+    expected = torch.cat([push.reference(rollout_rows(rollout, slice(0, 2)), controls[:2]),
+                          pull.reference(rollout_rows(rollout, slice(2, 4)), controls[2:])])  # fmt: skip
+    torch.testing.assert_close(stacked(rollout, controls), expected, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="unknown"):
+        pull.set_weights({"speed": 1.0})

@@ -169,21 +169,29 @@ class PushPullCost(nn.Module):
         actuation_distance: float = 0.5,
     ):
         super().__init__()
+        goal = torch.as_tensor(goal, dtype=torch.float32)
+        if goal.shape != (3,) or not bool(torch.isfinite(goal).all()):
+            raise ValueError(f"goal: expected a finite (x, y, yaw), got {tuple(goal.shape)}")
+        self.register_buffer("goal", goal)
+        self.register_buffer("weight_row", torch.zeros(1, len(TERMS)))
+        self.weights_version = 0
+        self.set_weights(weights)
+        self.dt, self.margin, self.actuation_distance = dt, margin, actuation_distance
+        self.register_buffer("obstacle_pos", torch.full((1, 2), 1e3))  # far away until set
+        self.register_buffer("obstacle_vel", torch.zeros(1, 2))
+        self._obstacle_rows, self.obstacle_version = None, 0
+
+    def set_weights(self, weights: Mapping[str, float]) -> None:
+        """Replace the weights ``{term: weight}`` (as in the constructor: terms of :data:`TERMS`, finite, >= 0;
+        missing terms weigh 0); a :class:`StackedPushPullCost` holding this cost sees the change at its next call."""
         unknown = set(weights) - set(TERMS)
         if unknown:
             raise ValueError(f"weights: unknown terms {sorted(unknown)}; known {TERMS}")
         if any(not (math.isfinite(w) and w >= 0) for w in weights.values()):
             raise ValueError("weights: expected finite values >= 0")
-        goal = torch.as_tensor(goal, dtype=torch.float32)
-        if goal.shape != (3,) or not bool(torch.isfinite(goal).all()):
-            raise ValueError(f"goal: expected a finite (x, y, yaw), got {tuple(goal.shape)}")
-        self.register_buffer("goal", goal)
         self.weights = {name: float(w) for name, w in weights.items() if w > 0}
-        self.register_buffer("weight_row", torch.tensor([[self.weights.get(name, 0.0) for name in TERMS]]))
-        self.dt, self.margin, self.actuation_distance = dt, margin, actuation_distance
-        self.register_buffer("obstacle_pos", torch.full((1, 2), 1e3))  # far away until set
-        self.register_buffer("obstacle_vel", torch.zeros(1, 2))
-        self._obstacle_rows, self.obstacle_version = None, 0
+        self.weight_row.copy_(torch.tensor([[self.weights.get(name, 0.0) for name in TERMS]]))
+        self.weights_version += 1
 
     def set_goal(self, goal) -> None:
         """Replace the goal ``(x, y, yaw)``."""
@@ -256,7 +264,8 @@ class PushPullCost(nn.Module):
 class StackedPushPullCost(nn.Module):
     """Rows ``[n rows, (n + 1) rows)`` of a rollout scored by ``costs[n]`` (all :class:`PushPullCost` with one
     goal, ``dt``, margin and actuation gate), in one launch of the fused kernel with per-row weights; the
-    obstacles are read from the member costs at every call (so ``set_obstacle`` on them is seen)."""
+    weights and obstacles are read from the member costs whenever they changed (so ``set_weights`` and
+    ``set_obstacle`` on them are seen)."""
 
     def __init__(self, costs, rows: int):
         super().__init__()
@@ -267,8 +276,18 @@ class StackedPushPullCost(nn.Module):
             if not same:
                 raise ValueError("costs: stacked push-pull costs must share goal, dt, margin and actuation gate")
         self.members, self.rows = list(costs), rows
-        self.register_buffer("weights", torch.cat([c.weight_row.expand(rows, -1) for c in costs]).contiguous())
+        self.register_buffer("weight_rows", torch.cat([c.weight_row.expand(rows, -1) for c in costs]).contiguous())
+        self._weight_versions = tuple(c.weights_version for c in costs)
         self._versions, self._obstacle = None, None
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """Per-row weights ``(N rows, I)``, rebuilt from the members' rows when a member's weights changed."""
+        versions = tuple(c.weights_version for c in self.members)
+        if versions != self._weight_versions:
+            self.weight_rows.copy_(torch.cat([c.weight_row.expand(self.rows, -1) for c in self.members]))
+            self._weight_versions = versions
+        return self.weight_rows
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         first = self.members[0]

@@ -87,6 +87,8 @@ REACH_RADIUS, REACH_RELEASE, HOLD_RANGE, POSE_TOLERANCE = 0.012, 0.02, (0.058, 0
 GRIPPER = {"reach(A)": 1.0, "reachSide(A)": 1.0, "pick(A)": -1.0, "prePlace(A)": -1.0, "place(A)": 1.0}
 #: the planner's observation error and idle drift: beliefs stay off 0 and 1, one contradicting reading flips them
 OBSERVATION_ERROR, IDLE_DRIFT = 0.01, 0.05
+#: the disturbed case takes the cube out of the hand this long after it is first held [s]
+TAKE_AFTER_S = 0.48
 THESIS = {"vanilla": {"position_error": 0.0075}, "disturbed": {"position_error": 0.0117}, "trials": 50}
 
 
@@ -166,8 +168,8 @@ def skill_costs(robot_column: int, object_column: int, weights: dict | None = No
 
 class SkillSwitchCost(nn.Module):
     """The cost of one M3P2I slot: row ``e`` of a rollout ``(E, K, T)`` is scored by the cost of skill
-    ``skill[e]``, ``c[e] = C_{skill[e]}(rollout[e])``; every skill's cost is evaluated on the whole batch once
-    ``(S, E, K, T)`` and the rows selected by a gather (no loop over episodes).
+    ``skill[e]``, ``c[e] = C_{skill[e]}(rollout[e])``; each skill some episode runs is evaluated once on the whole
+    batch and its rows selected (a loop over the at most S skills in use, none over episodes).
 
     ``costs``: the S skill cost modules, in a fixed order; :meth:`set_skills` takes ``(E,)`` indices into it.
     """
@@ -347,8 +349,8 @@ def run_episodes(config, case: Case, trials: int) -> dict:
     cube B, on the other side, too); the position error is ``||p_A - p_T||`` at that instant (at
     the time-out otherwise). Disturbances (``case.disturbed``): cube A is moved once, 0.10 m in a random
     direction on the table, at a random time in ``[0.5, 2.0]`` s while it is not held; and taken out of the hand
-    once, 0.5 s after it is first held: put back on the table at a random place near its start, the grasp
-    cleared and the fingers closed to 0.04 m (a force-controlled hand closing on nothing).
+    once, ``TAKE_AFTER_S`` (0.48 s) after it is first held: put back on the table at a random place near its
+    start, the grasp cleared and the fingers closed to 0.04 m (a force-controlled hand closing on nothing).
     """
     generator = torch.Generator().manual_seed(config.seed)
     start = start_states(trials, generator, case.start_q)
@@ -386,7 +388,8 @@ def run_episodes(config, case: Case, trials: int) -> dict:
             shelf_contact = forces[:, obstacle_column] > config.collision_force
             hit |= shelf_contact & running & (new_state["ee_pos"][:, 1] > 0)
         if case.disturbed:
-            new_state = _disturb(real, new_state, step, move_at, moved, held_at, taken, shift, drop, running)
+            new_state = _disturb(real, new_state, step, move_at, moved, held_at, taken, shift, drop, running,
+                                 round(TAKE_AFTER_S / dt))
         observed = observe(new_state)
         placed = observed[PLACED] & running
         done_at = torch.where(placed, torch.full_like(done_at, step + 1), done_at)
@@ -416,13 +419,14 @@ def run_episodes(config, case: Case, trials: int) -> dict:
     }
 
 
-def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, running) -> TensorDict:
-    """Apply the due disturbances to the real worlds (in place on the masks); returns the new state."""
+def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, running, take_after) -> TensorDict:
+    """Apply the due disturbances to the real worlds (in place on the masks; the cube is taken ``take_after``
+    control steps after the grasp); returns the new state."""
     held = state["grasp"][:, 0] > 0.5
     first_held = held & (held_at < 0)
     held_at[first_held] = step
     move = running & ~moved & ~held & (step >= move_at)
-    take = running & ~taken & held & (held_at >= 0) & (step - held_at >= 12)
+    take = running & ~taken & held & (held_at >= 0) & (step - held_at >= take_after)
     if not bool((move | take).any()):
         return state
     state = state.clone()

@@ -409,11 +409,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "view":
         return _view(args, module)
     try:
-        if args.threads < 1:
-            raise ConfigError(f"--threads: expected an integer >= 1, got {args.threads}")
         out = args.out or Path("runs") / args.task
-        overrides = [*(read_config_file(args.config) if args.config else []), *args.overrides]
-        config = build_config(module, args.seed, args.trials, out, overrides)
+        config = build_config(module, args.seed, args.trials, out, _overrides(args))
         folder = OutputFolder(out).open()
     except ConfigError as error:
         print(f"aiflow: error: {error}", file=sys.stderr)
@@ -436,11 +433,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _overrides(args: argparse.Namespace) -> list[str]:
+    """``run`` and ``view``: check ``--threads``, then the overrides, ``--config FILE``'s lines before the command
+    line's (raises :class:`ConfigError`)."""
+    if args.threads < 1:
+        raise ConfigError(f"--threads: expected an integer >= 1, got {args.threads}")
+    return [*(read_config_file(args.config) if args.config else []), *args.overrides]
+
+
 def _view(args: argparse.Namespace, module: Any) -> int:
     """``aiflow view``: check everything, then serve the live view until interrupted (Ctrl-C)."""
     try:
-        if args.threads < 1:
-            raise ConfigError(f"--threads: expected an integer >= 1, got {args.threads}")
         if not 0 < args.port < 65536:
             raise ConfigError(f"--port: expected a port in [1, 65535], got {args.port}")
         if not args.rollouts >= 1:
@@ -449,8 +452,7 @@ def _view(args: argparse.Namespace, module: Any) -> int:
             raise ConfigError(f"--update-hz: expected a number > 0, got {args.update_hz}")
         if not args.speed > 0:
             raise ConfigError(f"--speed: expected a number > 0 (inf: as fast as possible), got {args.speed}")
-        overrides = [*(read_config_file(args.config) if args.config else []), *args.overrides]
-        config = build_config(module, args.seed, 1, Path("runs") / args.task, overrides)
+        config = build_config(module, args.seed, 1, Path("runs") / args.task, _overrides(args))
         from tasks._view import adapters
 
         adapter = adapters.for_task(module, config)

@@ -184,9 +184,9 @@ def configured_cases(config: Config) -> dict[str, PushCase]:
 def run(config: Config) -> dict:
     validate(config)
     torch.set_num_threads(1)
-    metrics = {}
+    metrics, case_set = {}, configured_cases(config)
     for name in config.cases.split(","):
-        case = configured_cases(config)[name]
+        case = case_set[name]
         result = run_case(case, config)
         metrics[name] = summarise(result, case)
         if config.out:

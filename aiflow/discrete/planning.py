@@ -71,7 +71,6 @@ def factor_sequences(plans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return sequences, torch.stack(inverses, dim=1)
 
 
-
 def sequence_prefixes(sequences: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
     """The prefix tree of every factor's control sequences, so beliefs along them are predicted once per distinct
     prefix: sequences sharing their first tau controls share ``s_tau``.

@@ -299,4 +299,3 @@ class HaltonSplineSampler(NoiseSampler):
         if self._diagonal:
             return smooth.mul_(self._stds)
         return smooth @ self.scale_tril.T
-

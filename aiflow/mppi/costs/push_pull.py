@@ -182,7 +182,7 @@ class PushPullCost(nn.Module):
         self._obstacle_rows, self.obstacle_version = None, 0
 
     def set_weights(self, weights: Mapping[str, float]) -> None:
-        """Replace the weights ``{term: weight}`` (as in the constructor: terms of :data:`TERMS`, finite, >= 0;
+        """Replace the weights ``{term: weight}`` (as in the constructor: terms of ``TERMS``, finite, >= 0;
         missing terms weigh 0); a :class:`StackedPushPullCost` holding this cost sees the change at its next call."""
         unknown = set(weights) - set(TERMS)
         if unknown:

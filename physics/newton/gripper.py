@@ -267,12 +267,11 @@ class GripperWorlds(NewtonWorlds):
         finger = 0.5 * rate
         return super()._run(torch.cat([controls[..., :7], finger, finger], dim=-1))
 
-    def reset(self, state: TensorDict) -> None:
-        """Set every world to ``state`` (keys of :attr:`~physics.protocol.Simulator.state_spec`; ``grasp``
-        defaults to not held)."""
-        super().reset(state)
-        grasp = self.state_spec.validate(state, self.num_worlds)["grasp"]
-        self._grasp0.copy_(grasp)
+    def _load(self, entries: dict[str, torch.Tensor]) -> None:
+        """The arm, fingers and cube as in :class:`~physics.newton.worlds.NewtonWorlds`, and the grasp (the
+        optional ``grasp`` key, default not held)."""
+        super()._load(entries)
+        self._grasp0.copy_(entries["grasp"])
 
     @property
     def state(self) -> TensorDict:

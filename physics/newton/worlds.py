@@ -446,6 +446,11 @@ class NewtonWorlds(Simulator):
         entries = self.state_spec.validate(state, self.num_worlds)
         for name, value in entries.items():
             check_finite(f"state[{name!r}]", value)
+        self._load(entries)
+
+    def _load(self, entries: dict[str, torch.Tensor]) -> None:
+        """Copy the validated state ``entries`` (``(K, ...)`` per key of ``state_spec``) in as the observed state
+        (a subclass with state keys of its own extends it)."""
         self._q0.copy_(entries["q"])
         self._qd0.copy_(entries["qd"])
         if self.scene.obj is not None:

@@ -9,13 +9,17 @@ Three controllers, each closing the loop from the same ``middle-corner`` start f
   bookkeeping alone (stacked costs, per-mode temperatures, the global temperature, blend and shares);
 * ``M3P2I 2x250 (push, pull)``: the task's modes (pull adds its actuation term and suction in its worlds).
 
-The rounds of the three are interleaved (``--rounds`` rounds of ``--steps`` steps each) so that a noisy, shared
+With ``--fused`` each of the three also runs with stages 3 and 4 (per-mode and global temperature search,
+weights, plan update) as one Warp launch each (``fused=True``, :mod:`aiflow.mppi.weighting`); the ratios of the
+fused rows are to the fused plain MPPI.
+
+The rounds of all controllers are interleaved (``--rounds`` rounds of ``--steps`` steps each) so that a noisy, shared
 machine slows all of them alike; the report gives the median iteration time of ``command`` (the real world's
 step is not counted) in wall-clock time and in process CPU time (``time.process_time``: on a machine shared with
 other jobs the wall clock also counts time the thread waited for a core), the rates, and the ratios to plain
 MPPI.
 
-Usage: ``python benchmarks/m3p2i_rate.py [--steps 200] [--rounds 3]``.
+Usage: ``python benchmarks/m3p2i_rate.py [--steps 200] [--rounds 3] [--fused]``.
 """
 
 from __future__ import annotations
@@ -34,10 +38,11 @@ from tasks import _push_pull
 TOTAL, HORIZON = 500, 8
 
 
-def controllers(goal, dt):
+def controllers(goal, dt, fused: bool = False):
     limits = torch.tensor([0.5, 0.5, 1.0])
     common = dict(control_dim=3, horizon=HORIZON, noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler="halton",
-                  num_knots=4, adaptation="bisection", u_min=-limits, u_max=limits, seed=0, record=False)  # fmt: skip
+                  num_knots=4, adaptation="bisection", u_min=-limits, u_max=limits, seed=0, record=False,
+                  fused=fused)  # fmt: skip
     planner, _ = _push_pull.simulators(1, 1, TOTAL, dt, 0)
     plain = MPPI(planner, PushPullCost(goal, PUSH_WEIGHTS, dt), num_samples=TOTAL,
                  eta_bounds=(0.05 * TOTAL, 0.1 * TOTAL), **common)  # fmt: skip
@@ -57,11 +62,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--fused", action="store_true", help="also every controller with fused=True")
     args = parser.parse_args()
     torch.set_num_threads(1)
     configuration = _push_pull.CONFIGURATIONS["middle-corner"]
     dt = 0.04
     ctrls = controllers(configuration.goal, dt)
+    if args.fused:
+        ctrls.update({f"{name} fused": ctrl for name, ctrl in controllers(configuration.goal, dt, True).items()})
     start = _push_pull.start_states(configuration, 1, torch.Generator().manual_seed(0))[0]
     reals = {name: _push_pull.simulators(1, 1, 1, dt, 0)[1] for name in ctrls}
     times: dict[str, list[float]] = {name: [] for name in ctrls}
@@ -82,11 +90,11 @@ def main() -> None:
                     cpu[name].append(elapsed_cpu)
     print(f"push-pull middle-corner, T={HORIZON}, one CPU thread, {args.rounds} x {args.steps} control steps")
     for label, table in (("wall clock", times), ("CPU time", cpu)):
-        baseline = statistics.median(table["MPPI K=500"])
         print(f"median iteration, {label}:")
         for name, values in table.items():
+            baseline = statistics.median(table["MPPI K=500 fused" if name.endswith("fused") else "MPPI K=500"])
             median = statistics.median(values)
-            print(f"{name:>26}: {1e3 * median:.3f} ms -> {1 / median:5.0f} Hz   ratio to MPPI {median / baseline:.3f}")
+            print(f"{name:>32}: {1e3 * median:.3f} ms -> {1 / median:5.0f} Hz   ratio to MPPI {median / baseline:.3f}")
 
 
 if __name__ == "__main__":

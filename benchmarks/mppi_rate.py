@@ -8,6 +8,11 @@ and the cost in torch. With ``--phases`` the noise sampler (``sampler.forward``)
 the median iteration minus the medians of the phases (sample bookkeeping, reset, importance weights, weighted
 mean, warm start, Python and TensorDict overhead).
 
+With ``--fused`` the controller runs stages 3 and 4 (temperature search, weights, weighted plan, best sample) as
+one Warp launch (``MPPI(fused=True)``, :mod:`aiflow.mppi.weighting`), timed as the "fused update" phase; with
+``--compare`` the torch stages and the fused update are run in interleaved rounds and a table of both is
+printed.
+
 With ``--threads 1,2`` the closed loop is run once per thread count (the K planning worlds split over that many
 threads, :meth:`physics.simulator.WarpSimulator.set_threads`; torch stays on one thread), interleaved over
 ``--repeats`` rounds in one process, and a scaling table is printed.
@@ -15,7 +20,8 @@ threads, :meth:`physics.simulator.WarpSimulator.set_threads`; torch stays on one
 Both the wall-clock median and the median CPU time of the working thread (``time.thread_time``, which other
 processes on a shared machine do not inflate) are printed.
 
-Usage: ``python benchmarks/mppi_rate.py [--samples 500] [--horizon 8] [--steps 200] [--phases] [--threads 1,2]``.
+Usage: ``python benchmarks/mppi_rate.py [--samples 500] [--horizon 8] [--steps 200] [--phases] [--fused]
+[--compare] [--threads 1,2]``.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import time
 
 import torch
 
+import aiflow.mppi.mppi as mppi_module
 import aiflow.mppi.stages as stages_module
 from tasks import omni_push
 from tasks._push import initial_state, make_controller
@@ -41,14 +48,15 @@ def _timed(function, times: list[float]):
     return wrapper
 
 
-def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None) -> float:
-    """Median seconds per MPPI iteration of the omni-push box_A closed loop with ``threads`` rollout threads."""
+def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None, fused: bool = False) -> float:
+    """Median seconds per MPPI iteration of the omni-push box_A closed loop with ``threads`` rollout threads
+    (``fused``: the one-launch update)."""
     config = omni_push.Config(trials=1, num_samples=args.samples, horizon=args.horizon, rollout_threads=threads)
     case = omni_push.cases()["box_A"]
     planner, real = omni_push.simulators(case, 1, config)
     controller = make_controller(
         case, planner, 1, args.samples, args.horizon, config.noise_sigma,
-        (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu",
+        (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu", fused=fused,
     )  # fmt: skip
     controller.record = False
     if phases is not None:
@@ -57,9 +65,12 @@ def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None
             sampler, cost = controller.sampler, controller.model.cost
             sampler.forward = _timed(sampler.forward, phases["sampler"])
             cost.forward = _timed(cost.forward, phases["cost"])
-            stages_module.adapt_temperature_bisection = _timed(
-                stages_module.adapt_temperature_bisection, phases["temperature"]
-            )
+            if fused:
+                mppi_module.fused_update = _timed(mppi_module.fused_update, phases["fused update"])
+            else:
+                stages_module.adapt_temperature_bisection = _timed(
+                    stages_module.adapt_temperature_bisection, phases["temperature"]
+                )
     real.reset(initial_state(case, 1, 0.0, torch.Generator())[0])
     iteration_times, cpu_times = [], []
     for step in range(args.steps + 10):
@@ -83,16 +94,39 @@ def main() -> None:
     parser.add_argument("--phases", action="store_true", help="also time the sampler, the cost and the temperature")
     parser.add_argument("--threads", default=None, help="comma-separated rollout thread counts for a scaling table")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the scaling table")
+    parser.add_argument("--fused", action="store_true", help="the one-launch update (MPPI(fused=True))")
+    parser.add_argument("--compare", action="store_true", help="torch stages vs fused update, interleaved rounds")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.compare:
+        rows = {"torch stages": False, "fused update": True}
+        wall: dict[str, list[float]] = {name: [] for name in rows}
+        cpu: dict[str, list[float]] = {name: [] for name in rows}
+        for _ in range(args.repeats):
+            for name, fused in rows.items():
+                wall[name].append(closed_loop(args, 1, fused=fused))
+                cpu[name].append(closed_loop.cpu_median)
+        base = statistics.median(cpu["torch stages"])
+        print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {args.steps} steps x "
+              f"{args.repeats} rounds (median of the rounds' medians, range)")  # fmt: skip
+        print("| update | CPU ms per iteration | Hz (CPU) | wall ms | speed-up (CPU) |")
+        print("|---|---|---|---|---|")
+        for name in rows:
+            median = statistics.median(cpu[name])
+            spread = f"{1e3 * min(cpu[name]):.3f}-{1e3 * max(cpu[name]):.3f}"
+            print(f"| {name} | {1e3 * median:.3f} ({spread}) | {1 / median:.0f} | "
+                  f"{1e3 * statistics.median(wall[name]):.3f} | {base / median:.2f}x |")  # fmt: skip
+        return
     if args.threads:
         counts = [int(n) for n in args.threads.split(",")]
         times: dict[int, list[float]] = {n: [] for n in counts}
         for _ in range(args.repeats):
             for n in counts:
-                times[n].append(closed_loop(args, n))
+                times[n].append(closed_loop(args, n, fused=args.fused))
         base = statistics.median(times[counts[0]])
-        print(f"omni-push box_A, K={args.samples}, T={args.horizon}, {args.steps} steps x {args.repeats} rounds")
+        update = "fused update" if args.fused else "torch stages"
+        print(f"omni-push box_A, K={args.samples}, T={args.horizon}, {update}, {args.steps} steps x {args.repeats} "
+              "rounds")
         print("| rollout threads | ms per iteration (median of rounds, range) | Hz | speed-up |")
         print("|---|---|---|---|")
         for n in counts:
@@ -102,11 +136,12 @@ def main() -> None:
         return
     phases: dict[str, list[float]] = {"rollout": []}
     if args.phases:
-        phases.update(sampler=[], cost=[], temperature=[])
-    iteration = closed_loop(args, 1, phases)
+        phases.update({"sampler": [], "cost": [], "fused update" if args.fused else "temperature": []})
+    iteration = closed_loop(args, 1, phases, fused=args.fused)
     medians = {name: statistics.median(times[10:]) if len(times) > 10 else 0.0 for name, times in phases.items()}
     rollout = medians["rollout"]
-    print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {args.steps} control steps")
+    update = "fused update" if args.fused else "torch stages"
+    print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {update}, {args.steps} control steps")
     print(f"{'median iteration':>22}: {1e3 * iteration:.3f} ms  ->  {1 / iteration:.0f} Hz")
     cpu = closed_loop.cpu_median  # the working thread's CPU time: robust to other processes on a shared machine
     print(f"{'median CPU time':>22}: {1e3 * cpu:.3f} ms  ->  {1 / cpu:.0f} Hz")
@@ -114,7 +149,7 @@ def main() -> None:
     print(f"{'median Warp rollout':>22}: {1e3 * rollout:.3f} ms  ({share:.0f} % of the iteration)")
     print(f"{'MPPI + cost':>22}: {1e3 * (iteration - rollout):.3f} ms")
     if args.phases:
-        for name in ("sampler", "cost", "temperature"):
+        for name in [name for name in phases if name != "rollout"]:
             print(f"{'median ' + name:>22}: {1e3 * medians[name]:.3f} ms")
         print(f"{'rest':>22}: {1e3 * (iteration - sum(medians.values())):.3f} ms")
 

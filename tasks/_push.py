@@ -87,8 +87,10 @@ def make_controller(
     device: str,
     max_speed: float = 0.5,
     max_yaw_rate: float = 1.0,
+    fused: bool = False,
 ):
-    """MPPI over ``simulator`` (``B * K`` worlds) with the case's push cost (weights shared by all episodes).
+    """MPPI over ``simulator`` (``B * K`` worlds) with the case's push cost (weights shared by all episodes);
+    ``fused``: temperature, weights and plan update in one Warp launch (``MPPI(fused=True)``).
 
     Inputs are bounded by ``max_speed`` (m/s) and ``max_yaw_rate`` (rad/s): a box released at 1 m/s slides
     about 17 cm on the nominal ground friction, too far for a 5 cm tolerance.
@@ -122,6 +124,7 @@ def make_controller(
         device=device,
         seed=seed,
         record=True,
+        fused=fused,
     )
 
 

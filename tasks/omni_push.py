@@ -13,7 +13,9 @@ Metrics per case (``box_A``, ``box_B``, ``sphere_A``, ``sphere_B``): ``success_r
 splits the K planning worlds over that many CPU threads (the same results, see
 :meth:`physics.simulator.WarpSimulator.set_threads`). ``weights`` (five numbers ``w_t, w_Op, w_Or, w_a, w_c``,
 e.g. saved by the live view ``aiflow view omni-push``) replaces the tuned weights of every case run; empty (the
-default): each case's own tuning.
+default): each case's own tuning. ``fused=true`` runs the controller's temperature search, weights and plan
+update in one Warp launch (``MPPI(fused=True)``: the same algorithm, equal to float32 rounding, faster; the
+README's numbers were measured with the torch stages, the default).
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ class Config:
     device: str = "cpu"
     rollout_threads: int = 1
     weights: tuple[float, ...] = ()
+    fused: bool = False
 
 
 def validate(config) -> None:
@@ -167,6 +170,7 @@ def run_case(case: PushCase, config, drive: str = "omni") -> dict:
         config.seed,
         config.device,
         max_speed=config.max_speed,
+        fused=getattr(config, "fused", False),
     )
     generator = torch.Generator().manual_seed(config.seed)
     start = initial_state(case, config.trials, config.jitter, generator)

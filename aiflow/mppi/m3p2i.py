@@ -54,6 +54,7 @@ from aiflow.mppi.costs import CostStack
 from aiflow.mppi.models import SimulatorModel
 from aiflow.mppi.mppi import MPPI
 from aiflow.mppi.temperature import importance_weights
+from aiflow.mppi.weighting import fused_update
 from physics.protocol import Simulator
 
 __all__ = ["M3P2I", "Mode", "mode_major"]
@@ -147,6 +148,7 @@ class M3P2I(MPPI):
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
         self.register_buffer("active", torch.ones(len(modes), episodes, dtype=torch.bool))
+        self._global_best: torch.Tensor | None = None  # scratch of the fused global blend
         self._simulators: dict[int, Simulator] = {}
         if simulator is not None:
             self._simulators[len(modes)] = simulator
@@ -306,21 +308,33 @@ class M3P2I(MPPI):
             costs = self.evaluate(state, controls)  # (N E, K)
             if not bool(self.active.all()):
                 costs = costs.masked_fill(~self.active.reshape(-1, 1), math.inf)
-            means = self.update(controls, costs, *self.weigh(costs))
+            fused = self._fusable(costs, controls)
+            means = self.fused_step(controls, costs) if fused else self.update(controls, costs, *self.weigh(costs))
             self.plan.copy_(stages.shift_plan(means))
 
             # global blend over all N K samples of each episode
             horizon, m = controls.shape[2:]
             global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
             global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
-            global_beta = stages.adapt_temperature(
-                global_costs, self.global_beta, self.global_eta_bounds, self.adaptation, self.max_adaptation_iterations
-            )
-            weights, eta, feasible = importance_weights(global_costs, global_beta)
-            blended = stages.weighted_plan(global_controls, weights, feasible, self.blend)
+            if fused and (self.global_eta_bounds is None or self.adaptation == "bisection"):
+                # the same search and blend in one launch (the global best sample is not used)
+                if self._global_best is None or self._global_best.shape != self.blend.shape:
+                    self._global_best = torch.empty_like(self.blend)
+                blended, weights, eta, _, feasible = fused_update(
+                    global_costs, global_controls, self.log_global_beta, self._global_best, self.blend,
+                    self.global_eta_bounds,
+                )  # fmt: skip
+                global_beta = self.log_global_beta.exp()
+            else:
+                global_beta = stages.adapt_temperature(
+                    global_costs, self.global_beta, self.global_eta_bounds, self.adaptation,
+                    self.max_adaptation_iterations,
+                )  # fmt: skip
+                weights, eta, feasible = importance_weights(global_costs, global_beta)
+                blended = stages.weighted_plan(global_controls, weights, feasible, self.blend)
+                self.log_global_beta.copy_(global_beta.log())
             if self.alpha_u < 1.0:
                 blended = torch.lerp(self.blend, blended, self.alpha_u)
-            self.log_global_beta.copy_(global_beta.log())
             self.blend.copy_(stages.shift_plan(blended))
             share = weights.view(episodes, modes, samples).sum(-1)
         self.info.update(global_beta=global_beta, global_eta=eta, global_feasible=feasible, mode_share=share)

@@ -30,6 +30,7 @@ from aiflow.mppi.models import CallableModel, SimulatorModel
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.stages import control_cost, discounted_costs, shift_plan
 from aiflow.mppi.temperature import all_finite, importance_weights
+from aiflow.mppi.weighting import fused_update
 from physics.protocol import Simulator
 
 __all__ = ["MPPI", "control_cost", "discounted_costs", "shift_plan"]
@@ -58,6 +59,10 @@ class MPPI(nn.Module):
         ``log_beta`` between calls.
     eta_bounds : ``(eta_min, eta_max)`` to adapt beta every call, or None to keep it fixed.
     adaptation : ``"multiplicative"`` (0.9 / 1.2 rule until in bounds, capped) or ``"bisection"`` (log space).
+    fused : run stages 3 and 4 (temperature search, weights, weighted plan, best sample) in one Warp launch
+        (:func:`aiflow.mppi.weighting.fused_update`: the same bisection search and formulas, equal to float32
+        rounding) whenever no gradient flows into the costs and they are float32; needs ``adaptation="bisection"``
+        (or no ``eta_bounds``). False: the torch stages, the reference.
     use_control_cost : add the control-cost term of the theory.
     u_min, u_max : input bounds ``(m,)`` or scalars.
     zero_noise_sample, previous_plan_sample, null_sample : special samples kept in the batch.
@@ -91,6 +96,7 @@ class MPPI(nn.Module):
         batch: int = 1,
         terminal_cost: Callable | None = None,
         max_adaptation_iterations: int = 20,
+        fused: bool = False,
         record: bool = True,
         device: str = "cpu",
         dtype: torch.dtype = torch.float32,
@@ -116,6 +122,12 @@ class MPPI(nn.Module):
                 raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max, got {eta_bounds}")
         if adaptation not in ("multiplicative", "bisection"):
             raise ValueError(f"adaptation: expected 'multiplicative' or 'bisection', got {adaptation!r}")
+        if not isinstance(fused, bool):
+            raise ValueError(f"fused: expected a bool, got {fused!r}")
+        if fused and eta_bounds is not None and adaptation != "bisection":
+            raise ValueError("fused: the fused update searches the temperature by bisection; "
+                             f"expected adaptation='bisection' (or eta_bounds=None), got {adaptation!r}")  # fmt: skip
+        self.fused = fused
         self.control_dim, self.num_samples, self.horizon, self.batch = (
             control_dim,
             num_samples,
@@ -291,10 +303,36 @@ class MPPI(nn.Module):
 
     def optimise(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """One MPPI iteration from ``state`` (sample, evaluate, weigh, update); returns ``U*`` ``(B, T, m)``
-        (does not shift the plan)."""
+        (does not shift the plan). With ``fused``, weigh and update run as one launch where they can
+        (:meth:`fused_step`)."""
         controls = self.sample_controls()
         costs = self.evaluate(state, controls)
+        if self._fusable(costs, controls):
+            return self.fused_step(controls, costs)
         return self.update(controls, costs, *self.weigh(costs))
+
+    def _fusable(self, costs: torch.Tensor, controls: torch.Tensor) -> bool:
+        return (
+            self.fused
+            and (self.eta_bounds is None or self.adaptation == "bisection")
+            and costs.dtype == torch.float32
+            and controls.dtype == torch.float32
+            and not (torch.is_grad_enabled() and (costs.requires_grad or controls.requires_grad))
+        )
+
+    def fused_step(self, controls: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+        """Stages 3 and 4 in one launch (:func:`aiflow.mppi.weighting.fused_update`): adapts and stores beta,
+        stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)``
+        (the previous plan where no sample is feasible). Float32 ``controls`` ``(B, K, T, m)`` and ``costs``
+        ``(B, K)``, no gradient."""
+        optimal, weights, eta, rho, feasible = fused_update(
+            costs, controls, self.log_beta, self.best_sample, self.plan, self.eta_bounds
+        )
+        self.info = {"eta": eta, "beta": self.log_beta.exp(), "feasible": feasible, "min_cost": rho,
+                     "costs": costs.detach(), "weights": weights}  # fmt: skip
+        if self.record:
+            self.history.append({key: self.info[key] for key in ("eta", "beta", "min_cost", "feasible")})
+        return optimal
 
     def _check_state(self, state):
         if isinstance(state, TensorDict):

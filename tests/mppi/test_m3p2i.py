@@ -117,12 +117,12 @@ def only_first_sample(samples, horizon):
     return cost
 
 
-@pytest.mark.parametrize("adaptation", ["multiplicative", "bisection"])
+@pytest.mark.parametrize(("adaptation", "fused"), [("multiplicative", False), ("bisection", False), ("bisection", True)])
 @pytest.mark.parametrize(
     "case",
     ["ties", "inf", "nan", "one_finite"],
 )
-def test_the_temperature_search_terminates_on_degenerate_costs(adaptation, case):
+def test_the_temperature_search_terminates_on_degenerate_costs(adaptation, fused, case):
     samples = COMMON["num_samples"]
     degenerate = {
         "ties": constant_cost(2.0),  # all K samples tied at the minimum: eta = K > eta_max for every beta
@@ -132,7 +132,7 @@ def test_the_temperature_search_terminates_on_degenerate_costs(adaptation, case)
     }[case]
     modes = [Mode("degenerate", degenerate), Mode("good", to_target(1.0))]
     ctrl = M3P2I(double_integrator, modes, eta_bounds=(3.0, 6.0), adaptation=adaptation,
-                 max_adaptation_iterations=50, seed=0, **COMMON)  # fmt: skip
+                 max_adaptation_iterations=50, seed=0, fused=fused, **COMMON)  # fmt: skip
     plan_before = ctrl.mode_view(ctrl.plan)[:, 0].clone()
     for _ in range(3):
         u = ctrl.command(torch.tensor([0.0, 0.0]))

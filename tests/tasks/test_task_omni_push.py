@@ -96,6 +96,20 @@ def test_splitting_the_planning_worlds_over_threads_changes_no_result():
     assert (results[0]["trajectory"] == results[1]["trajectory"]).all()
 
 
+@pytest.mark.slow
+def test_the_fused_update_keeps_the_closed_loop_success():
+    """Box A with the default 300 samples, four episodes, torch stages and fused update: every episode succeeds
+    with either, in about the same time (the two differ by float32 rounding only, which the closed loop
+    amplifies into slightly different paths)."""
+    case = omni_push.cases()["box_A"]
+    results = [omni_push.run_case(case, omni_push.Config(trials=4, max_time_s=15.0, fused=fused))
+               for fused in (False, True)]  # fmt: skip
+    for result in results:
+        assert bool(result["success"].all())
+    times = [float(result["time_s"].mean()) for result in results]
+    assert abs(times[0] - times[1]) < 1.0, times
+
+
 @pytest.mark.parametrize(
     "override, match",
     [

@@ -1,0 +1,255 @@
+"""Stages 3 and 4 of the MPPI iteration (temperature, weights, weighted plan, best sample) in one Warp launch.
+
+For each of B problems with K sample costs ``S`` and controls ``V`` ``(K, T, m)``:
+
+1. ``rho = min_k S_k`` over the finite costs (the problem is infeasible if there is none);
+2. the temperature search of :func:`aiflow.mppi.temperature.adapt_temperature_bisection`, run the same way:
+   if ``eta(beta) = sum_k exp(-(S_k - rho) / beta)`` is outside ``[eta_min, eta_max]``, ``ln beta`` is searched
+   on ``[ln beta - bracket, ln beta + bracket]`` for ``eta = sqrt(eta_min eta_max)`` by ``iterations`` rounds of a
+   ``points``-ary search (the cell in which eta crosses the target; here each round finds that cell by a binary
+   search over its ``points - 1`` interior points, ``log2(points)`` sums over K instead of ``points - 1``);
+3. ``w_k = exp(-(S_k - rho) / beta) / eta`` (zero for non-finite costs), ``eta`` at the new beta;
+4. ``U* = sum_k w_k V_k``, and the lowest-cost sample shifted by one step ``[V_1, ..., V_{T-1}, V_{T-1}]``.
+
+An infeasible problem keeps its beta, gets zero weights and eta, and returns ``fallback`` as ``U*`` and
+``previous_best`` as the best sample, as the torch stages do. The torch stages
+(:func:`aiflow.mppi.stages.adapt_temperature`, :func:`aiflow.mppi.temperature.importance_weights`,
+:func:`aiflow.mppi.stages.weighted_plan`, :func:`aiflow.mppi.stages.best_sample`) remain the reference and the
+differentiable path; this launch computes the same quantities in float32 with another summation order, so the
+results agree to float32 rounding (and the searched cell, hence beta, is the same unless an eta lies within
+rounding of the target). On the CPU it replaces some twenty small torch operations per stage by one kernel.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+import warp as wp
+
+from aiflow.mppi.costs.push_kernel import float_array
+
+__all__ = ["fused_update", "weighting_kernel"]
+
+# exp(-87) = 1.6e-38 is still a normal float32 (see aiflow.mppi.temperature): sums floor their exponents there
+_EXP_FLOOR = -87.0
+
+
+@wp.func
+def _eta(shifted: wp.array2d(dtype=wp.float32), b: int, samples: int, inverse_beta: float) -> float:
+    """``sum_k exp(max((rho - S_k) / beta, -87))`` from the shifted costs ``rho - S_k`` of row ``b`` (``-inf``
+    where not finite: those add ``exp(-87)``, below float32 resolution of an eta >= 1)."""
+    total = wp.float32(0.0)
+    for k in range(samples):
+        total += wp.exp(wp.max(shifted[b, k] * inverse_beta, _EXP_FLOOR))
+    return total
+
+
+@wp.kernel
+def weighting_kernel(
+    costs: wp.array2d(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    fallback: wp.array2d(dtype=wp.float32),
+    best: wp.array2d(dtype=wp.float32),
+    log_beta: wp.array(dtype=wp.float32),
+    eta_min: wp.array(dtype=wp.float32),
+    eta_max: wp.array(dtype=wp.float32),
+    adapt: int,
+    points: int,
+    iterations: int,
+    bracket: float,
+    log_beta_min: float,
+    log_beta_max: float,
+    control_dim: int,
+    out: wp.array2d(dtype=wp.float32),
+):
+    """One thread per problem b: costs ``(B, K)``, controls ``(B, K, T m)``, fallback ``(B, T m)``, eta bounds
+    ``(B,)``. Updates ``best`` ``(B, T m)`` (the shifted best sample) and ``log_beta`` ``(B,)`` in place where the
+    problem is feasible, and writes row b of ``out`` ``(B, K + T m + 3)``: the weights ``[0, K)``, ``U*``
+    ``[K, K + T m)``, then eta, rho and feasibility (1 / 0) (module docstring)."""
+    b = wp.tid()
+    samples = costs.shape[1]
+    width_tm = controls.shape[2]
+    plan_at = samples
+    stats_at = samples + width_tm
+    rho = float(wp.inf)
+    argmin = wp.int32(-1)
+    for k in range(samples):
+        cost = costs[b, k]
+        if wp.isfinite(cost) and cost < rho:
+            rho = cost
+            argmin = k
+    beta = wp.exp(log_beta[b])
+    if argmin < 0:  # no finite cost: keep beta and the previous plan, zero weights
+        for k in range(samples):
+            out[b, k] = 0.0
+        for d in range(width_tm):
+            out[b, plan_at + d] = fallback[b, d]
+        out[b, stats_at] = 0.0
+        out[b, stats_at + 1] = rho
+        out[b, stats_at + 2] = 0.0
+        return
+    # the shifted costs rho - S_k (-inf where not finite) as scratch in the weights' slots
+    for k in range(samples):
+        cost = costs[b, k]
+        shifted = -float(wp.inf)
+        if wp.isfinite(cost):
+            shifted = rho - cost
+        out[b, k] = shifted
+    if adapt != 0:
+        eta_now = _eta(out, b, samples, 1.0 / beta)
+        low_bound = eta_min[b]
+        high_bound = eta_max[b]
+        if eta_now < low_bound * (1.0 - 1e-6) or eta_now > high_bound * (1.0 + 1e-6):
+            target = wp.sqrt(low_bound * high_bound)
+            log_now = wp.log(beta)
+            low = wp.clamp(log_now - bracket, log_beta_min, log_beta_max)
+            width = wp.clamp(log_now + bracket, log_beta_min, log_beta_max) - low
+            step = 1.0 / float(points)
+            for _ in range(iterations):
+                # below = #{j in 1 .. points - 1 : eta(low + width j / points) <= target}; eta increases with j
+                lo = wp.int32(0)
+                hi = points - 1
+                while lo < hi:
+                    mid = (lo + hi + 1) // 2
+                    if _eta(out, b, samples, wp.exp(-(low + width * (float(mid) * step)))) <= target:
+                        lo = mid
+                    else:
+                        hi = mid - 1
+                width = width / float(points)
+                low = low + width * float(lo)
+            beta = wp.exp(low + 0.5 * width)
+    inverse_beta = 1.0 / beta
+    eta = wp.float32(0.0)
+    for k in range(samples):
+        w = wp.exp(wp.max(out[b, k] * inverse_beta, _EXP_FLOOR))
+        if not wp.isfinite(costs[b, k]):
+            w = 0.0
+        out[b, k] = w
+        eta += w
+    for d in range(width_tm):
+        out[b, plan_at + d] = 0.0
+    inverse_eta = 1.0 / eta
+    for k in range(samples):
+        w = out[b, k] * inverse_eta
+        out[b, k] = w
+        if w > 0.0:
+            for d in range(width_tm):
+                out[b, plan_at + d] += w * controls[b, k, d]
+    last = width_tm - control_dim
+    for d in range(width_tm):
+        best[b, d] = controls[b, argmin, wp.min(d + control_dim, last + d % control_dim)]
+    log_beta[b] = wp.log(beta)
+    out[b, stats_at] = eta
+    out[b, stats_at + 1] = rho
+    out[b, stats_at + 2] = 1.0
+
+
+#: one recorded launch per torch device ``[launch, its scalars, its dim]``, replayed with every argument set per call
+_RECORDED: dict[torch.device, list] = {}
+#: Warp array descriptors by (address, shape, strides): a descriptor is fully defined by these, so a cached one
+#: is valid for any tensor that has them (persistent buffers such as a controller's plan hit every call)
+_DESCRIPTORS: dict[tuple, object] = {}
+
+
+def _descriptor(tensor: torch.Tensor):
+    key = (tensor.data_ptr(), tensor.shape, tensor.stride())
+    found = _DESCRIPTORS.get(key)
+    if found is None:
+        if len(_DESCRIPTORS) > 512:
+            _DESCRIPTORS.clear()
+        found = _DESCRIPTORS[key] = float_array(tensor)
+    return found
+
+
+@functools.lru_cache(maxsize=64)
+def _constant(value: float, batch: int, device: torch.device) -> torch.Tensor:
+    """A read-only ``(batch,)`` float32 tensor filled with ``value`` (cached: same tensor, same descriptor)."""
+    return torch.full((batch,), float(value), dtype=torch.float32, device=device)
+
+
+def _bound(value, batch: int, device: torch.device) -> torch.Tensor:
+    if isinstance(value, int | float):
+        return _constant(float(value), batch, device)
+    return torch.as_tensor(value, dtype=torch.float32, device=device).expand(batch).contiguous()
+
+
+def fused_update(
+    costs: torch.Tensor,
+    controls: torch.Tensor,
+    log_beta: torch.Tensor,
+    best: torch.Tensor,
+    fallback: torch.Tensor,
+    eta_bounds: tuple[float | torch.Tensor, float | torch.Tensor] | None,
+    *,
+    points: int = 16,
+    iterations: int = 3,
+    bracket: float = 8.0,
+    beta_min: float = 1e-8,
+    beta_max: float = 1e8,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Temperature, weights, weighted plan and best sample of B problems in one launch (module docstring).
+
+    Parameters
+    ----------
+    costs : ``(B, K)`` float32 trajectory costs (inf / NaN: infeasible samples).
+    controls : ``(B, K, T, m)`` float32 samples.
+    log_beta : ``(B,)`` float32 ln of the temperature, **updated in place** (the search starts from it; kept
+        where eta is in bounds or the problem is infeasible).
+    best : ``(B, T, m)`` float32 contiguous, **updated in place** to the lowest-cost sample shifted by one step
+        (kept where the problem is infeasible).
+    fallback : ``(B, T, m)`` float32, the ``U*`` of infeasible problems (e.g. the previous plan).
+    eta_bounds : ``(eta_min, eta_max)`` floats or ``(B,)`` tensors, or None to keep beta.
+    points, iterations, bracket, beta_min, beta_max : the search of
+        :func:`aiflow.mppi.temperature.adapt_temperature_bisection`.
+
+    Returns
+    -------
+    ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,) (inf if infeasible), feasible (B,) bool)``, views of one
+    buffer; no gradient flows (use the torch stages for that).
+    """
+    if costs.ndim != 2 or controls.ndim != 4 or controls.shape[:2] != costs.shape:
+        raise ValueError(f"costs (B, K) and controls (B, K, T, m): got {tuple(costs.shape)}, {tuple(controls.shape)}")
+    if points < 2 or iterations < 1:
+        raise ValueError(f"points and iterations: expected >= 2 and >= 1, got {points} and {iterations}")
+    batch, samples, horizon, m = controls.shape
+    width = horizon * m
+    device = costs.device
+    checks = (("costs", costs, None), ("controls", controls, None), ("log_beta", log_beta, (batch,)),
+              ("best", best, (batch, horizon, m)), ("fallback", fallback, (batch, horizon, m)))  # fmt: skip
+    for name, value, shape in checks:
+        if value.dtype != torch.float32 or value.device != device or (shape is not None and value.shape != shape):
+            raise ValueError(f"{name}: expected a float32 tensor on {device} of shape {shape or tuple(value.shape)}, "
+                             f"got {value.dtype} on {value.device} of shape {tuple(value.shape)}")  # fmt: skip
+    if not (best.is_contiguous() and log_beta.is_contiguous()):
+        raise ValueError("best and log_beta: expected contiguous tensors (they are updated in place)")
+    adapt = eta_bounds is not None
+    eta_min, eta_max = (_bound(v, batch, device) for v in (eta_bounds if adapt else (1.0, 1.0)))
+    out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=device)
+    arrays = (costs.detach(), controls.detach().reshape(batch, samples, width), fallback.detach().reshape(batch, width),
+              best.detach().view(batch, width), log_beta.detach(), eta_min, eta_max)  # fmt: skip
+    scalars = (int(adapt), int(points), int(iterations), float(bracket), math.log(beta_min), math.log(beta_max), m)
+    recorded = _RECORDED.get(device)
+    if recorded is None:
+        wp.init()  # no-op once Warp is initialised
+        wp_device = str(wp.device_from_torch(device))
+        launch = wp.launch(weighting_kernel, dim=batch, inputs=[wp.from_torch(x) for x in arrays] + list(scalars),
+                           outputs=[wp.from_torch(out)], device=wp_device, record_cmd=True)  # fmt: skip
+        recorded = _RECORDED[device] = [launch, scalars, batch]  # recorded, not run: run below
+    launch = recorded[0]
+    if recorded[2] != batch:
+        launch.set_dim(batch)
+        recorded[2] = batch
+    for index, value in enumerate(arrays):
+        launch.set_param_at_index_from_ctype(index, _descriptor(value))
+    if recorded[1] != scalars:
+        for index, value in enumerate(scalars, start=len(arrays)):
+            launch.set_param_at_index_from_ctype(index, value)
+        recorded[1] = scalars
+    launch.set_param_at_index_from_ctype(len(arrays) + len(scalars), float_array(out))
+    cuda = device.type == "cuda"
+    launch.launch(wp.stream_from_torch(torch.cuda.current_stream(device)) if cuda else None)
+    stats = out[:, samples + width:]
+    return (out[:, samples:samples + width].view(batch, horizon, m), out[:, :samples], stats[:, 0], stats[:, 1],
+            stats[:, 2] > 0.5)  # fmt: skip

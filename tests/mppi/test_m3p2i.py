@@ -117,7 +117,9 @@ def only_first_sample(samples, horizon):
     return cost
 
 
-@pytest.mark.parametrize(("adaptation", "fused"), [("multiplicative", False), ("bisection", False), ("bisection", True)])
+@pytest.mark.parametrize(
+    ("adaptation", "fused"), [("multiplicative", False), ("bisection", False), ("bisection", True)]
+)
 @pytest.mark.parametrize(
     "case",
     ["ties", "inf", "nan", "one_finite"],

@@ -50,9 +50,9 @@ def degenerate_costs(case: str, generator: torch.Generator) -> torch.Tensor:
 @pytest.mark.parametrize("case", ["plain", "ties", "inf_nan", "infeasible", "one_finite", "spread"])
 @pytest.mark.parametrize("bounds", ["scalar", "per_problem", "none"])
 def test_fused_update_equals_the_torch_stages(case, bounds):
-    generator = torch.Generator().manual_seed(hash((case, bounds)) % 1000)
-    eta_bounds = {"scalar": (10.0, 20.0), "per_problem": (torch.tensor([2.0, 10.0, 1.0]), torch.tensor([4.0, 20.0, 1.5])),
-                  "none": None}[bounds]  # fmt: skip
+    generator = torch.Generator().manual_seed(len(case) * 31 + len(bounds))
+    per_problem = (torch.tensor([2.0, 10.0, 1.0]), torch.tensor([4.0, 20.0, 1.5]))
+    eta_bounds = {"scalar": (10.0, 20.0), "per_problem": per_problem, "none": None}[bounds]
     for _ in range(5):
         costs = degenerate_costs(case, generator)
         controls = torch.randn(B, K, T, M, generator=generator)
@@ -67,7 +67,8 @@ def test_fused_update_equals_the_torch_stages(case, bounds):
         assert torch.equal(got["rho"], expected["rho"])
         if case == "infeasible":
             assert torch.equal(got["optimal"][:2], fallback[:2]) and torch.equal(got["best"][:2], previous[:2])
-            assert torch.equal(got["weights"][:2], torch.zeros(2, K)) and torch.equal(got["beta"][:2], log_beta[:2].exp())
+            assert torch.equal(got["weights"][:2], torch.zeros(2, K))
+            assert torch.equal(got["beta"][:2], log_beta[:2].exp())
         assert all(bool(torch.isfinite(got[key]).all()) for key in ("optimal", "weights", "eta", "beta", "best"))
 
 

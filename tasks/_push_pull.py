@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from aiflow.bt import ActionTemplate
-from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, TERMS, PushPullCost
+from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, TERMS, CostToGo, PushPullCost
 from aiflow.mppi.m3p2i import M3P2I
 from aiflow.tamp import PlannerControllerLoop, Skill, SkillRegistry
 
@@ -103,20 +103,24 @@ def pose_errors(state: TensorDict, goal: torch.Tensor) -> tuple[torch.Tensor, to
 
 
 def registry(goal: tuple[float, float, float], tolerance: float, dt: float, names=("push", "pull"),
-             weights: dict | None = None, margin: float = 1.0) -> SkillRegistry:  # fmt: skip
+             weights: dict | None = None, margin: float = 1.0,
+             cost_to_go: dict | None = None) -> SkillRegistry:  # fmt: skip
     """Skills ``push`` / ``pull``: template (postcondition isAt(goal)), cost factory, observer
-    ``isAt(goal) <=> ||p_G - p_O|| <= tolerance``; pull switches suction on."""
+    ``isAt(goal) <=> ||p_G - p_O|| <= tolerance``; pull switches suction on. ``cost_to_go``: ``{skill:
+    CostToGo}`` (default: none)."""
     goal_tensor = torch.tensor(goal)
     weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS}
+    cost_to_go = cost_to_go or {}
 
     def at_goal(state: TensorDict) -> dict[str, torch.Tensor]:
         return {AT_GOAL: pose_errors(state, goal_tensor)[0] <= tolerance}
 
     skills = {
         "push": Skill(ActionTemplate("push", postconditions={AT_GOAL: True}),
-                      lambda: PushPullCost(goal, weights["push"], dt, margin), at_goal),
+                      lambda: PushPullCost(goal, weights["push"], dt, margin, cost_to_go=cost_to_go.get("push")), at_goal),
         "pull": Skill(ActionTemplate("pull", postconditions={AT_GOAL: True}),
-                      lambda: PushPullCost(goal, weights["pull"], dt, margin), at_goal, behaviours={"suction": 1.0}),
+                      lambda: PushPullCost(goal, weights["pull"], dt, margin, cost_to_go=cost_to_go.get("pull")), at_goal,
+                      behaviours={"suction": 1.0}),
     }  # fmt: skip
     return SkillRegistry([skills[name] for name in names])
 
@@ -130,6 +134,21 @@ def configured_weights(config) -> dict[str, dict[str, float]]:
         if values:
             weights[skill] = {name: float(w) for name, w in zip(TERMS, values, strict=True)}
     return weights
+
+
+def configured_cost_to_go(config) -> dict[str, CostToGo]:
+    """The skills' ``CostToGo``: time weight ``config.cost_to_go_weight``, reach weight ``config.reach_weight``
+    (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
+    transport speeds ``config.push_speed`` / ``config.pull_speed``; pull also gets the soft speed limit
+    ``config.pull_speed`` with weight ``config.pull_speed_weight``."""
+    contact = ROBOT_RADIUS + OBJECT_HALF
+    common = dict(time_weight=config.cost_to_go_weight, robot_speed=config.max_speed, contact=contact,
+                  bound=HALF - ROBOT_RADIUS - config.reach_clearance)  # fmt: skip
+    return {
+        "push": CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common),
+        "pull": CostToGo(side=1.0, transport_speed=config.pull_speed, speed_weight=config.pull_speed_weight,
+                         max_speed=config.pull_speed, **common),
+    }  # fmt: skip
 
 
 def simulators(trials: int, modes: int, samples: int, dt: float, seed: int):
@@ -147,7 +166,7 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
     """The planner-controller loop of one case and its real worlds."""
     names = SKILL_SETS[skill_set]
     skills = registry(configuration.goal, config.tolerance, config.dt, names, weights=configured_weights(config),
-                      margin=config.alignment_margin)  # fmt: skip
+                      margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config))  # fmt: skip
     samples = config.samples_per_mode if len(names) > 1 else config.samples_per_mode * config.single_mode_factor
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
     limits = torch.tensor([config.max_speed, config.max_speed, config.max_yaw_rate])

@@ -54,6 +54,12 @@ class Config:
     max_yaw_rate: float = 1.0
     tolerance: float = 0.15
     alignment_margin: float = 1.0
+    cost_to_go_weight: float = 0.0
+    reach_weight: float = 0.0
+    reach_clearance: float = 0.0
+    push_speed: float = 0.5
+    pull_speed: float = 0.5
+    pull_speed_weight: float = 0.0
     settle_s: float = 1.0
     max_time_s: float = 40.0
     disturb_after_s: float = 1.5

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import torch
 import warp as wp
@@ -37,7 +38,7 @@ from torch import nn
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 
-__all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "PushPullCost", "StackedPushPullCost", "push_pull_kernel"]
+__all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "CostToGo", "PushPullCost", "StackedPushPullCost", "push_pull_kernel"]
 
 TERMS = ("robot_to_object", "object_to_goal", "orientation", "push_alignment", "pull_alignment",
          "pull_actuation", "dynamic_obstacle", "collision")  # fmt: skip
@@ -46,6 +47,62 @@ PUSH_WEIGHTS = {"robot_to_object": 1.0, "object_to_goal": 6.0, "orientation": 3.
 PULL_WEIGHTS = {"robot_to_object": 2.0, "object_to_goal": 6.0, "orientation": 3.0, "pull_alignment": 2.0,
                 "pull_actuation": 1.0, "dynamic_obstacle": 1.0, "collision": 10.0}  # fmt: skip
 _EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class CostToGo:
+    """Terminal cost-to-go of one skill and its speed limit (both optional, all weights 0 by default).
+
+    With the final state of a rollout, ``g = (p_G - p_O) / ||p_G - p_O||``, the contact point of the skill
+    ``p_c = p_O + s R g`` (``s = -1`` push: behind the object; ``s = +1`` pull: between object and goal; ``R`` the
+    robot-object centre distance at contact), ``rho = ||p_R - p_O||`` and ``phi`` the angle between ``p_R - p_O``
+    and ``s g``, the estimated time still needed is::
+
+        tau = (|rho - R| + R phi) / v_R + ||p_G - p_O|| / v_s
+
+    (drive round the object to the contact point at the robot speed ``v_R``, then carry the object to the goal at
+    the skill's transport speed ``v_s``), and the terminal cost is::
+
+        C_T = w_time tau + w_reach sum_i max(|p_c,i| - b, 0)
+
+    where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box
+    in a corner, cannot be reached). The running cost gains ``w_speed max(||u_xy|| - v_max, 0)`` (a soft speed
+    limit of the skill, e.g. the slower pull of a suction grip).
+    """
+
+    side: float = -1.0
+    time_weight: float = 0.0
+    robot_speed: float = 0.5
+    transport_speed: float = 0.5
+    contact: float = 0.45
+    reach_weight: float = 0.0
+    bound: float = math.inf
+    speed_weight: float = 0.0
+    max_speed: float = math.inf
+
+    def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
+        """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)``."""
+        states = rollout.states
+        robot, obj = states["robot_pos"][:, :, -1], states["object_pos"][:, :, -1]
+        to_goal = goal[:2] - obj
+        distance = to_goal.norm(dim=-1)
+        direction = self.side * to_goal / (distance[..., None] + _EPS)
+        relative = robot - obj
+        rho = relative.norm(dim=-1)
+        cos_phi = (relative * direction).sum(-1) / (rho + _EPS)
+        phi = torch.acos(cos_phi.clamp(-1.0, 1.0))
+        tau = ((rho - self.contact).abs() + self.contact * phi) / self.robot_speed + distance / self.transport_speed
+        cost = self.time_weight * tau
+        if self.reach_weight > 0 and math.isfinite(self.bound):
+            point = obj + self.contact * direction
+            cost = cost + self.reach_weight * (point.abs() - self.bound).clamp_min(0).sum(-1)
+        return cost
+
+    def running(self, controls: torch.Tensor) -> torch.Tensor | None:
+        """``w_speed max(||u_xy|| - v_max, 0)`` ``(B, K, T)``, None when the weight is 0."""
+        if self.speed_weight <= 0 or not math.isfinite(self.max_speed):
+            return None
+        return self.speed_weight * (controls[..., :2].norm(dim=-1) - self.max_speed).clamp_min(0)
 
 
 @wp.kernel(enable_backward=False)
@@ -158,6 +215,8 @@ class PushPullCost(nn.Module):
     weights : ``{term: weight}`` over ``TERMS`` (missing terms weigh 0 and are not computed), e.g.
         ``PUSH_WEIGHTS`` or ``PULL_WEIGHTS``.
     dt : control period of the rollout (s), for the obstacle prediction.
+    margin, actuation_distance : ``m`` and ``d_act`` of the module docstring.
+    cost_to_go : the skill's terminal cost-to-go and speed limit (``CostToGo``; default: none).
     """
 
     def __init__(
@@ -167,8 +226,10 @@ class PushPullCost(nn.Module):
         dt: float = 0.04,
         margin: float = 1.0,
         actuation_distance: float = 0.5,
+        cost_to_go: CostToGo | None = None,
     ):
         super().__init__()
+        self.cost_to_go = cost_to_go or CostToGo()
         goal = torch.as_tensor(goal, dtype=torch.float32)
         if goal.shape != (3,) or not bool(torch.isfinite(goal).all()):
             raise ValueError(f"goal: expected a finite (x, y, yaw), got {tuple(goal.shape)}")
@@ -221,8 +282,14 @@ class PushPullCost(nn.Module):
         """Step costs ``(B, K, T)``: the fused Warp kernel, or the torch terms below where a gradient must flow."""
         if _needs_grad(rollout, controls):
             return self.reference(rollout, controls)
-        return _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), self.dt, self.margin,
-                      self.actuation_distance)  # fmt: skip
+        out = _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), self.dt, self.margin,
+                     self.actuation_distance)  # fmt: skip
+        extra = self.cost_to_go.running(controls)
+        return out if extra is None else out + extra
+
+    def terminal(self, rollout: Rollout) -> torch.Tensor:
+        """Terminal cost-to-go ``(B, K)`` (``CostToGo``)."""
+        return self.cost_to_go.terminal(rollout, self.goal)
 
     def reference(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         """The torch terms (the reference of the fused kernel and the autograd path)."""
@@ -258,7 +325,8 @@ class PushPullCost(nn.Module):
             cost = cost + w["dynamic_obstacle"] * torch.exp(-torch.hypot(rx - px, ry - py))
         if "collision" in w:
             cost = cost + w["collision"] * rollout.contact_forces.sum(-1)
-        return cost
+        extra = self.cost_to_go.running(controls)
+        return cost if extra is None else cost + extra
 
 
 class StackedPushPullCost(nn.Module):
@@ -303,5 +371,20 @@ class StackedPushPullCost(nn.Module):
             self._obstacle = torch.cat([c.obstacle_rows().expand(self.rows, 4) for c in self.members]).contiguous()
             self._versions = versions
         obstacle = self._obstacle
-        return _fused(rollout, controls, self.weights, first.goal, obstacle, first.dt, first.margin,
-                      first.actuation_distance)  # fmt: skip
+        out = _fused(rollout, controls, self.weights, first.goal, obstacle, first.dt, first.margin,
+                     first.actuation_distance)  # fmt: skip
+        n = self.rows
+        extras = [cost.cost_to_go.running(controls[i * n:(i + 1) * n]) for i, cost in enumerate(self.members)]
+        if any(extra is not None for extra in extras):
+            out = out + torch.cat([torch.zeros_like(out[i * n:(i + 1) * n]) if extra is None else extra
+                                   for i, extra in enumerate(extras)])  # fmt: skip
+        return out
+
+    def terminal(self, rollout: Rollout) -> torch.Tensor:
+        """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo``."""
+        n = self.rows
+        return torch.cat([
+            cost.cost_to_go.terminal(Rollout(rollout.states[i * n:(i + 1) * n], rollout.contact_forces[i * n:(i + 1) * n]),
+                                     cost.goal)
+            for i, cost in enumerate(self.members)
+        ])  # fmt: skip

@@ -140,14 +140,14 @@ def configured_cost_to_go(config) -> dict[str, CostToGo]:
     """The skills' ``CostToGo``: time weight ``config.cost_to_go_weight``, reach weight ``config.reach_weight``
     (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
     transport speeds ``config.push_speed`` / ``config.pull_speed``; pull also gets the soft speed limit
-    ``config.pull_speed`` with weight ``config.pull_speed_weight``."""
+    ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box."""
     contact = ROBOT_RADIUS + OBJECT_HALF
     common = dict(time_weight=config.cost_to_go_weight, robot_speed=config.max_speed, contact=contact,
                   bound=HALF - ROBOT_RADIUS - config.reach_clearance)  # fmt: skip
     return {
         "push": CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common),
         "pull": CostToGo(side=1.0, transport_speed=config.pull_speed, speed_weight=config.pull_speed_weight,
-                         max_speed=config.pull_speed, **common),
+                         max_speed=config.pull_speed, speed_distance=config.pull_speed_distance, **common),
     }  # fmt: skip
 
 

@@ -66,8 +66,9 @@ class CostToGo:
         C_T = w_time tau + w_reach sum_i max(|p_c,i| - b, 0)
 
     where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box
-    in a corner, cannot be reached). The running cost gains ``w_speed max(||u_xy|| - v_max, 0)`` (a soft speed
-    limit of the skill, e.g. the slower pull of a suction grip).
+    in a corner, cannot be reached). The running cost gains ``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| <
+    d_speed]``, a soft speed limit of the skill while it carries the object (e.g. the slower pull of a suction
+    grip; the approach is not limited).
     """
 
     side: float = -1.0
@@ -79,6 +80,7 @@ class CostToGo:
     bound: float = math.inf
     speed_weight: float = 0.0
     max_speed: float = math.inf
+    speed_distance: float = math.inf
 
     def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
         """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)``."""
@@ -98,11 +100,17 @@ class CostToGo:
             cost = cost + self.reach_weight * (point.abs() - self.bound).clamp_min(0).sum(-1)
         return cost
 
-    def running(self, controls: torch.Tensor) -> torch.Tensor | None:
-        """``w_speed max(||u_xy|| - v_max, 0)`` ``(B, K, T)``, None when the weight is 0."""
+    def running(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor | None:
+        """``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| < d_speed]`` ``(B, K, T)``, None when the weight is
+        0."""
         if self.speed_weight <= 0 or not math.isfinite(self.max_speed):
             return None
-        return self.speed_weight * (controls[..., :2].norm(dim=-1) - self.max_speed).clamp_min(0)
+        cost = self.speed_weight * (controls[..., :2].norm(dim=-1) - self.max_speed).clamp_min(0)
+        if math.isfinite(self.speed_distance):
+            states = rollout.states
+            near = (states["robot_pos"] - states["object_pos"]).norm(dim=-1) < self.speed_distance
+            cost = cost * near
+        return cost
 
 
 @wp.kernel(enable_backward=False)
@@ -198,6 +206,10 @@ def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt
     return out
 
 
+def _rows(rollout: Rollout, start: int, stop: int) -> Rollout:
+    return Rollout(rollout.states[start:stop], rollout.contact_forces[start:stop])
+
+
 def _needs_grad(rollout: Rollout, controls: torch.Tensor) -> bool:
     return torch.is_grad_enabled() and (
         controls.requires_grad
@@ -284,7 +296,7 @@ class PushPullCost(nn.Module):
             return self.reference(rollout, controls)
         out = _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), self.dt, self.margin,
                      self.actuation_distance)  # fmt: skip
-        extra = self.cost_to_go.running(controls)
+        extra = self.cost_to_go.running(rollout, controls)
         return out if extra is None else out + extra
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
@@ -325,7 +337,7 @@ class PushPullCost(nn.Module):
             cost = cost + w["dynamic_obstacle"] * torch.exp(-torch.hypot(rx - px, ry - py))
         if "collision" in w:
             cost = cost + w["collision"] * rollout.contact_forces.sum(-1)
-        extra = self.cost_to_go.running(controls)
+        extra = self.cost_to_go.running(rollout, controls)
         return cost if extra is None else cost + extra
 
 
@@ -374,7 +386,8 @@ class StackedPushPullCost(nn.Module):
         out = _fused(rollout, controls, self.weights, first.goal, obstacle, first.dt, first.margin,
                      first.actuation_distance)  # fmt: skip
         n = self.rows
-        extras = [cost.cost_to_go.running(controls[i * n:(i + 1) * n]) for i, cost in enumerate(self.members)]
+        extras = [cost.cost_to_go.running(_rows(rollout, i * n, (i + 1) * n), controls[i * n:(i + 1) * n])
+                  for i, cost in enumerate(self.members)]  # fmt: skip
         if any(extra is not None for extra in extras):
             out = out + torch.cat([torch.zeros_like(out[i * n:(i + 1) * n]) if extra is None else extra
                                    for i, extra in enumerate(extras)])  # fmt: skip
@@ -384,7 +397,6 @@ class StackedPushPullCost(nn.Module):
         """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo``."""
         n = self.rows
         return torch.cat([
-            cost.cost_to_go.terminal(Rollout(rollout.states[i * n:(i + 1) * n], rollout.contact_forces[i * n:(i + 1) * n]),
-                                     cost.goal)
+            cost.cost_to_go.terminal(_rows(rollout, i * n, (i + 1) * n), cost.goal)
             for i, cost in enumerate(self.members)
         ])  # fmt: skip

@@ -115,11 +115,12 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
     def at_goal(state: TensorDict) -> dict[str, torch.Tensor]:
         return {AT_GOAL: pose_errors(state, goal_tensor)[0] <= tolerance}
 
+    def cost(skill: str) -> PushPullCost:
+        return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=cost_to_go.get(skill))
+
     skills = {
-        "push": Skill(ActionTemplate("push", postconditions={AT_GOAL: True}),
-                      lambda: PushPullCost(goal, weights["push"], dt, margin, cost_to_go=cost_to_go.get("push")), at_goal),
-        "pull": Skill(ActionTemplate("pull", postconditions={AT_GOAL: True}),
-                      lambda: PushPullCost(goal, weights["pull"], dt, margin, cost_to_go=cost_to_go.get("pull")), at_goal,
+        "push": Skill(ActionTemplate("push", postconditions={AT_GOAL: True}), lambda: cost("push"), at_goal),
+        "pull": Skill(ActionTemplate("pull", postconditions={AT_GOAL: True}), lambda: cost("pull"), at_goal,
                       behaviours={"suction": 1.0}),
     }  # fmt: skip
     return SkillRegistry([skills[name] for name in names])

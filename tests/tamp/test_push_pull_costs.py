@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from aiflow.mppi.costs import rollout_rows
-from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
+from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, CostToGo, PushPullCost
 from physics.protocol import Rollout
 
 GOAL = (1.0, 0.0, 0.0)
@@ -123,3 +123,51 @@ def test_new_weights_of_a_member_reach_the_stacked_cost_and_are_validated():
     torch.testing.assert_close(stacked(rollout, controls), expected, atol=1e-4, rtol=1e-4)
     with pytest.raises(ValueError, match="unknown"):
         pull.set_weights({"speed": 1.0})
+
+
+def test_cost_to_go_is_the_time_to_drive_round_to_the_contact_point_and_carry_the_object():
+    push = CostToGo(side=-1.0, time_weight=2.0, robot_speed=0.5, transport_speed=0.25, contact=0.45)
+    pull = CostToGo(side=1.0, time_weight=2.0, robot_speed=0.5, transport_speed=0.25, contact=0.45)
+    goal = torch.tensor(GOAL)
+    behind = rollout((-0.45, 0.0), (0.0, 0.0))  # at push's contact point, 1 m from the goal
+    assert float(push.terminal(behind, goal)) == pytest.approx(2.0 * 1.0 / 0.25, rel=1e-5)
+    # pull: half way round the object first (R pi at 0.5 m/s), then the same carry
+    assert float(pull.terminal(behind, goal)) == pytest.approx(2.0 * (0.45 * math.pi / 0.5 + 4.0), rel=1e-5)
+    far = rollout((-1.0, 0.0), (0.0, 0.0))  # radial part |rho - R|
+    assert float(push.terminal(far, goal)) == pytest.approx(2.0 * (0.55 / 0.5 + 4.0), rel=1e-5)
+    assert float(CostToGo().terminal(far, goal)) == 0.0  # all weights 0: no terminal cost
+
+
+def test_reach_penalises_a_contact_point_outside_the_free_space_and_speed_is_limited_near_the_object():
+    goal = torch.tensor(GOAL)
+    reach = CostToGo(side=-1.0, reach_weight=10.0, contact=0.45, bound=0.3)
+    assert float(reach.terminal(rollout((0.0, 0.5), (0.0, 0.0)), goal)) == pytest.approx(10.0 * 0.15, rel=1e-5)
+    assert float(reach.terminal(rollout((0.0, 0.5), (0.5, 0.0)), goal)) == pytest.approx(0.0, abs=1e-6)
+    limit = CostToGo(speed_weight=4.0, max_speed=0.3, speed_distance=0.5)
+    controls = torch.tensor([0.4, 0.3, 0.0]).view(1, 1, 1, 3)  # 0.5 m/s
+    assert float(limit.running(rollout((0.45, 0.0), (0.0, 0.0)), controls)) == pytest.approx(4.0 * 0.2, rel=1e-5)
+    assert float(limit.running(rollout((0.8, 0.0), (0.0, 0.0)), controls)) == 0.0  # not carrying: free
+    assert CostToGo().running(rollout((0.45, 0.0), (0.0, 0.0)), controls) is None
+
+
+def test_the_stacked_cost_applies_each_members_cost_to_go():
+    ctg = {"push": CostToGo(side=-1.0, time_weight=1.0, speed_weight=2.0, max_speed=0.1),
+           "pull": CostToGo(side=1.0, time_weight=3.0, transport_speed=0.3)}  # fmt: skip
+    push = PushPullCost(GOAL, PUSH_WEIGHTS, cost_to_go=ctg["push"])
+    pull = PushPullCost(GOAL, PULL_WEIGHTS, cost_to_go=ctg["pull"])
+    stacked = PushPullCost.stack([push, pull], rows=1)
+    generator = torch.Generator().manual_seed(0)
+    states = TensorDict(
+        {"robot_pos": torch.rand(2, 3, 4, 2, generator=generator),
+         "object_pos": torch.rand(2, 3, 4, 2, generator=generator),
+         "object_yaw": torch.rand(2, 3, 4, 1, generator=generator)},
+        batch_size=(2, 3, 4),
+    )  # fmt: skip
+    r = Rollout(states, torch.zeros(2, 3, 4, 2))
+    controls = torch.rand(2, 3, 4, 3, generator=generator)
+    rows = [rollout_rows(r, slice(i, i + 1)) for i in range(2)]
+    expected = torch.cat([push(rows[0], controls[:1]), pull(rows[1], controls[1:])])
+    assert torch.allclose(stacked(r, controls), expected, atol=1e-5)
+    expected_terminal = torch.cat([push.terminal(rows[0]), pull.terminal(rows[1])])
+    assert torch.allclose(stacked.terminal(r), expected_terminal, atol=1e-5)
+    assert torch.allclose(push.reference(rows[0], controls[:1]), push(rows[0], controls[:1]), atol=1e-5)

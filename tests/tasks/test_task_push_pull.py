@@ -41,6 +41,29 @@ def test_multimodal_runs_both_modes_and_reports_their_shares():
     assert result["trajectory"].shape == (10, 2, 6)
 
 
+def test_the_cost_to_go_variant_is_off_by_default_and_configured_per_skill():
+    default = _push_pull.configured_cost_to_go(push_pull.Config())
+    assert all(c.time_weight == 0 and c.reach_weight == 0 and c.speed_weight == 0 for c in default.values())
+    config = push_pull.Config(cost_to_go_weight=30.0, reach_weight=1000.0, pull_speed_weight=20.0)
+    ctg = _push_pull.configured_cost_to_go(config)
+    assert ctg["push"].side == -1.0 and ctg["pull"].side == 1.0
+    assert ctg["push"].reach_weight == 1000.0 and ctg["pull"].reach_weight == 0.0  # only push needs room behind
+    assert ctg["pull"].speed_weight == 20.0 and ctg["pull"].max_speed == config.pull_speed
+    assert ctg["push"].bound == pytest.approx(_push_pull.HALF - _push_pull.ROBOT_RADIUS - config.reach_clearance)
+    with pytest.raises(ValueError, match="pull_speed"):
+        push_pull.validate(push_pull.Config(pull_speed=0.0))
+    with pytest.raises(ValueError, match="cost_to_go_weight"):
+        push_pull.validate(push_pull.Config(cost_to_go_weight=-1.0))
+
+
+def test_the_cost_to_go_variant_runs_both_modes():
+    config = push_pull.Config(trials=2, samples_per_mode=16, horizon=4, max_time_s=0.4, gif=False,
+                              cost_to_go_weight=30.0, reach_weight=1000.0, pull_speed_weight=20.0)  # fmt: skip
+    metrics = _push_pull.summarise(_push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["corner-corner"],
+                                                           "multimodal", 2))  # fmt: skip
+    assert sum(metrics["mode_share"].values()) == pytest.approx(1.0)
+
+
 @pytest.mark.slow
 def test_the_box_is_moved_after_success_and_the_loop_recovers(tmp_path):
     config = push_pull.Config(trials=2, samples_per_mode=100, max_time_s=20.0, disturbance=True, gif=False,

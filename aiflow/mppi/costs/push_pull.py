@@ -23,6 +23,11 @@ from the side, where the term is already zero, and 0 of 4 middle-corner trials r
 constant-velocity prediction of a dynamic obstacle (one per problem row, set by
 :meth:`PushPullCost.set_obstacle`). The contact term sums the obstacle contact forces of every group (robot and
 object), in every mode.
+
+Optionally (:class:`CostToGo`, off by default) each skill adds a terminal cost-to-go, its estimated remaining
+time to carry the object to the goal (drive round to the skill's contact point, carry at the skill's speed),
+plus a reachability term for the contact point and a soft speed limit while carrying: with equal time weights
+the global blend of M3P2I then compares the skills on the time they still need, beyond the short horizon.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ from torch import nn
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 
-__all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "CostToGo", "PushPullCost", "StackedPushPullCost", "push_pull_kernel"]
+__all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "CostToGo", "PushPullCost", "StackedPushPullCost",
+           "push_pull_kernel"]  # fmt: skip
 
 TERMS = ("robot_to_object", "object_to_goal", "orientation", "push_alignment", "pull_alignment",
          "pull_actuation", "dynamic_obstacle", "collision")  # fmt: skip
@@ -85,6 +91,8 @@ class CostToGo:
     def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
         """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)``."""
         states = rollout.states
+        if self.time_weight <= 0 and self.reach_weight <= 0:
+            return torch.zeros(rollout.contact_forces.shape[:2], device=rollout.contact_forces.device)
         robot, obj = states["robot_pos"][:, :, -1], states["object_pos"][:, :, -1]
         to_goal = goal[:2] - obj
         distance = to_goal.norm(dim=-1)

@@ -138,12 +138,14 @@ def configured_weights(config) -> dict[str, dict[str, float]]:
 
 
 def configured_cost_to_go(config) -> dict[str, CostToGo]:
-    """The skills' ``CostToGo``: time weight ``config.cost_to_go_weight``, reach weight ``config.reach_weight``
+    """The skills' ``CostToGo``: time weight ``config.cost_to_go_weight`` (approach faded over
+    ``config.cost_to_go_fade`` before ``config.tolerance``), push reach weight ``config.reach_weight``
     (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
     transport speeds ``config.push_speed`` / ``config.pull_speed``; pull also gets the soft speed limit
     ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box."""
     contact = ROBOT_RADIUS + OBJECT_HALF
     common = dict(time_weight=config.cost_to_go_weight, robot_speed=config.max_speed, contact=contact,
+                  tolerance=config.tolerance, fade=config.cost_to_go_fade,
                   bound=HALF - ROBOT_RADIUS - config.reach_clearance)  # fmt: skip
     return {
         "push": CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common),

@@ -17,14 +17,15 @@ disturbance to the goal again.
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
 
-Cost-to-go variant (off by default; ``aiflow.mppi.costs.push_pull.CostToGo``): ``cost_to_go_weight`` ``w_time``
-(cost per second of estimated remaining time, both skills), ``push_speed`` / ``pull_speed`` (the skills'
-transport speeds ``v_s`` in that estimate), ``reach_weight`` ``w_reach`` with ``reach_clearance`` (the push
-contact point must lie in the robot's free space shrunk by the clearance), ``pull_speed_weight`` ``w_speed``
-(soft limit ``pull_speed`` on the commanded speed while pulling, within ``pull_speed_distance`` of the box).
-Measured (seed 0, 20 trials): ``cost_to_go_weight=30 reach_weight=1000 pull_speed_weight=20`` makes multimodal
-pull the box out of the corner and then push it (corner-corner 12.9 s against pull-only 19.9 s), but the
-disturbed corner-corner run then recovers in 2 of 20 trials only, so it is not the default.
+Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0
+pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
+time, both skills), ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate),
+``cost_to_go_fade`` ``d_f`` (the approach term fades out over the last ``d_f`` before the goal tolerance),
+``reach_weight`` ``w_reach`` with ``reach_clearance`` (the push contact point must lie in the robot's free space
+shrunk by the clearance), ``pull_speed_weight`` ``w_speed`` (soft limit ``pull_speed`` on the commanded speed
+while pulling, within ``pull_speed_distance`` of the box). With equal time weights the global blend compares the
+skills on the time they still need beyond the horizon: multimodal pulls the box out of the corner and then pushes
+it.
 """
 
 from __future__ import annotations
@@ -64,12 +65,13 @@ class Config:
     max_yaw_rate: float = 1.0
     tolerance: float = 0.15
     alignment_margin: float = 1.0
-    cost_to_go_weight: float = 0.0
-    reach_weight: float = 0.0
+    cost_to_go_weight: float = 30.0
+    reach_weight: float = 1000.0
     reach_clearance: float = 0.2
+    cost_to_go_fade: float = 0.6
     push_speed: float = 0.5
     pull_speed: float = 0.3
-    pull_speed_weight: float = 0.0
+    pull_speed_weight: float = 20.0
     pull_speed_distance: float = 0.5
     settle_s: float = 1.0
     max_time_s: float = 40.0
@@ -92,7 +94,7 @@ def validate(config: Config) -> None:
     for field in ("push_weights", "pull_weights"):
         if getattr(config, field):
             _checks.numbers_tuple(config, field, len(TERMS), minimum=0.0)
-    for field in ("cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight"):
+    for field in ("cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight", "cost_to_go_fade"):
         value = getattr(config, field)
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{field}: expected a finite number >= 0, got {value}")

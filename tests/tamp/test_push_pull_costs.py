@@ -136,6 +136,12 @@ def test_cost_to_go_is_the_time_to_drive_round_to_the_contact_point_and_carry_th
     far = rollout((-1.0, 0.0), (0.0, 0.0))  # radial part |rho - R|
     assert float(push.terminal(far, goal)) == pytest.approx(2.0 * (0.55 / 0.5 + 4.0), rel=1e-5)
     assert float(CostToGo().terminal(far, goal)) == 0.0  # all weights 0: no terminal cost
+    faded = CostToGo(side=1.0, time_weight=2.0, robot_speed=0.5, transport_speed=0.25, tolerance=0.5, fade=0.25)
+    # 1 m from the goal, 0.5 m beyond the tolerance: the whole approach; 0.6 m: 0.1 / 0.25 of it
+    assert float(faded.terminal(behind, goal)) == pytest.approx(float(pull.terminal(behind, goal)), rel=1e-5)
+    near = rollout((0.0, 0.0), (0.4, 0.0))
+    expected = 2.0 * (0.4 * (0.05 + 0.45 * math.pi) / 0.5 + 0.6 / 0.25)
+    assert float(faded.terminal(near, goal)) == pytest.approx(expected, rel=1e-4)
 
 
 def test_reach_penalises_a_contact_point_outside_the_free_space_and_speed_is_limited_near_the_object():

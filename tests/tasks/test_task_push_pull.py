@@ -41,15 +41,18 @@ def test_multimodal_runs_both_modes_and_reports_their_shares():
     assert result["trajectory"].shape == (10, 2, 6)
 
 
-def test_the_cost_to_go_variant_is_off_by_default_and_configured_per_skill():
-    default = _push_pull.configured_cost_to_go(push_pull.Config())
-    assert all(c.time_weight == 0 and c.reach_weight == 0 and c.speed_weight == 0 for c in default.values())
-    config = push_pull.Config(cost_to_go_weight=30.0, reach_weight=1000.0, pull_speed_weight=20.0)
+def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
+    off = push_pull.Config(cost_to_go_weight=0.0, reach_weight=0.0, pull_speed_weight=0.0)
+    assert all(c.time_weight == 0 and c.reach_weight == 0 and c.speed_weight == 0
+               for c in _push_pull.configured_cost_to_go(off).values())  # fmt: skip
+    config = push_pull.Config()
     ctg = _push_pull.configured_cost_to_go(config)
     assert ctg["push"].side == -1.0 and ctg["pull"].side == 1.0
-    assert ctg["push"].reach_weight == 1000.0 and ctg["pull"].reach_weight == 0.0  # only push needs room behind
-    assert ctg["pull"].speed_weight == 20.0 and ctg["pull"].max_speed == config.pull_speed
+    assert ctg["push"].time_weight == ctg["pull"].time_weight == config.cost_to_go_weight > 0  # comparable
+    assert ctg["push"].reach_weight == config.reach_weight > 0 and ctg["pull"].reach_weight == 0.0
+    assert ctg["pull"].speed_weight > 0 and ctg["pull"].max_speed == config.pull_speed < config.max_speed
     assert ctg["push"].bound == pytest.approx(_push_pull.HALF - _push_pull.ROBOT_RADIUS - config.reach_clearance)
+    assert ctg["push"].tolerance == config.tolerance and ctg["push"].fade == config.cost_to_go_fade
     with pytest.raises(ValueError, match="pull_speed"):
         push_pull.validate(push_pull.Config(pull_speed=0.0))
     with pytest.raises(ValueError, match="cost_to_go_weight"):
@@ -57,8 +60,7 @@ def test_the_cost_to_go_variant_is_off_by_default_and_configured_per_skill():
 
 
 def test_the_cost_to_go_variant_runs_both_modes():
-    config = push_pull.Config(trials=2, samples_per_mode=16, horizon=4, max_time_s=0.4, gif=False,
-                              cost_to_go_weight=30.0, reach_weight=1000.0, pull_speed_weight=20.0)  # fmt: skip
+    config = push_pull.Config(trials=2, samples_per_mode=16, horizon=4, max_time_s=0.4, gif=False)
     metrics = _push_pull.summarise(_push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["corner-corner"],
                                                            "multimodal", 2))  # fmt: skip
     assert sum(metrics["mode_share"].values()) == pytest.approx(1.0)

@@ -64,10 +64,12 @@ class CostToGo:
     robot-object centre distance at contact), ``rho = ||p_R - p_O||`` and ``phi`` the angle between ``p_R - p_O``
     and ``s g``, the estimated time still needed is::
 
-        tau = (|rho - R| + R phi) / v_R + ||p_G - p_O|| / v_s
+        tau = f (|rho - R| + R phi) / v_R + ||p_G - p_O|| / v_s,    f = min(max(||p_G - p_O|| - d_tol, 0) / d_f, 1)
 
     (drive round the object to the contact point at the robot speed ``v_R``, then carry the object to the goal at
-    the skill's transport speed ``v_s``), and the terminal cost is::
+    the skill's transport speed ``v_s``; ``f`` fades the approach out over the last ``d_f`` before the goal
+    tolerance ``d_tol``, where the contact point swings with every small move of the object and a pull into a
+    goal near a wall must leave the straight line; ``d_f = 0``: ``f = 1``), and the terminal cost is::
 
         C_T = w_time tau + w_reach sum_i max(|p_c,i| - b, 0)
 
@@ -82,6 +84,8 @@ class CostToGo:
     robot_speed: float = 0.5
     transport_speed: float = 0.5
     contact: float = 0.45
+    tolerance: float = 0.0
+    fade: float = 0.0
     reach_weight: float = 0.0
     bound: float = math.inf
     speed_weight: float = 0.0
@@ -101,7 +105,10 @@ class CostToGo:
         rho = relative.norm(dim=-1)
         cos_phi = (relative * direction).sum(-1) / (rho + _EPS)
         phi = torch.acos(cos_phi.clamp(-1.0, 1.0))
-        tau = ((rho - self.contact).abs() + self.contact * phi) / self.robot_speed + distance / self.transport_speed
+        approach = ((rho - self.contact).abs() + self.contact * phi) / self.robot_speed
+        if self.fade > 0:
+            approach = approach * ((distance - self.tolerance).clamp_min(0) / self.fade).clamp(max=1.0)
+        tau = approach + distance / self.transport_speed
         cost = self.time_weight * tau
         if self.reach_weight > 0 and math.isfinite(self.bound):
             point = obj + self.contact * direction

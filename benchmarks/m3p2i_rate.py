@@ -9,6 +9,8 @@ Three controllers, each closing the loop from the same ``middle-corner`` start f
   bookkeeping alone (stacked costs, per-mode temperatures, the global temperature, blend and shares);
 * ``M3P2I 2x250 (push, pull)``: the task's modes (pull adds its actuation term and suction in its worlds).
 
+Every cost is the task's default, with its terminal cost-to-go per skill.
+
 With ``--fused`` each of the three also runs with stages 3 and 4 (per-mode and global temperature search,
 weights, plan update) as one Warp launch each (``fused=True``, :mod:`aiflow.mppi.weighting`); the ratios of the
 fused rows are to the fused plain MPPI.
@@ -33,7 +35,7 @@ import torch
 from aiflow.mppi import MPPI
 from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
 from aiflow.mppi.m3p2i import M3P2I, Mode
-from tasks import _push_pull
+from tasks import _push_pull, push_pull
 
 TOTAL, HORIZON = 500, 8
 
@@ -43,16 +45,19 @@ def controllers(goal, dt, fused: bool = False):
     common = dict(control_dim=3, horizon=HORIZON, noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler="halton",
                   num_knots=4, adaptation="bisection", u_min=-limits, u_max=limits, seed=0, record=False,
                   fused=fused)  # fmt: skip
+    to_go = _push_pull.configured_cost_to_go(push_pull.Config())  # the task's terminal cost-to-go per skill
     planner, _ = _push_pull.simulators(1, 1, TOTAL, dt, 0)
-    plain = MPPI(planner, PushPullCost(goal, PUSH_WEIGHTS, dt), num_samples=TOTAL,
+    plain = MPPI(planner, PushPullCost(goal, PUSH_WEIGHTS, dt, cost_to_go=to_go["push"]), num_samples=TOTAL,
                  eta_bounds=(0.05 * TOTAL, 0.1 * TOTAL), **common)  # fmt: skip
     half = TOTAL // 2
     out = {"MPPI K=500": plain}
     for label, weights in (("push, push", (PUSH_WEIGHTS, PUSH_WEIGHTS)), ("push, pull", (PUSH_WEIGHTS, PULL_WEIGHTS))):
         planner, _ = _push_pull.simulators(1, 2, half, dt, 0)
-        modes = [Mode("push", PushPullCost(goal, weights[0], dt)),
-                 Mode("pull" if weights[1] is PULL_WEIGHTS else "push2", PushPullCost(goal, weights[1], dt),
-                      behaviours={"suction": 1.0} if weights[1] is PULL_WEIGHTS else {})]  # fmt: skip
+        second = "pull" if weights[1] is PULL_WEIGHTS else "push"
+        modes = [Mode("push", PushPullCost(goal, weights[0], dt, cost_to_go=to_go["push"])),
+                 Mode(second if second == "pull" else "push2",
+                      PushPullCost(goal, weights[1], dt, cost_to_go=to_go[second]),
+                      behaviours={"suction": 1.0} if second == "pull" else {})]  # fmt: skip
         out[f"M3P2I 2x{half} ({label})"] = M3P2I(planner, modes, num_samples=half,
                                                  eta_bounds=(0.05 * half, 0.1 * half), **common)  # fmt: skip
     return out

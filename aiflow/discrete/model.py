@@ -43,6 +43,7 @@ from .planning import (
     bayesian_model_average,
     enumerate_plans,
     factor_sequences,
+    joint_prefix_tree,
     plan_posterior,
     select_action,
     sequence_prefixes,
@@ -86,6 +87,13 @@ def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[li
         lists.append(deps)
     return lists
 
+
+#: the largest stacked table ``(S, N, S + K)`` (entries) of the dense rollout of :meth:`CategoricalModel.lean_step`
+DENSE_TABLE_LIMIT = 2**20
+
+#: the dense rollout expands every prefix by every joint control; it is used while these children number at most
+#: this many times the distinct prefixes
+DENSE_EXPANSION_LIMIT = 4
 
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
 LEAN_RECOMPILE_LIMIT = 64
@@ -355,6 +363,35 @@ class CategoricalModel(nn.Module):
         self.register_buffer("log_action_precision", torch.tensor(float(action_precision), dtype=dtype).log())
         first_controls = nn.functional.one_hot(plans[:, 0, :], N).to(dtype)  # (P, F, N)
         self.register_buffer("first_controls", first_controls)
+        self._setup_dense()
+
+    def _setup_dense(self) -> None:
+        """Decide whether :meth:`lean_step` rolls the plans out densely over the joint state (``_lean_dense``) and
+        store its prefix tree (:func:`~aiflow.discrete.planning.joint_prefix_tree`) as buffers."""
+        self._dense = False
+        self._dense_select: list[str | None] = []
+        self._dense_leaf: str | None = None
+        own = all(d == [f] for f, d in enumerate(self.transition_dependencies))
+        if not own or (self.independent and self.num_factors > 1):
+            return  # coupled transitions; independent factors are cheaper factor by factor
+        S, N = math.prod(self.state_sizes), math.prod(self.num_controls)
+        K = sum(self.outcome_sizes) * (2 if self.novelty else 1) + 1
+        if S > self.joint_limit or S * N * (S + K) > DENSE_TABLE_LIMIT:
+            return
+        select, leaf = joint_prefix_tree(self.plans, self.num_controls)
+        widths = [1] + [int(s.shape[0]) for s in select]
+        if sum(w * N for w in widths[:-1]) > DENSE_EXPANSION_LIMIT * sum(widths[1:]):
+            return
+        self._dense = True
+        for tau, (level, width) in enumerate(zip(select, widths[:-1], strict=True), start=1):
+            if level.shape[0] == width * N:  # sorted and complete: every child is a prefix, in order
+                self._dense_select.append(None)
+            else:
+                self.register_buffer(f"_dense_select_{tau}", level)
+                self._dense_select.append(f"_dense_select_{tau}")
+        if not torch.equal(leaf, torch.arange(leaf.shape[0])):
+            self.register_buffer("_dense_leaf_index", leaf)
+            self._dense_leaf = "_dense_leaf_index"
 
     # ------------------------------------------------------------------ normalised parameters
     @property
@@ -485,7 +522,7 @@ class CategoricalModel(nn.Module):
         """Unpadded ``A_g`` ``(r_g, *m_deps(g))``."""
         if not self.independent:
             return torch.softmax(self.likelihood_logits_list[g], dim=0)
-        return self.likelihood[g, : self.outcome_sizes[g], : self.state_sizes[int(self.modality_factor[g])]]
+        return self.likelihood[g, : self.outcome_sizes[g], : self.state_sizes[self.likelihood_dependencies[g][0]]]
 
     def factor_transition(self, f: int) -> torch.Tensor:
         """Unpadded ``B_f`` ``(n_f, m_f, *m_deps(f))``."""
@@ -929,12 +966,17 @@ class CategoricalModel(nn.Module):
         table = table.permute(0, *[1 + j for j in order]).reshape(r, *shape).expand(r, *self.state_sizes)
         return nn.functional.pad(table.reshape(r, -1), (0, 0, 0, self.outcome_mask.shape[1] - r))
 
-    def _lean_joint(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The step of :meth:`forward` over the joint state space (dependency lists, self-dependent transitions):
-        the posterior as in ``_joint_posterior``, plans rolled out from the product of its marginals through
-        ``B_1[u_1] ⊗ .. ⊗ B_F[u_F]``, and G from all modalities at once; a few large operations."""
+    def _lean_posterior(self, observation: torch.Tensor, prior: torch.Tensor
+                        ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The posterior ``(B, F, M)`` of :meth:`forward` and its unpadded factor marginals: independent factors
+        ``q_f = softmax(ln prior_f + sum_{g: f(g) = f} ln(A_g^T o_g))``, dependency lists the marginals of the
+        enumerated joint ``q(s) ∝ prod_f prior_f(s_f) prod_g A_g(o_g | s_deps(g))``."""
+        if self.independent:
+            posterior = masked_softmax(log_stable(prior) + self.state_log_likelihood(observation), self.state_mask,
+                                       dim=-1)
+            return posterior, self._factor_marginals(posterior)
         batch, F = observation.shape[0], self.num_factors
-        A, entropy, W = self._joint_tables()  # (G, R, S), (S,), (G, R, S)
+        A = self._joint_tables()[0]  # (G, R, S)
         log_prior = 0.0
         for f, m in enumerate(self.state_sizes):
             view = [batch] + [m if i == f else 1 for i in range(F)]
@@ -943,7 +985,15 @@ class CategoricalModel(nn.Module):
         log_joint = log_prior + log_stable(torch.einsum("bgr,grs->bgs", observation, A)).sum(1)
         joint = torch.softmax(log_joint, dim=-1).reshape(batch, *self.state_sizes)
         marginals = [joint.sum(dim=[1 + i for i in range(F) if i != f]) for f in range(F)]
-        posterior = self._pad_marginals(marginals)
+        return self._pad_marginals(marginals), marginals
+
+    def _lean_joint(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The step of :meth:`forward` over the joint state space (dependency lists, self-dependent transitions):
+        the posterior as in ``_joint_posterior``, plans rolled out from the product of its marginals through
+        ``B_1[u_1] ⊗ .. ⊗ B_F[u_F]``, and G from all modalities at once; a few large operations."""
+        batch, F = observation.shape[0], self.num_factors
+        A, entropy, W = self._joint_tables()  # (G, R, S), (S,), (G, R, S)
+        posterior, marginals = self._lean_posterior(observation, prior)
         # Along a plan the predicted state stays the product of its factor marginals (the transitions act factor by
         # factor), so each factor's marginal is rolled out alone, plan-major (P, B, m_f): one batched product per
         # factor and step, and only the outcome prediction forms the joint (P, B, S).
@@ -970,7 +1020,97 @@ class CategoricalModel(nn.Module):
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
         return action, self.predict_next(posterior, action), posterior, q_pi
 
+    def _joint_transition(self) -> torch.Tensor:
+        """``T[c] = B_1[c_1] ⊗ .. ⊗ B_F[c_F]`` ``(N, S, S)`` over the joint controls ``c`` and states (C order;
+        self-dependent transitions)."""
+        T = self.factor_transition(0)
+        for f in range(1, self.num_factors):
+            b = self.factor_transition(f)
+            n, m = b.shape[:2]
+            T = (T[:, None, :, None, :, None] * b[None, :, None, :, None, :]).reshape(T.shape[0] * n, T.shape[1] * m,
+                                                                                      T.shape[2] * m)
+        return T
+
+    def _dense_tables(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stacked tables of the dense rollout, ``(S, N, S + K)`` and its last ``K`` columns ``(S, N, K)``.
+
+        For parent state ``j`` and joint control ``c``: ``T[c, :, j]`` (the child state), then
+        ``(A T[c])[:, j]`` (its outcomes over all modalities, ``O = sum_g r_g`` rows), with novelty
+        ``(W T[c])[:, j]``, and last ``(h^T T[c])[j]`` with ``h = sum_g H[A_g] - A^T ln C`` (the part of the
+        expected free energy linear in the state).
+        """
+        T = self._joint_transition()  # (N, S, S)
+        A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
+        A = torch.cat([A[g, :r] for g, r in enumerate(self.outcome_sizes)])  # (O, S)
+        log_c = torch.cat([self.log_preference[g, :r] for g, r in enumerate(self.outcome_sizes)])  # (O,)
+        rows = [A]
+        if self.novelty:
+            rows.append(torch.cat([W[g, :r] for g, r in enumerate(self.outcome_sizes)]))
+        rows.append((entropy - log_c @ A).unsqueeze(0))
+        last = torch.matmul(torch.cat(rows), T).permute(2, 0, 1)  # (S, N, K)
+        return torch.cat([T.permute(2, 0, 1), last], dim=-1), last
+
+    def _lean_dense(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The step of :meth:`forward` rolled out densely over the joint state (one factor, or dependency lists with
+        self-dependent transitions, and a small joint): one matrix product per plan depth for all prefixes.
+
+        From the product of the posterior marginals ``s_0 = q_1 ⊗ .. ⊗ q_F`` ``(B, S)``, depth tau expands each of
+        the ``W`` prefixes of depth tau - 1 by every joint control c at once,
+        ``[s_tau | o_tau | (W s_tau) | h^T s_tau] = s_{tau-1} [T_c^T | (A T_c)^T | (W T_c)^T | T_c^T h]``, a
+        ``(B W, S) @ (S, N (S + K))`` product (``_dense_tables``; at the last depth without the states), and each
+        child's expected free energy is
+        ``G_tau = o_tau^T ln o_tau + h^T s_tau [- o_tau^T W s_tau] = sum_g (o_g^T [ln o_g - ln C_g] + H[A_g]^T s_tau)``
+        (risk and ambiguity of :func:`~aiflow.discrete.expected_free_energy.expected_free_energy`, novelty),
+        accumulated down the tree: ``G(child) = G(parent) + G_tau(child)``. The children that are prefixes of the
+        plans are selected (a no-op for the enumerated plan set) and the whole plans give ``G(pi)``.
+        ``q(pi) = softmax(ln E - gamma G(pi))``: the free energy of the current posterior is the same for every plan
+        (the transitions keep ``1^T s_tau = 1``), so it is left out.
+        """
+        batch = observation.shape[0]
+        posterior, marginals = self._lean_posterior(observation, prior)
+        state = marginals[0]
+        for q in marginals[1:]:
+            state = (state.unsqueeze(-1) * q.unsqueeze(-2)).reshape(batch, -1)  # (B, S)
+        full, last = self._dense_tables()
+        S, N, K = last.shape
+        O = sum(self.outcome_sizes)
+        G = state.new_zeros(batch, 1)
+        depth = len(self._dense_select)
+        children = None
+        for tau, name in enumerate(self._dense_select):
+            table = last if tau == depth - 1 else full
+            width = G.shape[1]
+            Y = (state @ table.reshape(S, -1)).reshape(batch, width, N, -1)  # (B, W, N, [S +] K)
+            out = Y[..., Y.shape[-1] - K:]
+            o = out[..., :O]
+            value = (o * log_stable(o)).sum(-1) + out[..., -1]
+            if self.novelty:
+                value = value - (o * out[..., O:2 * O]).sum(-1)
+            G = (G.unsqueeze(-1) + value).reshape(batch, width * N)
+            if tau < depth - 1:
+                state = Y[..., :S].reshape(batch, width * N, S)
+                if tau == 0:
+                    children = state  # (B, N, S): T_c s_0 for every joint control
+            if name is not None:
+                select = getattr(self, name)
+                G = G[:, select]
+                if tau < depth - 1:
+                    state = state[:, select]
+            state = state.reshape(-1, S)
+        if self._dense_leaf is not None:
+            G = G[:, getattr(self, self._dense_leaf)]
+        q_pi = plan_posterior(G, torch.zeros_like(G), torch.log_softmax(self.log_habits, -1),
+                              self.log_policy_precision.exp())
+        action = self.plans[q_pi.argmax(dim=-1), 0, :]
+        if self.independent and children is not None:  # one factor: the next prior is a child of depth 1
+            prior_next = children.gather(1, action[:, :, None].expand(-1, -1, S))
+        else:
+            prior_next = self.predict_next(posterior, action)
+        return action, prior_next, posterior, q_pi
+
     def _lean_forward(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if self._dense:
+            return self._lean_dense(observation, prior)
         joint_ok = all(d == [f] for f, d in enumerate(self.transition_dependencies))
         if not self.independent and joint_ok and math.prod(self.state_sizes) <= self.joint_limit:
             return self._lean_joint(observation, prior)

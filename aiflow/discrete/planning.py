@@ -102,6 +102,38 @@ def sequence_prefixes(sequences: torch.Tensor) -> list[tuple[torch.Tensor, torch
     return levels
 
 
+def joint_prefix_tree(plans: torch.Tensor, num_controls: Sequence[int]) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The prefix tree of the plans over joint controls, for a rollout that expands every prefix by every control.
+
+    A plan's joint control at step tau is ``c_tau = sum_f u_f(tau) prod_{f' > f} n_f'`` (C order over the factors,
+    ``N = prod_f n_f`` joint controls). Level tau's distinct prefixes are numbered in lexicographic order; expanding
+    each of the ``W_{tau-1}`` prefixes of level tau - 1 by all N controls gives ``W_{tau-1} N`` children, child
+    ``w N + c`` being prefix w followed by c.
+
+    Parameters
+    ----------
+    plans : ``(P, L, F)`` long per-factor controls.
+    num_controls : ``n_f`` of each of the F factors.
+
+    Returns
+    -------
+    select : L tensors ``(W_tau,)`` long, the children (of ``W_{tau-1} N``) that are level tau's prefixes, sorted;
+        ``W_0 = 1``. When ``W_tau = W_{tau-1} N`` (every control follows every prefix, as in
+        :func:`enumerate_plans`) it is ``arange(W_tau)``.
+    leaf : ``(P,)`` long, the level-L prefix (the whole plan) of every plan.
+    """
+    num_plans, length, num_factors = plans.shape
+    strides = [math.prod(num_controls[f + 1:]) for f in range(num_factors)]
+    joint = (plans * torch.tensor(strides, dtype=torch.long, device=plans.device)).sum(-1)  # (P, L)
+    total = math.prod(num_controls)
+    prefix = torch.zeros(num_plans, dtype=torch.long, device=plans.device)
+    select = []
+    for tau in range(length):
+        unique, prefix = torch.unique(prefix * total + joint[:, tau], sorted=True, return_inverse=True)
+        select.append(unique)
+    return select, prefix
+
+
 def plan_posterior(
     expected_free_energy: torch.Tensor,
     free_energy: torch.Tensor,

@@ -370,7 +370,6 @@ class CategoricalModel(nn.Module):
         store its prefix tree (:func:`~aiflow.discrete.planning.joint_prefix_tree`) as buffers."""
         self._dense = False
         self._dense_select: list[str | None] = []
-        self._dense_leaf: str | None = None
         own = all(d == [f] for f, d in enumerate(self.transition_dependencies))
         if not own or (self.independent and self.num_factors > 1):
             return  # coupled transitions; independent factors are cheaper factor by factor
@@ -384,14 +383,18 @@ class CategoricalModel(nn.Module):
             return
         self._dense = True
         for tau, (level, width) in enumerate(zip(select, widths[:-1], strict=True), start=1):
-            if level.shape[0] == width * N:  # sorted and complete: every child is a prefix, in order
+            if level.shape[0] == width * N:  # increasing and complete: every child is a prefix, in order
                 self._dense_select.append(None)
             else:
                 self.register_buffer(f"_dense_select_{tau}", level)
                 self._dense_select.append(f"_dense_select_{tau}")
-        if not torch.equal(leaf, torch.arange(leaf.shape[0])):
-            self.register_buffer("_dense_leaf_index", leaf)
-            self._dense_leaf = "_dense_leaf_index"
+        self.register_buffer("_dense_leaf", leaf)
+        strides = torch.tensor([math.prod(self.num_controls[f + 1:]) for f in range(self.num_factors)])
+        self.register_buffer("_dense_first", (self.plans[:, 0, :] * strides).sum(-1))  # (P,) joint first control
+        length = self.plans.shape[1]
+        reversal = torch.arange(N**length).reshape([N] * length).permute(*reversed(range(length))).reshape(-1)
+        # the enumerated plans in lexicographic order: the leaves are the plans with their controls' order reversed
+        self._dense_reversed = all(name is None for name in self._dense_select) and torch.equal(leaf, reversal)
 
     # ------------------------------------------------------------------ normalised parameters
     @property
@@ -1031,82 +1034,103 @@ class CategoricalModel(nn.Module):
                                                                                       T.shape[2] * m)
         return T
 
-    def _dense_tables(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The stacked tables of the dense rollout, ``(S, N, S + K)`` and its last ``K`` columns ``(S, N, K)``.
+    def _dense_table(self, A: torch.Tensor, entropy: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+        """The stacked table of the dense rollout, ``(N S + K N, S)`` (column: the parent state ``j``), from the joint
+        tables ``A``, ``entropy``, ``W`` of ``_joint_tables``.
 
-        For parent state ``j`` and joint control ``c``: ``T[c, :, j]`` (the child state), then
-        ``(A T[c])[:, j]`` (its outcomes over all modalities, ``O = sum_g r_g`` rows), with novelty
-        ``(W T[c])[:, j]``, and last ``(h^T T[c])[j]`` with ``h = sum_g H[A_g] - A^T ln C`` (the part of the
-        expected free energy linear in the state).
+        Rows ``(s', c)``: ``T[c, s', j]`` (the child state under joint control c); then rows ``(k, c)`` of
+        ``(R T[c])[k, j]`` for the K rows of ``R = [A; W; h^T]``: the outcomes of all modalities (``A`` ``(O, S)``,
+        ``O = sum_g r_g``), with novelty its weights ``W`` ``(O, S)``, and ``h = sum_g H[A_g] - A^T ln C``, the part
+        of the expected free energy linear in the state.
         """
         T = self._joint_transition()  # (N, S, S)
-        A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
+        N, S = T.shape[:2]
         A = torch.cat([A[g, :r] for g, r in enumerate(self.outcome_sizes)])  # (O, S)
         log_c = torch.cat([self.log_preference[g, :r] for g, r in enumerate(self.outcome_sizes)])  # (O,)
         rows = [A]
         if self.novelty:
             rows.append(torch.cat([W[g, :r] for g, r in enumerate(self.outcome_sizes)]))
         rows.append((entropy - log_c @ A).unsqueeze(0))
-        last = torch.matmul(torch.cat(rows), T).permute(2, 0, 1)  # (S, N, K)
-        return torch.cat([T.permute(2, 0, 1), last], dim=-1), last
+        predicted = torch.matmul(torch.cat(rows), T)  # (N, K, S)
+        return torch.cat([T.transpose(0, 1).reshape(S * N, S), predicted.transpose(0, 1).reshape(-1, S)])
 
     def _lean_dense(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The step of :meth:`forward` rolled out densely over the joint state (one factor, or dependency lists with
         self-dependent transitions, and a small joint): one matrix product per plan depth for all prefixes.
 
-        From the product of the posterior marginals ``s_0 = q_1 ⊗ .. ⊗ q_F`` ``(B, S)``, depth tau expands each of
-        the ``W`` prefixes of depth tau - 1 by every joint control c at once,
-        ``[s_tau | o_tau | (W s_tau) | h^T s_tau] = s_{tau-1} [T_c^T | (A T_c)^T | (W T_c)^T | T_c^T h]``, a
-        ``(B W, S) @ (S, N (S + K))`` product (``_dense_tables``; at the last depth without the states), and each
+        Agents are the last (fastest) axis throughout. The posterior over the joint state is
+        ``q(s) = softmax_s(sum_f ln prior_f(s_f) + sum_g ln(A_g^T o_g)(s))`` (all modalities in one product with a
+        block-diagonal ``A^T``), its marginals ``q_f`` are the posterior, and the rollout starts from their product
+        ``X_0 = q_1 ⊗ .. ⊗ q_F`` ``(S, B)``. Depth tau expands each of the ``W`` prefixes of depth tau - 1 by every
+        joint control c at once, ``[s_tau ; o_tau ; W s_tau ; h^T s_tau] = [T_c ; A T_c ; W T_c ; h^T T_c] X_{tau-1}``,
+        one ``(N (S + K), S) @ (S, W B)`` product (``_dense_table``; the last depth skips the state rows), and each
         child's expected free energy is
         ``G_tau = o_tau^T ln o_tau + h^T s_tau [- o_tau^T W s_tau] = sum_g (o_g^T [ln o_g - ln C_g] + H[A_g]^T s_tau)``
-        (risk and ambiguity of :func:`~aiflow.discrete.expected_free_energy.expected_free_energy`, novelty),
-        accumulated down the tree: ``G(child) = G(parent) + G_tau(child)``. The children that are prefixes of the
-        plans are selected (a no-op for the enumerated plan set) and the whole plans give ``G(pi)``.
-        ``q(pi) = softmax(ln E - gamma G(pi))``: the free energy of the current posterior is the same for every plan
-        (the transitions keep ``1^T s_tau = 1``), so it is left out.
+        (risk and ambiguity of :func:`~aiflow.discrete.expected_free_energy.expected_free_energy`, and novelty),
+        accumulated down the tree, ``G(child) = G(parent) + G_tau(child)``. The children that begin some plan are
+        kept (:func:`~aiflow.discrete.planning.joint_prefix_tree`; all of them for the enumerated plans) and the
+        whole plans give ``G(pi)``. ``q(pi) = softmax(ln E - gamma G(pi))``: the free energy of the current
+        posterior is the same for every plan (the transitions keep ``1^T s_tau = 1``), so it is left out. The next
+        prior ``B_a q`` is the marginals of the depth-1 child ``T_a X_0`` of the chosen control.
         """
-        batch = observation.shape[0]
-        posterior, marginals = self._lean_posterior(observation, prior)
-        state = marginals[0]
-        for q in marginals[1:]:
-            state = (state.unsqueeze(-1) * q.unsqueeze(-2)).reshape(batch, -1)  # (B, S)
-        full, last = self._dense_tables()
-        S, N, K = last.shape
-        O = sum(self.outcome_sizes)
-        G = state.new_zeros(batch, 1)
+        batch, F, sizes = observation.shape[0], self.num_factors, self.state_sizes
+        A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
+        G_count, R, S = A.shape
+        block = torch.einsum("grs,gh->gshr", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
+        evidence = block.reshape(G_count * S, G_count * R) @ observation.reshape(batch, G_count * R).T
+        log_joint = log_stable(evidence).reshape(G_count, *sizes, batch).sum(0)
+        for f, m in enumerate(sizes):
+            log_joint = log_stable(prior[:, f, :m]).T.reshape([m if i == f else 1 for i in range(F)] + [batch]) \
+                + log_joint
+        joint = torch.softmax(log_joint.reshape(S, batch), dim=0)
+        posterior = self._pad_marginals([q.T for q in self._joint_marginals(joint)])  # (B, F, M)
+        X = posterior[:, 0, :sizes[0]].T
+        for f in range(1, F):
+            X = (X.unsqueeze(1) * posterior[:, f, :sizes[f]].T.unsqueeze(0)).reshape(-1, batch)  # (S, B)
+
+        N, O = math.prod(self.num_controls), sum(self.outcome_sizes)
+        table = self._dense_table(A, entropy, W)
+        K = table.shape[0] // N - S
+        G = X.new_zeros(1, batch)  # (W, B)
         depth = len(self._dense_select)
-        children = None
         for tau, name in enumerate(self._dense_select):
-            table = last if tau == depth - 1 else full
-            width = G.shape[1]
-            Y = (state @ table.reshape(S, -1)).reshape(batch, width, N, -1)  # (B, W, N, [S +] K)
-            out = Y[..., Y.shape[-1] - K:]
-            o = out[..., :O]
-            value = (o * log_stable(o)).sum(-1) + out[..., -1]
+            last = tau == depth - 1 and depth > 1
+            width = G.shape[0]
+            Y = (table[S * N:] if last else table) @ X  # ([N S +] K N, W B)
+            out = Y[Y.shape[0] - K * N:].reshape(K, N * width, batch)
+            o = out[:O]
+            value = (o * log_stable(o)).sum(0) + out[-1]
             if self.novelty:
-                value = value - (o * out[..., O:2 * O]).sum(-1)
-            G = (G.unsqueeze(-1) + value).reshape(batch, width * N)
-            if tau < depth - 1:
-                state = Y[..., :S].reshape(batch, width * N, S)
+                value = value - (o * out[O:2 * O]).sum(0)
+            G = (G.unsqueeze(0) + value.reshape(N, width, batch)).reshape(N * width, batch)
+            if not last:
+                X = Y[:S * N].reshape(S, N * width, batch)
                 if tau == 0:
-                    children = state  # (B, N, S): T_c s_0 for every joint control
+                    children = X  # (S, N, B): T_c X_0 for every joint control c
             if name is not None:
                 select = getattr(self, name)
-                G = G[:, select]
-                if tau < depth - 1:
-                    state = state[:, select]
-            state = state.reshape(-1, S)
-        if self._dense_leaf is not None:
-            G = G[:, getattr(self, self._dense_leaf)]
+                G = G[select]
+                if not last:
+                    X = X[:, select]
+            X = X.reshape(S, -1)
+        if self._dense_reversed:
+            G = G.reshape([N] * depth + [batch]).permute(*reversed(range(depth + 1))).reshape(batch, -1)  # (B, P)
+        else:
+            G = G.T[:, self._dense_leaf]
         q_pi = plan_posterior(G, torch.zeros_like(G), torch.log_softmax(self.log_habits, -1),
                               self.log_policy_precision.exp())
-        action = self.plans[q_pi.argmax(dim=-1), 0, :]
-        if self.independent and children is not None:  # one factor: the next prior is a child of depth 1
-            prior_next = children.gather(1, action[:, :, None].expand(-1, -1, S))
-        else:
-            prior_next = self.predict_next(posterior, action)
-        return action, prior_next, posterior, q_pi
+        best = q_pi.argmax(dim=-1)
+        control = self._dense_first[best]
+        child = children.gather(1, control.reshape(1, 1, batch).expand(S, 1, batch)).reshape(S, batch)
+        prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
+        return self.plans[best, 0, :], prior_next, posterior, q_pi
+
+    def _joint_marginals(self, joint: torch.Tensor) -> list[torch.Tensor]:
+        """Factor marginals ``(m_f, B)`` of joint beliefs ``(S, B)`` (C order over the factors)."""
+        if self.num_factors == 1:
+            return [joint]
+        joint = joint.reshape(*self.state_sizes, joint.shape[-1])
+        return [joint.sum(dim=[i for i in range(self.num_factors) if i != f]) for f in range(self.num_factors)]
 
     def _lean_forward(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
         if self._dense:

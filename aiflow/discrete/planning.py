@@ -106,9 +106,10 @@ def joint_prefix_tree(plans: torch.Tensor, num_controls: Sequence[int]) -> tuple
     """The prefix tree of the plans over joint controls, for a rollout that expands every prefix by every control.
 
     A plan's joint control at step tau is ``c_tau = sum_f u_f(tau) prod_{f' > f} n_f'`` (C order over the factors,
-    ``N = prod_f n_f`` joint controls). Level tau's distinct prefixes are numbered in lexicographic order; expanding
-    each of the ``W_{tau-1}`` prefixes of level tau - 1 by all N controls gives ``W_{tau-1} N`` children, child
-    ``w N + c`` being prefix w followed by c.
+    ``N = prod_f n_f`` joint controls). Expanding each of the ``W_{tau-1}`` prefixes of depth tau - 1 by all N
+    controls gives ``N W_{tau-1}`` children, child ``c W_{tau-1} + w`` being prefix w followed by control c
+    (control-major, so the children of one control are contiguous); depth tau's prefixes are the children that
+    start some plan, numbered in that order.
 
     Parameters
     ----------
@@ -117,20 +118,20 @@ def joint_prefix_tree(plans: torch.Tensor, num_controls: Sequence[int]) -> tuple
 
     Returns
     -------
-    select : L tensors ``(W_tau,)`` long, the children (of ``W_{tau-1} N``) that are level tau's prefixes, sorted;
-        ``W_0 = 1``. When ``W_tau = W_{tau-1} N`` (every control follows every prefix, as in
-        :func:`enumerate_plans`) it is ``arange(W_tau)``.
-    leaf : ``(P,)`` long, the level-L prefix (the whole plan) of every plan.
+    select : L tensors ``(W_tau,)`` long, the children (of ``N W_{tau-1}``, ``W_0 = 1``) that are depth tau's
+        prefixes, increasing; ``arange(W_tau)`` when every control follows every prefix (as in
+        :func:`enumerate_plans`).
+    leaf : ``(P,)`` long, the depth-L prefix (the whole plan) of every plan.
     """
     num_plans, length, num_factors = plans.shape
     strides = [math.prod(num_controls[f + 1:]) for f in range(num_factors)]
     joint = (plans * torch.tensor(strides, dtype=torch.long, device=plans.device)).sum(-1)  # (P, L)
-    total = math.prod(num_controls)
     prefix = torch.zeros(num_plans, dtype=torch.long, device=plans.device)
-    select = []
+    width, select = 1, []
     for tau in range(length):
-        unique, prefix = torch.unique(prefix * total + joint[:, tau], sorted=True, return_inverse=True)
+        unique, prefix = torch.unique(joint[:, tau] * width + prefix, sorted=True, return_inverse=True)
         select.append(unique)
+        width = unique.shape[0]
     return select, prefix
 
 

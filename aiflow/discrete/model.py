@@ -1113,12 +1113,15 @@ class CategoricalModel(nn.Module):
                 if not last:
                     X = X[:, select]
             X = X.reshape(S, -1)
-        if self._dense_reversed:
-            G = G.reshape([N] * depth + [batch]).permute(*reversed(range(depth + 1))).reshape(batch, -1)  # (B, P)
+        log_habits = torch.log_softmax(self.log_habits, -1)
+        if self._dense_reversed:  # the posterior over the leaves (agents last), then the plans' order
+            reverse = [*reversed(range(depth))]
+            log_habits = log_habits.reshape([N] * depth).permute(*reverse).reshape(-1, 1)
+            q_pi = torch.softmax(log_habits - self.log_policy_precision.exp() * G, dim=0)  # plan_posterior, F = 0
+            q_pi = q_pi.reshape([N] * depth + [batch]).permute(depth, *reverse).reshape(batch, -1)  # (B, P)
         else:
-            G = G.T[:, self._dense_leaf]
-        q_pi = plan_posterior(G, torch.zeros_like(G), torch.log_softmax(self.log_habits, -1),
-                              self.log_policy_precision.exp())
+            G = G.T[:, self._dense_leaf]  # (B, P)
+            q_pi = plan_posterior(G, torch.zeros_like(G), log_habits, self.log_policy_precision.exp())
         best = q_pi.argmax(dim=-1)
         control = self._dense_first[best]
         child = children.gather(1, control.reshape(1, 1, batch).expand(S, 1, batch)).reshape(S, batch)

@@ -95,6 +95,8 @@ DENSE_TABLE_LIMIT = 2**20
 #: this many times the distinct prefixes
 DENSE_EXPANSION_LIMIT = 4
 
+_SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
+
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
 LEAN_RECOMPILE_LIMIT = 64
 
@@ -1160,14 +1162,32 @@ class CategoricalModel(nn.Module):
         for the one code object of this method, and stops at ``torch._dynamo.config.recompile_limit`` (8) graphs
         in all; a process with several models (e.g. a benchmark over models and batch sizes) passes it quickly.
         The returned step raises that limit to :data:`LEAN_RECOMPILE_LIMIT` for its own calls only.
+
+        Beliefs carried from step to step keep probabilities near ``e^-64`` whose products (e.g. of two factor
+        marginals) are subnormal floats, which the CPU computes many times slower than normal ones. The compiled
+        step flushes subnormal values to zero during its own call (``torch.set_flush_denormal``, restored
+        afterwards; values below ``1.2e-38`` in float32), which leaves every result unchanged at any tolerance the
+        tests use.
         """
         if not compile:
             return self._lean_forward
         compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False)
 
         def step(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-            with torch._dynamo.config.patch(recompile_limit=LEAN_RECOMPILE_LIMIT):
+            flushing = _SUBNORMAL * _ONE == 0.0  # this thread already flushes subnormal numbers
+            if not flushing:
+                torch.set_flush_denormal(True)
+            config = torch._dynamo.config  # set and restored directly: config.patch costs ~0.1 ms a call
+            limit = config.recompile_limit
+            if limit < LEAN_RECOMPILE_LIMIT:
+                config.recompile_limit = LEAN_RECOMPILE_LIMIT
+            try:
                 return compiled(observation, prior)
+            finally:
+                if limit < LEAN_RECOMPILE_LIMIT:
+                    config.recompile_limit = limit
+                if not flushing:
+                    torch.set_flush_denormal(False)
 
         return step
 

@@ -1,0 +1,174 @@
+"""The dense lean step (one factor, or dependency lists with own transitions, over a small joint state) gives the
+numbers of ``forward``: plan posterior, action and next prior, on the T-maze, a grid world and random models."""
+
+import numpy as np
+import pytest
+import torch
+from tmaze import CENTRE, CUE, CUE_LEFT, CUE_RIGHT, LEFT, LOSS, NULL, REWARD, tmaze
+
+from aiflow.discrete import CategoricalModel, enumerate_plans, from_pymdp
+from aiflow.discrete.planning import joint_prefix_tree
+
+
+def _tmaze_model():
+    A, B, C, D, A_deps, B_deps = tmaze()
+    return from_pymdp(A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=2)
+
+
+def _grid_model(side: int = 7, noise: float = 0.1, policy_len: int = 3, plans=None):
+    n = side * side
+    A = np.full((n, n), noise / (n - 1))
+    np.fill_diagonal(A, 1 - noise)
+    B = np.zeros((n, n, 5))
+    for s in range(n):
+        row, col = divmod(s, side)
+        for a, (dr, dc) in enumerate(((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))):
+            r, c = min(max(row + dr, 0), side - 1), min(max(col + dc, 0), side - 1)
+            B[r * side + c, s, a] = 1.0
+    C = np.zeros(n)
+    C[n - 1] = 4.0
+    return from_pymdp([A], [B], [C], [np.eye(n)[0]], A_dependencies=[[0]], B_dependencies=[[0]],
+                      policy_len=policy_len, policies=plans)
+
+
+def _categorical(generator, *shape):
+    x = torch.rand(*shape, generator=generator) + 0.05
+    return x / x.sum(0, keepdim=True)
+
+
+def _random_joint_model(seed: int, plans=None, novelty: bool = False):
+    """Two factors (3 and 2 states, 3 and 2 controls), a modality on both and one on each, own transitions."""
+    generator = torch.Generator().manual_seed(seed)
+    A = [_categorical(generator, 4, 3, 2), _categorical(generator, 3, 3), _categorical(generator, 2, 2)]
+    B = [_categorical(generator, 3, 3, 3).movedim(-1, 0), _categorical(generator, 2, 2, 2).movedim(-1, 0)]
+    C = [torch.rand(4, generator=generator), torch.rand(3, generator=generator), None]
+    D = [_categorical(generator, 3), _categorical(generator, 2)]
+    extra = {}
+    if novelty:
+        extra["likelihood_concentration"] = [a * 4.0 + 0.5 for a in A]
+    return CategoricalModel(A, B, C, D, preference_mode="probability", likelihood_dependencies=[[0, 1], [0], [1]],
+                            plans=plans, policy_len=2, transition_layout="control_first", **extra)
+
+
+def _random_single_factor_model(seed: int, plans=None):
+    generator = torch.Generator().manual_seed(seed)
+    A = [_categorical(generator, 3, 5), _categorical(generator, 4, 5)]
+    B = [_categorical(generator, 5, 5, 3).movedim(-1, 0)]
+    C = [torch.randn(3, generator=generator), torch.randn(4, generator=generator)]
+    return CategoricalModel(A, B, C, modality_factors=[0, 0], plans=plans, policy_len=3, preference_mode="log",
+                            transition_layout="control_first", policy_precision=2.0)
+
+
+def _random_observation(model, batch: int, seed: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    indices = torch.stack([torch.randint(-1, r, (batch,), generator=generator) for r in model.outcome_sizes], 1)
+    return model.observation_from_indices(indices)
+
+
+def _assert_equals_forward(model, observation, prior, step=None):
+    with torch.no_grad():
+        reference = model(observation, prior)
+        action, prior_next, posterior, q_pi = (step or model.lean_step(compile=False))(observation, prior)
+    torch.testing.assert_close(posterior, reference["posterior"], atol=1e-6, rtol=1e-5)
+    # forward adds, with independent factors, the free energy F(pi) of the window, the same for every plan but for
+    # its rounding (~1e-5 of ~16 n L); the dense step leaves it out, so the default float32 tolerance (atol 1e-5)
+    torch.testing.assert_close(q_pi, reference["plan_posterior"])
+    # the first control of a most likely plan of forward (plans tied to rounding may share the top)
+    q = reference["plan_posterior"]
+    top = q >= q.max(-1, keepdim=True).values - 2e-5
+    chosen = (model.plans[None, :, 0, :] == action[:, None, :]).all(-1)  # (B, P) plans starting with the action
+    assert bool((top & chosen).any(-1).all())
+    if int(top.sum(-1).max()) == 1:
+        assert torch.equal(action, reference["action"])
+    with torch.no_grad():
+        torch.testing.assert_close(prior_next, model.predict_next(reference["posterior"], action), atol=1e-6,
+                                   rtol=1e-5)
+    return action, prior_next
+
+
+def test_tmaze_takes_the_dense_path_and_equals_forward_at_batch_one_and_more():
+    model = _tmaze_model()
+    assert model._dense and not model.independent
+    one = model.observation_from_indices([[CENTRE, NULL, NULL]])
+    action, _ = _assert_equals_forward(model, one, model.initial_state.expand(1, -1, -1))
+    assert int(action[0, 0]) == CUE
+    many = model.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [CUE, NULL, CUE_RIGHT],
+                                           [LEFT, REWARD, NULL], [LEFT, LOSS, NULL]])
+    prior = model.initial_state.expand(5, -1, -1)
+    _assert_equals_forward(model, many, prior)
+
+
+def test_tmaze_dense_steps_carry_the_belief_as_forward_does():
+    model = _tmaze_model()
+    observation = model.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT]])
+    prior = model.initial_state.expand(2, -1, -1)
+    for _ in range(3):  # the carried beliefs hold probabilities near e^-64 after a few steps
+        _, prior = _assert_equals_forward(model, observation, prior)
+
+
+def test_grid_takes_the_dense_path_and_equals_forward_at_batch_one_and_more():
+    model = _grid_model()
+    assert model._dense and model.independent and model.num_plans == 125 and model._dense_reversed
+    _assert_equals_forward(model, model.observation_from_indices([[0]]), model.initial_state.expand(1, -1, -1))
+    observation = model.observation_from_indices([[0], [8], [24], [47], [-1], [48]])
+    prior = torch.softmax(torch.randn(6, 1, 49, generator=torch.Generator().manual_seed(0)), -1)
+    _assert_equals_forward(model, observation, prior)
+
+
+def test_grid_with_a_sampled_plan_set_selects_the_prefixes_of_its_plans():
+    plans = enumerate_plans([5], 3)[torch.randperm(125, generator=torch.Generator().manual_seed(1))[:40]]
+    model = _grid_model(side=4, plans=plans.numpy())
+    assert model._dense and not model._dense_reversed
+    assert any(name is not None for name in model._dense_select)
+    observation = model.observation_from_indices([[0], [5], [-1]])
+    _assert_equals_forward(model, observation, model.initial_state.expand(3, -1, -1))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_models_take_the_dense_path_and_equal_forward(seed):
+    for model in (_random_joint_model(seed), _random_single_factor_model(seed)):
+        assert model._dense
+        for batch in (1, 4):
+            prior = torch.softmax(torch.randn(batch, model.num_factors, model.state_mask.shape[1],
+                                              generator=torch.Generator().manual_seed(seed)), -1)
+            prior = prior * model.state_mask
+            prior = prior / prior.sum(-1, keepdim=True)
+            _assert_equals_forward(model, _random_observation(model, batch, seed), prior)
+
+
+def test_random_models_with_novelty_or_unordered_partial_plans_equal_forward():
+    generator = torch.Generator().manual_seed(3)
+    joint_plans = enumerate_plans([3, 2], 2)
+    partial = joint_plans[torch.randperm(joint_plans.shape[0], generator=generator)[:20]]
+    single_plans = enumerate_plans([3], 3)
+    shuffled = single_plans[torch.randperm(27, generator=generator)]
+    for model in (_random_joint_model(4, novelty=True), _random_joint_model(5, plans=partial),
+                  _random_single_factor_model(6, plans=shuffled), _random_single_factor_model(7, plans=shuffled[:5])):
+        assert model._dense
+        observation = _random_observation(model, 3, 8)
+        _assert_equals_forward(model, observation, model.initial_state.expand(3, -1, -1))
+
+
+def test_joint_prefix_tree_numbers_children_control_major():
+    plans = torch.tensor([[[1, 0], [0, 1]], [[1, 0], [2, 0]], [[0, 1], [0, 1]]])  # (P=3, L=2, F=2), n = (3, 2)
+    select, leaf = joint_prefix_tree(plans, [3, 2])
+    # depth 1: joint controls 2 (= (1, 0)) and 1 (= (0, 1)) -> children 2 and 1 of the root, sorted
+    assert select[0].tolist() == [1, 2]
+    # depth 2: child c * W_1 + w: plan 0 -> 1 * 2 + 1 = 3, plan 1 -> 4 * 2 + 1 = 9, plan 2 -> 1 * 2 + 0 = 2
+    assert select[1].tolist() == [2, 3, 9]
+    assert leaf.tolist() == [1, 2, 0]
+    complete, _ = joint_prefix_tree(enumerate_plans([2, 3], 2), [2, 3])
+    assert [s.tolist() for s in complete] == [list(range(6)), list(range(36))]
+
+
+@pytest.mark.slow
+def test_compiled_dense_lean_step_equals_forward():
+    with torch.inference_mode():
+        for model, observation in ((_tmaze_model(), [[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [LEFT, LOSS, NULL]]),
+                                   (_grid_model(), [[0], [9], [-1]])):
+            step = model.lean_step()
+            for batch in (1, 3):
+                indices = torch.tensor(observation[:batch])
+                prior = model.initial_state.expand(batch, -1, -1).contiguous()
+                for _ in range(2):
+                    _, prior = _assert_equals_forward(model, model.observation_from_indices(indices), prior, step)

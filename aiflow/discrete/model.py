@@ -391,6 +391,15 @@ class CategoricalModel(nn.Module):
                 self.register_buffer(f"_dense_select_{tau}", level)
                 self._dense_select.append(f"_dense_select_{tau}")
         self.register_buffer("_dense_leaf", leaf)
+        # (S, G S + F M): picks, for joint state s, ln(A_g^T o_g)(s) of every modality and ln prior_f(s_f)
+        states = torch.stack(torch.unravel_index(torch.arange(S), tuple(self.state_sizes)), -1)  # (S, F)
+        M, G = self.state_mask.shape[1], self.num_modalities
+        gather = torch.zeros(S, G * S + self.num_factors * M, dtype=self._dtype)
+        for g in range(G):
+            gather[torch.arange(S), g * S + torch.arange(S)] = 1.0
+        for f in range(self.num_factors):
+            gather[torch.arange(S), G * S + f * M + states[:, f]] = 1.0
+        self.register_buffer("_dense_gather", gather)
         strides = torch.tensor([math.prod(self.num_controls[f + 1:]) for f in range(self.num_factors)])
         self.register_buffer("_dense_first", (self.plans[:, 0, :] * strides).sum(-1))  # (P,) joint first control
         length = self.plans.shape[1]
@@ -1075,20 +1084,19 @@ class CategoricalModel(nn.Module):
         posterior is the same for every plan (the transitions keep ``1^T s_tau = 1``), so it is left out. The next
         prior ``B_a q`` is the marginals of the depth-1 child ``T_a X_0`` of the chosen control.
         """
-        batch, F, sizes = observation.shape[0], self.num_factors, self.state_sizes
+        batch = observation.shape[0]
         A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
         G_count, R, S = A.shape
-        block = torch.einsum("grs,gh->gshr", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
-        evidence = block.reshape(G_count * S, G_count * R) @ observation.reshape(batch, G_count * R).T
-        log_joint = log_stable(evidence).reshape(G_count, *sizes, batch).sum(0)
-        for f, m in enumerate(sizes):
-            log_joint = log_stable(prior[:, f, :m]).T.reshape([m if i == f else 1 for i in range(F)] + [batch]) \
-                + log_joint
-        joint = torch.softmax(log_joint.reshape(S, batch), dim=0)
-        posterior = self._pad_marginals([q.T for q in self._joint_marginals(joint)])  # (B, F, M)
-        X = posterior[:, 0, :sizes[0]].T
-        for f in range(1, F):
-            X = (X.unsqueeze(1) * posterior[:, f, :sizes[f]].T.unsqueeze(0)).reshape(-1, batch)  # (S, B)
+        block = torch.einsum("grs,gh->grhs", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
+        evidence = observation.reshape(batch, G_count * R) @ block.reshape(G_count * R, G_count * S)  # (B, G S)
+        logs = torch.cat([log_stable(evidence), log_stable(prior.reshape(batch, -1))], dim=-1)
+        # ln q(s) + const = sum_g ln(A_g^T o_g)(s) + sum_f ln prior_f(s_f): one product with a 0/1 matrix, agents last
+        joint = torch.softmax(self._dense_gather @ logs.T, dim=0)  # (S, B)
+        marginals = self._joint_marginals(joint)  # (m_f, B)
+        posterior = self._pad_marginals([q.T for q in marginals])  # (B, F, M)
+        X = marginals[0]
+        for q in marginals[1:]:
+            X = (X.unsqueeze(1) * q.unsqueeze(0)).reshape(-1, batch)  # (S, B)
 
         N, O = math.prod(self.num_controls), sum(self.outcome_sizes)
         table = self._dense_table(A, entropy, W)

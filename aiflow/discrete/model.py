@@ -1161,10 +1161,13 @@ class CategoricalModel(nn.Module):
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.
 
         The same numbers as :meth:`forward` with ``action_mode="max_plan"`` and no plan mask, without input checks
-        or the TensorDict, and (``compile=True``) fused by ``torch.compile`` into a few kernels: what one agent's
-        step costs is then the work, not the count of small tensor operations. Shapes as in :meth:`forward`
-        (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per batch size
-        compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.
+        or the TensorDict, and (``compile=True``) fused by ``torch.compile`` (with inductor's C++ wrapper) into a
+        few kernels: what one agent's step costs is then the work, not the count of small tensor operations. One
+        factor, or dependency lists whose transitions depend on their own factor only, over a small joint state
+        roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``); with
+        independent factors it leaves out the free energy of the window, the same for every plan. Shapes as in
+        :meth:`forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per
+        batch size compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.
 
         torch.compile keeps one compiled graph per model, batch size and kind of input tensor (inference or not)
         for the one code object of this method, and stops at ``torch._dynamo.config.recompile_limit`` (8) graphs
@@ -1179,7 +1182,8 @@ class CategoricalModel(nn.Module):
         """
         if not compile:
             return self._lean_forward
-        compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False)
+        # the C++ wrapper calls the kernels without the Python wrapper's per-buffer overhead (what a small batch pays)
+        compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
 
         def step(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
             flushing = _SUBNORMAL * _ONE == 0.0  # this thread already flushes subnormal numbers

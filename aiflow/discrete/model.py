@@ -95,6 +95,18 @@ DENSE_TABLE_LIMIT = 2**20
 #: this many times the distinct prefixes
 DENSE_EXPANSION_LIMIT = 4
 
+#: matrix products of the dense lean step with an inner size and an output up to these are written as a broadcast
+#: product and sum, which inductor fuses with their neighbours (at batch 1 a library call costs more than the product)
+SMALL_PRODUCT = (32, 2**14)
+
+
+def _product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for ``(n, k) @ (k, m)``; a fused multiply-and-sum when ``k`` and ``n m`` are small."""
+    if a.shape[-1] > SMALL_PRODUCT[0] or a.shape[0] * b.shape[-1] > SMALL_PRODUCT[1]:
+        return a @ b
+    return (a.unsqueeze(-1) * b.unsqueeze(0)).sum(1)
+
+
 _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
 
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
@@ -1088,10 +1100,10 @@ class CategoricalModel(nn.Module):
         A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
         G_count, R, S = A.shape
         block = torch.einsum("grs,gh->grhs", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
-        evidence = observation.reshape(batch, G_count * R) @ block.reshape(G_count * R, G_count * S)  # (B, G S)
+        evidence = _product(observation.reshape(batch, G_count * R), block.reshape(G_count * R, G_count * S))
         logs = torch.cat([log_stable(evidence), log_stable(prior.reshape(batch, -1))], dim=-1)
         # ln q(s) + const = sum_g ln(A_g^T o_g)(s) + sum_f ln prior_f(s_f): one product with a 0/1 matrix, agents last
-        joint = torch.softmax(self._dense_gather @ logs.T, dim=0)  # (S, B)
+        joint = torch.softmax(_product(self._dense_gather, logs.T), dim=0)  # (S, B)
         marginals = self._joint_marginals(joint)  # (m_f, B)
         posterior = self._pad_marginals([q.T for q in marginals])  # (B, F, M)
         X = marginals[0]
@@ -1106,7 +1118,7 @@ class CategoricalModel(nn.Module):
         for tau, name in enumerate(self._dense_select):
             last = tau == depth - 1 and depth > 1
             width = G.shape[0]
-            Y = (table[S * N:] if last else table) @ X  # ([N S +] K N, W B)
+            Y = _product(table[S * N:] if last else table, X)  # ([N S +] K N, W B)
             out = Y[Y.shape[0] - K * N:].reshape(K, N * width, batch)
             o = out[:O]
             value = (o * log_stable(o)).sum(0) + out[-1]

@@ -136,14 +136,15 @@ def test_random_models_take_the_dense_path_and_equal_forward(seed):
             _assert_equals_forward(model, _random_observation(model, batch, seed), prior)
 
 
-def test_random_models_with_novelty_or_unordered_partial_plans_equal_forward():
+def test_random_models_with_novelty_or_unordered_partial_or_one_step_plans_equal_forward():
     generator = torch.Generator().manual_seed(3)
     joint_plans = enumerate_plans([3, 2], 2)
     partial = joint_plans[torch.randperm(joint_plans.shape[0], generator=generator)[:20]]
     single_plans = enumerate_plans([3], 3)
     shuffled = single_plans[torch.randperm(27, generator=generator)]
     for model in (_random_joint_model(4, novelty=True), _random_joint_model(5, plans=partial),
-                  _random_single_factor_model(6, plans=shuffled), _random_single_factor_model(7, plans=shuffled[:5])):
+                  _random_single_factor_model(6, plans=shuffled), _random_single_factor_model(7, plans=shuffled[:5]),
+                  _random_single_factor_model(9, plans=enumerate_plans([3], 1))):
         assert model._dense
         observation = _random_observation(model, 3, 8)
         _assert_equals_forward(model, observation, model.initial_state.expand(3, -1, -1))

@@ -381,7 +381,8 @@ class CategoricalModel(nn.Module):
 
     def _setup_dense(self) -> None:
         """Decide whether :meth:`lean_step` rolls the plans out densely over the joint state (``_lean_dense``) and
-        store its prefix tree (:func:`~aiflow.discrete.planning.joint_prefix_tree`) as buffers."""
+        store its prefix tree (:func:`~aiflow.discrete.planning.joint_prefix_tree`) as buffers (not persistent:
+        derived from the plans, so state dicts stay as they were)."""
         self._dense = False
         self._dense_select: list[str | None] = []
         own = all(d == [f] for f, d in enumerate(self.transition_dependencies))
@@ -400,9 +401,9 @@ class CategoricalModel(nn.Module):
             if level.shape[0] == width * N:  # increasing and complete: every child is a prefix, in order
                 self._dense_select.append(None)
             else:
-                self.register_buffer(f"_dense_select_{tau}", level)
+                self.register_buffer(f"_dense_select_{tau}", level, persistent=False)
                 self._dense_select.append(f"_dense_select_{tau}")
-        self.register_buffer("_dense_leaf", leaf)
+        self.register_buffer("_dense_leaf", leaf, persistent=False)
         # (S, G S + F M): picks, for joint state s, ln(A_g^T o_g)(s) of every modality and ln prior_f(s_f)
         states = torch.stack(torch.unravel_index(torch.arange(S), tuple(self.state_sizes)), -1)  # (S, F)
         M, G = self.state_mask.shape[1], self.num_modalities
@@ -411,9 +412,10 @@ class CategoricalModel(nn.Module):
             gather[torch.arange(S), g * S + torch.arange(S)] = 1.0
         for f in range(self.num_factors):
             gather[torch.arange(S), G * S + f * M + states[:, f]] = 1.0
-        self.register_buffer("_dense_gather", gather)
+        self.register_buffer("_dense_gather", gather, persistent=False)
         strides = torch.tensor([math.prod(self.num_controls[f + 1:]) for f in range(self.num_factors)])
-        self.register_buffer("_dense_first", (self.plans[:, 0, :] * strides).sum(-1))  # (P,) joint first control
+        first = (self.plans[:, 0, :] * strides).sum(-1)  # (P,) each plan's first joint control
+        self.register_buffer("_dense_first", first, persistent=False)
         length = self.plans.shape[1]
         reversal = torch.arange(N**length).reshape([N] * length).permute(*reversed(range(length))).reshape(-1)
         # the enumerated plans in lexicographic order: the leaves are the plans with their controls' order reversed

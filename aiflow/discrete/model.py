@@ -43,6 +43,7 @@ from .planning import (
     bayesian_model_average,
     enumerate_plans,
     factor_sequences,
+    joint_prefix_tree,
     plan_posterior,
     select_action,
     sequence_prefixes,
@@ -86,6 +87,27 @@ def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[li
         lists.append(deps)
     return lists
 
+
+#: the largest stacked table ``(S, N, S + K)`` (entries) of the dense rollout of :meth:`CategoricalModel.lean_step`
+DENSE_TABLE_LIMIT = 2**20
+
+#: the dense rollout expands every prefix by every joint control; it is used while these children number at most
+#: this many times the distinct prefixes
+DENSE_EXPANSION_LIMIT = 4
+
+#: matrix products of the dense lean step with an inner size and an output up to these are written as a broadcast
+#: product and sum, which inductor fuses with their neighbours (at batch 1 a library call costs more than the product)
+SMALL_PRODUCT = (32, 2**14)
+
+
+def _product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for ``(n, k) @ (k, m)``; a fused multiply-and-sum when ``k`` and ``n m`` are small."""
+    if a.shape[-1] > SMALL_PRODUCT[0] or a.shape[0] * b.shape[-1] > SMALL_PRODUCT[1]:
+        return a @ b
+    return (a.unsqueeze(-1) * b.unsqueeze(0)).sum(1)
+
+
+_SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
 
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
 LEAN_RECOMPILE_LIMIT = 64
@@ -355,6 +377,49 @@ class CategoricalModel(nn.Module):
         self.register_buffer("log_action_precision", torch.tensor(float(action_precision), dtype=dtype).log())
         first_controls = nn.functional.one_hot(plans[:, 0, :], N).to(dtype)  # (P, F, N)
         self.register_buffer("first_controls", first_controls)
+        self._setup_dense()
+
+    def _setup_dense(self) -> None:
+        """Decide whether :meth:`lean_step` rolls the plans out densely over the joint state (``_lean_dense``) and
+        store its prefix tree (:func:`~aiflow.discrete.planning.joint_prefix_tree`) as buffers (not persistent:
+        derived from the plans, so state dicts stay as they were)."""
+        self._dense = False
+        self._dense_select: list[str | None] = []
+        own = all(d == [f] for f, d in enumerate(self.transition_dependencies))
+        if not own or (self.independent and self.num_factors > 1):
+            return  # coupled transitions; independent factors are cheaper factor by factor
+        S, N = math.prod(self.state_sizes), math.prod(self.num_controls)
+        K = sum(self.outcome_sizes) * (2 if self.novelty else 1) + 1
+        if S > self.joint_limit or S * N * (S + K) > DENSE_TABLE_LIMIT:
+            return
+        select, leaf = joint_prefix_tree(self.plans, self.num_controls)
+        widths = [1] + [int(s.shape[0]) for s in select]
+        if sum(w * N for w in widths[:-1]) > DENSE_EXPANSION_LIMIT * sum(widths[1:]):
+            return
+        self._dense = True
+        for tau, (level, width) in enumerate(zip(select, widths[:-1], strict=True), start=1):
+            if level.shape[0] == width * N:  # increasing and complete: every child is a prefix, in order
+                self._dense_select.append(None)
+            else:
+                self.register_buffer(f"_dense_select_{tau}", level, persistent=False)
+                self._dense_select.append(f"_dense_select_{tau}")
+        self.register_buffer("_dense_leaf", leaf, persistent=False)
+        # (S, G S + F M): picks, for joint state s, ln(A_g^T o_g)(s) of every modality and ln prior_f(s_f)
+        states = torch.stack(torch.unravel_index(torch.arange(S), tuple(self.state_sizes)), -1)  # (S, F)
+        M, G = self.state_mask.shape[1], self.num_modalities
+        gather = torch.zeros(S, G * S + self.num_factors * M, dtype=self._dtype)
+        for g in range(G):
+            gather[torch.arange(S), g * S + torch.arange(S)] = 1.0
+        for f in range(self.num_factors):
+            gather[torch.arange(S), G * S + f * M + states[:, f]] = 1.0
+        self.register_buffer("_dense_gather", gather, persistent=False)
+        strides = torch.tensor([math.prod(self.num_controls[f + 1:]) for f in range(self.num_factors)])
+        first = (self.plans[:, 0, :] * strides).sum(-1)  # (P,) each plan's first joint control
+        self.register_buffer("_dense_first", first, persistent=False)
+        length = self.plans.shape[1]
+        reversal = torch.arange(N**length).reshape([N] * length).permute(*reversed(range(length))).reshape(-1)
+        # the enumerated plans in lexicographic order: the leaves are the plans with their controls' order reversed
+        self._dense_reversed = all(name is None for name in self._dense_select) and torch.equal(leaf, reversal)
 
     # ------------------------------------------------------------------ normalised parameters
     @property
@@ -485,7 +550,7 @@ class CategoricalModel(nn.Module):
         """Unpadded ``A_g`` ``(r_g, *m_deps(g))``."""
         if not self.independent:
             return torch.softmax(self.likelihood_logits_list[g], dim=0)
-        return self.likelihood[g, : self.outcome_sizes[g], : self.state_sizes[int(self.modality_factor[g])]]
+        return self.likelihood[g, : self.outcome_sizes[g], : self.state_sizes[self.likelihood_dependencies[g][0]]]
 
     def factor_transition(self, f: int) -> torch.Tensor:
         """Unpadded ``B_f`` ``(n_f, m_f, *m_deps(f))``."""
@@ -929,12 +994,17 @@ class CategoricalModel(nn.Module):
         table = table.permute(0, *[1 + j for j in order]).reshape(r, *shape).expand(r, *self.state_sizes)
         return nn.functional.pad(table.reshape(r, -1), (0, 0, 0, self.outcome_mask.shape[1] - r))
 
-    def _lean_joint(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The step of :meth:`forward` over the joint state space (dependency lists, self-dependent transitions):
-        the posterior as in ``_joint_posterior``, plans rolled out from the product of its marginals through
-        ``B_1[u_1] ⊗ .. ⊗ B_F[u_F]``, and G from all modalities at once; a few large operations."""
+    def _lean_posterior(self, observation: torch.Tensor, prior: torch.Tensor
+                        ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The posterior ``(B, F, M)`` of :meth:`forward` and its unpadded factor marginals: independent factors
+        ``q_f = softmax(ln prior_f + sum_{g: f(g) = f} ln(A_g^T o_g))``, dependency lists the marginals of the
+        enumerated joint ``q(s) ∝ prod_f prior_f(s_f) prod_g A_g(o_g | s_deps(g))``."""
+        if self.independent:
+            posterior = masked_softmax(log_stable(prior) + self.state_log_likelihood(observation), self.state_mask,
+                                       dim=-1)
+            return posterior, self._factor_marginals(posterior)
         batch, F = observation.shape[0], self.num_factors
-        A, entropy, W = self._joint_tables()  # (G, R, S), (S,), (G, R, S)
+        A = self._joint_tables()[0]  # (G, R, S)
         log_prior = 0.0
         for f, m in enumerate(self.state_sizes):
             view = [batch] + [m if i == f else 1 for i in range(F)]
@@ -943,7 +1013,15 @@ class CategoricalModel(nn.Module):
         log_joint = log_prior + log_stable(torch.einsum("bgr,grs->bgs", observation, A)).sum(1)
         joint = torch.softmax(log_joint, dim=-1).reshape(batch, *self.state_sizes)
         marginals = [joint.sum(dim=[1 + i for i in range(F) if i != f]) for f in range(F)]
-        posterior = self._pad_marginals(marginals)
+        return self._pad_marginals(marginals), marginals
+
+    def _lean_joint(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The step of :meth:`forward` over the joint state space (dependency lists, self-dependent transitions):
+        the posterior as in ``_joint_posterior``, plans rolled out from the product of its marginals through
+        ``B_1[u_1] ⊗ .. ⊗ B_F[u_F]``, and G from all modalities at once; a few large operations."""
+        batch, F = observation.shape[0], self.num_factors
+        A, entropy, W = self._joint_tables()  # (G, R, S), (S,), (G, R, S)
+        posterior, marginals = self._lean_posterior(observation, prior)
         # Along a plan the predicted state stays the product of its factor marginals (the transitions act factor by
         # factor), so each factor's marginal is rolled out alone, plan-major (P, B, m_f): one batched product per
         # factor and step, and only the outcome prediction forms the joint (P, B, S).
@@ -970,7 +1048,120 @@ class CategoricalModel(nn.Module):
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
         return action, self.predict_next(posterior, action), posterior, q_pi
 
+    def _joint_transition(self) -> torch.Tensor:
+        """``T[c] = B_1[c_1] ⊗ .. ⊗ B_F[c_F]`` ``(N, S, S)`` over the joint controls ``c`` and states (C order;
+        self-dependent transitions)."""
+        T = self.factor_transition(0)
+        for f in range(1, self.num_factors):
+            b = self.factor_transition(f)
+            n, m = b.shape[:2]
+            T = (T[:, None, :, None, :, None] * b[None, :, None, :, None, :]).reshape(T.shape[0] * n, T.shape[1] * m,
+                                                                                      T.shape[2] * m)
+        return T
+
+    def _dense_table(self, A: torch.Tensor, entropy: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+        """The stacked table of the dense rollout, ``(N S + K N, S)`` (column: the parent state ``j``), from the joint
+        tables ``A``, ``entropy``, ``W`` of ``_joint_tables``.
+
+        Rows ``(s', c)``: ``T[c, s', j]`` (the child state under joint control c); then rows ``(k, c)`` of
+        ``(R T[c])[k, j]`` for the K rows of ``R = [A; W; h^T]``: the outcomes of all modalities (``A`` ``(O, S)``,
+        ``O = sum_g r_g``), with novelty its weights ``W`` ``(O, S)``, and ``h = sum_g H[A_g] - A^T ln C``, the part
+        of the expected free energy linear in the state.
+        """
+        T = self._joint_transition()  # (N, S, S)
+        N, S = T.shape[:2]
+        A = torch.cat([A[g, :r] for g, r in enumerate(self.outcome_sizes)])  # (O, S)
+        log_c = torch.cat([self.log_preference[g, :r] for g, r in enumerate(self.outcome_sizes)])  # (O,)
+        rows = [A]
+        if self.novelty:
+            rows.append(torch.cat([W[g, :r] for g, r in enumerate(self.outcome_sizes)]))
+        rows.append((entropy - log_c @ A).unsqueeze(0))
+        predicted = torch.matmul(torch.cat(rows), T)  # (N, K, S)
+        return torch.cat([T.transpose(0, 1).reshape(S * N, S), predicted.transpose(0, 1).reshape(-1, S)])
+
+    def _lean_dense(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The step of :meth:`forward` rolled out densely over the joint state (one factor, or dependency lists with
+        self-dependent transitions, and a small joint): one matrix product per plan depth for all prefixes.
+
+        Agents are the last (fastest) axis throughout. The posterior over the joint state is
+        ``q(s) = softmax_s(sum_f ln prior_f(s_f) + sum_g ln(A_g^T o_g)(s))`` (all modalities in one product with a
+        block-diagonal ``A^T``), its marginals ``q_f`` are the posterior, and the rollout starts from their product
+        ``X_0 = q_1 ⊗ .. ⊗ q_F`` ``(S, B)``. Depth tau expands each of the ``W`` prefixes of depth tau - 1 by every
+        joint control c at once, ``[s_tau ; o_tau ; W s_tau ; h^T s_tau] = [T_c ; A T_c ; W T_c ; h^T T_c] X_{tau-1}``,
+        one ``(N (S + K), S) @ (S, W B)`` product (``_dense_table``; the last depth skips the state rows), and each
+        child's expected free energy is
+        ``G_tau = o_tau^T ln o_tau + h^T s_tau [- o_tau^T W s_tau] = sum_g (o_g^T [ln o_g - ln C_g] + H[A_g]^T s_tau)``
+        (risk and ambiguity of :func:`~aiflow.discrete.expected_free_energy.expected_free_energy`, and novelty),
+        accumulated down the tree, ``G(child) = G(parent) + G_tau(child)``. The children that begin some plan are
+        kept (:func:`~aiflow.discrete.planning.joint_prefix_tree`; all of them for the enumerated plans) and the
+        whole plans give ``G(pi)``. ``q(pi) = softmax(ln E - gamma G(pi))``: the free energy of the current
+        posterior is the same for every plan (the transitions keep ``1^T s_tau = 1``), so it is left out. The next
+        prior ``B_a q`` is the marginals of the depth-1 child ``T_a X_0`` of the chosen control.
+        """
+        batch = observation.shape[0]
+        A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
+        G_count, R, S = A.shape
+        block = torch.einsum("grs,gh->grhs", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
+        evidence = _product(observation.reshape(batch, G_count * R), block.reshape(G_count * R, G_count * S))
+        logs = torch.cat([log_stable(evidence), log_stable(prior.reshape(batch, -1))], dim=-1)
+        # ln q(s) + const = sum_g ln(A_g^T o_g)(s) + sum_f ln prior_f(s_f): one product with a 0/1 matrix, agents last
+        joint = torch.softmax(_product(self._dense_gather, logs.T), dim=0)  # (S, B)
+        marginals = self._joint_marginals(joint)  # (m_f, B)
+        posterior = self._pad_marginals([q.T for q in marginals])  # (B, F, M)
+        X = marginals[0]
+        for q in marginals[1:]:
+            X = (X.unsqueeze(1) * q.unsqueeze(0)).reshape(-1, batch)  # (S, B)
+
+        N, O = math.prod(self.num_controls), sum(self.outcome_sizes)
+        table = self._dense_table(A, entropy, W)
+        K = table.shape[0] // N - S
+        G = X.new_zeros(1, batch)  # (W, B)
+        depth = len(self._dense_select)
+        for tau, name in enumerate(self._dense_select):
+            last = tau == depth - 1 and depth > 1
+            width = G.shape[0]
+            Y = _product(table[S * N:] if last else table, X)  # ([N S +] K N, W B)
+            out = Y[Y.shape[0] - K * N:].reshape(K, N * width, batch)
+            o = out[:O]
+            value = (o * log_stable(o)).sum(0) + out[-1]
+            if self.novelty:
+                value = value - (o * out[O:2 * O]).sum(0)
+            G = (G.unsqueeze(0) + value.reshape(N, width, batch)).reshape(N * width, batch)
+            if not last:
+                X = Y[:S * N].reshape(S, N * width, batch)
+                if tau == 0:
+                    children = X  # (S, N, B): T_c X_0 for every joint control c
+            if name is not None:
+                select = getattr(self, name)
+                G = G[select]
+                if not last:
+                    X = X[:, select]
+            X = X.reshape(S, -1)
+        log_habits = torch.log_softmax(self.log_habits, -1)
+        if self._dense_reversed:  # the posterior over the leaves (agents last), then the plans' order
+            reverse = [*reversed(range(depth))]
+            log_habits = log_habits.reshape([N] * depth).permute(*reverse).reshape(-1, 1)
+            q_pi = torch.softmax(log_habits - self.log_policy_precision.exp() * G, dim=0)  # plan_posterior, F = 0
+            q_pi = q_pi.reshape([N] * depth + [batch]).permute(depth, *reverse).reshape(batch, -1)  # (B, P)
+        else:
+            G = G.T[:, self._dense_leaf]  # (B, P)
+            q_pi = plan_posterior(G, torch.zeros_like(G), log_habits, self.log_policy_precision.exp())
+        best = q_pi.argmax(dim=-1)
+        control = self._dense_first[best]
+        child = children.gather(1, control.reshape(1, 1, batch).expand(S, 1, batch)).reshape(S, batch)
+        prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
+        return self.plans[best, 0, :], prior_next, posterior, q_pi
+
+    def _joint_marginals(self, joint: torch.Tensor) -> list[torch.Tensor]:
+        """Factor marginals ``(m_f, B)`` of joint beliefs ``(S, B)`` (C order over the factors)."""
+        if self.num_factors == 1:
+            return [joint]
+        joint = joint.reshape(*self.state_sizes, joint.shape[-1])
+        return [joint.sum(dim=[i for i in range(self.num_factors) if i != f]) for f in range(self.num_factors)]
+
     def _lean_forward(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if self._dense:
+            return self._lean_dense(observation, prior)
         joint_ok = all(d == [f] for f, d in enumerate(self.transition_dependencies))
         if not self.independent and joint_ok and math.prod(self.state_sizes) <= self.joint_limit:
             return self._lean_joint(observation, prior)
@@ -984,23 +1175,45 @@ class CategoricalModel(nn.Module):
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.
 
         The same numbers as :meth:`forward` with ``action_mode="max_plan"`` and no plan mask, without input checks
-        or the TensorDict, and (``compile=True``) fused by ``torch.compile`` into a few kernels: what one agent's
-        step costs is then the work, not the count of small tensor operations. Shapes as in :meth:`forward`
-        (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per batch size
-        compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.
+        or the TensorDict, and (``compile=True``) fused by ``torch.compile`` (with inductor's C++ wrapper) into a
+        few kernels: what one agent's step costs is then the work, not the count of small tensor operations. One
+        factor, or dependency lists whose transitions depend on their own factor only, over a small joint state
+        roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``); with
+        independent factors it leaves out the free energy of the window, the same for every plan. Shapes as in
+        :meth:`forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per
+        batch size compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.
 
         torch.compile keeps one compiled graph per model, batch size and kind of input tensor (inference or not)
         for the one code object of this method, and stops at ``torch._dynamo.config.recompile_limit`` (8) graphs
         in all; a process with several models (e.g. a benchmark over models and batch sizes) passes it quickly.
         The returned step raises that limit to :data:`LEAN_RECOMPILE_LIMIT` for its own calls only.
+
+        Beliefs carried from step to step keep probabilities near ``e^-64`` whose products (e.g. of two factor
+        marginals) are subnormal floats, which the CPU computes many times slower than normal ones. The compiled
+        step flushes subnormal values to zero during its own call (``torch.set_flush_denormal``, restored
+        afterwards; values below ``1.2e-38`` in float32), which leaves every result unchanged at any tolerance the
+        tests use.
         """
         if not compile:
             return self._lean_forward
-        compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False)
+        # the C++ wrapper calls the kernels without the Python wrapper's per-buffer overhead (what a small batch pays)
+        compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
 
         def step(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-            with torch._dynamo.config.patch(recompile_limit=LEAN_RECOMPILE_LIMIT):
+            flushing = _SUBNORMAL * _ONE == 0.0  # this thread already flushes subnormal numbers
+            if not flushing:
+                torch.set_flush_denormal(True)
+            config = torch._dynamo.config  # set and restored directly: config.patch costs ~0.1 ms a call
+            limit = config.recompile_limit
+            if limit < LEAN_RECOMPILE_LIMIT:
+                config.recompile_limit = LEAN_RECOMPILE_LIMIT
+            try:
                 return compiled(observation, prior)
+            finally:
+                if limit < LEAN_RECOMPILE_LIMIT:
+                    config.recompile_limit = limit
+                if not flushing:
+                    torch.set_flush_denormal(False)
 
         return step
 

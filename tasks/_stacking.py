@@ -14,9 +14,11 @@ action             preconditions         postconditions     cost
 ``place(A)``       atPreplace(A)         isPlaced(A)        ``C_place``
 =================  ====================  =================  =======================================================
 
-Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012`` (then true up
-to 0.02 m, the grasp's capture radius: hysteresis, :class:`Observer`) and ``q_8 + q_9 >= 0.058`` (a hand closed
-past the cube cannot grasp it);
+Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012`` with the hand
+in a grasp pose a reach skill of the plan asks for (the tool within 15 degrees of the cube's vertical axis for
+the top grasp, of the horizontal plane for the side grasp: :func:`grasp_angle_error`; an extension of the spec's
+distance), then true up to 0.02 m, the grasp's capture radius (hysteresis, :class:`Observer`), and
+``q_8 + q_9 >= 0.058`` (a hand closed past the cube cannot grasp it);
 ``isHolding <=> 0.058 < q_8 + q_9 < 0.065`` with the fingers at rest (``qd_8 + qd_9 = 0``: a hand
 passing through that range while it opens or closes holds nothing);
 ``atPreplace <=> ||p_A - p_P|| < 0.01 and phi(R_A, R_P) < 0.01``; ``isPlaced <=>`` the same to ``T`` (on top of
@@ -54,8 +56,10 @@ from aiflow.mppi.costs.stacking import (
     pick_cost,
     place_cost,
     preplace_cost,
+    quaternion_matrix,
     reach_cost,
     symmetric_orientation_error,
+    vertical_axis,
 )
 from aiflow.mppi.m3p2i import M3P2I, Mode
 from aiflow.tamp import PlannerControllerLoop, Skill, SkillRegistry
@@ -83,6 +87,11 @@ GOAL = {PLACED: True}
 #: plan order of the actions; a switch to an earlier one is a re-plan
 ORDER = {"reach(A)": 0, "reachSide(A)": 0, "pick(A)": 1, "prePlace(A)": 2, "place(A)": 3}
 REACH_RADIUS, REACH_RELEASE, HOLD_RANGE, POSE_TOLERANCE = 0.012, 0.02, (0.058, 0.065), 0.01
+#: each reach skill's grasp: psi = 1 top grasp (tool along the cube's vertical axis), 0 side grasp (tool across it)
+GRASP_PSI = {"reach(A)": 1.0, "reachSide(A)": 0.0}
+#: the largest angle [rad] between the tool axis and the grasp pose a reach skill asks for (top: the cube's
+#: vertical axis, side: the horizontal plane) with which reach is observed (15 degrees)
+GRASP_ANGLE_TOLERANCE = math.radians(15.0)
 #: each skill's hand command (gripper behaviour of physics.newton.gripper): 1 open, -1 close at the full rate
 GRIPPER = {"reach(A)": 1.0, "reachSide(A)": 1.0, "pick(A)": -1.0, "prePlace(A)": -1.0, "place(A)": 1.0}
 #: the planner's observation error and idle drift: beliefs stay off 0 and 1, one contradicting reading flips them
@@ -105,14 +114,34 @@ def at_pose(state: TensorDict, pose: torch.Tensor) -> torch.Tensor:
     return (position < POSE_TOLERANCE) & (orientation < POSE_TOLERANCE)
 
 
-def observe(state: TensorDict, reached: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def grasp_angle_error(state: TensorDict, psi: float) -> torch.Tensor:
+    """The angle ``(E,)`` [rad] between the hand's pose and the grasp ``psi`` asks for,
+    ``theta_psi = | arccos |z_EE . z_A| - (1 - psi) pi / 2 |``: ``theta = arccos |z_EE . z_A|`` in ``[0, pi / 2]``
+    is the tool axis's angle to the cube's vertical axis (``z_A``, the axis closest to the world vertical), 0 in a
+    top grasp (``psi = 1``) and ``pi / 2`` in a side grasp (``psi = 0``); the angle form of the reach cost's tilt
+    term ``| |z_EE . z_A| - psi |``."""
+    tool = quaternion_matrix(state["ee_quat"])[..., 2]
+    cosine = (tool * vertical_axis(state["object_quat"])).sum(-1).abs().clamp(max=1.0)
+    return (torch.arccos(cosine) - (1.0 - psi) * math.pi / 2).abs()
+
+
+def observe(state: TensorDict, reached: torch.Tensor | None = None,
+            grasps: tuple[float, ...] = (1.0,)) -> dict[str, torch.Tensor]:  # fmt: skip
     """The logical state ``{factor: (E,) bool}`` of the module docstring from the continuous ``state`` (E,);
-    ``reached`` ``(E,)`` the previous reading of isReachable(A) (hysteresis, :class:`Observer`)."""
+    ``reached`` ``(E,)`` the previous reading of isReachable(A) (hysteresis, :class:`Observer`); ``grasps`` the
+    ``psi`` of the plan's reach skills (``(1,)`` top grasp only, ``(1, 0)`` top or side grasp).
+
+    isReachable(A) is first observed when the hand is within ``REACH_RADIUS`` of the cube *and* in one of the
+    grasp poses the reach skills ask for, ``min_psi theta_psi <= GRASP_ANGLE_TOLERANCE``
+    (:func:`grasp_angle_error`): a pick does not start from a tilted pose halfway between a top and a side grasp,
+    or from a side pose when only the top grasp is planned. Once reached, the distance alone keeps it (up to
+    ``REACH_RELEASE``), with the hand open at least to the cube's width."""
     distance = state["q"][..., -2] + state["q"][..., -1]
     resting = (state["qd"][..., -2] + state["qd"][..., -1]).abs() < 1e-4
     released = state["grasp"][..., 0] < 0.5
     hand = (state["ee_pos"] - state["object_pos"]).norm(dim=-1)
-    reachable = hand <= REACH_RADIUS
+    posed = torch.stack([grasp_angle_error(state, psi) for psi in grasps]).amin(0) <= GRASP_ANGLE_TOLERANCE
+    reachable = (hand <= REACH_RADIUS) & posed
     if reached is not None:
         reachable |= reached & (hand <= REACH_RELEASE)
     # a hand closed past the cube's width cannot grasp it (closed fingers moved onto it do not): not reachable,
@@ -127,18 +156,20 @@ def observe(state: TensorDict, reached: torch.Tensor | None = None) -> dict[str,
 
 
 class Observer:
-    """:func:`observe` with isReachable(A)'s hysteresis: once within 0.012 m it stays true up to
-    ``REACH_RELEASE`` (the grasp's capture radius, 0.02 m), so the hand's jitter of a few mm while the fingers close
-    does not flip the plan back to reach. Keeps the last reading ``(E,)``; :meth:`reset` forgets it."""
+    """:func:`observe` with isReachable(A)'s hysteresis: once within 0.012 m (in a grasp pose of ``grasps``) it
+    stays true up to ``REACH_RELEASE`` (the grasp's capture radius, 0.02 m), so the hand's jitter of a few mm while
+    the fingers close does not flip the plan back to reach. Keeps the last reading ``(E,)``; :meth:`reset` forgets
+    it. ``grasps``: the ``psi`` of the plan's reach skills (:func:`observe`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, grasps: tuple[float, ...] = (1.0,)) -> None:
         self.reached: torch.Tensor | None = None
+        self.grasps = tuple(grasps)
 
     def reset(self) -> None:
         self.reached = None
 
     def __call__(self, state: TensorDict) -> dict[str, torch.Tensor]:
-        observed = observe(state, self.reached)
+        observed = observe(state, self.reached, self.grasps)
         self.reached = observed[REACHABLE].clone()
         return observed
 
@@ -158,8 +189,8 @@ def templates(multimodal: bool) -> list[ActionTemplate]:
 def skill_costs(robot_column: int, object_column: int, weights: dict | None = None) -> dict[str, nn.Module]:
     """Action name -> cost module (``robot_column``, ``object_column``: the contact-force columns)."""
     return {
-        "reach(A)": reach_cost(1.0, (robot_column,), weights),
-        "reachSide(A)": reach_cost(0.0, (robot_column,), weights),
+        "reach(A)": reach_cost(GRASP_PSI["reach(A)"], (robot_column,), weights),
+        "reachSide(A)": reach_cost(GRASP_PSI["reachSide(A)"], (robot_column,), weights),
         "pick(A)": pick_cost(weights),
         "prePlace(A)": preplace_cost(PREPLACE, (robot_column, object_column), weights),
         "place(A)": place_cost(weights),
@@ -201,7 +232,13 @@ class SkillSwitchCost(nn.Module):
 class SlotLoop(PlannerControllerLoop):
     """:class:`~aiflow.tamp.PlannerControllerLoop` whose M3P2I modes are fixed slots filled per episode (module
     docstring): slot ``j`` of episode ``e`` runs that episode's ``j``-th alternative in registry order, inactive
-    where the episode has fewer alternatives."""
+    where the episode has fewer alternatives.
+
+    Global blend: with several slots, an episode whose alternatives compete (two active slots) blends its
+    ``N K`` samples with the sharper global eta bounds the controller was built with (the real robot follows the
+    winning mode); an episode with one active slot (pick, pre-place, place) blends with the per-mode bounds
+    ``eta_bounds``, as M3P2I with one mode does, so its command is the same weighted mean of K samples as in the
+    single-mode cases (per-episode bounds ``eta_min, eta_max`` ``(E,)``)."""
 
     def __init__(self, registry: SkillRegistry, controller: M3P2I, slots: list[SkillSwitchCost], names: list[str],
                  planner_period: int):  # fmt: skip
@@ -210,6 +247,8 @@ class SlotLoop(PlannerControllerLoop):
         self.chosen: list[list[str]] = [[] for _ in range(self.episodes)]  # each episode's sequence of first actions
         self.replans = torch.zeros(self.episodes, dtype=torch.long)
         self.gripper_drive = torch.tensor([GRIPPER[name] for name in names])
+        # the sharper global blend of competing alternatives (make_loop's global eta bounds), None with one slot
+        self.competing_bounds = controller.global_eta_bounds if len(slots) > 1 else None
 
     def plan(self, state: TensorDict) -> list[list[str]]:
         self.tick_planners(state)
@@ -240,6 +279,12 @@ class SlotLoop(PlannerControllerLoop):
                 controller.blend[changed] = 0.0
             slot.set_skills(new)
         self.controller.set_modes(self.controller.modes, active)
+        if self.competing_bounds is not None:
+            several = active.sum(1) > 1
+            self.controller.global_eta_bounds = tuple(
+                torch.where(several, float(sharp), float(own)) for sharp, own in zip(self.competing_bounds,
+                                                                                     self.controller.eta_bounds)
+            )  # fmt: skip
         drive = self.gripper_drive[torch.stack([slot.skill for slot in self.slots])]  # (N, E)
         self.controller.model.simulator.set_behaviour("gripper", drive.repeat_interleave(self.controller.num_samples))
         self.ticks += 1
@@ -258,7 +303,7 @@ def registry(multimodal: bool) -> SkillRegistry:
     def no_cost() -> nn.Module:  # pragma: no cover - the slots carry the costs
         raise RuntimeError("stacking skills are scored through SkillSwitchCost slots")
 
-    observer = Observer()
+    observer = Observer(tuple(GRASP_PSI[t.name] for t in templates(multimodal) if t.name in GRASP_PSI))
     return SkillRegistry([Skill(template, no_cost, observer) for template in templates(multimodal)])
 
 
@@ -305,11 +350,23 @@ def start_states(trials: int, generator: torch.Generator, q: tuple[float, ...] =
     )
 
 
+def case_samples(config, case: Case) -> int:
+    """K per M3P2I mode of ``case``: ``config.samples_per_mode`` in every case but the single-grasp ablation
+    (``shelf-top``: shelf without the side grasp), which gets ``config.single_mode_factor`` times as many, the
+    multimodal case's total ``N K`` in its one mode.
+
+    The multimodal case keeps K per mode, not ``K_total / N``: its pick, pre-place and place are single
+    alternatives that run in one slot of K samples, as the single-mode cases' skills do."""
+    if case.shelf and not case.multimodal:
+        return config.samples_per_mode * config.single_mode_factor
+    return config.samples_per_mode
+
+
 def make_loop(config, case: Case, trials: int):
     """The slot loop, the M3P2I controller and the real worlds of one case."""
     names = [t.name for t in templates(case.multimodal)]
     slots_count = 2 if case.multimodal else 1
-    samples = config.samples_per_mode if case.multimodal else config.samples_per_mode * config.single_mode_factor
+    samples = case_samples(config, case)
     world = scene(case, config.dt)
     planner = GripperWorlds(slots_count * trials * samples, world, PLANNER_RANDOMISATION, seed=config.seed)
     real = GripperWorlds(trials, world)

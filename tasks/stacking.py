@@ -32,8 +32,9 @@ DESCRIPTION = "reactive cube stacking: Active Inference planner + M3P2I, Panda w
 
 @dataclass
 class Config:
-    """``case``: a case name, a comma-separated list or ``all``; ``samples_per_mode`` K per M3P2I mode (single-mode
-    cases use ``single_mode_factor`` times as many); noise std of the joint velocities [rad/s] and of the (here
+    """``case``: a case name, a comma-separated list or ``all``; ``samples_per_mode`` K per M3P2I mode (the
+    single-grasp ablation ``shelf-top`` uses ``single_mode_factor`` times as many, the multimodal case's total:
+    ``tasks._stacking.case_samples``); noise std of the joint velocities [rad/s] and of the (here
     overridden) opening rate [m/s]; per-mode and, with several modes, global eta bounds as fractions of the
     samples; ``weights`` overrides of :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS`."""
 
@@ -41,7 +42,7 @@ class Config:
     trials: int = 50
     out: str | None = None
     case: str = "vanilla"
-    samples_per_mode: int = 48
+    samples_per_mode: int = 96
     single_mode_factor: int = 2
     horizon: int = 6
     dt: float = 0.04

@@ -11,19 +11,24 @@ from tensordict import TensorDict
 from aiflow.bt import AdaptiveActionSelector
 from aiflow.mppi.costs import stacking as costs
 from physics.protocol import Rollout
-from tasks import _stacking, cli
+from tasks import _stacking, cli, stacking
 
 GOAL = _stacking.GOAL
 
 
-def _state(ee, obj, fingers=0.04, quat=(0.0, 0.0, 0.0, 1.0), held=0.0) -> TensorDict:
+#: the hand pointing down (tool axis -z: pi about x), a top-grasp pose
+DOWN = (1.0, 0.0, 0.0, 0.0)
+
+
+def _state(ee, obj, fingers=0.04, quat=(0.0, 0.0, 0.0, 1.0), held=0.0, hand=DOWN) -> TensorDict:
     q = torch.zeros(1, 9)
     q[:, -2:] = fingers
     qd = torch.zeros(1, 9)
     grasp = torch.zeros(1, 8)
     grasp[:, 0] = held
     return TensorDict({"ee_pos": torch.tensor([ee]), "object_pos": torch.tensor([obj]), "q": q, "qd": qd,
-                       "object_quat": torch.tensor([quat]), "grasp": grasp}, batch_size=(1,))  # fmt: skip
+                       "object_quat": torch.tensor([quat]), "grasp": grasp, "ee_quat": torch.tensor([hand])},
+                      batch_size=(1,))  # fmt: skip
 
 
 def _yaw_quat(yaw):
@@ -42,6 +47,28 @@ def test_reach_stays_observed_up_to_the_capture_radius_once_reached():
     assert bool(observer(_state((0.5, 0.15, 0.048), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
     assert not bool(observer(_state((0.5, 0.15, 0.052), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
     assert not bool(observer(_state((0.5, 0.15, 0.048), (0.5, 0.15, 0.03)))[_stacking.REACHABLE])
+
+
+def _tilted(angle):
+    """The hand pointing down, then tilted by ``angle`` about the world x axis (tool axis ``-cos a e_z + ...``)."""
+    return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))  # R_x(angle) R_x(pi): (x, y, z, w)
+
+
+@pytest.mark.parametrize(("angle", "grasps", "reachable"), [
+    (0.0, (1.0,), True), (math.radians(12), (1.0,), True), (math.radians(20), (1.0,), False),
+    (math.radians(45), (1.0, 0.0), False), (math.radians(90), (1.0,), False), (math.radians(90), (1.0, 0.0), True),
+    (math.radians(80), (1.0, 0.0), True), (math.radians(70), (1.0, 0.0), False),
+])  # fmt: skip
+def test_reach_needs_a_grasp_pose_the_plan_asks_for(angle, grasps, reachable):
+    state = _state((0.5, 0.15, 0.035), (0.5, 0.15, 0.03), hand=_tilted(angle))
+    error = min(float(_stacking.grasp_angle_error(state, psi)) for psi in grasps)
+    assert error == pytest.approx(min(abs(angle - (1 - psi) * math.pi / 2) for psi in grasps), abs=1e-4)
+    assert bool(_stacking.observe(state, grasps=grasps)[_stacking.REACHABLE]) is reachable
+
+
+def test_the_shelf_observer_accepts_both_grasps_and_the_top_only_observer_the_top_one():
+    assert _stacking.registry(True).skills["reach(A)"].observer.grasps == (1.0, 0.0)
+    assert _stacking.registry(False).skills["reach(A)"].observer.grasps == (1.0,)
 
 
 def test_a_hand_closed_past_the_cube_is_not_reachable():
@@ -208,3 +235,25 @@ def test_a_short_cli_run_writes_the_metrics(tmp_path):
     assert {"success_rate", "position_error", "time_s", "replans", "mode_share", "trials"} <= set(metrics)
     assert metrics["trials"] == 2
     assert (tmp_path / "trajectory_shelf.png").exists() and (tmp_path / "actions_shelf.png").exists()
+
+
+def test_the_ablation_gets_the_multimodal_total_and_the_other_cases_k_per_mode():
+    config = stacking.Config()
+    samples = {name: _stacking.case_samples(config, case) for name, case in _stacking.CASES.items()}
+    k = config.samples_per_mode
+    assert samples == {"vanilla": k, "disturbed": k, "shelf": k, "shelf-top": config.single_mode_factor * k}
+
+
+def test_a_single_alternative_blends_with_the_per_mode_bounds_and_competing_ones_sharper():
+    config = stacking.Config(samples_per_mode=8, horizon=2)
+    loop, _ = _stacking.make_loop(config, _stacking.CASES["shelf"], trials=2)
+    loop.tick_planners = lambda state: None
+    loop.alternatives = [["reachSide(A)", "reach(A)"], ["pick(A)"]]
+    loop.plan(None)
+    controller = loop.controller
+    lower, upper = controller.global_eta_bounds
+    sharp = [max(1.0, f * 2 * 8) for f in config.global_eta_fractions]
+    own = controller.eta_bounds
+    assert lower.tolist() == pytest.approx([sharp[0], own[0]]) and upper.tolist() == pytest.approx([sharp[1], own[1]])
+    assert controller.active.T.tolist() == [[True, True], [True, False]]
+    assert [int(slot.skill[1]) for slot in loop.slots] == [loop.skill_names.index("pick(A)"), 1]

@@ -281,10 +281,8 @@ class SlotLoop(PlannerControllerLoop):
         self.controller.set_modes(self.controller.modes, active)
         if self.competing_bounds is not None:
             several = active.sum(1) > 1
-            self.controller.global_eta_bounds = tuple(
-                torch.where(several, float(sharp), float(own)) for sharp, own in zip(self.competing_bounds,
-                                                                                     self.controller.eta_bounds)
-            )  # fmt: skip
+            bounds = zip(self.competing_bounds, self.controller.eta_bounds, strict=True)
+            self.controller.global_eta_bounds = tuple(torch.where(several, float(a), float(b)) for a, b in bounds)
         drive = self.gripper_drive[torch.stack([slot.skill for slot in self.slots])]  # (N, E)
         self.controller.model.simulator.set_behaviour("gripper", drive.repeat_interleave(self.controller.num_samples))
         self.ticks += 1

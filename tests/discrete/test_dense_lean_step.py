@@ -1,13 +1,13 @@
 """The dense lean step (one factor, or dependency lists with own transitions, over a small joint state) gives the
 numbers of ``forward``: plan posterior, action and next prior, on the T-maze, a grid world and random models."""
 
-import numpy as np
 import pytest
 import torch
 from tmaze import CENTRE, CUE, CUE_LEFT, CUE_RIGHT, LEFT, LOSS, NULL, REWARD, tmaze
 
 from aiflow.discrete import CategoricalModel, enumerate_plans, from_pymdp
 from aiflow.discrete.planning import joint_prefix_tree
+from benchmarks.discrete_vs_pymdp import grid_problem
 
 
 def _tmaze_model():
@@ -16,19 +16,9 @@ def _tmaze_model():
 
 
 def _grid_model(side: int = 7, noise: float = 0.1, policy_len: int = 3, plans=None):
-    n = side * side
-    A = np.full((n, n), noise / (n - 1))
-    np.fill_diagonal(A, 1 - noise)
-    B = np.zeros((n, n, 5))
-    for s in range(n):
-        row, col = divmod(s, side)
-        for a, (dr, dc) in enumerate(((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))):
-            r, c = min(max(row + dr, 0), side - 1), min(max(col + dc, 0), side - 1)
-            B[r * side + c, s, a] = 1.0
-    C = np.zeros(n)
-    C[n - 1] = 4.0
-    return from_pymdp([A], [B], [C], [np.eye(n)[0]], A_dependencies=[[0]], B_dependencies=[[0]],
-                      policy_len=policy_len, policies=plans)
+    grid = grid_problem(side, noise)  # the benchmark's grid world: noisy location sensor, goal in the far corner
+    return from_pymdp(grid.A, grid.B, grid.C, grid.D, A_dependencies=grid.A_dependencies,
+                      B_dependencies=grid.B_dependencies, policy_len=policy_len, policies=plans)  # fmt: skip
 
 
 def _categorical(generator, *shape):

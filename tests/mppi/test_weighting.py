@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from test_m3p2i import double_integrator, to_target  # the double integrator and target costs of the M3P2I tests
 
 from aiflow.mppi import MPPI, stages
 from aiflow.mppi.m3p2i import M3P2I, Mode
@@ -83,20 +84,6 @@ def test_fused_update_rejects_what_it_cannot_update():
         fused_update(costs, controls, log_beta, torch.zeros(1, 3, 2)[:, :, :1], plan, None)
     with pytest.raises(ValueError, match="controls"):
         fused_update(costs, torch.zeros(1, 5, 3, 1), log_beta, plan.clone(), plan, None)
-
-
-DT = 0.1
-
-
-def double_integrator(x, u):
-    return torch.cat([x[:, :1] + DT * x[:, 1:], x[:, 1:] + DT * u], dim=1)
-
-
-def to_target(target, offset=0.0):
-    def cost(x, u):
-        return 10 * (x[:, 0] - target) ** 2 + x[:, 1] ** 2 + offset
-
-    return cost
 
 
 COMMON = dict(control_dim=1, num_samples=64, horizon=10, noise_sigma=1.0, u_min=-2, u_max=2, sampler="halton",

@@ -178,7 +178,7 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
         noise_sigma=torch.tensor(config.noise_sigma), sampler="halton", num_knots=min(4, config.horizon),
         eta_bounds=(max(1.0, config.eta_min_fraction * samples), max(1.0, config.eta_max_fraction * samples)),
         adaptation="bisection", u_min=-limits, u_max=limits, alpha_u=config.alpha_u, episodes=trials,
-        seed=config.seed, record=False,
+        seed=config.seed, record=False, fused=getattr(config, "fused", False),
     )  # fmt: skip
     planner_period = max(1, round(1.0 / (config.planner_hz * config.dt)))
     loop = PlannerControllerLoop(skills, controller, {AT_GOAL: True}, planner_period=planner_period)

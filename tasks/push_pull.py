@@ -16,6 +16,8 @@ disturbance to the goal again.
 ``push_weights`` / ``pull_weights`` (one number per term of ``aiflow.mppi.costs.push_pull.TERMS``, 0 switches
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
+``fused=true`` runs M3P2I's temperature searches, weights and blend as one Warp launch each (``M3P2I(fused=True)``;
+equal to float32 rounding; the README's numbers were measured with the torch stages, the default).
 
 Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0
 pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
@@ -79,6 +81,7 @@ class Config:
     gif: bool = True
     push_weights: tuple[float, ...] = ()
     pull_weights: tuple[float, ...] = ()
+    fused: bool = False
 
 
 def validate(config: Config) -> None:

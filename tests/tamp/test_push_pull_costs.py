@@ -177,3 +177,30 @@ def test_the_stacked_cost_applies_each_members_cost_to_go():
     expected_terminal = torch.cat([push.terminal(rows[0]), pull.terminal(rows[1])])
     assert torch.allclose(stacked.terminal(r), expected_terminal, atol=1e-5)
     assert torch.allclose(push.reference(rows[0], controls[:1]), push(rows[0], controls[:1]), atol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [1, 37])
+def test_the_stacked_terminal_is_each_members_terminal_exactly(rows):
+    """One pass with per-row parameters gives each member's own terminal cost bit for bit (fade on and off, reach
+    with and without a finite bound, a member without terminal cost)."""
+    to_go = [CostToGo(side=-1.0, time_weight=30.0, reach_weight=1000.0, bound=0.9, fade=0.6, tolerance=0.15),
+             CostToGo(side=1.0, time_weight=30.0, transport_speed=0.3, speed_weight=20.0, max_speed=0.3),
+             CostToGo(side=1.0, reach_weight=5.0),  # reach without a finite bound: no terminal cost
+             CostToGo()]  # fmt: skip
+    members = [PushPullCost(GOAL, PUSH_WEIGHTS if i % 2 == 0 else PULL_WEIGHTS, cost_to_go=c)
+               for i, c in enumerate(to_go)]  # fmt: skip
+    stacked = PushPullCost.stack(members, rows=rows)
+    generator = torch.Generator().manual_seed(rows)
+    n = len(members) * rows
+    states = TensorDict(
+        {"robot_pos": 3 * torch.rand(n, 9, 5, 2, generator=generator) - 1.5,
+         "object_pos": 3 * torch.rand(n, 9, 5, 2, generator=generator) - 1.5,
+         "object_yaw": torch.rand(n, 9, 5, 1, generator=generator)},
+        batch_size=(n, 9, 5),
+    )  # fmt: skip
+    r = Rollout(states, torch.zeros(n, 9, 5, 2))
+    expected = torch.cat([m.terminal(rollout_rows(r, slice(i * rows, (i + 1) * rows))) for i, m in enumerate(members)])
+    assert torch.equal(stacked.terminal(r), expected)
+    members[3].cost_to_go = CostToGo(time_weight=2.0)  # a member's new cost-to-go is seen
+    expected = torch.cat([m.terminal(rollout_rows(r, slice(i * rows, (i + 1) * rows))) for i, m in enumerate(members)])
+    assert torch.equal(stacked.terminal(r), expected)

@@ -128,6 +128,52 @@ class CostToGo:
         return cost
 
 
+_TO_GO_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
+                 "reach_weight", "bound")  # fmt: skip
+
+
+def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device) -> dict[str, torch.Tensor] | None:
+    """Per-row ``(N rows, 1)`` parameters of the members' cost-to-go (row block n from ``to_go[n]``; a fade of 0
+    becomes a factor of 1 through ``fade_on``), or None when no member has a terminal cost."""
+    if all(c.time_weight <= 0 and c.reach_weight <= 0 for c in to_go):
+        return None
+    table = {}
+    for name in _TO_GO_FIELDS:
+        values = [float(getattr(c, name)) for c in to_go]
+        if name == "reach_weight":  # CostToGo.terminal skips the reach term without a finite bound
+            values = [w if math.isfinite(c.bound) else 0.0 for w, c in zip(values, to_go, strict=True)]
+        if name == "fade":
+            table["fade_on"] = torch.tensor([float(v > 0) for v in values]).repeat_interleave(rows)[:, None]
+            values = [v if v > 0 else 1.0 for v in values]
+        table[name] = torch.tensor(values).repeat_interleave(rows)[:, None]
+    return {key: value.to(device=device, dtype=torch.float32) for key, value in table.items()}
+
+
+def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
+    """``CostToGo.terminal`` for every row of a rollout ``(R, K, T)`` with the per-row parameters ``table``
+    (``_cost_to_go_rows``') in one pass: the same operations, elementwise, so the same values."""
+    if table is None:
+        return torch.zeros(rollout.contact_forces.shape[:2], device=rollout.contact_forces.device)
+    states = rollout.states
+    robot, obj = states["robot_pos"][:, :, -1], states["object_pos"][:, :, -1]
+    to_goal = goal[:2] - obj
+    distance = to_goal.norm(dim=-1)
+    direction = table["side"][..., None] * to_goal / (distance[..., None] + _EPS)
+    relative = robot - obj
+    rho = relative.norm(dim=-1)
+    cos_phi = (relative * direction).sum(-1) / (rho + _EPS)
+    phi = torch.acos(cos_phi.clamp(-1.0, 1.0))
+    contact = table["contact"]
+    approach = ((rho - contact).abs() + contact * phi) / table["robot_speed"]
+    fade = ((distance - table["tolerance"]).clamp_min(0) / table["fade"]).clamp(max=1.0)
+    approach = torch.where(table["fade_on"] > 0, approach * fade, approach)
+    tau = approach + distance / table["transport_speed"]
+    cost = table["time_weight"] * tau
+    point = obj + contact[..., None] * direction
+    reach = (point.abs() - table["bound"][..., None]).clamp_min(0).sum(-1)
+    return torch.where(table["reach_weight"] > 0, cost + table["reach_weight"] * reach, cost)
+
+
 @wp.kernel(enable_backward=False)
 def push_pull_kernel(
     robot_pos: wp.array4d(dtype=float),
@@ -374,6 +420,7 @@ class StackedPushPullCost(nn.Module):
         self.register_buffer("weight_rows", torch.cat([c.weight_row.expand(rows, -1) for c in costs]).contiguous())
         self._weight_versions = tuple(c.weights_version for c in costs)
         self._versions, self._obstacle = None, None
+        self._to_go_key, self._to_go_table = None, None
 
     @property
     def weights(self) -> torch.Tensor:
@@ -409,9 +456,10 @@ class StackedPushPullCost(nn.Module):
         return out
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
-        """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo``."""
-        n = self.rows
-        return torch.cat([
-            cost.cost_to_go.terminal(_rows(rollout, i * n, (i + 1) * n), cost.goal)
-            for i, cost in enumerate(self.members)
-        ])  # fmt: skip
+        """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo`` (``CostToGo.terminal``'s
+        equation), all members in one pass with per-row parameters."""
+        to_go = tuple(cost.cost_to_go for cost in self.members)
+        if self._to_go_key != to_go:
+            self._to_go_table = _cost_to_go_rows(to_go, self.rows, rollout.contact_forces.device)
+            self._to_go_key = to_go
+        return _stacked_cost_to_go(self._to_go_table, rollout, self.members[0].goal)

@@ -32,7 +32,6 @@ it.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,14 +96,9 @@ def validate(config: Config) -> None:
     for field in ("push_weights", "pull_weights"):
         if getattr(config, field):
             _checks.numbers_tuple(config, field, len(TERMS), minimum=0.0)
-    for field in ("cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight", "cost_to_go_fade"):
-        value = getattr(config, field)
-        if not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"{field}: expected a finite number >= 0, got {value}")
-    for field in ("push_speed", "pull_speed", "pull_speed_distance", "max_speed"):
-        value = getattr(config, field)
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{field}: expected a finite number > 0, got {value}")
+    _checks.non_negative(config, "cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight",
+                         "cost_to_go_fade")  # fmt: skip
+    _checks.positive(config, "push_speed", "pull_speed", "pull_speed_distance", "max_speed")
 
 
 def run(config: Config) -> dict:

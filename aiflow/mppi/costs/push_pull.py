@@ -32,6 +32,7 @@ the global blend of M3P2I then compares the skills on the time they still need, 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -40,6 +41,7 @@ import torch
 import warp as wp
 from torch import nn
 
+from aiflow.mppi.costs.base import rollout_rows
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 
@@ -93,27 +95,9 @@ class CostToGo:
     speed_distance: float = math.inf
 
     def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
-        """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)``."""
-        states = rollout.states
-        if self.time_weight <= 0 and self.reach_weight <= 0:
-            return torch.zeros(rollout.contact_forces.shape[:2], device=rollout.contact_forces.device)
-        robot, obj = states["robot_pos"][:, :, -1], states["object_pos"][:, :, -1]
-        to_goal = goal[:2] - obj
-        distance = to_goal.norm(dim=-1)
-        direction = self.side * to_goal / (distance[..., None] + _EPS)
-        relative = robot - obj
-        rho = relative.norm(dim=-1)
-        cos_phi = (relative * direction).sum(-1) / (rho + _EPS)
-        phi = torch.acos(cos_phi.clamp(-1.0, 1.0))
-        approach = ((rho - self.contact).abs() + self.contact * phi) / self.robot_speed
-        if self.fade > 0:
-            approach = approach * ((distance - self.tolerance).clamp_min(0) / self.fade).clamp(max=1.0)
-        tau = approach + distance / self.transport_speed
-        cost = self.time_weight * tau
-        if self.reach_weight > 0 and math.isfinite(self.bound):
-            point = obj + self.contact * direction
-            cost = cost + self.reach_weight * (point.abs() - self.bound).clamp_min(0).sum(-1)
-        return cost
+        """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)`` (the per-row evaluation of a stack, with one row of
+        parameters broadcast to every problem)."""
+        return _stacked_cost_to_go(_cost_to_go_rows((self,), 1, rollout.contact_forces.device), rollout, goal)
 
     def running(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor | None:
         """``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| < d_speed]`` ``(B, K, T)``, None when the weight is
@@ -132,15 +116,18 @@ _TO_GO_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "conta
                  "reach_weight", "bound")  # fmt: skip
 
 
-def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device) -> dict[str, torch.Tensor] | None:
+@functools.lru_cache(maxsize=64)
+def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.device) -> dict[str, torch.Tensor] | None:
     """Per-row ``(N rows, 1)`` parameters of the members' cost-to-go (row block n from ``to_go[n]``; a fade of 0
-    becomes a factor of 1 through ``fade_on``), or None when no member has a terminal cost."""
+    becomes a factor of 1 through ``fade_on``; the reach weight is 0 without a finite bound), or None when no
+    member has a terminal cost. Cached (read-only tensors): ``CostToGo`` is frozen, so equal members give equal
+    tables."""
     if all(c.time_weight <= 0 and c.reach_weight <= 0 for c in to_go):
         return None
     table = {}
     for name in _TO_GO_FIELDS:
         values = [float(getattr(c, name)) for c in to_go]
-        if name == "reach_weight":  # CostToGo.terminal skips the reach term without a finite bound
+        if name == "reach_weight":  # no reach term without a finite bound
             values = [w if math.isfinite(c.bound) else 0.0 for w, c in zip(values, to_go, strict=True)]
         if name == "fade":
             table["fade_on"] = torch.tensor([float(v > 0) for v in values]).repeat_interleave(rows)[:, None]
@@ -150,8 +137,8 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device) -> dict[str
 
 
 def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
-    """``CostToGo.terminal`` for every row of a rollout ``(R, K, T)`` with the per-row parameters ``table``
-    (``_cost_to_go_rows``') in one pass: the same operations, elementwise, so the same values."""
+    """``C_T`` of ``CostToGo`` for every row of a rollout ``(R, K, T)`` with the per-row parameters ``table``
+    (``_cost_to_go_rows``', ``(R, 1)`` or one row ``(1, 1)`` broadcast) in one pass."""
     if table is None:
         return torch.zeros(rollout.contact_forces.shape[:2], device=rollout.contact_forces.device)
     states = rollout.states
@@ -265,10 +252,6 @@ def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt
     cuda = robot.device.type == "cuda"
     launch.launch(wp.stream_from_torch(torch.cuda.current_stream(robot.device)) if cuda else None)
     return out
-
-
-def _rows(rollout: Rollout, start: int, stop: int) -> Rollout:
-    return Rollout(rollout.states[start:stop], rollout.contact_forces[start:stop])
 
 
 def _needs_grad(rollout: Rollout, controls: torch.Tensor) -> bool:
@@ -420,7 +403,6 @@ class StackedPushPullCost(nn.Module):
         self.register_buffer("weight_rows", torch.cat([c.weight_row.expand(rows, -1) for c in costs]).contiguous())
         self._weight_versions = tuple(c.weights_version for c in costs)
         self._versions, self._obstacle = None, None
-        self._to_go_key, self._to_go_table = None, None
 
     @property
     def weights(self) -> torch.Tensor:
@@ -448,7 +430,7 @@ class StackedPushPullCost(nn.Module):
         out = _fused(rollout, controls, self.weights, first.goal, obstacle, first.dt, first.margin,
                      first.actuation_distance)  # fmt: skip
         n = self.rows
-        extras = [cost.cost_to_go.running(_rows(rollout, i * n, (i + 1) * n), controls[i * n:(i + 1) * n])
+        extras = [cost.cost_to_go.running(rollout_rows(rollout, slice(i * n, (i + 1) * n)), controls[i * n:(i + 1) * n])
                   for i, cost in enumerate(self.members)]  # fmt: skip
         if any(extra is not None for extra in extras):
             out = out + torch.cat([torch.zeros_like(out[i * n:(i + 1) * n]) if extra is None else extra
@@ -459,7 +441,5 @@ class StackedPushPullCost(nn.Module):
         """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo`` (``CostToGo.terminal``'s
         equation), all members in one pass with per-row parameters."""
         to_go = tuple(cost.cost_to_go for cost in self.members)
-        if self._to_go_key != to_go:
-            self._to_go_table = _cost_to_go_rows(to_go, self.rows, rollout.contact_forces.device)
-            self._to_go_key = to_go
-        return _stacked_cost_to_go(self._to_go_table, rollout, self.members[0].goal)
+        table = _cost_to_go_rows(to_go, self.rows, rollout.contact_forces.device)
+        return _stacked_cost_to_go(table, rollout, self.members[0].goal)

@@ -148,7 +148,6 @@ class M3P2I(MPPI):
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
         self.register_buffer("active", torch.ones(len(modes), episodes, dtype=torch.bool))
-        self._global_best: torch.Tensor | None = None  # scratch of the fused global blend
         self._simulators: dict[int, Simulator] = {}
         if simulator is not None:
             self._simulators[len(modes)] = simulator
@@ -316,14 +315,10 @@ class M3P2I(MPPI):
             horizon, m = controls.shape[2:]
             global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
             global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
-            if fused and (self.global_eta_bounds is None or self.adaptation == "bisection"):
-                # the same search and blend in one launch (the global best sample is not used)
-                if self._global_best is None or self._global_best.shape != self.blend.shape:
-                    self._global_best = torch.empty_like(self.blend)
+            if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
                 blended, weights, eta, _, feasible = fused_update(
-                    global_costs, global_controls, self.log_global_beta, self._global_best, self.blend,
-                    self.global_eta_bounds,
-                )  # fmt: skip
+                    global_costs, global_controls, self.log_global_beta, None, self.blend, self.global_eta_bounds
+                )
                 global_beta = self.log_global_beta.exp()
             else:
                 global_beta = stages.adapt_temperature(

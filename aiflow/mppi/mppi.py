@@ -289,17 +289,15 @@ class MPPI(nn.Module):
             self.log_beta.copy_(beta.log())
             finite = stages.finite_costs(costs)
             self.best_sample.copy_(stages.best_sample(controls, finite, feasible, self.best_sample))
-        self.info = {
-            "eta": eta.detach(),
-            "beta": beta.detach(),
-            "feasible": feasible,
-            "min_cost": finite.amin(dim=1),
-            "costs": costs.detach(),
-            "weights": weights.detach(),
-        }
+        self._record_info(eta, beta, feasible, finite.amin(dim=1), costs, weights)
+        return optimal
+
+    def _record_info(self, eta, beta, feasible, min_cost, costs, weights) -> None:
+        """``info`` of the last iteration (all ``(B,)`` but costs and weights ``(B, K)``), and its history."""
+        self.info = {"eta": eta.detach(), "beta": beta.detach(), "feasible": feasible, "min_cost": min_cost,
+                     "costs": costs.detach(), "weights": weights.detach()}  # fmt: skip
         if self.record:
             self.history.append({key: self.info[key] for key in ("eta", "beta", "min_cost", "feasible")})
-        return optimal
 
     def optimise(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """One MPPI iteration from ``state`` (sample, evaluate, weigh, update); returns ``U*`` ``(B, T, m)``
@@ -311,10 +309,15 @@ class MPPI(nn.Module):
             return self.fused_step(controls, costs)
         return self.update(controls, costs, *self.weigh(costs))
 
+    def _fused_search(self, eta_bounds) -> bool:
+        """Whether the fused update searches the temperature as the torch stages would for ``eta_bounds`` (it
+        implements the bisection search only; no bounds: no search)."""
+        return eta_bounds is None or self.adaptation == "bisection"
+
     def _fusable(self, costs: torch.Tensor, controls: torch.Tensor) -> bool:
         return (
             self.fused
-            and (self.eta_bounds is None or self.adaptation == "bisection")
+            and self._fused_search(self.eta_bounds)
             and costs.dtype == torch.float32
             and controls.dtype == torch.float32
             and not (torch.is_grad_enabled() and (costs.requires_grad or controls.requires_grad))
@@ -328,10 +331,7 @@ class MPPI(nn.Module):
         optimal, weights, eta, rho, feasible = fused_update(
             costs, controls, self.log_beta, self.best_sample, self.plan, self.eta_bounds
         )
-        self.info = {"eta": eta, "beta": self.log_beta.exp(), "feasible": feasible, "min_cost": rho,
-                     "costs": costs.detach(), "weights": weights}  # fmt: skip
-        if self.record:
-            self.history.append({key: self.info[key] for key in ("eta", "beta", "min_cost", "feasible")})
+        self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal
 
     def _check_state(self, state):

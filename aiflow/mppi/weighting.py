@@ -179,7 +179,7 @@ def fused_update(
     costs: torch.Tensor,
     controls: torch.Tensor,
     log_beta: torch.Tensor,
-    best: torch.Tensor,
+    best: torch.Tensor | None,
     fallback: torch.Tensor,
     eta_bounds: tuple[float | torch.Tensor, float | torch.Tensor] | None,
     *,
@@ -198,7 +198,8 @@ def fused_update(
     log_beta : ``(B,)`` float32 ln of the temperature, **updated in place** (the search starts from it; kept
         where eta is in bounds or the problem is infeasible).
     best : ``(B, T, m)`` float32 contiguous, **updated in place** to the lowest-cost sample shifted by one step
-        (kept where the problem is infeasible).
+        (kept where the problem is infeasible); None where the caller keeps no best sample (e.g. M3P2I's global
+        blend).
     fallback : ``(B, T, m)`` float32, the ``U*`` of infeasible problems (e.g. the previous plan).
     eta_bounds : ``(eta_min, eta_max)`` floats or ``(B,)`` tensors, or None to keep beta.
     points, iterations, bracket, beta_min, beta_max : the search of
@@ -216,6 +217,8 @@ def fused_update(
     batch, samples, horizon, m = controls.shape
     width = horizon * m
     device = costs.device
+    if best is None:  # written by the kernel, read by nobody
+        best = torch.empty(batch, horizon, m, dtype=torch.float32, device=device)
     checks = (("costs", costs, None), ("controls", controls, None), ("log_beta", log_beta, (batch,)),
               ("best", best, (batch, horizon, m)), ("fallback", fallback, (batch, horizon, m)))  # fmt: skip
     for name, value, shape in checks:

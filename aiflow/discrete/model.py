@@ -43,6 +43,7 @@ from .planning import (
     bayesian_model_average,
     enumerate_plans,
     factor_sequences,
+    joint_controls,
     joint_prefix_tree,
     plan_posterior,
     select_action,
@@ -413,8 +414,7 @@ class CategoricalModel(nn.Module):
         for f in range(self.num_factors):
             gather[torch.arange(S), G * S + f * M + states[:, f]] = 1.0
         self.register_buffer("_dense_gather", gather, persistent=False)
-        strides = torch.tensor([math.prod(self.num_controls[f + 1:]) for f in range(self.num_factors)])
-        first = (self.plans[:, 0, :] * strides).sum(-1)  # (P,) each plan's first joint control
+        first = joint_controls(self.plans, self.num_controls)[:, 0]  # (P,) each plan's first joint control
         self.register_buffer("_dense_first", first, persistent=False)
         length = self.plans.shape[1]
         reversal = torch.arange(N**length).reshape([N] * length).permute(*reversed(range(length))).reshape(-1)

@@ -102,13 +102,20 @@ def sequence_prefixes(sequences: torch.Tensor) -> list[tuple[torch.Tensor, torch
     return levels
 
 
+def joint_controls(plans: torch.Tensor, num_controls: Sequence[int]) -> torch.Tensor:
+    """The joint control ``c_tau = sum_f u_f(tau) prod_{f' > f} n_f'`` ``(P, L)`` of every plan and step (C order
+    over the factors) from per-factor controls ``plans`` ``(P, L, F)`` and ``num_controls`` ``n_f``."""
+    strides = [math.prod(num_controls[f + 1:]) for f in range(plans.shape[-1])]
+    return (plans * torch.tensor(strides, dtype=torch.long, device=plans.device)).sum(-1)
+
+
 def joint_prefix_tree(plans: torch.Tensor, num_controls: Sequence[int]) -> tuple[list[torch.Tensor], torch.Tensor]:
     """The prefix tree of the plans over joint controls, for a rollout that expands every prefix by every control.
 
-    A plan's joint control at step tau is ``c_tau = sum_f u_f(tau) prod_{f' > f} n_f'`` (C order over the factors,
-    ``N = prod_f n_f`` joint controls). Expanding each of the ``W_{tau-1}`` prefixes of depth tau - 1 by all N
-    controls gives ``N W_{tau-1}`` children, child ``c W_{tau-1} + w`` being prefix w followed by control c
-    (control-major, so the children of one control are contiguous); depth tau's prefixes are the children that
+    A plan's joint control at step tau is ``c_tau`` of :func:`joint_controls` (``N = prod_f n_f`` joint
+    controls). Expanding each of the ``W_{tau-1}`` prefixes of depth tau - 1 by all N controls gives
+    ``N W_{tau-1}`` children, child ``c W_{tau-1} + w`` being prefix w followed by control c (control-major, so
+    the children of one control are contiguous); depth tau's prefixes are the children that
     start some plan, numbered in that order.
 
     Parameters
@@ -123,9 +130,8 @@ def joint_prefix_tree(plans: torch.Tensor, num_controls: Sequence[int]) -> tuple
         :func:`enumerate_plans`).
     leaf : ``(P,)`` long, the depth-L prefix (the whole plan) of every plan.
     """
-    num_plans, length, num_factors = plans.shape
-    strides = [math.prod(num_controls[f + 1:]) for f in range(num_factors)]
-    joint = (plans * torch.tensor(strides, dtype=torch.long, device=plans.device)).sum(-1)  # (P, L)
+    num_plans, length, _ = plans.shape
+    joint = joint_controls(plans, num_controls)  # (P, L)
     prefix = torch.zeros(num_plans, dtype=torch.long, device=plans.device)
     width, select = 1, []
     for tau in range(length):

@@ -14,8 +14,11 @@ one Warp launch (``MPPI(fused=True)``, :mod:`aiflow.mppi.weighting`), timed as t
 printed.
 
 With ``--threads 1,2`` the closed loop is run once per thread count (the K planning worlds split over that many
-threads, :meth:`physics.simulator.WarpSimulator.set_threads`; torch stays on one thread), interleaved over
-``--repeats`` rounds in one process, and a scaling table is printed.
+threads, :meth:`physics.simulator.WarpSimulator.set_threads`, chunk sizes balanced from the measured times; torch
+stays on one thread), interleaved over ``--repeats`` rounds in one process, and a scaling table of the iteration
+and of the rollout alone is printed, with a projection (said as one) for 16 cores: the serial part measured with
+one thread, plus the one-thread rollout divided by the cores, plus the splitting overhead measured at the second
+count.
 
 Both the wall-clock median and the median CPU time of the working thread (``time.thread_time``, which other
 processes on a shared machine do not inflate) are printed.
@@ -83,6 +86,7 @@ def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None
             iteration_times.append(elapsed)
             cpu_times.append(elapsed_cpu)
     closed_loop.cpu_median = statistics.median(cpu_times)
+    closed_loop.chunk_sizes = planner.chunk_sizes
     return statistics.median(iteration_times)
 
 
@@ -120,19 +124,34 @@ def main() -> None:
     if args.threads:
         counts = [int(n) for n in args.threads.split(",")]
         times: dict[int, list[float]] = {n: [] for n in counts}
+        rollouts: dict[int, list[float]] = {n: [] for n in counts}
+        sizes: dict[int, tuple[int, ...]] = {}
         for _ in range(args.repeats):
             for n in counts:
-                times[n].append(closed_loop(args, n, fused=args.fused))
-        base = statistics.median(times[counts[0]])
+                phases = {"rollout": []}
+                times[n].append(closed_loop(args, n, phases, fused=args.fused))
+                rollouts[n].append(statistics.median(phases["rollout"][10:]))
+                sizes[n] = closed_loop.chunk_sizes  # at the end of the last round
+        base, base_rollout = statistics.median(times[counts[0]]), statistics.median(rollouts[counts[0]])
         update = "fused update" if args.fused else "torch stages"
         print(f"omni-push box_A, K={args.samples}, T={args.horizon}, {update}, {args.steps} steps x {args.repeats} "
-              "rounds")
-        print("| rollout threads | ms per iteration (median of rounds, range) | Hz | speed-up |")
-        print("|---|---|---|---|")
+              "rounds (medians of the rounds' medians, range)")  # fmt: skip
+        print("| rollout threads | ms per iteration | Hz | speed-up | rollout ms | rollout speed-up | chunk sizes |")
+        print("|---|---|---|---|---|---|---|")
         for n in counts:
-            median = statistics.median(times[n])
+            median, rollout = statistics.median(times[n]), statistics.median(rollouts[n])
             spread = f"{1e3 * min(times[n]):.3f}-{1e3 * max(times[n]):.3f}"
-            print(f"| {n} | {1e3 * median:.3f} ({spread}) | {1 / median:.0f} | {base / median:.2f}x |")
+            print(f"| {n} | {1e3 * median:.3f} ({spread}) | {1 / median:.0f} | {base / median:.2f}x | "
+                  f"{1e3 * rollout:.3f} | {base_rollout / rollout:.2f}x | {sizes[n]} |")  # fmt: skip
+        if counts[0] == 1 and len(counts) > 1:
+            # Amdahl: the serial part stays, the rollout divides by n, plus the measured cost of splitting it
+            n = counts[1]
+            serial, overhead = base - base_rollout, statistics.median(rollouts[n]) - base_rollout / n
+            for cores in (n, 16):
+                projected = serial + base_rollout / cores + overhead
+                print(f"projection for {cores} cores (serial {1e3 * serial:.3f} ms + rollout {1e3 * base_rollout:.3f} "
+                      f"/ {cores} + split overhead {1e3 * overhead:.3f} ms measured at {n} threads): "
+                      f"{1e3 * projected:.3f} ms, {1 / projected:.0f} Hz")  # fmt: skip
         return
     phases: dict[str, list[float]] = {"rollout": []}
     if args.phases:

@@ -24,8 +24,8 @@ a tape by :meth:`WarpSimulator.rollout_differentiable`).
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
+import weakref
 from collections.abc import Mapping
 from typing import ClassVar
 
@@ -34,6 +34,7 @@ import warp as wp
 from tensordict import TensorDict
 
 from physics.protocol import Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
+from physics.threads import Balance, ThreadTeam
 
 __all__ = ["MIN_SIZE", "Randomisation", "WarpSimulator", "torch_stream"]
 
@@ -126,8 +127,8 @@ class WarpSimulator(Simulator):
         self.num_contact_groups = len(self.contact_groups)
         self._initial = torch.zeros(num_worlds, self.state_dim, dtype=torch.float32, device=self.torch_device)
         self._initial_wp = wp.from_torch(self._initial)
-        self._recorded_launch = None
-        self.threads, self._chunk_launches, self._pool = 1, None, None
+        self._launches, self._descriptors = None, None
+        self.threads, self._team, self._balance, self._sizes = 1, None, None, None
         if randomisation is not None:
             self.resample()
 
@@ -233,16 +234,28 @@ class WarpSimulator(Simulator):
 
     def set_threads(self, threads: int) -> None:
         """Split every fused rollout into ``threads`` contiguous chunks of worlds, each launched from its own
-        thread (Warp releases the GIL while a CPU kernel runs, so the chunks run on separate cores). Results are
-        identical to one launch (one thread per world either way). ``1`` (default) is a single launch; on CUDA
-        one launch already fills the device, so the setting only applies to the CPU."""
+        thread (:class:`physics.threads.ThreadTeam`: Warp releases the GIL while a CPU kernel runs, so the chunks
+        run on separate cores). The chunk sizes start equal and are then balanced from the measured start and
+        per-world times (:class:`physics.threads.Balance`), so that the chunks end together. Results are
+        identical to one launch (one Warp thread per world either way). ``1`` (default) is a single launch; on
+        CUDA one launch already fills the device, so the setting only applies to the CPU."""
         if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= self.num_worlds:
             raise ValueError(f"threads: expected an int in [1, num_worlds={self.num_worlds}], got {threads!r}")
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-        self.threads, self._chunk_launches, self._pool = threads, None, None
+        if self._team is not None:
+            self._team.close()
+        self.threads, self._launches, self._descriptors = threads, None, None
+        self._team, self._balance, self._sizes = None, None, None
         if threads > 1 and self.torch_device.type == "cpu":
-            self._pool = concurrent.futures.ThreadPoolExecutor(threads - 1, thread_name_prefix="warp-rollout")
+            self._team = ThreadTeam(threads, name="warp-rollout")
+            weakref.finalize(self, self._team.close)
+            self._balance = Balance(threads)
+            self._sizes = [round((i + 1) * self.num_worlds / threads) - round(i * self.num_worlds / threads)
+                           for i in range(threads)]  # fmt: skip
+
+    @property
+    def chunk_sizes(self) -> tuple[int, ...]:
+        """Worlds per rollout thread (balanced over the calls; ``(K,)`` with one thread)."""
+        return (self.num_worlds,) if self._sizes is None else tuple(self._sizes)
 
     def _record(self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int, worlds):
         """Record the fused launch over the worlds ``worlds`` (a slice): the per-world arrays (controls, outputs,
@@ -260,35 +273,48 @@ class WarpSimulator(Simulator):
         return launch, controls_index, len(inputs) - 3
 
     def _launch_fused(self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int) -> None:
-        """Launch the fused rollout kernel. Each launch is recorded once (``wp.launch(record_cmd=True)``) and
-        replayed with only the per-call arguments (controls, outputs, horizon) swapped in as ctypes, which
-        removes most of Warp's Python launch overhead; with :meth:`set_threads` one recorded launch per chunk of
-        worlds, the chunks run from a thread pool."""
-        if self._pool is None:
-            chunks = (slice(0, self.num_worlds),)
-            if self._recorded_launch is None:
-                self._recorded_launch = self._record(controls, states, contacts, horizon, chunks[0])
-            launches = (self._recorded_launch,)
-        else:
-            bounds = [round(i * self.num_worlds / self.threads) for i in range(self.threads + 1)]
-            chunks = tuple(slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
-            if self._chunk_launches is None:
-                self._chunk_launches = tuple(self._record(controls, states, contacts, horizon, c) for c in chunks)
-            launches = self._chunk_launches
-        for (launch, controls_index, horizon_index), rows in zip(launches, chunks, strict=True):
-            launch.set_param_at_index_from_ctype(controls_index, wp.from_torch(controls[rows], return_ctype=True))
+        """Launch the fused rollout kernel on contiguous ``controls``, ``states``, ``contacts``.
+
+        Each chunk's launch is recorded once (``wp.launch(record_cmd=True)``) and replayed with only the per-call
+        arguments swapped in: the horizon and three array descriptors (``array_t``) whose data pointers are set to
+        this call's tensors plus the chunk's row offset (the descriptors are rebuilt only when a shape or the chunk
+        bounds change). One chunk: one launch on this thread; with :meth:`set_threads` the thread team runs one
+        chunk per thread and the launches are re-recorded when the balance moves the chunk bounds."""
+        sizes = self.chunk_sizes
+        if self._launches is None:
+            bounds = [0]
+            for size in sizes:
+                bounds.append(bounds[-1] + size)
+            chunks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            self._launches = [(self._record(controls, states, contacts, horizon, rows), rows) for rows in chunks]
+            self._descriptors = None
+        tensors = (controls, states, contacts)
+        key = tuple((t.shape, t.stride()) for t in tensors)
+        if self._descriptors is None or self._descriptors[0] != key:
+            per_chunk = []
+            for _, rows in self._launches:
+                descriptors = [wp.from_torch(t[rows], return_ctype=True) for t in tensors]
+                per_chunk.append([(d, d.data - t.data_ptr()) for d, t in zip(descriptors, tensors, strict=True)])
+            self._descriptors = (key, per_chunk)
+        pointers = [t.data_ptr() for t in tensors]
+        per_chunk = self._descriptors[1]
+        for ((launch, controls_index, horizon_index), _), chunk in zip(self._launches, per_chunk, strict=True):
+            for (descriptor, offset), pointer in zip(chunk, pointers, strict=True):
+                descriptor.data = pointer + offset
+            launch.set_param_at_index_from_ctype(controls_index, chunk[0][0])
             launch.set_param_at_index_from_ctype(horizon_index, horizon)
-            launch.set_param_at_index_from_ctype(horizon_index + 1, wp.from_torch(states[rows], return_ctype=True))
-            launch.set_param_at_index_from_ctype(horizon_index + 2, wp.from_torch(contacts[rows], return_ctype=True))
+            launch.set_param_at_index_from_ctype(horizon_index + 1, chunk[1][0])
+            launch.set_param_at_index_from_ctype(horizon_index + 2, chunk[2][0])
         if self.torch_device.type == "cuda":
-            launches[0][0].launch(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
-        elif self._pool is None:
-            launches[0][0].launch()
+            self._launches[0][0][0].launch(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+        elif self._team is None:
+            self._launches[0][0][0].launch()
         else:
-            pending = [self._pool.submit(launch.launch) for launch, _, _ in launches[1:]]
-            launches[0][0].launch()
-            for future in pending:
-                future.result()
+            starts, ends = self._team.run([launch.launch for (launch, _, _), _ in self._launches])
+            self._balance.observe(sizes, starts, ends)
+            proposal = self._balance.propose(sizes)
+            if proposal is not None:
+                self._sizes, self._launches = proposal, None
 
     # ------------------------------------------------------------ subclasses
     def _rollout_inputs(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int):

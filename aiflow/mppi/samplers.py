@@ -294,8 +294,8 @@ class HaltonSplineSampler(NoiseSampler):
         # (T, n) @ (B, K, n, m) would run B K small products)
         smooth = (z.view(count * self.control_dim, self.num_knots) @ self.basis.T).view(
             batch, samples, self.control_dim, horizon
-        )
-        smooth = smooth.transpose(-1, -2).contiguous()  # (B, K, T, m)
-        if self._diagonal:
-            return smooth.mul_(self._stds)
-        return smooth @ self.scale_tril.T
+        ).transpose(-1, -2)  # (B, K, T, m), not contiguous
+        if self._diagonal:  # the scale writes the contiguous (B, K, T, m) noise: one pass instead of copy + scale
+            out = torch.empty(batch, samples, horizon, self.control_dim, dtype=smooth.dtype, device=smooth.device)
+            return torch.mul(smooth, self._stds, out=out)
+        return smooth.contiguous() @ self.scale_tril.T

@@ -249,6 +249,28 @@ def test_a_rollout_split_over_threads_equals_one_launch(threads):
     assert torch.equal(split.step(controls[:, 0])[0]["robot_pos"], single.step(controls[:, 0])[0]["robot_pos"])
 
 
+def test_moving_the_chunk_bounds_changes_no_result():
+    single = PlanarPush(7, "box", [[1.0, 0.6, 0.2]], [[0.0, -1.0, 0.0, 2.0, 0.05]])
+    split = single.clone(num_worlds=7)
+    split.set_threads(2)
+    assert split.chunk_sizes == (4, 3)
+    controls = fan_controls(7, 6)
+    for sim in (single, split):
+        sim.reset(start())
+    reference = single.rollout(controls)
+    proposals = iter([[1, 6], None, [6, 1]])
+    split._balance.propose = lambda sizes: next(proposals, None)  # as if the measured times asked for it
+    seen = []
+    for _ in range(4):
+        out = split.rollout(controls)
+        seen.append(split.chunk_sizes)
+        assert torch.equal(out.states["object_pos"], reference.states["object_pos"])
+        assert torch.equal(out.contact_forces, reference.contact_forces)
+    assert seen == [(1, 6), (1, 6), (6, 1), (6, 1)]
+    out = split.rollout(controls[:, :3])  # another horizon: new descriptors, same launches
+    assert torch.equal(out.states["robot_pos"], reference.states["robot_pos"][:, :3])
+
+
 def test_bad_thread_counts_are_rejected():
     with pytest.raises(ValueError, match="threads"):
         PlanarPush(2).set_threads(3)

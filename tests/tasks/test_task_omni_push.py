@@ -77,7 +77,7 @@ def test_each_control_step_rolls_out_all_worlds_in_one_warp_launch(monkeypatch):
     controller.command(state)  # records the launch
     launches, replays = [], []
     monkeypatch.setattr(wp, "launch", lambda *args, **kwargs: launches.append(args))
-    recorded = planner._recorded_launch[0]  # (launch, argument positions)
+    (recorded, *_), _ = planner._launches[0]  # ((launch, argument positions), rows) of the one chunk
     replay = recorded.launch
     monkeypatch.setattr(recorded, "launch", lambda *args: (replays.append(args), replay(*args)))
     for _ in range(3):

@@ -15,6 +15,8 @@ kernel) and returns a :class:`physics.protocol.Rollout`: states (TensorDict, bat
 * :mod:`physics.contact` planar contact geometry and penalty contact with Coulomb friction (Warp functions).
 * :mod:`physics.simulator` shared machinery: per-world randomisation (:class:`Randomisation`), reset, ``step``
   for the nominal "real world" (``sim.clone()``), and ``rollout_differentiable`` (``wp.Tape`` -> torch autograd).
+* :mod:`physics.threads` the K worlds split into chunks run on several CPU threads (``sim.set_threads(n)``), chunk
+  sizes balanced from the measured times.
 
 The classes are importable from here (``from physics import PlanarPush``); Warp is imported on first use.
 """

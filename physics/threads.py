@@ -94,13 +94,15 @@ class Balance:
 
 
 class _Worker:
-    """One persistent thread: ``go`` released -> run ``task`` -> record start/end -> release ``done``."""
+    """One persistent thread: ``go`` released -> wake its children -> run ``task`` -> record start/end ->
+    release ``done``."""
 
     def __init__(self, name: str):
         self.go, self.done = threading.Lock(), threading.Lock()
         self.go.acquire()
         self.done.acquire()
         self.task: Callable[[], None] | None = None
+        self.children: list[_Worker] = []
         self.origin = 0.0
         self.start = self.end = 0.0
         self.error: BaseException | None = None
@@ -110,6 +112,8 @@ class _Worker:
     def _loop(self) -> None:
         while True:
             self.go.acquire()
+            for child in self.children:  # a wake-up tree: no thread wakes more than two others
+                child.go.release()
             task = self.task
             if task is None:  # closed
                 self.done.release()
@@ -129,6 +133,8 @@ class ThreadTeam:
 
     ``run(tasks)`` starts ``tasks[1:]`` on the workers, runs ``tasks[0]`` itself, waits for all, re-raises the
     first worker error, and returns ``(starts, ends)``: each task's start and end in seconds after the call began.
+    The threads wake each other as a binary tree (thread i wakes 2 i + 1 and 2 i + 2; the caller is thread 0), so
+    waking n threads takes about log2(n) wake-ups on the longest path instead of n - 1 on the caller's.
     """
 
     def __init__(self, threads: int, name: str = "aiflow-worker"):
@@ -136,15 +142,21 @@ class ThreadTeam:
             raise ValueError(f"threads: expected an int >= 1, got {threads!r}")
         self.threads = threads
         self._workers = [_Worker(f"{name}-{i}") for i in range(1, threads)]
+        threads_ = [None, *self._workers]  # thread i of the tree; 0 is the caller
+        for i, worker in enumerate(threads_[1:], start=1):
+            worker.children = [threads_[j] for j in (2 * i + 1, 2 * i + 2) if j < threads]
+        self._roots = [threads_[j] for j in (1, 2) if j < threads]
         self._lock = threading.Lock()  # one run at a time
 
     def run(self, tasks: Sequence[Callable[[], None]]) -> tuple[list[float], list[float]]:
+        """Run ``tasks[i]`` on thread i (0: this one); ``(starts, ends)`` in seconds after the call began."""
         if len(tasks) != self.threads:
             raise ValueError(f"tasks: expected {self.threads} callables, got {len(tasks)}")
         with self._lock:
             origin = time.perf_counter()
             for worker, task in zip(self._workers, tasks[1:], strict=True):
                 worker.task, worker.origin, worker.error = task, origin, None
+            for worker in self._roots:
                 worker.go.release()
             error = None
             start = time.perf_counter() - origin
@@ -164,9 +176,10 @@ class ThreadTeam:
         """Stop the workers (idempotent); the team then runs its one task on the caller's thread."""
         with self._lock:
             for worker in self._workers:
-                if worker.thread.is_alive():
-                    worker.task = None
-                    worker.go.release()
-                    worker.done.acquire()
-            self._workers = []
+                worker.task = None
+            for worker in self._roots:
+                worker.go.release()  # the tree passes the stop on
+            for worker in self._workers:
+                worker.done.acquire()
+            self._workers, self._roots = [], []
             self.threads = 1

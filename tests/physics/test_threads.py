@@ -73,9 +73,10 @@ def test_balance_proposes_only_once_per_period():
     assert balance.propose([250, 250]) is None
 
 
-def test_a_team_runs_one_task_per_thread_and_reports_when_each_ran():
-    team = ThreadTeam(3)
-    seen = [None] * 3
+@pytest.mark.parametrize("threads", [1, 2, 3, 7])
+def test_a_team_runs_one_task_per_thread_and_reports_when_each_ran(threads):
+    team = ThreadTeam(threads)
+    seen = [None] * threads
 
     def task(i):
         def run():
@@ -83,11 +84,18 @@ def test_a_team_runs_one_task_per_thread_and_reports_when_each_ran():
 
         return run
 
-    starts, ends = team.run([task(i) for i in range(3)])
-    assert seen[0] == threading.get_ident() and len(set(seen)) == 3
-    assert all(0 <= s <= e for s, e in zip(starts, ends, strict=True))
+    for _ in range(3):  # the workers wake each other as a tree, every call
+        seen[:] = [None] * threads
+        starts, ends = team.run([task(i) for i in range(threads)])
+        assert seen[0] == threading.get_ident() and len(set(seen)) == threads
+        assert all(0 <= s <= e for s, e in zip(starts, ends, strict=True))
+    workers = [worker.thread for worker in team._workers]
     team.close()
     team.close()  # idempotent
+    for thread in workers:
+        thread.join(5)
+    assert not any(thread.is_alive() for thread in workers)
+    team.run([task(0)])  # closed: the one task on the caller's thread
 
 
 def test_a_worker_error_reaches_the_caller_after_every_task_has_finished():

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import animation  # noqa: E402
-from matplotlib.patches import Circle, Polygon  # noqa: E402
+import numpy as np
+from matplotlib import animation
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Polygon
 
 
 def _box_corners(x: float, y: float, yaw: float, hx: float, hy: float) -> np.ndarray:
@@ -59,7 +56,8 @@ def trajectory_figure(
     object_size: tuple[float, ...] = (0.0,),
 ) -> None:
     """PNG of one run: robot path ``(N, 2)``, optional object poses ``(N, 3)`` [x, y, yaw] and the goal."""
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
     draw_scene(ax, circles, boxes, limits)
     ax.plot(robot[:, 0], robot[:, 1], "b-", lw=1.5, label="robot")
     ax.add_patch(Circle(robot[-1, :2], robot_radius, fill=False, color="b"))
@@ -73,7 +71,6 @@ def trajectory_figure(
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def trajectory_gif(
@@ -91,7 +88,8 @@ def trajectory_gif(
     fps: int = 10,
 ) -> None:
     """Animated GIF of one run (every n-th step, at most ``max_frames`` frames)."""
-    fig, ax = plt.subplots(figsize=(4, 4))
+    fig = Figure(figsize=(4, 4))
+    ax = fig.subplots()
     draw_scene(ax, circles, boxes, limits)
     frames = np.unique(np.linspace(0, len(robot) - 1, min(max_frames, len(robot))).astype(int))
     _draw_goal(ax, goal, obj is not None, object_shape, object_size)
@@ -113,4 +111,3 @@ def trajectory_gif(
 
     movie = animation.FuncAnimation(fig, update, frames=frames, blit=False)
     movie.save(path, writer=animation.PillowWriter(fps=fps))
-    plt.close(fig)

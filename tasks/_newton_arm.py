@@ -155,13 +155,10 @@ def arm_gif(
     """3-D GIF: the arm as a polyline through its link origins ``(N, L, 3)``, the object box (poses ``(N, 4)``
     [x, y, z, yaw]) and the goal (box outline, or a star for a point goal), spheres of ``obstacles`` rows
     ``[x, y, z, r]``; ``goal_point`` [x, y, z] adds a star (an object's point goal)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib import animation
+    from matplotlib.figure import Figure
 
-    fig = plt.figure(figsize=(4.5, 4.5))
+    fig = Figure(figsize=(4.5, 4.5))
     ax = fig.add_subplot(projection="3d")
     frames = np.unique(np.linspace(0, len(arm_points) - 1, min(max_frames, len(arm_points))).astype(int))
     artists = []
@@ -197,4 +194,3 @@ def arm_gif(
     ax.set_title(title, fontsize=9)
     movie = animation.FuncAnimation(fig, update, frames=frames, blit=False)
     movie.save(path, writer=animation.PillowWriter(fps=fps))
-    plt.close(fig)

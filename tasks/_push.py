@@ -242,7 +242,7 @@ def summarise(result: dict, case: PushCase) -> dict:
 
 def push_figures(out, case: PushCase, result: dict, title: str) -> None:
     """Trajectory PNG, eta/beta PNG and GIF of episode 0 of ``case`` into ``out``."""
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from tasks._figures import trajectory_figure, trajectory_gif
 
@@ -262,7 +262,8 @@ def push_figures(out, case: PushCase, result: dict, title: str) -> None:
     )
     trajectory_figure(out / f"trajectory_{case.name}.png", rows[:, :3], title=title, **common)
     trajectory_gif(out / f"run_{case.name}.gif", rows[:, :3], **common)
-    fig, axes = plt.subplots(2, 1, figsize=(5, 4), sharex=True)
+    fig = Figure(figsize=(5, 4))
+    axes = fig.subplots(2, 1, sharex=True)
     axes[0].plot(result["eta"])
     axes[0].set_ylabel("eta")
     axes[1].semilogy(result["beta"])
@@ -270,4 +271,3 @@ def push_figures(out, case: PushCase, result: dict, title: str) -> None:
     axes[1].set_xlabel("control step")
     fig.tight_layout()
     fig.savefig(out / f"temperature_{case.name}.png", dpi=100)
-    plt.close(fig)

@@ -135,11 +135,12 @@ def run(config: Config) -> dict:
 
 
 def _figure(runs: dict, goals: torch.Tensor, collision: BlockingCollision, config: Config, out: Path) -> None:
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out.mkdir(parents=True, exist_ok=True)
     arm = config.trials  # first arm with a collision
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig = Figure(figsize=(8, 6))
+    axes = fig.subplots(2, 1, sharex=True)
     for name, result in runs.items():
         t = result["time"].numpy()
         axes[0].plot(t, result["q"][:, arm, 0].numpy(), label=f"{name} q1")
@@ -153,4 +154,3 @@ def _figure(runs: dict, goals: torch.Tensor, collision: BlockingCollision, confi
     axes[1].set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(out / "collision_response.png", dpi=100)
-    plt.close(fig)

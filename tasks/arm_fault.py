@@ -133,9 +133,10 @@ def _metrics(run: dict, config: Config) -> dict:
 
 
 def _figures(runs: dict, config: Config, out: Path) -> None:
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
-    fig, axes = plt.subplots(2, len(runs) // 2, figsize=(12, 6), sharex=True, squeeze=False)
+    fig = Figure(figsize=(12, 6))
+    axes = fig.subplots(2, len(runs) // 2, sharex=True, squeeze=False)
     for column, (name, run) in enumerate(runs.items()):
         ax = axes[column % 2][column // 2]
         t = run["time"].numpy()
@@ -149,8 +150,8 @@ def _figures(runs: dict, config: Config, out: Path) -> None:
     fig.supxlabel("time [s]")
     fig.tight_layout()
     fig.savefig(out / "joint_response.png", dpi=100)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, len(runs) // 2, figsize=(12, 3.5), squeeze=False)
+    fig = Figure(figsize=(12, 3.5))
+    axes = fig.subplots(1, len(runs) // 2, squeeze=False)
     for column, (name, run) in enumerate(runs.items()):
         if not name.endswith("/recovery"):
             continue
@@ -164,7 +165,6 @@ def _figures(runs: dict, config: Config, out: Path) -> None:
     axes[0][0].legend()
     fig.tight_layout()
     fig.savefig(out / "normalised_distance.png", dpi=100)
-    plt.close(fig)
 
 
 def run(config: Config) -> dict:

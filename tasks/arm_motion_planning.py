@@ -210,10 +210,7 @@ def run(config: Config) -> dict:
 
 def figures(out: Path, world, record: dict, kinematics) -> None:
     """3-D PNG of run 1 (arm every few steps, end-effector path, spheres, goal) and its GIF."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from tasks._newton_arm import arm_gif, link_points
 
@@ -222,7 +219,7 @@ def figures(out: Path, world, record: dict, kinematics) -> None:
     points = link_points(kinematics, record["joints"])
     spheres = np.concatenate([centres, radii[:, None]], axis=1)
     limits = ((-0.1, 0.8), (-0.5, 0.5), (0.0, 0.9))
-    fig = plt.figure(figsize=(5, 5))
+    fig = Figure(figsize=(5, 5))
     ax = fig.add_subplot(projection="3d")
     for i in np.unique(np.linspace(0, len(points) - 1, 5).astype(int)):
         shade = 0.3 + 0.7 * i / max(1, len(points) - 1)
@@ -240,5 +237,4 @@ def figures(out: Path, world, record: dict, kinematics) -> None:
     ax.set_title(f"arm motion planning, run 1: {outcome}, {record['contact_steps']} contact steps", fontsize=9)
     ax.legend(fontsize=8)
     fig.savefig(out / "trajectory.png", dpi=100)
-    plt.close(fig)
     arm_gif(out / "run.gif", points, None, None, goal, limits, obstacles=spheres, title="arm motion planning, run 1")

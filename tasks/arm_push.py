@@ -173,10 +173,7 @@ def _summary(result: dict) -> dict:
 
 def figures(out: Path, name: str, result: dict, goal) -> None:
     """Top view PNG (object and tip paths) and a 3-D GIF of episode 0."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from tasks._newton_arm import arm_gif, link_points
 
@@ -185,7 +182,8 @@ def figures(out: Path, name: str, result: dict, goal) -> None:
     obj = np.stack([row[1] for row in rows])
     yaw = np.array([row[2] for row in rows])
     tip = np.stack([row[3] for row in rows])
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig = Figure(figsize=(5, 4))
+    ax = fig.subplots()
     ax.plot(obj[:, 0], obj[:, 1], "r-", label="object")
     ax.plot(tip[:, 0], tip[:, 1], "b-", lw=0.8, label="stick tip")
     ax.plot([goal[0]], [goal[1]], "g*", ms=12, label="goal")
@@ -196,7 +194,6 @@ def figures(out: Path, name: str, result: dict, goal) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / f"trajectory_{name}.png", dpi=100)
-    plt.close(fig)
     points = link_points(result["kinematics"], q)
     poses = np.concatenate([obj, yaw[:, None]], axis=1)
     arm_gif(out / f"run_{name}.gif", points, poses, result["half_extents"], goal,

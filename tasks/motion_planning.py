@@ -276,11 +276,12 @@ def _figures(out: Path, world, first_runs: dict, config: Config) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     start, goal, circles = world
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from tasks._figures import draw_scene
 
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
     draw_scene(ax, circles.numpy(), np.zeros((0, 5)), ARENA)
     for (name, record), colour in zip(first_runs.items(), ("b", "m"), strict=False):
         ax.plot(record["path"][:, 0], record["path"][:, 1], colour + "-", label=name)
@@ -289,7 +290,6 @@ def _figures(out: Path, world, first_runs: dict, config: Config) -> None:
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("motion planning: run 1")
     fig.savefig(out / "trajectory.png", dpi=100)
-    plt.close(fig)
     aiflow_path = first_runs["aiflow"]["path"]
     trajectory_figure(
         out / "trajectory_aiflow.png",

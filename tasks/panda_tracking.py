@@ -271,15 +271,13 @@ def run(config: Config) -> dict:
 
 
 def _figures(run: dict, config: Config, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out.mkdir(parents=True, exist_ok=True)
     t, trials = run["time"].numpy(), config.trials
     joints = (0, 1, 3)
-    fig, axes = plt.subplots(len(joints), 1, figsize=(8, 7), sharex=True)
+    fig = Figure(figsize=(8, 7))
+    axes = fig.subplots(len(joints), 1, sharex=True)
     for ax, j in zip(axes, joints, strict=True):
         ax.plot(t, run["reference"][:, 0, j].numpy(), "k--", lw=1.0, label="reference")
         ax.plot(t, run["q"][:, 0, j].numpy(), label="AIC")
@@ -290,9 +288,9 @@ def _figures(run: dict, config: Config, out: Path) -> None:
     fig.suptitle("Panda joint tracking of a sinusoid (trial 0)")
     fig.tight_layout()
     fig.savefig(out / "tracking.png", dpi=100)
-    plt.close(fig)
 
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig = Figure(figsize=(8, 6))
+    axes = fig.subplots(2, 1, sharex=True)
     for name, row in (("AIC", trials), ("u-AIC", 3 * trials)):
         deviation = run["q"][:, row] - run["set_point"][0]
         axes[0].plot(t, deviation[:, 1].numpy(), label=f"{name} q2")
@@ -307,4 +305,3 @@ def _figures(run: dict, config: Config, out: Path) -> None:
     fig.suptitle("Pushed and held (grey), then released (trial 0)")
     fig.tight_layout()
     fig.savefig(out / "release.png", dpi=100)
-    plt.close(fig)

@@ -97,11 +97,12 @@ def run(config: Config) -> dict:
             "final_position_error": (goal - result["q"][-1]).abs().mean(0).tolist(),
         }
     if config.out:
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
 
         out = Path(config.out)
         out.mkdir(parents=True, exist_ok=True)
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig = Figure(figsize=(7, 4))
+        ax = fig.subplots()
         t = torch.arange(len(runs["aic"]["variance"])) * config.dt
         for name, result in runs.items():
             for joint in range(2):
@@ -112,5 +113,4 @@ def run(config: Config) -> dict:
         ax.legend()
         fig.tight_layout()
         fig.savefig(out / "learned_variance.png", dpi=100)
-        plt.close(fig)
     return metrics

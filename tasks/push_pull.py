@@ -123,7 +123,7 @@ def run(config: Config) -> dict:
 def figures(out: Path, results: dict, config: Config) -> None:
     """Trajectories per skill set (trial 0 of each), mode shares over time (multimodal) and a GIF of the first
     multimodal corner-corner run (else the first multimodal run)."""
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from tasks._figures import draw_scene, trajectory_gif
     from tasks._push_pull import CIRCLES, HALF, ROBOT_RADIUS, WALLS
@@ -133,7 +133,8 @@ def figures(out: Path, results: dict, config: Config) -> None:
     for configuration_name in configurations:
         goal = CONFIGURATIONS[configuration_name].goal
         sets = [s for c, s in results if c == configuration_name]
-        fig, axes = plt.subplots(1, len(sets), figsize=(4 * len(sets), 4), squeeze=False)
+        fig = Figure(figsize=(4 * len(sets), 4))
+        axes = fig.subplots(1, len(sets), squeeze=False)
         for ax, skill_set in zip(axes[0], sets, strict=True):
             result = results[(configuration_name, skill_set)]
             rows = result["trajectory"][:, 0]
@@ -148,14 +149,14 @@ def figures(out: Path, results: dict, config: Config) -> None:
         fig.suptitle(configuration_name)
         fig.tight_layout()
         fig.savefig(out / f"trajectories_{configuration_name}.png", dpi=90)
-        plt.close(fig)
         if (configuration_name, "multimodal") in results:
             result = results[(configuration_name, "multimodal")]
             dominant = result["dominant"].float()
             pull = result["names"].index("pull") if "pull" in result["names"] else 1
             share = ((dominant == pull).float() * (dominant >= 0)).sum(1) / (dominant >= 0).sum(1).clamp_min(1)
             time = np.arange(len(share)) * config.dt
-            fig, ax = plt.subplots(figsize=(6, 2.5))
+            fig = Figure(figsize=(6, 2.5))
+            ax = fig.subplots()
             ax.plot(time, share.numpy(), label="fraction of running trials where pull dominates")
             ax.plot(time, (dominant[:, 0] == pull).numpy(), "k:", lw=1, label="trial 0: pull dominates")
             ax.set_xlabel("time (s)")
@@ -164,7 +165,6 @@ def figures(out: Path, results: dict, config: Config) -> None:
             ax.set_title(f"{configuration_name}: mode dominance over time")
             fig.tight_layout()
             fig.savefig(out / f"mode_share_{configuration_name}.png", dpi=90)
-            plt.close(fig)
     if config.gif:
         key = ("corner-corner", "multimodal")
         if key not in results:

@@ -104,10 +104,11 @@ def run(config: Config) -> dict:
 
 
 def _plot_sweep(sweep: dict, scenarios, path: Path) -> None:
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     levels = sweep["error_rate"]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig = Figure(figsize=(13, 3.6))
+    axes = fig.subplots(1, 3)
     for name, style in zip(scenarios, ("-", "--"), strict=False):
         for tree_name, colour in zip(TREES, ("tab:green", "tab:red"), strict=True):
             row = sweep[name][tree_name]
@@ -122,18 +123,18 @@ def _plot_sweep(sweep: dict, scenarios, path: Path) -> None:
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _plot_trace(episode, scenario, path: Path) -> None:
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     world = RetailWorld(scenario, WorldConfig(), 0)
     names = list(world.factors.values())
     ticks = [row["tick"] for row in episode.trace]
     beliefs = np.array([row["belief_true"] for row in episode.trace])
     truth = np.array([row["truth"] for row in episode.trace], dtype=float)
-    fig, axes = plt.subplots(len(names), 1, figsize=(8, 1.4 * len(names)), sharex=True)
+    fig = Figure(figsize=(8, 1.4 * len(names)))
+    axes = fig.subplots(len(names), 1, sharex=True)
     for i, (ax, name) in enumerate(zip(axes, names, strict=True)):
         ax.step(ticks, truth[:, i], where="post", color="black", lw=1, label="true")
         ax.plot(ticks, beliefs[:, i], "o-", color="tab:green", ms=3, label="belief q(true)")
@@ -147,4 +148,3 @@ def _plot_trace(episode, scenario, path: Path) -> None:
     fig.suptitle(f"{scenario.name}: beliefs of the prior-node BT over one episode", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

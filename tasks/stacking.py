@@ -87,17 +87,14 @@ def figures(out: Path, results: dict, config: Config) -> None:
     """Per case: the 3-D trajectory of the fingertip centre and cube A (trial 0), the planner's action over time
     (trial 0, and the fraction of running trials per action); a GIF of trial 0 of ``disturbed`` (else the first
     case)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from tasks._stacking import CUBE_B, HALF, SHELF, TARGET
 
     order = ["reach(A)", "reachSide(A)", "pick(A)", "prePlace(A)", "place(A)"]
     for name, result in results.items():
         rows = result["trajectory"][:, 0]
-        fig = plt.figure(figsize=(5, 4.5))
+        fig = Figure(figsize=(5, 4.5))
         ax = fig.add_subplot(projection="3d")
         ax.plot(rows[:, 0], rows[:, 1], rows[:, 2], "b-", lw=1, label="fingertip centre")
         ax.plot(rows[:, 3], rows[:, 4], rows[:, 5], "r-", lw=1.5, label="cube A")
@@ -113,11 +110,11 @@ def figures(out: Path, results: dict, config: Config) -> None:
         ax.legend(fontsize=7, loc="upper left")
         fig.tight_layout()
         fig.savefig(out / f"trajectory_{name}.png", dpi=90)
-        plt.close(fig)
 
         actions = np.array(result["actions"])  # (steps, E)
         time_axis = np.arange(len(actions)) * config.dt
-        fig, (top, bottom) = plt.subplots(2, 1, figsize=(6, 4), sharex=True)
+        fig = Figure(figsize=(6, 4))
+        (top, bottom) = fig.subplots(2, 1, sharex=True)
         level = np.array([order.index(a) if a in order else np.nan for a in actions[:, 0]], dtype=float)
         top.step(time_axis, level, where="post")
         top.set_yticks(range(len(order)), order, fontsize=7)
@@ -131,7 +128,6 @@ def figures(out: Path, results: dict, config: Config) -> None:
         bottom.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / f"actions_{name}.png", dpi=90)
-        plt.close(fig)
     if config.gif and results:
         name = "disturbed" if "disturbed" in results else next(iter(results))
         _gif(out / f"stacking_{name}.gif", results[name], name, HALF, config.dt)
@@ -139,8 +135,8 @@ def figures(out: Path, results: dict, config: Config) -> None:
 
 def _gif(path: Path, result: dict, name: str, half: float, dt: float, max_frames: int = 60) -> None:
     """3-D GIF of trial 0: the fingertip centre's path so far, cube A (box outline) and cube B."""
-    import matplotlib.pyplot as plt
     from matplotlib import animation
+    from matplotlib.figure import Figure
 
     from tasks._newton_arm import _box_edges
     from tasks._stacking import CUBE_B
@@ -148,7 +144,7 @@ def _gif(path: Path, result: dict, name: str, half: float, dt: float, max_frames
     rows = result["trajectory"][:, 0]
     end = int(np.argmax(np.array(result["actions"])[:, 0] == "")) or len(rows)
     rows = rows[:end]
-    fig = plt.figure(figsize=(4.5, 4.5))
+    fig = Figure(figsize=(4.5, 4.5))
     ax = fig.add_subplot(projection="3d")
     for edge in _box_edges(CUBE_B, 0.0, (half, half, half)):
         ax.plot(edge[:, 0], edge[:, 1], edge[:, 2], color="0.4")
@@ -172,4 +168,3 @@ def _gif(path: Path, result: dict, name: str, half: float, dt: float, max_frames
 
     movie = animation.FuncAnimation(fig, update, frames=frames, blit=False)
     movie.save(path, writer=animation.PillowWriter(fps=10))
-    plt.close(fig)

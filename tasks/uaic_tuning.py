@@ -117,16 +117,14 @@ def _response(run: dict, goal: torch.Tensor) -> dict:
 
 
 def _figure(tuner: UAICTuner, data: ReachingGoals, default_run: dict, tuned_run: dict, metrics: dict, out: Path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out.mkdir(parents=True, exist_ok=True)
     start, goal = data.held_out
     time_axis = torch.arange(1, tuner.steps + 1, dtype=torch.float64) * tuner.controller.dt
     arm = 0  # first held-out reach
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig = Figure(figsize=(12, 4.5))
+    axes = fig.subplots(1, 2)
     axes[0].plot(range(1, len(metrics["train_loss"]) + 1), metrics["train_loss"], "o-", label="training batch")
     axes[0].axhline(metrics["default"]["loss"], color="C3", ls="--", label="held-out, default")
     axes[0].axhline(metrics["tuned"]["loss"], color="C2", ls="--", label="held-out, tuned")
@@ -143,4 +141,3 @@ def _figure(tuner: UAICTuner, data: ReachingGoals, default_run: dict, tuned_run:
     axes[1].legend()
     fig.tight_layout()
     fig.savefig(out / "uaic_tuning.png", dpi=100)
-    plt.close(fig)

@@ -274,10 +274,8 @@ def run(config: Config) -> dict:
 
 def figures(out: Path, record: dict) -> None:
     """Top view PNG (base, grasp point and cube paths) and a 3-D GIF of run 1."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
 
     from physics.newton.kinematics import ArmKinematics
     from tasks._newton_arm import arm_gif, link_points
@@ -288,10 +286,11 @@ def figures(out: Path, record: dict) -> None:
     cube = np.stack([row[1] for row in rows])
     yaw = np.array([row[2] for row in rows])
     tip = np.stack([row[3] for row in rows])
-    fig, ax = plt.subplots(figsize=(5, 4.5))
+    fig = Figure(figsize=(5, 4.5))
+    ax = fig.subplots()
     x, y = TABLE.position[:2]
     hx, hy = TABLE.half_extents[:2]
-    ax.add_patch(plt.Rectangle((x - hx, y - hy), 2 * hx, 2 * hy, color="0.85", label="table"))
+    ax.add_patch(Rectangle((x - hx, y - hy), 2 * hx, 2 * hy, color="0.85", label="table"))
     ax.plot(q[:, 0], q[:, 1], "k-", label="base")
     ax.plot(tip[:, 0], tip[:, 1], "b-", lw=0.8, label="grasp point")
     ax.plot(cube[:, 0], cube[:, 1], "r-", label="cube")
@@ -304,7 +303,6 @@ def figures(out: Path, record: dict) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "trajectory.png", dpi=100)
-    plt.close(fig)
     points = link_points(ArmKinematics(ROBOT), q[:, :10])[:, 3:]  # from the base link (not the x, y joint frames)
     poses = np.concatenate([cube, yaw[:, None]], axis=1)
     arm_gif(out / "run.gif", points, poses, CUBE.size, None, ((-0.3, 1.6), (-1.2, 0.8), (0.0, 1.4)),

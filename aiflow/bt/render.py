@@ -61,10 +61,7 @@ def _symbol(node) -> tuple[str, str]:
 
 def render_png(root: py_trees.behaviour.Behaviour, path: str | Path, title: str | None = None) -> Path:
     """Draw the tree top-down to a PNG file and return its path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     positions: dict[int, tuple[float, float]] = {}
     next_leaf = [0.0]
@@ -84,7 +81,8 @@ def render_png(root: py_trees.behaviour.Behaviour, path: str | Path, title: str 
 
     place(root, 0)
     depth = 1 - min(y for _, y in positions.values())
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * next_leaf[0]), 1.3 * depth + 0.6))
+    fig = Figure(figsize=(max(4.0, 1.6 * next_leaf[0]), 1.3 * depth + 0.6))
+    ax = fig.subplots()
     for node in root.iterate():
         x, y = positions[id(node)]
         if node.parent is not None:
@@ -101,5 +99,4 @@ def render_png(root: py_trees.behaviour.Behaviour, path: str | Path, title: str 
         ax.set_title(title, fontsize=9)
     path = Path(path)
     fig.savefig(path, dpi=130, bbox_inches="tight")
-    plt.close(fig)
     return path

@@ -108,6 +108,10 @@ def _product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a.unsqueeze(-1) * b.unsqueeze(0)).sum(1)
 
 
+#: a probability below this is treated as 0 when the composed lean step groups equal beliefs and outcome rows (a row
+#: of such entries adds at most ``16 S 1e-20`` to a plan's expected free energy, far below float32 resolution)
+NEGLIGIBLE = 1e-20
+
 _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
 
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
@@ -384,7 +388,7 @@ class CategoricalModel(nn.Module):
         """Decide whether :meth:`lean_step` rolls the plans out densely over the joint state (``_lean_dense``) and
         store its prefix tree (:func:`~aiflow.discrete.planning.joint_prefix_tree`) as buffers (not persistent:
         derived from the plans, so state dicts stay as they were)."""
-        self._dense = False
+        self._dense = self._composed = False
         self._dense_select: list[str | None] = []
         own = all(d == [f] for f, d in enumerate(self.transition_dependencies))
         if not own or (self.independent and self.num_factors > 1):
@@ -420,6 +424,116 @@ class CategoricalModel(nn.Module):
         reversal = torch.arange(N**length).reshape([N] * length).permute(*reversed(range(length))).reshape(-1)
         # the enumerated plans in lexicographic order: the leaves are the plans with their controls' order reversed
         self._dense_reversed = all(name is None for name in self._dense_select) and torch.equal(leaf, reversal)
+        if not self.novelty:
+            self._composed_tree = (select, leaf)
+            self._composed = self._setup_composed(gate=True)
+
+    def _table_logits(self) -> torch.Tensor:
+        """The parameters the tables of :meth:`_setup_composed` are computed from (the logits of ``A`` and ``B``,
+        ``ln C``, the logits of ``E``), flattened into one vector."""
+        if self.independent:
+            sources = (self.likelihood_logits, self.transition_logits)
+        else:
+            sources = (*self.likelihood_logits_list, *self.transition_logits_list)
+        return torch.cat([p.reshape(-1) for p in (*sources, self.log_preference, self.log_habits)])
+
+    @torch.no_grad()
+    def _setup_composed(self, gate: bool = False) -> bool:
+        """Group the plans' predictions by what they equal and tabulate them, for :meth:`_lean_composed`; returns
+        whether to use it.
+
+        Every prefix w of the plans (depth tau, controls ``c_1 .. c_tau``) predicts ``s_w = M_w X_0`` from the
+        product of posterior marginals ``X_0``, with the composed transition ``M_w = T_{c_tau} .. T_{c_1}``
+        ``(S, S)``, and outcomes ``o_w = A M_w X_0`` (``A`` ``(O, S)``, all modalities). The expected free energy of
+        a plan is ``G(pi) = sum_{w in pi} [sum_k o_wk ln o_wk + h^T M_w X_0]`` (``_lean_dense``, with
+        ``h = sum_g H[A_g] - A^T ln C``): so prefixes with equal ``M_w`` share everything (e.g. absorbing states,
+        or moves that forget where they came from), and outcome rows ``(A M_w)_k`` equal over prefixes and outcomes
+        share ``o ln o``; rows whose entries are all below :data:`NEGLIGIBLE` add nothing. With the ``U`` distinct
+        rows ``Z`` ``(U, S)``, the count ``Count[pi, u]`` of the (prefix, outcome) pairs of plan pi whose row is
+        ``Z_u``, and the linear part ``H[pi] = sum_{w in pi} h^T M_w`` ``(P, S)``,
+        ``G = Count (Z X_0 ∘ ln Z X_0) + H X_0`` exactly (to float32 rounding): one log per distinct row and agent
+        instead of one per prefix, outcome and agent.
+
+        The tables (``Z``, ``H``, the transitions ``T`` ``(N S, S)`` of the first controls stacked below them, the
+        block-diagonal likelihood of state inference and ``ln E``) do not depend on the agents and are computed
+        here, in float64, and stored as buffers (not persistent) with a copy of the parameters they come from;
+        which rows and transitions are equal depends on the values of ``A`` and ``B``, so the lean step compares
+        the parameters with that copy and calls this again when they differ (:meth:`_lean_checked`). With
+        ``gate``, the grouping is kept only when its per-agent work is under half of the tree's
+        (:meth:`_lean_dense`).
+        """
+        select, leaf = self._composed_tree
+        T = self._joint_transition().double()
+        N, S = T.shape[:2]
+        device = T.device
+        widths = [1] + [int(level.shape[0]) for level in select]
+        if gate and sum(widths[1:]) * S * S > DENSE_TABLE_LIMIT:
+            return False
+        M = torch.eye(S, dtype=T.dtype, device=device).unsqueeze(0)
+        states, parents = [], []
+        for tau, level in enumerate(select):
+            level = level.to(device)
+            parent = level % widths[tau]
+            M = T[level // widths[tau]] @ M[parent]  # (W_tau, S, S) every prefix's M_w
+            states.append(M)
+            parents.append(parent)
+        offsets = [sum(widths[1:tau + 1]) for tau in range(len(select))]
+        composed = torch.cat(states)  # (W, S, S) over all depths
+        count = composed.shape[0]
+        cleaned = composed.masked_fill(composed < NEGLIGIBLE, 0.0).reshape(count, -1)
+        _, same_state = torch.unique(cleaned, dim=0, return_inverse=True)  # (W,) the distinct M of each prefix
+        D = int(same_state.max()) + 1
+        position = torch.arange(count, device=device)
+        first = torch.full((D,), count, device=device).scatter_reduce(0, same_state, position, "amin")  # (D,)
+        M = composed[first]  # (D, S, S)
+        A, entropy, _ = self._joint_tables()
+        A = torch.cat([A[g, :r] for g, r in enumerate(self.outcome_sizes)]).double()  # (O, S)
+        O = A.shape[0]
+        rows = (A @ M).reshape(D * O, S)  # (D O, S): row (d, k) = (A M_d)_k
+        live = torch.nonzero(rows.amax(-1) >= NEGLIGIBLE).flatten()
+        _, same_row = torch.unique(rows[live].masked_fill(rows[live] < NEGLIGIBLE, 0.0), dim=0, return_inverse=True)
+        U = int(same_row.max()) + 1
+        first_row = torch.full((U,), D * O, device=device).scatter_reduce(0, same_row, live, "amin")  # (U,)
+        row_count = torch.zeros(D, U, dtype=T.dtype, device=device)  # rows of A M_d equal to Z_u
+        row_count.index_put_((live // O, same_row), torch.ones_like(live, dtype=T.dtype), accumulate=True)
+        # each plan's prefix at every depth, from its leaf upwards, and its distinct transition
+        prefix = [leaf.to(device)]
+        for tau in range(len(select) - 1, 0, -1):
+            prefix.insert(0, parents[tau][prefix[0]])
+        plan_state = torch.stack([same_state[offsets[tau] + p] for tau, p in enumerate(prefix)], 1)  # (P, L)
+        incidence = torch.zeros(self.num_plans, D, dtype=T.dtype, device=device)  # prefixes of plan pi with M_d
+        incidence.scatter_add_(1, plan_state, torch.ones_like(plan_state, dtype=T.dtype))
+        P = self.num_plans
+        if gate:
+            K, tree = O + 1, 0
+            for tau in range(len(select)):
+                tree += N * widths[tau] * ((K + (S if tau < len(select) - 1 else 0)) * S + 4 * O)
+            if (U + P + N * S) * S + P * U + 4 * U > tree / 2:
+                return False
+        log_c = torch.cat([self.log_preference[g, :r] for g, r in enumerate(self.outcome_sizes)]).double()
+        h = entropy.double() - log_c @ A  # (S,)
+        table = torch.cat([rows[first_row], incidence @ (h @ M), T.reshape(N * S, S)])  # (U + P + N S, S)
+        dtype = self._dtype
+        self.register_buffer("_composed_table", table.to(dtype), persistent=False)
+        self.register_buffer("_composed_count", (incidence @ row_count).to(dtype), persistent=False)  # (P, U)
+        A_pad = self._joint_tables()[0]  # (G, R, S)
+        G_count, R = A_pad.shape[:2]
+        block = torch.einsum("grs,gh->grhs", A_pad, torch.eye(G_count, dtype=A_pad.dtype, device=device))
+        self.register_buffer("_composed_block", block.reshape(G_count * R, G_count * S), persistent=False)
+        log_habits = torch.log_softmax(self.log_habits, -1).unsqueeze(-1)  # (P, 1)
+        self.register_buffer("_composed_log_habits", log_habits, persistent=False)
+        self.register_buffer("_composed_tables", self._table_logits().detach().clone(), persistent=False)
+        return True
+
+    def _lean_checked(self, step, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``step(observation, prior)`` (:meth:`_lean_forward`, compiled or not) without its last output, the flag
+        of the composed step saying that ``A`` or ``B`` changed since :meth:`_setup_composed` grouped the plans'
+        predictions: then the grouping is found again and the step run again."""
+        *out, stale = step(observation, prior)
+        if stale is not None and bool(stale):
+            self._setup_composed()
+            *out, _ = step(observation, prior)
+        return tuple(out)
 
     # ------------------------------------------------------------------ normalised parameters
     @property
@@ -1102,15 +1216,7 @@ class CategoricalModel(nn.Module):
         A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
         G_count, R, S = A.shape
         block = torch.einsum("grs,gh->grhs", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
-        evidence = _product(observation.reshape(batch, G_count * R), block.reshape(G_count * R, G_count * S))
-        logs = torch.cat([log_stable(evidence), log_stable(prior.reshape(batch, -1))], dim=-1)
-        # ln q(s) + const = sum_g ln(A_g^T o_g)(s) + sum_f ln prior_f(s_f): one product with a 0/1 matrix, agents last
-        joint = torch.softmax(_product(self._dense_gather, logs.T), dim=0)  # (S, B)
-        marginals = self._joint_marginals(joint)  # (m_f, B)
-        posterior = self._pad_marginals([q.T for q in marginals])  # (B, F, M)
-        X = marginals[0]
-        for q in marginals[1:]:
-            X = (X.unsqueeze(1) * q.unsqueeze(0)).reshape(-1, batch)  # (S, B)
+        posterior, _, X = self._dense_posterior(observation, prior, block.reshape(G_count * R, G_count * S))
 
         N, O = math.prod(self.num_controls), sum(self.outcome_sizes)
         table = self._dense_table(A, entropy, W)
@@ -1152,6 +1258,49 @@ class CategoricalModel(nn.Module):
         prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
         return self.plans[best, 0, :], prior_next, posterior, q_pi
 
+    def _dense_posterior(self, observation: torch.Tensor, prior: torch.Tensor, block: torch.Tensor
+                         ) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
+        """The posterior of the dense lean steps: ``(B, F, M)``, its marginals ``q_f`` ``(m_f, B)`` and their product
+        ``X_0 = q_1 ⊗ .. ⊗ q_F`` ``(S, B)`` (see :meth:`_lean_dense`), from the block-diagonal likelihood ``block``
+        ``(G R, G S)`` (``A_g`` ``(R, S)`` over the joint state on the diagonal)."""
+        batch = observation.shape[0]
+        evidence = _product(observation.reshape(batch, -1), block)  # (B, G S): A_g^T o_g of every modality
+        logs = torch.cat([log_stable(evidence), log_stable(prior.reshape(batch, -1))], dim=-1)
+        # ln q(s) + const = sum_g ln(A_g^T o_g)(s) + sum_f ln prior_f(s_f): one product with a 0/1 matrix, agents last
+        joint = torch.softmax(_product(self._dense_gather, logs.T), dim=0)  # (S, B)
+        marginals = self._joint_marginals(joint)  # (m_f, B)
+        posterior = self._pad_marginals([q.T for q in marginals])  # (B, F, M)
+        X = marginals[0]
+        for q in marginals[1:]:
+            X = (X.unsqueeze(1) * q.unsqueeze(0)).reshape(-1, batch)  # (S, B)
+        return posterior, marginals, X
+
+    def _lean_composed(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The step of :meth:`_lean_dense` with the plans' predictions grouped by what they equal and tabulated
+        (:meth:`_setup_composed`): all plans from one product with the root belief ``X_0`` ``(S, B)``.
+
+        The posterior as in :meth:`_lean_dense` (:meth:`_dense_posterior`); then ``[y; g; x'] = [Z; H; T] X_0``
+        (``U`` distinct outcome rows, the ``P`` plans' part of the expected free energy linear in ``X_0``, the ``N``
+        depth-1 children), ``G = Count (y ∘ ln y) + g`` ``(P, B)``, ``q(pi) = softmax(ln E - gamma G)`` and the next
+        prior, the marginals of the child ``x'`` of the chosen first control. Returns, after the four outputs of
+        :meth:`lean_step`, whether the parameters changed since the tables were computed (:meth:`_lean_checked`).
+        """
+        batch = observation.shape[0]
+        posterior, _, X = self._dense_posterior(observation, prior, self._composed_block)
+        U, S = self._composed_count.shape[1], X.shape[0]
+        P = self._composed_count.shape[0]
+        Y = _product(self._composed_table, X)  # (U + P + N S, B)
+        y = Y[:U]
+        G = _product(self._composed_count, y * log_stable(y)) + Y[U:U + P]  # (P, B)
+        q_pi = torch.softmax(self._composed_log_habits - self.log_policy_precision.exp() * G, dim=0)  # (P, B)
+        best = q_pi.argmax(dim=0)  # (B,) the first of tied plans, as argmax over (B, P)
+        control = self._dense_first[best]
+        children = Y[U + P:].reshape(-1, S, batch)  # (N, S, B)
+        child = children.gather(0, control.reshape(1, 1, batch).expand(1, S, batch)).reshape(S, batch)
+        prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
+        stale = (self._table_logits() != self._composed_tables).any()  # the tables no longer hold
+        return self.plans[best, 0, :], prior_next, posterior, q_pi.T, stale
+
     def _joint_marginals(self, joint: torch.Tensor) -> list[torch.Tensor]:
         """Factor marginals ``(m_f, B)`` of joint beliefs ``(S, B)`` (C order over the factors)."""
         if self.num_factors == 1:
@@ -1160,16 +1309,18 @@ class CategoricalModel(nn.Module):
         return [joint.sum(dim=[i for i in range(self.num_factors) if i != f]) for f in range(self.num_factors)]
 
     def _lean_forward(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if self._composed:
+            return self._lean_composed(observation, prior)
         if self._dense:
-            return self._lean_dense(observation, prior)
+            return *self._lean_dense(observation, prior), None
         joint_ok = all(d == [f] for f, d in enumerate(self.transition_dependencies))
         if not self.independent and joint_ok and math.prod(self.state_sizes) <= self.joint_limit:
-            return self._lean_joint(observation, prior)
+            return *self._lean_joint(observation, prior), None
         out = self.evaluate_plans(observation, prior)
         q_pi = plan_posterior(out["expected_free_energy"], out["free_energy"], torch.log_softmax(self.log_habits, -1),
                               self.log_policy_precision.exp())
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
-        return action, self.predict_next(out["posterior"], action), out["posterior"], q_pi
+        return action, self.predict_next(out["posterior"], action), out["posterior"], q_pi, None
 
     def lean_step(self, compile: bool = True):
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.
@@ -1195,7 +1346,11 @@ class CategoricalModel(nn.Module):
         tests use.
         """
         if not compile:
-            return self._lean_forward
+
+            def eager(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                return self._lean_checked(self._lean_forward, observation, prior)
+
+            return eager
         # the C++ wrapper calls the kernels without the Python wrapper's per-buffer overhead (what a small batch pays)
         compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
 
@@ -1208,7 +1363,7 @@ class CategoricalModel(nn.Module):
             if limit < LEAN_RECOMPILE_LIMIT:
                 config.recompile_limit = LEAN_RECOMPILE_LIMIT
             try:
-                return compiled(observation, prior)
+                return self._lean_checked(compiled, observation, prior)
             finally:
                 if limit < LEAN_RECOMPILE_LIMIT:
                     config.recompile_limit = limit

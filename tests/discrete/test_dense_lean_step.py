@@ -1,5 +1,6 @@
 """The dense lean step (one factor, or dependency lists with own transitions, over a small joint state) gives the
-numbers of ``forward``: plan posterior, action and next prior, on the T-maze, a grid world and random models."""
+numbers of ``forward``: plan posterior, action and next prior, on the T-maze, a grid world and random models; so does
+its composed form (the plans' repeated predictions grouped, ``_lean_composed``), also after the tables change."""
 
 import pytest
 import torch
@@ -78,7 +79,9 @@ def _assert_equals_forward(model, observation, prior, step=None):
 
 def test_tmaze_takes_the_dense_path_and_equals_forward_at_batch_one_and_more():
     model = _tmaze_model()
-    assert model._dense and not model.independent
+    assert model._dense and model._composed and not model.independent
+    # 4 distinct prefix transitions (the arms are absorbing, a move forgets where it came from) and 15 distinct rows
+    assert model._composed_count.shape == (16, 15)
     one = model.observation_from_indices([[CENTRE, NULL, NULL]])
     action, _ = _assert_equals_forward(model, one, model.initial_state.expand(1, -1, -1))
     assert int(action[0, 0]) == CUE
@@ -152,6 +155,62 @@ def test_joint_prefix_tree_numbers_children_control_major():
     assert [s.tolist() for s in complete] == [list(range(6)), list(range(36))]
 
 
+def _composed(model):
+    """The model with the composed lean step, whatever its gate says."""
+    assert model._dense and not model.novelty
+    model._composed = model._setup_composed()
+    return model
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_composed_step_equals_forward_on_models_without_repeated_predictions(seed):
+    generator = torch.Generator().manual_seed(seed)
+    joint_plans = enumerate_plans([3, 2], 2)
+    partial = joint_plans[torch.randperm(joint_plans.shape[0], generator=generator)[:20]]
+    single_plans = enumerate_plans([3], 3)
+    shuffled = single_plans[torch.randperm(27, generator=generator)]
+    models = (_random_joint_model(seed), _random_joint_model(seed + 2, plans=partial),
+              _random_single_factor_model(seed), _random_single_factor_model(seed + 6, plans=shuffled[:5]),
+              _random_single_factor_model(seed + 9, plans=enumerate_plans([3], 1)), _grid_model(side=3, policy_len=2))
+    for model in models:
+        assert not model._composed  # nothing repeats (or the grid's tree is cheaper): the gate keeps the tree
+        _composed(model)
+        for batch in (1, 4):
+            prior = torch.softmax(torch.randn(batch, model.num_factors, model.state_mask.shape[1],
+                                              generator=torch.Generator().manual_seed(seed)), -1)
+            prior = prior * model.state_mask
+            prior = prior / prior.sum(-1, keepdim=True)
+            _assert_equals_forward(model, _random_observation(model, batch, seed), prior)
+
+
+def test_the_composed_step_groups_absorbing_states_and_retabulates_when_the_tables_change():
+    A, B, C, D, A_deps, B_deps = tmaze(cue_validity=0.8)
+    concentration = [torch.as_tensor(a, dtype=torch.float32) * 8.0 + 0.1 for a in A]  # no zeros: rows all differ
+    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=2)
+    transitions = [model.factor_transition(f) for f in range(2)]
+    learning = CategoricalModel([a / a.sum(0) for a in concentration], transitions, list(C), list(D),
+                                preference_mode="log", likelihood_dependencies=A_deps, transition_dependencies=B_deps,
+                                policy_len=2, transition_layout="control_first", likelihood_concentration=concentration,
+                                novelty=False)
+    for m in (model, learning):
+        assert m._composed
+        # the arms are absorbing and every move forgets where it came from: 20 prefixes, 4 distinct transitions
+        assert m._composed_count.shape[0] == 16
+    step = learning.lean_step(compile=False)
+    observation = learning.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [LEFT, LOSS, NULL]])
+    prior = learning.initial_state.expand(3, -1, -1).contiguous()
+    _assert_equals_forward(learning, observation, prior, step)
+    with torch.no_grad():
+        posterior = learning(observation, prior)["posterior"]
+    learning.update_dirichlet(observation, posterior, learning_rate=50.0)  # A changes through .data
+    before = learning._composed_table.clone()
+    _assert_equals_forward(learning, observation, prior, step)
+    assert not torch.equal(before, learning._composed_table)
+    with torch.no_grad():
+        learning.log_preference[1, 1] += 2.0  # an in-place change of ln C
+    _assert_equals_forward(learning, observation, prior, step)
+
+
 @pytest.mark.slow
 def test_compiled_dense_lean_step_equals_forward():
     with torch.inference_mode():
@@ -163,3 +222,6 @@ def test_compiled_dense_lean_step_equals_forward():
                 prior = model.initial_state.expand(batch, -1, -1).contiguous()
                 for _ in range(2):
                     _, prior = _assert_equals_forward(model, model.observation_from_indices(indices), prior, step)
+            if model._composed:  # the compiled step also retabulates after an in-place change of the parameters
+                model.log_preference[1, 2] -= 3.0
+                _assert_equals_forward(model, model.observation_from_indices(indices), prior, step)

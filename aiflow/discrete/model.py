@@ -108,8 +108,10 @@ def _product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a.unsqueeze(-1) * b.unsqueeze(0)).sum(1)
 
 
-#: a probability below this is treated as 0 when the composed lean step groups equal beliefs and outcome rows (a row
-#: of such entries adds at most ``16 S 1e-20`` to a plan's expected free energy, far below float32 resolution)
+#: a probability below this is treated as 0 when the composed lean step groups equal transitions and outcome rows: an
+#: outcome ``o < 1e-20`` adds ``|o ln(o + e^-16)| < 2e-19`` to a plan's expected free energy, and beliefs or rows
+#: equal but for such entries give terms equal to within as little, far below float32 resolution (structural zeros
+#: are stored as logits of 1e-30)
 NEGLIGIBLE = 1e-20
 
 _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
@@ -1329,7 +1331,10 @@ class CategoricalModel(nn.Module):
         or the TensorDict, and (``compile=True``) fused by ``torch.compile`` (with inductor's C++ wrapper) into a
         few kernels: what one agent's step costs is then the work, not the count of small tensor operations. One
         factor, or dependency lists whose transitions depend on their own factor only, over a small joint state
-        roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``); with
+        roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``), or, where
+        the plans' predictions repeat (absorbing states, moves that forget where they came from), from one product
+        with tables of the distinct predictions computed ahead (``_setup_composed``, ``_lean_composed``; the step
+        compares the parameters with the ones the tables came from and recomputes them when they changed); with
         independent factors it leaves out the free energy of the window, the same for every plan. Shapes as in
         :meth:`forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per
         batch size compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.

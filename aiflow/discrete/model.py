@@ -529,8 +529,8 @@ class CategoricalModel(nn.Module):
 
     def _lean_checked(self, step, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``step(observation, prior)`` (:meth:`_lean_forward`, compiled or not) without its last output, the flag
-        of the composed step saying that ``A`` or ``B`` changed since :meth:`_setup_composed` grouped the plans'
-        predictions: then the grouping is found again and the step run again."""
+        of the composed step saying that the parameters (``A``, ``B``, ``C``, ``E``) changed since
+        :meth:`_setup_composed` tabulated them: then the tables are made again and the step run again."""
         *out, stale = step(observation, prior)
         if stale is not None and bool(stale):
             self._setup_composed()
@@ -1294,14 +1294,15 @@ class CategoricalModel(nn.Module):
         Y = _product(self._composed_table, X)  # (U + P + N S, B)
         y = Y[:U]
         G = _product(self._composed_count, y * log_stable(y)) + Y[U:U + P]  # (P, B)
-        q_pi = torch.softmax(self._composed_log_habits - self.log_policy_precision.exp() * G, dim=0)  # (P, B)
-        best = q_pi.argmax(dim=0)  # (B,) the first of tied plans, as argmax over (B, P)
+        logits = self._composed_log_habits - self.log_policy_precision.exp() * G  # (P, B)
+        q_pi = torch.softmax(logits.T, dim=-1)  # (B, P), contiguous (cheaper than a softmax over P and a copy)
+        best = q_pi.argmax(dim=-1)
         control = self._dense_first[best]
         children = Y[U + P:].reshape(-1, S, batch)  # (N, S, B)
         child = children.gather(0, control.reshape(1, 1, batch).expand(1, S, batch)).reshape(S, batch)
         prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
         stale = (self._table_logits() != self._composed_tables).any()  # the tables no longer hold
-        return self.plans[best, 0, :], prior_next, posterior, q_pi.T, stale
+        return self.plans[best, 0, :], prior_next, posterior, q_pi, stale
 
     def _joint_marginals(self, joint: torch.Tensor) -> list[torch.Tensor]:
         """Factor marginals ``(m_f, B)`` of joint beliefs ``(S, B)`` (C order over the factors)."""
@@ -1311,7 +1312,7 @@ class CategoricalModel(nn.Module):
         return [joint.sum(dim=[i for i in range(self.num_factors) if i != f]) for f in range(self.num_factors)]
 
     def _lean_forward(self, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        if self._composed:
+        if self._composed and not torch.is_grad_enabled():  # its tables are constants: no gradient to the parameters
             return self._lean_composed(observation, prior)
         if self._dense:
             return *self._lean_dense(observation, prior), None
@@ -1334,7 +1335,8 @@ class CategoricalModel(nn.Module):
         roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``), or, where
         the plans' predictions repeat (absorbing states, moves that forget where they came from), from one product
         with tables of the distinct predictions computed ahead (``_setup_composed``, ``_lean_composed``; the step
-        compares the parameters with the ones the tables came from and recomputes them when they changed); with
+        compares the parameters with the ones the tables came from and recomputes them when they changed; with
+        gradients enabled the dense rollout runs instead, differentiable in the parameters); with
         independent factors it leaves out the free energy of the window, the same for every plan. Shapes as in
         :meth:`forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per
         batch size compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.

@@ -211,6 +211,21 @@ def test_the_composed_step_groups_absorbing_states_and_retabulates_when_the_tabl
     _assert_equals_forward(learning, observation, prior, step)
 
 
+def test_with_gradients_enabled_the_lean_step_rolls_out_densely_and_reaches_the_parameters():
+    model = _tmaze_model()
+    model.log_preference.requires_grad_(True)
+    observation = model.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT]])
+    prior = model.initial_state.detach().expand(2, -1, -1).contiguous()
+    step = model.lean_step(compile=False)
+    with torch.no_grad():
+        *_, reference = step(observation, prior)  # the composed step
+    assert reference.is_contiguous() and reference.shape == (2, 16)
+    *_, q_pi = step(observation, prior)  # the dense rollout, whose tables come from the parameters
+    q_pi[:, 0].sum().backward()
+    assert model.log_preference.grad is not None and bool(model.log_preference.grad.abs().sum() > 0)
+    torch.testing.assert_close(q_pi.detach(), reference)
+
+
 @pytest.mark.slow
 def test_compiled_dense_lean_step_equals_forward():
     with torch.inference_mode():

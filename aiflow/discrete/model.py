@@ -460,9 +460,9 @@ class CategoricalModel(nn.Module):
         block-diagonal likelihood of state inference and ``ln E``) do not depend on the agents and are computed
         here, in float64, and stored as buffers (not persistent) with a copy of the parameters they come from;
         which rows and transitions are equal depends on the values of ``A`` and ``B``, so the lean step compares
-        the parameters with that copy and calls this again when they differ (:meth:`_lean_checked`). With
-        ``gate``, the grouping is kept only when its per-agent work is under half of the tree's
-        (:meth:`_lean_dense`).
+        the parameters with that copy and calls this again when they differ (:meth:`_lean_checked`). Returns
+        False (nothing stored) when the plans' tables would exceed :data:`DENSE_TABLE_LIMIT` entries or, with
+        ``gate``, when the per-agent work is not under half of the tree's (:meth:`_lean_dense`).
         """
         select, leaf = self._composed_tree
         T = self._joint_transition().double()
@@ -484,7 +484,9 @@ class CategoricalModel(nn.Module):
         count = composed.shape[0]
         cleaned = composed.masked_fill(composed < NEGLIGIBLE, 0.0).reshape(count, -1)
         _, same_state = torch.unique(cleaned, dim=0, return_inverse=True)  # (W,) the distinct M of each prefix
-        D = int(same_state.max()) + 1
+        D, P = int(same_state.max()) + 1, self.num_plans
+        if P * D > DENSE_TABLE_LIMIT:  # the plans' incidence table would be too large
+            return False
         position = torch.arange(count, device=device)
         first = torch.full((D,), count, device=device).scatter_reduce(0, same_state, position, "amin")  # (D,)
         M = composed[first]  # (D, S, S)
@@ -495,6 +497,8 @@ class CategoricalModel(nn.Module):
         live = torch.nonzero(rows.amax(-1) >= NEGLIGIBLE).flatten()
         _, same_row = torch.unique(rows[live].masked_fill(rows[live] < NEGLIGIBLE, 0.0), dim=0, return_inverse=True)
         U = int(same_row.max()) + 1
+        if P * U > DENSE_TABLE_LIMIT:
+            return False
         first_row = torch.full((U,), D * O, device=device).scatter_reduce(0, same_row, live, "amin")  # (U,)
         row_count = torch.zeros(D, U, dtype=T.dtype, device=device)  # rows of A M_d equal to Z_u
         row_count.index_put_((live // O, same_row), torch.ones_like(live, dtype=T.dtype), accumulate=True)
@@ -505,7 +509,6 @@ class CategoricalModel(nn.Module):
         plan_state = torch.stack([same_state[offsets[tau] + p] for tau, p in enumerate(prefix)], 1)  # (P, L)
         incidence = torch.zeros(self.num_plans, D, dtype=T.dtype, device=device)  # prefixes of plan pi with M_d
         incidence.scatter_add_(1, plan_state, torch.ones_like(plan_state, dtype=T.dtype))
-        P = self.num_plans
         if gate:
             K, tree = O + 1, 0
             for tau in range(len(select)):
@@ -530,10 +533,11 @@ class CategoricalModel(nn.Module):
     def _lean_checked(self, step, observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``step(observation, prior)`` (:meth:`_lean_forward`, compiled or not) without its last output, the flag
         of the composed step saying that the parameters (``A``, ``B``, ``C``, ``E``) changed since
-        :meth:`_setup_composed` tabulated them: then the tables are made again and the step run again."""
+        :meth:`_setup_composed` tabulated them: then the tables are made again (or, if the grouping no longer
+        pays, the dense rollout is used from then on) and the step run again."""
         *out, stale = step(observation, prior)
         if stale is not None and bool(stale):
-            self._setup_composed()
+            self._composed = self._setup_composed(gate=True)  # the tree again if grouping no longer pays
             *out, _ = step(observation, prior)
         return tuple(out)
 

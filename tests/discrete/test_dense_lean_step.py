@@ -200,15 +200,18 @@ def test_the_composed_step_groups_absorbing_states_and_retabulates_when_the_tabl
     observation = learning.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [LEFT, LOSS, NULL]])
     prior = learning.initial_state.expand(3, -1, -1).contiguous()
     _assert_equals_forward(learning, observation, prior, step)
+    before = learning._composed_table.clone()
+    with torch.no_grad():
+        learning.log_preference[1, 1] += 2.0  # an in-place change of ln C: the same grouping, other tables
+    _assert_equals_forward(learning, observation, prior, step)
+    assert learning._composed and not torch.equal(before, learning._composed_table)
     with torch.no_grad():
         posterior = learning(observation, prior)["posterior"]
-    learning.update_dirichlet(observation, posterior, learning_rate=50.0)  # A changes through .data
     before = learning._composed_table.clone()
+    learning.update_dirichlet(observation, posterior, learning_rate=50.0)  # A changes (through .data)
     _assert_equals_forward(learning, observation, prior, step)
-    assert not torch.equal(before, learning._composed_table)
-    with torch.no_grad():
-        learning.log_preference[1, 1] += 2.0  # an in-place change of ln C
-    _assert_equals_forward(learning, observation, prior, step)
+    # tabulated again, or (the learned rows no longer repeating enough) back to the dense rollout
+    assert not learning._composed or not torch.equal(before, learning._composed_table)
 
 
 def test_with_gradients_enabled_the_lean_step_rolls_out_densely_and_reaches_the_parameters():

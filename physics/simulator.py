@@ -166,9 +166,8 @@ class WarpSimulator(Simulator):
     def _unpack(self, state: TensorDict) -> torch.Tensor:
         """``(K, D)`` rows from a state TensorDict of batch ``(K,)``, or one ``(1, D)`` row (to broadcast) from
         batch ``()`` (missing velocities are zero)."""
-        entries = self.state_spec.validate(state, self.num_worlds, self.torch_device)
-        if isinstance(state, TensorDict) and not state.batch_size:  # one state for every world: stack one row
-            entries = {key: value[:1] for key, value in entries.items()}
+        one = isinstance(state, TensorDict) and not state.batch_size  # one state for every world: stack one row
+        entries = self.state_spec.validate(state, 1 if one else self.num_worlds, self.torch_device)
         rows = torch.cat(list(entries.values()), dim=-1)
         check_finite("state", rows)
         return rows

@@ -16,9 +16,8 @@ printed.
 With ``--threads 1,2`` the closed loop is run once per thread count (the K planning worlds split over that many
 threads, :meth:`physics.simulator.WarpSimulator.set_threads`, chunk sizes balanced from the measured times; torch
 stays on one thread), interleaved over ``--repeats`` rounds in one process, and a scaling table of the iteration
-and of the rollout alone is printed, with a projection (said as one) for 16 cores: the serial part measured with
-one thread, plus the one-thread rollout divided by the cores, plus the splitting overhead measured at the second
-count.
+and of the rollout alone is printed, with a projection (said as one) for 16 cores: the serial part and the
+splitting overhead measured at the largest count, plus the one-thread rollout divided by 16.
 
 Both the wall-clock median and the median CPU time of the working thread (``time.thread_time``, which other
 processes on a shared machine do not inflate) are printed.
@@ -144,14 +143,16 @@ def main() -> None:
             print(f"| {n} | {1e3 * median:.3f} ({spread}) | {1 / median:.0f} | {base / median:.2f}x | "
                   f"{1e3 * rollout:.3f} | {base_rollout / rollout:.2f}x | {sizes[n]} |")  # fmt: skip
         if counts[0] == 1 and len(counts) > 1:
-            # Amdahl: the serial part stays, the rollout divides by n, plus the measured cost of splitting it
-            n = counts[1]
-            serial, overhead = base - base_rollout, statistics.median(rollouts[n]) - base_rollout / n
-            for cores in (n, 16):
-                projected = serial + base_rollout / cores + overhead
-                print(f"projection for {cores} cores (serial {1e3 * serial:.3f} ms + rollout {1e3 * base_rollout:.3f} "
-                      f"/ {cores} + split overhead {1e3 * overhead:.3f} ms measured at {n} threads): "
-                      f"{1e3 * projected:.3f} ms, {1 / projected:.0f} Hz")  # fmt: skip
+            # Amdahl, said as a projection: the serial part as measured with n threads (it includes reading the
+            # other cores' results), the one-thread rollout divided by the cores, the splitting overhead measured at
+            # n threads (more threads wake in a tree: a lower bound)
+            n = counts[-1]
+            rollout_n = statistics.median(rollouts[n])
+            serial, overhead = statistics.median(times[n]) - rollout_n, rollout_n - base_rollout / n
+            projected = serial + base_rollout / 16 + overhead
+            print(f"projection for 16 cores (not a measurement): serial {1e3 * serial:.3f} ms + rollout "
+                  f"{1e3 * base_rollout:.3f} / 16 + split overhead {1e3 * overhead:.3f} ms (both at {n} threads) = "
+                  f"{1e3 * projected:.3f} ms, {1 / projected:.0f} Hz")  # fmt: skip
         return
     phases: dict[str, list[float]] = {"rollout": []}
     if args.phases:

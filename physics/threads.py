@@ -18,6 +18,7 @@ is one Warp thread either way.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -140,18 +141,26 @@ class ThreadTeam:
     def __init__(self, threads: int, name: str = "aiflow-worker"):
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads: expected an int >= 1, got {threads!r}")
-        self.threads = threads
-        self._workers = [_Worker(f"{name}-{i}") for i in range(1, threads)]
+        self.threads, self._name = threads, name
+        self._lock = threading.Lock()  # one run at a time
+        self._spawn()
+
+    def _spawn(self) -> None:
+        """Start the workers and link the wake-up tree (again in a forked child, which inherits no threads)."""
+        self._pid = os.getpid()
+        self._workers = [_Worker(f"{self._name}-{i}") for i in range(1, self.threads)]
         threads_ = [None, *self._workers]  # thread i of the tree; 0 is the caller
         for i, worker in enumerate(threads_[1:], start=1):
-            worker.children = [threads_[j] for j in (2 * i + 1, 2 * i + 2) if j < threads]
-        self._roots = [threads_[j] for j in (1, 2) if j < threads]
-        self._lock = threading.Lock()  # one run at a time
+            worker.children = [threads_[j] for j in (2 * i + 1, 2 * i + 2) if j < self.threads]
+        self._roots = [threads_[j] for j in (1, 2) if j < self.threads]
 
     def run(self, tasks: Sequence[Callable[[], None]]) -> tuple[list[float], list[float]]:
         """Run ``tasks[i]`` on thread i (0: this one); ``(starts, ends)`` in seconds after the call began."""
         if len(tasks) != self.threads:
             raise ValueError(f"tasks: expected {self.threads} callables, got {len(tasks)}")
+        if self._pid != os.getpid():  # a forked child: its copies of the workers have no threads behind them
+            self._lock = threading.Lock()
+            self._spawn()
         with self._lock:
             origin = time.perf_counter()
             for worker, task in zip(self._workers, tasks[1:], strict=True):
@@ -174,6 +183,9 @@ class ThreadTeam:
 
     def close(self) -> None:
         """Stop the workers (idempotent); the team then runs its one task on the caller's thread."""
+        if self._pid != os.getpid():  # a forked child's copies have no threads to stop
+            self._workers, self._roots, self.threads = [], [], 1
+            return
         with self._lock:
             for worker in self._workers:
                 worker.task = None

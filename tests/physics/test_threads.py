@@ -1,3 +1,4 @@
+import multiprocessing
 import threading
 
 import numpy as np
@@ -119,4 +120,25 @@ def test_a_team_rejects_bad_arguments():
     team = ThreadTeam(2)
     with pytest.raises(ValueError, match="tasks"):
         team.run([lambda: None])
+    team.close()
+
+
+def _run_in_child(team, queue):
+    done = []
+    team.run([lambda: done.append(0), lambda: done.append(1)])
+    queue.put(sorted(done))
+
+
+def test_a_forked_child_runs_the_team_on_threads_of_its_own():
+    team = ThreadTeam(2)
+    team.run([lambda: None, lambda: None])
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_run_in_child, args=(team, queue))
+    child.start()
+    child.join(20)
+    if child.is_alive():
+        child.kill()
+    assert child.exitcode == 0  # not stuck waiting for workers that were not forked with it
+    assert queue.get(timeout=5) == [0, 1]
     team.close()

@@ -654,6 +654,9 @@ class PlanarPush(WarpSimulator):
         """A new simulator with the same scene and constants (default: one nominal "real world")."""
         return type(self)(num_worlds, randomisation=randomisation, seed=seed, frame=self.frame, **self._config)
 
+    def _per_world_inputs(self) -> tuple:
+        return (*super()._per_world_inputs(), self._suction_wp)  # suction is a per-world behaviour
+
     def _rollout_inputs(self, controls, states, contacts, horizon):
         inputs = [controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
                   self.constants, self._suction_wp, horizon, states, contacts]  # fmt: skip

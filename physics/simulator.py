@@ -265,7 +265,7 @@ class WarpSimulator(Simulator):
         if inputs[-3] != horizon or inputs[-2] is not whole[1] or inputs[-1] is not whole[2]:
             raise RuntimeError("_rollout_inputs must end with (horizon, states, contacts)")
         controls_index = next(i for i, x in enumerate(inputs) if x is whole[0])
-        per_world = (*whole, self._params_wp, self._initial_wp)
+        per_world = (*whole, *self._per_world_inputs())
         inputs = [x[worlds] if any(x is y for y in per_world) else x for x in inputs]
         count = worlds.stop - worlds.start
         launch = wp.launch(kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)
@@ -316,6 +316,12 @@ class WarpSimulator(Simulator):
                 self._sizes, self._launches = proposal, None
 
     # ------------------------------------------------------------ subclasses
+    def _per_world_inputs(self) -> tuple:
+        """The Warp arrays among the fused kernel's inputs that are indexed by world (first axis K), besides the
+        controls and outputs: with :meth:`set_threads` each chunk's launch gets their rows of its worlds. Subclasses
+        with more per-world arrays (e.g. per-world behaviours) add them."""
+        return (self._params_wp, self._initial_wp)
+
     def _rollout_inputs(self, controls: wp.array, states: wp.array, contacts: wp.array, horizon: int):
         """``(kernel, inputs)`` of the fused rollout kernel; ``inputs`` end with ``(horizon, states, contacts)``."""
         raise NotImplementedError

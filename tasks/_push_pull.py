@@ -172,6 +172,7 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
                       margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config))  # fmt: skip
     samples = config.samples_per_mode if len(names) > 1 else config.samples_per_mode * config.single_mode_factor
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
+    planner.set_threads(getattr(config, "rollout_threads", 1))
     limits = torch.tensor([config.max_speed, config.max_speed, config.max_yaw_rate])
     controller = M3P2I(
         planner, skills.modes(names), control_dim=3, num_samples=samples, horizon=config.horizon,

@@ -18,6 +18,8 @@ a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the s
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
 ``fused=true`` runs M3P2I's temperature searches, weights and blend as one Warp launch each (``M3P2I(fused=True)``;
 equal to float32 rounding; the README's numbers were measured with the torch stages, the default).
+``rollout_threads`` splits the planner's worlds over that many CPU threads
+(:meth:`physics.simulator.WarpSimulator.set_threads`; identical results).
 
 Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0
 pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
@@ -81,6 +83,7 @@ class Config:
     push_weights: tuple[float, ...] = ()
     pull_weights: tuple[float, ...] = ()
     fused: bool = False
+    rollout_threads: int = 1
 
 
 def validate(config: Config) -> None:
@@ -99,6 +102,7 @@ def validate(config: Config) -> None:
     _checks.non_negative(config, "cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight",
                          "cost_to_go_fade")  # fmt: skip
     _checks.positive(config, "push_speed", "pull_speed", "pull_speed_distance", "max_speed")
+    _checks.integer(config, "rollout_threads")
 
 
 def run(config: Config) -> dict:

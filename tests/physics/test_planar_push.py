@@ -249,6 +249,22 @@ def test_a_rollout_split_over_threads_equals_one_launch(threads):
     assert torch.equal(split.step(controls[:, 0])[0]["robot_pos"], single.step(controls[:, 0])[0]["robot_pos"])
 
 
+def test_a_split_rollout_gives_every_chunk_its_own_worlds_behaviours():
+    # per-world suction: the second chunk must read its own worlds' values, not the first chunk's
+    single = PlanarPush(6, "box", [[1.0, 0.6, 0.2]], [[0.0, -1.0, 0.0, 2.0, 0.05]])
+    split = single.clone(num_worlds=6)
+    split.set_threads(2)
+    suction = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    controls = -fan_controls(6, 8)  # drive away from the box: suction pulls it along where it is on
+    for sim in (single, split):
+        sim.set_behaviour("suction", suction)
+        sim.reset(start(robot=(-0.3, 0.0)))
+    a, b = single.rollout(controls), split.rollout(controls)
+    assert not torch.equal(a.states["object_pos"][:3], a.states["object_pos"][3:])  # suction matters here
+    assert torch.equal(a.states["object_pos"], b.states["object_pos"])
+    assert torch.equal(a.contact_forces, b.contact_forces)
+
+
 def test_moving_the_chunk_bounds_changes_no_result():
     single = PlanarPush(7, "box", [[1.0, 0.6, 0.2]], [[0.0, -1.0, 0.0, 2.0, 0.05]])
     split = single.clone(num_worlds=7)

@@ -41,6 +41,17 @@ def test_multimodal_runs_both_modes_and_reports_their_shares():
     assert result["trajectory"].shape == (10, 2, 6)
 
 
+def test_splitting_the_planner_worlds_over_threads_changes_no_result():
+    results = []
+    for threads in (1, 3):
+        config = push_pull.Config(trials=2, samples_per_mode=16, horizon=4, max_time_s=0.8, gif=False,
+                                  rollout_threads=threads)  # fmt: skip
+        results.append(_push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["corner-corner"], "multimodal", 2))
+    assert (results[0]["trajectory"] == results[1]["trajectory"]).all()
+    with pytest.raises(ValueError, match="rollout_threads"):
+        push_pull.validate(push_pull.Config(rollout_threads=0))
+
+
 def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
     off = push_pull.Config(cost_to_go_weight=0.0, reach_weight=0.0, pull_speed_weight=0.0)
     assert all(c.time_weight == 0 and c.reach_weight == 0 and c.speed_weight == 0

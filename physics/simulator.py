@@ -293,6 +293,8 @@ class WarpSimulator(Simulator):
             per_chunk = []
             for _, rows in self._launches:
                 descriptors = [wp.from_torch(t[rows], return_ctype=True) for t in tensors]
+                for descriptor in descriptors:  # re-pointed every call: keep no reference to this call's tensors
+                    descriptor._ref = descriptor._gradref = None
                 per_chunk.append([(d, d.data - t.data_ptr()) for d, t in zip(descriptors, tensors, strict=True)])
             self._descriptors = (key, per_chunk)
         pointers = [t.data_ptr() for t in tensors]

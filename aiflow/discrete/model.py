@@ -114,6 +114,13 @@ def _product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 #: are stored as logits of 1e-30)
 NEGLIGIBLE = 1e-20
 
+def _block_likelihood(A: torch.Tensor) -> torch.Tensor:
+    """The block-diagonal likelihood ``(G R, G S)`` of the joint-state tables ``A`` ``(G, R, S)``: ``A_g`` in block
+    ``(g, g)``, so one product with the stacked observations ``(B, G R)`` gives every ``A_g^T o_g`` ``(B, G S)``."""
+    G, R, S = A.shape
+    return torch.einsum("grs,gh->grhs", A, torch.eye(G, dtype=A.dtype, device=A.device)).reshape(G * R, G * S)
+
+
 _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
 
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
@@ -490,8 +497,8 @@ class CategoricalModel(nn.Module):
         position = torch.arange(count, device=device)
         first = torch.full((D,), count, device=device).scatter_reduce(0, same_state, position, "amin")  # (D,)
         M = composed[first]  # (D, S, S)
-        A, entropy, _ = self._joint_tables()
-        A = torch.cat([A[g, :r] for g, r in enumerate(self.outcome_sizes)]).double()  # (O, S)
+        A_pad, entropy, _ = self._joint_tables()  # (G, R, S) padded
+        A = torch.cat([A_pad[g, :r] for g, r in enumerate(self.outcome_sizes)]).double()  # (O, S)
         O = A.shape[0]
         rows = (A @ M).reshape(D * O, S)  # (D O, S): row (d, k) = (A M_d)_k
         live = torch.nonzero(rows.amax(-1) >= NEGLIGIBLE).flatten()
@@ -521,10 +528,7 @@ class CategoricalModel(nn.Module):
         dtype = self._dtype
         self.register_buffer("_composed_table", table.to(dtype), persistent=False)
         self.register_buffer("_composed_count", (incidence @ row_count).to(dtype), persistent=False)  # (P, U)
-        A_pad = self._joint_tables()[0]  # (G, R, S)
-        G_count, R = A_pad.shape[:2]
-        block = torch.einsum("grs,gh->grhs", A_pad, torch.eye(G_count, dtype=A_pad.dtype, device=device))
-        self.register_buffer("_composed_block", block.reshape(G_count * R, G_count * S), persistent=False)
+        self.register_buffer("_composed_block", _block_likelihood(A_pad), persistent=False)
         log_habits = torch.log_softmax(self.log_habits, -1).unsqueeze(-1)  # (P, 1)
         self.register_buffer("_composed_log_habits", log_habits, persistent=False)
         self.register_buffer("_composed_tables", self._table_logits().detach().clone(), persistent=False)
@@ -1220,9 +1224,8 @@ class CategoricalModel(nn.Module):
         """
         batch = observation.shape[0]
         A, entropy, W = self._joint_tables()  # (G, R, S) padded, (S,), (G, R, S)
-        G_count, R, S = A.shape
-        block = torch.einsum("grs,gh->grhs", A, torch.eye(G_count, dtype=A.dtype, device=A.device))
-        posterior, _, X = self._dense_posterior(observation, prior, block.reshape(G_count * R, G_count * S))
+        S = A.shape[2]
+        posterior, _, X = self._dense_posterior(observation, prior, _block_likelihood(A))
 
         N, O = math.prod(self.num_controls), sum(self.outcome_sizes)
         table = self._dense_table(A, entropy, W)

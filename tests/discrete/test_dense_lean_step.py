@@ -117,24 +117,34 @@ def test_grid_with_a_sampled_plan_set_selects_the_prefixes_of_its_plans():
     _assert_equals_forward(model, observation, model.initial_state.expand(3, -1, -1))
 
 
+def _random_prior(model, batch, seed):
+    """Random factor beliefs ``(B, F, M)``, zero on the padding."""
+    generator = torch.Generator().manual_seed(seed)
+    logits = torch.randn(batch, model.num_factors, model.state_mask.shape[1], generator=generator)
+    prior = torch.softmax(logits, -1) * model.state_mask
+    return prior / prior.sum(-1, keepdim=True)
+
+
+def _plan_subsets(seed):
+    """20 of the 36 two-step plans over controls (3, 2), in random order, and the 27 three-step plans of one factor
+    with 3 controls, shuffled."""
+    generator = torch.Generator().manual_seed(seed)
+    joint_plans = enumerate_plans([3, 2], 2)
+    partial = joint_plans[torch.randperm(joint_plans.shape[0], generator=generator)[:20]]
+    shuffled = enumerate_plans([3], 3)[torch.randperm(27, generator=generator)]
+    return partial, shuffled
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_random_models_take_the_dense_path_and_equal_forward(seed):
     for model in (_random_joint_model(seed), _random_single_factor_model(seed)):
         assert model._dense
         for batch in (1, 4):
-            prior = torch.softmax(torch.randn(batch, model.num_factors, model.state_mask.shape[1],
-                                              generator=torch.Generator().manual_seed(seed)), -1)
-            prior = prior * model.state_mask
-            prior = prior / prior.sum(-1, keepdim=True)
-            _assert_equals_forward(model, _random_observation(model, batch, seed), prior)
+            _assert_equals_forward(model, _random_observation(model, batch, seed), _random_prior(model, batch, seed))
 
 
 def test_random_models_with_novelty_or_unordered_partial_or_one_step_plans_equal_forward():
-    generator = torch.Generator().manual_seed(3)
-    joint_plans = enumerate_plans([3, 2], 2)
-    partial = joint_plans[torch.randperm(joint_plans.shape[0], generator=generator)[:20]]
-    single_plans = enumerate_plans([3], 3)
-    shuffled = single_plans[torch.randperm(27, generator=generator)]
+    partial, shuffled = _plan_subsets(3)
     for model in (_random_joint_model(4, novelty=True), _random_joint_model(5, plans=partial),
                   _random_single_factor_model(6, plans=shuffled), _random_single_factor_model(7, plans=shuffled[:5]),
                   _random_single_factor_model(9, plans=enumerate_plans([3], 1))):
@@ -164,11 +174,7 @@ def _composed(model):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_composed_step_equals_forward_on_models_without_repeated_predictions(seed):
-    generator = torch.Generator().manual_seed(seed)
-    joint_plans = enumerate_plans([3, 2], 2)
-    partial = joint_plans[torch.randperm(joint_plans.shape[0], generator=generator)[:20]]
-    single_plans = enumerate_plans([3], 3)
-    shuffled = single_plans[torch.randperm(27, generator=generator)]
+    partial, shuffled = _plan_subsets(seed)
     models = (_random_joint_model(seed), _random_joint_model(seed + 2, plans=partial),
               _random_single_factor_model(seed), _random_single_factor_model(seed + 6, plans=shuffled[:5]),
               _random_single_factor_model(seed + 9, plans=enumerate_plans([3], 1)), _grid_model(side=3, policy_len=2))
@@ -176,11 +182,7 @@ def test_the_composed_step_equals_forward_on_models_without_repeated_predictions
         assert not model._composed  # nothing repeats (or the grid's tree is cheaper): the gate keeps the tree
         _composed(model)
         for batch in (1, 4):
-            prior = torch.softmax(torch.randn(batch, model.num_factors, model.state_mask.shape[1],
-                                              generator=torch.Generator().manual_seed(seed)), -1)
-            prior = prior * model.state_mask
-            prior = prior / prior.sum(-1, keepdim=True)
-            _assert_equals_forward(model, _random_observation(model, batch, seed), prior)
+            _assert_equals_forward(model, _random_observation(model, batch, seed), _random_prior(model, batch, seed))
 
 
 def test_the_composed_step_groups_absorbing_states_and_retabulates_when_the_tables_change():

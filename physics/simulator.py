@@ -25,6 +25,7 @@ a tape by :meth:`WarpSimulator.rollout_differentiable`).
 from __future__ import annotations
 
 import contextlib
+import itertools
 import weakref
 from collections.abc import Mapping
 from typing import ClassVar
@@ -34,7 +35,7 @@ import warp as wp
 from tensordict import TensorDict
 
 from physics.protocol import Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
-from physics.threads import Balance, ThreadTeam
+from physics.threads import Balance, ThreadTeam, balanced_sizes
 
 __all__ = ["MIN_SIZE", "Randomisation", "WarpSimulator", "torch_stream"]
 
@@ -248,8 +249,7 @@ class WarpSimulator(Simulator):
             self._team = ThreadTeam(threads, name="warp-rollout")
             weakref.finalize(self, self._team.close)
             self._balance = Balance(threads)
-            self._sizes = [round((i + 1) * self.num_worlds / threads) - round(i * self.num_worlds / threads)
-                           for i in range(threads)]  # fmt: skip
+            self._sizes = balanced_sizes(self.num_worlds, [0.0] * threads, [1.0] * threads)  # equal to start with
 
     @property
     def chunk_sizes(self) -> tuple[int, ...]:
@@ -281,9 +281,7 @@ class WarpSimulator(Simulator):
         chunk per thread and the launches are re-recorded when the balance moves the chunk bounds."""
         sizes = self.chunk_sizes
         if self._launches is None:
-            bounds = [0]
-            for size in sizes:
-                bounds.append(bounds[-1] + size)
+            bounds = list(itertools.accumulate(sizes, initial=0))
             chunks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
             self._launches = [(self._record(controls, states, contacts, horizon, rows), rows) for rows in chunks]
             self._descriptors = None

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import NamedTuple
 
 import torch
 
@@ -50,9 +51,15 @@ def _timed(function, times: list[float]):
     return wrapper
 
 
-def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None, fused: bool = False) -> float:
-    """Median seconds per MPPI iteration of the omni-push box_A closed loop with ``threads`` rollout threads
-    (``fused``: the one-launch update)."""
+class LoopTimes(NamedTuple):
+    wall: float  # median seconds per iteration
+    cpu: float  # median CPU seconds of the working thread per iteration
+    chunk_sizes: tuple[int, ...]  # worlds per rollout thread at the end
+
+
+def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None, fused: bool = False) -> LoopTimes:
+    """Median wall and CPU seconds per MPPI iteration of the omni-push box_A closed loop with ``threads`` rollout
+    threads (``fused``: the one-launch update), and the final chunk sizes."""
     config = omni_push.Config(trials=1, num_samples=args.samples, horizon=args.horizon, rollout_threads=threads)
     case = omni_push.cases()["box_A"]
     planner, real = omni_push.simulators(case, 1, config)
@@ -84,9 +91,7 @@ def closed_loop(args, threads: int, phases: dict[str, list[float]] | None = None
         if step >= 10:
             iteration_times.append(elapsed)
             cpu_times.append(elapsed_cpu)
-    closed_loop.cpu_median = statistics.median(cpu_times)
-    closed_loop.chunk_sizes = planner.chunk_sizes
-    return statistics.median(iteration_times)
+    return LoopTimes(statistics.median(iteration_times), statistics.median(cpu_times), planner.chunk_sizes)
 
 
 def main() -> None:
@@ -107,8 +112,9 @@ def main() -> None:
         cpu: dict[str, list[float]] = {name: [] for name in rows}
         for _ in range(args.repeats):
             for name, fused in rows.items():
-                wall[name].append(closed_loop(args, 1, fused=fused))
-                cpu[name].append(closed_loop.cpu_median)
+                loop = closed_loop(args, 1, fused=fused)
+                wall[name].append(loop.wall)
+                cpu[name].append(loop.cpu)
         base = statistics.median(cpu["torch stages"])
         print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {args.steps} steps x "
               f"{args.repeats} rounds (median of the rounds' medians, range)")  # fmt: skip
@@ -128,9 +134,10 @@ def main() -> None:
         for _ in range(args.repeats):
             for n in counts:
                 phases = {"rollout": []}
-                times[n].append(closed_loop(args, n, phases, fused=args.fused))
+                loop = closed_loop(args, n, phases, fused=args.fused)
+                times[n].append(loop.wall)
                 rollouts[n].append(statistics.median(phases["rollout"][10:]))
-                sizes[n] = closed_loop.chunk_sizes  # at the end of the last round
+                sizes[n] = loop.chunk_sizes  # at the end of the last round
         base, base_rollout = statistics.median(times[counts[0]]), statistics.median(rollouts[counts[0]])
         update = "fused update" if args.fused else "torch stages"
         print(f"omni-push box_A, K={args.samples}, T={args.horizon}, {update}, {args.steps} steps x {args.repeats} "
@@ -157,13 +164,14 @@ def main() -> None:
     phases: dict[str, list[float]] = {"rollout": []}
     if args.phases:
         phases.update({"sampler": [], "cost": [], "fused update" if args.fused else "temperature": []})
-    iteration = closed_loop(args, 1, phases, fused=args.fused)
+    loop = closed_loop(args, 1, phases, fused=args.fused)
+    iteration = loop.wall
     medians = {name: statistics.median(times[10:]) if len(times) > 10 else 0.0 for name, times in phases.items()}
     rollout = medians["rollout"]
     update = "fused update" if args.fused else "torch stages"
     print(f"omni-push box_A, K={args.samples}, T={args.horizon}, one CPU thread, {update}, {args.steps} control steps")
     print(f"{'median iteration':>22}: {1e3 * iteration:.3f} ms  ->  {1 / iteration:.0f} Hz")
-    cpu = closed_loop.cpu_median  # the working thread's CPU time: robust to other processes on a shared machine
+    cpu = loop.cpu  # the working thread's CPU time: robust to other processes on a shared machine
     print(f"{'median CPU time':>22}: {1e3 * cpu:.3f} ms  ->  {1 / cpu:.0f} Hz")
     share = 100 * rollout / iteration
     print(f"{'median Warp rollout':>22}: {1e3 * rollout:.3f} ms  ({share:.0f} % of the iteration)")

@@ -5,7 +5,7 @@ from n threads run on n cores. :class:`ThreadTeam` keeps n - 1 persistent worker
 cheaper to wake than a thread pool's queue and futures) and runs chunk 0 on the caller's thread.
 
 Equal chunks do not finish together: a woken worker starts tens of microseconds after the caller (on a virtual
-machine the wake-up costs 30-40 us), and the caller then waits as long again to be woken in turn. Chunk i starts
+machine the wake-up costs 25-50 us), and the caller then waits as long again to be woken in turn. Chunk i starts
 ``s_i`` after the call and takes ``p_i`` seconds per world, so it ends at ``s_i + p_i n_i``; the sizes that end
 all chunks together at ``F`` are
 

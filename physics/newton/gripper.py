@@ -10,8 +10,8 @@ Robot (``physics/assets/panda_gripper.urdf``): 7 arm joints and the two finger j
 velocities and the finger **opening rate** ``u_8`` [m/s], bounded by ``+-2 qd_max,finger`` (0.1 m/s); each finger
 moves at ``u_8 / 2``, so ``d <- clip(d + h u_8)``. The end-effector point is the fingertip centre ``p_EE``
 (Franka's TCP, 0.1034 m below the flange); the fingers carry no collision shapes and the hand's box (the robot's
-only one) collides with the table and the obstacles but not with the cube (``Scene.robot_touches_object =
-False``): a kinematic hand brushing the cube it is about to grasp would shove it with infinite inertia.
+only one) collides with the table and the obstacles but not with the cube (``Scene.contact_pairs`` without
+``"object-robot"``): a kinematic hand brushing the cube it is about to grasp would shove it with infinite inertia.
 
 Grasp model (XPBD is not asked to hold a cube squeezed between two kinematic fingers; equations per world, after
 every sub-step, inside the captured graph). With the hand pose ``H`` (link 7), the object pose ``X_O`` and centre
@@ -81,7 +81,7 @@ class GripperScene(Scene):
     robot: Robot = field(default_factory=lambda: GRIPPER_ROBOT)
     obj: FreeObject | None = field(default_factory=lambda: FreeObject("box", (0.03, 0.03, 0.03), 0.2, 0.6))
     capture_radius: float = 0.02
-    robot_touches_object: bool = False
+    contact_pairs: tuple[str, ...] = ("object-table", "object-obstacles", "robot-obstacles", "robot-table")
     release_width: float = 0.065
     width_tolerance: float = 1e-3
 
@@ -195,10 +195,12 @@ class GripperWorlds(NewtonWorlds):
         seed: int = 0,
         device: str = "cpu",
         capture: bool = True,
+        *,
+        part: tuple[int, int] | None = None,
     ) -> None:
         if not isinstance(scene, GripperScene):
             raise ValueError(f"scene: expected a physics.newton.gripper.GripperScene, got {type(scene).__name__}")
-        super().__init__(num_worlds, scene, randomisation, seed, device, capture)
+        super().__init__(num_worlds, scene, randomisation, seed, device, capture, part=part)
         if self.joint_count != 9:
             raise ValueError(f"scene.robot.urdf: expected 7 arm and 2 finger joints, got {self.joint_count} DOFs")
         k = num_worlds

@@ -50,110 +50,32 @@ Quick start::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from pathlib import Path
-
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from physics.newton import kernels
+from physics.newton.scene import (  # noqa: F401  (re-exported: the scene is described here for the users)
+    ASSETS,
+    CONTACT_PAIRS,
+    GROUP_PAIRS,
+    KIND_NAMES,
+    KIND_OBJECT,
+    KIND_OBSTACLE,
+    KIND_ROBOT,
+    KIND_TABLE,
+    PANDA_STICK_URDF,
+    RANDOMISED,
+    READY,
+    Box,
+    FreeObject,
+    Robot,
+    Scene,
+    Sphere,
+    contact_capacity,
+    shape_pairs,
+)
 from physics.protocol import ControlSpec, Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
-
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
-PANDA_STICK_URDF = ASSETS / "panda_stick.urdf"
-#: Franka's "ready" pose
-READY = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
-KIND_TABLE, KIND_ROBOT, KIND_OBJECT, KIND_OBSTACLE = 0, 1, 2, 3
-#: contact group -> the pairs of shape kinds it counts
-GROUP_PAIRS = {
-    "robot": ((KIND_ROBOT, KIND_OBJECT), (KIND_ROBOT, KIND_OBSTACLE), (KIND_ROBOT, KIND_TABLE)),
-    "object": ((KIND_OBJECT, KIND_ROBOT), (KIND_OBJECT, KIND_OBSTACLE)),
-    "obstacles": ((KIND_OBSTACLE, KIND_ROBOT), (KIND_OBSTACLE, KIND_OBJECT)),
-}
-RANDOMISED = ("object_mass", "object_friction", "table_friction", "object_size")
-
-
-@dataclass(frozen=True)
-class Robot:
-    """The robot: ``urdf`` (fixed to the world at ``base`` [x, y, z]), the links that carry collision shapes in
-    the contact scene, the end-effector link and point ``end_effector_offset`` in that link's frame [m] (default:
-    the tip of the push stick of ``panda_stick.urdf``; the stick is merged into ``panda_link7``), the friction
-    of its shapes."""
-
-    urdf: str | Path = PANDA_STICK_URDF
-    base: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    colliding_links: tuple[str, ...] = ("panda_link7",)
-    end_effector: str = "panda_link7"
-    end_effector_offset: tuple[float, float, float] = (0.0, 0.0, 0.107 + 0.2)
-    friction: float = 0.3
-
-
-@dataclass(frozen=True)
-class Box:
-    """A static box: centre [m], half extents [m], yaw [rad], friction coefficient."""
-
-    position: tuple[float, float, float]
-    half_extents: tuple[float, float, float]
-    yaw: float = 0.0
-    friction: float = 0.5
-
-
-@dataclass(frozen=True)
-class Sphere:
-    """A static sphere: centre [m], radius [m]."""
-
-    position: tuple[float, float, float]
-    radius: float
-    friction: float = 0.5
-
-
-@dataclass(frozen=True)
-class FreeObject:
-    """The free rigid object: ``shape`` ``"box"`` (``size`` = half extents), ``"cylinder"`` (``size`` =
-    (radius, half height)) or ``"sphere"`` (``size`` = (radius,)); mass [kg], friction coefficient."""
-
-    shape: str = "box"
-    size: tuple[float, ...] = (0.05, 0.05, 0.05)
-    mass: float = 0.5
-    friction: float = 0.4
-
-    def __post_init__(self) -> None:
-        expected = {"box": 3, "cylinder": 2, "sphere": 1}
-        if self.shape not in expected or len(self.size) != expected[self.shape]:
-            raise ValueError(f"object: expected shape in {list(expected)} with its sizes, got {self.shape} {self.size}")
-        if not self.mass > 0 or any(not s > 0 for s in self.size):
-            raise ValueError("object: expected a positive mass and sizes")
-
-    @property
-    def half_height(self) -> float:
-        return {"box": self.size[-1], "cylinder": self.size[-1], "sphere": self.size[0]}[self.shape]
-
-
-@dataclass(frozen=True)
-class Scene:
-    """One world: robot, table (static box, or None), obstacles (static boxes and spheres), the free object (or
-    None); gravity [m/s^2]; control period ``dt`` [s], ``substeps`` XPBD steps per period with ``iterations``
-    constraint iterations; the penalty stiffness [N/m] of contacts the solver does not resolve;
-    ``robot_touches_object = False`` takes the robot-object pairs out of collision detection (a grasped object
-    carried by an attachment rule)."""
-
-    robot: Robot = field(default_factory=Robot)
-    table: Box | None = None
-    obstacles: tuple[Box | Sphere, ...] = ()
-    obj: FreeObject | None = None
-    gravity: float = 9.81
-    dt: float = 0.04
-    substeps: int = 2
-    iterations: int = 6
-    contact_stiffness: float = 1.0e4
-    robot_touches_object: bool = True
-
-    def __post_init__(self) -> None:
-        if not self.dt > 0 or not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ValueError(f"dt, substeps: expected dt > 0 and an int >= 1, got {self.dt}, {self.substeps}")
-        if not Path(self.robot.urdf).is_file():
-            raise ValueError(f"robot.urdf: expected an existing file, got {self.robot.urdf!r}")
 
 
 def _yaw_quat(yaw: float):
@@ -169,7 +91,24 @@ def _link_name(label: str) -> str:
 class NewtonWorlds(Simulator):
     """``num_worlds`` copies of ``scene`` in one Newton model (contract of :mod:`physics.protocol`; model in the
     module docstring). ``capture`` replays each horizon's rollout as a CPU graph; ``randomisation`` draws per-world
-    parameters with ``seed``."""
+    parameters with ``seed``; ``part = (first, total)`` makes these the worlds ``first .. first + num_worlds - 1``
+    of a set of ``total`` (their randomised parameters are that set's: one thread's chunk, :meth:`threaded`)."""
+
+    @classmethod
+    def threaded(
+        cls, num_worlds: int, scene: Scene, randomisation: Randomisation | None = None, seed: int = 0,
+        device: str = "cpu", capture: bool = True, threads: int = 1,
+    ) -> Simulator:  # fmt: skip
+        """The same ``num_worlds`` worlds as ``cls(num_worlds, scene, ...)``, stepped as ``threads`` contiguous
+        chunks on as many CPU threads (:class:`physics.newton.split.SplitWorlds`; one model per chunk, each
+        world's result bit-identical to the one-model run); ``threads = 1`` is the one model itself."""
+        from physics.newton.split import split
+
+        if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= num_worlds:
+            raise ValueError(f"threads: expected an int in [1, num_worlds = {num_worlds}], got {threads!r}")
+        if threads == 1:
+            return cls(num_worlds, scene, randomisation, seed, device, capture)
+        return split(cls, num_worlds, scene, randomisation, seed, device, capture, threads)
 
     def __init__(
         self,
@@ -179,12 +118,18 @@ class NewtonWorlds(Simulator):
         seed: int = 0,
         device: str = "cpu",
         capture: bool = True,
+        *,
+        part: tuple[int, int] | None = None,
     ) -> None:
         import newton
         import warp as wp
 
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: expected a positive int, got {num_worlds!r}")
+        first, total = part if part is not None else (0, num_worlds)
+        if not 0 <= first <= total - num_worlds:
+            raise ValueError(f"part: expected (first, total) with first + num_worlds <= total, got {part!r}")
+        self.part = (first, total)
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected a physics.newton.Scene, got {type(scene).__name__}")
         self._wp, self._newton = wp, newton
@@ -215,15 +160,16 @@ class NewtonWorlds(Simulator):
 
         # contact scene: kinematic link bodies + object + static table and obstacles, replicated K times
         world = newton.ModelBuilder(gravity=(0.0, 0.0, -scene.gravity))
+        world.rigid_gap = scene.contact_gap
+        # a body without a joint is still integrated by XPBD; a free joint only adds constraint work
+        add_body = world.add_body if scene.body_joints else world.add_link
         shape_kind: list[int] = []
         link_pairs = []
         # positive groups collide only with themselves and negative groups: links (one group each) do not touch
         # each other or the static shapes' broad phase pairs among themselves
         for link in scene.robot.colliding_links:
             b = labels.index(link)
-            body = world.add_body(
-                com=arm.body_com[b], mass=0.0, is_kinematic=True, label=f"robot_{link}", lock_inertia=True
-            )
+            body = add_body(com=arm.body_com[b], mass=0.0, is_kinematic=True, label=f"robot_{link}", lock_inertia=True)
             config = newton.ModelBuilder.ShapeConfig(collision_group=10 + b, mu=scene.robot.friction, density=0.0)
             for s in range(arm.shape_count):
                 if arm.shape_body[s] == b:
@@ -238,12 +184,10 @@ class NewtonWorlds(Simulator):
         if scene.obj is not None:
             obj = scene.obj
             z = obj.half_height + (scene.table.position[2] + scene.table.half_extents[2] if scene.table else 0.0)
-            self.object_body = world.add_body(
+            self.object_body = add_body(
                 xform=wp.transform((0.5, 0.0, z), wp.quat_identity()), label="object", lock_inertia=False
             )
-            # a positive group of its own keeps the object off the robot's (positive) groups, on every other shape
-            group = -1 if scene.robot_touches_object else 1
-            config = newton.ModelBuilder.ShapeConfig(collision_group=group, mu=obj.friction, density=1.0)
+            config = newton.ModelBuilder.ShapeConfig(collision_group=-1, mu=obj.friction, density=1.0)
             if obj.shape == "box":
                 self.object_shape = world.add_shape_box(self.object_body, hx=obj.size[0], hy=obj.size[1],
                                                         hz=obj.size[2], cfg=config)
@@ -284,7 +228,12 @@ class NewtonWorlds(Simulator):
         self.solver = newton.solvers.SolverXPBD(self.model, iterations=scene.iterations)
         self.states = [self.model.state(), self.model.state()]
         self._control = self.model.control()
-        self.pipeline = newton.CollisionPipeline(self.model)
+        pairs = shape_pairs(shape_kind, scene.contact_pairs, k)
+        self.shape_pairs = wp.array(pairs, dtype=wp.vec2i, device=device)
+        self.pipeline = newton.CollisionPipeline(
+            self.model, broad_phase="explicit", shape_pairs_filtered=self.shape_pairs,
+            include_static_kinematic_pairs=True, rigid_contact_max=contact_capacity(pairs, self.model),
+        )
         self.contacts = self.pipeline.contacts()
         self.observables = self.solver.observables(
             kinds={self.solver.ObservableKind.CONTACT_F}, contacts=self.contacts
@@ -361,6 +310,7 @@ class NewtonWorlds(Simulator):
         randomisation)."""
         k, scene = self.num_worlds, self.scene
         generator = torch.Generator().manual_seed(seed)
+        first, total = self.part
         nominal = {
             "object_mass": scene.obj.mass if scene.obj else 0.0,
             "object_friction": scene.obj.friction if scene.obj else 0.0,
@@ -377,9 +327,10 @@ class NewtonWorlds(Simulator):
         for name, spread in randomisation.relative_uniform.items():
             if not 0 <= spread < 1:
                 raise ValueError(f"randomisation.relative_uniform[{name!r}]: expected 0 <= a < 1, got {spread}")
-            values[name] = values[name] * (1 + spread * (2 * torch.rand(k, generator=generator) - 1))
+            draw = torch.rand(total, generator=generator)[first : first + k]
+            values[name] = values[name] * (1 + spread * (2 * draw - 1))
         for name, std in randomisation.additive_gaussian.items():
-            values[name] = values[name] + std * torch.randn(k, generator=generator)
+            values[name] = values[name] + std * torch.randn(total, generator=generator)[first : first + k]
         to_torch = self._wp.to_torch
         mu = to_torch(self.model.shape_material_mu).view(k, self.shapes_per_world)
         if scene.obj is not None:
@@ -495,7 +446,7 @@ class NewtonWorlds(Simulator):
             self.profile[phase] = self.profile.get(phase, 0.0) + now - since
         return now
 
-    def _substep(self, controls, step: int, h: float, weight: float) -> None:
+    def _substep(self, controls, step: int, h: float, weight: float, collide: bool = True) -> None:
         import time
 
         wp, newton = self._wp, self._newton
@@ -515,9 +466,13 @@ class NewtonWorlds(Simulator):
             device=self.device,
         )
         clock = self._tick("kinematics", clock)
-        self.pipeline.collide(current, self.contacts)
+        if collide:  # else the contacts of the previous sub-step, held in body frames, are solved again
+            self.pipeline.collide(current, self.contacts)
         clock = self._tick("collision detection", clock)
-        self.solver.step(current, following, self._control, self.contacts, h, observables=self.observables)
+        if self.scene.obj is None:  # kinematic links only: XPBD has no body to move, penalty forces need no step
+            following = current
+        else:
+            self.solver.step(current, following, self._control, self.contacts, h, observables=self.observables)
         clock = self._tick("XPBD step", clock)
         contacts, model = self.contacts, self.model
         wp.launch(
@@ -533,7 +488,8 @@ class NewtonWorlds(Simulator):
             device=self.device,
         )
         self._tick("contact sensing", clock)
-        self.states = [following, current]
+        if following is not current:
+            self.states = [following, current]
         self._after_substep(step, h)
 
     # hooks of a subclass that adds state of its own to the captured rollout (e.g. a grasp, physics.newton.gripper)
@@ -565,8 +521,8 @@ class NewtonWorlds(Simulator):
         h = self.dt / substeps
         offset = wp.vec3(*self.scene.robot.end_effector_offset)
         for t in range(horizon):
-            for _ in range(substeps):
-                self._substep(controls, t, h, 1.0 / substeps)
+            for substep in range(substeps):
+                self._substep(controls, t, h, 1.0 / substeps, collide=substep == 0 or self.scene.collide_each_substep)
             wp.launch(
                 kernels.record_step, dim=k,
                 inputs=[

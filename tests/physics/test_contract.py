@@ -94,13 +94,17 @@ def _panda_states() -> list[TensorDict]:
     ]
 
 
-def _newton_push(k: int, randomised: bool) -> Simulator:
+def _newton_push(k: int, randomised: bool, threads: int = 1) -> Simulator:
     from physics.newton import Box, FreeObject, NewtonWorlds, Scene
     from physics.protocol import Randomisation
 
     scene = Scene(table=Box((0.5, 0.0, -0.02), (0.5, 0.6, 0.02)), obj=FreeObject())
     spread = Randomisation({"object_mass": 0.3, "object_friction": 0.3, "table_friction": 0.9}, {"object_size": 0.002})
-    return NewtonWorlds(k, scene, randomisation=spread if randomised else None, seed=1)
+    return NewtonWorlds.threaded(k, scene, spread if randomised else None, seed=1, threads=min(threads, k))
+
+
+def _newton_push_threaded(k: int, randomised: bool) -> Simulator:
+    return _newton_push(k, randomised, threads=2)
 
 
 def _newton_push_states() -> list[TensorDict]:
@@ -113,7 +117,7 @@ def _newton_push_states() -> list[TensorDict]:
     ]
 
 
-def _newton_gripper(k: int, randomised: bool) -> Simulator:
+def _newton_gripper(k: int, randomised: bool, threads: int = 1) -> Simulator:
     from physics.newton import Box
     from physics.newton.gripper import GripperScene, GripperWorlds
     from physics.protocol import Randomisation
@@ -121,7 +125,11 @@ def _newton_gripper(k: int, randomised: bool) -> Simulator:
     scene = GripperScene(table=Box((0.5, 0.0, -0.02), (0.4, 0.5, 0.02)), obstacles=(Box((0.5, -0.2, 0.03),
                          (0.03, 0.03, 0.03)),))  # fmt: skip
     spread = Randomisation({"object_mass": 0.3, "object_friction": 0.3})
-    return GripperWorlds(k, scene, randomisation=spread if randomised else None, seed=1)
+    return GripperWorlds.threaded(k, scene, spread if randomised else None, seed=1, threads=min(threads, k))
+
+
+def _newton_gripper_threaded(k: int, randomised: bool) -> Simulator:
+    return _newton_gripper(k, randomised, threads=2)
 
 
 def _newton_gripper_states() -> list[TensorDict]:
@@ -152,6 +160,9 @@ CASES: dict[str, Case] = {
     "panda": Case(_panda, _panda_states, control_scale=2.0),
     "newton_push": Case(_newton_push, _newton_push_states, control_scale=0.3),
     "newton_gripper": Case(_newton_gripper, _newton_gripper_states, control_scale=0.1),
+    # the same worlds as two models on two threads (physics.newton.split)
+    "newton_push_threaded": Case(_newton_push_threaded, _newton_push_states, control_scale=0.3),
+    "newton_gripper_threaded": Case(_newton_gripper_threaded, _newton_gripper_states, control_scale=0.1),
 }
 
 _built: dict[tuple[str, int, bool], Simulator] = {}

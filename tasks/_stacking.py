@@ -366,7 +366,8 @@ def make_loop(config, case: Case, trials: int):
     slots_count = 2 if case.multimodal else 1
     samples = case_samples(config, case)
     world = scene(case, config.dt)
-    planner = GripperWorlds(slots_count * trials * samples, world, PLANNER_RANDOMISATION, seed=config.seed)
+    planner = GripperWorlds.threaded(slots_count * trials * samples, world, PLANNER_RANDOMISATION, seed=config.seed,
+                                     threads=config.rollout_threads)  # fmt: skip
     real = GripperWorlds(trials, world)
     robot_column, object_column = planner.contact_group_indices(("robot", "object"))
     slots = []

@@ -72,11 +72,13 @@ class Config:
     clearance_check: float = 0.03
     w_goal: float = 1.0
     w_collision: float = 0.05
+    rollout_threads: int = 1
 
 
 def _obstacle_scene(config: Config) -> Scene:
     parked = tuple(Sphere((0.0, 0.0, -10.0 - i), 0.05) for i in range(NUM_OBSTACLES))
-    return Scene(robot=ROBOT, obstacles=parked, dt=config.dt, substeps=1)
+    # no free object: the links against the spheres are the only contacts (penalty forces, no XPBD step)
+    return Scene(robot=ROBOT, obstacles=parked, dt=config.dt, substeps=1, contact_pairs=("robot-obstacles",))
 
 
 def _touches(sim: NewtonWorlds, q: torch.Tensor, group: int) -> bool:
@@ -192,7 +194,7 @@ def run(config: Config) -> dict:
     wp.config.quiet = True
     torch.set_num_threads(1)
     scene = _obstacle_scene(config)
-    planner = NewtonWorlds(config.num_samples, scene, seed=config.seed)
+    planner = NewtonWorlds.threaded(config.num_samples, scene, seed=config.seed, threads=config.rollout_threads)
     real = NewtonWorlds(1, scene)
     check = NewtonWorlds(1, scene)
     kinematics = ArmKinematics(ROBOT)

@@ -18,7 +18,7 @@ ended before ``max_time_s``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,10 @@ NAME = "arm-push"
 DESCRIPTION = "Panda with a stick pushes objects to goal poses on a table (MPPI on batched Newton worlds)"
 
 TABLE = Box((0.5, 0.0, -0.02), (0.5, 0.6, 0.02), friction=0.5)
+#: the planning and real worlds' scene: collision detection only between the object and the table or the stick
+#: (the cost reads no contact force; a kinematic link against the static table moves nothing); 2 sub-steps of 4
+#: XPBD iterations, as accurate as 6 against a fine-step reference (benchmarks/newton_accuracy.py) at 2/3 the cost
+PLANNER_SCENE = Scene(table=TABLE, obj=FreeObject(), contact_pairs=("object-table", "object-robot"), iterations=4)
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3, "table_friction": 0.9})
 OBJECT_START = (0.45, 0.0)
 TIP_START = (0.32, 0.0, 0.10)
@@ -73,6 +77,7 @@ class Config:
     objects_position_tolerance: float = 0.05
     objects_orientation_tolerance: float = 0.17
     push_height: float = 0.04
+    rollout_threads: int = 1
 
 
 def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDict:
@@ -94,8 +99,9 @@ def run_pushes(obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Conf
     from physics.newton.kinematics import ArmKinematics
 
     batch, samples = goals.shape[0], config.num_samples
-    scene = Scene(table=TABLE, obj=obj, dt=config.dt, substeps=config.substeps)
-    planner = NewtonWorlds(batch * samples, scene, randomisation=PLANNER_RANDOMISATION, seed=seed)
+    scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
+    planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
+                                    threads=config.rollout_threads)  # fmt: skip
     real = NewtonWorlds(batch, scene, randomisation=PLANNER_RANDOMISATION, seed=seed + 7919)
     cost = arm_push_cost(goals, config.push_height, symmetry=max(symmetry, 1))
     speed = config.max_joint_speed

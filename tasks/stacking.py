@@ -54,6 +54,7 @@ class Config:
     alpha_u: float = 0.98
     max_time_s: float = 20.0
     collision_force: float = 5.0
+    rollout_threads: int = 1
     weights: dict = field(default_factory=dict)
     gif: bool = True
 

@@ -81,6 +81,7 @@ class Config:
     w_Op: float = 2.0
     w_ee: float = 1.0
     w_c: float = 0.1
+    rollout_threads: int = 1
 
 
 def _rotate(quat: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
@@ -263,8 +264,11 @@ def run(config: Config) -> dict:
         raise ValueError(f"trials: expected a positive int, got {config.trials!r}")
     wp.config.quiet = True
     torch.set_num_threads(1)
-    scene = Scene(robot=ROBOT, table=TABLE, obj=CUBE, dt=config.dt, substeps=config.substeps)
-    planner = NewtonWorlds(config.num_samples, scene, randomisation=PLANNER_RANDOMISATION, seed=config.seed)
+    # the cost reads the links' contact with the table and the cube ("robot"); the cube rests on the table
+    scene = Scene(robot=ROBOT, table=TABLE, obj=CUBE, dt=config.dt, substeps=config.substeps,
+                  contact_pairs=("object-table", "object-robot", "robot-table"))  # fmt: skip
+    planner = NewtonWorlds.threaded(config.num_samples, scene, PLANNER_RANDOMISATION, seed=config.seed,
+                                    threads=config.rollout_threads)  # fmt: skip
     real = NewtonWorlds(1, scene)
     records = [_episode(planner, real, config, config.seed * 1000 + trial) for trial in range(config.trials)]
     if config.out:

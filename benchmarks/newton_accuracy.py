@@ -7,11 +7,13 @@ of 40 ms), at 0.15 m/s centred, 0.15 m/s 3 cm off centre (the cube turns) and 0.
 (a fast approach). The reference steps 16 sub-steps of 16 iterations per period with Newton's default
 contact gap (0.1 m). Errors are the final cube position (mm, x-y) and yaw (mrad) against the reference's, the worst
 of the three pushes; ``ms`` is one rollout of the arm-push planner (K = 500, T = 8, thread CPU time, captured
-graph) with the same settings.
+graph) with the same settings. The reference's table is the whole box; the rows collide with its top face (a finite
+plane, :attr:`physics.newton.Scene.table_as_plane`) unless they say ``box``.
 
-    python benchmarks/newton_accuracy.py [--grid 2x6x0.1,2x4x0.02,2x4x0.02xstep,...]
+    python benchmarks/newton_accuracy.py [--grid 2x6x0.1+box,2x4x0.02,2x4x0.02+step,...]
 
-(``SxIxG``: S sub-steps of I iterations, contact gap G; a trailing ``xstep`` detects contacts once per period.)
+(``SxIxG``: S sub-steps of I iterations, contact gap G; a trailing ``+step`` detects contacts once per period,
+``+box`` makes the whole table box collide instead of its top face.)
 """
 
 from __future__ import annotations
@@ -27,12 +29,12 @@ PUSHES = ((0.15, 0.0, 0.01), (0.15, 0.03, 0.01), (0.3, 0.0, 0.04))
 BEHIND = [0.0, -0.2232, 0.0, -2.8813, 0.0, 2.6578, 0.7854]  # stick tip at (0.35, 0, 0.05), pointing down
 STEPS = 30
 GRID = (
-    "2x6x0.1,2x6x0.02,2x4x0.02,2x3x0.02,2x2x0.02,3x2x0.02,4x2x0.02,1x6x0.02,"
-    "2x6x0.02xstep,2x4x0.02xstep,3x2x0.02xstep,4x2x0.02xstep,8x8x0.02"
+    "2x6x0.1+box,2x6x0.02+box,2x4x0.02+box,32x32x0.1,2x6x0.02,2x4x0.02,2x3x0.02,2x2x0.02,3x2x0.02,4x2x0.02,"
+    "1x6x0.02,2x6x0.02+step,2x4x0.02+step,3x2x0.02+step,8x8x0.02"
 )
 
 
-def _scene(substeps: int, iterations: int, gap: float, each: bool = True):
+def _scene(substeps: int, iterations: int, gap: float, each: bool = True, plane: bool = True):
     from physics.newton import FreeObject, Scene
     from tasks.arm_push import TABLE
 
@@ -44,16 +46,17 @@ def _scene(substeps: int, iterations: int, gap: float, each: bool = True):
         contact_gap=gap,
         contact_pairs=("object-table", "object-robot"),
         collide_each_substep=each,
+        table_as_plane=plane,
     )
 
 
-def final_poses(substeps: int, iterations: int, gap: float, each: bool = True) -> torch.Tensor:
+def final_poses(substeps: int, iterations: int, gap: float, each: bool = True, plane: bool = True) -> torch.Tensor:
     """The cube's final ``[x, y, yaw]`` ``(len(PUSHES), 3)`` after each scripted push."""
     from physics.newton import NewtonWorlds
     from physics.newton.kinematics import ArmKinematics
     from tasks._newton_arm import quaternion_yaw
 
-    sim = NewtonWorlds(len(PUSHES), _scene(substeps, iterations, gap, each))
+    sim = NewtonWorlds(len(PUSHES), _scene(substeps, iterations, gap, each, plane))
     jacobian = ArmKinematics().jacobian(torch.tensor([BEHIND], dtype=torch.float64))[0]
     controls, starts = [], []
     for speed, offset, start_gap in PUSHES:
@@ -75,14 +78,14 @@ def final_poses(substeps: int, iterations: int, gap: float, each: bool = True) -
     return torch.cat([final["object_pos"][:, :2], quaternion_yaw(final["object_quat"])[:, None]], dim=-1)
 
 
-def rollout_ms(substeps: int, iterations: int, gap: float, each: bool = True, samples=500, repeats=5) -> float:
+def rollout_ms(substeps: int, iterations: int, gap: float, each=True, plane=True, samples=500, repeats=5) -> float:
     """Thread CPU time of one captured K = ``samples``, T = 8 rollout of the arm-push planner (ms)."""
     from physics.newton import NewtonWorlds
     from physics.newton.kinematics import ArmKinematics
     from tasks.arm_push import OBJECTS, PLANNER_RANDOMISATION, TIP_START, start_state
 
     obj, _ = OBJECTS["cube"]
-    scene = _scene(substeps, iterations, gap, each)
+    scene = _scene(substeps, iterations, gap, each, plane)
     scene = type(scene)(**{**scene.__dict__, "obj": obj})
     sim = NewtonWorlds(samples, scene, randomisation=PLANNER_RANDOMISATION)
     q = ArmKinematics().solve(torch.tensor([TIP_START]))[0]
@@ -109,25 +112,28 @@ def main() -> None:
     args = parser.parse_args()
     wp.config.quiet = True
     torch.set_num_threads(1)
-    reference = final_poses(32, 32, 0.1)
+    reference = final_poses(32, 32, 0.1, plane=False)
     print("reference final cube [x, y, yaw] per push:", [[round(v, 4) for v in row] for row in reference.tolist()])
     names = ("slow centred", "slow off-centre", "fast centred")
     print(
-        "\n| sub-steps | iterations | gap [m] | collision detection | "
+        "\n| sub-steps | iterations | gap [m] | collision detection | table | "
         + " | ".join(f"{name} [mm / mrad]" for name in names)
         + " | rollout K=500 [ms] |"
     )
-    print("|---" * (5 + len(names)) + "|")
+    print("|---" * (6 + len(names)) + "|")
     for item in args.grid.split(","):
-        substeps, iterations, gap, *once = item.split("x")
-        substeps, iterations, gap, each = int(substeps), int(iterations), float(gap), once != ["step"]
-        poses = final_poses(substeps, iterations, gap, each)
+        settings, *flags = item.split("+")
+        substeps, iterations, gap = settings.split("x")
+        substeps, iterations, gap = int(substeps), int(iterations), float(gap)
+        each, plane = "step" not in flags, "box" not in flags
+        poses = final_poses(substeps, iterations, gap, each, plane)
         position = 1e3 * (poses[:, :2] - reference[:, :2]).norm(dim=-1)
         yaw = 1e3 * wrap_angle(poses[:, 2] - reference[:, 2], 4).abs()
         errors = " | ".join(f"{p:.1f} / {y:.0f}" for p, y in zip(position.tolist(), yaw.tolist(), strict=True))
-        ms = float("nan") if args.no_timing else rollout_ms(substeps, iterations, gap, each)
+        ms = float("nan") if args.no_timing else rollout_ms(substeps, iterations, gap, each, plane)
         detection = "every sub-step" if each else "once per period"
-        print(f"| {substeps} | {iterations} | {gap:g} | {detection} | {errors} | {ms:.1f} |", flush=True)
+        table = "top face" if plane else "box"
+        print(f"| {substeps} | {iterations} | {gap:g} | {detection} | {table} | {errors} | {ms:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -2,11 +2,13 @@
 on 1 and 2 threads, with the captured CPU graph; ``--phases`` adds the uncaptured split into phases.
 
 Pipelines: ``reference`` is the configuration the arm tasks ran with before the collision and solver work was sized
-(every shape pair of the scene in collision detection, the robot links against the table too, Newton's default
-contact gap of 0.1 m, a free joint on every body, 2 sub-steps of 6 XPBD iterations with contact detection in each);
+(every shape pair of the scene in collision detection, the robot links against the table too, the whole table box
+as a collision shape, Newton's default contact gap of 0.1 m, a free joint on every body, 2 sub-steps of 6 XPBD
+iterations);
 ``new`` is what ``arm-push`` runs now (:data:`tasks.arm_push.PLANNER_SCENE`: only the object-table and
-object-robot pairs, gap and XPBD settings from ``benchmarks/newton_accuracy.py``). With 2 threads the K worlds are
-two models of K / 2 stepped on two threads (:meth:`physics.newton.NewtonWorlds.threaded`).
+object-robot pairs, the table's top face as a plane, gap and XPBD settings from ``benchmarks/newton_accuracy.py``).
+With 2 threads the K worlds are two models of K / 2 stepped on two threads
+(:meth:`physics.newton.NewtonWorlds.threaded`).
 
 Phases: ``reset`` (observed state copied into the planner), ``rollout`` (the K * T * substeps physics steps:
 joint integration + forward kinematics, collision detection, the XPBD step, contact sensing; split further in
@@ -33,7 +35,7 @@ def reference_scene(obj):
     from tasks.arm_push import TABLE
 
     return Scene(table=TABLE, obj=obj, substeps=2, iterations=6, contact_pairs=CONTACT_PAIRS, contact_gap=0.1,
-                 collide_each_substep=True, body_joints=True)  # fmt: skip
+                 collide_each_substep=True, table_as_plane=False, body_joints=True)  # fmt: skip
 
 
 def measure(samples: int, capture: bool, iterations: int, threads: int = 1, reference: bool = False,

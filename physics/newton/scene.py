@@ -99,6 +99,9 @@ class Scene:
     ``collide_each_substep = False`` detects contacts once per control period and solves the same contacts
     (points held in the bodies' frames) in every sub-step: cheaper, but far off the fine-step reference in
     ``benchmarks/newton_accuracy.py`` (centimetres after a 1 s push), so not used by the tasks.
+    ``table_as_plane`` (default) makes the table's top face, a finite plane of the table's extent, its collision
+    shape (an analytic plane contact instead of GJK/MPR for box on box; the same cube poses at the fine-step limit
+    in ``benchmarks/newton_accuracy.py``); off, the whole box collides.
     ``body_joints = True`` gives the object and the link bodies a free joint each, as Newton's ``add_body`` does
     (XPBD then iterates joint constraints that constrain nothing; the reference of ``benchmarks/newton_rate.py``).
     """
@@ -115,6 +118,7 @@ class Scene:
     contact_pairs: tuple[str, ...] = CONTACT_PAIRS
     contact_gap: float = 0.02
     collide_each_substep: bool = True
+    table_as_plane: bool = True
     body_joints: bool = False
 
     def __post_init__(self) -> None:

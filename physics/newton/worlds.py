@@ -15,7 +15,8 @@ Model (one world; n robot joints, control period ``dt`` split into ``substeps`` 
 * Free object (optional): a rigid box, cylinder or sphere on the table, simulated by Newton's
   :class:`newton.solvers.SolverXPBD` (position-based rigid bodies with Coulomb friction, the friction
   coefficient of a contact the mean of its two shapes').
-* Table and obstacles: static shapes.
+* Table and obstacles: static shapes; the table collides as its top face (a finite plane of its extent) unless
+  :attr:`Scene.table_as_plane` is off.
 
 Every control step ``t``: ``substeps`` times (integrate the joints, forward kinematics, place the links, detect
 contacts with :class:`newton.CollisionPipeline`, one XPBD step with its contact-force observable, accumulate the
@@ -201,10 +202,20 @@ class NewtonWorlds(Simulator):
         if scene.table is not None:
             table = scene.table
             config = newton.ModelBuilder.ShapeConfig(collision_group=-2, mu=table.friction)
-            self.table_shape = world.add_shape_box(
-                -1, xform=wp.transform(table.position, _yaw_quat(table.yaw)), hx=table.half_extents[0],
-                hy=table.half_extents[1], hz=table.half_extents[2], cfg=config,
-            )
+            # by default the table collides as its top face, a finite plane of its extent: what objects rest on and
+            # links reach from above; a plane-box contact is an analytic primitive where box-box needs GJK/MPR
+            # (the same cube poses at the fine-step limit, benchmarks/newton_accuracy.py)
+            top = (table.position[0], table.position[1], table.position[2] + table.half_extents[2])
+            if scene.table_as_plane:
+                self.table_shape = world.add_shape_plane(
+                    xform=wp.transform(top, _yaw_quat(table.yaw)), width=2 * table.half_extents[0],
+                    length=2 * table.half_extents[1], cfg=config,
+                )
+            else:
+                self.table_shape = world.add_shape_box(
+                    -1, xform=wp.transform(table.position, _yaw_quat(table.yaw)), hx=table.half_extents[0],
+                    hy=table.half_extents[1], hz=table.half_extents[2], cfg=config,
+                )
             shape_kind.append(KIND_TABLE)
         self.obstacle_shapes: list[int] = []
         for obstacle in scene.obstacles:

@@ -64,11 +64,16 @@ class MPPI(nn.Module):
         rounding) whenever no gradient flows into the costs and they are float32; needs ``adaptation="bisection"``
         (or no ``eta_bounds``). False: the torch stages, the reference.
     use_control_cost : add the control-cost term of the theory.
-    u_min, u_max : input bounds ``(m,)`` or scalars.
+    u_min, u_max : input bounds ``(m,)`` or scalars. Either may be given alone: a one-sided bound (``u_min=0``
+        alone keeps the inputs non-negative and leaves them unbounded above). pytorch_mppi mirrors a lone bound
+        (``u_max`` alone also sets ``u_min = -u_max``); :mod:`aiflow.compat.pytorch_mppi` keeps that convention.
     zero_noise_sample, previous_plan_sample, null_sample : special samples kept in the batch.
     batch : B independent problems (their states are given as ``(B, n)`` or a TensorDict of batch_size ``(B,)``).
     terminal_cost : with callables, ``(x (N, n)) -> (N,)``.
     seed : seeds the noise generator.
+    device, dtype : where and in which precision the controller computes; states are converted to ``dtype``.
+        Dynamics that compute in another precision (e.g. float64 constants in a float32 controller) fail with a
+        ``TypeError`` naming both: pass ``dtype=torch.float64`` for float64 dynamics (the command is then float64).
     """
 
     def __init__(
@@ -252,7 +257,16 @@ class MPPI(nn.Module):
         """Stage 2: roll out ``controls`` ``(B, K, T, m)`` from ``state`` and return the discounted trajectory
         costs ``S`` ``(B, K)`` (with the control-cost term if ``use_control_cost``). Gradients flow from ``S``
         to the cost's parameters (e.g. the log-weights of a :class:`~aiflow.mppi.costs.WeightedCost`)."""
-        step_costs, terminal = self.model(state, controls)
+        try:
+            step_costs, terminal = self.model(state, controls)
+        except RuntimeError as error:
+            if "dtype" not in str(error) and "scalar type" not in str(error):
+                raise
+            raise TypeError(
+                f"dynamics / cost: failed on the controller's {self.dtype} states and inputs ({error}); MPPI "
+                f"computes in dtype={self.dtype}: pass the dtype the model computes in, e.g. "
+                "MPPI(..., dtype=torch.float64) for float64 dynamics"
+            ) from error
         if self.use_control_cost:
             precision = torch.cholesky_inverse(self.sampler.scale_tril) / self.noise_scale[:, None, None] ** 2
             step_costs = step_costs + control_cost(self.plan, controls - self.plan[:, None], precision, self.beta)

@@ -1,0 +1,513 @@
+"""aiflow.compat.pytorch_mppi: pytorch_mppi's public unit-test behaviours and its pendulum example, run against
+the compat class (same calls, same assertions), and the same seeds' commands side by side with pytorch_mppi
+where it is installed (the bench extra)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from aiflow.compat import pytorch_mppi as mppi
+from aiflow.compat.pytorch_mppi import KMPPI, MPPI, SMPPI, MPPI_Batched, SpecificActionSampler
+from benchmarks.pendulum_compat import PendulumEnv, angle_normalize, pendulum_example
+
+DTYPE = torch.double
+SEED = 42
+B = torch.tensor([[1.0, 0.0], [0.0, -1.0]], dtype=DTYPE)  # x' = x + B u
+GOAL = torch.tensor([2.0, 2.0], dtype=DTYPE)
+
+
+def linear_dynamics(state, action):
+    return state + action @ B.T
+
+
+def quadratic_cost(state, action):
+    return ((GOAL - state) ** 2).sum(dim=-1)
+
+
+def terminal_cost(states, actions):
+    return ((GOAL - states[..., -1, :]) ** 2).sum(dim=-1)
+
+
+def make(library=mppi, **kwargs):
+    """pytorch_mppi's test controller: K = 100, T = 10, Sigma = I, lambda = 1, float64."""
+    settings = dict(dynamics=linear_dynamics, running_cost=quadratic_cost, nx=2, noise_sigma=torch.eye(2, dtype=DTYPE),
+                    num_samples=100, horizon=10, device="cpu", lambda_=1.0)  # fmt: skip
+    settings.update(kwargs)
+    return library.MPPI(**settings)
+
+
+def closed_loop(ctrl, state, steps):
+    """Command, apply, repeat: the commands ``(steps, nu)``, the accumulated cost and the last state."""
+    actions, total = [], 0.0
+    for _ in range(steps):
+        action = ctrl.command(state)
+        actions.append(action.clone())
+        total += quadratic_cost(state[None], action[None]).item()
+        state = linear_dynamics(state[None], action[None])[0]
+    return torch.stack(actions), total, state
+
+
+START = torch.tensor([-3.0, -2.0], dtype=DTYPE)
+ORIGIN = torch.zeros(2, dtype=DTYPE)
+
+
+# pytorch_mppi's unit-test behaviours ----------------------------------------------------------------------------
+
+
+def test_command_returns_one_input_of_the_noise_dtype():
+    torch.manual_seed(SEED)
+    action = make().command(START)
+    assert action.shape == (2,) and action.dtype == DTYPE
+
+
+def test_a_few_commands_lower_the_cost():
+    torch.manual_seed(SEED)
+    _, _, state = closed_loop(make(num_samples=500), START.clone(), 5)
+    assert quadratic_cost(state[None], None).item() < quadratic_cost(START[None], None).item()
+
+
+def test_the_same_global_seed_gives_the_same_command():
+    torch.manual_seed(SEED)
+    first = make().command(ORIGIN)
+    torch.manual_seed(SEED)
+    assert torch.allclose(first, make().command(ORIGIN))
+
+
+def test_commands_stay_inside_the_bounds():
+    torch.manual_seed(SEED)
+    u_max = torch.tensor([0.5, 0.5], dtype=DTYPE)
+    actions, _, _ = closed_loop(make(u_min=-u_max, u_max=u_max), START.clone(), 10)
+    assert (actions <= u_max + 1e-6).all() and (actions >= -u_max - 1e-6).all()
+
+
+def test_u_max_alone_sets_symmetric_bounds():
+    u_max = torch.tensor([1.0, 1.0], dtype=DTYPE)
+    assert torch.allclose(make(u_max=u_max).u_min, -u_max)
+
+
+def test_u_min_alone_sets_symmetric_bounds():
+    u_min = torch.tensor([-1.0, -1.0], dtype=DTYPE)
+    assert torch.allclose(make(u_min=u_min).u_max, -u_min)
+
+
+def test_a_lone_bound_that_mirrors_to_an_empty_box_is_rejected():
+    with pytest.raises(ValueError, match="u_min <= u_max"):
+        make(u_min=torch.tensor([1.0, 1.0], dtype=DTYPE))
+
+
+def test_terminal_state_cost_is_called_with_the_stored_trajectories():
+    torch.manual_seed(SEED)
+    ctrl = make(terminal_state_cost=terminal_cost)
+    assert ctrl.command(START).shape == (2,)
+    assert ctrl.states.shape == (1, 100, 10, 2) and ctrl.actions.shape == (1, 100, 10, 2)
+
+
+def test_without_terminal_cost_states_and_actions_are_not_stored():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    assert ctrl.states is None and ctrl.actions is None
+
+
+def test_step_dependent_dynamics_receive_the_step_index():
+    seen = []
+
+    def dynamics(state, action, t):
+        seen.append(t)
+        return linear_dynamics(state, action)
+
+    torch.manual_seed(SEED)
+    ctrl = make(dynamics=dynamics, running_cost=lambda x, u, t: quadratic_cost(x, u), step_dependent_dynamics=True)
+    assert ctrl.command(-torch.ones(2, dtype=DTYPE)).shape == (2,)
+    assert seen == list(range(10))
+
+
+@pytest.mark.parametrize("option", [{"noise_abs_cost": True}, {"sample_null_action": True}])
+def test_noise_abs_cost_and_null_action_run(option):
+    torch.manual_seed(SEED)
+    assert make(**option).command(ORIGIN).shape == (2,)
+
+
+def test_the_null_action_is_the_first_sample():
+    torch.manual_seed(SEED)
+    ctrl = make(sample_null_action=True)
+    ctrl.command(ORIGIN)
+    assert torch.equal(ctrl.perturbed_action[0], torch.zeros(10, 2, dtype=DTYPE))
+
+
+def test_u_per_command_returns_that_many_inputs():
+    torch.manual_seed(SEED)
+    assert make(u_per_command=3).command(ORIGIN).shape == (3, 2)
+
+
+def test_rollout_samples_with_a_variance_cost_run():
+    torch.manual_seed(SEED)
+    ctrl = make(rollout_samples=3, rollout_var_cost=0.1)
+    assert ctrl.command(ORIGIN).shape == (2,)
+    assert ctrl.states.shape == (3, 100, 10, 2)
+
+
+def test_get_rollouts_returns_one_trajectory_per_rollout():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    assert ctrl.get_rollouts(ORIGIN, num_rollouts=5).shape == (5, ctrl.T, 2)
+
+
+def test_get_rollouts_of_zero_inputs_stay_at_the_origin():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    rollouts = ctrl.get_rollouts(ORIGIN, num_rollouts=1, U=torch.zeros(ctrl.T, 2, dtype=DTYPE))
+    assert torch.allclose(rollouts, torch.zeros_like(rollouts))
+
+
+@pytest.mark.parametrize(("before", "after"), [(10, 5), (5, 10)])
+def test_change_horizon_truncates_or_extends_the_plan(before, after):
+    ctrl = make(horizon=before)
+    ctrl.change_horizon(after)
+    assert ctrl.T == after and ctrl.U.shape[0] == after
+
+
+def test_change_horizon_extends_with_u_init_and_the_next_command_uses_it():
+    torch.manual_seed(SEED)
+    ctrl = make(horizon=5, u_init=torch.tensor([0.25, -0.25], dtype=DTYPE))
+    ctrl.change_horizon(8)
+    assert torch.equal(ctrl.U[5:], torch.tensor([[0.25, -0.25]] * 3, dtype=DTYPE))
+    ctrl.command(ORIGIN)
+    assert ctrl.perturbed_action.shape == (100, 8, 2)
+
+
+def test_reset_draws_a_new_plan():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    before = ctrl.U.clone()
+    ctrl.reset()
+    assert not torch.allclose(ctrl.U, before)
+
+
+def test_a_batch_of_start_states_one_per_sample_is_accepted():
+    torch.manual_seed(SEED)
+    states = torch.randn(100, 2, dtype=DTYPE)
+    assert make(num_samples=100).command(states).shape == (2,)
+
+
+def test_each_sample_starts_from_its_own_state():
+    starts = []
+
+    def dynamics(state, action):
+        if not starts:
+            starts.append(state.clone())
+        return linear_dynamics(state, action)
+
+    torch.manual_seed(SEED)
+    states = torch.randn(100, 2, dtype=DTYPE)
+    make(dynamics=dynamics).command(states)
+    assert torch.equal(starts[0], states)
+
+
+def test_cost_total_has_one_cost_per_sample_and_omega_sums_to_one():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    assert ctrl.cost_total.shape == (ctrl.K,)
+    assert torch.allclose(ctrl.omega.sum(), torch.tensor(1.0, dtype=DTYPE), atol=1e-5)
+
+
+def test_one_input_with_a_scalar_variance():
+    torch.manual_seed(SEED)
+    ctrl = MPPI(lambda x, u: x + u, lambda x, u: (x[:, 0] - 1.0) ** 2, nx=1,
+                noise_sigma=torch.tensor(1.0, dtype=DTYPE), num_samples=50, horizon=5)  # fmt: skip
+    assert ctrl.command(torch.tensor([0.0], dtype=DTYPE)).shape == (1,)
+
+
+def test_shift_moves_the_plan_one_step_and_ends_with_u_init():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    before = ctrl.U.clone()
+    ctrl.shift_nominal_trajectory()
+    assert torch.allclose(ctrl.U[-1], ctrl.u_init) and torch.allclose(ctrl.U[0], before[1])
+
+
+def test_command_without_shift_refines_the_plan_in_place():
+    torch.manual_seed(SEED)
+    ctrl = make()
+    ctrl.command(ORIGIN)
+    before = ctrl.U.clone()
+    ctrl.command(ORIGIN, shift_nominal_trajectory=False)
+    assert ctrl.U.shape == before.shape
+    # the samples were drawn around the unshifted plan (pytorch_mppi: U + eps, eps = V - U)
+    assert torch.allclose(ctrl.perturbed_action - ctrl.noise, before.expand(100, 10, 2))
+
+
+def test_u_scale_scales_the_inputs_the_model_sees_and_stored_actions_are_unscaled():
+    seen = []
+
+    def dynamics(state, action):
+        seen.append(action)
+        return linear_dynamics(state, action)
+
+    torch.manual_seed(SEED)
+    ctrl = make(dynamics=dynamics, u_scale=2.0, terminal_state_cost=terminal_cost)
+    ctrl.command(ORIGIN)
+    assert torch.allclose(seen[0], 2.0 * ctrl.perturbed_action[:, 0])
+    assert torch.allclose(ctrl.actions[0], ctrl.perturbed_action)
+
+
+def test_get_params_names_k_and_t():
+    params = make().get_params()
+    assert "K=100" in params and "T=10" in params
+
+
+def test_a_specific_action_sampler_fills_the_first_samples():
+    class ZeroSequences(SpecificActionSampler):
+        def sample_trajectories(self, state, info):
+            return torch.zeros(2, 10, 2, dtype=DTYPE)
+
+    torch.manual_seed(SEED)
+    sampler = ZeroSequences()
+    ctrl = make(specific_action_sampler=sampler)
+    assert ctrl.command(ORIGIN).shape == (2,)
+    assert (sampler.start_idx, sampler.end_idx) == (0, 2)
+    assert torch.equal(ctrl.perturbed_action[:2], torch.zeros(2, 10, 2, dtype=DTYPE))
+
+
+def test_a_numpy_state_is_accepted():
+    torch.manual_seed(SEED)
+    assert make(num_samples=50, horizon=5).command(np.array([0.0, 0.0])).shape == (2,)
+
+
+def test_a_ten_dimensional_state_with_three_inputs():
+    def dynamics(state, action):
+        delta = torch.zeros_like(state)
+        delta[..., :3] = action
+        return state + delta
+
+    torch.manual_seed(SEED)
+    ctrl = MPPI(dynamics, lambda x, u: (x**2).sum(-1), 10, torch.eye(3, dtype=DTYPE), num_samples=50, horizon=5)
+    assert ctrl.command(torch.randn(10, dtype=DTYPE)).shape == (3,)
+
+
+@pytest.mark.parametrize(("samples", "horizon"), [(20, 50), (1, 5)])
+def test_a_long_horizon_and_a_single_sample(samples, horizon):
+    torch.manual_seed(SEED)
+    assert make(num_samples=samples, horizon=horizon).command(ORIGIN).shape == (2,)
+
+
+def test_float32_noise_makes_a_float32_controller():
+    torch.manual_seed(SEED)
+    ctrl = MPPI(lambda x, u: x + u @ B.float().T, lambda x, u: ((GOAL.float() - x) ** 2).sum(-1), 2,
+                torch.eye(2), num_samples=50, horizon=5)  # fmt: skip
+    assert ctrl.command(torch.zeros(2)).dtype == torch.float32
+
+
+def test_compile_passes_its_arguments_to_torch_compile():
+    torch.manual_seed(SEED)
+    ctrl = make(num_samples=50, horizon=5)
+    ctrl.compile(backend="eager")  # the wiring of pytorch_mppi's compile(), without a C++ toolchain
+    state = ORIGIN.clone()
+    for _ in range(5):
+        action = ctrl.command(state)
+        state = linear_dynamics(state[None], action[None])[0]
+    assert torch.isfinite(state).all()
+
+
+def test_several_commands_stay_finite():
+    torch.manual_seed(SEED)
+    actions, _, state = closed_loop(make(num_samples=200), torch.tensor([-2.0, -1.0], dtype=DTYPE), 15)
+    assert torch.isfinite(actions).all() and torch.isfinite(state).all()
+
+
+# pytorch_mppi's solution-quality tests ---------------------------------------------------------------------------
+
+
+def test_mppi_reaches_the_goal_in_twenty_steps():
+    torch.manual_seed(SEED)
+    _, total, state = closed_loop(make(num_samples=500, horizon=15), START.clone(), 20)
+    assert (state - GOAL).norm() < 2.0 and total < 200.0
+
+
+def test_more_samples_do_not_make_it_worse():
+    costs = []
+    for samples in (50, 500):
+        torch.manual_seed(SEED)
+        costs.append(closed_loop(make(num_samples=samples, horizon=15), START.clone(), 20)[1])
+    assert costs[1] < costs[0] * 1.5
+
+
+@pytest.mark.parametrize("horizon", [5, 15])
+def test_short_and_long_horizons_reach_a_reasonable_solution(horizon):
+    torch.manual_seed(SEED)
+    _, total, state = closed_loop(make(num_samples=500, horizon=horizon), START.clone(), 20)
+    assert (state - GOAL).norm() < 5.0 and total < 300.0
+
+
+def test_the_same_seed_gives_the_same_closed_loop():
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(SEED)
+        runs.append(closed_loop(make(num_samples=200), START.clone(), 10))
+    assert torch.allclose(runs[0][0], runs[1][0]) and abs(runs[0][1] - runs[1][1]) < 1e-6
+
+
+def test_bounds_hold_over_a_closed_loop_with_u_max_alone():
+    u_max = torch.tensor([0.3, 0.3], dtype=DTYPE)
+    torch.manual_seed(SEED)
+    actions, _, _ = closed_loop(make(num_samples=500, horizon=15, u_max=u_max), START.clone(), 20)
+    assert (actions <= u_max + 1e-6).all() and (actions >= -u_max - 1e-6).all()
+
+
+# the pendulum example ---------------------------------------------------------------------------------------------
+
+
+def test_the_pendulum_example_swings_up_and_stays_up():
+    result = pendulum_example(mppi, seed=0, steps=250)
+    assert result["upright"] == 1.0  # |angle| < 0.1 rad over the last 100 of 250 steps
+    assert np.abs(result["actions"]).max() <= 2.0
+
+
+def test_run_mppi_fills_its_dataset_and_retrains_every_retrain_after_iter_steps():
+    calls = []
+    torch.manual_seed(0)
+    ctrl = MPPI(lambda x, u: x + 0.05 * u, lambda x, u: (x**2).sum(-1), 2, torch.eye(1, dtype=DTYPE),
+                num_samples=20, horizon=5)  # fmt: skip
+    env = PendulumEnv()
+    total, dataset = mppi.run_mppi(ctrl, env, lambda data: calls.append(data.clone()), retrain_after_iter=4, iter=9,
+                                   render=False)  # fmt: skip
+    assert len(calls) == 2 and dataset.shape == (4, 3)
+    expected = -sum(angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2 for th, thdot, u in env.history)
+    assert total == pytest.approx(expected)
+
+
+# what aiflow does not have, and aiflow's own additions ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("cls", "hint"), [(SMPPI, "halton"), (KMPPI, "halton"), (MPPI_Batched, "batch=N")])
+def test_variants_without_an_aiflow_sampler_say_what_to_use(cls, hint):
+    with pytest.raises(NotImplementedError, match=hint):
+        cls(linear_dynamics, quadratic_cost, 2, torch.eye(2, dtype=DTYPE))
+
+
+def test_noise_sigma_is_a_covariance():
+    torch.manual_seed(0)
+    ctrl = make(noise_sigma=torch.diag(torch.tensor([4.0, 0.25], dtype=DTYPE)), num_samples=20000, horizon=2)
+    ctrl.U.zero_()
+    ctrl.command(ORIGIN, shift_nominal_trajectory=False)
+    std = ctrl.noise.reshape(-1, 2).std(dim=0)
+    assert torch.allclose(std, torch.tensor([2.0, 0.5], dtype=DTYPE), rtol=0.03)
+    assert torch.allclose(ctrl.noise_sigma_inv, torch.diag(torch.tensor([0.25, 4.0], dtype=DTYPE)))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"noise_sigma": torch.ones(2, dtype=DTYPE)}, "covariance"),
+        ({"noise_sigma": torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=DTYPE)}, "positive definite"),
+        ({"lambda_": 0.0}, "lambda_"),
+        ({"U_init": torch.zeros(3, 2, dtype=DTYPE)}, "U_init"),
+        ({"u_max": torch.ones(3, dtype=DTYPE)}, "u_max"),
+    ],
+)
+def test_bad_settings_fail_at_construction_naming_the_argument(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make(**kwargs)
+
+
+def test_a_state_of_the_wrong_size_is_rejected():
+    with pytest.raises(ValueError, match=r"\(nx,\)"):
+        make().command(torch.zeros(3, dtype=DTYPE))
+
+
+def test_without_any_finite_cost_the_plan_is_kept():
+    torch.manual_seed(SEED)
+    ctrl = make(running_cost=lambda x, u: torch.full((x.shape[0],), math.nan, dtype=DTYPE))
+    ctrl.shift_nominal_trajectory()
+    before = ctrl.U.clone()
+    ctrl.command(ORIGIN, shift_nominal_trajectory=False)
+    assert torch.equal(ctrl.U, before) and not ctrl.feasible
+
+
+class GoalCost(torch.nn.Module):
+    """aiflow's rollout cost: distance of the robot to (1, 0) at every step ``(1, K, T)``."""
+
+    def forward(self, rollout, controls):
+        return (rollout.states["robot_pos"] - torch.tensor([1.0, 0.0])).norm(dim=-1)
+
+
+def test_a_warp_simulator_is_the_dynamics():
+    from physics.point_robot import PointRobot
+
+    torch.manual_seed(SEED)
+    ctrl = MPPI(PointRobot(64), GoalCost(), 4, torch.eye(2) * 0.25, num_samples=64, horizon=10, u_max=1.0)
+    state = TensorDict({"robot_pos": torch.zeros(2)}, batch_size=())
+    action = ctrl.command(state)
+    assert action.shape == (2,) and action[0] > 0.3 and action.abs().max() <= 1.0
+    assert ctrl.get_rollouts(state, num_rollouts=3)["robot_pos"].shape == (3, 10, 2)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"u_scale": 2.0}, "u_scale"), ({"rollout_samples": 2}, "rollout_samples"),
+     ({"noise_sigma": torch.eye(2, dtype=DTYPE)}, "float32"), ({"num_samples": 32}, "num_worlds")],
+)  # fmt: skip
+def test_options_without_meaning_for_a_simulator_are_rejected(kwargs, match):
+    from physics.point_robot import PointRobot
+
+    settings = dict(noise_sigma=torch.eye(2), num_samples=64, horizon=5) | kwargs
+    with pytest.raises(ValueError, match=match):
+        MPPI(PointRobot(64), GoalCost(), 4, **settings)
+
+
+# side by side with pytorch_mppi ----------------------------------------------------------------------------------
+#
+# Both draw the first plan (T x nu) and then, every command, the noise (K x T x nu) from torch's global generator
+# in the same order and scale it by the same sqrt(Sigma), so with the same seed the samples, their costs, the weights
+# and the update are the same numbers computed in a different order (torch.sum over the horizon against
+# pytorch_mppi's running sum, sum_k w_k V_k against U + sum_k w_k (V_k - U)). In float64 that moves a command by
+# ~1e-13 over these closed loops (measured: at most 7e-13); the tolerance 1e-9 leaves three orders of margin and
+# is still ~1e8 times smaller than any real difference of the algorithm (shift order, u_init at the end, clipping,
+# the perturbation cost), which moves the commands by O(0.01-1) at noise scale 1.
+
+COMMAND_TOLERANCE = 1e-9
+
+
+def noisy_dynamics(state, action):
+    """Stochastic dynamics: both libraries call them in the same order, so they draw the same process noise."""
+    return linear_dynamics(state, action) + 0.1 * torch.randn(state.shape, dtype=state.dtype)
+
+
+@pytest.mark.parametrize(
+    "option",
+    [{}, {"u_max": torch.tensor([0.5, 0.5], dtype=DTYPE)}, {"sample_null_action": True},
+     {"noise_abs_cost": True, "lambda_": 0.3}, {"terminal_state_cost": terminal_cost},
+     {"noise_sigma": torch.tensor([[1.0, 0.3], [0.3, 0.5]], dtype=DTYPE)},
+     {"noise_mu": torch.tensor([0.1, -0.2], dtype=DTYPE), "u_init": torch.tensor([0.2, 0.0], dtype=DTYPE)},
+     {"u_per_command": 1, "u_scale": 0.5},
+     {"dynamics": noisy_dynamics, "rollout_samples": 3, "rollout_var_cost": 0.1, "terminal_state_cost": terminal_cost},
+     {"dynamics": lambda x, u, t: linear_dynamics(x, (1 + 0.1 * t) * u),
+      "running_cost": lambda x, u, t: quadratic_cost(x, u), "step_dependent_dynamics": True}],
+    ids=["plain", "u_max alone", "null action", "abs noise cost", "terminal cost", "full covariance",
+         "noise mean and u_init", "u_scale", "stochastic dynamics, 3 rollouts", "step-dependent dynamics"],
+)  # fmt: skip
+def test_same_seed_same_commands_as_pytorch_mppi(option):
+    reference = pytest.importorskip("pytorch_mppi.mppi")
+    runs = []
+    for library in (reference, mppi):
+        torch.manual_seed(SEED)
+        ctrl = make(library, **option)
+        actions, _, _ = closed_loop(ctrl, START.clone(), 20)
+        runs.append((actions, ctrl.cost_total, ctrl.omega, ctrl.U))
+    for ours, theirs in zip(runs[1], runs[0], strict=True):
+        assert torch.allclose(ours, theirs, rtol=COMMAND_TOLERANCE, atol=COMMAND_TOLERANCE)
+
+
+def test_same_seed_same_pendulum_episode_as_pytorch_mppi():
+    reference = pytest.importorskip("pytorch_mppi.mppi")
+    ours, theirs = (pendulum_example(library, seed=3, steps=150) for library in (mppi, reference))
+    assert np.abs(ours["actions"] - theirs["actions"]).max() < COMMAND_TOLERANCE
+    assert ours["total_reward"] == pytest.approx(theirs["total_reward"], rel=1e-9)

@@ -7,8 +7,8 @@ gym is not a dependency here: :class:`PendulumEnv` steps Gym's Pendulum-v1 equat
 dt = 0.05, |u| <= 2, |thdot| <= 8) and rewards ``-(angle(th)^2 + 0.1 thdot^2 + 0.001 u^2)`` of the state
 before the step, as Gym does. For each seed (``torch.manual_seed(seed)`` before the controller is built) both
 libraries run the episode; the table gives the total cost (the negated total reward), the share of the last 100
-steps with ``|angle(th)| < 0.1`` (upright), the wall time per ``command`` (median over the episode) and, per
-seed, the largest difference between the two commands at the same step.
+steps with ``|angle(th)| < 0.1`` (upright), the CPU time per ``command`` (thread time, median over the
+episode) and, per seed, the largest difference between the two commands at the same step.
 
 Usage: ``PYTHONPATH=. python benchmarks/pendulum_compat.py [--seeds 10] [--steps 1000] [--json FILE]``.
 """
@@ -78,15 +78,16 @@ class PendulumEnv:
 
 
 class TimedCommands:
-    """Wraps a controller so that every ``command`` is timed (wall clock); the rest passes through."""
+    """Wraps a controller so that every ``command`` is timed in CPU time of the calling thread (robust to other
+    processes on a shared machine); the rest passes through."""
 
     def __init__(self, controller):
         self.controller, self.seconds = controller, []
 
     def command(self, state):
-        start = time.perf_counter()
+        start = time.thread_time()
         action = self.controller.command(state)
-        self.seconds.append(time.perf_counter() - start)
+        self.seconds.append(time.thread_time() - start)
         return action
 
     def __getattr__(self, name):
@@ -150,7 +151,7 @@ def main() -> None:
     print(f"\npendulum example, {args.seeds} seeds x {args.steps} steps, torch {torch.__version__}, "
           f"pytorch_mppi {version}, 1 CPU thread\n")  # fmt: skip
     print("| controller | total cost (mean +- std over seeds) | upright share of the last 100 steps | "
-          "ms per command (median of seed medians) |")  # fmt: skip
+          "CPU ms per command (median of seed medians) |")  # fmt: skip
     print("|---|---|---|---|")
     summary = {}
     for name, results in rows.items():

@@ -128,12 +128,13 @@ class StateSpaceRollout(nn.Module):
         _, samples, horizon, control_dim = controls.shape
         rollouts = self.rollout_samples
         rows = rollouts * samples
-        x = state.expand(rollouts, samples, state.shape[-1]).reshape(rows, -1)
-        inputs = self.u_scale * controls[0]  # (K, T, nu)
+        # with M = 1 (deterministic dynamics, the common case) the rows are the samples: no copies per step
+        x = state if rollouts == 1 else state.expand(rollouts, samples, state.shape[-1]).reshape(rows, -1)
+        inputs = controls[0] if self.u_scale == 1 else self.u_scale * controls[0]  # (K, T, nu)
         keep = self.terminal_state_cost is not None or rollouts > 1
         states, costs = [], []
         for t in range(horizon):
-            u = inputs[:, t].expand(rollouts, samples, control_dim).reshape(rows, control_dim)
+            u = inputs[:, t] if rollouts == 1 else inputs[:, t].expand(rollouts, samples, control_dim).reshape(rows, -1)
             previous, x = x, self.step(x, u, t)
             if not isinstance(x, torch.Tensor) or x.shape[0] != rows:
                 raise ValueError(f"dynamics: expected next states ({rows}, nx), got {getattr(x, 'shape', x)}")
@@ -363,8 +364,8 @@ class MPPI:
     @property
     def _bounds(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """``(u_min, u_max)`` for aiflow's clip, None where unbounded."""
-        lower = None if bool(torch.isinf(self.u_min).all() & (self.u_min < 0).all()) else self.u_min
-        upper = None if bool(torch.isinf(self.u_max).all() & (self.u_max > 0).all()) else self.u_max
+        lower = None if bool((self.u_min == -math.inf).all()) else self.u_min
+        upper = None if bool((self.u_max == math.inf).all()) else self.u_max
         return lower, upper
 
     def get_params(self) -> str:

@@ -7,6 +7,7 @@ Sub-packages, one concept each:
 - :mod:`aiflow.continuous` continuous Active Inference for arms: free energies, AIC, u-AIC, GP camera, faults
 - :mod:`aiflow.mppi`       MPPI over torch callables or batched Warp simulators, Halton-spline noise, temperature
 - :mod:`aiflow.learn`      tuning and training: CMA-ES / gradient auto-tuning of MPPI costs, Lightning modules
+- :mod:`aiflow.compat`     other libraries' APIs on aiflow's engine (pytorch_mppi's ``MPPI``)
 
 The logarithm convention used everywhere is ``ln(x + e^-16)`` (see :func:`aiflow.discrete.maths.log_stable`).
 """

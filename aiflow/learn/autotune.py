@@ -255,7 +255,7 @@ class GradientTuner:
         The iteration is MPPI's own stages (:meth:`MPPI.sample_controls`, :meth:`MPPI.evaluate`,
         :meth:`MPPI.weigh`, :meth:`MPPI.update`) with the gradient kept from the log-weights through ``S`` and the
         weights to ``U*``. Returns the first input of the (pre-update) optimal plan ``(m,)`` and the loss value;
-        the MPPI plan is warm-started as in :meth:`MPPI.command`.
+        the MPPI plan is warm-started as in :meth:`aiflow.mppi.MPPI.command`.
         """
         from aiflow.mppi.stages import shift_plan
 

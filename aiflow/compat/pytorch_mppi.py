@@ -244,7 +244,11 @@ class MPPI:
                 raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
         if u_per_command > horizon:
             raise ValueError(f"u_per_command: expected at most horizon={horizon}, got {u_per_command}")
-        if not (isinstance(lambda_, int | float) and math.isfinite(lambda_) and lambda_ > 0):
+        try:  # a Python, numpy or one-element torch number
+            temperature = float(lambda_)
+        except (TypeError, ValueError, RuntimeError):
+            temperature = math.nan
+        if not (math.isfinite(temperature) and temperature > 0):
             raise ValueError(f"lambda_: expected a finite temperature > 0, got {lambda_!r}")
         noise_sigma = torch.as_tensor(noise_sigma)
         if not torch.is_floating_point(noise_sigma):
@@ -259,16 +263,10 @@ class MPPI:
             )
         self.d, self.dtype = device, noise_sigma.dtype
         self.K, self.T, self.nx, self.nu = num_samples, horizon, nx, nu
-        self.lambda_ = lambda_
-        self.noise_sigma = noise_sigma.to(device)
+        self.lambda_ = temperature
         # aiflow's sampler validates Sigma (symmetric positive definite) and draws L z from the global generator
-        self.sampler = GaussianSampler(nu, self.noise_sigma, dtype=self.dtype, device=device)
-        self._diagonal_sigma = bool(torch.equal(self.noise_sigma, torch.diag(torch.diagonal(self.noise_sigma))))
-        if self._diagonal_sigma:
-            self._noise_sigma_inv_diag = 1.0 / torch.diagonal(self.noise_sigma)
-            self.noise_sigma_inv = torch.diag(self._noise_sigma_inv_diag)
-        else:
-            self.noise_sigma_inv = torch.linalg.inv(self.noise_sigma)
+        self.sampler = GaussianSampler(nu, noise_sigma.to(device), dtype=self.dtype, device=device)
+        self.noise_sigma = noise_sigma
         if noise_mu is None:
             noise_mu = torch.zeros(nu, dtype=self.dtype)
         self.noise_mu = torch.as_tensor(noise_mu).to(dtype=self.dtype, device=device).reshape(-1)
@@ -297,11 +295,8 @@ class MPPI:
 
         self.u_scale, self.u_per_command = u_scale, u_per_command
         self.step_dependency = step_dependent_dynamics
-        self.M, self.rollout_var_cost, self.rollout_var_discount = (
-            rollout_samples,
-            rollout_var_cost,
-            rollout_var_discount,
-        )
+        self.M, self.rollout_var_cost = rollout_samples, rollout_var_cost
+        self.rollout_var_discount = rollout_var_discount
         self.sample_null_action, self.noise_abs_cost = sample_null_action, noise_abs_cost
         self.specific_action_sampler = specific_action_sampler
         self.F, self.running_cost, self.terminal_state_cost = dynamics, running_cost, terminal_state_cost
@@ -331,6 +326,22 @@ class MPPI:
         self.noise: torch.Tensor | None = None
         self.perturbed_action: torch.Tensor | None = None
         self.feasible: bool = True
+
+    @property
+    def noise_sigma(self) -> torch.Tensor:
+        """The noise covariance Sigma ``(nu, nu)``; assigning it (as pytorch_mppi's tuners do) updates the sampler
+        and ``noise_sigma_inv``."""
+        return self._noise_sigma
+
+    @noise_sigma.setter
+    def noise_sigma(self, value: torch.Tensor) -> None:
+        sigma = torch.as_tensor(value).to(dtype=self.dtype, device=self.d).reshape(self.nu, self.nu)
+        self.sampler.set_noise_sigma(sigma)  # validated there (symmetric positive definite)
+        self._noise_sigma = sigma
+        self._diagonal_sigma = bool(torch.equal(sigma, torch.diag(torch.diagonal(sigma))))
+        self.noise_sigma_inv = (
+            torch.diag(1.0 / torch.diagonal(sigma)) if self._diagonal_sigma else torch.linalg.inv(sigma)
+        )
 
     def _check_simulator_options(self) -> None:
         """Options of the callable path that mean nothing for a simulator fail here, saying what to use."""
@@ -442,7 +453,7 @@ class MPPI:
         """pytorch_mppi's ``lambda sum_t U_t^T Sigma^-1 eps_t`` ``(1, K)`` of the noise ``eps`` ``(1, K, T, nu)``."""
         noise = noise.abs() if self.noise_abs_cost else noise
         if self._diagonal_sigma:
-            action_cost = self.lambda_ * noise * self._noise_sigma_inv_diag
+            action_cost = self.lambda_ * noise * torch.diagonal(self.noise_sigma_inv)
         else:
             action_cost = self.lambda_ * noise @ self.noise_sigma_inv
         return torch.sum(self.U * action_cost, dim=(2, 3))

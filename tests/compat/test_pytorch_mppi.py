@@ -403,6 +403,18 @@ def test_noise_sigma_is_a_covariance():
     assert torch.allclose(ctrl.noise_sigma_inv, torch.diag(torch.tensor([0.25, 4.0], dtype=DTYPE)))
 
 
+def test_assigning_noise_sigma_updates_the_sampler_and_its_inverse():
+    torch.manual_seed(0)
+    ctrl = make(num_samples=20000, horizon=2)
+    ctrl.noise_sigma = torch.diag(torch.tensor([0.01, 9.0], dtype=DTYPE))
+    ctrl.U.zero_()
+    ctrl.command(ORIGIN, shift_nominal_trajectory=False)
+    assert torch.allclose(ctrl.noise.reshape(-1, 2).std(dim=0), torch.tensor([0.1, 3.0], dtype=DTYPE), rtol=0.03)
+    assert torch.allclose(ctrl.noise_sigma_inv, torch.diag(torch.tensor([100.0, 1 / 9], dtype=DTYPE)))
+    with pytest.raises(ValueError, match="noise_sigma"):
+        ctrl.noise_sigma = -torch.eye(2, dtype=DTYPE)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

@@ -523,3 +523,19 @@ def test_same_seed_same_pendulum_episode_as_pytorch_mppi():
     ours, theirs = (pendulum_example(library, seed=3, steps=150) for library in (mppi, reference))
     assert np.abs(ours["actions"] - theirs["actions"]).max() < COMMAND_TOLERANCE
     assert ours["total_reward"] == pytest.approx(theirs["total_reward"], rel=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_same_seed_same_first_float32_command_as_pytorch_mppi(seed):
+    """In float32 the same draws give the same first command to rounding (measured: at most 2.4e-7; tolerance
+    1e-5). Closed loops are not compared in float32: the float32 rounding of costs in the hundreds, amplified by
+    ``exp(-S / lambda)`` and fed back through the states, separates the two by up to 9e-3 within 20 steps."""
+    reference = pytest.importorskip("pytorch_mppi.mppi")
+    runs = []
+    for library in (reference, mppi):
+        torch.manual_seed(seed)
+        ctrl = library.MPPI(lambda x, u: x + u @ B.float().T, lambda x, u: ((GOAL.float() - x) ** 2).sum(-1), 2,
+                            torch.eye(2), num_samples=100, horizon=10)  # fmt: skip
+        runs.append((ctrl.command(START.float()), ctrl.omega))
+    assert torch.allclose(runs[1][0], runs[0][0], rtol=0, atol=1e-5)
+    assert torch.allclose(runs[1][1], runs[0][1], rtol=1e-4, atol=1e-6)

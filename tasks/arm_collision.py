@@ -9,8 +9,9 @@ import torch
 
 from aiflow.continuous import AIC, UAIC, PIDPrior
 from physics.arm2dof import ArmSensors, BlockingCollision, TwoLinkArm
-from tasks import _checks
+from tasks import _bounds
 from tasks._arm import initial_state, step_response_metrics
+from tasks._bounds import MAX_TIME_S, at_most, bounded
 
 NAME = "arm-collision"
 DESCRIPTION = "2-DOF arm: 100 random reaches per controller, with and without a 1-3 s blocking collision"
@@ -23,29 +24,20 @@ class Config:
     seed: int = 0
     trials: int = 100
     out: str | None = None
-    duration: float = 20.0
-    dt: float = 1e-3
-    collision_start_max: float = 3.0
-    collision_duration: tuple[float, float] = (1.0, 3.0)
+    duration: float = bounded(20.0, gt=0, le=MAX_TIME_S)
+    dt: float = bounded(1e-3, gt=0, le=1)
+    collision_start_max: float = bounded(3.0, ge=0, le=MAX_TIME_S)
+    collision_duration: tuple[float, float] = bounded((1.0, 3.0), length=2, ge=0, le=MAX_TIME_S, ordered=True)
     #: u-AIC integral: 0.1 K_i with K_i = 1.5 (randomised study); limits cover the largest gravity torques
     #: (34 N m, 11 N m) with margin: 0.15 * (300, 100) = (45, 15) N m
-    integral_gain: float = 0.15
-    integral_limit: tuple[float, float] = (300.0, 100.0)
+    integral_gain: float = bounded(0.15, ge=0, le=1e3)
+    integral_limit: tuple[float, float] = bounded((300.0, 100.0), length=2, ge=0, le=1e6)
     #: precision of the u-AIC's Euler prediction relative to the (unit) sensor precisions. With 1 (all precisions I)
     #: the belief is a 50/50 blend of prediction and reading and its RMSE is 0.58 sigma_q = 6.0e-4 rad; trusting the
     #: 1 kHz kinematic prediction 4x gives 3.7e-4 rad (thesis: 4.4e-4), without changing the control law.
-    uaic_state_precision: float = 4.0
+    uaic_state_precision: float = bounded(4.0, gt=0, le=1e9)
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called by ``aiflow run`` before
-    any work, and by :func:`run`)."""
-    _checks.integer(config, "trials")
-    _checks.positive(config, "duration", "dt", "uaic_state_precision")
-    _checks.at_most(config, "dt", "duration")
-    _checks.non_negative(config, "collision_start_max", "integral_gain")
-    _checks.numbers_tuple(config, "collision_duration", 2, minimum=0.0, ordered=True)
-    _checks.numbers_tuple(config, "integral_limit", 2, minimum=0.0)
+    rules = (at_most("dt", "duration"),)
 
 
 def make_controllers(config: Config) -> dict[str, torch.nn.Module]:
@@ -118,7 +110,7 @@ def summarise(run: dict, goals: torch.Tensor, reference_time: torch.Tensor, rows
 
 def run(config: Config) -> dict:
     """``aic``, ``uaic``, ``aic_collision``, ``uaic_collision``: each ``e_ss``, ``t_s``, ``os``, ``rmse`` per joint."""
-    validate(config)
+    _bounds.check(config)
     generator = torch.Generator().manual_seed(config.seed)
     goals, collision = scenario(config, generator)
     release = torch.where(torch.isfinite(collision.start), collision.start + collision.duration, 0.0)

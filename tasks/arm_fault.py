@@ -10,8 +10,9 @@ import torch
 
 from aiflow.continuous import FaultMonitor
 from physics.arm2dof import ArmSensors, SensorFault, TwoLinkArm
-from tasks import _checks
+from tasks import _bounds
 from tasks._arm import fault_tolerant_uaic, fit_camera, initial_state
+from tasks._bounds import MAX_TIME_S, at_most, bounded
 
 NAME = "arm-fault"
 DESCRIPTION = "2-DOF arm, u-AIC: encoder freeze and camera bias detected, isolated and recovered (or not)"
@@ -28,25 +29,15 @@ class Config:
     out: str | None = None
     #: goals mu_d1 on [0, segment), mu_d2 on [segment, 2 segment), then mu_d1 for ``final_segment`` s; the fault
     #: starts at 2 * segment (8 s), with the goal switch that makes the arm move
-    segment: float = 4.0
-    final_segment: float = 8.0
-    dt: float = 1e-3
-    alpha: float = 0.2
-    residual_filter: float = 0.05
-    camera_points: int = 120
-    camera_bias: float = 0.04
+    segment: float = bounded(4.0, gt=0, le=MAX_TIME_S)
+    final_segment: float = bounded(8.0, gt=0, le=MAX_TIME_S)
+    dt: float = bounded(1e-3, gt=0, le=1)
+    alpha: float = bounded(0.2, gt=0, lt=1)
+    residual_filter: float = bounded(0.05, gt=0, le=1)
+    camera_points: int = bounded(120, ge=3, le=100_000)
+    camera_bias: float = bounded(0.04, ge=-10, le=10)
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called by ``aiflow run`` before
-    any work, and by :func:`run`)."""
-    _checks.integer(config, "trials")
-    _checks.positive(config, "segment", "final_segment", "dt")
-    _checks.at_most(config, "dt", "segment")
-    _checks.in_interval(config, "alpha", 0.0, 1.0, closed_high=False)
-    _checks.in_interval(config, "residual_filter", 0.0, 1.0)
-    _checks.integer(config, "camera_points", 3)
-    _checks.finite(config, "camera_bias")
+    rules = (at_most("dt", "segment"),)
 
 
 def _goal(time: float, segment: float) -> torch.Tensor:
@@ -169,7 +160,7 @@ def _figures(runs: dict, config: Config, out: Path) -> None:
 
 def run(config: Config) -> dict:
     """Metrics per fault type and mode: ``e_ss`` and ``rmse`` per joint, ``detection_delay_s``, ``false_alarms``."""
-    validate(config)
+    _bounds.check(config)
     generator = torch.Generator().manual_seed(config.seed)
     arm = TwoLinkArm(1, dt=config.dt)
     camera = fit_camera(arm, ArmSensors(), config.camera_points, generator)

@@ -38,6 +38,8 @@ from tensordict import TensorDict
 from aiflow.mppi import MPPI, ContactForce, PositionToGoal, WeightedCost
 from physics.newton import NewtonWorlds, Robot, Scene, Sphere
 from physics.newton.worlds import ASSETS, READY
+from tasks import _bounds
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks.motion_planning import summarise_runs
 
 NAME = "arm-motion-planning"
@@ -59,19 +61,21 @@ class Config:
     seed: int = 0
     trials: int = 10
     out: str | None = None
-    num_samples: int = 64
-    horizon: int = 8
-    dt: float = 0.04
-    noise_sigma: float = 1.0
-    num_knots: int = 4
-    max_joint_speed: float = 2.0
-    max_time_s: float = 6.0
-    goal_tolerance: float = 0.03
-    min_goal_distance: float = 0.3
-    safety_margin: float = 0.02
-    clearance_check: float = 0.03
-    w_goal: float = 1.0
-    w_collision: float = 0.05
+    num_samples: int = bounded(64, ge=4, le=MAX_SAMPLES)
+    horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    noise_sigma: float = bounded(1.0, gt=0, le=100)
+    num_knots: int = bounded(4, ge=2, le=MAX_HORIZON)
+    max_joint_speed: float = bounded(2.0, gt=0, le=100)
+    max_time_s: float = bounded(6.0, gt=0, le=MAX_TIME_S)
+    goal_tolerance: float = bounded(0.03, gt=0, le=1)
+    min_goal_distance: float = bounded(0.3, ge=0, le=0.4)
+    safety_margin: float = bounded(0.02, ge=0, le=0.5)
+    clearance_check: float = bounded(0.03, ge=0, le=0.1)
+    w_goal: float = bounded(1.0, ge=0, le=MAX_WEIGHT)
+    w_collision: float = bounded(0.05, ge=0, le=MAX_WEIGHT)
+
+    rules = (at_most("dt", "max_time_s"),)
 
 
 def _obstacle_scene(config: Config) -> Scene:
@@ -187,8 +191,7 @@ def run(config: Config) -> dict:
 
     from physics.newton.kinematics import ArmKinematics
 
-    if not isinstance(config.trials, int) or config.trials < 1:
-        raise ValueError(f"trials: expected a positive int, got {config.trials!r}")
+    _bounds.check(config)
     wp.config.quiet = True
     torch.set_num_threads(1)
     scene = _obstacle_scene(config)

@@ -28,6 +28,8 @@ from tensordict import TensorDict
 from aiflow.mppi import MPPI
 from physics.newton import Box, FreeObject, NewtonWorlds, Scene
 from physics.protocol import Randomisation
+from tasks import _bounds
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, at_most, bounded
 from tasks._newton_arm import arm_push_cost, final_cost, quaternion_yaw
 
 NAME = "arm-push"
@@ -58,21 +60,23 @@ class Config:
     seed: int = 0
     trials: int = 1
     out: str | None = None
-    cases: str = "single,objects"
-    objects: str = "cube,long_box,cylinder,small_heavy_cube,flat_box"
-    num_samples: int = 100
-    horizon: int = 8
-    dt: float = 0.04
-    substeps: int = 2
-    noise_sigma: float = 0.5
-    max_joint_speed: float = 1.0
-    max_time_s: float = 15.0
-    objects_max_time_s: float = 8.0
-    position_tolerance: float = 0.02
-    orientation_tolerance: float = 0.1
-    objects_position_tolerance: float = 0.05
-    objects_orientation_tolerance: float = 0.17
-    push_height: float = 0.04
+    cases: str = bounded("single,objects", subset_of=("single", "objects"))
+    objects: str = bounded("cube,long_box,cylinder,small_heavy_cube,flat_box", subset_of=tuple(OBJECTS))
+    num_samples: int = bounded(100, ge=4, le=MAX_SAMPLES)
+    horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    substeps: int = bounded(2, ge=1, le=100)
+    noise_sigma: float = bounded(0.5, gt=0, le=100)
+    max_joint_speed: float = bounded(1.0, gt=0, le=100)
+    max_time_s: float = bounded(15.0, gt=0, le=MAX_TIME_S)
+    objects_max_time_s: float = bounded(8.0, gt=0, le=MAX_TIME_S)
+    position_tolerance: float = bounded(0.02, gt=0, le=1)
+    orientation_tolerance: float = bounded(0.1, gt=0, le=math.pi)
+    objects_position_tolerance: float = bounded(0.05, gt=0, le=1)
+    objects_orientation_tolerance: float = bounded(0.17, gt=0, le=math.pi)
+    push_height: float = bounded(0.04, ge=0, le=0.5)
+
+    rules = (at_most("dt", "max_time_s"), at_most("dt", "objects_max_time_s"))
 
 
 def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDict:
@@ -203,6 +207,7 @@ def figures(out: Path, name: str, result: dict, goal) -> None:
 def run(config: Config) -> dict:
     import warp as wp
 
+    _bounds.check(config)
     wp.config.quiet = True
     torch.set_num_threads(1)
     metrics: dict = {}

@@ -7,18 +7,20 @@ imports the task layer.
 A run checks everything before any work, so a bad call costs nothing and leaves nothing behind: the flags
 (``--seed`` in ``[0, 2^31)``, ``--trials`` and ``--threads`` >= 1), every ``key=value`` override against the
 task's ``Config`` (known key, type, finite numbers, the item count of fixed-length tuples; ``--config FILE`` adds
-the ``key=value`` lines of FILE before the command line's, e.g. weights saved by ``aiflow view``), then the task's own
-``validate(config)`` hook when the module defines one (it raises ``ValueError`` naming the field; e.g. unknown case
-names), then ``--out`` (a writable folder that no other run is writing to). Errors print one ``aiflow: error:``
-line and return exit status 2, without a traceback.
+the ``key=value`` lines of FILE before the command line's, e.g. weights saved by ``aiflow view``), then the bounds
+and rules the ``Config`` declares (:mod:`tasks._bounds`, for every task), then the task's own ``validate(config)``
+hook when the module defines one (for what cannot be declared; it raises ``ValueError`` naming the field), then
+``--out`` (a writable folder that no other run is writing to). Errors print one ``aiflow: error:`` line and
+return exit status 2, without a traceback.
 
 Output: the task writes its figures into a private staging folder ``DIR/.aiflow-partial-<pid>``; when it has
 finished, the files of the previous run (listed in the old ``metrics.json``) are removed, the new ones moved in,
 and ``metrics.json`` is replaced atomically (temporary file + rename), last. An interrupted run therefore leaves
 ``DIR`` as the previous run left it (plus the hidden staging folder, removed by the next run), or, if it is
 interrupted while moving files in, the marker ``DIR/.aiflow-incomplete``. A second run into the same ``DIR`` while
-one is running fails at once (an exclusive lock ``DIR/.aiflow.lock``); a later run replaces the previous one and
-says so. ``metrics.json`` is strict JSON: a value that is not defined (NaN) or not finite (inf) is ``null``.
+one is running fails at once (an exclusive lock ``DIR/.aiflow.lock``, removed by its holder when the run ends,
+however it ends); a later run replaces the previous one and says so. ``metrics.json`` is strict JSON: a value
+that is not defined (NaN) or not finite (inf) is ``null``.
 """
 
 from __future__ import annotations
@@ -39,9 +41,9 @@ from pathlib import Path
 from typing import Any
 
 import tasks
+from tasks._bounds import SEED_LIMIT
+from tasks._bounds import check as check_bounds
 
-#: seeds are used by torch and numpy generators (numpy needs non-negative 32-bit values; tasks add small offsets)
-SEED_LIMIT = 2**31
 LOCK_NAME, INCOMPLETE_NAME, PARTIAL_PREFIX = ".aiflow.lock", ".aiflow-incomplete", ".aiflow-partial-"
 
 
@@ -118,19 +120,10 @@ def read_config_file(path: Path) -> list[str]:
     return overrides
 
 
-def _check_common(config: Any) -> None:
-    """The fields every task shares: ``seed`` in ``[0, 2^31)``, ``trials`` >= 1."""
-    seed = getattr(config, "seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < SEED_LIMIT:
-        raise ConfigError(f"seed: expected an integer in [0, {SEED_LIMIT}), got {seed!r}")
-    trials = getattr(config, "trials", 1)
-    if isinstance(trials, bool) or not isinstance(trials, numbers.Integral) or trials < 1:
-        raise ConfigError(f"trials: expected an integer >= 1, got {trials!r}")
-
-
 def build_config(module: Any, seed: int | None, trials: int | None, out: Path, overrides: list[str]) -> Any:
-    """Instantiate ``module.Config`` from CLI flags and ``key=value`` overrides and check it (the shared fields,
-    then ``module.validate(config)`` if the task defines it). Raises :class:`ConfigError` naming the culprit."""
+    """Instantiate ``module.Config`` from CLI flags and ``key=value`` overrides and check it (the declared bounds
+    and rules, :func:`tasks._bounds.check`, then ``module.validate(config)`` if the task defines it). Raises
+    :class:`ConfigError` naming the culprit."""
     fields = {field.name: field for field in dataclasses.fields(module.Config)}
     hints = typing.get_type_hints(module.Config)
     values: dict[str, Any] = {}
@@ -153,13 +146,11 @@ def build_config(module: Any, seed: int | None, trials: int | None, out: Path, o
         config = module.Config(**values)
     except (TypeError, ValueError) as error:
         raise ConfigError(f"config of task {module.NAME}: {error}") from error
-    _check_common(config)
-    validate = getattr(module, "validate", None)
-    if validate is not None:
-        try:
-            validate(config)
-        except ValueError as error:
-            raise ConfigError(f"config of task {module.NAME}: {error}") from error
+    try:
+        check_bounds(config)
+        getattr(module, "validate", lambda config: None)(config)
+    except ValueError as error:
+        raise ConfigError(f"config of task {module.NAME}: {error}") from error
     return config
 
 
@@ -212,6 +203,7 @@ class OutputFolder:
         self.path = path
         self.created = False
         self.lock = None
+        self.locked = False
         self.staging: Path | None = None
 
     def open(self) -> OutputFolder:
@@ -228,11 +220,11 @@ class OutputFolder:
                 pass
             # the staging folder is the write probe: nothing else is created in a folder we cannot write to
             self.staging = Path(tempfile.mkdtemp(prefix=f"{PARTIAL_PREFIX}{os.getpid()}-", dir=path))
-            self.lock = open(path / LOCK_NAME, "a+")  # held for the whole run
+            locked = self._lock()
         except OSError as error:
             self._abandon()
             raise ConfigError(f"--out {path}: not writable ({error.strerror or error})") from error
-        if not self._try_lock():
+        if not locked:
             holder = self._lock_holder()
             self._abandon()
             raise ConfigError(f"--out {path}: another aiflow run{holder} is writing into it; use another --out")
@@ -251,21 +243,44 @@ class OutputFolder:
     def __exit__(self, kind, error, trace) -> None:
         if self.staging is not None and self.staging.exists():
             shutil.rmtree(self.staging, ignore_errors=True)
-        if self.lock is not None:
-            self.lock.close()  # releases the lock
+        self._unlock()
         if error is not None and self.created:
             shutil.rmtree(self.path, ignore_errors=True)  # nothing of a failed first run is left behind
 
-    def _try_lock(self) -> bool:
+    def _lock(self) -> bool:
+        """Open and take ``DIR/.aiflow.lock``; False when another run holds it. The holder removes the file when it
+        ends (:meth:`_unlock`), so a lock taken on a file that was removed meanwhile is retried on the new one."""
         try:
             import fcntl
         except ImportError:  # not POSIX: no lock (concurrent runs into one folder are the user's to avoid)
-            return True
-        try:
-            fcntl.flock(self.lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return False
-        return True
+            fcntl = None
+        for _ in range(100):
+            self.lock = open(self.path / LOCK_NAME, "a+")  # held for the whole run
+            if fcntl is None:
+                return True
+            try:
+                fcntl.flock(self.lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return False  # the holder's file; it is not ours to remove (see _abandon)
+            try:
+                current = os.stat(self.path / LOCK_NAME).st_ino
+            except FileNotFoundError:
+                current = None
+            if current == os.fstat(self.lock.fileno()).st_ino:
+                self.locked = True
+                return True
+            self.lock.close()  # the previous holder removed this file after we opened it: lock the new one
+        return False
+
+    def _unlock(self) -> None:
+        """Remove the lock file (while still holding it, so no other run can have taken it) and release it."""
+        if self.lock is None:
+            return
+        if self.locked:
+            (self.path / LOCK_NAME).unlink(missing_ok=True)
+            self.locked = False
+        self.lock.close()
+        self.lock = None
 
     def _lock_holder(self) -> str:
         try:
@@ -278,9 +293,7 @@ class OutputFolder:
         if self.staging is not None:
             shutil.rmtree(self.staging, ignore_errors=True)
             self.staging = None
-        if self.lock is not None:
-            self.lock.close()
-            self.lock = None
+        self._unlock()
         if self.created:
             shutil.rmtree(self.path, ignore_errors=True)
 

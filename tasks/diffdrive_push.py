@@ -16,8 +16,10 @@ from pathlib import Path
 
 import torch
 
-from tasks import omni_push
+from tasks import _bounds, omni_push
+from tasks._bounds import DEVICE, MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, at_most, bounded
 from tasks._push import PushCase, push_figures, summarise
+from tasks.omni_push import ROLLOUT_THREADS
 
 NAME = "diffdrive-push"
 DESCRIPTION = "differential-drive robot pushes a box to a goal pose (MPPI on Warp worlds)"
@@ -37,24 +39,23 @@ class Config:
     seed: int = 0
     trials: int = 10
     out: str | None = None
-    num_samples: int = 400
-    horizon: int = 12
-    dt: float = 0.04
-    noise_sigma: tuple[float, ...] = (0.4, 0.8)
-    eta_min_fraction: float = 0.05
-    eta_max_fraction: float = 0.10
-    max_speed: float = 0.35
-    max_time_s: float = 40.0
-    jitter: float = 0.02
+    num_samples: int = bounded(400, ge=4, le=MAX_SAMPLES)
+    horizon: int = bounded(12, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    noise_sigma: tuple[float, ...] = bounded((0.4, 0.8), length=2, ge=0, le=100)
+    eta_min_fraction: float = bounded(0.05, gt=0, le=1)
+    eta_max_fraction: float = bounded(0.10, gt=0, le=1)
+    max_speed: float = bounded(0.35, gt=0, le=100)
+    max_time_s: float = bounded(40.0, gt=0, le=MAX_TIME_S)
+    jitter: float = bounded(0.02, ge=0, le=1)
     device: str = "cpu"
-    rollout_threads: int = 1
+    rollout_threads: int = bounded(1, ge=1, le=1024)
 
-
-validate = omni_push.validate
+    rules = (at_most("dt", "max_time_s"), at_most("eta_min_fraction", "eta_max_fraction"), DEVICE, ROLLOUT_THREADS)
 
 
 def run(config: Config) -> dict:
-    validate(config)
+    _bounds.check(config)
     torch.set_num_threads(1)
     metrics = {}
     for name, case in cases().items():

@@ -32,7 +32,8 @@ from tensordict import TensorDict
 
 from aiflow.mppi import MPPI, CircleClearance, PositionToGoal, WeightedCost
 from physics.protocol import Rollout
-from tasks import _checks
+from tasks import _bounds
+from tasks._bounds import DEVICE, MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 
 NAME = "motion-planning"
 DESCRIPTION = "point robot to a random goal among 5 random obstacles: aiflow MPPI (Warp) vs pytorch_mppi"
@@ -45,32 +46,24 @@ class Config:
     seed: int = 0
     trials: int = 100
     out: str | None = None
-    num_samples: int = 500
-    horizon: int = 60  # 3 s: long enough to back out of a pocket between two obstacles and go around
-    dt: float = 0.05
-    noise_sigma: float = 1.5
-    sampler: str = "halton"  # aiflow's noise; pytorch_mppi keeps its own Gaussian noise of the same sigma
-    num_knots: int = 4
-    beta: float = 0.05
-    max_time_s: float = 12.0
-    goal_tolerance: float = 0.1
-    robot_radius: float = 0.2
-    w_goal: float = 1.0
-    w_obstacle: float = 20.0
+    num_samples: int = bounded(500, ge=4, le=MAX_SAMPLES)
+    #: 3 s: long enough to back out of a pocket between two obstacles and go around
+    horizon: int = bounded(60, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.05, gt=0, le=1)
+    noise_sigma: float = bounded(1.5, gt=0, le=100)
+    #: aiflow's noise; pytorch_mppi keeps its own Gaussian noise of the same sigma
+    sampler: str = bounded("halton", choices=("halton", "gaussian"))
+    num_knots: int = bounded(4, ge=2, le=MAX_HORIZON)
+    beta: float = bounded(0.05, gt=0, le=1e6)
+    max_time_s: float = bounded(12.0, gt=0, le=MAX_TIME_S)
+    goal_tolerance: float = bounded(0.1, gt=0, le=10)
+    robot_radius: float = bounded(0.2, gt=0, le=0.5)
+    w_goal: float = bounded(1.0, ge=0, le=MAX_WEIGHT)
+    w_obstacle: float = bounded(20.0, ge=0, le=MAX_WEIGHT)
     baseline: bool = True
     device: str = "cpu"
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called before any work)."""
-    _checks.integer(config, "trials")
-    _checks.integer(config, "num_samples", 4)
-    _checks.integer(config, "horizon")
-    _checks.integer(config, "num_knots", 2)
-    if config.sampler not in ("halton", "gaussian"):
-        raise ValueError(f"sampler: expected 'halton' or 'gaussian', got {config.sampler!r}")
-    _checks.positive(config, "dt", "noise_sigma", "beta", "max_time_s", "goal_tolerance", "robot_radius")
-    _checks.non_negative(config, "w_goal", "w_obstacle")
+    rules = (at_most("dt", "max_time_s"), DEVICE)
 
 
 def random_world(
@@ -245,7 +238,7 @@ def summarise_runs(records: list[dict], per_run: tuple[str, ...] = ("min_clearan
 
 def run(config: Config) -> dict:
     """Run ``config.trials`` random worlds with each controller; returns per-controller metrics."""
-    validate(config)
+    _bounds.check(config)
     from physics.point_robot import PointRobot
 
     torch.set_num_threads(1)

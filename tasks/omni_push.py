@@ -25,7 +25,8 @@ from pathlib import Path
 
 import torch
 
-from tasks import _checks
+from tasks import _bounds
+from tasks._bounds import DEVICE, MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, Rule, at_most, bounded
 from tasks._push import PushCase, initial_state, make_controller, push_figures, run_episodes, summarise
 
 NAME = "omni-push"
@@ -85,50 +86,34 @@ def cases(box_weights: dict | None = None, sphere_weights: dict | None = None) -
     }
 
 
+CASE_NAMES = tuple(cases())
+#: the planner's worlds are split between the rollout threads: at least one world each
+ROLLOUT_THREADS = Rule(("rollout_threads", "trials", "num_samples"),
+                       lambda threads, trials, samples: threads <= trials * samples,
+                       "rollout_threads <= trials * num_samples (the planner's worlds)")  # fmt: skip
+
+
 @dataclass
 class Config:
     seed: int = 0
     trials: int = 10
     out: str | None = None
-    cases: str = "box_A,box_B,sphere_A,sphere_B"
-    num_samples: int = 300
-    horizon: int = 8
-    dt: float = 0.04
-    noise_sigma: tuple[float, ...] = (0.4, 0.4, 0.8)
-    eta_min_fraction: float = 0.05
-    eta_max_fraction: float = 0.10
-    max_speed: float = 0.5
-    max_time_s: float = 30.0
-    jitter: float = 0.02
+    cases: str = bounded("box_A,box_B,sphere_A,sphere_B", subset_of=CASE_NAMES)
+    num_samples: int = bounded(300, ge=4, le=MAX_SAMPLES)
+    horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    noise_sigma: tuple[float, ...] = bounded((0.4, 0.4, 0.8), length=3, ge=0, le=100)
+    eta_min_fraction: float = bounded(0.05, gt=0, le=1)
+    eta_max_fraction: float = bounded(0.10, gt=0, le=1)
+    max_speed: float = bounded(0.5, gt=0, le=100)
+    max_time_s: float = bounded(30.0, gt=0, le=MAX_TIME_S)
+    jitter: float = bounded(0.02, ge=0, le=1)
     device: str = "cpu"
-    rollout_threads: int = 1
-    weights: tuple[float, ...] = ()
+    rollout_threads: int = bounded(1, ge=1, le=1024)
+    weights: tuple[float, ...] = bounded((), length=(0, len(WEIGHT_NAMES)), ge=0, le=MAX_WEIGHT)
     fused: bool = False
 
-
-def validate(config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (``aiflow run`` calls it before
-    any work; shared by ``diffdrive-push``, whose config has no ``cases``)."""
-    if hasattr(config, "cases"):
-        names = [name for name in str(config.cases).split(",") if name]
-        unknown = [name for name in names if name not in cases()]
-        if not names or unknown:
-            raise ValueError(f"cases: unknown {unknown or names}; expected a comma-separated subset of {list(cases())}")
-    _checks.integer(config, "trials")
-    _checks.integer(config, "num_samples", 4)
-    _checks.integer(config, "horizon")
-    _checks.integer(config, "rollout_threads")
-    if config.rollout_threads > config.trials * config.num_samples:
-        raise ValueError(f"rollout_threads: expected at most trials * num_samples worlds, got {config.rollout_threads}")
-    _checks.positive(config, "dt", "max_speed", "max_time_s")
-    _checks.non_negative(config, "jitter")
-    _checks.numbers_tuple(config, "noise_sigma", 3 if hasattr(config, "cases") else 2, minimum=0.0)
-    if getattr(config, "weights", ()):
-        _checks.numbers_tuple(config, "weights", len(WEIGHT_NAMES), minimum=0.0)
-    _checks.in_interval(config, "eta_min_fraction", 0.0, 1.0)
-    _checks.in_interval(config, "eta_max_fraction", 0.0, 1.0)
-    if config.eta_min_fraction > config.eta_max_fraction:
-        raise ValueError("eta_min_fraction: expected <= eta_max_fraction")
+    rules = (at_most("dt", "max_time_s"), at_most("eta_min_fraction", "eta_max_fraction"), DEVICE, ROLLOUT_THREADS)
 
 
 def simulators(case: PushCase, batch: int, config, drive: str = "omni"):
@@ -186,7 +171,7 @@ def configured_cases(config: Config) -> dict[str, PushCase]:
 
 
 def run(config: Config) -> dict:
-    validate(config)
+    _bounds.check(config)
     torch.set_num_threads(1)
     metrics, case_set = {}, configured_cases(config)
     for name in config.cases.split(","):

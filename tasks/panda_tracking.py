@@ -32,13 +32,20 @@ import torch
 
 from aiflow.continuous import AIC, UAIC, PIDPrior
 from physics.panda import READY, PandaArm, PandaModel
-from tasks import _checks
+from tasks import _bounds
+from tasks._bounds import MAX_TIME_S, Rule, at_most, bounded, less
 
 NAME = "panda-tracking"
 DESCRIPTION = "7-DOF Panda (Newton): sinusoid tracking and push-hold-release, AIC vs u-AIC"
 
 #: diagonal of the Panda's mass matrix at the ready pose, rounded [kg m^2] (model-based tuning of both controllers)
 NOMINAL_INERTIA = (0.5, 1.5, 0.9, 0.8, 0.03, 0.03, 0.005)
+
+
+#: the push lies inside the run and is released before its end
+PUSH_TIMING = Rule(("push_start", "push_duration", "release", "duration"),
+                   lambda start, duration, release, end: start + duration < release < end,
+                   "push_start + push_duration < release < duration")  # fmt: skip
 
 
 @dataclass
@@ -48,49 +55,33 @@ class Config:
     seed: int = 0
     trials: int = 8
     out: str | None = None
-    duration: float = 6.0
-    dt: float = 1e-3
-    substeps: int = 2
-    noise: float = 1e-3
+    duration: float = bounded(6.0, gt=0, le=MAX_TIME_S)
+    dt: float = bounded(1e-3, gt=0, le=1)
+    substeps: int = bounded(2, ge=1, le=100)
+    noise: float = bounded(1e-3, ge=0, le=1)
     #: tracking: frequency [Hz], amplitude range [rad], centre offsets around the ready pose [rad]
-    frequency: float = 0.3
-    amplitude: tuple[float, float] = (0.1, 0.25)
-    centre_spread: float = 0.1
-    transient: float = 1.0
+    frequency: float = bounded(0.3, ge=0, le=100)
+    amplitude: tuple[float, float] = bounded((0.1, 0.25), length=2, ge=0, le=math.pi, ordered=True)
+    centre_spread: float = bounded(0.1, ge=0, le=1)
+    transient: float = bounded(1.0, ge=0, le=MAX_TIME_S)
     #: interaction: set points around the ready pose, ``|push|`` range [rad], timing [s]
-    set_point_spread: float = 0.2
-    push: tuple[float, float] = (0.15, 0.3)
-    push_start: float = 0.5
-    push_duration: float = 0.5
-    release: float = 3.0
+    set_point_spread: float = bounded(0.2, ge=0, le=1)
+    push: tuple[float, float] = bounded((0.15, 0.3), length=2, ge=0, le=math.pi, ordered=True)
+    push_start: float = bounded(0.5, ge=0, le=MAX_TIME_S)
+    push_duration: float = bounded(0.5, gt=0, le=MAX_TIME_S)
+    release: float = bounded(3.0, gt=0, le=MAX_TIME_S)
     #: u-AIC f*: closed-loop natural frequency [rad/s] and damping ratio of K_p = I w^2, K_d = 2 zeta I w on
     #: the nominal inertia; integral rate [1/s] (K_i' = K_p dt rate), the integral clamped so that its torque is at
     #: most that of a position error of ``integral_authority`` [rad] (anti-windup, K_i' I_max = K_p authority)
-    bandwidth: float = 20.0
-    damping_ratio: float = 1.0
-    integral_rate: float = 2.0
-    integral_authority: float = 0.02
+    bandwidth: float = bounded(20.0, gt=0, le=1e4)
+    damping_ratio: float = bounded(1.0, gt=0, le=100)
+    integral_rate: float = bounded(2.0, gt=0, le=1e4)
+    integral_authority: float = bounded(0.02, gt=0, le=math.pi)
     #: AIC: k_mu and k_a = action_gain * I (per joint), all precisions 1
-    belief_rate: float = 20.0
-    action_gain: float = 400.0
+    belief_rate: float = bounded(20.0, gt=0, le=1e6)
+    action_gain: float = bounded(400.0, gt=0, le=1e6)
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called by ``aiflow run`` before
-    any work, and by :func:`run`)."""
-    _checks.integer(config, "trials")
-    _checks.integer(config, "substeps")
-    _checks.positive(config, "duration", "dt", "push_duration", "bandwidth", "damping_ratio", "integral_rate")
-    _checks.positive(config, "integral_authority", "belief_rate", "action_gain")
-    _checks.non_negative(config, "noise", "frequency", "centre_spread", "set_point_spread", "transient", "push_start")
-    _checks.numbers_tuple(config, "amplitude", 2, minimum=0.0, ordered=True)
-    _checks.numbers_tuple(config, "push", 2, minimum=0.0, ordered=True)
-    if not config.transient < config.duration:
-        raise ValueError(f"transient: expected a time in [0, duration = {config.duration}), got {config.transient}")
-    if not 0 <= config.push_start < config.push_start + config.push_duration < config.release < config.duration:
-        raise ValueError(
-            "push_start, push_duration, release, duration: expected 0 <= start < start + duration < release < duration"
-        )
+    rules = (at_most("dt", "duration"), less("transient", "duration"), PUSH_TIMING)
 
 
 def make_controllers(config: Config, torque_limit: torch.Tensor) -> dict[str, torch.nn.Module]:
@@ -258,7 +249,7 @@ def summarise(run: dict, config: Config, rows: slice, interaction_rows: slice) -
 
 def run(config: Config) -> dict:
     """``{'aic': metrics, 'uaic': metrics}`` (see the module docstring)."""
-    validate(config)
+    _bounds.check(config)
     run_log = simulate(config)
     t = config.trials
     metrics = {

@@ -11,8 +11,9 @@ import torch
 
 from aiflow.continuous import AIC, UAIC, OnlineVarianceLearner, PIDPrior
 from physics.arm2dof import ArmSensors, TwoLinkArm
-from tasks import _checks
+from tasks import _bounds
 from tasks._arm import NOISE, initial_state
+from tasks._bounds import MAX_TIME_S, at_most, bounded
 
 NAME = "precision-learning"
 DESCRIPTION = "2-DOF arm: encoder variance learned online by the AIC and the u-AIC vs the true variance"
@@ -25,22 +26,13 @@ class Config:
     seed: int = 0
     trials: int = 8
     out: str | None = None
-    duration: float = 10.0
-    dt: float = 1e-3
-    goal: tuple[float, float] = (-0.2, 0.5)
+    duration: float = bounded(10.0, gt=0, le=MAX_TIME_S)
+    dt: float = bounded(1e-3, gt=0, le=1)
+    goal: tuple[float, float] = bounded((-0.2, 0.5), length=2, ge=-2 * math.pi, le=2 * math.pi)
     #: initial belief about the encoder variance (far from the true 1e-6)
-    initial_variance: float = 1.0
+    initial_variance: float = bounded(1.0, gt=0, le=1e6)
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called by ``aiflow run`` before
-    any work, and by :func:`run`)."""
-    _checks.integer(config, "trials")
-    _checks.positive(config, "duration", "dt", "initial_variance")
-    _checks.at_most(config, "dt", "duration")
-    _checks.numbers_tuple(config, "goal", 2)
-    if any(abs(angle) > 2 * math.pi for angle in config.goal):
-        raise ValueError(f"goal: expected two joint angles in [-2 pi, 2 pi] rad, got {config.goal!r}")
+    rules = (at_most("dt", "duration"),)
 
 
 def controllers(config: Config) -> dict[str, torch.nn.Module]:
@@ -82,7 +74,7 @@ def simulate(config: Config, name: str, controller: torch.nn.Module) -> dict[str
 
 def run(config: Config) -> dict:
     """Per controller: learned encoder variance per joint, its ratio to the true variance, final position error."""
-    validate(config)
+    _bounds.check(config)
     true_variance = NOISE["q"] ** 2
     metrics: dict = {"true_variance": true_variance}
     runs = {}

@@ -40,7 +40,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tasks import _checks
+from aiflow.mppi.costs.push_pull import TERMS
+from tasks import _bounds
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks._push_pull import CONFIGURATIONS, SKILL_SETS, run_episodes, summarise
 
 NAME = "push-pull"
@@ -52,60 +54,44 @@ class Config:
     seed: int = 0
     trials: int = 20
     out: str | None = None
-    configurations: str = "middle-corner,corner-corner"
-    skills: str = "push,pull,multimodal"
+    configurations: str = bounded("middle-corner,corner-corner", subset_of=tuple(CONFIGURATIONS))
+    skills: str = bounded("push,pull,multimodal", subset_of=tuple(SKILL_SETS))
     disturbance: bool = False
-    samples_per_mode: int = 200
-    single_mode_factor: int = 2
-    horizon: int = 8
-    dt: float = 0.04
-    planner_hz: float = 1.0
-    noise_sigma: tuple[float, ...] = (0.4, 0.4, 0.8)
-    eta_min_fraction: float = 0.05
-    eta_max_fraction: float = 0.10
-    alpha_u: float = 0.98
-    max_speed: float = 0.5
-    max_yaw_rate: float = 1.0
-    tolerance: float = 0.15
-    alignment_margin: float = 1.0
-    cost_to_go_weight: float = 30.0
-    reach_weight: float = 1000.0
-    reach_clearance: float = 0.2
-    cost_to_go_fade: float = 0.6
-    push_speed: float = 0.5
-    pull_speed: float = 0.3
-    pull_speed_weight: float = 20.0
-    pull_speed_distance: float = 0.5
-    settle_s: float = 1.0
-    max_time_s: float = 40.0
-    disturb_after_s: float = 1.5
+    samples_per_mode: int = bounded(200, ge=4, le=MAX_SAMPLES)
+    single_mode_factor: int = bounded(2, ge=1, le=100)
+    horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    planner_hz: float = bounded(1.0, gt=0, le=1000)
+    noise_sigma: tuple[float, ...] = bounded((0.4, 0.4, 0.8), length=3, ge=0, le=100)
+    eta_min_fraction: float = bounded(0.05, gt=0, le=1)
+    eta_max_fraction: float = bounded(0.10, gt=0, le=1)
+    alpha_u: float = bounded(0.98, gt=0, le=1)
+    max_speed: float = bounded(0.5, gt=0, le=100)
+    max_yaw_rate: float = bounded(1.0, gt=0, le=100)
+    tolerance: float = bounded(0.15, gt=0, le=10)
+    alignment_margin: float = bounded(1.0, ge=0, le=2)
+    cost_to_go_weight: float = bounded(30.0, ge=0, le=MAX_WEIGHT)
+    reach_weight: float = bounded(1000.0, ge=0, le=MAX_WEIGHT)
+    reach_clearance: float = bounded(0.2, ge=0, le=1)
+    cost_to_go_fade: float = bounded(0.6, ge=0, le=10)
+    push_speed: float = bounded(0.5, gt=0, le=100)
+    pull_speed: float = bounded(0.3, gt=0, le=100)
+    pull_speed_weight: float = bounded(20.0, ge=0, le=MAX_WEIGHT)
+    pull_speed_distance: float = bounded(0.5, gt=0, le=100)
+    settle_s: float = bounded(1.0, ge=0, le=MAX_TIME_S)
+    max_time_s: float = bounded(40.0, gt=0, le=MAX_TIME_S)
+    disturb_after_s: float = bounded(1.5, ge=0, le=MAX_TIME_S)
     gif: bool = True
-    push_weights: tuple[float, ...] = ()
-    pull_weights: tuple[float, ...] = ()
+    push_weights: tuple[float, ...] = bounded((), length=(0, len(TERMS)), ge=0, le=MAX_WEIGHT)
+    pull_weights: tuple[float, ...] = bounded((), length=(0, len(TERMS)), ge=0, le=MAX_WEIGHT)
     fused: bool = False
-    rollout_threads: int = 1
+    rollout_threads: int = bounded(1, ge=1, le=1024)
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (``aiflow run`` calls it before
-    any work): unknown configurations or skill sets, weight tuples of the wrong length or with negative values."""
-    from aiflow.mppi.costs.push_pull import TERMS
-
-    for field, known in (("configurations", CONFIGURATIONS), ("skills", SKILL_SETS)):
-        names = [name for name in str(getattr(config, field)).split(",") if name]
-        unknown = [name for name in names if name not in known]
-        if not names or unknown:
-            raise ValueError(f"{field}: unknown {unknown or names}; expected a comma-separated subset of {list(known)}")
-    for field in ("push_weights", "pull_weights"):
-        if getattr(config, field):
-            _checks.numbers_tuple(config, field, len(TERMS), minimum=0.0)
-    _checks.non_negative(config, "cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight",
-                         "cost_to_go_fade")  # fmt: skip
-    _checks.positive(config, "push_speed", "pull_speed", "pull_speed_distance", "max_speed")
-    _checks.integer(config, "rollout_threads")
+    rules = (at_most("dt", "max_time_s"), at_most("eta_min_fraction", "eta_max_fraction"))
 
 
 def run(config: Config) -> dict:
+    _bounds.check(config)
     torch.set_num_threads(1)
     metrics, results = {}, {}
     skill_sets = ["multimodal"] if config.disturbance else config.skills.split(",")

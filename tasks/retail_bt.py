@@ -16,6 +16,8 @@ import numpy as np
 from tqdm import tqdm
 
 from aiflow.bt import count_nodes, node_kinds, render_png, render_text, to_dot
+from tasks import _bounds
+from tasks._bounds import MAX_TRIALS, bounded
 
 from .retail_world import SCENARIOS, ClassicalAgent, PriorNodeAgent, RetailWorld, WorldConfig, run_episode
 
@@ -30,12 +32,12 @@ class Config:
     seed: int = 0
     trials: int = 100
     out: str | None = None
-    error_rate: float = 0.05
-    event_rate: float = 0.03
-    max_ticks: int = 200
-    noise_levels: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3)
-    sweep_trials: int = 100
-    scenarios: tuple[str, ...] = ("scenario1", "scenario2")
+    error_rate: float = bounded(0.05, ge=0, lt=0.5)
+    event_rate: float = bounded(0.03, ge=0, le=1)
+    max_ticks: int = bounded(200, ge=1, le=1_000_000)
+    noise_levels: tuple[float, ...] = bounded((0.0, 0.05, 0.1, 0.2, 0.3), ge=0, lt=0.5)
+    sweep_trials: int = bounded(100, ge=0, le=MAX_TRIALS)
+    scenarios: tuple[str, ...] = bounded(("scenario1", "scenario2"), min_length=1, choices=tuple(SCENARIOS))
 
 
 def _summary(episodes) -> dict:
@@ -54,11 +56,7 @@ def _episodes(kind: str, scenario, config: WorldConfig, seeds, max_ticks: int, l
 
 
 def run(config: Config) -> dict:
-    unknown = set(config.scenarios) - set(SCENARIOS)
-    if unknown:
-        raise ValueError(f"scenarios: unknown {sorted(unknown)}; known: {sorted(SCENARIOS)}")
-    if config.trials < 1 or config.sweep_trials < 0:
-        raise ValueError(f"trials: expected >= 1 (and sweep_trials >= 0), got {config.trials}, {config.sweep_trials}")
+    _bounds.check(config)
     out = Path(config.out) if config.out else None
     seeds = config.seed * 1_000_003 + np.arange(config.trials)
     metrics: dict = {}

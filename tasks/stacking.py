@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tasks import _bounds
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, at_most, bounded
 from tasks._stacking import CASES, THESIS, run_episodes, summarise
 
 NAME = "stacking"
@@ -41,33 +43,32 @@ class Config:
     seed: int = 0
     trials: int = 50
     out: str | None = None
-    case: str = "vanilla"
-    samples_per_mode: int = 96
-    single_mode_factor: int = 2
-    horizon: int = 6
-    dt: float = 0.04
-    planner_hz: float = 5.0
-    joint_sigma: float = 0.25
-    finger_sigma: float = 0.1
-    eta_fractions: tuple[float, float] = (0.1, 0.2)
-    global_eta_fractions: tuple[float, float] = (0.02, 0.05)
-    alpha_u: float = 0.98
-    max_time_s: float = 20.0
-    collision_force: float = 5.0
+    case: str = bounded("vanilla", subset_of=(*CASES, "all"))
+    samples_per_mode: int = bounded(96, ge=4, le=MAX_SAMPLES)
+    single_mode_factor: int = bounded(2, ge=1, le=100)
+    horizon: int = bounded(6, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    planner_hz: float = bounded(5.0, gt=0, le=1000)
+    joint_sigma: float = bounded(0.25, gt=0, le=100)
+    finger_sigma: float = bounded(0.1, gt=0, le=100)
+    eta_fractions: tuple[float, float] = bounded((0.1, 0.2), length=2, gt=0, le=1, ordered=True)
+    global_eta_fractions: tuple[float, float] = bounded((0.02, 0.05), length=2, gt=0, le=1, ordered=True)
+    alpha_u: float = bounded(0.98, gt=0, le=1)
+    max_time_s: float = bounded(20.0, gt=0, le=MAX_TIME_S)
+    collision_force: float = bounded(5.0, gt=0, le=1e6)
     weights: dict = field(default_factory=dict)
     gif: bool = True
+
+    rules = (at_most("dt", "max_time_s"),)
 
 
 def run(config: Config) -> dict:
     """Run the cases of ``config`` (``config.trials`` episodes each, batched) and return ``{case: metrics}``;
     figures and the GIF go to ``config.out``."""
     torch.set_num_threads(1)
-    names = list(CASES) if config.case == "all" else config.case.split(",")
-    unknown = [name for name in names if name not in CASES]
-    if unknown:
-        raise ValueError(f"case: unknown {unknown}; expected one of {sorted(CASES)} or 'all'")
-    if config.trials < 1:
-        raise ValueError(f"trials: expected >= 1, got {config.trials}")
+    _bounds.check(config)
+    names = [name for name in config.case.split(",") if name]
+    names = list(CASES) if "all" in names else list(dict.fromkeys(names))
     metrics, results = {}, {}
     for name in names:
         clock = time.perf_counter()

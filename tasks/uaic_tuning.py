@@ -18,7 +18,8 @@ import lightning as L
 import torch
 
 from aiflow.learn.uaic_tuning import ReachingGoals, UAICTuner
-from tasks import _checks
+from tasks import _bounds
+from tasks._bounds import MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks.arm_collision import Config as CollisionConfig
 from tasks.arm_collision import make_controllers
 
@@ -34,24 +35,16 @@ class Config:
     #: held-out reaching tasks (drawn with seed + 1, evaluated on sensor noise of seed + 2)
     trials: int = 64
     out: str | None = None
-    train_goals: int = 64
-    batch_size: int = 16
-    epochs: int = 4
-    duration: float = 2.0
-    dt: float = 1e-3
-    learning_rate: float = 0.1
-    overshoot_weight: float = 10.0
-    torque_limit: float = 400.0
+    train_goals: int = bounded(64, ge=1, le=100_000)
+    batch_size: int = bounded(16, ge=1, le=100_000)
+    epochs: int = bounded(4, ge=1, le=10_000)
+    duration: float = bounded(2.0, gt=0, le=MAX_TIME_S)
+    dt: float = bounded(1e-3, gt=0, le=1)
+    learning_rate: float = bounded(0.1, gt=0, le=1e3)
+    overshoot_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
+    torque_limit: float = bounded(400.0, gt=0, le=1e6)
 
-
-def validate(config: Config) -> None:
-    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called by ``aiflow run`` before
-    any work, and by :func:`run`)."""
-    for name in ("trials", "train_goals", "batch_size", "epochs"):
-        _checks.integer(config, name)
-    _checks.positive(config, "duration", "dt", "learning_rate", "torque_limit")
-    _checks.non_negative(config, "overshoot_weight")
-    _checks.at_most(config, "dt", "duration")
+    rules = (at_most("dt", "duration"),)
 
 
 def default_controller(config: Config) -> torch.nn.Module:
@@ -63,7 +56,7 @@ def run(config: Config) -> dict:
     """``default`` and ``tuned`` (held-out ``tracking_rmse`` [rad], ``overshoot`` [rad], ``loss``, plus
     ``final_error`` and ``peak_torque`` per joint), the relative
     ``loss_reduction``, ``train_time_s``, per-step ``train_loss``, and the ``parameters`` before and after."""
-    validate(config)
+    _bounds.check(config)
     logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     data = ReachingGoals(
         train_size=config.train_goals, held_out_size=config.trials, batch_size=config.batch_size, seed=config.seed

@@ -42,6 +42,8 @@ from aiflow.mppi.costs import CostTerm, GoalTerm
 from physics.newton import Box, FreeObject, NewtonWorlds, Robot, Scene
 from physics.newton.worlds import ASSETS, READY
 from physics.protocol import Randomisation
+from tasks import _bounds
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks._newton_arm import ToolTilt, tool_axis
 
 NAME = "whole-body-pick"
@@ -68,19 +70,21 @@ class Config:
     seed: int = 0
     trials: int = 5
     out: str | None = None
-    num_samples: int = 64
-    horizon: int = 6
-    dt: float = 0.04
-    substeps: int = 2
-    noise_sigma: float = 0.6
-    max_time_s: float = 20.0
-    goal_tolerance: float = 0.05
-    capture_radius: float = 0.02
-    capture_tilt: float = 0.3
-    w_t: float = 8.0
-    w_Op: float = 2.0
-    w_ee: float = 1.0
-    w_c: float = 0.1
+    num_samples: int = bounded(64, ge=4, le=MAX_SAMPLES)
+    horizon: int = bounded(6, ge=1, le=MAX_HORIZON)
+    dt: float = bounded(0.04, gt=0, le=1)
+    substeps: int = bounded(2, ge=1, le=100)
+    noise_sigma: float = bounded(0.6, gt=0, le=100)
+    max_time_s: float = bounded(20.0, gt=0, le=MAX_TIME_S)
+    goal_tolerance: float = bounded(0.05, gt=0, le=1)
+    capture_radius: float = bounded(0.02, gt=0, le=1)
+    capture_tilt: float = bounded(0.3, gt=0, le=math.pi)
+    w_t: float = bounded(8.0, ge=0, le=MAX_WEIGHT)
+    w_Op: float = bounded(2.0, ge=0, le=MAX_WEIGHT)
+    w_ee: float = bounded(1.0, ge=0, le=MAX_WEIGHT)
+    w_c: float = bounded(0.1, ge=0, le=MAX_WEIGHT)
+
+    rules = (at_most("dt", "max_time_s"),)
 
 
 def _rotate(quat: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
@@ -259,8 +263,7 @@ def run(config: Config) -> dict:
     """``config.trials`` runs (planner seeds ``seed * 1000 + run``) of the same scene; returns the metrics."""
     import warp as wp
 
-    if not isinstance(config.trials, int) or config.trials < 1:
-        raise ValueError(f"trials: expected a positive int, got {config.trials!r}")
+    _bounds.check(config)
     wp.config.quiet = True
     torch.set_num_threads(1)
     scene = Scene(robot=ROBOT, table=TABLE, obj=CUBE, dt=config.dt, substeps=config.substeps)

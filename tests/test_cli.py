@@ -110,8 +110,8 @@ def _fake_task(monkeypatch, run=None):
     [
         (["cases=a,z"], "cases: unknown"),  # the task's validate hook, before any case ran
         (["pair=3"], "expected 2 comma-separated values"),  # a tuple field given a scalar
-        (["--trials", "0"], "trials: expected an integer >= 1"),
-        (["--trials", "-1"], "trials: expected an integer >= 1"),
+        (["--trials", "0"], "trials: expected an integer in [1, "),
+        (["--trials", "-1"], "trials: expected an integer in [1, "),
         (["--seed", "-1"], "seed: expected an integer in"),
         (["seed=-1"], "seed: expected an integer in"),
         (["trials=1.5"], "expected an integer"),

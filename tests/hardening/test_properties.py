@@ -271,7 +271,7 @@ def test_cli_config_parsing_gives_a_valid_config_or_a_config_error(task, data):
     from pathlib import Path
 
     import tasks
-    from tasks import cli
+    from tasks import _bounds, cli
 
     module = tasks.get(task)
     names = [field.name for field in dataclasses.fields(module.Config) if field.name != "out"]
@@ -284,7 +284,8 @@ def test_cli_config_parsing_gives_a_valid_config_or_a_config_error(task, data):
     except cli.ConfigError as error:
         assert str(error)
         return
-    module.validate(config)  # what the CLI accepted, the task accepts
+    _bounds.check(config)  # what the CLI accepted, the task accepts
+    getattr(module, "validate", lambda config: None)(config)
     assert 0 <= config.seed < cli.SEED_LIMIT and config.trials >= 1
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)

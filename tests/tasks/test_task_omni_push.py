@@ -9,7 +9,7 @@ pytest.importorskip(
 
 import torch  # noqa: E402
 
-from tasks import _push, cli, omni_push  # noqa: E402
+from tasks import _bounds, _push, cli, omni_push  # noqa: E402
 
 KEYS = {"success_rate", "time_s", "final_pos_error", "final_ori_error", "contact_rate"}
 
@@ -122,4 +122,4 @@ def test_the_fused_update_keeps_the_closed_loop_success():
 )
 def test_a_config_that_cannot_run_is_rejected_before_any_work(override, match):
     with pytest.raises(ValueError, match=match):
-        omni_push.validate(omni_push.Config(**override))
+        _bounds.check(omni_push.Config(**override))

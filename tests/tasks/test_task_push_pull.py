@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from tasks import _push_pull, cli, push_pull
+from tasks import _bounds, _push_pull, cli, push_pull
 
 KEYS = {"success_rate", "pos_error", "ori_error", "time_s", "timeouts", "dynamic_obstacle_hits", "trials"}
 
@@ -49,7 +49,7 @@ def test_splitting_the_planner_worlds_over_threads_changes_no_result():
         results.append(_push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["corner-corner"], "multimodal", 2))
     assert (results[0]["trajectory"] == results[1]["trajectory"]).all()
     with pytest.raises(ValueError, match="rollout_threads"):
-        push_pull.validate(push_pull.Config(rollout_threads=0))
+        _bounds.check(push_pull.Config(rollout_threads=0))
 
 
 def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
@@ -65,9 +65,9 @@ def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
     assert ctg["push"].bound == pytest.approx(_push_pull.HALF - _push_pull.ROBOT_RADIUS - config.reach_clearance)
     assert ctg["push"].tolerance == config.tolerance and ctg["push"].fade == config.cost_to_go_fade
     with pytest.raises(ValueError, match="pull_speed"):
-        push_pull.validate(push_pull.Config(pull_speed=0.0))
+        _bounds.check(push_pull.Config(pull_speed=0.0))
     with pytest.raises(ValueError, match="cost_to_go_weight"):
-        push_pull.validate(push_pull.Config(cost_to_go_weight=-1.0))
+        _bounds.check(push_pull.Config(cost_to_go_weight=-1.0))
 
 
 def test_the_cost_to_go_variant_runs_both_modes():

@@ -131,8 +131,8 @@ def bounds_of(config_class: type) -> dict[str, Bounds]:
 
 
 def unbounded_fields(config_class: type) -> list[str]:
-    """The ``int`` / ``float`` / tuple-of-numbers fields of ``config_class`` without declared numeric bounds (a
-    tuple: and item count), and the ``str`` / tuple-of-``str`` fields without choices or a :class:`Rule` (``out``
+    """The ``int`` / ``float`` / tuple-of-numbers fields of ``config_class`` without declared numeric bounds, and
+    the ``str`` / tuple-of-``str`` fields without choices or a :class:`Rule` (``out``
     excepted): what a new task must still declare."""
     hints = typing.get_type_hints(config_class)
     declared = bounds_of(config_class)
@@ -142,9 +142,7 @@ def unbounded_fields(config_class: type) -> list[str]:
         if field.name == "out" or (field.name in ruled and _kind(hints[field.name]) == "str"):
             continue
         kind, bounds = _kind(hints[field.name]), declared.get(field.name)
-        if kind in ("int", "float") and not (bounds and bounds.numeric):
-            missing.append(field.name)
-        elif kind == "numbers" and not (bounds and bounds.numeric and bounds.length is not None):
+        if kind in ("int", "float", "numbers") and not (bounds and bounds.numeric):
             missing.append(field.name)
         elif kind in ("str", "names") and not (bounds and (bounds.choices or bounds.subset_of)):
             missing.append(field.name)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import numbers
@@ -363,6 +364,7 @@ def summary_table(metrics: dict) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------- main
+@functools.lru_cache(maxsize=1)  # built once per process
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aiflow", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)

@@ -253,3 +253,39 @@ def test_a_second_run_into_a_busy_out_fails_at_once(monkeypatch, tmp_path, capsy
     assert cli.main(["run", "fake", "--out", str(tmp_path)]) == 0
     assert second == [2] and "another aiflow run" in capsys.readouterr().err
     assert json.loads((tmp_path / "metrics.json").read_text())["metrics"] == {"value": 1.0}
+
+
+def test_the_lock_is_removed_however_the_run_ends_and_a_busy_folder_keeps_its_holders_lock(monkeypatch, tmp_path):
+    (tmp_path / "metrics.json").write_text('{"task": "earlier", "files": []}')
+    seen = []
+
+    def fail(config):
+        seen.append((tmp_path / cli.LOCK_NAME).exists())  # held while the task runs
+        assert cli.main(["run", "fake", "--out", str(tmp_path)]) == 2  # refused: the holder's lock stays
+        seen.append((tmp_path / cli.LOCK_NAME).exists())
+        raise RuntimeError("the task failed")
+
+    _fake_task(monkeypatch, run=fail)
+    with pytest.raises(RuntimeError):
+        cli.main(["run", "fake", "--out", str(tmp_path)])
+    assert seen == [True, True]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]  # no lock, no staging folder
+    _fake_task(monkeypatch)
+    assert cli.main(["run", "fake", "--out", str(tmp_path)]) == 0
+    assert not (tmp_path / cli.LOCK_NAME).exists()
+
+
+def test_after_a_holder_removed_its_lock_file_the_next_run_locks_the_file_on_disk(tmp_path):
+    first = cli.OutputFolder(tmp_path).open()
+    stale = open(tmp_path / cli.LOCK_NAME, "a+")  # opened by a second run just before the first one ends
+    with first:
+        pass
+    second = cli.OutputFolder(tmp_path).open()  # a third run takes a fresh lock file
+    import fcntl
+
+    with pytest.raises(OSError):  # the file the second run holds is the one on disk, and it is locked
+        fcntl.flock(open(tmp_path / cli.LOCK_NAME, "a+").fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    stale.close()
+    with second:
+        pass
+    assert not (tmp_path / cli.LOCK_NAME).exists()

@@ -29,6 +29,7 @@ from tasks._bounds import Bounds, bounded
 from tasks._view import adapters
 
 TASKS = sorted(tasks.available())
+MODULES = {task: tasks.get(task) for task in TASKS}
 FUZZ = settings(max_examples=int(os.environ.get("AIFLOW_FUZZ_EXAMPLES", "40")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
 
@@ -43,7 +44,7 @@ class Started(Exception):
 
 def _fields(task: str) -> list[tuple[str, str, Bounds | None]]:
     """``(name, kind, bounds)`` of every field the command line can set (``out`` is ``--out``)."""
-    config = tasks.get(task).Config
+    config = MODULES[task].Config
     hints, declared = typing.get_type_hints(config), _bounds.bounds_of(config)
     return [(field.name, _bounds._kind(hints[field.name]), declared.get(field.name))
             for field in dataclasses.fields(config) if field.name != "out"]  # fmt: skip
@@ -57,36 +58,48 @@ def _listing(folder: Path) -> dict[str, str]:
             for path in sorted(folder.rglob("*"))}  # fmt: skip
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _output_folder():
+    """One ``--out`` folder holding the file of an earlier run, for every call of the module (each call must leave
+    it exactly as it was, which :func:`_call` checks)."""
+    with tempfile.TemporaryDirectory() as temporary:
+        OUT.append(Path(temporary) / "out")
+        OUT[0].mkdir()
+        (OUT[0] / "metrics.json").write_text('{"task": "earlier", "files": []}')
+        yield
+        OUT.clear()
+
+
+OUT: list[Path] = []  # the folder of the module's calls (set by the fixture)
+
+
 def _call(command: str, task: str, key: str, text: str) -> tuple[str, Any]:
-    """Run ``aiflow COMMAND TASK key=text`` in-process into a fresh folder holding one file of an earlier run;
-    returns ``("started", config)`` or ``("refused", error line)`` after checking the folder guarantees."""
-    module = tasks.get(task)
+    """Run ``aiflow COMMAND TASK key=text`` in-process into a folder holding one file of an earlier run; returns
+    ``("started", config)`` or ``("refused", error line)`` after checking the folder guarantees."""
+    module = MODULES[task]
 
     def recorder(config):
         raise Started(config)
 
-    with tempfile.TemporaryDirectory() as temporary:
-        out = Path(temporary) / "out"
-        out.mkdir()
-        (out / "metrics.json").write_text('{"task": "earlier"}')
-        before = _listing(out)
-        argv = [command, task, f"{key}={text}"] + (["--out", str(out)] if command == "run" else [])
-        err, real_run, real_adapter = io.StringIO(), module.run, adapters.for_task
-        module.run, adapters.for_task = recorder, lambda module, config: recorder(config)
-        try:
-            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-                status = cli.main(argv)
-        except Started as started:
-            assert _listing(out) == before, "a started run left something behind when it failed"
-            return "started", started.config
-        finally:
-            module.run, adapters.for_task = real_run, real_adapter
-        lines = err.getvalue().splitlines()
-        assert status == 2, (argv, status, lines)
-        assert len(lines) == 1 and lines[0].startswith("aiflow: error:"), (argv, lines)
-        assert "Traceback" not in err.getvalue() and key in lines[0], (argv, lines)
-        assert _listing(out) == before, (argv, "the output folder was changed by a refused call")
-        return "refused", lines[0]
+    out = OUT[0]
+    before = _listing(out)
+    argv = [command, task, f"{key}={text}"] + (["--out", str(out)] if command == "run" else [])
+    err, real_run, real_adapter = io.StringIO(), module.run, adapters.for_task
+    module.run, adapters.for_task = recorder, lambda module, config: recorder(config)
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            status = cli.main(argv)
+    except Started as started:
+        assert _listing(out) == before, "a started run left something behind when it failed"
+        return "started", started.config
+    finally:
+        module.run, adapters.for_task = real_run, real_adapter
+    lines = err.getvalue().splitlines()
+    assert status == 2, (argv, status, lines)
+    assert len(lines) == 1 and lines[0].startswith("aiflow: error:"), (argv, lines)
+    assert "Traceback" not in err.getvalue() and key in lines[0], (argv, lines)
+    assert _listing(out) == before, (argv, "the output folder was changed by a refused call")
+    return "refused", lines[0]
 
 
 # ---------------------------------------------------------------------------------------------------- oracle
@@ -103,7 +116,7 @@ def _in_range(bounds: Bounds, number: float) -> bool:
 def _accepts(task: str, key: str, kind: str, bounds: Bounds | None, text: str) -> bool:
     """Whether ``key=text`` must be accepted: it parses as the field's type, lies within the declared bounds, and
     keeps every declared rule (and a task's own ``validate``) with the other fields at their defaults."""
-    module = tasks.get(task)
+    module = MODULES[task]
     try:
         value = cli._coerce(text, typing.get_type_hints(module.Config)[key], key)
     except cli.ConfigError:
@@ -173,7 +186,7 @@ def _edges(kind: str, bounds: Bounds | None, default: Any) -> list[str]:
 # ---------------------------------------------------------------------------------------------------- tests
 @pytest.mark.parametrize("task", TASKS)
 def test_every_field_of_every_task_declares_its_bounds(task):
-    assert _bounds.unbounded_fields(tasks.get(task).Config) == []
+    assert _bounds.unbounded_fields(MODULES[task].Config) == []
 
 
 def test_a_config_field_without_bounds_is_found():
@@ -193,7 +206,7 @@ def test_a_config_field_without_bounds_is_found():
 
 @pytest.mark.parametrize("task, key", FIELDS)
 def test_edge_values_of_every_field_are_refused_or_start_the_task(task, key):
-    (kind, bounds, default), *_ = [(k, b, getattr(tasks.get(task).Config(), name)) for name, k, b in _fields(task)
+    (kind, bounds, default), *_ = [(k, b, getattr(MODULES[task].Config(), name)) for name, k, b in _fields(task)
                                    if name == key]  # fmt: skip
     verdicts = {}
     for text in _edges(kind, bounds, default):
@@ -201,7 +214,7 @@ def test_edge_values_of_every_field_are_refused_or_start_the_task(task, key):
         verdicts[text] = outcome
         assert (outcome == "started") == _accepts(task, key, kind, bounds, text), (task, key, text, result)
         if outcome == "started" and kind != "other":
-            expected = cli._coerce(text, typing.get_type_hints(tasks.get(task).Config)[key], key)
+            expected = cli._coerce(text, typing.get_type_hints(MODULES[task].Config)[key], key)
             assert getattr(result, key) == expected
     if default not in ((), None) and not isinstance(default, dict):
         assert verdicts[_text(default)] == "started", (task, key, "the default is refused")
@@ -244,7 +257,7 @@ def test_a_refused_config_creates_no_output_folder(task, tmp_path, capsys):
 @pytest.mark.parametrize("task", TASKS)
 def test_aiflow_view_refuses_out_of_bounds_values_and_starts_with_accepted_ones(task):
     name, kind, bounds = next(field for field in _fields(task) if field[1] == "float" and field[2] is not None)
-    for text in _edges(kind, bounds, getattr(tasks.get(task).Config(), name)):
+    for text in _edges(kind, bounds, getattr(MODULES[task].Config(), name)):
         outcome, result = _call("view", task, name, text)
         assert (outcome == "started") == _accepts(task, name, kind, bounds, text), (task, name, text, result)
 
@@ -257,3 +270,66 @@ def test_aiflow_view_refuses_bad_flags_before_any_work(flag, value, capsys):
     assert cli.main(["view", "omni-push", flag, value]) == 2
     error = capsys.readouterr().err.splitlines()
     assert len(error) == 1 and flag in error[0]
+
+
+# ---------------------------------------------------------------------------------------------------- tuners
+def _objective(theta):
+    return (theta - 1.0).square().sum(1)
+
+
+_TUNER_VALUES = st.one_of(st.integers(-3, 3), st.floats(allow_nan=True, allow_infinity=True), st.none(),
+                         st.booleans(), st.text(max_size=3))  # fmt: skip
+
+
+@FUZZ
+@given(
+    argument=st.sampled_from(["generations", "population", "sigma0", "seed"]),
+    value=st.one_of(_TUNER_VALUES, st.integers(2**32 - 2, 2**40)),
+)
+def test_the_cma_es_tuner_refuses_bad_arguments_with_a_value_error_naming_them(argument, value):
+    from aiflow.learn.autotune import Parameter, tune_cmaes
+
+    integer = isinstance(value, int) and not isinstance(value, bool)
+    accepted = {
+        "generations": integer and value >= 1,
+        "population": integer and value >= 2,
+        "sigma0": value is None or (integer or isinstance(value, float)) and math.isfinite(value) and value > 0,
+        "seed": integer and 0 <= value < 2**32,
+    }[argument]
+    arguments = {"generations": 1, "population": 2, argument: value}
+    if accepted and argument in ("generations", "population") and value > 3:
+        arguments[argument] = 3  # a long search is not what is tested here
+    if accepted:
+        result = tune_cmaes(_objective, [Parameter("x", 0.5, 0.1, 2.0)], **arguments)
+        assert result.evaluations >= 1
+    else:
+        with pytest.raises(ValueError, match=argument):
+            tune_cmaes(_objective, [Parameter("x", 0.5, 0.1, 2.0)], **arguments)
+
+
+@pytest.mark.parametrize(
+    "parameters, objective, match",
+    [([], _objective, "parameters"), ([None], _objective, "parameters"), (None, _objective, "parameters"),
+     ("x", _objective, "parameters"), ("ok", "not callable", "objective")],
+)  # fmt: skip
+def test_the_cma_es_tuner_refuses_bad_parameters_and_objectives(parameters, objective, match):
+    from aiflow.learn.autotune import Parameter, tune_cmaes
+
+    parameters = [Parameter("x", 0.5, 0.1, 2.0)] if parameters == "ok" else parameters
+    with pytest.raises(ValueError, match=match):
+        tune_cmaes(objective, parameters, generations=1, population=2)
+
+
+@FUZZ
+@given(values=st.tuples(*[st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-3, 3))] * 3),
+       log=st.booleans())  # fmt: skip
+def test_a_tuned_parameter_needs_finite_ordered_bounds(values, log):
+    from aiflow.learn.autotune import Parameter
+
+    initial, low, high = values
+    valid = all(math.isfinite(v) for v in values) and low < high and low <= initial <= high and (not log or low > 0)
+    if valid:
+        assert Parameter("w", initial, low, high, log=log).high == high
+    else:
+        with pytest.raises(ValueError, match="parameter w"):
+            Parameter("w", initial, low, high, log=log)

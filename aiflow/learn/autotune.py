@@ -38,6 +38,11 @@ class Parameter:
     log: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"parameter name: expected a non-empty string, got {self.name!r}")
+        values = (self.initial, self.low, self.high)
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in values):
+            raise ValueError(f"parameter {self.name}: expected finite numbers initial, low, high, got {values}")
         if not self.low < self.high or not self.low <= self.initial <= self.high:
             raise ValueError(f"parameter {self.name}: expected low <= initial <= high and low < high")
         if self.log and self.low <= 0:
@@ -141,8 +146,21 @@ def tune_cmaes(
         raise ValueError(f"generations: expected an int >= 1, got {generations!r}")
     if isinstance(population, bool) or not isinstance(population, int) or population < 2:
         raise ValueError(f"population: expected an int >= 2, got {population!r}")
-    if not parameters or len({p.name for p in parameters}) != len(parameters):
+    if not callable(objective):
+        raise ValueError(f"objective: expected a callable theta (C, P) -> (C,), got {type(objective).__name__}")
+    if (
+        not isinstance(parameters, (list, tuple))
+        or not parameters
+        or not all(isinstance(p, Parameter) for p in parameters)
+        or len({p.name for p in parameters}) != len(parameters)
+    ):
         raise ValueError("parameters: expected at least one Parameter, with distinct names")
+    if sigma0 is not None and (
+        isinstance(sigma0, bool) or not isinstance(sigma0, (int, float)) or not math.isfinite(sigma0) or sigma0 <= 0
+    ):
+        raise ValueError(f"sigma0: expected None or a finite number > 0, got {sigma0!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed: expected an integer in [0, 2^32), got {seed!r}")
     if storage is not None and not study_name:
         raise ValueError("study_name: expected a name when a storage is given (the workers of a sweep share it)")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -243,6 +261,13 @@ class GradientTuner:
             raise ValueError("mppi: expected a simulator-backed MPPI whose cost is a WeightedCost")
         if mppi.batch != 1:
             raise ValueError("mppi: the gradient tuner works on one problem (batch = 1)")
+        if not callable(loss):
+            raise ValueError(f"loss: expected a callable Rollout -> scalar, got {type(loss).__name__}")
+        if not callable(getattr(differentiable_simulator, "rollout_differentiable", None)):
+            raise ValueError("differentiable_simulator: expected a simulator with rollout_differentiable(controls)")
+        rate = learning_rate
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+            raise ValueError(f"learning_rate: expected a finite number > 0, got {learning_rate!r}")
         self.mppi, self.simulator, self.loss = mppi, differentiable_simulator, loss
         self.cost: nn.Module = mppi.model.cost
         self.optimiser = torch.optim.Adam([self.cost.log_weights], lr=learning_rate)

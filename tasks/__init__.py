@@ -1,8 +1,9 @@
 """Experiments of the research, one module each.
 
 A task module defines ``NAME`` (the CLI name), ``DESCRIPTION`` (one line), a dataclass ``Config`` (fields with
-defaults; ``seed``, ``trials`` and ``out`` are set by the CLI) and ``run(config) -> dict`` returning the metrics
-that are written to ``out/metrics.json``. Modules are discovered automatically: adding a file registers a task.
+defaults; ``seed``, ``trials`` and ``out`` are set by the CLI; every number and name field declares its bounds,
+:mod:`tasks._bounds`) and ``run(config) -> dict`` returning the metrics that are written to ``out/metrics.json``.
+Modules are discovered automatically: adding a file registers a task.
 """
 
 from __future__ import annotations

@@ -9,15 +9,14 @@ A field says once, in its dataclass metadata, what it accepts; :func:`check` rea
     noise_sigma: tuple[float, ...] = bounded((0.4, 0.8), length=2, ge=0)
     weights: tuple[float, ...] = bounded((), length=(0, 5), ge=0)  # empty (the defaults) or 5 numbers
     cases: str = bounded("a,b", subset_of=("a", "b", "c"))         # comma-separated names, each known
-    rules: ClassVar = (at_most("num_knots", "horizon"),)           # rules between fields, on the class
+    rules = (at_most("dt", "max_time_s"),)                          # between fields: a class attribute
 
 Numbers are always finite (a bool is not a number); ``ge`` / ``gt`` / ``le`` / ``lt`` bound a number or every
 item of a tuple; ``length`` is a tuple's item count (or the allowed counts), ``min_length`` its least count,
-``ordered`` a non-decreasing tuple;
-``choices`` the names a ``str`` field (or every item of a tuple of names) may take, ``subset_of`` the names of a
-comma-separated ``str`` list. ``seed`` and ``trials`` get :data:`SHARED` when a Config does not declare them. A
-rule between fields is a :class:`Rule` in the class attribute ``Config.rules``; a task's own ``validate(config)``
-keeps only what cannot be declared.
+``ordered`` a non-decreasing tuple; ``choices`` the names a ``str`` field (or every item of a tuple of names) may
+take, ``subset_of`` the names of a comma-separated ``str`` list. ``seed`` and ``trials`` get :data:`SHARED` when
+a Config does not declare them. A rule between fields is a :class:`Rule` in the class attribute ``Config.rules``
+(not annotated, so not a field); a task's own ``validate(config)`` keeps only what cannot be declared.
 """
 
 from __future__ import annotations
@@ -97,7 +96,7 @@ def bounded(default: Any, **bounds: Any) -> Any:
 @dataclass(frozen=True)
 class Rule:
     """A rule between fields: ``predicate(*values of names)`` must hold; ``expected`` says it in words and the
-    message names the first field, e.g. ``num_knots: expected num_knots <= horizon, got num_knots=9, horizon=8``."""
+    message names the first field, e.g. ``dt: expected dt <= max_time_s, got dt=0.5, max_time_s=0.2``."""
 
     names: tuple[str, ...]
     predicate: Callable[..., bool]
@@ -131,9 +130,9 @@ def bounds_of(config_class: type) -> dict[str, Bounds]:
 
 
 def unbounded_fields(config_class: type) -> list[str]:
-    """The ``int`` / ``float`` / tuple-of-numbers fields of ``config_class`` without declared numeric bounds, and
-    the ``str`` / tuple-of-``str`` fields without choices or a :class:`Rule` (``out``
-    excepted): what a new task must still declare."""
+    """What a new task must still declare: the ``int`` / ``float`` / tuple-of-numbers fields of ``config_class``
+    without numeric bounds and the ``str`` / tuple-of-``str`` fields without choices or a :class:`Rule` (``out``
+    excepted; ``bool`` and fields the command line cannot set, such as a ``dict``, need none)."""
     hints = typing.get_type_hints(config_class)
     declared = bounds_of(config_class)
     ruled = {name for rule in getattr(config_class, "rules", ()) for name in rule.names}

@@ -14,7 +14,7 @@ A field says once, in its dataclass metadata, what it accepts; :func:`check` rea
 Numbers are always finite (a bool is not a number); ``ge`` / ``gt`` / ``le`` / ``lt`` bound a number or every
 item of a tuple; ``length`` is a tuple's item count (or the allowed counts), ``min_length`` its least count,
 ``ordered`` a non-decreasing tuple; ``choices`` the names a ``str`` field (or every item of a tuple of names) may
-take, ``subset_of`` the names of a comma-separated ``str`` list. ``seed`` and ``trials`` get :data:`SHARED` when
+take, ``subset_of`` the names of a comma-separated ``str`` list. ``seed`` and ``trials`` get ``SHARED`` when
 a Config does not declare them. A rule between fields is a :class:`Rule` in the class attribute ``Config.rules``
 (not annotated, so not a field); a task's own ``validate(config)`` keeps only what cannot be declared.
 """
@@ -119,7 +119,7 @@ DEVICE = Rule(("device",), lambda device: re.fullmatch(r"cpu|cuda(:[0-9]+)?", st
 
 
 def bounds_of(config_class: type) -> dict[str, Bounds]:
-    """The declared bounds of every field of ``config_class`` (``seed`` / ``trials``: :data:`SHARED` unless
+    """The declared bounds of every field of ``config_class`` (``seed`` / ``trials``: ``SHARED`` unless
     declared); fields without bounds are absent."""
     declared = {}
     for field in dataclasses.fields(config_class):

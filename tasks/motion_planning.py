@@ -22,6 +22,7 @@ per control step after the first), ``min_clearance`` (m, mean over runs of each 
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from tensordict import TensorDict
 from aiflow.mppi import MPPI, CircleClearance, PositionToGoal, WeightedCost
 from physics.protocol import Rollout
 from tasks import _checks
+from tasks._trials import run_serial
 
 NAME = "motion-planning"
 DESCRIPTION = "point robot to a random goal among 5 random obstacles: aiflow MPPI (Warp) vs pytorch_mppi"
@@ -73,9 +75,7 @@ def validate(config: Config) -> None:
     _checks.non_negative(config, "w_goal", "w_obstacle")
 
 
-def random_world(
-    generator: torch.Generator, robot_radius: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def random_world(generator: torch.Generator, robot_radius: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Start ``(2,)`` on the left, goal ``(2,)`` on the right and 5 non-overlapping circles ``(5, 3)`` between,
     each at least 0.3 m clear of start and goal (rejection sampling, a few draws per obstacle)."""
 
@@ -243,32 +243,50 @@ def summarise_runs(records: list[dict], per_run: tuple[str, ...] = ("min_clearan
     return summary
 
 
-def run(config: Config) -> dict:
-    """Run ``config.trials`` random worlds with each controller; returns per-controller metrics."""
-    validate(config)
+TIMINGS = ("solver_time_ms",)  # wall-clock per control step: the only metric that differs between runs
+
+
+def world(config: Config, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Start, goal and circles of trial ``index``: the ``index``-th world drawn from the generator seeded with
+    ``config.seed`` (the earlier worlds are drawn again, a few microseconds each), so a trial's world depends on
+    ``(seed, index)`` only."""
+    generator = torch.Generator().manual_seed(config.seed)
+    for _ in range(index + 1):
+        drawn = random_world(generator, config.robot_radius)
+    return drawn
+
+
+def trial(config: Config, index: int) -> dict:
+    """Trial ``index``: its world (:func:`world`) steered by each controller (planner seed ``seed * 1000 +
+    index``); returns ``{controller: record}`` (see :func:`_episode`)."""
     from physics.point_robot import PointRobot
 
     torch.set_num_threads(1)
-    generator = torch.Generator().manual_seed(config.seed)
+    start, goal, circles = world(config, index)
+    real = PointRobot(1, circles=circles, dt=config.dt, robot_radius=config.robot_radius, device=config.device)
+    clearance = CircleClearance(circles, config.robot_radius)
     controllers = {"aiflow": _aiflow_controller}
     if config.baseline:
         controllers["pytorch_mppi"] = _pytorch_mppi_controller
-    records: dict[str, list[dict]] = {name: [] for name in controllers}
-    worlds = []
-    for trial in range(config.trials):  # independent experiments, each timed on its own
-        start, goal, circles = random_world(generator, config.robot_radius)
-        worlds.append((start, goal, circles))
-        real = PointRobot(
-            1, circles=circles, dt=config.dt, robot_radius=config.robot_radius, device=config.device
-        )
-        clearance = CircleClearance(circles, config.robot_radius)
-        for name, make in controllers.items():
-            controller = make(circles, goal, config, config.seed * 1000 + trial)
-            records[name].append(_episode(controller, real, start, goal, clearance, config))
-    metrics = {name: summarise_runs(runs) for name, runs in records.items()}
+    return {
+        name: _episode(make(circles, goal, config, config.seed * 1000 + index), real, start, goal, clearance, config)
+        for name, make in controllers.items()
+    }
+
+
+def summarise(config: Config, records: list[dict]) -> dict:
+    """Per-controller metrics of the trials' records (:func:`summarise_runs`); the figures of trial 0."""
+    metrics = {name: summarise_runs([record[name] for record in records]) for name in records[0]}
     if config.out:
-        _figures(Path(config.out), worlds[0], {name: runs[0] for name, runs in records.items()}, config)
+        _figures(Path(config.out), world(config, 0), records[0], config)
     return metrics
+
+
+def run(config: Config) -> dict:
+    """Run ``config.trials`` random worlds with each controller, one after the other (each timed on its own);
+    returns per-controller metrics."""
+    validate(config)
+    return run_serial(sys.modules[__name__], config)
 
 
 def _figures(out: Path, world, first_runs: dict, config: Config) -> None:

@@ -9,13 +9,14 @@ which the safety sub-tree took over).
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from aiflow.bt import count_nodes, node_kinds, render_png, render_text, to_dot
+from tasks._trials import run_serial
 
 from .retail_world import SCENARIOS, ClassicalAgent, PriorNodeAgent, RetailWorld, WorldConfig, run_episode
 
@@ -38,69 +39,104 @@ class Config:
     scenarios: tuple[str, ...] = ("scenario1", "scenario2")
 
 
-def _summary(episodes) -> dict:
-    successes = [e for e in episodes if e.success]
-    return {
-        "success_rate": float(np.mean([e.success for e in episodes])),
-        "mean_ticks": float(np.mean([e.ticks for e in successes])) if successes else float("nan"),
-        "wrong_transitions": float(np.mean([e.wrong_transitions for e in episodes])),
-        "false_success_rate": float(np.mean([e.false_success for e in episodes])),
-        "charged": float(np.mean([e.charged for e in episodes])),
-    }
-
-
-def _episodes(kind: str, scenario, config: WorldConfig, seeds, max_ticks: int, label: str):
-    return [run_episode(kind, scenario, config, int(seed), max_ticks) for seed in tqdm(seeds, desc=label, leave=False)]
-
-
-def run(config: Config) -> dict:
+def validate(config: Config) -> None:
+    """Raise ``ValueError`` naming the first field of ``config`` that cannot run (called before any work)."""
     unknown = set(config.scenarios) - set(SCENARIOS)
     if unknown:
         raise ValueError(f"scenarios: unknown {sorted(unknown)}; known: {sorted(SCENARIOS)}")
     if config.trials < 1 or config.sweep_trials < 0:
         raise ValueError(f"trials: expected >= 1 (and sweep_trials >= 0), got {config.trials}, {config.sweep_trials}")
+
+
+def _sweeps(config: Config) -> bool:
+    return config.sweep_trials > 0 and bool(config.noise_levels)
+
+
+def trial_count(config: Config) -> int:
+    """``trials`` episodes per scenario and tree, then ``sweep_trials`` per scenario, tree and noise level: one
+    trial of the protocol (:mod:`tasks._trials`) is one seed, run in every scenario and tree (and level)."""
+    return config.trials + (config.sweep_trials if _sweeps(config) else 0)
+
+
+def _outcome(episode) -> dict:
+    return {key: getattr(episode, key) for key in ("success", "ticks", "wrong_transitions", "false_success", "charged")}
+
+
+def trial(config: Config, index: int) -> dict:
+    """Trial ``index``: for ``index < trials`` the episode of seed ``seed * 1_000_003 + index`` in each scenario
+    and tree (``{scenario: {tree: outcome}}``), else sweep episode ``j = index - trials`` (seed ``seed * 1_000_003
+    + 500_000 + j``) in each scenario, tree and noise level (``{scenario: {tree: [outcome per level]}}``)."""
+    world_config = WorldConfig(error_rate=config.error_rate, event_rate=config.event_rate)
+    if index < config.trials:
+        seed = config.seed * 1_000_003 + index
+        return {
+            name: {tree: _outcome(run_episode(KINDS[tree], SCENARIOS[name], world_config, seed, config.max_ticks))
+                   for tree in TREES}
+            for name in config.scenarios
+        }  # fmt: skip
+    seed = config.seed * 1_000_003 + 500_000 + index - config.trials
+    levels = [WorldConfig(error_rate=level, event_rate=config.event_rate) for level in config.noise_levels]
+    return {
+        name: {tree: [_outcome(run_episode(KINDS[tree], SCENARIOS[name], level, seed, config.max_ticks))
+                      for level in levels] for tree in TREES}
+        for name in config.scenarios
+    }  # fmt: skip
+
+
+def _summary(outcomes: list[dict]) -> dict:
+    successes = [e for e in outcomes if e["success"]]
+    return {
+        "success_rate": float(np.mean([e["success"] for e in outcomes])),
+        "mean_ticks": float(np.mean([e["ticks"] for e in successes])) if successes else float("nan"),
+        "wrong_transitions": float(np.mean([e["wrong_transitions"] for e in outcomes])),
+        "false_success_rate": float(np.mean([e["false_success"] for e in outcomes])),
+        "charged": float(np.mean([e["charged"] for e in outcomes])),
+    }
+
+
+def summarise(config: Config, records: list[dict]) -> dict:
+    """The metrics from the trials' records (in trial order); the trees, the sweep plot and an example belief
+    trace into ``config.out``."""
     out = Path(config.out) if config.out else None
-    seeds = config.seed * 1_000_003 + np.arange(config.trials)
+    main, sweep = records[: config.trials], records[config.trials :]
     metrics: dict = {}
     for name in config.scenarios:
-        scenario = SCENARIOS[name]
-        world_config = WorldConfig(error_rate=config.error_rate, event_rate=config.event_rate)
-        reference = RetailWorld(scenario, world_config, 0)
+        reference = RetailWorld(SCENARIOS[name], WorldConfig(error_rate=config.error_rate,
+                                                             event_rate=config.event_rate), 0)  # fmt: skip
         trees = {"prior_node_bt": PriorNodeAgent(reference, 0.05, 0.02).tree,
-                 "classical_bt": ClassicalAgent(reference).tree}
+                 "classical_bt": ClassicalAgent(reference).tree}  # fmt: skip
         metrics[name] = {}
         for tree_name, tree in trees.items():
-            episodes = _episodes(KINDS[tree_name], scenario, world_config, seeds, config.max_ticks,
-                                 f"{name} {tree_name}")
             metrics[name][tree_name] = {
-                **_summary(episodes), "nodes": count_nodes(tree), "node_kinds": node_kinds(tree),
-            }
+                **_summary([record[name][tree_name] for record in main]),
+                "nodes": count_nodes(tree), "node_kinds": node_kinds(tree),
+            }  # fmt: skip
             if out is not None:
                 render_png(tree, out / f"{name}_{tree_name}.png", f"{name}: {tree_name} ({count_nodes(tree)} nodes)")
                 (out / f"{name}_{tree_name}.txt").write_text(render_text(tree) + "\n")
                 (out / f"{name}_{tree_name}.dot").write_text(to_dot(tree))
-
-    if config.sweep_trials > 0 and config.noise_levels:
-        sweep_seeds = config.seed * 1_000_003 + 500_000 + np.arange(config.sweep_trials)
+    if sweep:
         metrics["noise_sweep"] = {"error_rate": list(config.noise_levels)}
         for name in config.scenarios:
             metrics["noise_sweep"][name] = {}
             for tree_name in TREES:
-                rows = [
-                    _summary(_episodes(KINDS[tree_name], SCENARIOS[name],
-                                       WorldConfig(error_rate=level, event_rate=config.event_rate), sweep_seeds,
-                                       config.max_ticks, f"sweep {name} {tree_name} e={level}"))
-                    for level in config.noise_levels
-                ]
+                rows = [_summary([record[name][tree_name][level] for record in sweep])
+                        for level in range(len(config.noise_levels))]  # fmt: skip
                 metrics["noise_sweep"][name][tree_name] = {key: [row[key] for row in rows] for key in rows[0]}
         if out is not None:
             _plot_sweep(metrics["noise_sweep"], config.scenarios, out / "noise_sweep.png")
     if out is not None:
         example = run_episode("prior", SCENARIOS[config.scenarios[0]],
                               WorldConfig(error_rate=config.error_rate, event_rate=config.event_rate),
-                              int(seeds[0]), config.max_ticks, record=True)
+                              config.seed * 1_000_003, config.max_ticks, record=True)  # fmt: skip
         _plot_trace(example, SCENARIOS[config.scenarios[0]], out / "belief_trace.png")
     return metrics
+
+
+def run(config: Config) -> dict:
+    """Every trial in this process, one after the other (:func:`tasks._trials.run_serial`)."""
+    validate(config)
+    return run_serial(sys.modules[__name__], config)
 
 
 def _plot_sweep(sweep: dict, scenarios, path: Path) -> None:

@@ -19,6 +19,11 @@ and ``metrics.json`` is replaced atomically (temporary file + rename), last. An 
 interrupted while moving files in, the marker ``DIR/.aiflow-incomplete``. A second run into the same ``DIR`` while
 one is running fails at once (an exclusive lock ``DIR/.aiflow.lock``); a later run replaces the previous one and
 says so. ``metrics.json`` is strict JSON: a value that is not defined (NaN) or not finite (inf) is ``null``.
+
+``--workers W`` / ``--cluster ADDRESS`` run the trials of a task that follows the trial protocol
+(:mod:`tasks._trials`) on Ray worker processes (:mod:`tasks._workers`, needs ``aiflow[cluster]``): the same
+metrics as the serial run, plus ``workers`` in ``metrics.json``; a trial that cannot finish ends the run with
+exit status 1 and the folder as an interrupted run leaves it.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import tasks
+from tasks import _workers
 
 #: seeds are used by torch and numpy generators (numpy needs non-negative 32-bit values; tasks add small offsets)
 SEED_LIMIT = 2**31
@@ -363,6 +369,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="torch CPU threads (default 1: control loops on small tensors lose to threading overhead)")
     run.add_argument("--config", type=Path, default=None,
                      help="file of key=value lines (e.g. saved by aiflow view), read before the overrides")
+    run.add_argument("--workers", type=int, default=None,
+                     help="run the trials on W Ray worker processes (needs aiflow[cluster]; docs: cluster)")
+    run.add_argument("--cluster", default=None, metavar="ADDRESS",
+                     help="run the trials on the running Ray cluster at ADDRESS (HOST:PORT or auto)")
     run.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
     view = sub.add_parser("view", help="run one trial of a task live in the browser (needs aiflow[view])")
     view.add_argument("task")
@@ -411,22 +421,35 @@ def main(argv: list[str] | None = None) -> int:
     try:
         out = args.out or Path("runs") / args.task
         config = build_config(module, args.seed, args.trials, out, _overrides(args))
+        pool = _workers.check(module, args.workers, args.cluster, args.threads)
         folder = OutputFolder(out).open()
-    except ConfigError as error:
+    except (ConfigError, _workers.WorkersError) as error:
         print(f"aiflow: error: {error}", file=sys.stderr)
         return 2
     import torch
 
     torch.set_num_threads(args.threads)
     writes_files = "out" in {field.name for field in dataclasses.fields(config)}
-    with folder:
-        start = time.perf_counter()
-        metrics = module.run(dataclasses.replace(config, out=str(folder.staging)) if writes_files else config)
-        wall = time.perf_counter() - start
-        previous = folder.previous_run()
-        record = {"task": module.NAME, "config": dataclasses.asdict(config), "wall_time_s": wall, "metrics": metrics}
-        folder.commit(record)
+    try:
+        with folder:
+            start = time.perf_counter()
+            staged = dataclasses.replace(config, out=str(folder.staging)) if writes_files else config
+            if pool is None:
+                metrics, used = module.run(staged), None
+            else:
+                print(f"aiflow run {module.NAME}: trials on {pool.describe()}", file=sys.stderr)
+                metrics, used = _workers.run(module, staged, pool)
+            wall = time.perf_counter() - start
+            previous = folder.previous_run()
+            record = {"task": module.NAME, "config": dataclasses.asdict(config), "wall_time_s": wall}
+            record.update({"metrics": metrics} if used is None else {"workers": used, "metrics": metrics})
+            folder.commit(record)
+    except _workers.TrialFailed as error:
+        print(f"aiflow: error: {error}; no new metrics.json: {out} is left as it was", file=sys.stderr)
+        return 1
     print(summary_table(metrics))
+    if used is not None:
+        print("\n" + _workers.throughput_table(used))
     if previous is not None:
         print(f"\nreplaced the previous run in {out} (task {previous.get('task')})")
     print(f"\nwrote {out / 'metrics.json'} ({wall:.1f} s)")

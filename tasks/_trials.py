@@ -12,7 +12,7 @@
 
 Its ``run(config)`` is then :func:`run_serial` (``summarise(config, [trial(config, i) for i in ...])``), and
 ``aiflow run TASK --workers W`` runs the same two functions with the trials spread over Ray worker processes
-(:mod:`tasks._workers`): the metrics are identical either way, timings aside.
+(``tasks._workers``): the metrics are identical either way, timings aside.
 """
 
 from __future__ import annotations

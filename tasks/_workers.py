@@ -1,6 +1,6 @@
 """Trials on Ray worker processes (not a task): ``aiflow run TASK --workers W`` and ``--cluster ADDRESS``.
 
-A task that follows the trial protocol (:mod:`tasks._trials`) has each trial run as one Ray task
+A task that follows the trial protocol (``tasks._trials``) has each trial run as one Ray task
 (``trial(config, index)`` on a worker process) and the records summarised here, in trial order, by the same
 ``summarise(config, records)`` as the serial run: since a trial's randomness comes from ``(seed, index)`` only, the
 metrics are identical to the serial run's (timings aside). Ray does the scheduling and the retries: a worker
@@ -94,7 +94,9 @@ def _trial(module_name: str, config: Any, index: int, threads: int) -> tuple[Any
     return record, f"{socket.gethostname()}:{os.getpid()}", time.perf_counter() - began
 
 
-def _connect(workers: Workers) -> None:
+def connect(workers: Workers) -> None:
+    """Start the local Ray of ``workers`` (``count`` CPUs, quiet) or join its cluster; :func:`run` does it for a
+    run, a sweep (``benchmarks/ray_sweep_omni_push.py``) does it once for all its candidates."""
     import ray
 
     quiet = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
@@ -119,7 +121,8 @@ def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True
     began = time.perf_counter()
     owned = not ray.is_initialized()
     if owned:
-        _connect(workers)
+        connect(workers)
+    started = time.perf_counter()
     pending: dict = {}
     try:
         remote = ray.remote(num_cpus=1, max_retries=RETRIES)(_trial)
@@ -149,6 +152,7 @@ def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True
                 entry["busy_s"] += seconds
                 bar.update()
                 submit()
+        finished = time.perf_counter()
         cluster_cpus = int(ray.cluster_resources().get("CPU", 0))
         ray_address = ray.get_runtime_context().gcs_address
     finally:
@@ -161,6 +165,8 @@ def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True
         "count": workers.count or cluster_cpus,
         "address": (workers.address or "local") if owned else ray_address,
         "wall_s": time.perf_counter() - began,
+        "start_s": started - began,
+        "trials_s": finished - started,
         "per_worker": per_worker,
     }
     return module.summarise(config, records), used

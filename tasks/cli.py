@@ -21,7 +21,7 @@ one is running fails at once (an exclusive lock ``DIR/.aiflow.lock``); a later r
 says so. ``metrics.json`` is strict JSON: a value that is not defined (NaN) or not finite (inf) is ``null``.
 
 ``--workers W`` / ``--cluster ADDRESS`` run the trials of a task that follows the trial protocol
-(:mod:`tasks._trials`) on Ray worker processes (:mod:`tasks._workers`, needs ``aiflow[cluster]``): the same
+(``tasks._trials``) on Ray worker processes (``tasks._workers``, needs ``aiflow[cluster]``): the same
 metrics as the serial run, plus ``workers`` in ``metrics.json``; a trial that cannot finish ends the run with
 exit status 1 and the folder as an interrupted run leaves it.
 """

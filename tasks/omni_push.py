@@ -29,9 +29,7 @@ from tasks import _checks
 from tasks._push import PushCase, initial_state, make_controller, push_figures, run_episodes, summarise
 
 NAME = "omni-push"
-DESCRIPTION = (
-    "omni base pushes a box from poses A and B and rolls a sphere between walls (MPPI on Warp worlds)"
-)
+DESCRIPTION = "omni base pushes a box from poses A and B and rolls a sphere between walls (MPPI on Warp worlds)"
 
 THESIS_BOX_WEIGHTS = {"w_t": 0.2, "w_Op": 2.0, "w_Or": 3.0, "w_a": 0.6, "w_c": 10.0}
 # Thesis tuning with w_Op 2 -> 6 and w_Or 3 -> 2: with the thesis values the box from pose B stalls 6-7 cm from
@@ -253,6 +251,23 @@ def run_with_parameters(
     controller.record = False
     start = initial_state(case, batch, config.jitter, torch.Generator().manual_seed(seed))
     return run_episodes(case, controller, real, start, max_time_s)
+
+
+def candidate_score(
+    theta: torch.Tensor,
+    generation: int,
+    episodes: int = 2,
+    case_name: str = "box_A",
+    num_samples: int = 100,
+    max_time_s: float = 12.0,
+    seed: int = 0,
+) -> float:
+    """The mean :func:`episode_score` of one candidate ``theta (7,)`` (columns ``TUNED``) over ``episodes``
+    episodes seeded with ``seed + generation``, run on their own (a batch of ``episodes``): the same value
+    wherever it runs, the per-candidate objective of a sweep on Ray workers
+    (:func:`aiflow.learn.autotune.ray_objective`). Every candidate of a generation meets the same episodes."""
+    result = run_with_parameters(theta.reshape(1, -1), episodes, case_name, num_samples, max_time_s, seed + generation)
+    return float(episode_score(result, max_time_s).mean())
 
 
 def tuning_objective(

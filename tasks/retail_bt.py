@@ -54,7 +54,7 @@ def _sweeps(config: Config) -> bool:
 
 def trial_count(config: Config) -> int:
     """``trials`` episodes per scenario and tree, then ``sweep_trials`` per scenario, tree and noise level: one
-    trial of the protocol (:mod:`tasks._trials`) is one seed, run in every scenario and tree (and level)."""
+    trial of the protocol (``tasks._trials``) is one seed, run in every scenario and tree (and level)."""
     return config.trials + (config.sweep_trials if _sweeps(config) else 0)
 
 
@@ -134,7 +134,7 @@ def summarise(config: Config, records: list[dict]) -> dict:
 
 
 def run(config: Config) -> dict:
-    """Every trial in this process, one after the other (:func:`tasks._trials.run_serial`)."""
+    """Every trial in this process, one after the other (``tasks._trials.run_serial``)."""
     validate(config)
     return run_serial(sys.modules[__name__], config)
 

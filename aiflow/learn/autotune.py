@@ -146,9 +146,7 @@ def tune_cmaes(
     if storage is not None and not study_name:
         raise ValueError("study_name: expected a name when a storage is given (the workers of a sweep share it)")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    distributions = {
-        p.name: optuna.distributions.FloatDistribution(p.low, p.high, log=p.log) for p in parameters
-    }
+    distributions = {p.name: optuna.distributions.FloatDistribution(p.low, p.high, log=p.log) for p in parameters}
 
     class _FixedSpaceCmaEs(optuna.samplers.CmaEsSampler):
         """optuna's CMA-ES infers its search space from finished trials; ours is known, so a worker can sample
@@ -209,9 +207,37 @@ def tune_cmaes(
         for trial, value in zip(trials, values.tolist(), strict=True):
             study.tell(trial, value if math.isfinite(value) else 1e12)
         history.append(float(values.min()))
-    return TuningResult(
-        study.best_params, float(study.best_value), history, time.perf_counter() - began, evaluations
-    )
+    return TuningResult(study.best_params, float(study.best_value), history, time.perf_counter() - began, evaluations)
+
+
+def ray_objective(evaluate: Callable[..., float], retries: int = 3) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A batched objective for :func:`tune_cmaes` whose C candidates run as C Ray tasks on the workers of the Ray
+    this process has initialised (``ray.init``: a local one, or a cluster's, as ``aiflow run --workers`` uses):
+    ``f(theta (C, P)) -> (C,)`` with ``f(theta)_c = evaluate(theta_c (P,), generation)``, ``generation`` counting
+    the calls from 0 (each generation may draw new episodes). ``evaluate`` must be importable on the workers (a
+    module-level function, or a ``functools.partial`` of one); a candidate's value depends on
+    ``(theta_c, generation)`` only, not on how many workers there are or which one ran it. A worker that dies has
+    its candidate rerun (Ray's ``max_retries``, ``retries`` times); an exception in ``evaluate`` is raised here.
+    Needs ``aiflow[cluster]``."""
+    import ray
+
+    remote = ray.remote(num_cpus=1, max_retries=retries)(_evaluate_candidate)
+    generation = [0]
+
+    def objective(theta: torch.Tensor) -> torch.Tensor:
+        if theta.dim() != 2:
+            raise ValueError(f"theta: expected candidates (C, P), got shape {tuple(theta.shape)}")
+        values = ray.get([remote.remote(evaluate, row, generation[0]) for row in theta])
+        generation[0] += 1
+        return torch.tensor([float(value) for value in values], dtype=torch.float64)
+
+    return objective
+
+
+def _evaluate_candidate(evaluate: Callable[..., float], theta: torch.Tensor, generation: int) -> float:
+    """On a worker: ``evaluate(theta, generation)`` (Ray's remote functions must be plain functions; ``evaluate``
+    may be a ``functools.partial``)."""
+    return float(evaluate(theta, generation))
 
 
 class GradientTuner:

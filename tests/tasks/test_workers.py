@@ -187,3 +187,20 @@ def test_ctrl_c_stops_the_workers_and_leaves_no_metrics(tmp_path):
     while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(Path(f"/proc/{pid}").exists() for pid in workers), "a worker outlived the interrupted run"
+
+
+def test_sweep_candidates_on_the_workers_score_as_in_this_process(ray_pool):
+    import functools
+
+    import torch
+
+    from aiflow.learn.autotune import ray_objective
+    from tasks import omni_push
+
+    score = functools.partial(omni_push.candidate_score, episodes=1, num_samples=8, max_time_s=0.4, seed=5)
+    theta = torch.tensor([[0.2, 6.0, 2.0, 0.6, 10.0, 1.0, 0.05], [2.0, 0.3, 3.0, 0.05, 10.0, 1.5, 0.1]])
+    objective = ray_objective(score)
+    first, second = objective(theta), objective(theta)  # generations 0 and 1: new episodes
+    assert first.shape == (2,) and first.dtype == torch.float64
+    assert first.tolist() == [score(row, 0) for row in theta]
+    assert second.tolist() == [score(row, 1) for row in theta]

@@ -7,7 +7,7 @@ metrics are identical to the serial run's (timings aside). Ray does the scheduli
 process that dies (killed, out of memory, its machine lost) has its unfinished trial rerun on another, up to
 :data:`RETRIES` times; each trial's record is taken once, from the object its task returned, so none is lost or
 counted twice. A trial that raises is not retried (it would raise again): the run stops with
-:class:`TrialFailed` naming the trial, and the runner writes no ``metrics.json``.
+:class:`RunFailed` naming the trial, and the runner writes no ``metrics.json``.
 
 Without ``--cluster`` a local Ray is started for the run, ``W`` CPUs, no dashboard, the workers' output not
 forwarded (Warp's module-load lines would fill the terminal; Ray keeps them under ``/tmp/ray/session_*/logs``),
@@ -43,8 +43,9 @@ class WorkersError(ValueError):
     """``--workers`` / ``--cluster`` cannot be used for this run (no Ray, a task without trials, a bad count)."""
 
 
-class TrialFailed(RuntimeError):
-    """A trial could not finish: it raised, or its worker died more often than Ray retries."""
+class RunFailed(RuntimeError):
+    """The trials could not finish on the workers: a trial raised, its worker died more often than Ray retries, or
+    Ray could not be started or joined."""
 
 
 @dataclass(frozen=True)
@@ -100,17 +101,21 @@ def connect(workers: Workers) -> None:
     import ray
 
     quiet = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
-    if workers.address is None:
-        # "local": a new Ray for this run, even where RAY_ADDRESS names a running one
-        ray.init(address="local", num_cpus=workers.count, **quiet)
-    else:
-        ray.init(address=workers.address, **quiet)
+    try:
+        if workers.address is None:
+            # "local": a new Ray for this run, even where RAY_ADDRESS names a running one
+            ray.init(address="local", num_cpus=workers.count, **quiet)
+        else:
+            ray.init(address=workers.address, **quiet)
+    except (ConnectionError, RuntimeError) as error:
+        where = "start a local Ray" if workers.address is None else f"join the Ray cluster at {workers.address}"
+        raise RunFailed(f"could not {where}: {error}") from error
 
 
 def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True) -> tuple[dict, dict]:
     """Run every trial of ``config`` on ``workers`` and summarise the records (``module.summarise``, in this
     process). Returns ``(metrics, used)``: ``used`` records the workers (``count``, ``address``, ``wall_s`` and
-    ``per_worker``: trials and busy seconds of each worker process, ``host:pid``). Raises :class:`TrialFailed`
+    ``per_worker``: trials and busy seconds of each worker process, ``host:pid``). Raises :class:`RunFailed`
     when a trial cannot finish; on any exit the unfinished trials are cancelled and Ray is shut down (a local Ray
     stops its workers). Where Ray is already initialised in this process (a sweep that evaluates its candidates on
     the same workers, a test), its workers are used (at most ``workers.count`` trials at a time) and it is left
@@ -145,7 +150,7 @@ def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True
                 try:
                     record, worker, seconds = ray.get(ready)
                 except ray.exceptions.RayError as error:
-                    raise TrialFailed(f"trial {index} of {module.NAME} did not finish: {error}") from error
+                    raise RunFailed(f"trial {index} of {module.NAME} did not finish: {error}") from error
                 records[index] = record
                 entry = per_worker.setdefault(worker, {"trials": 0, "busy_s": 0.0})
                 entry["trials"] += 1

@@ -444,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
             record = {"task": module.NAME, "config": dataclasses.asdict(config), "wall_time_s": wall}
             record.update({"metrics": metrics} if used is None else {"workers": used, "metrics": metrics})
             folder.commit(record)
-    except _workers.TrialFailed as error:
+    except _workers.RunFailed as error:
         print(f"aiflow: error: {error}; no new metrics.json: {out} is left as it was", file=sys.stderr)
         return 1
     print(summary_table(metrics))

@@ -3,6 +3,9 @@
 A task module defines ``NAME`` (the CLI name), ``DESCRIPTION`` (one line), a dataclass ``Config`` (fields with
 defaults; ``seed``, ``trials`` and ``out`` are set by the CLI) and ``run(config) -> dict`` returning the metrics
 that are written to ``out/metrics.json``. Modules are discovered automatically: adding a file registers a task.
+A task whose trials are independent also defines ``trial(config, index)`` and ``summarise(config, records)`` (the
+trial protocol of ``tasks._trials``; its ``run`` is then the serial loop over them), so that ``aiflow run TASK
+--workers W`` can spread its trials over Ray workers with the same metrics.
 """
 
 from __future__ import annotations

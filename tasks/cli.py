@@ -395,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
     """``aiflow list`` | ``aiflow run TASK [--seed N] [--trials N] [--out DIR] [--threads N] [--config FILE]
     [key=value ...]`` | ``aiflow view TASK [--port N] ... [key=value ...]``;
     returns the exit status (0 on success, 2 for a call that cannot run: unknown task, bad flag, config or
-    ``--out``; nothing has run and nothing is written then)."""
+    ``--out``, ``--workers`` without Ray; nothing has run and nothing is written then; 1 when the trials could not
+    finish on the workers: no new ``metrics.json``)."""
     parser = _parser()
     # overrides may come before or after the flags: collect the leftovers of a first pass
     args, extra = parser.parse_known_args(argv)

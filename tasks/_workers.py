@@ -114,7 +114,8 @@ def connect(workers: Workers) -> None:
 
 def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True) -> tuple[dict, dict]:
     """Run every trial of ``config`` on ``workers`` and summarise the records (``module.summarise``, in this
-    process). Returns ``(metrics, used)``: ``used`` records the workers (``count``, ``address``, ``wall_s`` and
+    process). Returns ``(metrics, used)``: ``used`` records the workers (``count``, ``address``; ``wall_s``, of
+    which ``start_s`` to start or join Ray and ``trials_s`` from the first trial submitted to the last record back;
     ``per_worker``: trials and busy seconds of each worker process, ``host:pid``). Raises :class:`RunFailed`
     when a trial cannot finish; on any exit the unfinished trials are cancelled and Ray is shut down (a local Ray
     stops its workers). Where Ray is already initialised in this process (a sweep that evaluates its candidates on
@@ -131,13 +132,14 @@ def run(module: ModuleType, config: Any, workers: Workers, progress: bool = True
     pending: dict = {}
     try:
         remote = ray.remote(num_cpus=1, max_retries=RETRIES)(_trial)
+        shared = ray.put(config)  # sent to the object store once, not with every trial
         limit = workers.count or count
         indices = iter(range(count))
 
         def submit() -> None:
             index = next(indices, None)
             if index is not None:
-                pending[remote.remote(module.__name__, config, index, workers.threads)] = index
+                pending[remote.remote(module.__name__, shared, index, workers.threads)] = index
 
         for _ in range(min(limit, count)):
             submit()

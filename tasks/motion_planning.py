@@ -258,7 +258,7 @@ def world(config: Config, index: int) -> tuple[torch.Tensor, torch.Tensor, torch
 
 def trial(config: Config, index: int) -> dict:
     """Trial ``index``: its world (:func:`world`) steered by each controller (planner seed ``seed * 1000 +
-    index``); returns ``{controller: record}`` (see :func:`_episode`)."""
+    index``); returns ``{controller: record}`` (see ``_episode``)."""
     from physics.point_robot import PointRobot
 
     torch.set_num_threads(1)

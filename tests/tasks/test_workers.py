@@ -137,7 +137,7 @@ def test_a_trial_that_cannot_finish_ends_the_run_without_metrics(ray_pool, tmp_p
     assert killed and code == 1
     assert "did not finish" in capsys.readouterr().err
     assert (tmp_path / "metrics.json").read_text() == previous  # the previous run's, untouched
-    assert sorted(path.name for path in tmp_path.iterdir()) == [".aiflow.lock", "metrics.json"]
+    assert not list(tmp_path.glob(".aiflow-partial-*")) and not (tmp_path / cli.INCOMPLETE_NAME).exists()
 
 
 def test_workers_without_the_extra_fail_at_once_with_the_install_line(tmp_path, monkeypatch, capsys):

@@ -21,6 +21,11 @@ interrupted while moving files in, the marker ``DIR/.aiflow-incomplete``. A seco
 one is running fails at once (an exclusive lock ``DIR/.aiflow.lock``, removed by its holder when the run ends,
 however it ends); a later run replaces the previous one and says so. ``metrics.json`` is strict JSON: a value
 that is not defined (NaN) or not finite (inf) is ``null``.
+
+``--workers W`` / ``--cluster ADDRESS`` run the trials of a task that follows the trial protocol
+(``tasks._trials``) on Ray worker processes (``tasks._workers``, needs ``aiflow[cluster]``): the same
+metrics as the serial run, plus ``workers`` in ``metrics.json``; a trial that cannot finish ends the run with
+exit status 1 and the folder as an interrupted run leaves it.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import tasks
+from tasks import _workers
 from tasks._bounds import SEED_LIMIT
 from tasks._bounds import check as check_bounds
 
@@ -378,6 +384,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="torch CPU threads (default 1: control loops on small tensors lose to threading overhead)")
     run.add_argument("--config", type=Path, default=None,
                      help="file of key=value lines (e.g. saved by aiflow view), read before the overrides")
+    run.add_argument("--workers", type=int, default=None,
+                     help="run the trials on W Ray worker processes (needs aiflow[cluster]; docs: cluster)")
+    run.add_argument("--cluster", default=None, metavar="ADDRESS",
+                     help="run the trials on the running Ray cluster at ADDRESS (HOST:PORT or auto)")
     run.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
     view = sub.add_parser("view", help="run one trial of a task live in the browser (needs aiflow[view])")
     view.add_argument("task")
@@ -400,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     """``aiflow list`` | ``aiflow run TASK [--seed N] [--trials N] [--out DIR] [--threads N] [--config FILE]
     [key=value ...]`` | ``aiflow view TASK [--port N] ... [key=value ...]``;
     returns the exit status (0 on success, 2 for a call that cannot run: unknown task, bad flag, config or
-    ``--out``; nothing has run and nothing is written then)."""
+    ``--out``, ``--workers`` without Ray; nothing has run and nothing is written then; 1 when the trials could not
+    finish on the workers: no new ``metrics.json``)."""
     parser = _parser()
     # overrides may come before or after the flags: collect the leftovers of a first pass
     args, extra = parser.parse_known_args(argv)
@@ -426,22 +437,35 @@ def main(argv: list[str] | None = None) -> int:
     try:
         out = args.out or Path("runs") / args.task
         config = build_config(module, args.seed, args.trials, out, _overrides(args))
+        pool = _workers.check(module, args.workers, args.cluster, args.threads)
         folder = OutputFolder(out).open()
-    except ConfigError as error:
+    except (ConfigError, _workers.WorkersError) as error:
         print(f"aiflow: error: {error}", file=sys.stderr)
         return 2
     import torch
 
     torch.set_num_threads(args.threads)
     writes_files = "out" in {field.name for field in dataclasses.fields(config)}
-    with folder:
-        start = time.perf_counter()
-        metrics = module.run(dataclasses.replace(config, out=str(folder.staging)) if writes_files else config)
-        wall = time.perf_counter() - start
-        previous = folder.previous_run()
-        record = {"task": module.NAME, "config": dataclasses.asdict(config), "wall_time_s": wall, "metrics": metrics}
-        folder.commit(record)
+    try:
+        with folder:
+            start = time.perf_counter()
+            staged = dataclasses.replace(config, out=str(folder.staging)) if writes_files else config
+            if pool is None:
+                metrics, used = module.run(staged), None
+            else:
+                print(f"aiflow run {module.NAME}: trials on {pool.describe()}", file=sys.stderr)
+                metrics, used = _workers.run(module, staged, pool)
+            wall = time.perf_counter() - start
+            previous = folder.previous_run()
+            record = {"task": module.NAME, "config": dataclasses.asdict(config), "wall_time_s": wall}
+            record.update({"metrics": metrics} if used is None else {"workers": used, "metrics": metrics})
+            folder.commit(record)
+    except _workers.RunFailed as error:
+        print(f"aiflow: error: {error}; no new metrics.json: {out} is left as it was", file=sys.stderr)
+        return 1
     print(summary_table(metrics))
+    if used is not None:
+        print("\n" + _workers.throughput_table(used))
     if previous is not None:
         print(f"\nreplaced the previous run in {out} (task {previous.get('task')})")
     print(f"\nwrote {out / 'metrics.json'} ({wall:.1f} s)")

@@ -7,12 +7,14 @@ batched call (candidates of a tuner, modes of M3P2I); with B = 1 it is plain MPP
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
 from torch import nn
 
+from aiflow.mppi.temperature import all_finite
 from physics.protocol import Rollout, Simulator
 
 
@@ -115,4 +117,21 @@ class SimulatorModel(nn.Module):
                 )
         else:
             terminal = None
+        broken = non_finite_worlds(result)
+        if broken is not None:  # a world that blew up must not steer the plan, whatever the cost reads of it
+            step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
         return step_costs, terminal
+
+
+def non_finite_worlds(rollout: Rollout) -> torch.Tensor | None:
+    """``None`` if every state entry and contact force of ``rollout`` is finite (one sum per entry), else the
+    worlds ``(K,)`` (bool) with a NaN or infinite value anywhere in their rollout ``(K, T, ...)``: their samples
+    get an infinite cost (weight zero), and their next rollout starts from the observed state again."""
+    leaves = [value for _, value in rollout.states.items(include_nested=True, leaves_only=True)]
+    leaves.append(rollout.contact_forces)
+    if all(all_finite(leaf) for leaf in leaves):
+        return None
+    broken = torch.zeros(rollout.contact_forces.shape[0], dtype=torch.bool, device=rollout.contact_forces.device)
+    for leaf in leaves:
+        broken |= ~torch.isfinite(leaf.detach()).flatten(1).all(dim=1)
+    return broken if bool(broken.any()) else None

@@ -38,8 +38,12 @@ DESCRIPTION = "Panda with a stick pushes objects to goal poses on a table (MPPI 
 TABLE = Box((0.5, 0.0, -0.02), (0.5, 0.6, 0.02), friction=0.5)
 #: the planning and real worlds' scene: collision detection only between the object and the table or the stick
 #: (the cost reads no contact force; a kinematic link against the static table moves nothing); 2 sub-steps of 4
-#: XPBD iterations, as accurate as 6 against a fine-step reference (benchmarks/newton_accuracy.py) at 2/3 the cost
-PLANNER_SCENE = Scene(table=TABLE, obj=FreeObject(), contact_pairs=("object-table", "object-robot"), iterations=4)
+#: XPBD iterations with contacts detected once per control period: as close to a fine-step reference as the
+#: previous 2 x 6 with detection in every sub-step (benchmarks/newton_accuracy.py), at a fraction of the cost
+PLANNER_SCENE = Scene(
+    table=TABLE, obj=FreeObject(), contact_pairs=("object-table", "object-robot"), iterations=4,
+    collide_each_substep=False,
+)
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3, "table_friction": 0.9})
 OBJECT_START = (0.45, 0.0)
 TIP_START = (0.32, 0.0, 0.10)

@@ -97,8 +97,9 @@ class Scene:
     and 0.02 m, and 2 cm is what a link moving at 1 m/s travels in a 20 ms sub-step).
 
     ``collide_each_substep = False`` detects contacts once per control period and solves the same contacts
-    (points held in the bodies' frames) in every sub-step: cheaper, but far off the fine-step reference in
-    ``benchmarks/newton_accuracy.py`` (centimetres after a 1 s push), so not used by the tasks.
+    (points held in the bodies' frames) in every sub-step: cheaper, and as close to the fine-step reference of
+    ``benchmarks/newton_accuracy.py`` as detection in every sub-step when the table is a plane (with the table box
+    it threw the cube off).
     ``table_as_plane`` (default) makes the table's top face, a finite plane of the table's extent, its collision
     shape (an analytic plane contact instead of GJK/MPR for box on box; the same cube poses at the fine-step limit
     in ``benchmarks/newton_accuracy.py``); off, the whole box collides.

@@ -14,8 +14,8 @@ splits the K planning worlds over that many CPU threads (the same results, see
 :meth:`physics.simulator.WarpSimulator.set_threads`). ``weights`` (five numbers ``w_t, w_Op, w_Or, w_a, w_c``,
 e.g. saved by the live view ``aiflow view omni-push``) replaces the tuned weights of every case run; empty (the
 default): each case's own tuning. ``fused=true`` runs the controller's temperature search, weights and plan
-update in one Warp launch (``MPPI(fused=True)``: the same algorithm, equal to float32 rounding, faster; the
-README's numbers were measured with the torch stages, the default).
+update in one Warp launch (``MPPI(fused=True)``: the same algorithm, equal to float32 rounding, faster; the numbers
+of the docs were measured with the torch stages, the default).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ disturbance to the goal again.
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
 ``fused=true`` runs M3P2I's temperature searches, weights and blend as one Warp launch each (``M3P2I(fused=True)``;
-equal to float32 rounding; the README's numbers were measured with the torch stages, the default).
+equal to float32 rounding; the numbers of the docs were measured with the torch stages, the default).
 ``rollout_threads`` splits the planner's worlds over that many CPU threads
 (:meth:`physics.simulator.WarpSimulator.set_threads`; identical results).
 

@@ -23,6 +23,12 @@ def log_stable(x: torch.Tensor) -> torch.Tensor:
     return torch.log(x + LOG_EPSILON)
 
 
+def probability_logits(probabilities: torch.Tensor) -> torch.Tensor:
+    """Logits whose softmax gives back ``probabilities`` (any shape): ``ln max(p, 1e-30)``; structural zeros become
+    1e-30, i.e. exactly 0 in float32 sums."""
+    return torch.log(probabilities.clamp_min(1e-30))
+
+
 def masked_softmax(logits: torch.Tensor, mask: torch.Tensor | None, dim: int = -1) -> torch.Tensor:
     """``softmax(logits)`` over ``dim`` with entries where ``mask`` is False forced to probability 0."""
     if mask is not None:

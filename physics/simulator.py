@@ -35,6 +35,7 @@ import warp as wp
 from tensordict import TensorDict
 
 from physics.protocol import Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
+from physics.replay import RecordedLaunch
 from physics.threads import Balance, ThreadTeam, balanced_sizes
 
 __all__ = ["MIN_SIZE", "Randomisation", "WarpSimulator", "torch_stream"]
@@ -268,15 +269,14 @@ class WarpSimulator(Simulator):
         per_world = (*whole, *self._per_world_inputs())
         inputs = [x[worlds] if any(x is y for y in per_world) else x for x in inputs]
         count = worlds.stop - worlds.start
-        launch = wp.launch(kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-        return launch, controls_index, len(inputs) - 3
+        return RecordedLaunch(kernel, count, inputs, device=self.device), controls_index, len(inputs) - 3
 
     def _launch_fused(self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor, horizon: int) -> None:
         """Launch the fused rollout kernel on contiguous ``controls``, ``states``, ``contacts``.
 
-        Each chunk's launch is recorded once (``wp.launch(record_cmd=True)``) and replayed with only the per-call
-        arguments swapped in: the horizon and three array descriptors (``array_t``) whose data pointers are set to
-        this call's tensors plus the chunk's row offset (the descriptors are rebuilt only when a shape or the chunk
+        Each chunk's launch is recorded once (:class:`physics.replay.RecordedLaunch`) and replayed with only the
+        per-call arguments swapped in: the horizon and three array descriptors (``array_t``) whose data pointers are set
+        to this call's tensors plus the chunk's row offset (the descriptors are rebuilt only when a shape or the chunk
         bounds change). One chunk: one launch on this thread; with :meth:`set_threads` the thread team runs one
         chunk per thread and the launches are re-recorded when the balance moves the chunk bounds."""
         sizes = self.chunk_sizes
@@ -300,16 +300,13 @@ class WarpSimulator(Simulator):
         for ((launch, controls_index, horizon_index), _), chunk in zip(self._launches, per_chunk, strict=True):
             for (descriptor, offset), pointer in zip(chunk, pointers, strict=True):
                 descriptor.data = pointer + offset
-            launch.set_param_at_index_from_ctype(controls_index, chunk[0][0])
-            launch.set_param_at_index_from_ctype(horizon_index, horizon)
-            launch.set_param_at_index_from_ctype(horizon_index + 1, chunk[1][0])
-            launch.set_param_at_index_from_ctype(horizon_index + 2, chunk[2][0])
-        if self.torch_device.type == "cuda":
-            self._launches[0][0][0].launch(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
-        elif self._team is None:
-            self._launches[0][0][0].launch()
+            launch.set_arrays(controls_index, (chunk[0][0],))
+            launch.set_scalars(horizon_index, (horizon,))
+            launch.set_arrays(horizon_index + 1, (chunk[1][0], chunk[2][0]))
+        if self._team is None:
+            self._launches[0][0][0].run(self.torch_device)
         else:
-            starts, ends = self._team.run([launch.launch for (launch, _, _), _ in self._launches])
+            starts, ends = self._team.run([launch.run for (launch, _, _), _ in self._launches])
             self._balance.observe(sizes, starts, ends)
             proposal = self._balance.propose(sizes)
             if proposal is not None:

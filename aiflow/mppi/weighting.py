@@ -28,7 +28,7 @@ import math
 import torch
 import warp as wp
 
-from aiflow.mppi.costs.push_kernel import float_array
+from physics.replay import RecordedLaunch, array_descriptor, cached_descriptor
 
 __all__ = ["fused_update", "weighting_kernel"]
 
@@ -146,21 +146,8 @@ def weighting_kernel(
     out[b, stats_at + 2] = 1.0
 
 
-#: one recorded launch per torch device ``[launch, its scalars, its dim]``, replayed with every argument set per call
-_RECORDED: dict[torch.device, list] = {}
-#: Warp array descriptors by (address, shape, strides): a descriptor is fully defined by these, so a cached one
-#: is valid for any tensor that has them (persistent buffers such as a controller's plan hit every call)
-_DESCRIPTORS: dict[tuple, object] = {}
-
-
-def _descriptor(tensor: torch.Tensor):
-    key = (tensor.data_ptr(), tensor.shape, tensor.stride())
-    found = _DESCRIPTORS.get(key)
-    if found is None:
-        if len(_DESCRIPTORS) > 512:
-            _DESCRIPTORS.clear()
-        found = _DESCRIPTORS[key] = float_array(tensor)
-    return found
+#: one recorded launch per torch device, replayed with every argument set per call
+_RECORDED: dict[torch.device, RecordedLaunch] = {}
 
 
 @functools.lru_cache(maxsize=64)
@@ -233,26 +220,17 @@ def fused_update(
     arrays = (costs.detach(), controls.detach().reshape(batch, samples, width), fallback.detach().reshape(batch, width),
               best.detach().view(batch, width), log_beta.detach(), eta_min, eta_max)  # fmt: skip
     scalars = (int(adapt), int(points), int(iterations), float(bracket), math.log(beta_min), math.log(beta_max), m)
-    recorded = _RECORDED.get(device)
-    if recorded is None:
+    launch = _RECORDED.get(device)
+    if launch is None:
         wp.init()  # no-op once Warp is initialised
         wp_device = str(wp.device_from_torch(device))
-        launch = wp.launch(weighting_kernel, dim=batch, inputs=[wp.from_torch(x) for x in arrays] + list(scalars),
-                           outputs=[wp.from_torch(out)], device=wp_device, record_cmd=True)  # fmt: skip
-        recorded = _RECORDED[device] = [launch, scalars, batch]  # recorded, not run: run below
-    launch = recorded[0]
-    if recorded[2] != batch:
-        launch.set_dim(batch)
-        recorded[2] = batch
-    for index, value in enumerate(arrays):
-        launch.set_param_at_index_from_ctype(index, _descriptor(value))
-    if recorded[1] != scalars:
-        for index, value in enumerate(scalars, start=len(arrays)):
-            launch.set_param_at_index_from_ctype(index, value)
-        recorded[1] = scalars
-    launch.set_param_at_index_from_ctype(len(arrays) + len(scalars), float_array(out))
-    cuda = device.type == "cuda"
-    launch.launch(wp.stream_from_torch(torch.cuda.current_stream(device)) if cuda else None)
+        launch = _RECORDED[device] = RecordedLaunch(weighting_kernel, batch, [wp.from_torch(x) for x in arrays]
+                                                    + list(scalars), [wp.from_torch(out)], wp_device)  # fmt: skip
+    launch.set_dim(batch)
+    launch.set_arrays(0, [cached_descriptor(value) for value in arrays])
+    launch.set_scalars(len(arrays), scalars)
+    launch.set_arrays(len(arrays) + len(scalars), [array_descriptor(out)])
+    launch.run(device)
     stats = out[:, samples + width:]
     return (out[:, samples:samples + width].view(batch, horizon, m), out[:, :samples], stats[:, 0], stats[:, 1],
             stats[:, 2] > 0.5)  # fmt: skip

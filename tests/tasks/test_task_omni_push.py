@@ -77,9 +77,9 @@ def test_each_control_step_rolls_out_all_worlds_in_one_warp_launch(monkeypatch):
     controller.command(state)  # records the launch
     launches, replays = [], []
     monkeypatch.setattr(wp, "launch", lambda *args, **kwargs: launches.append(args))
-    (recorded, *_), _ = planner._launches[0]  # ((launch, argument positions), rows) of the one chunk
-    replay = recorded.launch
-    monkeypatch.setattr(recorded, "launch", lambda *args: (replays.append(args), replay(*args)))
+    (recorded, *_), _ = planner._launches[0]  # ((RecordedLaunch, argument positions), rows) of the one chunk
+    replay = recorded.run
+    monkeypatch.setattr(recorded, "run", lambda *args: (replays.append(args), replay(*args)))
     for _ in range(3):
         controller.command(state)
     assert replays and len(replays) == 3 and not launches  # T = 8 steps of 32 worlds: one launch per step

@@ -28,6 +28,7 @@ import math
 import torch
 import warp as wp
 
+from physics.replay import RecordedLaunch, array_descriptor
 from physics.simulator import _torch_device
 
 NUM_PUSH_TERMS = 5
@@ -155,17 +156,8 @@ class PushTermsModel:
         return max(self.goal_pos.shape[0], self.alignment_goal.shape[0], self.goal_yaw.shape[0])
 
 
-_ARRAY_DESCRIPTOR = None
-
-
-def float_array(tensor: torch.Tensor):
-    """Warp array descriptor of a float32 tensor (any strides), without ``wp.from_torch``'s gradient handling
-    (this path is forward only); the caller keeps ``tensor`` alive while the launch runs."""
-    global _ARRAY_DESCRIPTOR
-    if _ARRAY_DESCRIPTOR is None:  # the descriptor class of Warp's public return_ctype path
-        _ARRAY_DESCRIPTOR = type(wp.from_torch(torch.zeros(1), return_ctype=True))
-    strides = [4 * s for s in tensor.stride()]
-    return _ARRAY_DESCRIPTOR(tensor.data_ptr(), 0, tensor.dim(), tensor.shape, strides)
+#: the name the cost modules import (:func:`physics.replay.array_descriptor`)
+float_array = array_descriptor
 
 
 def _check(name: str, value: torch.Tensor, shape: tuple[int, ...], device: torch.device) -> None:
@@ -212,28 +204,17 @@ def push_terms(
     if batch * samples == 0:
         return terms
     arrays = (robot_pos, object_pos, object_yaw, contact_forces)
-    ctypes = [float_array(x) for x in arrays]
     if model._recorded_launch is None:
         inputs = [wp.from_torch(x.detach()) for x in arrays]
         inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
         inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
-        model._recorded_launch = wp.launch(
-            push_terms_kernel,
-            dim=(batch, samples),
-            inputs=inputs,
-            outputs=[wp.from_torch(terms)],
-            device=model.device,
-            record_cmd=True,
+        model._recorded_launch = RecordedLaunch(
+            push_terms_kernel, (batch, samples), inputs, [wp.from_torch(terms)], model.device
         )
-        model._launch_dim = (batch, samples)
     launch = model._recorded_launch
-    if model._launch_dim != (batch, samples):
-        launch.set_dim((batch, samples))
-        model._launch_dim = (batch, samples)
-    for index, value in enumerate((*ctypes, *model._goal_ctypes, model._groups_ctype)):
-        launch.set_param_at_index_from_ctype(index, value)
-    launch.set_param_at_index_from_ctype(8, model.period)
-    launch.set_param_at_index_from_ctype(9, float_array(terms))
-    cuda = device.type == "cuda"
-    launch.launch(wp.stream_from_torch(torch.cuda.current_stream(device)) if cuda else None)
+    launch.set_dim((batch, samples))
+    launch.set_arrays(0, [*(array_descriptor(x) for x in arrays), *model._goal_ctypes, model._groups_ctype])
+    launch.set_scalars(8, (model.period,))
+    launch.set_arrays(9, (array_descriptor(terms),))
+    launch.run(device)
     return terms

@@ -44,6 +44,7 @@ from torch import nn
 from aiflow.mppi.costs.base import rollout_rows
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
+from physics.replay import RecordedLaunch
 
 __all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "CostToGo", "PushPullCost", "StackedPushPullCost",
            "push_pull_kernel"]  # fmt: skip
@@ -222,7 +223,7 @@ def push_pull_kernel(
 
 
 #: one recorded launch of :func:`push_pull_kernel` per Warp device, replayed with every argument set per call
-_RECORDED: dict[str, wp.Launch] = {}
+_RECORDED: dict[str, RecordedLaunch] = {}
 
 
 def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt, margin, gate) -> torch.Tensor:
@@ -240,17 +241,14 @@ def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt
     launch = _RECORDED.get(device)
     if launch is None:
         inputs = [wp.from_torch(x.detach()) for x in arrays]
-        launch = wp.launch(push_pull_kernel, dim=(batch, samples), inputs=[*inputs, dt, margin, gate],
-                           outputs=[wp.from_torch(out)], device=device, record_cmd=True)  # fmt: skip
+        launch = RecordedLaunch(push_pull_kernel, (batch, samples), [*inputs, dt, margin, gate],
+                                [wp.from_torch(out)], device)  # fmt: skip
         _RECORDED[device] = launch
     launch.set_dim((batch, samples))
-    for index, value in enumerate(arrays):
-        launch.set_param_at_index_from_ctype(index, float_array(value.detach()))
-    for index, value in enumerate((dt, margin, gate), start=len(arrays)):
-        launch.set_param_at_index_from_ctype(index, float(value))
-    launch.set_param_at_index_from_ctype(len(arrays) + 3, float_array(out))
-    cuda = robot.device.type == "cuda"
-    launch.launch(wp.stream_from_torch(torch.cuda.current_stream(robot.device)) if cuda else None)
+    launch.set_arrays(0, [float_array(value.detach()) for value in arrays])
+    launch.set_scalars(len(arrays), [float(value) for value in (dt, margin, gate)])
+    launch.set_arrays(len(arrays) + 3, [float_array(out)])
+    launch.run(robot.device)
     return out
 
 

@@ -63,8 +63,14 @@ class ActiveInferenceAgent(nn.Module):
         if self.plan_probabilities is None or self.posterior is None:
             raise ValueError("sample_action: call infer_states and infer_policies first")
         model = self.model
-        action = select_action(self.plan_probabilities, model.plans, mode, generator,
-                               model.log_action_precision.exp(), model.first_controls)
+        action = select_action(
+            self.plan_probabilities,
+            model.plans,
+            mode,
+            generator,
+            model.log_action_precision.exp(),
+            model.first_controls,
+        )
         self.prior = model.predict_next(self.posterior, action).detach()
         return action
 

@@ -9,7 +9,6 @@ composed step (``_lean_composed``), which tabulates the distinct composed transi
 prefixes ahead so that a step is one product with the root belief.
 """
 
-
 from __future__ import annotations
 
 import math
@@ -49,6 +48,7 @@ def _product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 #: are stored as logits of 1e-30)
 NEGLIGIBLE = 1e-20
 
+
 def _block_likelihood(A: torch.Tensor) -> torch.Tensor:
     """The block-diagonal likelihood ``(G R, G S)`` of the joint-state tables ``A`` ``(G, R, S)``: ``A_g`` in block
     ``(g, g)``, so one product with the stacked observations ``(B, G R)`` gives every ``A_g^T o_g`` ``(B, G S)``."""
@@ -60,7 +60,6 @@ _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where th
 
 #: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
 LEAN_RECOMPILE_LIMIT = 64
-
 
 
 class LeanSteps:
@@ -160,7 +159,7 @@ class LeanSteps:
             M = T[level // widths[tau]] @ M[parent]  # (W_tau, S, S) every prefix's M_w
             states.append(M)
             parents.append(parent)
-        offsets = [sum(widths[1:tau + 1]) for tau in range(len(select))]
+        offsets = [sum(widths[1 : tau + 1]) for tau in range(len(select))]
         composed = torch.cat(states)  # (W, S, S) over all depths
         count = composed.shape[0]
         cleaned = composed.masked_fill(composed < NEGLIGIBLE, 0.0).reshape(count, -1)
@@ -219,7 +218,6 @@ class LeanSteps:
             *out, _ = step(observation, prior)
         return tuple(out)
 
-
     def _joint_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Every modality over the joint state ``s = (s_1, .., s_F)`` (C order): ``A`` ``(G, R, S)`` (padded
         outcomes are 0), column entropies summed over modalities ``(S,)``, and novelty weights ``(G, R, S)``."""
@@ -243,14 +241,16 @@ class LeanSteps:
         table = table.permute(0, *[1 + j for j in order]).reshape(r, *shape).expand(r, *self.state_sizes)
         return nn.functional.pad(table.reshape(r, -1), (0, 0, 0, self.outcome_mask.shape[1] - r))
 
-    def _lean_posterior(self, observation: torch.Tensor, prior: torch.Tensor
-                        ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    def _lean_posterior(
+        self, observation: torch.Tensor, prior: torch.Tensor
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """The posterior ``(B, F, M)`` of :meth:`forward` and its unpadded factor marginals: independent factors
         ``q_f = softmax(ln prior_f + sum_{g: f(g) = f} ln(A_g^T o_g))``, dependency lists the marginals of the
         enumerated joint ``q(s) ∝ prod_f prior_f(s_f) prod_g A_g(o_g | s_deps(g))``."""
         if self.independent:
-            posterior = masked_softmax(log_stable(prior) + self.state_log_likelihood(observation), self.state_mask,
-                                       dim=-1)
+            posterior = masked_softmax(
+                log_stable(prior) + self.state_log_likelihood(observation), self.state_mask, dim=-1
+            )
             return posterior, self._factor_marginals(posterior)
         batch, F = observation.shape[0], self.num_factors
         A = self._joint_tables()[0]  # (G, R, S)
@@ -292,8 +292,9 @@ class LeanSteps:
                 predicted = (flat.reshape(plans * batch, -1) @ W.reshape(-1, W.shape[-1]).T).reshape(o.shape)
                 value = value - (o * predicted).sum(dim=(-2, -1))
             total = total + value.T  # (B, P)
-        q_pi = plan_posterior(total, torch.zeros_like(total), torch.log_softmax(self.log_habits, -1),
-                              self.log_policy_precision.exp())
+        q_pi = plan_posterior(
+            total, torch.zeros_like(total), torch.log_softmax(self.log_habits, -1), self.log_policy_precision.exp()
+        )
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
         return action, self.predict_next(posterior, action), posterior, q_pi
 
@@ -304,8 +305,9 @@ class LeanSteps:
         for f in range(1, self.num_factors):
             b = self.factor_transition(f)
             n, m = b.shape[:2]
-            T = (T[:, None, :, None, :, None] * b[None, :, None, :, None, :]).reshape(T.shape[0] * n, T.shape[1] * m,
-                                                                                      T.shape[2] * m)
+            T = (T[:, None, :, None, :, None] * b[None, :, None, :, None, :]).reshape(
+                T.shape[0] * n, T.shape[1] * m, T.shape[2] * m
+            )
         return T
 
     def _dense_table(self, A: torch.Tensor, entropy: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
@@ -360,15 +362,15 @@ class LeanSteps:
         for tau, name in enumerate(self._dense_select):
             last = tau == depth - 1 and depth > 1
             width = G.shape[0]
-            Y = _product(table[S * N:] if last else table, X)  # ([N S +] K N, W B)
-            out = Y[Y.shape[0] - K * N:].reshape(K, N * width, batch)
+            Y = _product(table[S * N :] if last else table, X)  # ([N S +] K N, W B)
+            out = Y[Y.shape[0] - K * N :].reshape(K, N * width, batch)
             o = out[:O]
             value = (o * log_stable(o)).sum(0) + out[-1]
             if self.novelty:
-                value = value - (o * out[O:2 * O]).sum(0)
+                value = value - (o * out[O : 2 * O]).sum(0)
             G = (G.unsqueeze(0) + value.reshape(N, width, batch)).reshape(N * width, batch)
             if not last:
-                X = Y[:S * N].reshape(S, N * width, batch)
+                X = Y[: S * N].reshape(S, N * width, batch)
                 if tau == 0:
                     children = X  # (S, N, B): T_c X_0 for every joint control c
             if name is not None:
@@ -392,8 +394,9 @@ class LeanSteps:
         prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
         return self.plans[best, 0, :], prior_next, posterior, q_pi
 
-    def _dense_posterior(self, observation: torch.Tensor, prior: torch.Tensor, block: torch.Tensor
-                         ) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
+    def _dense_posterior(
+        self, observation: torch.Tensor, prior: torch.Tensor, block: torch.Tensor
+    ) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
         """The posterior of the dense lean steps: ``(B, F, M)``, its marginals ``q_f`` ``(m_f, B)`` and their product
         ``X_0 = q_1 ⊗ .. ⊗ q_F`` ``(S, B)`` (see :meth:`_lean_dense`), from the block-diagonal likelihood ``block``
         ``(G R, G S)`` (``A_g`` ``(R, S)`` over the joint state on the diagonal)."""
@@ -425,12 +428,12 @@ class LeanSteps:
         P = self._composed_count.shape[0]
         Y = _product(self._composed_table, X)  # (U + P + N S, B)
         y = Y[:U]
-        G = _product(self._composed_count, y * log_stable(y)) + Y[U:U + P]  # (P, B)
+        G = _product(self._composed_count, y * log_stable(y)) + Y[U : U + P]  # (P, B)
         logits = self._composed_log_habits - self.log_policy_precision.exp() * G  # (P, B)
         q_pi = torch.softmax(logits.T, dim=-1)  # (B, P), contiguous (cheaper than a softmax over P and a copy)
         best = q_pi.argmax(dim=-1)
         control = self._dense_first[best]
-        children = Y[U + P:].reshape(-1, S, batch)  # (N, S, B)
+        children = Y[U + P :].reshape(-1, S, batch)  # (N, S, B)
         child = children.gather(0, control.reshape(1, 1, batch).expand(1, S, batch)).reshape(S, batch)
         prior_next = self._pad_marginals([q.T for q in self._joint_marginals(child)])
         stale = (self._table_logits() != self._composed_tables).any()  # the tables no longer hold
@@ -452,8 +455,12 @@ class LeanSteps:
         if not self.independent and joint_ok and math.prod(self.state_sizes) <= self.joint_limit:
             return *self._lean_joint(observation, prior), None
         out = self.evaluate_plans(observation, prior)
-        q_pi = plan_posterior(out["expected_free_energy"], out["free_energy"], torch.log_softmax(self.log_habits, -1),
-                              self.log_policy_precision.exp())
+        q_pi = plan_posterior(
+            out["expected_free_energy"],
+            out["free_energy"],
+            torch.log_softmax(self.log_habits, -1),
+            self.log_policy_precision.exp(),
+        )
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
         return action, self.predict_next(out["posterior"], action), out["posterior"], q_pi, None
 
@@ -510,4 +517,3 @@ class LeanSteps:
                     torch.set_flush_denormal(False)
 
         return step
-

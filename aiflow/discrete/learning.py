@@ -1,7 +1,6 @@
 """Dirichlet learning of :class:`~aiflow.discrete.model.CategoricalModel`: its concentration buffers, the update of
 every step and the novelty weights (the pure updates are :mod:`aiflow.discrete.dirichlet`)."""
 
-
 from __future__ import annotations
 
 import torch
@@ -74,18 +73,21 @@ class DirichletLearning:
             for g, name in enumerate(self.concentration_names["A"]):
                 deps = self.likelihood_dependencies[g]
                 o = observation[:, g, : self.outcome_sizes[g]]
-                value = update_likelihood_concentration(getattr(self, name), o, [marginals[d] for d in deps],
-                                                        learning_rate)
+                value = update_likelihood_concentration(
+                    getattr(self, name), o, [marginals[d] for d in deps], learning_rate
+                )
                 setattr(self, name, value)
                 self._write_table("A", g, value / value.sum(0, keepdim=True))
         if "B" in self.concentration_names and previous_posterior is not None and action is not None:
-            previous = self._factor_marginals(self.check_belief(previous_posterior, "previous_posterior",
-                                                                observation.shape[0]))
+            previous = self._factor_marginals(
+                self.check_belief(previous_posterior, "previous_posterior", observation.shape[0])
+            )
             action = torch.as_tensor(action, dtype=torch.long)
             for f, name in enumerate(self.concentration_names["B"]):
                 deps = self.transition_dependencies[f]
-                value = update_transition_concentration(getattr(self, name), action[:, f], marginals[f],
-                                                        [previous[d] for d in deps], learning_rate)
+                value = update_transition_concentration(
+                    getattr(self, name), action[:, f], marginals[f], [previous[d] for d in deps], learning_rate
+                )
                 setattr(self, name, value)
                 self._write_table("B", f, value / value.sum(1, keepdim=True))
         if "D" in self.concentration_names and initial:
@@ -112,4 +114,3 @@ class DirichletLearning:
         if not self.novelty:
             return None
         return [novelty_weights(a, axis=0) for a in self.concentration("A")]
-

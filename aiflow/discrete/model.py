@@ -83,7 +83,6 @@ def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[li
     return lists
 
 
-
 class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
     """POMDP generative model ``(A, B, C, D, E)`` with batched inference, expected free energy and plan selection.
 
@@ -171,8 +170,12 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
                 raise ValueError(f"transitions[{f}]: expected shape (n_controls, m, *m_deps), got {tuple(b.shape)}")
             if transition_layout == "pymdp":
                 B[f] = b = b.movedim(-1, 0)
-            elif (transition_layout is None and b.shape[0] == b.shape[1] > 1 and _stochastic_along(b, 0)
-                  and _stochastic_along(b, 1)):
+            elif (
+                transition_layout is None
+                and b.shape[0] == b.shape[1] > 1
+                and _stochastic_along(b, 0)
+                and _stochastic_along(b, 1)
+            ):
                 raise ValueError(
                     f"transitions[{f}]: shape {tuple(b.shape)} is categorical both as B[a, s', s] and as pymdp's "
                     f"B[s', s, a]; say which with transition_layout='control_first' or 'pymdp' (or use from_pymdp)"
@@ -226,8 +229,10 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
             sizes = tuple(self.state_sizes[d] for d in deps)
             if a.ndim != 1 + len(deps) or tuple(a.shape[1:]) != sizes:
                 factors = f"factor {deps[0]}" if len(deps) == 1 else f"factors {deps}"
-                raise ValueError(f"likelihoods[{g}]: expected shape (r, {', '.join(map(str, sizes))}) for {factors}, "
-                                 f"got {tuple(a.shape)}")
+                raise ValueError(
+                    f"likelihoods[{g}]: expected shape (r, {', '.join(map(str, sizes))}) for {factors}, "
+                    f"got {tuple(a.shape)}"
+                )
             check_columns_stochastic(a.reshape(a.shape[0], -1), f"likelihood A[modality={g}]", axis=0)
         self.outcome_sizes = [a.shape[0] for a in A]
         self.likelihood_dependencies, self.transition_dependencies = A_deps, B_deps
@@ -430,8 +435,10 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
             for f, vector in enumerate(belief):
                 vector = as_tensor(vector, f"{name}[{f}]", self._dtype)
                 if vector.shape[-1:] != (self.state_sizes[f],) or vector.ndim > 2:
-                    raise ValueError(f"{name}[{f}]: expected shape ({self.state_sizes[f]},) or (B, "
-                                     f"{self.state_sizes[f]}), got {tuple(vector.shape)}")
+                    raise ValueError(
+                        f"{name}[{f}]: expected shape ({self.state_sizes[f]},) or (B, "
+                        f"{self.state_sizes[f]}), got {tuple(vector.shape)}"
+                    )
                 parts.append(nn.functional.pad(vector, (0, M - self.state_sizes[f])))
             batch_size = max(p.shape[0] if p.ndim == 2 else 1 for p in parts)
             belief = torch.stack([p.expand(batch_size, M) for p in parts], dim=1)
@@ -520,8 +527,9 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
         for g, deps in enumerate(self.likelihood_dependencies):
             A = self.factor_likelihood(g)
             o = observation[:, g, : self.outcome_sizes[g]]
-            log_evidence.append(log_stable(torch.einsum(A, [0, *range(2, 2 + len(deps))], o, [1, 0],
-                                                        [1, *range(2, 2 + len(deps))])))
+            log_evidence.append(
+                log_stable(torch.einsum(A, [0, *range(2, 2 + len(deps))], o, [1, 0], [1, *range(2, 2 + len(deps))]))
+            )
         if math.prod(self.state_sizes) <= self.joint_limit:
             axes = list(range(1, F + 1))
             operands: list = []
@@ -569,7 +577,6 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
         logits = log_stable(prior) + self.state_log_likelihood(observation)
         return masked_softmax(logits, self.state_mask, dim=-1)
 
-
     def forward(
         self,
         observation: torch.Tensor,
@@ -605,8 +612,11 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
         if plan_mask is not None:
             plan_mask = self._check_plan_mask(plan_mask, batch)
         q_pi = plan_posterior(
-            out["expected_free_energy"], out["free_energy"], torch.log_softmax(self.log_habits, -1),
-            self.log_policy_precision.exp(), plan_mask,
+            out["expected_free_energy"],
+            out["free_energy"],
+            torch.log_softmax(self.log_habits, -1),
+            self.log_policy_precision.exp(),
+            plan_mask,
         )
         if self.independent:
             marginals = (q_pi @ self.factor_incidence.T).reshape(batch, self.num_factors, -1)  # q_f(u)
@@ -614,8 +624,9 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
         else:
             future = [torch.einsum("bp,bplm->blm", q_pi, s) for s in out["plan_states"]]
             average = torch.cat([out["posterior"].unsqueeze(2), self._pad_marginals(future).transpose(1, 2)], dim=2)
-        action = select_action(q_pi, self.plans, action_mode, generator, self.log_action_precision.exp(),
-                               self.first_controls)
+        action = select_action(
+            q_pi, self.plans, action_mode, generator, self.log_action_precision.exp(), self.first_controls
+        )
         return TensorDict(
             {
                 "posterior": out["posterior"],

@@ -3,7 +3,6 @@ distinct control-sequence prefixes of every factor (one batched product per dept
 summed per plan by one matrix product with the factor incidence (exact, and why 1024 plans cost little), and the
 plan posterior (:meth:`PlanEvaluation.infer_policies`, :meth:`PlanEvaluation.evaluate_plans`)."""
 
-
 from __future__ import annotations
 
 import torch
@@ -26,8 +25,10 @@ class PlanEvaluation:
             factor = torch.arange(self.num_factors, device=action.device)
             return torch.einsum("bfij,bfj->bfi", self.transition[factor, action], belief)
         marginals = self._factor_marginals(belief)
-        nxt = [expectation(self.factor_transition(f)[action[:, f]], [marginals[d] for d in deps], num_kept=1)
-               for f, deps in enumerate(self.transition_dependencies)]
+        nxt = [
+            expectation(self.factor_transition(f)[action[:, f]], [marginals[d] for d in deps], num_kept=1)
+            for f, deps in enumerate(self.transition_dependencies)
+        ]
         return self._pad_marginals(nxt)
 
     def _prefix_levels(self, posterior: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -101,7 +102,7 @@ class PlanEvaluation:
         B = [self.factor_transition(f) for f in range(self.num_factors)]
         marginals = self._factor_marginals(belief)
         states = predict_plan_states(marginals, B, self.plans, self.transition_dependencies)
-        log_cs = [log_c[..., g, : r] for g, r in enumerate(self.outcome_sizes)]
+        log_cs = [log_c[..., g, :r] for g, r in enumerate(self.outcome_sizes)]
         novelty = self.likelihood_novelty()
         if modalities is not None:
             keep = modalities.bool().expand(belief.shape[0], -1)
@@ -115,8 +116,17 @@ class PlanEvaluation:
             deps = self.likelihood_dependencies
         if not A:
             return states, belief.new_zeros(belief.shape[0], self.num_plans)
-        _, G = infer_policies(marginals, A, B, log_cs, self.plans, deps, self.transition_dependencies,
-                              plan_states=states, likelihood_novelty=novelty)
+        _, G = infer_policies(
+            marginals,
+            A,
+            B,
+            log_cs,
+            self.plans,
+            deps,
+            self.transition_dependencies,
+            plan_states=states,
+            likelihood_novelty=novelty,
+        )
         return states, G
 
     def infer_policies(
@@ -158,8 +168,9 @@ class PlanEvaluation:
             G = self._general_expected_free_energy(belief, preferences, modalities)[1]
         if plan_mask is not None:
             plan_mask = self._check_plan_mask(plan_mask, belief.shape[0])
-        q_pi = plan_posterior(G, torch.zeros_like(G), torch.log_softmax(self.log_habits, -1),
-                              self.log_policy_precision.exp(), plan_mask)
+        q_pi = plan_posterior(
+            G, torch.zeros_like(G), torch.log_softmax(self.log_habits, -1), self.log_policy_precision.exp(), plan_mask
+        )
         return q_pi, G
 
     def _check_plan_mask(self, plan_mask: torch.Tensor, batch: int) -> torch.Tensor:
@@ -184,8 +195,12 @@ class PlanEvaluation:
         if not self.independent:
             posterior, energy = self._joint_posterior(observation, prior)
             states, G = self._general_expected_free_energy(posterior, preferences)
-            return {"posterior": posterior, "plan_states": states, "expected_free_energy": G,
-                    "free_energy": energy.unsqueeze(-1).expand_as(G)}
+            return {
+                "posterior": posterior,
+                "plan_states": states,
+                "expected_free_energy": G,
+                "free_energy": energy.unsqueeze(-1).expand_as(G),
+            }
         ll_now = self.state_log_likelihood(observation)  # (B, F, M)
         log_prior = log_stable(prior)
         posterior = masked_softmax(log_prior + ll_now, self.state_mask, dim=-1)

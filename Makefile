@@ -1,19 +1,23 @@
 # Two commands for a fresh machine: `make demo` (main job) and `make test` (the test suite); `make docs` builds the site.
-# Each creates .venv if missing, installs torch 2.13.0 (CPU) first and then the project with its extras.
+# Each creates .venv if missing and installs, with constraints.txt (the exact versions of the last green CI run),
+# torch 2.13.0 (CPU) first and then the project with its extras.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.aiflow-installed
+EXTRAS := dev,bench,docs,view
+LATEST := .venv-latest
 export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 export MPLBACKEND ?= Agg
+comma := ,
 
-.PHONY: demo test bench lint install docs browser
+.PHONY: demo test test-latest constraints bench lint install docs browser
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,bench,docs,view]'
+	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
+	$(PY) -m pip install -q -c constraints.txt -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -34,6 +38,25 @@ browser:
 test: $(STAMP) browser
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
+
+# the whole suite on the newest release of every dependency, without constraints.txt and without the upper bounds of
+# pyproject.toml (the project is installed without its requirements, then their bare names); torch stays 2.13.0, as
+# a bare torch is a multi-gigabyte CUDA build. Not part of .ci/run: it finds the next engine break before users do.
+test-latest: browser
+	test -x $(LATEST)/bin/python || $(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install -q --upgrade pip
+	$(LATEST)/bin/python -m pip install -q torch==2.13.0
+	$(LATEST)/bin/python -m pip install -q --no-deps -e .
+	echo "torch==2.13.0" > $(LATEST)/torch-constraint.txt
+	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -c $(LATEST)/torch-constraint.txt \
+		$$($(LATEST)/bin/python .ci/requirement_names.py $(subst $(comma), ,$(EXTRAS)))
+	$(LATEST)/bin/python -m pip list --format=freeze | grep -iE '^(torch|warp-lang|newton|mujoco)=='
+	WARP_CACHE_PATH=$(CURDIR)/.warp_cache-latest $(LATEST)/bin/python -m pytest -q
+
+# after a green run: write the exact versions of .venv into constraints.txt (torch without its +cpu local tag)
+constraints: $(STAMP)
+	( sed -n '1,2p' constraints.txt; $(PY) -m pip freeze --exclude-editable | sed -E 's/^torch==([^+]*)\+.*$$/torch==\1/' ) \
+		> constraints.txt.new && mv constraints.txt.new constraints.txt
 
 bench: $(STAMP)
 	for script in discrete_vs_pymdp continuous_control physics_rollout mppi_rate m3p2i_rate newton_rate; do \

@@ -46,7 +46,7 @@ robot-object contact is not included, so a cost can penalise obstacle contact an
 
 Per-world parameters: ``robot_mass``, ``robot_radius``, ``object_mass``, ``object_size_x``, ``object_size_y``
 (half extents; the sphere's radius is ``object_size_x``), ``ground_friction``, ``robot_object_friction``,
-``obstacle_friction``; :data:`DEFAULT_RANDOMISATION` is the spec's (+-30 % object mass and frictions, 2 mm
+``obstacle_friction``; :data:`DEFAULT_RANDOMISATION` is the default (+-30 % object mass and frictions, 2 mm
 Gaussian noise on the object size).
 
 Quick start::

@@ -9,7 +9,7 @@ Data-oriented split (Newton / Warp style):
 * *state*: ``(K, D)`` rows laid out by ``state_layout`` (e.g. ``robot_pos`` 2, ``robot_vel`` 2);
 * *control*: ``(K, T, m)`` input sequences handed to :meth:`WarpSimulator.rollout`.
 
-Randomisation (``../shared/spec/mppi.md`` section 2): per world and per parameter,
+Randomisation: per world and per parameter,
 
     relative uniform:  p_k = p_nominal (1 + a u_k),  u_k ~ U(-1, 1)        (masses, frictions; a = 0.3)
     additive Gaussian: p_k = p_nominal + s z_k,      z_k ~ N(0, 1)         (sizes; s = 1-5 mm)

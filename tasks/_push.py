@@ -5,7 +5,7 @@ B episodes run side by side: one MPPI problem per episode (``batch = B``), ``B *
 applied inputs. The episodes differ by their noise and, for a tuner, by their cost weights (``log_weights``
 ``(B, I)``), noise scale and eta bounds.
 
-Success (spec mppi.md section 4): object within 5 cm of the goal position and, where the orientation matters,
+Success: object within 5 cm of the goal position and, where the orientation matters,
 within 0.17 rad of the goal yaw, before the time limit and without obstacle contact of the counted contact groups.
 """
 

@@ -16,7 +16,7 @@ action             preconditions         postconditions     cost
 
 Observers (per episode, from the real world's state): ``isReachable <=> ||p_EE - p_A|| <= 0.012`` with the hand
 in a grasp pose a reach skill of the plan asks for (the tool within 15 degrees of the cube's vertical axis for
-the top grasp, of the horizontal plane for the side grasp: :func:`grasp_angle_error`; an extension of the spec's
+the top grasp, of the horizontal plane for the side grasp: :func:`grasp_angle_error`; an extension of the research's
 distance), then true up to 0.02 m, the grasp's capture radius (hysteresis, :class:`Observer`), and
 ``q_8 + q_9 >= 0.058`` (a hand closed past the cube cannot grasp it);
 ``isHolding <=> 0.058 < q_8 + q_9 < 0.065`` with the fingers at rest (``qd_8 + qd_9 = 0``: a hand

@@ -12,6 +12,15 @@ ROOT = Path(__file__).resolve().parents[2]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_is_valid_with_a_unique_id_per_cell(path):
+    notebook = nbformat.read(path, as_version=4)
+    nbformat.validate(notebook)  # nbformat >= 4.5 requires cell ids
+    ids = [cell.get("id") for cell in notebook.cells]
+    assert all(ids) and len(set(ids)) == len(ids), f"{path.name}: cell ids {ids}"
+    assert nbformat.validator.normalize(notebook)[0] == 0  # nothing for nbformat to repair
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):

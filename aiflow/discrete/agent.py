@@ -15,7 +15,8 @@ if TYPE_CHECKING:
 
 
 class ActiveInferenceAgent(nn.Module):
-    """B agents acting under one :class:`CategoricalModel`: the perception-action loop with its belief carried over.
+    """B agents acting under one :class:`~aiflow.discrete.model.CategoricalModel`: the perception-action loop with its
+    belief carried over.
 
     One step is three calls, as in pymdp (``infer_states``, ``infer_policies``, ``sample_action``):
 
@@ -23,7 +24,8 @@ class ActiveInferenceAgent(nn.Module):
     2. :meth:`infer_policies` ``q(pi) = softmax(ln E - gamma G(pi))`` from that posterior;
     3. :meth:`sample_action` picks each agent's action and sets ``prior_{t+1} = B_{a_t} q(s_t)``.
 
-    :meth:`step` does all three at once through :meth:`CategoricalModel.forward` (one batched call).
+    :meth:`step` does all three at once through :meth:`~aiflow.discrete.model.CategoricalModel.forward` (one batched
+    call).
     """
 
     def __init__(self, model: CategoricalModel, batch_size: int = 1) -> None:
@@ -75,7 +77,8 @@ class ActiveInferenceAgent(nn.Module):
         return action
 
     def step(self, observation: torch.Tensor, **kwargs) -> TensorDict:
-        """Infer, plan and act for every agent; keyword arguments go to :meth:`CategoricalModel.forward`."""
+        """Infer, plan and act for every agent; keyword arguments go to
+        :meth:`~aiflow.discrete.model.CategoricalModel.forward`."""
         result = self.model(observation, self.prior, **kwargs)
         self.posterior, self.plan_probabilities = result["posterior"], result["plan_posterior"]
         self.prior = result["prior_next"].detach()

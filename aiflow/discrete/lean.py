@@ -23,7 +23,8 @@ from .planning import (
     plan_posterior,
 )
 
-#: the largest stacked table ``(S, N, S + K)`` (entries) of the dense rollout of :meth:`CategoricalModel.lean_step`
+#: the largest stacked table ``(S, N, S + K)`` (entries) of the dense rollout of
+#: :meth:`~aiflow.discrete.model.CategoricalModel.lean_step`
 DENSE_TABLE_LIMIT = 2**20
 
 #: the dense rollout expands every prefix by every joint control; it is used while these children number at most
@@ -58,7 +59,8 @@ def _block_likelihood(A: torch.Tensor) -> torch.Tensor:
 
 _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
 
-#: compiled graphs of :meth:`CategoricalModel.lean_step` kept (over all models) before torch gives up
+#: compiled graphs of :meth:`~aiflow.discrete.model.CategoricalModel.lean_step` kept (over all models) before torch
+#: gives up
 LEAN_RECOMPILE_LIMIT = 64
 
 
@@ -467,18 +469,19 @@ class LeanSteps:
     def lean_step(self, compile: bool = True):
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.
 
-        The same numbers as :meth:`forward` with ``action_mode="max_plan"`` and no plan mask, without input checks
-        or the TensorDict, and (``compile=True``) fused by ``torch.compile`` (with inductor's C++ wrapper) into a
-        few kernels: what one agent's step costs is then the work, not the count of small tensor operations. One
-        factor, or dependency lists whose transitions depend on their own factor only, over a small joint state
-        roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``), or, where
-        the plans' predictions repeat (absorbing states, moves that forget where they came from), from one product
-        with tables of the distinct predictions computed ahead (``_setup_composed``, ``_lean_composed``; the step
-        compares the parameters with the ones the tables came from and recomputes them when they changed; with
-        gradients enabled the dense rollout runs instead, differentiable in the parameters); with
-        independent factors it leaves out the free energy of the window, the same for every plan. Shapes as in
-        :meth:`forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both already valid). The first call per
-        batch size compiles (seconds); call under ``torch.inference_mode()`` or ``torch.no_grad()``.
+        The same numbers as :meth:`~aiflow.discrete.model.CategoricalModel.forward` with ``action_mode="max_plan"`` and
+        no plan mask, without input checks or the TensorDict, and (``compile=True``) fused by ``torch.compile`` (with
+        inductor's C++ wrapper) into a few kernels: what one agent's step costs is then the work, not the count of small
+        tensor operations. One factor, or dependency lists whose transitions depend on their own factor only, over a
+        small joint state roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``),
+        or, where the plans' predictions repeat (absorbing states, moves that forget where they came from), from one
+        product with tables of the distinct predictions computed ahead (``_setup_composed``, ``_lean_composed``; the
+        step compares the parameters with the ones the tables came from and recomputes them when they changed; with
+        gradients enabled the dense rollout runs instead, differentiable in the parameters); with independent factors it
+        leaves out the free energy of the window, the same for every plan. Shapes as in
+        :meth:`~aiflow.discrete.model.CategoricalModel.forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both
+        already valid). The first call per batch size compiles (seconds); call under ``torch.inference_mode()`` or
+        ``torch.no_grad()``.
 
         torch.compile keeps one compiled graph per model, batch size and kind of input tensor (inference or not)
         for the one code object of this method, and stops at ``torch._dynamo.config.recompile_limit`` (8) graphs

@@ -86,6 +86,11 @@ def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[li
 class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
     """POMDP generative model ``(A, B, C, D, E)`` with batched inference, expected free energy and plan selection.
 
+    Its methods live in the rooms of its concepts: plan evaluation (``infer_policies``, ``evaluate_plans``,
+    ``predict_next``) in :class:`~aiflow.discrete.plan_tree.PlanEvaluation`, the compiled step (``lean_step``) in
+    :class:`~aiflow.discrete.lean.LeanSteps`, Dirichlet learning (``update_dirichlet``, ``concentration``) in
+    :class:`~aiflow.discrete.learning.DirichletLearning`.
+
     Parameters
     ----------
     likelihoods : G tensors ``A_g`` ``(r_g, *m_deps(g))``, ``A_g[o, s_deps] = P(o | s_deps)``, columns categorical.

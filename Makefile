@@ -9,9 +9,13 @@ EXTRAS := dev,bench,docs,view
 LATEST := .venv-latest
 export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 export MPLBACKEND ?= Agg
+# test processes (pytest-xdist): whole files per worker, so a file's fixtures and Warp modules are built once;
+# Warp's kernel cache is shared between the workers (tests/conftest.py: one worker builds a module, the other waits)
+WORKERS ?= 2
+PARALLEL := -n $(WORKERS) --dist loadfile
 comma := ,
 
-.PHONY: demo test test-latest constraints bench lint install docs browser
+.PHONY: demo test test-fast test-latest constraints bench lint install docs browser
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -37,7 +41,12 @@ browser:
 
 test: $(STAMP) browser
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	$(VENV)/bin/ruff format --check .
+	$(PY) -m pytest -q $(PARALLEL)
+
+# the edit loop: the suite without the tests marked slow (each behaviour still has its fast test), under 2 minutes
+test-fast: $(STAMP)
+	$(PY) -m pytest -q $(PARALLEL) -m "not slow"
 
 # the whole suite on the newest release of every dependency, without constraints.txt and without the upper bounds of
 # pyproject.toml (the project is installed without its requirements, then their bare names); torch stays 2.13.0, as
@@ -51,7 +60,7 @@ test-latest: browser
 	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -c $(LATEST)/torch-constraint.txt \
 		$$($(LATEST)/bin/python .ci/requirement_names.py $(subst $(comma), ,$(EXTRAS)))
 	$(LATEST)/bin/python -m pip list --format=freeze | grep -iE '^(torch|warp-lang|newton|mujoco)=='
-	WARP_CACHE_PATH=$(CURDIR)/.warp_cache-latest $(LATEST)/bin/python -m pytest -q
+	WARP_CACHE_PATH=$(CURDIR)/.warp_cache-latest $(LATEST)/bin/python -m pytest -q $(PARALLEL)
 
 # after a green run: write the exact versions of .venv into constraints.txt (torch without its +cpu local tag)
 constraints: $(STAMP)

@@ -1,7 +1,80 @@
+import contextlib
 import os
+from pathlib import Path
 
+import pytest
 import torch
 
 # Small-tensor code runs fastest single-threaded, and CI machines are shared: avoid OpenMP oversubscription.
 torch.set_num_threads(1)
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def _serialise_warp_builds() -> None:
+    """Under pytest-xdist, let one worker at a time build a given Warp module (``-n 2``: ``make test``).
+
+    Warp's kernel cache is safe to share between processes: each build runs in its own ``<module>_p<pid>_t<tid>``
+    folder and is renamed into the cache in one step, and a process that finds the module there loads it. What
+    sharing costs is work: two workers that need the same module before it is cached both compile it (tens of
+    seconds for a Newton module, on the same two cores). A file lock per module version (its cache identifier,
+    which includes the hash) makes the second worker wait for the first and then load the cached binary; modules
+    already loaded in a process take no lock. Without Warp's private ``Module.load`` (another Warp release) the
+    workers simply share the cache unlocked, which is still correct."""
+    try:
+        import warp as wp
+        from filelock import FileLock
+        from warp._src import context
+    except ImportError:
+        return
+    load = context.Module.load
+    if getattr(load, "_aiflow_locked", False):
+        return
+
+    def locked_load(self, device, block_dim=None, *args, **kwargs):
+        try:
+            active = block_dim if block_dim is not None else self.options["block_dim"]
+            if (context.runtime.get_device(device).context, active) in self.execs:
+                return load(self, device, block_dim, *args, **kwargs)  # loaded in this process: no lock
+            cache = Path(wp.config.kernel_cache_dir or os.environ.get("WARP_CACHE_PATH") or ".")
+            name = self.get_module_identifier(active)
+        except Exception:  # another Warp release: fall back to the unlocked load
+            return load(self, device, block_dim, *args, **kwargs)
+        (cache / "locks").mkdir(parents=True, exist_ok=True)
+        with FileLock(cache / "locks" / f"{name}.lock"):
+            return load(self, device, block_dim, *args, **kwargs)
+
+    locked_load._aiflow_locked = True
+    context.Module.load = locked_load
+
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    with contextlib.suppress(Exception):
+        _serialise_warp_builds()
+
+
+#: tests and modules that take more than about 10 s each on the 2-core CI machine (a whole closed-loop task, a
+#: Lightning training, the CLI as a subprocess): ``make test`` runs them, ``make test-fast`` (``-m "not slow"``) leaves
+#: them out. Listed here, next to the ones marked in their files, so that the edit loop stays under 2 minutes
+#: (``pytest --durations=150`` finds the next ones).
+SLOW_MODULES = {
+    "tests/continuous/test_task_arm_collision.py",
+    "tests/continuous/test_task_precision_learning.py",
+    "tests/learn/test_uaic_tuning.py",
+    "tests/physics/test_panda.py",
+    "tests/tasks/test_task_motion_planning.py",
+    "tests/tasks/test_task_panda_tracking.py",
+    "tests/tasks/test_task_uaic_tuning.py",
+}
+SLOW_TESTS = {
+    "tests/hardening/test_bad_input.py::test_a_monitor_that_loses_every_sensor_says_so_and_the_arm_holds_instead_of_drifting",
+    "tests/learn/test_autotune.py::test_two_workers_started_together_on_a_fresh_storage_share_one_sweep",
+    "tests/tasks/test_view_cli.py::test_aiflow_view_serves_its_page_until_interrupted",
+    "tests/test_cli.py::test_the_cli_runs_as_a_module",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the tests of :data:`SLOW_MODULES` and :data:`SLOW_TESTS` slow."""
+    for item in items:
+        if item.nodeid.split("::")[0] in SLOW_MODULES or item.nodeid.split("[")[0] in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)

@@ -95,25 +95,39 @@ def advance_obstacles(position: torch.Tensor, velocity: torch.Tensor, dt: float)
 
 
 def pose_errors(state: TensorDict, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Position error ``||p_O - p_G||`` and the 4-fold symmetric orientation error ``(E,)``."""
+    """Position error ``||p_O - p_G||`` and the 4-fold symmetric orientation error ``|wrap(psi_O - psi_G)|`` (rad,
+    in ``[0, pi / 4]``) ``(E,)``."""
     position = (state["object_pos"] - goal[:2]).norm(dim=-1)
     angle = state["object_yaw"][..., 0] - goal[2]
     orientation = torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4
     return position, orientation.abs()
 
 
+def at_pose(position: torch.Tensor, orientation: torch.Tensor, tolerance: float, ori_tolerance: float) -> torch.Tensor:
+    """The goal-pose rule ``(E,) bool``: position error within ``tolerance`` (m) and orientation error within
+    ``ori_tolerance`` (rad), both as :func:`pose_errors` gives them."""
+    return (position <= tolerance) & (orientation <= ori_tolerance)
+
+
+def symmetric_phi(orientation: torch.Tensor) -> torch.Tensor:
+    """The cost's orientation error ``phi = 2 - 2 max(|cos d|, |sin d|)`` (thesis eq. 7.17 for the square box; about
+    ``d^2`` for a small yaw error ``d``) of the symmetric yaw errors ``d`` ``(E,)``."""
+    return 2 - 2 * torch.maximum(orientation.cos().abs(), orientation.sin().abs())
+
+
 def registry(goal: tuple[float, float, float], tolerance: float, dt: float, names=("push", "pull"),
-             weights: dict | None = None, margin: float = 1.0,
-             cost_to_go: dict | None = None) -> SkillRegistry:  # fmt: skip
+             weights: dict | None = None, margin: float = 1.0, cost_to_go: dict | None = None,
+             ori_tolerance: float = math.pi / 4) -> SkillRegistry:  # fmt: skip
     """Skills ``push`` / ``pull``: template (postcondition isAt(goal)), cost factory, observer
-    ``isAt(goal) <=> ||p_G - p_O|| <= tolerance``; pull switches suction on. ``cost_to_go``: ``{skill:
+    ``isAt(goal) <=> ||p_G - p_O|| <= tolerance and |wrap(psi_O - psi_G)| <= ori_tolerance`` (:func:`at_pose`; the
+    default ``ori_tolerance`` pi / 4 admits every yaw); pull switches suction on. ``cost_to_go``: ``{skill:
     CostToGo}`` (default: none)."""
     goal_tensor = torch.tensor(goal)
     weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS}
     cost_to_go = cost_to_go or {}
 
     def at_goal(state: TensorDict) -> dict[str, torch.Tensor]:
-        return {AT_GOAL: pose_errors(state, goal_tensor)[0] <= tolerance}
+        return {AT_GOAL: at_pose(*pose_errors(state, goal_tensor), tolerance, ori_tolerance)}
 
     def cost(skill: str) -> PushPullCost:
         return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=cost_to_go.get(skill))
@@ -144,7 +158,8 @@ def configured_cost_to_go(config) -> dict[str, CostToGo]:
     transport speeds ``config.push_speed`` / ``config.pull_speed``; pull also gets the soft speed limit
     ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box."""
     contact = ROBOT_RADIUS + OBJECT_HALF
-    common = dict(time_weight=config.cost_to_go_weight, robot_speed=config.max_speed, contact=contact,
+    common = dict(time_weight=config.cost_to_go_weight, turn_rate=config.turn_rate,
+                  turn_distance=config.turn_distance, robot_speed=config.max_speed, contact=contact,
                   tolerance=config.tolerance, fade=config.cost_to_go_fade,
                   bound=HALF - ROBOT_RADIUS - config.reach_clearance)  # fmt: skip
     return {
@@ -169,7 +184,8 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
     """The planner-controller loop of one case and its real worlds."""
     names = SKILL_SETS[skill_set]
     skills = registry(configuration.goal, config.tolerance, config.dt, names, weights=configured_weights(config),
-                      margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config))  # fmt: skip
+                      margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config),
+                      ori_tolerance=config.ori_tolerance)  # fmt: skip
     samples = config.samples_per_mode if len(names) > 1 else config.samples_per_mode * config.single_mode_factor
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
     planner.set_threads(getattr(config, "rollout_threads", 1))
@@ -243,15 +259,13 @@ class PushPullEpisodes:
         self.obstacle_pos, self.obstacle_vel = advance_obstacles(self.obstacle_pos, self.obstacle_vel, dt)
         share_names = loop.controller.mode_names
         winner = loop.controller.mode_share.argmax(-1)
-        self.dominant.append(
-            torch.tensor([names.index(share_names[int(i)]) for i in winner]).masked_fill(~running, -1)
-        )
+        self.dominant.append(torch.tensor([names.index(share_names[int(i)]) for i in winner]).masked_fill(~running, -1))
         position, orientation = pose_errors(new_state, self.goal)
         clearance = (new_state["robot_pos"] - self.obstacle_pos).norm(dim=-1) - ROBOT_RADIUS - OBSTACLE_RADIUS
         self.hits |= (clearance < 0) & running
         self.contact |= (forces[:, 0] > 1e-3) & running
         reached_at, first_at, disturbed_at = self.reached_at, self.first_at, self.disturbed_at
-        newly = (position <= config.tolerance) & (reached_at < 0) & running
+        newly = at_pose(position, orientation, config.tolerance, config.ori_tolerance) & (reached_at < 0) & running
         reached_at = torch.where(newly, torch.full_like(reached_at, step + 1), reached_at)
         first_at = torch.where(newly & (first_at < 0), torch.full_like(first_at, step + 1), first_at)
         final = newly & (disturbed_at >= 0) if self.disturbance else newly  # a disturbed run ends after re-success
@@ -295,6 +309,7 @@ class PushPullEpisodes:
             "recovery_s": recovery_s,
             "pos_error": self.pos_error,
             "ori_error": self.ori_error,
+            "phi": symmetric_phi(self.ori_error),
             "dynamic_hits": self.hits,
             "contact": self.contact,
             "dominant": torch.stack(self.dominant) if self.dominant else torch.zeros(0, trials),
@@ -305,6 +320,7 @@ class PushPullEpisodes:
             "planner_ticks": self.loop.ticks,
             "planner_status": self.planner_status,
             "disturbed_at": disturbed_at,
+            "first_at": first_at,
         }
 
 
@@ -332,6 +348,19 @@ def _pose_rows(state: TensorDict) -> np.ndarray:
     return torch.cat([state["robot_pos"], state["robot_yaw"], state["object_pos"], state["object_yaw"]], -1).numpy()
 
 
+def mode_switches(dominant: torch.Tensor, first_at: torch.Tensor) -> torch.Tensor:
+    """Per trial, how often the dominant mode changed mid-task ``(E,)``: changes of ``dominant`` ``(steps, E)``
+    (index of the mode holding the largest share of the global weight, -1 once a trial ended) between consecutive
+    steps before the first success ``first_at`` ``(E,)`` (its step; -1: never, the whole run counts)."""
+    steps = dominant.shape[0]
+    if steps < 2:
+        return torch.zeros(dominant.shape[1:], dtype=torch.long)
+    end = torch.where(first_at >= 0, first_at, torch.full_like(first_at, steps))
+    index = torch.arange(1, steps)[:, None]
+    changed = (dominant[1:] != dominant[:-1]) & (dominant[1:] >= 0) & (dominant[:-1] >= 0) & (index < end)
+    return changed.sum(0)
+
+
 def summarise(result: dict, disturbance: bool = False) -> dict:
     """Metrics of one case: ``success_rate``, ``pos_error``, ``ori_error`` (means over trials), ``time_s``
     (mean over successes), ``timeouts``, ``dynamic_obstacle_hits``; ``mode_share`` (fraction of running
@@ -342,6 +371,7 @@ def summarise(result: dict, disturbance: bool = False) -> dict:
         "success_rate": float(success.float().mean()),
         "pos_error": float(result["pos_error"].mean()),
         "ori_error": float(result["ori_error"].mean()),
+        "phi": float(result["phi"].mean()),
         "time_s": float(times.mean()) if len(times) else math.nan,
         "timeouts": int((~success).sum()),
         "dynamic_obstacle_hits": int(result["dynamic_hits"].sum()),
@@ -354,6 +384,9 @@ def summarise(result: dict, disturbance: bool = False) -> dict:
         metrics["mode_share"] = {
             name: float(((dominant == i) & counted).sum() / counted.sum().clamp_min(1)) for i, name in enumerate(names)
         }
+        switches = mode_switches(dominant, result["first_at"])
+        metrics["switched"] = int((switches > 0).sum())
+        metrics["switches"] = float(switches.float().mean())
     if disturbance:
         recovered = result["recovery_s"][~torch.isnan(result["recovery_s"])]
         metrics["recovery_s"] = float(recovered.mean()) if len(recovered) else math.nan

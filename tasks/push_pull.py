@@ -7,11 +7,17 @@ one corner, goal near the opposite one, where no robot fits behind the box to pu
 only, ``pull`` only (suction), ``multimodal`` (both alternatives of the planner as M3P2I modes). Single-skill
 sets use one mode with the multimodal set's total number of samples.
 
-Metrics per configuration and skill set (``<configuration>/<skill set>``): ``success_rate``, ``pos_error``,
-``ori_error``, ``time_s``, ``timeouts``, ``dynamic_obstacle_hits``, and for ``multimodal`` ``mode_share``
-(fraction of time each mode held the largest share of the global weight). With ``disturbance=true`` only the
-multimodal set runs and the box is moved after it first reaches the goal; ``recovery_s`` is the time from the
-disturbance to the goal again.
+The goal is a pose: an episode succeeds when the box is within ``tolerance`` (m) of the goal position and its
+yaw within ``ori_tolerance`` (rad) of the goal yaw, symmetric for the square box (the planner's ``isAt(goal)``
+observes the same rule).
+
+Metrics per configuration and skill set (``<configuration>/<skill set>``): ``success_rate``, ``pos_error`` (m),
+``ori_error`` (the 4-fold symmetric yaw error, rad, at most pi / 4), ``phi`` (the cost's orientation error ``2 -
+2 max(|cos d|, |sin d|)``, thesis eq. 7.17), ``time_s``, ``timeouts``, ``dynamic_obstacle_hits``, and for
+``multimodal`` ``mode_share`` (fraction of time each mode held the largest share of the global weight),
+``switched`` (trials whose dominant mode changed before success) and ``switches`` (changes per trial). With
+``disturbance=true`` only the multimodal set runs and the box is moved after it first reaches the goal pose;
+``recovery_s`` is the time from the disturbance to the goal pose again.
 
 ``push_weights`` / ``pull_weights`` (one number per term of ``aiflow.mppi.costs.push_pull.TERMS``, 0 switches
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
@@ -23,7 +29,9 @@ equal to float32 rounding; the README's numbers were measured with the torch sta
 
 Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0
 pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
-time, both skills), ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate),
+time, both skills), ``turn_rate`` ``omega_s`` (rad/s; the yaw error over it is the time still needed to turn the
+box home, counted within ``turn_distance`` of the goal and fully at the tolerance; ``turn_rate=0`` switches it
+off), ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate),
 ``cost_to_go_fade`` ``d_f`` (the approach term fades out over the last ``d_f`` before the goal tolerance),
 ``reach_weight`` ``w_reach`` with ``reach_clearance`` (the push contact point must lie in the robot's free space
 shrunk by the clearance), ``pull_speed_weight`` ``w_speed`` (soft limit ``pull_speed`` on the commanded speed
@@ -34,6 +42,7 @@ it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,6 +76,7 @@ class Config:
     max_speed: float = 0.5
     max_yaw_rate: float = 1.0
     tolerance: float = 0.15
+    ori_tolerance: float = 0.03
     alignment_margin: float = 1.0
     cost_to_go_weight: float = 30.0
     reach_weight: float = 1000.0
@@ -76,6 +86,8 @@ class Config:
     pull_speed: float = 0.3
     pull_speed_weight: float = 20.0
     pull_speed_distance: float = 0.5
+    turn_rate: float = 0.3
+    turn_distance: float = 1.2
     settle_s: float = 1.0
     max_time_s: float = 40.0
     disturb_after_s: float = 1.5
@@ -88,7 +100,9 @@ class Config:
 
 def validate(config: Config) -> None:
     """Raise ``ValueError`` naming the first field of ``config`` that cannot run (``aiflow run`` calls it before
-    any work): unknown configurations or skill sets, weight tuples of the wrong length or with negative values."""
+    any work): unknown configurations or skill sets, weight tuples of the wrong length or with negative values,
+    cost-to-go parameters out of range, an orientation tolerance outside ``(0, pi / 4]``, a turn distance within
+    the position tolerance."""
     from aiflow.mppi.costs.push_pull import TERMS
 
     for field, known in (("configurations", CONFIGURATIONS), ("skills", SKILL_SETS)):
@@ -101,7 +115,13 @@ def validate(config: Config) -> None:
             _checks.numbers_tuple(config, field, len(TERMS), minimum=0.0)
     _checks.non_negative(config, "cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight",
                          "cost_to_go_fade")  # fmt: skip
-    _checks.positive(config, "push_speed", "pull_speed", "pull_speed_distance", "max_speed")
+    _checks.positive(config, "push_speed", "pull_speed", "pull_speed_distance", "max_speed", "tolerance")
+    _checks.in_interval(config, "ori_tolerance", 0.0, math.pi / 4)
+    _checks.non_negative(config, "turn_rate")
+    _checks.positive(config, "turn_distance")
+    if not config.turn_distance > config.tolerance:
+        raise ValueError(f"turn_distance: expected more than tolerance ({config.tolerance!r}), got "
+                         f"{config.turn_distance!r}")  # fmt: skip
     _checks.integer(config, "rollout_threads")
 
 

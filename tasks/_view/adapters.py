@@ -11,6 +11,9 @@ Slider -> controller mapping:
 * a cost weight ``w`` -> the cost module's weight (``omni-push``: ``log_weights = log max(w, 1e-6)`` of the
   :class:`~aiflow.mppi.costs.WeightedCost`, as ``push_cost`` floors a zero weight; ``push-pull``: the weight row of
   the skill's :class:`~aiflow.mppi.costs.push_pull.PushPullCost` and of the stacked M3P2I cost built from it);
+* ``push-pull``'s ``turn_rate`` / ``turn_distance`` -> those fields of every skill's
+  :class:`~aiflow.mppi.costs.push_pull.CostToGo` (the time to turn the box's yaw home; the stacked cost reads the
+  members' cost-to-go at every call);
 * ``noise_scale`` s -> the sampler's noise ``Sigma^(1/2) <- s Sigma_0^(1/2)``, the same as running with
   ``noise_sigma = s * config.noise_sigma`` (saved that way);
 * ``eta_min_fraction`` / ``eta_max_fraction`` f -> eta bounds ``max(1, f K)`` (per mode; M3P2I's global bounds
@@ -36,6 +39,7 @@ import torch
 from tasks._view.control import Parameter, weight_parameter
 
 EXPLORATION = ("noise_scale", "eta_min_fraction", "eta_max_fraction")
+TURN = ("turn_rate", "turn_distance")
 
 
 @dataclass
@@ -330,7 +334,8 @@ class OmniPushView(TaskView):
 class PushPullView(TaskView):
     """``push-pull``: the first configuration of the config and its multimodal skill set if listed (else the first;
     ``disturbance=true``: multimodal), one trial; sliders per skill and term
-    (``push.<term>``, ``pull.<term>``), the exploration ones; snapshots add per-mode temperatures and shares, the
+    (``push.<term>``, ``pull.<term>``), the cost-to-go's turn term (``turn_rate``, ``turn_distance``, shared by the
+    skills), the exploration ones; snapshots add per-mode temperatures and shares, the
     dynamic obstacle, the planner's belief ``q(isAt(goal) = true)`` and its plan posterior ``q(a)``."""
 
     name = "push-pull"
@@ -346,7 +351,7 @@ class PushPullView(TaskView):
         defaults = _push_pull.configured_weights(config)
         weights = [weight_parameter(f"{skill}.{term}", defaults[skill].get(term, 0.0))
                    for skill in self.skills for term in _push_pull.TERMS]  # fmt: skip
-        super().__init__(config, [*weights, *exploration_parameters(config)])
+        super().__init__(config, [*weights, *turn_parameters(config), *exploration_parameters(config)])
         half = _push_pull.HALF
         self.scene = Scene((-half - 0.1, half + 0.1, -half - 0.1, half + 0.1), np.asarray(_push_pull.CIRCLES, float),
                            np.asarray(_push_pull.WALLS, float), np.asarray(self.configuration.goal, float),
@@ -376,10 +381,16 @@ class PushPullView(TaskView):
         for skill in {name.split(".")[0] for name in names if "." in name}:
             # the skill's cost is built once and kept (the change persists); M3P2I's stacked cost follows it
             registry.mode(skill).cost.set_weights(self._skill_weights(skill))
+        if names & set(TURN):
+            turn = {name: self.values[name] for name in TURN}
+            for skill in self.skills:
+                cost = registry.mode(skill).cost
+                cost.cost_to_go = dataclasses.replace(cost.cost_to_go, **turn)
         self._apply_exploration(names)
 
     def _weight_values(self) -> dict[str, Any]:
         values: dict[str, Any] = {"configurations": self.configuration.name, "skills": self.skill_set}
+        values.update({name: self.values[name] for name in TURN})
         for skill in self.skills:
             weights = self._skill_weights(skill)
             values[f"{skill}_weights"] = tuple(weights[term] for term in self.module.TERMS)
@@ -460,6 +471,16 @@ class PushPullView(TaskView):
                         obstacle=episodes.obstacle_pos[0].numpy().copy(), status=status, **frame)  # fmt: skip
 
 
+def turn_parameters(config: Any) -> list[Parameter]:
+    """``push-pull``'s sliders ``turn_rate`` (rad/s, in [0, max(2, 4 x the config's)], 0: no turn term) and
+    ``turn_distance`` (m, from just above the position tolerance to max(4, 2 x the config's))."""
+    rate, distance, tolerance = float(config.turn_rate), float(config.turn_distance), float(config.tolerance)
+    top = max(2.0, 4 * rate)
+    low, high = min(tolerance + 0.05, distance), max(4.0, 2 * distance)
+    return [Parameter("turn_rate", "weights", rate, 0.0, top, top / 200),
+            Parameter("turn_distance", "weights", distance, low, high, 0.05)]  # fmt: skip
+
+
 def exploration_parameters(config: Any) -> list[Parameter]:
     """Sliders ``noise_scale`` (x ``config.noise_sigma``, in [0.1, 3]) and ``eta_min_fraction`` /
     ``eta_max_fraction`` (in [0.005, 0.5], at least the config's values)."""
@@ -485,4 +506,4 @@ def for_task(module: Any, config: Any) -> TaskView:
 
 
 __all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "for_task", "select_samples",
-           "integrate_plan", "exploration_parameters"]  # fmt: skip
+           "integrate_plan", "exploration_parameters", "turn_parameters"]  # fmt: skip

@@ -186,7 +186,9 @@ def test_the_stacked_terminal_is_each_members_terminal_exactly(rows):
     to_go = [CostToGo(side=-1.0, time_weight=30.0, reach_weight=1000.0, bound=0.9, fade=0.6, tolerance=0.15),
              CostToGo(side=1.0, time_weight=30.0, transport_speed=0.3, speed_weight=20.0, max_speed=0.3),
              CostToGo(side=1.0, reach_weight=5.0),  # reach without a finite bound: no terminal cost
-             CostToGo()]  # fmt: skip
+             CostToGo(),
+             CostToGo(side=-1.0, time_weight=30.0, tolerance=0.15, turn_rate=0.3, turn_distance=1.2),
+             CostToGo(side=1.0, time_weight=30.0, turn_rate=0.5)]  # fmt: skip
     members = [PushPullCost(GOAL, PUSH_WEIGHTS if i % 2 == 0 else PULL_WEIGHTS, cost_to_go=c)
                for i, c in enumerate(to_go)]  # fmt: skip
     stacked = PushPullCost.stack(members, rows=rows)
@@ -204,3 +206,40 @@ def test_the_stacked_terminal_is_each_members_terminal_exactly(rows):
     members[3].cost_to_go = CostToGo(time_weight=2.0)  # a member's new cost-to-go is seen
     expected = torch.cat([m.terminal(rollout_rows(r, slice(i * rows, (i + 1) * rows))) for i, m in enumerate(members)])
     assert torch.equal(stacked.terminal(r), expected)
+
+
+def test_the_cost_to_go_counts_the_time_to_turn_the_yaw_home_near_the_goal():
+    goal = torch.tensor(GOAL)
+    turn = CostToGo(side=-1.0, time_weight=2.0, tolerance=0.1, turn_rate=0.5, turn_distance=0.6)
+    base = CostToGo(side=-1.0, time_weight=2.0, tolerance=0.1)
+    at_goal = rollout((0.5, 0.0), (0.95, 0.0), yaw=0.2)  # within the tolerance: the whole turn counts
+    extra = float(turn.terminal(at_goal, goal)) - float(base.terminal(at_goal, goal))
+    assert extra == pytest.approx(2.0 * 0.2 / 0.5, rel=1e-5)
+    symmetric = rollout((0.5, 0.0), (0.95, 0.0), yaw=math.pi / 2 - 0.2)  # the square turned the other way
+    assert float(turn.terminal(symmetric, goal)) == pytest.approx(float(turn.terminal(at_goal, goal)), rel=1e-5)
+    half_way = rollout((0.0, 0.0), (0.65, 0.0), yaw=0.2)  # 0.35 m from the goal: half of the ramp 0.6 -> 0.1
+    extra = float(turn.terminal(half_way, goal)) - float(base.terminal(half_way, goal))
+    assert extra == pytest.approx(0.5 * 2.0 * 0.2 / 0.5, rel=1e-4)
+    far = rollout((-0.5, 0.0), (0.0, 0.0), yaw=0.2)  # beyond turn_distance: no turn term
+    assert float(turn.terminal(far, goal)) == pytest.approx(float(base.terminal(far, goal)), rel=1e-6)
+    everywhere = CostToGo(side=-1.0, time_weight=2.0, turn_rate=0.5)  # infinite turn distance
+    extra = float(everywhere.terminal(far, goal)) - float(CostToGo(side=-1.0, time_weight=2.0).terminal(far, goal))
+    assert extra == pytest.approx(2.0 * 0.2 / 0.5, rel=1e-5)
+    with pytest.raises(ValueError, match="turn_distance"):
+        CostToGo(turn_rate=0.5, tolerance=0.2, turn_distance=0.1)
+    with pytest.raises(ValueError, match="turn_rate"):
+        CostToGo(turn_rate=-1.0)
+
+
+def test_the_turn_terms_gradient_is_the_time_weight_over_the_turn_rate():
+    """d C_T / d psi_O = w_time n sign(d) / omega_s (the rest of the cost-to-go does not depend on the yaw)."""
+    turn = CostToGo(side=-1.0, time_weight=3.0, tolerance=0.1, turn_rate=0.25, turn_distance=0.6)
+    for yaw, near, sign in ((0.2, 1.0, 1.0), (-0.3, 1.0, -1.0)):
+        r = rollout((0.5, 0.0), (0.95, 0.0), yaw=yaw)
+        r.states["object_yaw"].requires_grad_(True)
+        turn.terminal(r, torch.tensor(GOAL)).sum().backward()
+        assert float(r.states["object_yaw"].grad) == pytest.approx(3.0 * near * sign / 0.25, rel=1e-5)
+    r = rollout((0.0, 0.0), (0.65, 0.0), yaw=0.2)  # half way along the ramp
+    r.states["object_yaw"].requires_grad_(True)
+    turn.terminal(r, torch.tensor(GOAL)).sum().backward()
+    assert float(r.states["object_yaw"].grad) == pytest.approx(3.0 * 0.5 / 0.25, rel=1e-4)

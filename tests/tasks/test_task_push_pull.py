@@ -6,7 +6,8 @@ import torch
 
 from tasks import _push_pull, cli, push_pull
 
-KEYS = {"success_rate", "pos_error", "ori_error", "time_s", "timeouts", "dynamic_obstacle_hits", "trials"}
+KEYS = {"success_rate", "pos_error", "ori_error", "phi", "time_s", "timeouts", "dynamic_obstacle_hits", "trials"}
+MULTIMODAL_KEYS = KEYS | {"mode_share", "switched", "switches"}
 
 
 def test_orientation_error_uses_the_square_symmetry():
@@ -16,6 +17,30 @@ def test_orientation_error_uses_the_square_symmetry():
     position, orientation = _push_pull.pose_errors(state, torch.tensor([1.0, 1.0, 0.0]))
     assert torch.allclose(position, torch.tensor([0.0, 0.1]), atol=1e-6)
     assert torch.allclose(orientation, torch.tensor([0.0, 0.1]), atol=1e-6)
+
+
+def test_the_goal_is_a_pose_position_and_symmetric_yaw_within_their_tolerances():
+    position = torch.tensor([0.1, 0.1, 0.1, 0.2])
+    orientation = torch.tensor([0.02, 0.04, 0.0, 0.0])
+    assert _push_pull.at_pose(position, orientation, 0.15, 0.03).tolist() == [True, False, True, False]
+    skills = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, ori_tolerance=0.03)
+    state = _push_pull.start_states(_push_pull.CONFIGURATIONS["middle-corner"], 3, torch.Generator().manual_seed(0))
+    state["object_pos"] = torch.tensor([[1.05, 1.0], [1.05, 1.0], [1.05, 1.0]])
+    state["object_yaw"] = torch.tensor([[0.2], [math.pi / 2 + 0.01], [-0.02]])  # turned, square-symmetric, near
+    assert skills.observe(state)[_push_pull.AT_GOAL].tolist() == [False, True, True]
+
+
+def test_phi_is_the_costs_orientation_error_about_the_squared_yaw_error():
+    orientation = torch.tensor([0.0, 0.01, math.pi / 4])
+    phi = _push_pull.symmetric_phi(orientation)
+    assert torch.allclose(phi, torch.tensor([0.0, 2 - 2 * math.cos(0.01), 2 - math.sqrt(2)]), atol=1e-7)
+    assert phi[1] == pytest.approx(0.01**2, rel=1e-3)
+
+
+def test_mode_switches_count_changes_of_the_dominant_mode_before_success():
+    dominant = torch.tensor([[1, 0, 0], [1, 0, 1], [0, 0, 0], [0, -1, 1], [1, -1, -1]])  # (steps, E)
+    first_at = torch.tensor([-1, 2, 3])  # trial 2 succeeds at step 3: its later change does not count
+    assert _push_pull.mode_switches(dominant, first_at).tolist() == [2, 0, 2]
 
 
 def test_the_dynamic_obstacle_bounces_off_the_walls():
@@ -34,7 +59,7 @@ def test_multimodal_runs_both_modes_and_reports_their_shares():
     config = push_pull.Config(trials=2, samples_per_mode=16, horizon=4, max_time_s=0.4, gif=False)
     result = _push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["middle-corner"], "multimodal", 2)
     metrics = _push_pull.summarise(result)
-    assert set(metrics) == KEYS | {"mode_share"}
+    assert set(metrics) == MULTIMODAL_KEYS
     assert set(metrics["mode_share"]) == {"push", "pull"}
     assert sum(metrics["mode_share"].values()) == pytest.approx(1.0)
     assert result["planner_ticks"] == 1  # 1 Hz planner, 0.4 s
@@ -68,6 +93,15 @@ def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
         push_pull.validate(push_pull.Config(pull_speed=0.0))
     with pytest.raises(ValueError, match="cost_to_go_weight"):
         push_pull.validate(push_pull.Config(cost_to_go_weight=-1.0))
+    assert ctg["push"].turn_rate == ctg["pull"].turn_rate == config.turn_rate > 0
+    assert ctg["push"].turn_distance == config.turn_distance > config.tolerance
+    with pytest.raises(ValueError, match="turn_distance"):
+        push_pull.validate(push_pull.Config(turn_distance=0.1))
+    with pytest.raises(ValueError, match="turn_rate"):
+        push_pull.validate(push_pull.Config(turn_rate=-0.1))
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="ori_tolerance"):
+            push_pull.validate(push_pull.Config(ori_tolerance=bad))
 
 
 def test_the_cost_to_go_variant_runs_both_modes():
@@ -75,6 +109,16 @@ def test_the_cost_to_go_variant_runs_both_modes():
     metrics = _push_pull.summarise(_push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["corner-corner"],
                                                            "multimodal", 2))  # fmt: skip
     assert sum(metrics["mode_share"].values()) == pytest.approx(1.0)
+
+
+def test_the_closed_loop_turns_the_box_home_within_the_orientation_tolerance():
+    """One multimodal middle-corner episode: the box starts turned and the run ends at the goal pose, the yaw error
+    below the orientation tolerance (a position-only success would not need it)."""
+    config = push_pull.Config(trials=1, samples_per_mode=100, max_time_s=10.0, gif=False, seed=0)
+    result = _push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["middle-corner"], "multimodal", 1)
+    assert float(result["start"][0, 5]) != 0.0  # a turned start
+    assert bool(result["success"][0])
+    assert float(result["ori_error"][0]) < config.ori_tolerance and float(result["pos_error"][0]) < config.tolerance
 
 
 @pytest.mark.slow

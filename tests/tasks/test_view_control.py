@@ -75,8 +75,11 @@ def test_the_pacer_holds_real_time():
 
 def test_config_values_are_written_as_the_cli_parses_them(tmp_path):
     assert format_value((0.4, 0.5)) == "0.4,0.5" and format_value(True) == "true"
-    path = write_config_file(tmp_path / "sub" / "view.conf", "omni-push",
-                             {"weights": (0.2, 7.5, 2.0, 0.6, 10.0), "noise_sigma": (0.8, 0.8, 1.6), "cases": "box_B"})
+    path = write_config_file(
+        tmp_path / "sub" / "view.conf",
+        "omni-push",
+        {"weights": (0.2, 7.5, 2.0, 0.6, 10.0), "noise_sigma": (0.8, 0.8, 1.6), "cases": "box_B"},
+    )
     overrides = cli.read_config_file(path)
     config = cli.build_config(omni_push, None, None, tmp_path, overrides)
     assert config.weights == (0.2, 7.5, 2.0, 0.6, 10.0) and config.cases == "box_B"
@@ -173,6 +176,20 @@ def test_saved_push_pull_weights_run_through_aiflow_run(tmp_path):
     weights = _push_pull.configured_weights(config)
     assert weights["push"]["collision"] == 20.0 and weights["pull"]["collision"] == 10.0
     assert config.skills == "multimodal" and config.configurations == "middle-corner"
+
+
+def test_the_turn_sliders_reach_every_skills_cost_to_go_and_are_saved(tmp_path):
+    view = adapters.for_task(push_pull, push_pull.Config(**SMALL_PUSH_PULL))
+    view.step()
+    view.apply({"turn_rate": 0.6, "turn_distance": 2.0})
+    for skill in ("push", "pull"):
+        to_go = view.episodes.loop.registry.mode(skill).cost.cost_to_go
+        assert (to_go.turn_rate, to_go.turn_distance) == (0.6, 2.0)
+    with pytest.raises(ValueError, match="turn_distance"):
+        view.apply({"turn_distance": 0.1})  # within the position tolerance
+    path = write_config_file(tmp_path / "view.conf", "push-pull", view.config_values())
+    config = cli.build_config(push_pull, None, None, tmp_path, cli.read_config_file(path))
+    assert (config.turn_rate, config.turn_distance) == (0.6, 2.0)
 
 
 def test_the_view_supports_only_its_tasks():

@@ -71,9 +71,15 @@ class CostToGo:
     (drive round the object to the contact point at the robot speed ``v_R``, then carry the object to the goal at
     the skill's transport speed ``v_s``; ``f`` fades the approach out over the last ``d_f`` before the goal
     tolerance ``d_tol``, where the contact point swings with every small move of the object and a pull into a
-    goal near a wall must leave the straight line; ``d_f = 0``: ``f = 1``), and the terminal cost is::
+    goal near a wall must leave the straight line; ``d_f = 0``: ``f = 1``). The goal is a pose: turning the
+    object's yaw home takes time too, ``tau_turn = n |d| / omega_s`` with the symmetric yaw error ``d = wrap(psi_O -
+    psi_G)`` of the square (in ``[-pi/4, pi/4]``), the rate ``omega_s`` at which the skill turns the object
+    (``turn_rate``; 0: no turn term) and ``n = min(max(D - ||p_G - p_O||, 0) / (D - d_tol), 1)``, which lets the
+    turn count in only within ``D`` (``turn_distance``; infinite: everywhere) of the goal and fully at the
+    tolerance: far from the goal a yaw error can still be removed on the way, and counting it there stalled the
+    transport (a pull out of a corner that turns the box). The terminal cost is::
 
-        C_T = w_time tau + w_reach sum_i max(|p_c,i| - b, 0)
+        C_T = w_time (tau + tau_turn) + w_reach sum_i max(|p_c,i| - b, 0)
 
     where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box
     in a corner, cannot be reached). The running cost gains ``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| <
@@ -93,6 +99,15 @@ class CostToGo:
     speed_weight: float = 0.0
     max_speed: float = math.inf
     speed_distance: float = math.inf
+    turn_rate: float = 0.0
+    turn_distance: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.turn_rate < 0 or not math.isfinite(self.turn_rate):
+            raise ValueError(f"turn_rate: expected a finite rate >= 0 (0: no turn term), got {self.turn_rate!r}")
+        if self.turn_rate > 0 and not self.turn_distance > self.tolerance:
+            raise ValueError(f"turn_distance: expected more than the tolerance {self.tolerance!r}, "
+                             f"got {self.turn_distance!r}")  # fmt: skip
 
     def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
         """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)`` (the per-row evaluation of a stack, with one row of
@@ -113,15 +128,16 @@ class CostToGo:
 
 
 _TO_GO_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
-                 "reach_weight", "bound")  # fmt: skip
+                 "reach_weight", "bound", "turn_rate", "turn_distance")  # fmt: skip
 
 
 @functools.lru_cache(maxsize=64)
 def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.device) -> dict[str, torch.Tensor] | None:
     """Per-row ``(N rows, 1)`` parameters of the members' cost-to-go (row block n from ``to_go[n]``; a fade of 0
-    becomes a factor of 1 through ``fade_on``; the reach weight is 0 without a finite bound), or None when no
-    member has a terminal cost. Cached (read-only tensors): ``CostToGo`` is frozen, so equal members give equal
-    tables."""
+    becomes a factor of 1 through ``fade_on``; the reach weight is 0 without a finite bound; the turn rate becomes
+    ``turn_time`` ``1 / omega_s`` (0: no turn term) and an infinite turn distance a factor of 1 through
+    ``turn_near_on``), or None when no member has a terminal cost. Cached (read-only tensors): ``CostToGo`` is
+    frozen, so equal members give equal tables."""
     if all(c.time_weight <= 0 and c.reach_weight <= 0 for c in to_go):
         return None
     table = {}
@@ -132,6 +148,12 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
         if name == "fade":
             table["fade_on"] = torch.tensor([float(v > 0) for v in values]).repeat_interleave(rows)[:, None]
             values = [v if v > 0 else 1.0 for v in values]
+        if name == "turn_rate":
+            name, values = "turn_time", [1.0 / v if v > 0 else 0.0 for v in values]
+        if name == "turn_distance":  # the ramp's span D - d_tol (1 where the turn counts everywhere)
+            finite = [math.isfinite(v) for v in values]
+            table["turn_near_on"] = torch.tensor([float(f) for f in finite]).repeat_interleave(rows)[:, None]
+            values = [v if f else 1.0 for v, f in zip(values, finite, strict=True)]
         table[name] = torch.tensor(values).repeat_interleave(rows)[:, None]
     return {key: value.to(device=device, dtype=torch.float32) for key, value in table.items()}
 
@@ -155,6 +177,11 @@ def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout,
     fade = ((distance - table["tolerance"]).clamp_min(0) / table["fade"]).clamp(max=1.0)
     approach = torch.where(table["fade_on"] > 0, approach * fade, approach)
     tau = approach + distance / table["transport_speed"]
+    yaw = states["object_yaw"][:, :, -1, 0] - goal[2]
+    yaw = torch.remainder(yaw + math.pi / 4, math.pi / 2) - math.pi / 4
+    near = (table["turn_distance"] - distance).clamp_min(0) / (table["turn_distance"] - table["tolerance"])
+    near = torch.where(table["turn_near_on"] > 0, near.clamp(max=1.0), torch.ones_like(near))
+    tau = tau + near * yaw.abs() * table["turn_time"]
     cost = table["time_weight"] * tau
     point = obj + contact[..., None] * direction
     reach = (point.abs() - table["bound"][..., None]).clamp_min(0).sum(-1)

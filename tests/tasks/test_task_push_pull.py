@@ -77,6 +77,18 @@ def test_splitting_the_planner_worlds_over_threads_changes_no_result():
         push_pull.validate(push_pull.Config(rollout_threads=0))
 
 
+def test_the_fused_m3p2i_path_follows_the_torch_stages_with_the_turn_term():
+    """The same short corner-corner episodes (the turn term on, the box starting turned) with M3P2I's fused Warp
+    update and with its torch stages: equal trajectories to float32 rounding."""
+    results = []
+    for fused in (False, True):
+        config = push_pull.Config(trials=2, samples_per_mode=16, horizon=4, max_time_s=0.4, gif=False, fused=fused,
+                                  turn_distance=10.0)  # fmt: skip
+        results.append(_push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["corner-corner"], "multimodal", 2))
+    assert abs(results[0]["start"][:, 5]).min() > 0
+    assert abs(results[0]["trajectory"] - results[1]["trajectory"]).max() < 1e-3
+
+
 def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
     off = push_pull.Config(cost_to_go_weight=0.0, reach_weight=0.0, pull_speed_weight=0.0)
     assert all(c.time_weight == 0 and c.reach_weight == 0 and c.speed_weight == 0

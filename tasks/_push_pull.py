@@ -13,6 +13,7 @@ worlds (mass and frictions +-30 %) in one rollout call per control step, and ``E
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -31,7 +32,10 @@ WALLS = [[0.0, HALF + 0.05, 0.0, HALF + 0.1, 0.05], [0.0, -HALF - 0.05, 0.0, HAL
 CIRCLES = [[-0.6, 0.75, 0.18], [0.65, -0.6, 0.18]]
 ROBOT_RADIUS, OBJECT_HALF, OBSTACLE_RADIUS = 0.25, 0.2, 0.15
 AT_GOAL = "isAt(goal)"
-SKILL_SETS = {"push": ("push",), "pull": ("pull",), "multimodal": ("push", "pull")}
+NEAR_GOAL = "isNear(goal)"
+#: the skills of each skill set: the transport skills, and ``place`` for a set that cannot finish alone (pull)
+SKILL_SETS = {"push": ("push",), "pull": ("pull", "place"), "multimodal": ("push", "pull")}
+TRANSPORT = ("push", "pull")
 
 
 @dataclass(frozen=True)
@@ -115,35 +119,59 @@ def symmetric_phi(orientation: torch.Tensor) -> torch.Tensor:
     return 2 - 2 * torch.maximum(orientation.cos().abs(), orientation.sin().abs())
 
 
+def counts_the_turn(skill: str, names) -> bool:
+    """Whether ``skill``'s cost-to-go in the skill set ``names`` has the turn term: every skill whose postcondition
+    is the goal pose; not pull beside place, whose postcondition is ``isNear(goal)`` (counted there, the yaw stalled
+    the pull 0.4-0.6 m from the goal, outside place's precondition)."""
+    return not (skill == "pull" and "place" in names)
+
+
 def registry(goal: tuple[float, float, float], tolerance: float, dt: float, names=("push", "pull"),
              weights: dict | None = None, margin: float = 1.0, cost_to_go: dict | None = None,
-             ori_tolerance: float = math.pi / 4) -> SkillRegistry:  # fmt: skip
-    """Skills ``push`` / ``pull``: template (postcondition isAt(goal)), cost factory, observer
-    ``isAt(goal) <=> ||p_G - p_O|| <= tolerance and |wrap(psi_O - psi_G)| <= ori_tolerance`` (:func:`at_pose`; the
-    default ``ori_tolerance`` pi / 4 admits every yaw); pull switches suction on. ``cost_to_go``: ``{skill:
-    CostToGo}`` (default: none)."""
+             ori_tolerance: float = math.pi / 4, near_distance: float = 0.5) -> SkillRegistry:  # fmt: skip
+    """Skills ``push`` / ``pull`` / ``place``: template, cost factory, observer and behaviours.
+
+    ``push`` and ``pull`` have the postcondition ``isAt(goal) <=> ||p_G - p_O|| <= tolerance and |wrap(psi_O -
+    psi_G)| <= ori_tolerance`` (:func:`at_pose`; the default ``ori_tolerance`` pi / 4 admits every yaw) and no
+    preconditions; pull switches suction on. ``place`` is the final placing push of a skill set whose transport
+    cannot finish (a pull into a goal near two walls: the robot between box and goal cannot get close enough): it
+    has the postcondition ``isAt(goal)`` and the precondition ``isNear(goal) <=> ||p_G - p_O|| <= near_distance``,
+    and with it in ``names`` pull's postcondition is ``isNear(goal)``. The planner (Algorithm 5) then chains them:
+    far from the goal place's missing precondition makes pull the alternative, near it place is. ``weights``:
+    ``{skill: {term: w}}`` (default ``PUSH_WEIGHTS`` for push and place, ``PULL_WEIGHTS``); ``cost_to_go``:
+    ``{skill: CostToGo}`` (default: none; pull beside place without the turn term, :func:`counts_the_turn`)."""
     goal_tensor = torch.tensor(goal)
-    weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS}
+    weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS, "place": PUSH_WEIGHTS}
     cost_to_go = cost_to_go or {}
 
     def at_goal(state: TensorDict) -> dict[str, torch.Tensor]:
-        return {AT_GOAL: at_pose(*pose_errors(state, goal_tensor), tolerance, ori_tolerance)}
+        position, orientation = pose_errors(state, goal_tensor)
+        observed = {AT_GOAL: at_pose(position, orientation, tolerance, ori_tolerance)}
+        if "place" in names:  # the factor exists only where a skill needs it
+            observed[NEAR_GOAL] = position <= near_distance
+        return observed
 
     def cost(skill: str) -> PushPullCost:
-        return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=cost_to_go.get(skill))
+        to_go = cost_to_go.get(skill)
+        if to_go is not None and not counts_the_turn(skill, names):
+            to_go = dataclasses.replace(to_go, turn_rate=0.0)
+        return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=to_go)
 
     skills = {
         "push": Skill(ActionTemplate("push", postconditions={AT_GOAL: True}), lambda: cost("push"), at_goal),
-        "pull": Skill(ActionTemplate("pull", postconditions={AT_GOAL: True}), lambda: cost("pull"), at_goal,
-                      behaviours={"suction": 1.0}),
+        "pull": Skill(ActionTemplate("pull", postconditions={NEAR_GOAL if "place" in names else AT_GOAL: True}),
+                      lambda: cost("pull"), at_goal, behaviours={"suction": 1.0}),
+        "place": Skill(ActionTemplate("place", preconditions={NEAR_GOAL: True}, postconditions={AT_GOAL: True}),
+                       lambda: cost("place"), at_goal),
     }  # fmt: skip
     return SkillRegistry([skills[name] for name in names])
 
 
 def configured_weights(config) -> dict[str, dict[str, float]]:
-    """The weights of the skills ``{"push": {term: w}, "pull": {term: w}}``: ``config.push_weights`` /
-    ``config.pull_weights`` (one value per term of ``TERMS``) where given, else ``PUSH_WEIGHTS`` / ``PULL_WEIGHTS``."""
-    weights = {"push": dict(PUSH_WEIGHTS), "pull": dict(PULL_WEIGHTS)}
+    """The weights of the skills ``{"push": {term: w}, "pull": {term: w}, "place": {term: w}}``:
+    ``config.push_weights`` / ``config.pull_weights`` / ``config.place_weights`` (one value per term of ``TERMS``)
+    where given, else ``PUSH_WEIGHTS`` / ``PULL_WEIGHTS`` / ``PUSH_WEIGHTS`` (place is a push)."""
+    weights = {"push": dict(PUSH_WEIGHTS), "pull": dict(PULL_WEIGHTS), "place": dict(PUSH_WEIGHTS)}
     for skill in weights:
         values = getattr(config, f"{skill}_weights", ())
         if values:
@@ -155,15 +183,19 @@ def configured_cost_to_go(config) -> dict[str, CostToGo]:
     """The skills' ``CostToGo``: time weight ``config.cost_to_go_weight`` (approach faded over
     ``config.cost_to_go_fade`` before ``config.tolerance``), push reach weight ``config.reach_weight``
     (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
-    transport speeds ``config.push_speed`` / ``config.pull_speed``; pull also gets the soft speed limit
-    ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box."""
+    transport speeds ``config.push_speed`` / ``config.pull_speed``, the turn term ``config.turn_rate`` /
+    ``config.turn_distance``; pull also gets the soft speed limit
+    ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box.
+    Place is a push: its ``CostToGo`` is push's."""
     contact = ROBOT_RADIUS + OBJECT_HALF
     common = dict(time_weight=config.cost_to_go_weight, turn_rate=config.turn_rate,
                   turn_distance=config.turn_distance, robot_speed=config.max_speed, contact=contact,
                   tolerance=config.tolerance, fade=config.cost_to_go_fade,
                   bound=HALF - ROBOT_RADIUS - config.reach_clearance)  # fmt: skip
+    push = CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common)
     return {
-        "push": CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common),
+        "push": push,
+        "place": push,
         "pull": CostToGo(side=1.0, transport_speed=config.pull_speed, speed_weight=config.pull_speed_weight,
                          max_speed=config.pull_speed, speed_distance=config.pull_speed_distance, **common),
     }  # fmt: skip
@@ -185,8 +217,9 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
     names = SKILL_SETS[skill_set]
     skills = registry(configuration.goal, config.tolerance, config.dt, names, weights=configured_weights(config),
                       margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config),
-                      ori_tolerance=config.ori_tolerance)  # fmt: skip
-    samples = config.samples_per_mode if len(names) > 1 else config.samples_per_mode * config.single_mode_factor
+                      ori_tolerance=config.ori_tolerance, near_distance=config.near_distance)  # fmt: skip
+    transport = [name for name in names if name in TRANSPORT]  # one transport skill: it gets the whole budget
+    samples = config.samples_per_mode * (1 if len(transport) > 1 else config.single_mode_factor)
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
     planner.set_threads(getattr(config, "rollout_threads", 1))
     limits = torch.tensor([config.max_speed, config.max_speed, config.max_yaw_rate])
@@ -238,8 +271,9 @@ class PushPullEpisodes:
 
     @property
     def finished(self) -> bool:
-        """Whether no trial is running any more (every one ended or the time limit is reached)."""
-        return self.steps >= self.max_steps or not bool((self.steps < self.end_at).any())
+        """Whether no trial is running any more (every one reached its end: success and settling, or its time
+        limit; a disturbed trial's limit counts from the disturbance)."""
+        return not bool((self.steps < self.end_at).any())
 
     def step(self) -> bool:
         """One control step of all E trials; False (nothing done) once :attr:`finished`."""
@@ -283,6 +317,8 @@ class PushPullEpisodes:
                 real.reset(moved)
                 new_state = moved
                 disturbed_at = torch.where(due, torch.full_like(disturbed_at, step + 1), disturbed_at)
+                # the recovery is a task of its own from the moved box: it gets the whole time limit again
+                self.end_at = torch.where(due, torch.full_like(self.end_at, step + 1 + self.max_steps), self.end_at)
                 reached_at = torch.where(due, torch.full_like(reached_at, -1), reached_at)
         self.reached_at, self.first_at, self.disturbed_at = reached_at, first_at, disturbed_at
         self.trajectory.append(_pose_rows(new_state))
@@ -327,11 +363,12 @@ class PushPullEpisodes:
 def run_episodes(config, configuration: Configuration, skill_set: str, trials: int, disturbance: bool = False):
     """All ``trials`` episodes of one case in one batch (:class:`PushPullEpisodes` stepped to the end).
 
-    Success: the object within ``config.tolerance`` of the goal before the time limit; the final errors are
-    measured ``config.settle_s`` after success (the controller keeps running) or at the time-out. With
+    Success: the object at the goal pose (:func:`at_pose`) within the time limit ``config.max_time_s``; the final
+    errors are measured ``config.settle_s`` after success (the controller keeps running) or at the time-out. With
     ``disturbance`` the box is moved to ``configuration.disturbed_object`` ``config.disturb_after_s`` after the
-    first success; success then needs the goal to be reached again, and the recovery time is measured from the
-    disturbance.
+    first success; success then needs the goal pose to be reached again, the recovery time is measured from the
+    disturbance, and the recovery has a time limit of its own (``config.max_time_s`` from the disturbance: it is a
+    task from a new start, not the rest of the first one's time).
     """
     episodes = PushPullEpisodes(config, configuration, skill_set, trials, disturbance)
     while episodes.step():

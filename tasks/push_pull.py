@@ -77,6 +77,7 @@ class Config:
     max_yaw_rate: float = 1.0
     tolerance: float = 0.15
     ori_tolerance: float = 0.03
+    near_distance: float = 0.5
     alignment_margin: float = 1.0
     cost_to_go_weight: float = 30.0
     reach_weight: float = 1000.0
@@ -94,6 +95,7 @@ class Config:
     gif: bool = True
     push_weights: tuple[float, ...] = ()
     pull_weights: tuple[float, ...] = ()
+    place_weights: tuple[float, ...] = ()
     fused: bool = False
     rollout_threads: int = 1
 
@@ -110,13 +112,17 @@ def validate(config: Config) -> None:
         unknown = [name for name in names if name not in known]
         if not names or unknown:
             raise ValueError(f"{field}: unknown {unknown or names}; expected a comma-separated subset of {list(known)}")
-    for field in ("push_weights", "pull_weights"):
+    for field in ("push_weights", "pull_weights", "place_weights"):
         if getattr(config, field):
             _checks.numbers_tuple(config, field, len(TERMS), minimum=0.0)
     _checks.non_negative(config, "cost_to_go_weight", "reach_weight", "reach_clearance", "pull_speed_weight",
                          "cost_to_go_fade")  # fmt: skip
     _checks.positive(config, "push_speed", "pull_speed", "pull_speed_distance", "max_speed", "tolerance")
     _checks.in_interval(config, "ori_tolerance", 0.0, math.pi / 4)
+    _checks.positive(config, "near_distance")
+    if not config.near_distance > config.tolerance:
+        raise ValueError(f"near_distance: expected more than tolerance ({config.tolerance!r}), got "
+                         f"{config.near_distance!r}")  # fmt: skip
     _checks.non_negative(config, "turn_rate")
     _checks.positive(config, "turn_distance")
     if not config.turn_distance > config.tolerance:

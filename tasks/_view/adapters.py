@@ -334,9 +334,10 @@ class OmniPushView(TaskView):
 class PushPullView(TaskView):
     """``push-pull``: the first configuration of the config and its multimodal skill set if listed (else the first;
     ``disturbance=true``: multimodal), one trial; sliders per skill and term
-    (``push.<term>``, ``pull.<term>``), the cost-to-go's turn term (``turn_rate``, ``turn_distance``, shared by the
-    skills), the exploration ones; snapshots add per-mode temperatures and shares, the
-    dynamic obstacle, the planner's belief ``q(isAt(goal) = true)`` and its plan posterior ``q(a)``."""
+    (``push.<term>``, ``pull.<term>``, ``place.<term>`` for the pull set), the cost-to-go's turn term
+    (``turn_rate``, ``turn_distance``, shared by the skills that count it), the exploration ones; snapshots add
+    per-mode temperatures and shares, the dynamic obstacle, the planner's belief ``q(isAt(goal) = true)`` and its
+    plan posterior ``q(a)``."""
 
     name = "push-pull"
 
@@ -384,8 +385,9 @@ class PushPullView(TaskView):
         if names & set(TURN):
             turn = {name: self.values[name] for name in TURN}
             for skill in self.skills:
-                cost = registry.mode(skill).cost
-                cost.cost_to_go = dataclasses.replace(cost.cost_to_go, **turn)
+                if self.module.counts_the_turn(skill, self.skills):
+                    cost = registry.mode(skill).cost
+                    cost.cost_to_go = dataclasses.replace(cost.cost_to_go, **turn)
         self._apply_exploration(names)
 
     def _weight_values(self) -> dict[str, Any]:

@@ -30,6 +30,41 @@ def test_the_goal_is_a_pose_position_and_symmetric_yaw_within_their_tolerances()
     assert skills.observe(state)[_push_pull.AT_GOAL].tolist() == [False, True, True]
 
 
+def test_the_pull_set_chains_pull_to_near_the_goal_and_a_placing_push_from_there():
+    from aiflow.bt import AdaptiveActionSelector
+
+    skills = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, _push_pull.SKILL_SETS["pull"], ori_tolerance=0.03,
+                                 near_distance=0.5)  # fmt: skip
+    assert skills["pull"].template.postconditions == {_push_pull.NEAR_GOAL: True}
+    assert skills["place"].template.preconditions == {_push_pull.NEAR_GOAL: True}
+    state = _push_pull.start_states(_push_pull.CONFIGURATIONS["middle-corner"], 3, torch.Generator().manual_seed(0))
+    state["object_pos"] = torch.tensor([[0.0, 0.0], [0.7, 0.8], [1.05, 1.0]])  # far, near, at the position
+    state["object_yaw"] = torch.tensor([[0.0], [0.0], [0.2]])  # the last one turned: not at the pose
+    observed = skills.observe(state)
+    assert observed[_push_pull.NEAR_GOAL].tolist() == [False, True, True]
+    assert observed[_push_pull.AT_GOAL].tolist() == [False, False, False]
+    for e, expected in enumerate((["pull"], ["place"], ["place"])):
+        selector = AdaptiveActionSelector(skills.symbolic_model())
+        selector.observe({name: bool(values[e]) for name, values in observed.items()})
+        assert selector.alternatives({_push_pull.AT_GOAL: True}) == expected
+    multimodal = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, _push_pull.SKILL_SETS["multimodal"])
+    assert set(multimodal.observe(state)) == {_push_pull.AT_GOAL}  # no isNear factor where no skill needs it
+    assert not _push_pull.counts_the_turn("pull", _push_pull.SKILL_SETS["pull"])
+    assert _push_pull.counts_the_turn("pull", _push_pull.SKILL_SETS["multimodal"])
+    assert _push_pull.counts_the_turn("place", _push_pull.SKILL_SETS["pull"])
+
+
+def test_the_pull_sets_pull_has_no_turn_term_and_place_is_a_push():
+    config = push_pull.Config(trials=1, samples_per_mode=16, horizon=4, max_time_s=0.08, gif=False)
+    loop, _ = _push_pull.make_loop(config, _push_pull.CONFIGURATIONS["middle-corner"], "pull", 1)
+    pull, place = (loop.registry.mode(name).cost for name in ("pull", "place"))
+    assert pull.cost_to_go.turn_rate == 0.0 and place.cost_to_go.turn_rate == config.turn_rate
+    assert place.cost_to_go.side == -1.0 and place.weights == _push_pull.configured_weights(config)["push"]
+    assert loop.controller.num_samples == config.samples_per_mode * config.single_mode_factor
+    with pytest.raises(ValueError, match="near_distance"):
+        push_pull.validate(push_pull.Config(near_distance=0.1))
+
+
 def test_phi_is_the_costs_orientation_error_about_the_squared_yaw_error():
     orientation = torch.tensor([0.0, 0.01, math.pi / 4])
     phi = _push_pull.symmetric_phi(orientation)
@@ -131,6 +166,20 @@ def test_the_closed_loop_turns_the_box_home_within_the_orientation_tolerance():
     assert float(result["start"][0, 5]) != 0.0  # a turned start
     assert bool(result["success"][0])
     assert float(result["ori_error"][0]) < config.ori_tolerance and float(result["pos_error"][0]) < config.tolerance
+
+
+def test_the_recovery_after_a_disturbance_gets_the_whole_time_limit_again():
+    config = push_pull.Config(trials=1, samples_per_mode=16, horizon=4, max_time_s=0.2, disturb_after_s=0.04,
+                              gif=False)  # fmt: skip
+    episodes = _push_pull.PushPullEpisodes(config, _push_pull.CONFIGURATIONS["middle-corner"], "multimodal", 1, True)
+    episodes.step()
+    episodes.first_at = torch.tensor([1])  # as if the goal pose had been reached at step 1
+    while episodes.step():
+        pass
+    assert int(episodes.disturbed_at[0]) == 2 and episodes.max_steps == 5
+    assert episodes.steps == 2 + episodes.max_steps  # the limit counts from the disturbance
+    result = episodes.result()
+    assert not bool(result["success"][0]) and float(result["time_s"][0]) == pytest.approx(config.max_time_s)
 
 
 @pytest.mark.slow

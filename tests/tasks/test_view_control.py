@@ -192,6 +192,19 @@ def test_the_turn_sliders_reach_every_skills_cost_to_go_and_are_saved(tmp_path):
     assert (config.turn_rate, config.turn_distance) == (0.6, 2.0)
 
 
+def test_the_pull_sets_view_has_place_sliders_and_keeps_pull_without_the_turn_term(tmp_path):
+    view = adapters.for_task(push_pull, push_pull.Config(**(SMALL_PUSH_PULL | {"skills": "pull"})))
+    view.step()
+    view.apply({"place.collision": 20.0, "turn_rate": 0.6})
+    registry = view.episodes.loop.registry
+    assert registry.mode("place").cost.weights["collision"] == 20.0
+    assert registry.mode("place").cost.cost_to_go.turn_rate == 0.6
+    assert registry.mode("pull").cost.cost_to_go.turn_rate == 0.0  # pull beside place counts no turn
+    path = write_config_file(tmp_path / "view.conf", "push-pull", view.config_values())
+    config = cli.build_config(push_pull, None, None, tmp_path, cli.read_config_file(path))
+    assert _push_pull.configured_weights(config)["place"]["collision"] == 20.0 and config.skills == "pull"
+
+
 def test_the_view_supports_only_its_tasks():
     from tasks import arm_push
 

@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# the flagship: planner + multi-modal MPPI push or pull a box in both configurations (a few trials, < 1 min)
+# the flagship: planner + multi-modal MPPI push or pull a box to its goal pose in both configurations (2 trials, < 1 min)
 demo: $(STAMP)
 	$(VENV)/bin/aiflow run push-pull skills=multimodal samples_per_mode=100 max_time_s=20 --trials 2 --out runs/push-pull
 	@echo "GIF: runs/push-pull/push_pull_corner-corner_multimodal.gif"

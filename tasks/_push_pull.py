@@ -3,9 +3,10 @@
 An omnidirectional disc robot moves a square box to a goal in a walled arena with two static circular obstacles
 and one dynamic obstacle (a disc crossing the arena at constant speed, bouncing off the walls; the costs predict
 it with constant velocity over the horizon; it is not a physical body of the simulated worlds, its hits are
-counted). Skills ``push`` and ``pull`` both have the postcondition ``isAt(goal)`` and no preconditions, so the
-Active Inference planner returns both as alternatives; ``pull`` switches suction on in its worlds, and in the
-real world while it holds most of the global weight.
+counted). Far from the goal the Active Inference planner returns ``push`` (postcondition ``isAt(goal)``) and
+``pull`` (postcondition ``isNear(goal)``) as alternatives, near it ``push`` and ``place`` (a placing push that
+needs ``isNear(goal)``): a pull that cannot finish at the goal pose is no alternative there (:func:`registry`).
+``pull`` switches suction on in its worlds, and in the real world while it holds most of the global weight.
 
 All trials of a case run as one batch: one M3P2I problem per (mode, trial), ``N * E * K`` randomised planner
 worlds (mass and frictions +-30 %) in one rollout call per control step, and ``E`` nominal real worlds.
@@ -33,8 +34,10 @@ CIRCLES = [[-0.6, 0.75, 0.18], [0.65, -0.6, 0.18]]
 ROBOT_RADIUS, OBJECT_HALF, OBSTACLE_RADIUS = 0.25, 0.2, 0.15
 AT_GOAL = "isAt(goal)"
 NEAR_GOAL = "isNear(goal)"
-#: the skills of each skill set: the transport skills, and ``place`` for a set that cannot finish alone (pull)
-SKILL_SETS = {"push": ("push",), "pull": ("pull", "place"), "multimodal": ("push", "pull")}
+#: the skills of each skill set: the transport skills, and ``place`` wherever pull is one (a pull cannot finish at
+#: the goal pose: alone it stalls near the goal, beside push a disturbed box pulled along the top wall stalled
+#: 0.2-0.4 m short and its cost-to-go kept push out of the blend)
+SKILL_SETS = {"push": ("push",), "pull": ("pull", "place"), "multimodal": ("push", "pull", "place")}
 TRANSPORT = ("push", "pull")
 
 
@@ -134,7 +137,8 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
     ``push`` and ``pull`` have the postcondition ``isAt(goal) <=> ||p_G - p_O|| <= tolerance and |wrap(psi_O -
     psi_G)| <= ori_tolerance`` (:func:`at_pose`; the default ``ori_tolerance`` pi / 4 admits every yaw) and no
     preconditions; pull switches suction on. ``place`` is the final placing push of a skill set whose transport
-    cannot finish (a pull into a goal near two walls: the robot between box and goal cannot get close enough): it
+    cannot finish (a pull into a goal near two walls: the robot between box and goal cannot get close enough;
+    in the multimodal set a disturbed box pulled along the top wall stalled 0.2-0.4 m short of the goal): it
     has the postcondition ``isAt(goal)`` and the precondition ``isNear(goal) <=> ||p_G - p_O|| <= near_distance``,
     and with it in ``names`` pull's postcondition is ``isNear(goal)``. The planner (Algorithm 5) then chains them:
     far from the goal place's missing precondition makes pull the alternative, near it place is. ``weights``:

@@ -4,7 +4,8 @@ blends them (Pezzato's thesis, ch. 7, Table 7.1; Zhang et al., RA-L 2024).
 An omnidirectional robot moves a box to a goal in a walled arena with static and a dynamic obstacle, in two
 configurations: ``middle-corner`` (box in the middle, goal near a corner) and ``corner-corner`` (box tucked into
 one corner, goal near the opposite one, where no robot fits behind the box to push it). Skill sets: ``push``
-only, ``pull`` only (suction), ``multimodal`` (both alternatives of the planner as M3P2I modes). Single-skill
+only, ``pull`` only (suction; the planner chains a placing push near the goal), ``multimodal`` (the planner's
+alternatives as M3P2I modes: push and pull far from the goal, push and the placing push near it). Single-skill
 sets use one mode with the multimodal set's total number of samples.
 
 The goal is a pose: an episode succeeds when the box is within ``tolerance`` (m) of the goal position and its

@@ -47,11 +47,26 @@ def test_the_pull_set_chains_pull_to_near_the_goal_and_a_placing_push_from_there
         selector = AdaptiveActionSelector(skills.symbolic_model())
         selector.observe({name: bool(values[e]) for name, values in observed.items()})
         assert selector.alternatives({_push_pull.AT_GOAL: True}) == expected
-    multimodal = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, _push_pull.SKILL_SETS["multimodal"])
-    assert set(multimodal.observe(state)) == {_push_pull.AT_GOAL}  # no isNear factor where no skill needs it
+    push = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, _push_pull.SKILL_SETS["push"])
+    assert set(push.observe(state)) == {_push_pull.AT_GOAL}  # no isNear factor where no skill needs it
     assert not _push_pull.counts_the_turn("pull", _push_pull.SKILL_SETS["pull"])
-    assert _push_pull.counts_the_turn("pull", _push_pull.SKILL_SETS["multimodal"])
     assert _push_pull.counts_the_turn("place", _push_pull.SKILL_SETS["pull"])
+
+
+def test_the_multimodal_set_offers_push_and_pull_far_from_the_goal_and_push_and_place_near_it():
+    """The multimodal set chains like the pull set: near the goal a pull that cannot finish is no alternative."""
+    from aiflow.bt import AdaptiveActionSelector
+
+    skills = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, _push_pull.SKILL_SETS["multimodal"], ori_tolerance=0.03,
+                                 near_distance=0.5)  # fmt: skip
+    state = _push_pull.start_states(_push_pull.CONFIGURATIONS["corner-corner"], 2, torch.Generator().manual_seed(0))
+    state["object_pos"] = torch.tensor([[-1.22, 1.22], [0.7, 1.05]])  # the disturbed box; a stalled pull's box
+    observed = skills.observe(state)
+    for e, expected in enumerate((["pull", "push"], ["place", "push"])):
+        selector = AdaptiveActionSelector(skills.symbolic_model())
+        selector.observe({name: bool(values[e]) for name, values in observed.items()})
+        assert sorted(selector.alternatives({_push_pull.AT_GOAL: True})) == expected
+    assert not _push_pull.counts_the_turn("pull", _push_pull.SKILL_SETS["multimodal"])
 
 
 def test_the_pull_sets_pull_has_no_turn_term_and_place_is_a_push():
@@ -95,7 +110,7 @@ def test_multimodal_runs_both_modes_and_reports_their_shares():
     result = _push_pull.run_episodes(config, _push_pull.CONFIGURATIONS["middle-corner"], "multimodal", 2)
     metrics = _push_pull.summarise(result)
     assert set(metrics) == MULTIMODAL_KEYS
-    assert set(metrics["mode_share"]) == {"push", "pull"}
+    assert set(metrics["mode_share"]) == {"push", "pull", "place"}
     assert sum(metrics["mode_share"].values()) == pytest.approx(1.0)
     assert result["planner_ticks"] == 1  # 1 Hz planner, 0.4 s
     assert result["trajectory"].shape == (10, 2, 6)

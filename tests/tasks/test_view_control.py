@@ -182,9 +182,10 @@ def test_the_turn_sliders_reach_every_skills_cost_to_go_and_are_saved(tmp_path):
     view = adapters.for_task(push_pull, push_pull.Config(**SMALL_PUSH_PULL))
     view.step()
     view.apply({"turn_rate": 0.6, "turn_distance": 2.0})
-    for skill in ("push", "pull"):
+    for skill in ("push", "place"):  # every skill that counts the turn; pull beside place does not
         to_go = view.episodes.loop.registry.mode(skill).cost.cost_to_go
         assert (to_go.turn_rate, to_go.turn_distance) == (0.6, 2.0)
+    assert view.episodes.loop.registry.mode("pull").cost.cost_to_go.turn_rate == 0.0
     with pytest.raises(ValueError, match="turn_distance"):
         view.apply({"turn_distance": 0.1})  # within the position tolerance
     path = write_config_file(tmp_path / "view.conf", "push-pull", view.config_values())

@@ -156,6 +156,17 @@ def test_reach_penalises_a_contact_point_outside_the_free_space_and_speed_is_lim
     assert CostToGo().running(rollout((0.45, 0.0), (0.0, 0.0)), controls) is None
 
 
+def test_the_reach_term_fades_out_near_the_goal_with_the_approach():
+    """0.3 m from the goal, 0.15 m beyond the tolerance of a 0.6 m fade: a quarter of the reach penalty (the contact
+    point swings with every small move of the object there; unfaded it held a box beside a wall 0.2 m short)."""
+    goal = torch.tensor(GOAL)
+    near = rollout((0.0, 0.0), (1.0, 0.3))  # contact point (1.0, 0.75): 0.5 + 0.25 outside the bound 0.5
+    unfaded = CostToGo(side=-1.0, reach_weight=10.0, contact=0.45, bound=0.5)
+    faded = CostToGo(side=-1.0, reach_weight=10.0, contact=0.45, bound=0.5, fade=0.6, tolerance=0.15)
+    assert float(unfaded.terminal(near, goal)) == pytest.approx(10.0 * 0.75, rel=1e-5)
+    assert float(faded.terminal(near, goal)) == pytest.approx(10.0 * 0.75 * 0.25, rel=1e-5)
+
+
 def test_the_stacked_cost_applies_each_members_cost_to_go():
     ctg = {"push": CostToGo(side=-1.0, time_weight=1.0, speed_weight=2.0, max_speed=0.1),
            "pull": CostToGo(side=1.0, time_weight=3.0, transport_speed=0.3)}  # fmt: skip

@@ -79,12 +79,14 @@ class CostToGo:
     tolerance: far from the goal a yaw error can still be removed on the way, and counting it there stalled the
     transport (a pull out of a corner that turns the box). The terminal cost is::
 
-        C_T = w_time (tau + tau_turn) + w_reach sum_i max(|p_c,i| - b, 0)
+        C_T = w_time (tau + tau_turn) + w_reach f sum_i max(|p_c,i| - b, 0)
 
     where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box
-    in a corner, cannot be reached). The running cost gains ``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| <
-    d_speed]``, a soft speed limit of the skill while it carries the object (e.g. the slower pull of a suction
-    grip; the approach is not limited).
+    in a corner, cannot be reached); the fade ``f`` applies here too: near the goal the contact point swings with
+    every small move of the object, and unfaded the term held a box pushed along the top wall 0.15-0.25 m short of
+    a goal below it (its contact point above the bound; multimodal disturbance, corner-corner). The running cost
+    gains ``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| < d_speed]``, a soft speed limit of the skill while it
+    carries the object (e.g. the slower pull of a suction grip; the approach is not limited).
     """
 
     side: float = -1.0
@@ -185,6 +187,7 @@ def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout,
     cost = table["time_weight"] * tau
     point = obj + contact[..., None] * direction
     reach = (point.abs() - table["bound"][..., None]).clamp_min(0).sum(-1)
+    reach = torch.where(table["fade_on"] > 0, reach * fade, reach)
     return torch.where(table["reach_weight"] > 0, cost + table["reach_weight"] * reach, cost)
 
 

@@ -3,9 +3,10 @@
 An omnidirectional disc robot moves a square box to a goal in a walled arena with two static circular obstacles
 and one dynamic obstacle (a disc crossing the arena at constant speed, bouncing off the walls; the costs predict
 it with constant velocity over the horizon; it is not a physical body of the simulated worlds, its hits are
-counted). Skills ``push`` and ``pull`` both have the postcondition ``isAt(goal)`` and no preconditions, so the
-Active Inference planner returns both as alternatives; ``pull`` switches suction on in its worlds, and in the
-real world while it holds most of the global weight.
+counted). Far from the goal the Active Inference planner returns ``push`` (postcondition ``isAt(goal)``) and
+``pull`` (postcondition ``isNear(goal)``) as alternatives, near it ``push`` and ``place`` (a placing push that
+needs ``isNear(goal)``): a pull that cannot finish at the goal pose is no alternative there (:func:`registry`).
+``pull`` switches suction on in its worlds, and in the real world while it holds most of the global weight.
 
 All trials of a case run as one batch: one M3P2I problem per (mode, trial), ``N * E * K`` randomised planner
 worlds (mass and frictions +-30 %) in one rollout call per control step, and ``E`` nominal real worlds.
@@ -13,6 +14,7 @@ worlds (mass and frictions +-30 %) in one rollout call per control step, and ``E
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -31,7 +33,12 @@ WALLS = [[0.0, HALF + 0.05, 0.0, HALF + 0.1, 0.05], [0.0, -HALF - 0.05, 0.0, HAL
 CIRCLES = [[-0.6, 0.75, 0.18], [0.65, -0.6, 0.18]]
 ROBOT_RADIUS, OBJECT_HALF, OBSTACLE_RADIUS = 0.25, 0.2, 0.15
 AT_GOAL = "isAt(goal)"
-SKILL_SETS = {"push": ("push",), "pull": ("pull",), "multimodal": ("push", "pull")}
+NEAR_GOAL = "isNear(goal)"
+#: the skills of each skill set: the transport skills, and ``place`` wherever pull is one (a pull cannot finish at
+#: the goal pose: alone it stalls near the goal, beside push a disturbed box pulled along the top wall stalled
+#: 0.2-0.4 m short and its cost-to-go kept push out of the blend)
+SKILL_SETS = {"push": ("push",), "pull": ("pull", "place"), "multimodal": ("push", "pull", "place")}
+TRANSPORT = ("push", "pull")
 
 
 @dataclass(frozen=True)
@@ -95,41 +102,80 @@ def advance_obstacles(position: torch.Tensor, velocity: torch.Tensor, dt: float)
 
 
 def pose_errors(state: TensorDict, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Position error ``||p_O - p_G||`` and the 4-fold symmetric orientation error ``(E,)``."""
+    """Position error ``||p_O - p_G||`` and the 4-fold symmetric orientation error ``|wrap(psi_O - psi_G)|`` (rad,
+    in ``[0, pi / 4]``) ``(E,)``."""
     position = (state["object_pos"] - goal[:2]).norm(dim=-1)
     angle = state["object_yaw"][..., 0] - goal[2]
     orientation = torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4
     return position, orientation.abs()
 
 
+def at_pose(position: torch.Tensor, orientation: torch.Tensor, tolerance: float, ori_tolerance: float) -> torch.Tensor:
+    """The goal-pose rule ``(E,) bool``: position error within ``tolerance`` (m) and orientation error within
+    ``ori_tolerance`` (rad), both as :func:`pose_errors` gives them."""
+    return (position <= tolerance) & (orientation <= ori_tolerance)
+
+
+def symmetric_phi(orientation: torch.Tensor) -> torch.Tensor:
+    """The cost's orientation error ``phi = 2 - 2 max(|cos d|, |sin d|)`` (thesis eq. 7.17 for the square box; about
+    ``d^2`` for a small yaw error ``d``) of the symmetric yaw errors ``d`` ``(E,)``."""
+    return 2 - 2 * torch.maximum(orientation.cos().abs(), orientation.sin().abs())
+
+
+def counts_the_turn(skill: str, names) -> bool:
+    """Whether ``skill``'s cost-to-go in the skill set ``names`` has the turn term: every skill whose postcondition
+    is the goal pose; not pull beside place, whose postcondition is ``isNear(goal)`` (counted there, the yaw stalled
+    the pull 0.4-0.6 m from the goal, outside place's precondition)."""
+    return not (skill == "pull" and "place" in names)
+
+
 def registry(goal: tuple[float, float, float], tolerance: float, dt: float, names=("push", "pull"),
-             weights: dict | None = None, margin: float = 1.0,
-             cost_to_go: dict | None = None) -> SkillRegistry:  # fmt: skip
-    """Skills ``push`` / ``pull``: template (postcondition isAt(goal)), cost factory, observer
-    ``isAt(goal) <=> ||p_G - p_O|| <= tolerance``; pull switches suction on. ``cost_to_go``: ``{skill:
-    CostToGo}`` (default: none)."""
+             weights: dict | None = None, margin: float = 1.0, cost_to_go: dict | None = None,
+             ori_tolerance: float = math.pi / 4, near_distance: float = 0.5) -> SkillRegistry:  # fmt: skip
+    """Skills ``push`` / ``pull`` / ``place``: template, cost factory, observer and behaviours.
+
+    ``push`` and ``pull`` have the postcondition ``isAt(goal) <=> ||p_G - p_O|| <= tolerance and |wrap(psi_O -
+    psi_G)| <= ori_tolerance`` (:func:`at_pose`; the default ``ori_tolerance`` pi / 4 admits every yaw) and no
+    preconditions; pull switches suction on. ``place`` is the final placing push of a skill set whose transport
+    cannot finish (a pull into a goal near two walls: the robot between box and goal cannot get close enough;
+    in the multimodal set a disturbed box pulled along the top wall stalled 0.2-0.4 m short of the goal): it
+    has the postcondition ``isAt(goal)`` and the precondition ``isNear(goal) <=> ||p_G - p_O|| <= near_distance``,
+    and with it in ``names`` pull's postcondition is ``isNear(goal)``. The planner (Algorithm 5) then chains them:
+    far from the goal place's missing precondition makes pull the alternative, near it place is. ``weights``:
+    ``{skill: {term: w}}`` (default ``PUSH_WEIGHTS`` for push and place, ``PULL_WEIGHTS``); ``cost_to_go``:
+    ``{skill: CostToGo}`` (default: none; pull beside place without the turn term, :func:`counts_the_turn`)."""
     goal_tensor = torch.tensor(goal)
-    weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS}
+    weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS, "place": PUSH_WEIGHTS}
     cost_to_go = cost_to_go or {}
 
     def at_goal(state: TensorDict) -> dict[str, torch.Tensor]:
-        return {AT_GOAL: pose_errors(state, goal_tensor)[0] <= tolerance}
+        position, orientation = pose_errors(state, goal_tensor)
+        observed = {AT_GOAL: at_pose(position, orientation, tolerance, ori_tolerance)}
+        if "place" in names:  # the factor exists only where a skill needs it
+            observed[NEAR_GOAL] = position <= near_distance
+        return observed
 
     def cost(skill: str) -> PushPullCost:
-        return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=cost_to_go.get(skill))
+        to_go = cost_to_go.get(skill)
+        if to_go is not None and not counts_the_turn(skill, names):
+            to_go = dataclasses.replace(to_go, turn_rate=0.0)
+        return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=to_go)
 
     skills = {
         "push": Skill(ActionTemplate("push", postconditions={AT_GOAL: True}), lambda: cost("push"), at_goal),
-        "pull": Skill(ActionTemplate("pull", postconditions={AT_GOAL: True}), lambda: cost("pull"), at_goal,
-                      behaviours={"suction": 1.0}),
+        "pull": Skill(ActionTemplate("pull", postconditions={NEAR_GOAL if "place" in names else AT_GOAL: True}),
+                      lambda: cost("pull"), at_goal, behaviours={"suction": 1.0}),
+        "place": Skill(ActionTemplate("place", preconditions={NEAR_GOAL: True}, postconditions={AT_GOAL: True}),
+                       lambda: cost("place"), at_goal),
     }  # fmt: skip
     return SkillRegistry([skills[name] for name in names])
 
 
 def configured_weights(config) -> dict[str, dict[str, float]]:
-    """The weights of the skills ``{"push": {term: w}, "pull": {term: w}}``: ``config.push_weights`` /
-    ``config.pull_weights`` (one value per term of ``TERMS``) where given, else ``PUSH_WEIGHTS`` / ``PULL_WEIGHTS``."""
-    weights = {"push": dict(PUSH_WEIGHTS), "pull": dict(PULL_WEIGHTS)}
+    """The weights of the skills ``{"push": {term: w}, "pull": {term: w}, "place": {term: w}}``:
+    ``config.push_weights`` / ``config.pull_weights`` / ``config.place_weights`` (one value per term of ``TERMS``)
+    where given, else ``PUSH_WEIGHTS`` / ``PULL_WEIGHTS`` / ``PUSH_WEIGHTS`` (place is a push)."""
+    weights = {"push": dict(PUSH_WEIGHTS), "pull": dict(PULL_WEIGHTS), "place": dict(PUSH_WEIGHTS)}
     for skill in weights:
         values = getattr(config, f"{skill}_weights", ())
         if values:
@@ -141,14 +187,19 @@ def configured_cost_to_go(config) -> dict[str, CostToGo]:
     """The skills' ``CostToGo``: time weight ``config.cost_to_go_weight`` (approach faded over
     ``config.cost_to_go_fade`` before ``config.tolerance``), push reach weight ``config.reach_weight``
     (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
-    transport speeds ``config.push_speed`` / ``config.pull_speed``; pull also gets the soft speed limit
-    ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box."""
+    transport speeds ``config.push_speed`` / ``config.pull_speed``, the turn term ``config.turn_rate`` /
+    ``config.turn_distance``; pull also gets the soft speed limit
+    ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box.
+    Place is a push: its ``CostToGo`` is push's."""
     contact = ROBOT_RADIUS + OBJECT_HALF
-    common = dict(time_weight=config.cost_to_go_weight, robot_speed=config.max_speed, contact=contact,
+    common = dict(time_weight=config.cost_to_go_weight, turn_rate=config.turn_rate,
+                  turn_distance=config.turn_distance, robot_speed=config.max_speed, contact=contact,
                   tolerance=config.tolerance, fade=config.cost_to_go_fade,
                   bound=HALF - ROBOT_RADIUS - config.reach_clearance)  # fmt: skip
+    push = CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common)
     return {
-        "push": CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common),
+        "push": push,
+        "place": push,
         "pull": CostToGo(side=1.0, transport_speed=config.pull_speed, speed_weight=config.pull_speed_weight,
                          max_speed=config.pull_speed, speed_distance=config.pull_speed_distance, **common),
     }  # fmt: skip
@@ -169,8 +220,10 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
     """The planner-controller loop of one case and its real worlds."""
     names = SKILL_SETS[skill_set]
     skills = registry(configuration.goal, config.tolerance, config.dt, names, weights=configured_weights(config),
-                      margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config))  # fmt: skip
-    samples = config.samples_per_mode if len(names) > 1 else config.samples_per_mode * config.single_mode_factor
+                      margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config),
+                      ori_tolerance=config.ori_tolerance, near_distance=config.near_distance)  # fmt: skip
+    transport = [name for name in names if name in TRANSPORT]  # one transport skill: it gets the whole budget
+    samples = config.samples_per_mode * (1 if len(transport) > 1 else config.single_mode_factor)
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
     planner.set_threads(getattr(config, "rollout_threads", 1))
     limits = torch.tensor([config.max_speed, config.max_speed, config.max_yaw_rate])
@@ -222,8 +275,9 @@ class PushPullEpisodes:
 
     @property
     def finished(self) -> bool:
-        """Whether no trial is running any more (every one ended or the time limit is reached)."""
-        return self.steps >= self.max_steps or not bool((self.steps < self.end_at).any())
+        """Whether no trial is running any more (every one reached its end: success and settling, or its time
+        limit; a disturbed trial's limit counts from the disturbance)."""
+        return not bool((self.steps < self.end_at).any())
 
     def step(self) -> bool:
         """One control step of all E trials; False (nothing done) once :attr:`finished`."""
@@ -243,15 +297,13 @@ class PushPullEpisodes:
         self.obstacle_pos, self.obstacle_vel = advance_obstacles(self.obstacle_pos, self.obstacle_vel, dt)
         share_names = loop.controller.mode_names
         winner = loop.controller.mode_share.argmax(-1)
-        self.dominant.append(
-            torch.tensor([names.index(share_names[int(i)]) for i in winner]).masked_fill(~running, -1)
-        )
+        self.dominant.append(torch.tensor([names.index(share_names[int(i)]) for i in winner]).masked_fill(~running, -1))
         position, orientation = pose_errors(new_state, self.goal)
         clearance = (new_state["robot_pos"] - self.obstacle_pos).norm(dim=-1) - ROBOT_RADIUS - OBSTACLE_RADIUS
         self.hits |= (clearance < 0) & running
         self.contact |= (forces[:, 0] > 1e-3) & running
         reached_at, first_at, disturbed_at = self.reached_at, self.first_at, self.disturbed_at
-        newly = (position <= config.tolerance) & (reached_at < 0) & running
+        newly = at_pose(position, orientation, config.tolerance, config.ori_tolerance) & (reached_at < 0) & running
         reached_at = torch.where(newly, torch.full_like(reached_at, step + 1), reached_at)
         first_at = torch.where(newly & (first_at < 0), torch.full_like(first_at, step + 1), first_at)
         final = newly & (disturbed_at >= 0) if self.disturbance else newly  # a disturbed run ends after re-success
@@ -269,6 +321,8 @@ class PushPullEpisodes:
                 real.reset(moved)
                 new_state = moved
                 disturbed_at = torch.where(due, torch.full_like(disturbed_at, step + 1), disturbed_at)
+                # the recovery is a task of its own from the moved box: it gets the whole time limit again
+                self.end_at = torch.where(due, torch.full_like(self.end_at, step + 1 + self.max_steps), self.end_at)
                 reached_at = torch.where(due, torch.full_like(reached_at, -1), reached_at)
         self.reached_at, self.first_at, self.disturbed_at = reached_at, first_at, disturbed_at
         self.trajectory.append(_pose_rows(new_state))
@@ -295,6 +349,7 @@ class PushPullEpisodes:
             "recovery_s": recovery_s,
             "pos_error": self.pos_error,
             "ori_error": self.ori_error,
+            "phi": symmetric_phi(self.ori_error),
             "dynamic_hits": self.hits,
             "contact": self.contact,
             "dominant": torch.stack(self.dominant) if self.dominant else torch.zeros(0, trials),
@@ -305,17 +360,19 @@ class PushPullEpisodes:
             "planner_ticks": self.loop.ticks,
             "planner_status": self.planner_status,
             "disturbed_at": disturbed_at,
+            "first_at": first_at,
         }
 
 
 def run_episodes(config, configuration: Configuration, skill_set: str, trials: int, disturbance: bool = False):
     """All ``trials`` episodes of one case in one batch (:class:`PushPullEpisodes` stepped to the end).
 
-    Success: the object within ``config.tolerance`` of the goal before the time limit; the final errors are
-    measured ``config.settle_s`` after success (the controller keeps running) or at the time-out. With
+    Success: the object at the goal pose (:func:`at_pose`) within the time limit ``config.max_time_s``; the final
+    errors are measured ``config.settle_s`` after success (the controller keeps running) or at the time-out. With
     ``disturbance`` the box is moved to ``configuration.disturbed_object`` ``config.disturb_after_s`` after the
-    first success; success then needs the goal to be reached again, and the recovery time is measured from the
-    disturbance.
+    first success; success then needs the goal pose to be reached again, the recovery time is measured from the
+    disturbance, and the recovery has a time limit of its own (``config.max_time_s`` from the disturbance: it is a
+    task from a new start, not the rest of the first one's time).
     """
     episodes = PushPullEpisodes(config, configuration, skill_set, trials, disturbance)
     while episodes.step():
@@ -332,6 +389,19 @@ def _pose_rows(state: TensorDict) -> np.ndarray:
     return torch.cat([state["robot_pos"], state["robot_yaw"], state["object_pos"], state["object_yaw"]], -1).numpy()
 
 
+def mode_switches(dominant: torch.Tensor, first_at: torch.Tensor) -> torch.Tensor:
+    """Per trial, how often the dominant mode changed mid-task ``(E,)``: changes of ``dominant`` ``(steps, E)``
+    (index of the mode holding the largest share of the global weight, -1 once a trial ended) between consecutive
+    steps before the first success ``first_at`` ``(E,)`` (its step; -1: never, the whole run counts)."""
+    steps = dominant.shape[0]
+    if steps < 2:
+        return torch.zeros(dominant.shape[1:], dtype=torch.long)
+    end = torch.where(first_at >= 0, first_at, torch.full_like(first_at, steps))
+    index = torch.arange(1, steps)[:, None]
+    changed = (dominant[1:] != dominant[:-1]) & (dominant[1:] >= 0) & (dominant[:-1] >= 0) & (index < end)
+    return changed.sum(0)
+
+
 def summarise(result: dict, disturbance: bool = False) -> dict:
     """Metrics of one case: ``success_rate``, ``pos_error``, ``ori_error`` (means over trials), ``time_s``
     (mean over successes), ``timeouts``, ``dynamic_obstacle_hits``; ``mode_share`` (fraction of running
@@ -342,6 +412,7 @@ def summarise(result: dict, disturbance: bool = False) -> dict:
         "success_rate": float(success.float().mean()),
         "pos_error": float(result["pos_error"].mean()),
         "ori_error": float(result["ori_error"].mean()),
+        "phi": float(result["phi"].mean()),
         "time_s": float(times.mean()) if len(times) else math.nan,
         "timeouts": int((~success).sum()),
         "dynamic_obstacle_hits": int(result["dynamic_hits"].sum()),
@@ -354,6 +425,9 @@ def summarise(result: dict, disturbance: bool = False) -> dict:
         metrics["mode_share"] = {
             name: float(((dominant == i) & counted).sum() / counted.sum().clamp_min(1)) for i, name in enumerate(names)
         }
+        switches = mode_switches(dominant, result["first_at"])
+        metrics["switched"] = int((switches > 0).sum())
+        metrics["switches"] = float(switches.float().mean())
     if disturbance:
         recovered = result["recovery_s"][~torch.isnan(result["recovery_s"])]
         metrics["recovery_s"] = float(recovered.mean()) if len(recovered) else math.nan

@@ -4,14 +4,21 @@ blends them (Pezzato's thesis, ch. 7, Table 7.1; Zhang et al., RA-L 2024).
 An omnidirectional robot moves a box to a goal in a walled arena with static and a dynamic obstacle, in two
 configurations: ``middle-corner`` (box in the middle, goal near a corner) and ``corner-corner`` (box tucked into
 one corner, goal near the opposite one, where no robot fits behind the box to push it). Skill sets: ``push``
-only, ``pull`` only (suction), ``multimodal`` (both alternatives of the planner as M3P2I modes). Single-skill
+only, ``pull`` only (suction; the planner chains a placing push near the goal), ``multimodal`` (the planner's
+alternatives as M3P2I modes: push and pull far from the goal, push and the placing push near it). Single-skill
 sets use one mode with the multimodal set's total number of samples.
 
-Metrics per configuration and skill set (``<configuration>/<skill set>``): ``success_rate``, ``pos_error``,
-``ori_error``, ``time_s``, ``timeouts``, ``dynamic_obstacle_hits``, and for ``multimodal`` ``mode_share``
-(fraction of time each mode held the largest share of the global weight). With ``disturbance=true`` only the
-multimodal set runs and the box is moved after it first reaches the goal; ``recovery_s`` is the time from the
-disturbance to the goal again.
+The goal is a pose: an episode succeeds when the box is within ``tolerance`` (m) of the goal position and its
+yaw within ``ori_tolerance`` (rad) of the goal yaw, symmetric for the square box (the planner's ``isAt(goal)``
+observes the same rule).
+
+Metrics per configuration and skill set (``<configuration>/<skill set>``): ``success_rate``, ``pos_error`` (m),
+``ori_error`` (the 4-fold symmetric yaw error, rad, at most pi / 4), ``phi`` (the cost's orientation error ``2 -
+2 max(|cos d|, |sin d|)``, thesis eq. 7.17), ``time_s``, ``timeouts``, ``dynamic_obstacle_hits``, and for
+``multimodal`` ``mode_share`` (fraction of time each mode held the largest share of the global weight),
+``switched`` (trials whose dominant mode changed before success) and ``switches`` (changes per trial). With
+``disturbance=true`` only the multimodal set runs and the box is moved after it first reaches the goal pose;
+``recovery_s`` is the time from the disturbance to the goal pose again.
 
 ``push_weights`` / ``pull_weights`` (one number per term of ``aiflow.mppi.costs.push_pull.TERMS``, 0 switches
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
@@ -23,7 +30,9 @@ equal to float32 rounding; the numbers of the docs were measured with the torch 
 
 Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0
 pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
-time, both skills), ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate),
+time, both skills), ``turn_rate`` ``omega_s`` (rad/s; the yaw error over it is the time still needed to turn the
+box home, counted within ``turn_distance`` of the goal and fully at the tolerance; ``turn_rate=0`` switches it
+off), ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate),
 ``cost_to_go_fade`` ``d_f`` (the approach term fades out over the last ``d_f`` before the goal tolerance),
 ``reach_weight`` ``w_reach`` with ``reach_clearance`` (the push contact point must lie in the robot's free space
 shrunk by the clearance), ``pull_speed_weight`` ``w_speed`` (soft limit ``pull_speed`` on the commanded speed
@@ -34,6 +43,7 @@ it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,7 +52,7 @@ import torch
 
 from aiflow.mppi.costs.push_pull import TERMS
 from tasks import _bounds
-from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded, less
 from tasks._push_pull import CONFIGURATIONS, SKILL_SETS, run_episodes, summarise
 
 NAME = "push-pull"
@@ -69,6 +79,8 @@ class Config:
     max_speed: float = bounded(0.5, gt=0, le=100)
     max_yaw_rate: float = bounded(1.0, gt=0, le=100)
     tolerance: float = bounded(0.15, gt=0, le=10)
+    ori_tolerance: float = bounded(0.03, gt=0, le=math.pi / 4)
+    near_distance: float = bounded(0.5, gt=0, le=10)
     alignment_margin: float = bounded(1.0, ge=0, le=2)
     cost_to_go_weight: float = bounded(30.0, ge=0, le=MAX_WEIGHT)
     reach_weight: float = bounded(1000.0, ge=0, le=MAX_WEIGHT)
@@ -78,16 +90,24 @@ class Config:
     pull_speed: float = bounded(0.3, gt=0, le=100)
     pull_speed_weight: float = bounded(20.0, ge=0, le=MAX_WEIGHT)
     pull_speed_distance: float = bounded(0.5, gt=0, le=100)
+    turn_rate: float = bounded(0.3, ge=0, le=100)
+    turn_distance: float = bounded(1.2, gt=0, le=100)
     settle_s: float = bounded(1.0, ge=0, le=MAX_TIME_S)
     max_time_s: float = bounded(40.0, gt=0, le=MAX_TIME_S)
     disturb_after_s: float = bounded(1.5, ge=0, le=MAX_TIME_S)
     gif: bool = True
     push_weights: tuple[float, ...] = bounded((), length=(0, len(TERMS)), ge=0, le=MAX_WEIGHT)
     pull_weights: tuple[float, ...] = bounded((), length=(0, len(TERMS)), ge=0, le=MAX_WEIGHT)
+    place_weights: tuple[float, ...] = bounded((), length=(0, len(TERMS)), ge=0, le=MAX_WEIGHT)
     fused: bool = False
     rollout_threads: int = bounded(1, ge=1, le=1024)
 
-    rules = (at_most("dt", "max_time_s"), at_most("eta_min_fraction", "eta_max_fraction"))
+    rules = (
+        at_most("dt", "max_time_s"),
+        at_most("eta_min_fraction", "eta_max_fraction"),
+        less("tolerance", "near_distance"),
+        less("tolerance", "turn_distance"),
+    )
 
 
 def run(config: Config) -> dict:

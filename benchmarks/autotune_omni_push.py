@@ -47,9 +47,7 @@ def evaluate(params: dict, episodes: int, num_samples: int, max_time_s: float, s
     return summarise(result, omni_push.cases()["box_A"])
 
 
-def gradient_tune(
-    params: dict, episodes: int, num_samples: int, max_time_s: float, learning_rate: float
-) -> dict:
+def gradient_tune(params: dict, episodes: int, num_samples: int, max_time_s: float, learning_rate: float) -> dict:
     """Gradient tuner along ``episodes`` closed-loop episodes: every control step takes one Adam step on the push
     log-weights through the MPPI softmax and the taped rollout of the plan. Returns the tuned parameters."""
     from physics.planar_push import DEFAULT_RANDOMISATION, PlanarPush
@@ -120,9 +118,7 @@ def main() -> None:
     parser.add_argument("--json", type=str, default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    evaluation = dict(
-        episodes=args.eval_episodes, num_samples=args.samples, max_time_s=args.max_time, seed=100
-    )
+    evaluation = dict(episodes=args.eval_episodes, num_samples=args.samples, max_time_s=args.max_time, seed=100)
 
     before = evaluate(POOR, **evaluation)
     parameters = [Parameter(name, POOR[name], *BOUNDS[name]) for name in omni_push.TUNED]

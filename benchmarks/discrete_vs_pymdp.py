@@ -48,8 +48,17 @@ class Problem:
 def factors_problem() -> Problem:
     A = [np.array([[0.9, 0.1], [0.1, 0.9]])] * 5
     B = [np.stack([np.eye(2), np.array([[0.95, 0.9], [0.05, 0.1]])], axis=-1)] * 5  # (s', s, a)
-    return Problem("factors", A, B, [np.array([1.0, 0.0])] * 5, [np.ones(2) / 2] * 5, [[f] for f in range(5)],
-                   [[f] for f in range(5)], 2, [1, 0, 1, 1, 0])
+    return Problem(
+        "factors",
+        A,
+        B,
+        [np.array([1.0, 0.0])] * 5,
+        [np.ones(2) / 2] * 5,
+        [[f] for f in range(5)],
+        [[f] for f in range(5)],
+        2,
+        [1, 0, 1, 1, 0],
+    )
 
 
 def tmaze_problem(cue_validity: float = 0.9, reward_probability: float = 0.98) -> Problem:
@@ -68,9 +77,17 @@ def tmaze_problem(cue_validity: float = 0.9, reward_probability: float = 0.98) -
     for s in range(4):
         for a in range(4):
             moves[s if s in (left, right) else a, s, a] = 1.0  # the arms are absorbing
-    return Problem("tmaze", [location, rewards, cues], [moves, np.eye(2)[:, :, None]],
-                   [np.zeros(4), np.array([0.0, 3.0, -6.0]), np.zeros(3)], [np.eye(4)[centre], np.ones(2) / 2],
-                   [[0], [0, 1], [0, 1]], [[0], [1]], 2, [centre, 0, 0])
+    return Problem(
+        "tmaze",
+        [location, rewards, cues],
+        [moves, np.eye(2)[:, :, None]],
+        [np.zeros(4), np.array([0.0, 3.0, -6.0]), np.zeros(3)],
+        [np.eye(4)[centre], np.ones(2) / 2],
+        [[0], [0, 1], [0, 1]],
+        [[0], [1]],
+        2,
+        [centre, 0, 0],
+    )
 
 
 def grid_problem(side: int = 7, noise: float = 0.1) -> Problem:
@@ -108,10 +125,18 @@ def pymdp_agent(problem: Problem, batch: int):
         return [jnp.broadcast_to(jnp.asarray(a), (batch, *np.shape(a))) for a in arrays]
 
     num_controls = [b.shape[-1] for b in problem.B]
-    return Agent(A=batched(problem.A), B=batched(problem.B), C=batched(problem.C), D=batched(problem.D),
-                 A_dependencies=problem.A_dependencies, B_dependencies=problem.B_dependencies,
-                 num_controls=num_controls, policy_len=problem.policy_len, batch_size=batch,
-                 action_selection="deterministic")
+    return Agent(
+        A=batched(problem.A),
+        B=batched(problem.B),
+        C=batched(problem.C),
+        D=batched(problem.D),
+        A_dependencies=problem.A_dependencies,
+        B_dependencies=problem.B_dependencies,
+        num_controls=num_controls,
+        policy_len=problem.policy_len,
+        batch_size=batch,
+        action_selection="deterministic",
+    )
 
 
 def pymdp_step(problem: Problem, batch: int, repeats: int):
@@ -144,8 +169,16 @@ def pymdp_step(problem: Problem, batch: int, repeats: int):
 def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, np.ndarray]:
     from aiflow.discrete import from_pymdp
 
-    model = from_pymdp(problem.A, problem.B, problem.C, problem.D, A_dependencies=problem.A_dependencies,
-                       B_dependencies=problem.B_dependencies, policy_len=problem.policy_len, policies=policies)
+    model = from_pymdp(
+        problem.A,
+        problem.B,
+        problem.C,
+        problem.D,
+        A_dependencies=problem.A_dependencies,
+        B_dependencies=problem.B_dependencies,
+        policy_len=problem.policy_len,
+        policies=policies,
+    )
     with torch.inference_mode():  # every input an inference tensor, as the steps' outputs (one compiled graph)
         observation = model.observation_from_indices(torch.tensor([problem.observation] * batch))
         initial = model.initial_state.expand(batch, -1, -1).contiguous()
@@ -192,12 +225,17 @@ def main() -> None:
             eager, compiled, our_first = aiflow_steps(problem, batch, repeats, policies)
             difference = float(np.abs(our_first - their_first).max()) if their_first is not None else None
             rows.append((name, batch, eager, compiled, theirs, difference))
-            print(f"measured {name} batch {batch}: eager {eager * 1e3:.3f} ms, lean_step {compiled * 1e3:.3f} ms, "
-                  f"pymdp {theirs * 1e3 if theirs else float('nan'):.3f} ms", flush=True)
+            print(
+                f"measured {name} batch {batch}: eager {eager * 1e3:.3f} ms, lean_step {compiled * 1e3:.3f} ms, "
+                f"pymdp {theirs * 1e3 if theirs else float('nan'):.3f} ms",
+                flush=True,
+            )
 
     print(f"discrete Active Inference step, {args.threads} thread(s); ms per step (agent-steps per second)")
-    print(f"{'model':>8} | {'batch':>5} | {'aiflow eager':>20} | {'aiflow lean_step':>20} | {'pymdp jit':>20} | "
-          f"{'speed-up':>8} | {'max |dq(pi)|':>12}")
+    print(
+        f"{'model':>8} | {'batch':>5} | {'aiflow eager':>20} | {'aiflow lean_step':>20} | {'pymdp jit':>20} | "
+        f"{'speed-up':>8} | {'max |dq(pi)|':>12}"
+    )
     print("-" * 112)
 
     def cell(seconds, batch):
@@ -207,14 +245,18 @@ def main() -> None:
         best = min(eager, compiled)
         ratio = f"{theirs / best:7.1f}x" if theirs else f"{'n/a':>8}"
         diff = f"{difference:12.1e}" if difference is not None else f"{'n/a':>12}"
-        print(f"{name:>8} | {batch:>5} | {cell(eager, batch)} | {cell(compiled, batch)} | {cell(theirs, batch)} | "
-              f"{ratio} | {diff}")
+        print(
+            f"{name:>8} | {batch:>5} | {cell(eager, batch)} | {cell(compiled, batch)} | {cell(theirs, batch)} | "
+            f"{ratio} | {diff}"
+        )
     for name, batch, eager, compiled, theirs, _ in rows:
         if theirs:
             ratio = theirs / min(eager, compiled)
             goal = ratio >= 1 if batch == 1 else ratio >= 10
-            print(f"target {name} batch {batch}: {'>= 1x' if batch == 1 else '>= 10x'} -> {ratio:.1f}x "
-                  f"({'met' if goal else 'NOT met'})")
+            print(
+                f"target {name} batch {batch}: {'>= 1x' if batch == 1 else '>= 10x'} -> {ratio:.1f}x "
+                f"({'met' if goal else 'NOT met'})"
+            )
 
 
 if __name__ == "__main__":

@@ -54,9 +54,20 @@ def measure(samples: int, capture: bool, iterations: int, threads: int = 1, refe
     goal = torch.tensor([[0.6, 0.12, 0.0]])
     cost = arm_push_cost(goal, 0.04)
     controller = MPPI(
-        planner, cost, control_dim=7, num_samples=samples, horizon=horizon, noise_sigma=torch.full((7,), 0.5),
-        sampler="halton", num_knots=4, eta_bounds=(0.05 * samples, 0.1 * samples), adaptation="bisection",
-        u_min=-1.0, u_max=1.0, record=False, seed=0,
+        planner,
+        cost,
+        control_dim=7,
+        num_samples=samples,
+        horizon=horizon,
+        noise_sigma=torch.full((7,), 0.5),
+        sampler="halton",
+        num_knots=4,
+        eta_bounds=(0.05 * samples, 0.1 * samples),
+        adaptation="bisection",
+        u_min=-1.0,
+        u_max=1.0,
+        record=False,
+        seed=0,
     )
     q = ArmKinematics().solve(torch.tensor([TIP_START]))[0]
     state = start_state(obj, 1, q)[0]
@@ -123,14 +134,18 @@ def main() -> None:
             print(f"K={samples:4d} threads={threads}: {line}", flush=True)
     reference_one = {samples: results["reference"]["total"] for samples, threads, results in rows if threads == 1}
     if not args.reference:
-        print("\n| K | threads | reference ms (Hz) | new ms (Hz) | new vs reference, same threads | "
-              "new vs reference on 1 thread |")
+        print(
+            "\n| K | threads | reference ms (Hz) | new ms (Hz) | new vs reference, same threads | "
+            "new vs reference on 1 thread |"
+        )
         print("|---|---|---|---|---|---|")
         for samples, threads, r in rows:
             ref, new = r["reference"]["total"], r["new"]["total"]
             one = reference_one.get(samples, float("nan"))
-            print(f"| {samples} | {threads} | {ref:.1f} ({1e3 / ref:.1f}) | {new:.1f} ({1e3 / new:.1f}) | "
-                  f"{ref / new:.2f}x | {one / new:.2f}x |")
+            print(
+                f"| {samples} | {threads} | {ref:.1f} ({1e3 / ref:.1f}) | {new:.1f} ({1e3 / new:.1f}) | "
+                f"{ref / new:.2f}x | {one / new:.2f}x |"
+            )
     if args.phases:
         print("\nuncaptured, one thread (ms per iteration):")
         for samples in (int(value) for value in args.samples.split(",")):

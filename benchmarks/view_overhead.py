@@ -126,5 +126,6 @@ def main() -> None:
     for name, way, wall, cpu, process, overhead in rows:
         print(f"{name:<10} {way:<13} {wall:>12.2f} {cpu:>11.2f} {process:>12.2f} {overhead:>8.1f}%")
 
+
 if __name__ == "__main__":
     main()

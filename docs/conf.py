@@ -91,8 +91,11 @@ napoleon_use_keyword = False
 # every cross-reference must resolve; third-party types are not linked (no intersphinx: the build is offline)
 nitpicky = True
 nitpick_ignore_regex = [
-    (r"py:.*", r"(torch|tensordict|numpy|np|warp|wp|newton|py_trees|lightning|L|optuna|gpytorch|matplotlib|PIL"
-               r"|pytorch_kinematics|cmaes|collections|typing|pathlib|dataclasses|enum|abc|argparse|types)(\..*)?"),
+    (
+        r"py:.*",
+        r"(torch|tensordict|numpy|np|warp|wp|newton|py_trees|lightning|L|optuna|gpytorch|matplotlib|PIL"
+        r"|pytorch_kinematics|cmaes|collections|typing|pathlib|dataclasses|enum|abc|argparse|types)(\..*)?",
+    ),
     (r"py:class", r"Tensor|TensorDict|Module|Generator"),  # the same types, named without their package
 ]
 
@@ -198,10 +201,14 @@ def descriptions_after_colons(app, what, name, obj, options, lines):
             section, base = line.strip(), line[: len(line) - len(line.lstrip())]
         else:
             match = _FIELD.match(line)
-            if (section in _FIELD_SECTIONS and match and match.group(1) == base
-                    and not _TYPE.match(match.group(3).strip())):
+            if (
+                section in _FIELD_SECTIONS
+                and match
+                and match.group(1) == base
+                and not _TYPE.match(match.group(3).strip())
+            ):
                 indent = match.group(1)
-                lines[index:index + 1] = [f"{indent}{match.group(2)}", f"{indent}    {match.group(3)}"]
+                lines[index : index + 1] = [f"{indent}{match.group(2)}", f"{indent}    {match.group(3)}"]
                 index += 1
         index += 1
 

@@ -104,9 +104,7 @@ def trajectory_gif(
             patch.remove()
         object_patches.clear()
         if obj is not None:
-            object_patches.append(
-                ax.add_patch(_object_patch(object_shape, object_size, obj[i], color="r", alpha=0.6))
-            )
+            object_patches.append(ax.add_patch(_object_patch(object_shape, object_size, obj[i], color="r", alpha=0.6)))
         return [line, robot_patch, *object_patches]
 
     movie = animation.FuncAnimation(fig, update, frames=frames, blit=False)

@@ -112,8 +112,12 @@ def arm_push_cost(goal, push_height: float, weights: dict | None = None, symmetr
         "tip_height": TipHeight(push_height),
     }
     names = dict(
-        tip_to_object="w_t", object_to_goal="w_Op", object_orientation="w_Or", push_alignment="w_a",
-        tool_tilt="w_ee_r", tip_height="w_ee_h",
+        tip_to_object="w_t",
+        object_to_goal="w_Op",
+        object_orientation="w_Or",
+        push_alignment="w_a",
+        tool_tilt="w_ee_r",
+        tip_height="w_ee_h",
     )
     return WeightedCost(terms, {term: w[key] for term, key in names.items()})
 
@@ -149,8 +153,17 @@ def _box_edges(position, yaw, half):
 
 
 def arm_gif(
-    path, arm_points: np.ndarray, object_poses: np.ndarray | None, half_extents, goal, limits, obstacles=(),
-    max_frames: int = 50, fps: int = 10, title: str = "", goal_point=None,
+    path,
+    arm_points: np.ndarray,
+    object_poses: np.ndarray | None,
+    half_extents,
+    goal,
+    limits,
+    obstacles=(),
+    max_frames: int = 50,
+    fps: int = 10,
+    title: str = "",
+    goal_point=None,
 ) -> None:
     """3-D GIF: the arm as a polyline through its link origins ``(N, L, 3)``, the object box (poses ``(N, 4)``
     [x, y, z, yaw]) and the goal (box outline, or a star for a point goal), spheres of ``obstacles`` rows
@@ -184,8 +197,9 @@ def arm_gif(
         ax.scatter([goal_point[0]], [goal_point[1]], [goal_point[2]], marker="*", s=120, color="tab:green")
     u, v = np.mgrid[0 : 2 * np.pi : 12j, 0 : np.pi : 8j]
     for x, y, z, r in np.asarray(obstacles, dtype=float).reshape(-1, 4):
-        ax.plot_wireframe(x + r * np.cos(u) * np.sin(v), y + r * np.sin(u) * np.sin(v), z + r * np.cos(v),
-                          color="0.5", lw=0.5)
+        ax.plot_wireframe(
+            x + r * np.cos(u) * np.sin(v), y + r * np.sin(u) * np.sin(v), z + r * np.cos(v), color="0.5", lw=0.5
+        )
     ax.set_xlim(*limits[0])
     ax.set_ylim(*limits[1])
     ax.set_zlim(*limits[2])

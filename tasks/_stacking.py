@@ -444,8 +444,9 @@ def run_episodes(config, case: Case, trials: int) -> dict:
             shelf_contact = forces[:, obstacle_column] > config.collision_force
             hit |= shelf_contact & running & (new_state["ee_pos"][:, 1] > 0)
         if case.disturbed:
-            new_state = _disturb(real, new_state, step, move_at, moved, held_at, taken, shift, drop, running,
-                                 round(TAKE_AFTER_S / dt))
+            new_state = _disturb(
+                real, new_state, step, move_at, moved, held_at, taken, shift, drop, running, round(TAKE_AFTER_S / dt)
+            )
         observed = observe(new_state)
         placed = observed[PLACED] & running
         done_at = torch.where(placed, torch.full_like(done_at, step + 1), done_at)
@@ -526,4 +527,3 @@ def summarise(result: dict, multimodal: bool) -> dict:
         counted = max(int((top | side).sum()), 1)
         metrics["mode_share"] = {"top": float(top.sum()) / counted, "side": float(side.sum()) / counted}
     return metrics
-

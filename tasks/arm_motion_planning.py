@@ -148,10 +148,20 @@ def _episode(planner: NewtonWorlds, real: NewtonWorlds, goal, centres, radii, co
     real.place_obstacles(centres, radii)
     samples, speed = config.num_samples, config.max_joint_speed
     controller = MPPI(
-        planner, motion_cost(goal, group, config), control_dim=7, num_samples=samples, horizon=config.horizon,
-        noise_sigma=torch.full((7,), config.noise_sigma), sampler="halton",
-        num_knots=min(config.num_knots, config.horizon), eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)),
-        adaptation="bisection", u_min=-speed, u_max=speed, seed=seed, record=False,
+        planner,
+        motion_cost(goal, group, config),
+        control_dim=7,
+        num_samples=samples,
+        horizon=config.horizon,
+        noise_sigma=torch.full((7,), config.noise_sigma),
+        sampler="halton",
+        num_knots=min(config.num_knots, config.horizon),
+        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)),
+        adaptation="bisection",
+        u_min=-speed,
+        u_max=speed,
+        seed=seed,
+        record=False,
     )
     real.reset(TensorDict({"q": torch.tensor(READY)}, ()))
     state = real.state
@@ -234,8 +244,9 @@ def figures(out: Path, world, record: dict, kinematics) -> None:
     ax.scatter(*goal, marker="*", s=120, color="tab:green", label="goal")
     u, v = np.mgrid[0 : 2 * np.pi : 12j, 0 : np.pi : 8j]
     for x, y, z, r in spheres:
-        ax.plot_wireframe(x + r * np.cos(u) * np.sin(v), y + r * np.sin(u) * np.sin(v), z + r * np.cos(v),
-                          color="0.5", lw=0.5)
+        ax.plot_wireframe(
+            x + r * np.cos(u) * np.sin(v), y + r * np.sin(u) * np.sin(v), z + r * np.cos(v), color="0.5", lw=0.5
+        )
     for axis, (low, high) in zip("xyz", limits, strict=True):
         getattr(ax, f"set_{axis}lim")(low, high)
     outcome = f"reached in {record['time']:.2f} s" if record["time"] is not None else "not reached"

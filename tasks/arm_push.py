@@ -41,7 +41,10 @@ TABLE = Box((0.5, 0.0, -0.02), (0.5, 0.6, 0.02), friction=0.5)
 #: XPBD iterations with contacts detected once per control period: as close to a fine-step reference as the
 #: previous 2 x 6 with detection in every sub-step (benchmarks/newton_accuracy.py), at a fraction of the cost
 PLANNER_SCENE = Scene(
-    table=TABLE, obj=FreeObject(), contact_pairs=("object-table", "object-robot"), iterations=4,
+    table=TABLE,
+    obj=FreeObject(),
+    contact_pairs=("object-table", "object-robot"),
+    iterations=4,
     collide_each_substep=False,
 )
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3, "table_friction": 0.9})
@@ -104,8 +107,9 @@ def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDic
     )
 
 
-def run_pushes(obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances, max_time_s: float,
-               seed: int) -> dict:
+def run_pushes(
+    obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances, max_time_s: float, seed: int
+) -> dict:
     """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems; per-episode results ``(B,)``
     and the trajectory of episode 0."""
     from physics.newton.kinematics import ArmKinematics
@@ -118,11 +122,21 @@ def run_pushes(obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Conf
     cost = arm_push_cost(goals, config.push_height, symmetry=max(symmetry, 1))
     speed = config.max_joint_speed
     controller = MPPI(
-        planner, cost, control_dim=7, num_samples=samples, horizon=config.horizon,
-        noise_sigma=torch.full((7,), config.noise_sigma), sampler="halton", num_knots=min(4, config.horizon),
-        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)), adaptation="bisection",
-        u_min=-speed, u_max=speed,
-        batch=batch, seed=seed, record=False,
+        planner,
+        cost,
+        control_dim=7,
+        num_samples=samples,
+        horizon=config.horizon,
+        noise_sigma=torch.full((7,), config.noise_sigma),
+        sampler="halton",
+        num_knots=min(4, config.horizon),
+        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)),
+        adaptation="bisection",
+        u_min=-speed,
+        u_max=speed,
+        batch=batch,
+        seed=seed,
+        record=False,
     )
     kinematics = ArmKinematics(scene.robot)
     q_start = kinematics.solve(torch.tensor([TIP_START]))[0]
@@ -157,15 +171,27 @@ def run_pushes(obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Conf
         reached = (position_error < position_tolerance) & (orientation_error < orientation_tolerance) & running
         time_s = torch.where(reached, torch.full_like(time_s, (step + 1) * config.dt), time_s)
         if bool(running[0]):
-            trajectory.append((state["q"][0].numpy().copy(), state["object_pos"][0].numpy().copy(), float(yaw[0]),
-                               state["ee_pos"][0].numpy().copy()))
+            trajectory.append(
+                (
+                    state["q"][0].numpy().copy(),
+                    state["object_pos"][0].numpy().copy(),
+                    float(yaw[0]),
+                    state["ee_pos"][0].numpy().copy(),
+                )
+            )
         done |= reached
         if bool(done.all()):
             break
     return {
-        "success": done, "time_s": time_s, "final_cost": final, "final_pos_error": errors[:, 0],
-        "final_ori_error": errors[:, 1], "trajectory": trajectory, "kinematics": kinematics,
-        "solver_ms": float(np.median(solver_ms)), "half_extents": _half_extents(obj),
+        "success": done,
+        "time_s": time_s,
+        "final_cost": final,
+        "final_pos_error": errors[:, 0],
+        "final_ori_error": errors[:, 1],
+        "trajectory": trajectory,
+        "kinematics": kinematics,
+        "solver_ms": float(np.median(solver_ms)),
+        "half_extents": _half_extents(obj),
     }
 
 
@@ -214,8 +240,15 @@ def figures(out: Path, name: str, result: dict, goal) -> None:
     fig.savefig(out / f"trajectory_{name}.png", dpi=100)
     points = link_points(result["kinematics"], q)
     poses = np.concatenate([obj, yaw[:, None]], axis=1)
-    arm_gif(out / f"run_{name}.gif", points, poses, result["half_extents"], goal,
-            ((0.0, 0.8), (-0.4, 0.4), (0.0, 0.8)), title=f"arm push {name}")
+    arm_gif(
+        out / f"run_{name}.gif",
+        points,
+        poses,
+        result["half_extents"],
+        goal,
+        ((0.0, 0.8), (-0.4, 0.4), (0.0, 0.8)),
+        title=f"arm push {name}",
+    )
 
 
 def run(config: Config) -> dict:
@@ -232,8 +265,15 @@ def run(config: Config) -> dict:
     if "single" in cases:
         obj, symmetry = OBJECTS["cube"]
         goals = torch.tensor(SINGLE_GOALS).repeat_interleave(config.trials, 0).float()
-        result = run_pushes(obj, 1, goals, config, (config.position_tolerance, config.orientation_tolerance),
-                            config.max_time_s, config.seed)
+        result = run_pushes(
+            obj,
+            1,
+            goals,
+            config,
+            (config.position_tolerance, config.orientation_tolerance),
+            config.max_time_s,
+            config.seed,
+        )
         for index, label in enumerate(("rot0", "rot90")):
             rows = slice(index * config.trials, (index + 1) * config.trials)
             part = {key: value[rows] for key, value in result.items() if isinstance(value, torch.Tensor)}

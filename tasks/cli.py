@@ -380,14 +380,30 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help=f"random seed in [0, {SEED_LIMIT})")
     run.add_argument("--trials", type=int, default=None, help="number of trials (>= 1)")
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/TASK)")
-    run.add_argument("--threads", type=int, default=1,
-                     help="torch CPU threads (default 1: control loops on small tensors lose to threading overhead)")
-    run.add_argument("--config", type=Path, default=None,
-                     help="file of key=value lines (e.g. saved by aiflow view), read before the overrides")
-    run.add_argument("--workers", type=int, default=None,
-                     help="run the trials on W Ray worker processes (needs aiflow[cluster]; docs: cluster)")
-    run.add_argument("--cluster", default=None, metavar="ADDRESS",
-                     help="run the trials on the running Ray cluster at ADDRESS (HOST:PORT or auto)")
+    run.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: control loops on small tensors lose to threading overhead)",
+    )
+    run.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="file of key=value lines (e.g. saved by aiflow view), read before the overrides",
+    )
+    run.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="run the trials on W Ray worker processes (needs aiflow[cluster]; docs: cluster)",
+    )
+    run.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="run the trials on the running Ray cluster at ADDRESS (HOST:PORT or auto)",
+    )
     run.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
     view = sub.add_parser("view", help="run one trial of a task live in the browser (needs aiflow[view])")
     view.add_argument("task")
@@ -399,8 +415,9 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument("--paused", action="store_true", help="start paused (step with the page's Step button)")
     view.add_argument("--rollouts", type=int, default=32, help="sampled rollouts drawn per mode (default 32)")
     view.add_argument("--update-hz", type=float, default=10.0, help="page updates per second (default 10)")
-    view.add_argument("--save", type=Path, default=None,
-                      help="where the Save button writes the config (default runs/TASK/view.conf)")
+    view.add_argument(
+        "--save", type=Path, default=None, help="where the Save button writes the config (default runs/TASK/view.conf)"
+    )
     view.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     view.add_argument("overrides", nargs="*", help="key=value overrides of the task's Config")
     return parser

@@ -300,8 +300,9 @@ class ClassicalAgent(Agent):
             Condition(f["free"], holds(f["free"])),
             sequence(
                 "make free",
-                fallback("hand empty?", Condition(f"not {f['holding']}", holds(f["holding"], False)),
-                         skill("placeOnPlate()")),
+                fallback(
+                    "hand empty?", Condition(f"not {f['holding']}", holds(f["holding"], False)), skill("placeOnPlate()")
+                ),
                 skill(f"push({s.target})"),
             ),
         )
@@ -310,8 +311,7 @@ class ClassicalAgent(Agent):
             Condition(f["holding"], holds(f["holding"])),
             sequence(
                 "get object",
-                fallback("reachable?", Condition(f["reachable"], holds(f["reachable"])),
-                         skill(f"moveTo({s.object})")),
+                fallback("reachable?", Condition(f["reachable"], holds(f["reachable"])), skill(f"moveTo({s.object})")),
                 skill(f"pick({s.object})"),
             ),
         )
@@ -341,9 +341,17 @@ class Episode:
     trace: list[dict] = field(default_factory=list)
 
 
-def run_episode(agent_kind: str, scenario: Scenario, config: WorldConfig, seed: int, max_ticks: int = 200,
-                observation_error: float | None = None, idle_drift: float = 0.02, confirm_ticks: int = 3,
-                record: bool = False) -> Episode:
+def run_episode(
+    agent_kind: str,
+    scenario: Scenario,
+    config: WorldConfig,
+    seed: int,
+    max_ticks: int = 200,
+    observation_error: float | None = None,
+    idle_drift: float = 0.02,
+    confirm_ticks: int = 3,
+    record: bool = False,
+) -> Episode:
     """Tick the chosen tree (``"prior"`` or ``"classical"``) in a fresh world until it reports the goal reached.
 
     The episode ends once the root has returned SUCCESS on ``confirm_ticks`` consecutive ticks (the robot idles and
@@ -368,8 +376,15 @@ def run_episode(agent_kind: str, scenario: Scenario, config: WorldConfig, seed: 
         agent.tree.tick_once()
         if record:
             belief = agent.selector.belief[:, 0].tolist() if isinstance(agent, PriorNodeAgent) else None
-            trace.append({"tick": world.ticks, "command": world.command, "truth": list(world.truth().values()),
-                          "belief_true": belief, "status": agent.tree.status.name})
+            trace.append(
+                {
+                    "tick": world.ticks,
+                    "command": world.command,
+                    "truth": list(world.truth().values()),
+                    "belief_true": belief,
+                    "status": agent.tree.status.name,
+                }
+            )
         successes = successes + 1 if agent.tree.status == Status.SUCCESS else 0
         if successes >= confirm_ticks:
             achieved = world.goal_achieved()

@@ -133,8 +133,7 @@ class Grasp(torch.nn.Module):
 
     def carried_pose(self, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
         """The carried cube's position ``(3,)`` and quaternion ``(4,)`` at the hand pose of ``state``."""
-        return state["ee_pos"] + _rotate(state["ee_quat"], self.offset), _multiply(state["ee_quat"],
-                                                                                     self.relative_quat)
+        return state["ee_pos"] + _rotate(state["ee_quat"], self.offset), _multiply(state["ee_quat"], self.relative_quat)
 
     def object_position(self, rollout) -> torch.Tensor:
         states = rollout.states
@@ -173,8 +172,12 @@ def pick_cost(goal, grasp: Grasp, robot_group: int, config: Config) -> WeightedC
         "tool_tilt": ToolTilt(),
         "collision": ContactForce((robot_group,)),
     }
-    weights = {"grasp_point_to_object": config.w_t, "object_to_goal": config.w_Op, "tool_tilt": config.w_ee,
-               "collision": config.w_c}
+    weights = {
+        "grasp_point_to_object": config.w_t,
+        "object_to_goal": config.w_Op,
+        "tool_tilt": config.w_ee,
+        "collision": config.w_c,
+    }
     return WeightedCost(terms, weights)
 
 
@@ -195,10 +198,20 @@ def _episode(planner: NewtonWorlds, real: NewtonWorlds, config: Config, seed: in
     sigma[10:] = 1e-3  # the fingers follow the grasp rule, not the plan
     lower, upper = torch.tensor(real.control_spec.lower), torch.tensor(real.control_spec.upper)
     controller = MPPI(
-        planner, pick_cost(goal, grasp, robot_group, config), control_dim=12, num_samples=config.num_samples,
-        horizon=config.horizon, noise_sigma=sigma, sampler="halton", num_knots=min(3, config.horizon),
+        planner,
+        pick_cost(goal, grasp, robot_group, config),
+        control_dim=12,
+        num_samples=config.num_samples,
+        horizon=config.horizon,
+        noise_sigma=sigma,
+        sampler="halton",
+        num_knots=min(3, config.horizon),
         eta_bounds=(max(1.0, 0.05 * config.num_samples), max(1.0, 0.1 * config.num_samples)),
-        adaptation="bisection", u_min=lower, u_max=upper, seed=seed, record=False,
+        adaptation="bisection",
+        u_min=lower,
+        u_max=upper,
+        seed=seed,
+        record=False,
     )
     real.reset(start_state())
     state = real.state
@@ -225,9 +238,14 @@ def _episode(planner: NewtonWorlds, real: NewtonWorlds, config: Config, seed: in
             state = real.state
         elif grasp.try_attach(state, config.capture_radius, config.capture_tilt):
             grasped_at = step + 1
-        rows.append((state["q"].numpy().copy(), state["object_pos"].numpy().copy(),
-                     float(2 * torch.atan2(state["object_quat"][2], state["object_quat"][3])),
-                     state["ee_pos"].numpy().copy()))
+        rows.append(
+            (
+                state["q"].numpy().copy(),
+                state["object_pos"].numpy().copy(),
+                float(2 * torch.atan2(state["object_quat"][2], state["object_quat"][3])),
+                state["ee_pos"].numpy().copy(),
+            )
+        )
         if (state["object_pos"] - goal).norm() < config.goal_tolerance:
             delivered_at = step + 1
             break
@@ -312,5 +330,13 @@ def figures(out: Path, record: dict) -> None:
     fig.savefig(out / "trajectory.png", dpi=100)
     points = link_points(ArmKinematics(ROBOT), q[:, :10])[:, 3:]  # from the base link (not the x, y joint frames)
     poses = np.concatenate([cube, yaw[:, None]], axis=1)
-    arm_gif(out / "run.gif", points, poses, CUBE.size, None, ((-0.3, 1.6), (-1.2, 0.8), (0.0, 1.4)),
-            goal_point=GOAL, title="whole-body pick, run 1")
+    arm_gif(
+        out / "run.gif",
+        points,
+        poses,
+        CUBE.size,
+        None,
+        ((-0.3, 1.6), (-1.2, 0.8), (0.0, 1.4)),
+        goal_point=GOAL,
+        title="whole-body pick, run 1",
+    )

@@ -149,6 +149,7 @@ def test_an_unwritable_out_fails_before_any_work(monkeypatch, tmp_path, capsys):
     read_only.mkdir()
     read_only.chmod(0o555)
     if os.access(read_only, os.W_OK):  # root ignores permission bits: refuse the staging folder instead
+
         def refuse(*args, **kwargs):
             raise PermissionError(13, "Permission denied")
 

@@ -90,8 +90,16 @@ def render_png(root: py_trees.behaviour.Behaviour, path: str | Path, title: str 
             ax.plot([px, x], [py - 0.18, y + 0.18], color="#777777", lw=1, zorder=1)
         symbol, colour = _symbol(node)
         label = node.name if symbol in ("prior", "cond", "act") else f"{symbol} {node.name}"
-        ax.text(x, y, label, ha="center", va="center", fontsize=7, zorder=2,
-                bbox={"boxstyle": "round,pad=0.3", "fc": colour, "ec": "#555555"})
+        ax.text(
+            x,
+            y,
+            label,
+            ha="center",
+            va="center",
+            fontsize=7,
+            zorder=2,
+            bbox={"boxstyle": "round,pad=0.3", "fc": colour, "ec": "#555555"},
+        )
     ax.set_xlim(-0.8, next_leaf[0] - 0.2)
     ax.set_ylim(-depth + 0.4, 0.6)
     ax.axis("off")

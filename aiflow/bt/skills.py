@@ -57,8 +57,9 @@ class CallableSkill:
 SkillSource = Mapping[str, Skill] | Callable[[str], Skill]
 
 
-def skill_factory(skills: SkillSource | None = None, execute: Callable[[str], object] | None = None
-                  ) -> Callable[[str], Skill]:
+def skill_factory(
+    skills: SkillSource | None = None, execute: Callable[[str], object] | None = None
+) -> Callable[[str], Skill]:
     """``action name -> Skill`` from a mapping, a factory, or a per-tick callable (exactly one of them)."""
     if (skills is None) == (execute is None):
         raise ValueError("skills, execute: expected exactly one (a name -> Skill mapping or factory, or a callable)")

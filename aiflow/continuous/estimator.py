@@ -259,9 +259,9 @@ class StateEstimator(nn.Module):
         if not bounded(reading, self.value_limit):
             return None
         predicted = self.prediction(belief)
-        sensor_precision = torch.stack([self.log_sensor_precision[name] for name in names]).exp() * self.sensor_mask[
-            :, :, None
-        ]
+        sensor_precision = (
+            torch.stack([self.log_sensor_precision[name] for name in names]).exp() * self.sensor_mask[:, :, None]
+        )
         state_precision = self.log_state_precision.exp()
         fixed_point = (state_precision * predicted + sensor_precision * reading) / (state_precision + sensor_precision)
         weight = 1.0 - (1.0 - min(self.belief_rate * self.dt, 1.0)) ** self.iterations

@@ -81,7 +81,10 @@ class GPCameraModel(ObservationModel):
     ) -> None:
         super().__init__()
         for name, value in (
-            ("inputs", inputs), ("weights", weights), ("mean", mean), ("lengthscale", lengthscale),
+            ("inputs", inputs),
+            ("weights", weights),
+            ("mean", mean),
+            ("lengthscale", lengthscale),
             ("outputscale", outputscale),
         ):
             if not isinstance(value, torch.Tensor) or not value.is_floating_point() or not torch.isfinite(value).all():
@@ -89,8 +92,9 @@ class GPCameraModel(ObservationModel):
         ranks = (inputs.ndim, weights.ndim, mean.ndim, lengthscale.ndim, outputscale.ndim)
         if ranks != (2, 2, 1, 2, 1):
             shapes = "/".join(str(tuple(t.shape)) for t in (inputs, weights, mean, lengthscale, outputscale))
-            raise ValueError(f"inputs/weights/mean/lengthscale/outputscale: expected (N, n)/(N, m)/(m,)/(m, n)/(m,), "
-                             f"got {shapes}")
+            raise ValueError(
+                f"inputs/weights/mean/lengthscale/outputscale: expected (N, n)/(N, m)/(m,)/(m, n)/(m,), got {shapes}"
+            )
         n_points, n_joints = inputs.shape
         m = weights.shape[-1]
         shapes_ok = weights.shape == (n_points, m) and mean.shape == (m,) and lengthscale.shape == (m, n_joints)
@@ -179,8 +183,7 @@ class CameraGPRegression(nn.Module):
             raise ValueError("positions/readings: expected torch tensors (N, n) and (N, m)")
         if positions.ndim != 2 or readings.ndim != 2 or positions.shape[0] != readings.shape[0]:
             raise ValueError(
-                "positions/readings: expected (N, n) and (N, m), got "
-                f"{tuple(positions.shape)}/{tuple(readings.shape)}"
+                f"positions/readings: expected (N, n) and (N, m), got {tuple(positions.shape)}/{tuple(readings.shape)}"
             )
         if positions.shape[0] < 2:
             raise ValueError(f"positions/readings: expected at least 2 points, got {positions.shape[0]}")

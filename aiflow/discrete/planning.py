@@ -105,7 +105,7 @@ def sequence_prefixes(sequences: torch.Tensor) -> list[tuple[torch.Tensor, torch
 def joint_controls(plans: torch.Tensor, num_controls: Sequence[int]) -> torch.Tensor:
     """The joint control ``c_tau = sum_f u_f(tau) prod_{f' > f} n_f'`` ``(P, L)`` of every plan and step (C order
     over the factors) from per-factor controls ``plans`` ``(P, L, F)`` and ``num_controls`` ``n_f``."""
-    strides = [math.prod(num_controls[f + 1:]) for f in range(plans.shape[-1])]
+    strides = [math.prod(num_controls[f + 1 :]) for f in range(plans.shape[-1])]
     return (plans * torch.tensor(strides, dtype=torch.long, device=plans.device)).sum(-1)
 
 

@@ -88,8 +88,19 @@ def from_pymdp(
     plans = None if policies is None else torch.tensor(np.array(policies), dtype=torch.long)  # a copy: may be read-only
     habits = None if E is None else torch.as_tensor(np.asarray(E, dtype=np.float64))
     return CategoricalModel(
-        likelihoods, transitions, preferences, initial, plans=plans, policy_len=policy_len, habits=habits,
-        policy_precision=gamma, action_precision=alpha, dtype=dtype, preference_mode="log",
-        likelihood_dependencies=A_dependencies, transition_dependencies=B_dependencies,
-        transition_layout="pymdp", **kwargs,
+        likelihoods,
+        transitions,
+        preferences,
+        initial,
+        plans=plans,
+        policy_len=policy_len,
+        habits=habits,
+        policy_precision=gamma,
+        action_precision=alpha,
+        dtype=dtype,
+        preference_mode="log",
+        likelihood_dependencies=A_dependencies,
+        transition_dependencies=B_dependencies,
+        transition_layout="pymdp",
+        **kwargs,
     )

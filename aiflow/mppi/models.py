@@ -89,9 +89,7 @@ class SimulatorModel(nn.Module):
         """``state`` TensorDict with batch_size ``()`` or ``(B,)``; ``controls`` ``(B, K, T, m)``."""
         batch, samples, horizon, control_dim = controls.shape
         if self.simulator.num_worlds != batch * samples:
-            raise ValueError(
-                f"simulator.num_worlds={self.simulator.num_worlds} must equal B*K={batch * samples}"
-            )
+            raise ValueError(f"simulator.num_worlds={self.simulator.num_worlds} must equal B*K={batch * samples}")
         if state.batch_size == torch.Size([batch]) and batch > 1:
             state = state.unsqueeze(1).expand(batch, samples).reshape(batch * samples)
         elif state.batch_size == torch.Size([1]):

@@ -110,9 +110,7 @@ class MPPI(nn.Module):
         super().__init__()
         special = int(zero_noise_sample) + int(previous_plan_sample) + int(null_sample)
         if num_samples <= special:
-            raise ValueError(
-                f"num_samples: expected more than the {special} special samples, got {num_samples}"
-            )
+            raise ValueError(f"num_samples: expected more than the {special} special samples, got {num_samples}")
         for name, value in (("num_samples", num_samples), ("horizon", horizon), ("control_dim", control_dim),
                             ("batch", batch), ("max_adaptation_iterations", max_adaptation_iterations)):  # fmt: skip
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -154,9 +152,7 @@ class MPPI(nn.Module):
 
         if isinstance(dynamics, Simulator):
             if dynamics.control_dim != control_dim:
-                raise ValueError(
-                    f"control_dim={control_dim} differs from the simulator's {dynamics.control_dim}"
-                )
+                raise ValueError(f"control_dim={control_dim} differs from the simulator's {dynamics.control_dim}")
             self.model: nn.Module = SimulatorModel(dynamics, cost)
         else:
             self.model = CallableModel(dynamics, cost, terminal_cost)

@@ -19,16 +19,12 @@ def _covariance_factor(noise_sigma: torch.Tensor | float, control_dim: int, dtyp
         sigma = sigma.expand(control_dim)
     if sigma.ndim == 1:
         if sigma.shape != (control_dim,):
-            raise ValueError(
-                f"noise_sigma: expected {control_dim} standard deviations, got shape {tuple(sigma.shape)}"
-            )
+            raise ValueError(f"noise_sigma: expected {control_dim} standard deviations, got shape {tuple(sigma.shape)}")
         if not torch.all(torch.isfinite(sigma)) or torch.any(sigma <= 0):
             raise ValueError("noise_sigma: standard deviations must be finite and > 0")
         return torch.diag(sigma)
     if sigma.shape != (control_dim, control_dim):
-        raise ValueError(
-            f"noise_sigma: expected a ({control_dim}, {control_dim}) covariance, got {tuple(sigma.shape)}"
-        )
+        raise ValueError(f"noise_sigma: expected a ({control_dim}, {control_dim}) covariance, got {tuple(sigma.shape)}")
     try:
         return torch.linalg.cholesky(sigma)
     except RuntimeError as error:
@@ -70,18 +66,14 @@ class GaussianSampler(NoiseSampler):
         scalar std, ``(m,)`` stds or ``(m, m)`` covariance Sigma.
     """
 
-    def __init__(
-        self, control_dim: int, noise_sigma: torch.Tensor | float, dtype=torch.float32, device="cpu"
-    ):
+    def __init__(self, control_dim: int, noise_sigma: torch.Tensor | float, dtype=torch.float32, device="cpu"):
         super().__init__()
         if control_dim < 1:
             raise ValueError(f"control_dim: expected >= 1, got {control_dim}")
         self.control_dim = control_dim
         self._init_noise(noise_sigma, control_dim, dtype, device)
 
-    def forward(
-        self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
+    def forward(self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``E`` ``(batch, samples, horizon, m)``."""
         z = torch.randn(
             batch,
@@ -210,9 +202,7 @@ def natural_cubic_spline_basis(knot_times: torch.Tensor, eval_times: torch.Tenso
     y0, y1 = eye[seg], eye[seg + 1]
     m0, m1 = second[seg], second[seg + 1]
     return (
-        a[:, None] * y0
-        + b[:, None] * y1
-        + ((a**3 - a)[:, None] * m0 + (b**3 - b)[:, None] * m1) * (hs**2)[:, None] / 6
+        a[:, None] * y0 + b[:, None] * y1 + ((a**3 - a)[:, None] * m0 + (b**3 - b)[:, None] * m1) * (hs**2)[:, None] / 6
     )
 
 
@@ -255,9 +245,7 @@ class HaltonSplineSampler(NoiseSampler):
         if not 1 <= num_knots <= horizon:
             raise ValueError(f"num_knots: expected 1 <= num_knots <= horizon={horizon}, got {num_knots}")
         if num_knots * control_dim > len(_PRIMES):
-            raise ValueError(
-                f"num_knots * control_dim must be <= {len(_PRIMES)}, got {num_knots * control_dim}"
-            )
+            raise ValueError(f"num_knots * control_dim must be <= {len(_PRIMES)}, got {num_knots * control_dim}")
         self.control_dim, self.horizon, self.num_knots = control_dim, horizon, num_knots
         self._init_noise(noise_sigma, control_dim, dtype, device)
         knots = torch.linspace(0, horizon - 1, num_knots, dtype=torch.float64)
@@ -272,9 +260,7 @@ class HaltonSplineSampler(NoiseSampler):
         self._next_index = 0
         self._seed = seed
 
-    def forward(
-        self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
+    def forward(self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``E`` ``(batch, samples, horizon, m)``; ``horizon`` must equal the T given at construction."""
         if horizon != self.horizon:
             raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
@@ -292,9 +278,11 @@ class HaltonSplineSampler(NoiseSampler):
         z = u.mul_(2).sub_(1).erfinv_().mul_(math.sqrt(2.0))
         # Halton dimension j * n + i is knot i of input j: one 2-D product (B K m, n) @ (n, T) (a broadcast
         # (T, n) @ (B, K, n, m) would run B K small products)
-        smooth = (z.view(count * self.control_dim, self.num_knots) @ self.basis.T).view(
-            batch, samples, self.control_dim, horizon
-        ).transpose(-1, -2)  # (B, K, T, m), not contiguous
+        smooth = (
+            (z.view(count * self.control_dim, self.num_knots) @ self.basis.T)
+            .view(batch, samples, self.control_dim, horizon)
+            .transpose(-1, -2)
+        )  # (B, K, T, m), not contiguous
         if self._diagonal:  # the scale writes the contiguous (B, K, T, m) noise: one pass instead of copy + scale
             out = torch.empty(batch, samples, horizon, self.control_dim, dtype=smooth.dtype, device=smooth.device)
             return torch.mul(smooth, self._stds, out=out)

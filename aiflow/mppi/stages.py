@@ -88,9 +88,7 @@ def discounted_costs(step_costs: torch.Tensor, terminal: torch.Tensor | None, ga
     return (step_costs * discount[:horizon]).sum(-1) + discount[horizon] * terminal
 
 
-def control_cost(
-    plan: torch.Tensor, noise: torch.Tensor, precision: torch.Tensor, beta: torch.Tensor
-) -> torch.Tensor:
+def control_cost(plan: torch.Tensor, noise: torch.Tensor, precision: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
     """The control-cost term of information-theoretic MPPI (Williams et al. 2017),
     ``beta/2 (U_t^T Sigma^-1 U_t + 2 eps_t^T Sigma^-1 U_t)`` ``(B, K, T)``.
 

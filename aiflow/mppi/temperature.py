@@ -49,9 +49,7 @@ def effective_sample_size(costs: torch.Tensor, beta: torch.Tensor) -> torch.Tens
     return torch.exp(log_normaliser(costs, beta))
 
 
-def importance_weights(
-    costs: torch.Tensor, beta: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def importance_weights(costs: torch.Tensor, beta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """MPPI weights ``w_k = exp(-(S_k - rho) / beta) / eta``.
 
     Parameters

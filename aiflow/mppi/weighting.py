@@ -231,6 +231,6 @@ def fused_update(
     launch.set_scalars(len(arrays), scalars)
     launch.set_arrays(len(arrays) + len(scalars), [array_descriptor(out)])
     launch.run(device)
-    stats = out[:, samples + width:]
+    stats = out[:, samples + width :]
     return (out[:, samples:samples + width].view(batch, horizon, m), out[:, :samples], stats[:, 0], stats[:, 1],
             stats[:, 2] > 0.5)  # fmt: skip

@@ -174,9 +174,7 @@ def grasp_step(
 
 
 @wp.kernel(enable_backward=False)
-def record_grasp(
-    step: int, column: int, grasp: wp.array2d(dtype=wp.float32), record: wp.array3d(dtype=wp.float32)
-):
+def record_grasp(step: int, column: int, grasp: wp.array2d(dtype=wp.float32), record: wp.array3d(dtype=wp.float32)):
     """Write the grasp state of world ``w`` after control step ``step`` into ``record[w, step, column:]``."""
     w = wp.tid()
     for i in range(8):

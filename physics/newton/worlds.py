@@ -175,7 +175,10 @@ class NewtonWorlds(Simulator):
             for s in range(arm.shape_count):
                 if arm.shape_body[s] == b:
                     world.add_shape(
-                        body=body, type=arm.shape_type[s], xform=arm.shape_transform[s], scale=arm.shape_scale[s],
+                        body=body,
+                        type=arm.shape_type[s],
+                        xform=arm.shape_transform[s],
+                        scale=arm.shape_scale[s],
                         cfg=config,
                     )
                     shape_kind.append(KIND_ROBOT)
@@ -190,11 +193,13 @@ class NewtonWorlds(Simulator):
             )
             config = newton.ModelBuilder.ShapeConfig(collision_group=-1, mu=obj.friction, density=1.0)
             if obj.shape == "box":
-                self.object_shape = world.add_shape_box(self.object_body, hx=obj.size[0], hy=obj.size[1],
-                                                        hz=obj.size[2], cfg=config)
+                self.object_shape = world.add_shape_box(
+                    self.object_body, hx=obj.size[0], hy=obj.size[1], hz=obj.size[2], cfg=config
+                )
             elif obj.shape == "cylinder":
-                self.object_shape = world.add_shape_cylinder(self.object_body, radius=obj.size[0],
-                                                             half_height=obj.size[1], cfg=config)
+                self.object_shape = world.add_shape_cylinder(
+                    self.object_body, radius=obj.size[0], half_height=obj.size[1], cfg=config
+                )
             else:
                 self.object_shape = world.add_shape_sphere(self.object_body, radius=obj.size[0], cfg=config)
             shape_kind.append(KIND_OBJECT)
@@ -208,13 +213,19 @@ class NewtonWorlds(Simulator):
             top = (table.position[0], table.position[1], table.position[2] + table.half_extents[2])
             if scene.table_as_plane:
                 self.table_shape = world.add_shape_plane(
-                    xform=wp.transform(top, _yaw_quat(table.yaw)), width=2 * table.half_extents[0],
-                    length=2 * table.half_extents[1], cfg=config,
+                    xform=wp.transform(top, _yaw_quat(table.yaw)),
+                    width=2 * table.half_extents[0],
+                    length=2 * table.half_extents[1],
+                    cfg=config,
                 )
             else:
                 self.table_shape = world.add_shape_box(
-                    -1, xform=wp.transform(table.position, _yaw_quat(table.yaw)), hx=table.half_extents[0],
-                    hy=table.half_extents[1], hz=table.half_extents[2], cfg=config,
+                    -1,
+                    xform=wp.transform(table.position, _yaw_quat(table.yaw)),
+                    hx=table.half_extents[0],
+                    hy=table.half_extents[1],
+                    hz=table.half_extents[2],
+                    cfg=config,
                 )
             shape_kind.append(KIND_TABLE)
         self.obstacle_shapes: list[int] = []
@@ -222,12 +233,17 @@ class NewtonWorlds(Simulator):
             config = newton.ModelBuilder.ShapeConfig(collision_group=-3, mu=obstacle.friction)
             if isinstance(obstacle, Box):
                 shape = world.add_shape_box(
-                    -1, xform=wp.transform(obstacle.position, _yaw_quat(obstacle.yaw)), hx=obstacle.half_extents[0],
-                    hy=obstacle.half_extents[1], hz=obstacle.half_extents[2], cfg=config,
+                    -1,
+                    xform=wp.transform(obstacle.position, _yaw_quat(obstacle.yaw)),
+                    hx=obstacle.half_extents[0],
+                    hy=obstacle.half_extents[1],
+                    hz=obstacle.half_extents[2],
+                    cfg=config,
                 )
             else:
-                shape = world.add_shape_sphere(-1, xform=wp.transform(obstacle.position, wp.quat_identity()),
-                                               radius=obstacle.radius, cfg=config)
+                shape = world.add_shape_sphere(
+                    -1, xform=wp.transform(obstacle.position, wp.quat_identity()), radius=obstacle.radius, cfg=config
+                )
             self.obstacle_shapes.append(shape)
             shape_kind.append(KIND_OBSTACLE)
         self.bodies_per_world, self.shapes_per_world = world.body_count, world.shape_count
@@ -242,13 +258,14 @@ class NewtonWorlds(Simulator):
         pairs = shape_pairs(shape_kind, scene.contact_pairs, k)
         self.shape_pairs = wp.array(pairs, dtype=wp.vec2i, device=device)
         self.pipeline = newton.CollisionPipeline(
-            self.model, broad_phase="explicit", shape_pairs_filtered=self.shape_pairs,
-            include_static_kinematic_pairs=True, rigid_contact_max=contact_capacity(pairs, self.model),
+            self.model,
+            broad_phase="explicit",
+            shape_pairs_filtered=self.shape_pairs,
+            include_static_kinematic_pairs=True,
+            rigid_contact_max=contact_capacity(pairs, self.model),
         )
         self.contacts = self.pipeline.contacts()
-        self.observables = self.solver.observables(
-            kinds={self.solver.ObservableKind.CONTACT_F}, contacts=self.contacts
-        )
+        self.observables = self.solver.observables(kinds={self.solver.ObservableKind.CONTACT_F}, contacts=self.contacts)
 
         groups = ["robot"] + (["object"] if scene.obj is not None else []) + (["obstacles"] if scene.obstacles else [])
         self.contact_groups = tuple(groups)
@@ -353,7 +370,7 @@ class NewtonWorlds(Simulator):
                 base = torch.tensor(scene.obj.size + (0.0,) * (3 - len(scene.obj.size)))
                 count = len(scene.obj.size)
                 grown = (base[:count] + values["object_size"][:, None]).clamp_min(0.005)
-                ratio = (grown[:, 0] / base[0])
+                ratio = grown[:, 0] / base[0]
                 scale[:, self.object_shape, :count] = grown
                 radius[:, self.object_shape] = radius[:, self.object_shape] * ratio
         if scene.table is not None:
@@ -465,14 +482,16 @@ class NewtonWorlds(Simulator):
         kinematic, state = self.kinematic_model, self.kinematic_state
         k, n = self.num_worlds, self.joint_count
         wp.launch(
-            kernels.integrate_joints, dim=(k, n),
+            kernels.integrate_joints,
+            dim=(k, n),
             inputs=[controls, step, self._lower, self._upper, self._velocity_limit, h, state.joint_q, state.joint_qd],
             device=self.device,
         )
         newton.eval_fk(kinematic, state.joint_q, state.joint_qd, state)
         current, following = self.states
         wp.launch(
-            kernels.place_links, dim=len(self._link_source),
+            kernels.place_links,
+            dim=len(self._link_source),
             inputs=[state.body_q, state.body_qd, self._link_source, self._link_target, current.body_q, current.body_qd],
             device=self.device,
         )
@@ -487,14 +506,29 @@ class NewtonWorlds(Simulator):
         clock = self._tick("XPBD step", clock)
         contacts, model = self.contacts, self.model
         wp.launch(
-            kernels.accumulate_contact_groups, dim=contacts.rigid_contact_max,
+            kernels.accumulate_contact_groups,
+            dim=contacts.rigid_contact_max,
             inputs=[
-                contacts.rigid_contact_count, contacts.rigid_contact_shape0, contacts.rigid_contact_shape1,
-                contacts.rigid_contact_point0, contacts.rigid_contact_point1, contacts.rigid_contact_offset0,
-                contacts.rigid_contact_offset1, contacts.rigid_contact_margin0, contacts.rigid_contact_margin1,
-                contacts.rigid_contact_normal, self.observables.contact_f, model.shape_body, model.shape_world,
-                model.body_inv_mass, following.body_q, self._shape_kind, self._group_pairs,
-                float(self.scene.contact_stiffness), weight, self._contact_sum,
+                contacts.rigid_contact_count,
+                contacts.rigid_contact_shape0,
+                contacts.rigid_contact_shape1,
+                contacts.rigid_contact_point0,
+                contacts.rigid_contact_point1,
+                contacts.rigid_contact_offset0,
+                contacts.rigid_contact_offset1,
+                contacts.rigid_contact_margin0,
+                contacts.rigid_contact_margin1,
+                contacts.rigid_contact_normal,
+                self.observables.contact_f,
+                model.shape_body,
+                model.shape_world,
+                model.body_inv_mass,
+                following.body_q,
+                self._shape_kind,
+                self._group_pairs,
+                float(self.scene.contact_stiffness),
+                weight,
+                self._contact_sum,
             ],
             device=self.device,
         )
@@ -519,11 +553,21 @@ class NewtonWorlds(Simulator):
         k = self.num_worlds
         has_object = int(self.scene.obj is not None)
         wp.launch(
-            kernels.begin_rollout, dim=k,
+            kernels.begin_rollout,
+            dim=k,
             inputs=[
-                self._q0_wp, self._qd0_wp, self._object_q0_wp, self._object_qd0_wp, has_object, self.object_body,
-                self.bodies_per_world, self.kinematic_state.joint_q, self.kinematic_state.joint_qd,
-                self.states[0].body_q, self.states[0].body_qd, self._contact_sum,
+                self._q0_wp,
+                self._qd0_wp,
+                self._object_q0_wp,
+                self._object_qd0_wp,
+                has_object,
+                self.object_body,
+                self.bodies_per_world,
+                self.kinematic_state.joint_q,
+                self.kinematic_state.joint_qd,
+                self.states[0].body_q,
+                self.states[0].body_qd,
+                self._contact_sum,
             ],
             device=self.device,
         )
@@ -535,12 +579,24 @@ class NewtonWorlds(Simulator):
             for substep in range(substeps):
                 self._substep(controls, t, h, 1.0 / substeps, collide=substep == 0 or self.scene.collide_each_substep)
             wp.launch(
-                kernels.record_step, dim=k,
+                kernels.record_step,
+                dim=k,
                 inputs=[
-                    t, self.kinematic_state.joint_q, self.kinematic_state.joint_qd, self.states[0].body_q,
-                    self.states[0].body_qd, self.kinematic_state.body_q, has_object, self.object_body,
-                    self.bodies_per_world, self.end_effector_link, self.links_per_world, offset, self._contact_sum,
-                    record, forces,
+                    t,
+                    self.kinematic_state.joint_q,
+                    self.kinematic_state.joint_qd,
+                    self.states[0].body_q,
+                    self.states[0].body_qd,
+                    self.kinematic_state.body_q,
+                    has_object,
+                    self.object_body,
+                    self.bodies_per_world,
+                    self.end_effector_link,
+                    self.links_per_world,
+                    offset,
+                    self._contact_sum,
+                    record,
+                    forces,
                 ],
                 device=self.device,
             )

@@ -47,9 +47,7 @@ class Parameter:
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers):
             raise ValueError(f"{self.name}: expected finite value, minimum, maximum and step, got {numbers}")
         if not self.minimum <= self.value <= self.maximum or self.step <= 0:
-            raise ValueError(
-                f"{self.name}: expected minimum <= value <= maximum and step > 0, got {numbers}"
-            )
+            raise ValueError(f"{self.name}: expected minimum <= value <= maximum and step > 0, got {numbers}")
 
     def check(self, value: Any) -> float:
         """``value`` as a float if it is a finite number in ``[minimum, maximum]``; raises ``ValueError`` naming

@@ -86,7 +86,7 @@ class _Plot:
         for key, value in scalars.items():
             for name in names:
                 if key == name or (name.endswith("/") and key.startswith(name)):
-                    selected[key[len(name):] if strip else key] = value
+                    selected[key[len(name) :] if strip else key] = value
         return selected
 
     def clear(self) -> None:
@@ -105,7 +105,7 @@ class _Plot:
                 self.handle.remove()
                 self.handle = None
         row = [time_s] + [values.get(key, math.nan) for key in self.keys]
-        self.rows = [r + [math.nan] * (len(row) - len(r)) for r in self.rows][-(self.history - 1):] + [row]
+        self.rows = [r + [math.nan] * (len(row) - len(r)) for r in self.rows][-(self.history - 1) :] + [row]
         data = tuple(np.asarray(column, dtype=float) for column in zip(*self.rows, strict=True))
         if self.log:  # uPlot's log scale cannot show values <= 0
             data = (data[0], *(np.where(column > 0, column, np.nan) for column in data[1:]))

@@ -70,8 +70,9 @@ def test_failure_when_no_action_can_reach_the_goal():
 
 def test_single_wrong_observation_does_not_flip_the_logical_state():
     """Example 12: with beliefs, one wrong observation does not trigger a wrong transition."""
-    agent = AdaptiveActionSelector(SymbolicModel([REACH, HOLD, FREE, PLACED], SKILLS, observation_error=0.1,
-                                                 idle_drift=0.02))
+    agent = AdaptiveActionSelector(
+        SymbolicModel([REACH, HOLD, FREE, PLACED], SKILLS, observation_error=0.1, idle_drift=0.02)
+    )
     steady = {REACH: True, HOLD: True, FREE: True, PLACED: False}
     for _ in range(5):
         agent.observe(steady)
@@ -86,8 +87,10 @@ def test_alternative_plans_are_collected_until_none_is_left():
     at_goal = "isAt(goal)"
     model = SymbolicModel(
         [at_goal],
-        [ActionTemplate("push(obj,goal)", {}, {at_goal: True}), ActionTemplate("pull(obj,goal)", {}, {at_goal: True},
-                                                                               success=0.8)],
+        [
+            ActionTemplate("push(obj,goal)", {}, {at_goal: True}),
+            ActionTemplate("pull(obj,goal)", {}, {at_goal: True}, success=0.8),
+        ],
     )
     agent = AdaptiveActionSelector(model)
     agent.observe({at_goal: False})
@@ -141,8 +144,11 @@ def test_goal_is_reached_once_readings_confirm_it():
 
 
 def test_goal_believed_but_unobservable_is_acted_towards():
-    agent = AdaptiveActionSelector(SymbolicModel([REACH, PLACED], [ActionTemplate("place", {}, {PLACED: True})],
-                                                 observation_error=0.1, idle_drift=0.02))
+    agent = AdaptiveActionSelector(
+        SymbolicModel(
+            [REACH, PLACED], [ActionTemplate("place", {}, {PLACED: True})], observation_error=0.1, idle_drift=0.02
+        )
+    )
     agent.observe({REACH: True, PLACED: True})
     for _ in range(10):  # away from the target: the placement drifts out of view
         agent.observe({REACH: True, PLACED: None})

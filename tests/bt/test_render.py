@@ -4,11 +4,21 @@ from aiflow.bt import Action, Condition, count_nodes, node_kinds, render_png, re
 
 
 def _tree():
-    return py_trees.composites.Sequence("root", memory=False, children=[
-        py_trees.composites.Selector("safety", memory=False, children=[
-            Condition("battery_ok", lambda: True), Action("charge", lambda: py_trees.common.Status.RUNNING)]),
-        Action("work", lambda: py_trees.common.Status.SUCCESS),
-    ])
+    return py_trees.composites.Sequence(
+        "root",
+        memory=False,
+        children=[
+            py_trees.composites.Selector(
+                "safety",
+                memory=False,
+                children=[
+                    Condition("battery_ok", lambda: True),
+                    Action("charge", lambda: py_trees.common.Status.RUNNING),
+                ],
+            ),
+            Action("work", lambda: py_trees.common.Status.SUCCESS),
+        ],
+    )
 
 
 def test_count_nodes_and_kinds():

@@ -7,8 +7,10 @@ from aiflow.bt import ActionTemplate, AdaptiveActionSelector, CallableSkill, Pri
 
 Status = py_trees.common.Status
 REACH, HOLD = "isReachable(cube)", "isHolding(cube)"
-SKILLS = [ActionTemplate("moveTo(cube)", {}, {REACH: True}),
-          ActionTemplate("pick(cube)", {REACH: True, HOLD: False}, {HOLD: True})]
+SKILLS = [
+    ActionTemplate("moveTo(cube)", {}, {REACH: True}),
+    ActionTemplate("pick(cube)", {REACH: True, HOLD: False}, {HOLD: True}),
+]
 
 
 class RecordingSkill:
@@ -40,9 +42,15 @@ def test_skill_is_started_once_and_stopped_once_when_the_selected_action_changes
         node.tick_once()
     selector.observe({REACH: True, HOLD: False})
     node.tick_once()
-    assert log == [("start", "moveTo(cube)"), ("update", "moveTo(cube)"), ("update", "moveTo(cube)"),
-                   ("update", "moveTo(cube)"), ("stop", "moveTo(cube)"), ("start", "pick(cube)"),
-                   ("update", "pick(cube)")]
+    assert log == [
+        ("start", "moveTo(cube)"),
+        ("update", "moveTo(cube)"),
+        ("update", "moveTo(cube)"),
+        ("update", "moveTo(cube)"),
+        ("stop", "moveTo(cube)"),
+        ("start", "pick(cube)"),
+        ("update", "pick(cube)"),
+    ]
 
 
 def test_skill_is_stopped_when_the_goal_holds():
@@ -61,8 +69,7 @@ def test_preemption_by_a_higher_priority_branch_stops_the_running_skill():
     selector, node = _prior_node(log)
     emergency = {"on": False}
     safety = SkillNode(RecordingSkill("charge", log))
-    safety_needed = py_trees.decorators.EternalGuard(
-        "battery low?", safety, condition=lambda: emergency["on"])
+    safety_needed = py_trees.decorators.EternalGuard("battery low?", safety, condition=lambda: emergency["on"])
     root = py_trees.composites.Selector("root", memory=False, children=[safety_needed, node])
     selector.observe({REACH: False, HOLD: False})
     root.tick_once()

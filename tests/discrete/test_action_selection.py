@@ -23,8 +23,9 @@ def test_marginal_mode_picks_each_factors_most_probable_control():
 def test_high_action_precision_makes_sampling_deterministic():
     plans, q = _plans_and_posterior()
     generator = torch.Generator().manual_seed(0)
-    draws = torch.cat([select_action(q, plans, "sample_marginal", generator, action_precision=200.0)
-                       for _ in range(50)])
+    draws = torch.cat(
+        [select_action(q, plans, "sample_marginal", generator, action_precision=200.0) for _ in range(50)]
+    )
     assert (draws == torch.tensor([1, 0])).all()
     draws = torch.cat([select_action(q, plans, "sample", generator, action_precision=200.0) for _ in range(50)])
     assert (draws == torch.tensor([0, 0])).all()

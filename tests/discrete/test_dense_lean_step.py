@@ -37,8 +37,18 @@ def _random_joint_model(seed: int, plans=None, novelty: bool = False):
     extra = {}
     if novelty:
         extra["likelihood_concentration"] = [a * 4.0 + 0.5 for a in A]
-    return CategoricalModel(A, B, C, D, preference_mode="probability", likelihood_dependencies=[[0, 1], [0], [1]],
-                            plans=plans, policy_len=2, transition_layout="control_first", **extra)
+    return CategoricalModel(
+        A,
+        B,
+        C,
+        D,
+        preference_mode="probability",
+        likelihood_dependencies=[[0, 1], [0], [1]],
+        plans=plans,
+        policy_len=2,
+        transition_layout="control_first",
+        **extra,
+    )
 
 
 def _random_single_factor_model(seed: int, plans=None):
@@ -46,8 +56,17 @@ def _random_single_factor_model(seed: int, plans=None):
     A = [_categorical(generator, 3, 5), _categorical(generator, 4, 5)]
     B = [_categorical(generator, 5, 5, 3).movedim(-1, 0)]
     C = [torch.randn(3, generator=generator), torch.randn(4, generator=generator)]
-    return CategoricalModel(A, B, C, modality_factors=[0, 0], plans=plans, policy_len=3, preference_mode="log",
-                            transition_layout="control_first", policy_precision=2.0)
+    return CategoricalModel(
+        A,
+        B,
+        C,
+        modality_factors=[0, 0],
+        plans=plans,
+        policy_len=3,
+        preference_mode="log",
+        transition_layout="control_first",
+        policy_precision=2.0,
+    )
 
 
 def _random_observation(model, batch: int, seed: int) -> torch.Tensor:
@@ -72,8 +91,7 @@ def _assert_equals_forward(model, observation, prior, step=None):
     if int(top.sum(-1).max()) == 1:
         assert torch.equal(action, reference["action"])
     with torch.no_grad():
-        torch.testing.assert_close(prior_next, model.predict_next(reference["posterior"], action), atol=1e-6,
-                                   rtol=1e-5)
+        torch.testing.assert_close(prior_next, model.predict_next(reference["posterior"], action), atol=1e-6, rtol=1e-5)
     return action, prior_next
 
 
@@ -85,8 +103,9 @@ def test_tmaze_takes_the_dense_path_and_equals_forward_at_batch_one_and_more():
     one = model.observation_from_indices([[CENTRE, NULL, NULL]])
     action, _ = _assert_equals_forward(model, one, model.initial_state.expand(1, -1, -1))
     assert int(action[0, 0]) == CUE
-    many = model.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [CUE, NULL, CUE_RIGHT],
-                                           [LEFT, REWARD, NULL], [LEFT, LOSS, NULL]])
+    many = model.observation_from_indices(
+        [[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [CUE, NULL, CUE_RIGHT], [LEFT, REWARD, NULL], [LEFT, LOSS, NULL]]
+    )
     prior = model.initial_state.expand(5, -1, -1)
     _assert_equals_forward(model, many, prior)
 
@@ -145,9 +164,13 @@ def test_random_models_take_the_dense_path_and_equal_forward(seed):
 
 def test_random_models_with_novelty_or_unordered_partial_or_one_step_plans_equal_forward():
     partial, shuffled = _plan_subsets(3)
-    for model in (_random_joint_model(4, novelty=True), _random_joint_model(5, plans=partial),
-                  _random_single_factor_model(6, plans=shuffled), _random_single_factor_model(7, plans=shuffled[:5]),
-                  _random_single_factor_model(9, plans=enumerate_plans([3], 1))):
+    for model in (
+        _random_joint_model(4, novelty=True),
+        _random_joint_model(5, plans=partial),
+        _random_single_factor_model(6, plans=shuffled),
+        _random_single_factor_model(7, plans=shuffled[:5]),
+        _random_single_factor_model(9, plans=enumerate_plans([3], 1)),
+    ):
         assert model._dense
         observation = _random_observation(model, 3, 8)
         _assert_equals_forward(model, observation, model.initial_state.expand(3, -1, -1))
@@ -175,9 +198,14 @@ def _composed(model):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_composed_step_equals_forward_on_models_without_repeated_predictions(seed):
     partial, shuffled = _plan_subsets(seed)
-    models = (_random_joint_model(seed), _random_joint_model(seed + 2, plans=partial),
-              _random_single_factor_model(seed), _random_single_factor_model(seed + 6, plans=shuffled[:5]),
-              _random_single_factor_model(seed + 9, plans=enumerate_plans([3], 1)), _grid_model(side=3, policy_len=2))
+    models = (
+        _random_joint_model(seed),
+        _random_joint_model(seed + 2, plans=partial),
+        _random_single_factor_model(seed),
+        _random_single_factor_model(seed + 6, plans=shuffled[:5]),
+        _random_single_factor_model(seed + 9, plans=enumerate_plans([3], 1)),
+        _grid_model(side=3, policy_len=2),
+    )
     for model in models:
         assert not model._composed  # nothing repeats (or the grid's tree is cheaper): the gate keeps the tree
         _composed(model)
@@ -190,10 +218,19 @@ def test_the_composed_step_groups_absorbing_states_and_retabulates_when_the_tabl
     concentration = [torch.as_tensor(a, dtype=torch.float32) * 8.0 + 0.1 for a in A]  # no zeros: rows all differ
     model = from_pymdp(A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=2)
     transitions = [model.factor_transition(f) for f in range(2)]
-    learning = CategoricalModel([a / a.sum(0) for a in concentration], transitions, list(C), list(D),
-                                preference_mode="log", likelihood_dependencies=A_deps, transition_dependencies=B_deps,
-                                policy_len=2, transition_layout="control_first", likelihood_concentration=concentration,
-                                novelty=False)
+    learning = CategoricalModel(
+        [a / a.sum(0) for a in concentration],
+        transitions,
+        list(C),
+        list(D),
+        preference_mode="log",
+        likelihood_dependencies=A_deps,
+        transition_dependencies=B_deps,
+        policy_len=2,
+        transition_layout="control_first",
+        likelihood_concentration=concentration,
+        novelty=False,
+    )
     for m in (model, learning):
         assert m._composed
         # the arms are absorbing and every move forgets where it came from: 20 prefixes, 4 distinct transitions
@@ -234,8 +271,10 @@ def test_with_gradients_enabled_the_lean_step_rolls_out_densely_and_reaches_the_
 @pytest.mark.slow
 def test_compiled_dense_lean_step_equals_forward():
     with torch.inference_mode():
-        for model, observation in ((_tmaze_model(), [[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [LEFT, LOSS, NULL]]),
-                                   (_grid_model(), [[0], [9], [-1]])):
+        for model, observation in (
+            (_tmaze_model(), [[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT], [LEFT, LOSS, NULL]]),
+            (_grid_model(), [[0], [9], [-1]]),
+        ):
             step = model.lean_step()
             for batch in (1, 3):
                 indices = torch.tensor(observation[:batch])

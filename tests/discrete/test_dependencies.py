@@ -24,9 +24,18 @@ def _coupled_model(seed: int, joint_limit: int = 4096, coupled_transition: bool 
         B_deps = None
     C = [torch.rand(3, generator=generator), torch.rand(2, generator=generator)]
     D = [categorical(2), categorical(3)]
-    return CategoricalModel(A, B, C, D, preference_mode="probability", likelihood_dependencies=[[0, 1], [1]],
-                            transition_dependencies=B_deps, policy_len=2, joint_limit=joint_limit,
-                            transition_layout="control_first")
+    return CategoricalModel(
+        A,
+        B,
+        C,
+        D,
+        preference_mode="probability",
+        likelihood_dependencies=[[0, 1], [1]],
+        transition_dependencies=B_deps,
+        policy_len=2,
+        joint_limit=joint_limit,
+        transition_layout="control_first",
+    )
 
 
 def test_posterior_equals_the_marginals_of_the_enumerated_joint():

@@ -17,9 +17,14 @@ def _learner():
     # factor 0 (3 states) is seen exactly through modality 0; modality 1 (2 outcomes) is the one being learned
     prior_a = [torch.eye(3) * 100 + 1e-3, torch.ones(2, 3)]
     prior_b = [torch.ones(1, 3, 3)]
-    return CategoricalModel([torch.eye(3), torch.ones(2, 3) / 2], [torch.ones(1, 3, 3) / 3],
-                            modality_factors=[0, 0], likelihood_concentration=prior_a,
-                            transition_concentration=prior_b, initial_concentration=[torch.ones(3)])
+    return CategoricalModel(
+        [torch.eye(3), torch.ones(2, 3) / 2],
+        [torch.ones(1, 3, 3) / 3],
+        modality_factors=[0, 0],
+        likelihood_concentration=prior_a,
+        transition_concentration=prior_b,
+        initial_concentration=[torch.ones(3)],
+    )
 
 
 def test_learned_likelihood_and_transition_converge_to_the_counts_estimate():
@@ -34,8 +39,9 @@ def test_learned_likelihood_and_transition_converge_to_the_counts_estimate():
         observation = model.observation_from_indices(torch.stack([state, outcome], 1))
         posterior = model.infer_states(observation, model.initial_state)
         action = torch.zeros(agents, 1, dtype=torch.long)
-        model.update_dirichlet(observation, posterior, previous, action if previous is not None else None,
-                               initial=t == 0)
+        model.update_dirichlet(
+            observation, posterior, previous, action if previous is not None else None, initial=t == 0
+        )
         counts_a.index_put_((outcome, state), torch.ones(agents), accumulate=True)
         if previous is not None:
             counts_b.index_put_((state, last_state), torch.ones(agents), accumulate=True)
@@ -66,10 +72,16 @@ def test_novelty_draws_the_agent_to_the_state_whose_likelihood_it_knows_least():
     # two locations reachable by two controls, the same known A; location 1's column has few counts
     concentration = [torch.tensor([[50.0, 1.0], [50.0, 1.0]])]
     B = [torch.stack([torch.tensor([[1.0, 1.0], [0.0, 0.0]]), torch.tensor([[0.0, 0.0], [1.0, 1.0]])])]
-    curious = CategoricalModel([torch.ones(2, 2) / 2], B, likelihood_concentration=concentration,
-                               transition_layout="control_first")
-    indifferent = CategoricalModel([torch.ones(2, 2) / 2], B, likelihood_concentration=concentration,
-                                   novelty=False, transition_layout="control_first")
+    curious = CategoricalModel(
+        [torch.ones(2, 2) / 2], B, likelihood_concentration=concentration, transition_layout="control_first"
+    )
+    indifferent = CategoricalModel(
+        [torch.ones(2, 2) / 2],
+        B,
+        likelihood_concentration=concentration,
+        novelty=False,
+        transition_layout="control_first",
+    )
     belief = torch.tensor([[[1.0, 0.0]]])
     _, G = curious.infer_policies(belief)
     _, G_flat = indifferent.infer_policies(belief)

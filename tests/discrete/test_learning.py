@@ -40,9 +40,13 @@ def test_transition_matrix_is_learned_from_observed_transitions_by_minimising_fr
 
 
 def test_likelihood_gradient_step_keeps_columns_stochastic():
-    model = CategoricalModel([torch.tensor([[0.9, 0.1], [0.1, 0.9]])], [torch.eye(2).unsqueeze(0)],
-                             preferences=[torch.tensor([1.0, 0.0])], preference_mode="probability",
-                             learn=("A", "C", "D"))
+    model = CategoricalModel(
+        [torch.tensor([[0.9, 0.1], [0.1, 0.9]])],
+        [torch.eye(2).unsqueeze(0)],
+        preferences=[torch.tensor([1.0, 0.0])],
+        preference_mode="probability",
+        learn=("A", "C", "D"),
+    )
     out = model(torch.tensor([[[1.0, 0.0]]]))
     (out["free_energy"].sum() + out["expected_free_energy"].sum()).backward()
     assert model.likelihood_logits.grad is not None and model.initial_state_logits.grad is not None

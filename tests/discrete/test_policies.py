@@ -20,8 +20,15 @@ def test_pure_infer_policies_equals_the_models_factorised_fast_path():
     belief = model(random_observation(model, 3, 5))["posterior"]
     A, B, log_c, deps = _unpadded(model)
     marginals = [belief[:, f, : model.state_sizes[f]] for f in range(model.num_factors)]
-    q_pure, G_pure = infer_policies(marginals, A, B, log_c, model.plans, likelihood_dependencies=deps,
-                                    log_habits=torch.log_softmax(model.log_habits, -1))
+    q_pure, G_pure = infer_policies(
+        marginals,
+        A,
+        B,
+        log_c,
+        model.plans,
+        likelihood_dependencies=deps,
+        log_habits=torch.log_softmax(model.log_habits, -1),
+    )
     q_model, G_model = model.infer_policies(belief)
     torch.testing.assert_close(G_pure, G_model, atol=1e-4, rtol=1e-5)
     torch.testing.assert_close(q_pure, q_model, atol=1e-5, rtol=1e-4)

@@ -22,8 +22,13 @@ def enumerate_marginals(log_prior, log_likelihoods, transitions):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 100_000), m=st.integers(2, 3), r=st.integers(2, 3), steps=st.integers(2, 5),
-       missing=st.lists(st.booleans(), min_size=5, max_size=5))
+@given(
+    seed=st.integers(0, 100_000),
+    m=st.integers(2, 3),
+    r=st.integers(2, 3),
+    steps=st.integers(2, 5),
+    missing=st.lists(st.booleans(), min_size=5, max_size=5),
+)
 def test_smoother_equals_enumeration_of_the_joint(seed, m, r, steps, missing):
     generator = torch.Generator().manual_seed(seed)
     A = torch.rand(r, m, generator=generator, dtype=torch.float64) + 0.02

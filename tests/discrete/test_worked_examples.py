@@ -47,8 +47,9 @@ def test_example_1_missing_observation_gives_constant_log_likelihood():
     assert torch.allclose(ll, torch.full((2,), -16.0), atol=1e-5)
 
 
-@pytest.mark.parametrize("state, expected_o, expected_reward", [([0.95, 0.05], [0.86, 0.14], 1.84),
-                                                                 ([0.05, 0.95], [0.14, 0.86], 13.35)])
+@pytest.mark.parametrize(
+    "state, expected_o, expected_reward", [([0.95, 0.05], [0.86, 0.14], 1.84), ([0.05, 0.95], [0.14, 0.86], 13.35)]
+)
 def test_example_2_reward_term(state, expected_o, expected_reward):
     observations = predicted_observations(A, torch.tensor(state))
     torch.testing.assert_close(observations, torch.tensor(expected_o), atol=5e-3, rtol=0)
@@ -75,8 +76,14 @@ def test_example_4_expected_free_energy_and_plan_posterior():
 def test_example_4_through_the_model_chooses_the_rewarding_plan():
     # two plans of one step: "stay" keeps the state, "switch" moves it; C prefers outcome 0
     B = torch.stack([torch.eye(2), torch.tensor([[0.0, 1.0], [1.0, 0.0]])])
-    model = CategoricalModel([A], [B], [torch.tensor([1.0, 0.0])], initial_states=[torch.tensor([0.05, 0.95])],
-                             preference_mode="probability", transition_layout="control_first")
+    model = CategoricalModel(
+        [A],
+        [B],
+        [torch.tensor([1.0, 0.0])],
+        initial_states=[torch.tensor([0.05, 0.95])],
+        preference_mode="probability",
+        transition_layout="control_first",
+    )
     out = model(torch.zeros(1, 1, 2))  # nothing observed: act on the prior
     assert out["action"].item() == 1  # switching reaches the preferred state
     assert out["plan_posterior"][0, 1] > 0.99

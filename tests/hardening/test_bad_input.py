@@ -118,11 +118,13 @@ def _monitored_arm():
     monitor, calibrated on 1 s of healthy reaching, then 3 s towards ``GOAL``: returns the loop's pieces."""
     pid = PIDPrior(2, proportional_gain=1000.0, integral_gain=2.0, integral_limit=(60.0, 25.0))
     controller = UAIC(sensor_precision={"q": 1e6, "qd": 1e6}, state_precision=1e7, controller=pid)
-    proprioceptive = StateEstimator(sensors={"q": JointObservation(2, 0), "qd": JointObservation(2, 1)},
-                                    sensor_precision={"q": 1e6, "qd": 1e6}, state_precision=1e8)
+    proprioceptive = StateEstimator(
+        sensors={"q": JointObservation(2, 0), "qd": JointObservation(2, 1)},
+        sensor_precision={"q": 1e6, "qd": 1e6},
+        state_precision=1e8,
+    )
     visual = StateEstimator(sensors={"qd": JointObservation(2, 1)}, sensor_precision={"qd": 1e6})
-    monitor = FaultMonitor(controller, proprioceptive, visual, visual_sensors=("qd",), alpha=0.2,
-                           residual_filter=0.05)
+    monitor = FaultMonitor(controller, proprioceptive, visual, visual_sensors=("qd",), alpha=0.2, residual_filter=0.05)
     return controller, proprioceptive, visual, monitor
 
 

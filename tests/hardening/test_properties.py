@@ -37,8 +37,14 @@ def _call(function, *args, **kwargs):
 
 # ---------------------------------------------------------------------------------------------------- controllers
 @HARDENING
-@given(kind=controller_kinds, limit=limits, goal=batch_inputs(3, 2), q=batch_inputs(3, 2), qd=batch_inputs(3, 2),
-       steps=st.integers(1, 3))
+@given(
+    kind=controller_kinds,
+    limit=limits,
+    goal=batch_inputs(3, 2),
+    q=batch_inputs(3, 2),
+    qd=batch_inputs(3, 2),
+    steps=st.integers(1, 3),
+)
 def test_aic_and_uaic_give_a_finite_bounded_command_or_a_value_error(kind, limit, goal, q, qd, steps):
     controller = _controller(kind, limit)
     controller.reset(START)
@@ -151,8 +157,9 @@ def test_fault_monitor_reports_and_the_monitored_command_stays_finite(q, qd, ste
     precision=st.one_of(values, tensors()),
     joints=st.one_of(st.integers(-1, 4), st.sampled_from([True, 2.5])),
 )
-def test_pid_prior_is_built_from_valid_settings_or_raises_a_value_error(proportional, integral_limit, precision,
-                                                                        joints):
+def test_pid_prior_is_built_from_valid_settings_or_raises_a_value_error(
+    proportional, integral_limit, precision, joints
+):
     prior = _call(PIDPrior, joints, proportional, 0.05, 100.0, integral_limit, precision)
     if prior is None:
         return
@@ -185,8 +192,11 @@ def test_scalar_settings_of_priors_and_estimators_are_checked(value):
 
 
 @HARDENING
-@given(joints=st.one_of(st.integers(-2, 4), st.sampled_from([True, 1.5])),
-       order=st.one_of(st.integers(-1, 2), st.just(True)), belief=tensors())
+@given(
+    joints=st.one_of(st.integers(-2, 4), st.sampled_from([True, 1.5])),
+    order=st.one_of(st.integers(-1, 2), st.just(True)),
+    belief=tensors(),
+)
 def test_joint_observation_checks_its_settings_and_beliefs(joints, order, belief):
     model = _call(JointObservation, joints, order)
     if model is None:
@@ -204,8 +214,14 @@ def test_joint_observation_checks_its_settings_and_beliefs(joints, order, belief
     belief=st.one_of(tensors(shape=(3, 2, 2), dtype=torch.float64, elements=finite_values), tensors()),
 )
 def test_gp_camera_model_checks_its_tensors_and_gives_finite_readings(inputs, weights, lengthscale, belief):
-    model = _call(GPCameraModel, inputs, weights, torch.zeros(2, dtype=torch.float64), lengthscale,
-                  torch.ones(2, dtype=torch.float64))
+    model = _call(
+        GPCameraModel,
+        inputs,
+        weights,
+        torch.zeros(2, dtype=torch.float64),
+        lengthscale,
+        torch.ones(2, dtype=torch.float64),
+    )
     if model is None:
         return
     reading = _call(model, belief)
@@ -242,8 +258,10 @@ def _panda():
 
 
 @HARDENING
-@given(torque=st.one_of(tensors(shape=(2, 7)), tensors(shape=(2, 7), dtype=torch.float64), tensors()),
-       external=st.one_of(st.none(), tensors(shape=(2, 7), dtype=torch.float64, elements=finite_values), tensors()))
+@given(
+    torque=st.one_of(tensors(shape=(2, 7)), tensors(shape=(2, 7), dtype=torch.float64), tensors()),
+    external=st.one_of(st.none(), tensors(shape=(2, 7), dtype=torch.float64, elements=finite_values), tensors()),
+)
 def test_panda_step_gives_a_finite_state_or_raises_a_value_error(torque, external):
     from physics.panda import READY
 

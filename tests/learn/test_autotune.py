@@ -65,7 +65,10 @@ def test_two_workers_started_together_on_a_fresh_storage_share_one_sweep(tmp_pat
     workers = [
         subprocess.Popen(
             [sys.executable, "-c", WORKER, storage, str(start)],
-            cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=root,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         for _ in range(2)
     ]

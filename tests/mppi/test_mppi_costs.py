@@ -85,9 +85,7 @@ def test_invalid_weights_are_rejected():
 
 def test_circle_clearance_penalises_the_margin_and_collisions():
     term = CircleClearance(torch.tensor([[0.0, 0.0, 0.5]]), robot_radius=0.2, margin=0.1)
-    states = TensorDict(
-        {"robot_pos": torch.tensor([[[[2.0, 0.0], [0.75, 0.0], [0.6, 0.0]]]])}, batch_size=(1, 1, 3)
-    )
+    states = TensorDict({"robot_pos": torch.tensor([[[[2.0, 0.0], [0.75, 0.0], [0.6, 0.0]]]])}, batch_size=(1, 1, 3))
     values = term(Rollout(states, torch.zeros(1, 1, 3, 1)), None)[0, 0]
     assert torch.allclose(values, torch.tensor([0.0, 0.5, 3.0]), atol=1e-5)
 

@@ -12,9 +12,7 @@ from aiflow.mppi import (
 )
 
 finite_costs = st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=1, max_size=50)
-any_costs = st.lists(
-    st.one_of(st.floats(-1e6, 1e6), st.just(math.inf), st.just(math.nan)), min_size=1, max_size=50
-)
+any_costs = st.lists(st.one_of(st.floats(-1e6, 1e6), st.just(math.inf), st.just(math.nan)), min_size=1, max_size=50)
 
 
 @settings(max_examples=200, deadline=None)
@@ -67,9 +65,7 @@ def test_multiplicative_adaptation_terminates_and_keeps_beta_positive_on_adversa
 
 def test_bisection_terminates_and_keeps_beta_positive_on_adversarial_costs():
     for name, costs in ADVERSARIAL.items():
-        beta = adapt_temperature_bisection(
-            costs.double(), torch.tensor([1.0], dtype=torch.float64), 5.0, 10.0
-        )
+        beta = adapt_temperature_bisection(costs.double(), torch.tensor([1.0], dtype=torch.float64), 5.0, 10.0)
         assert torch.isfinite(beta).all() and (beta > 0).all(), name
 
 

@@ -35,6 +35,7 @@ def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
     resources = {"metadata": {"path": str(ROOT)}}
     client = NotebookClient(notebook, timeout=300, kernel_name="aiflow-test", resources=resources)
     client.execute()
-    errors = [o for c in notebook.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if o.output_type == "error"]
+    errors = [
+        o for c in notebook.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"
+    ]
     assert not errors

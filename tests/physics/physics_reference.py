@@ -355,7 +355,5 @@ def planar_push(
             op, oyaw = op + h * ov, oyaw + h * ow
             contacts[:, t, 0] += mag_r / substeps
             contacts[:, t, 1] += mag_o / substeps
-        states[:, t] = np.concatenate(
-            [rp, ryaw[:, None], rv, rw[:, None], op, oyaw[:, None], ov, ow[:, None]], -1
-        )
+        states[:, t] = np.concatenate([rp, ryaw[:, None], rv, rw[:, None], op, oyaw[:, None], ov, ow[:, None]], -1)
     return states, contacts

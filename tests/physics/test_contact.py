@@ -25,9 +25,7 @@ def disc_box_kernel(
 
 
 @wp.kernel
-def box_box_kernel(
-    moving: wp.array2d(dtype=float), fixed: wp.array2d(dtype=float), out: wp.array2d(dtype=float)
-):
+def box_box_kernel(moving: wp.array2d(dtype=float), fixed: wp.array2d(dtype=float), out: wp.array2d(dtype=float)):
     i = wp.tid()
     q = wp.vec3(moving[i, 0], moving[i, 1], moving[i, 2])
     rot = wp.vec2(wp.cos(moving[i, 2]), wp.sin(moving[i, 2]))
@@ -84,17 +82,13 @@ def test_disc_box_depth_is_radius_minus_exact_signed_distance(seed):
         inputs=[wp.array(points, dtype=wp.vec2), wp.array(np.tile(box, (n, 1)).astype(np.float32)), 0.1, out],
     )  # fmt: skip
     out = out.numpy()
-    np.testing.assert_allclose(
-        out[:, 0], 0.1 - signed_distance_to_box(points.astype(np.float64), box), atol=1e-5
-    )
+    np.testing.assert_allclose(out[:, 0], 0.1 - signed_distance_to_box(points.astype(np.float64), box), atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(out[:, 1:], axis=-1), 1.0, atol=1e-5)
     # moving the disc along the normal by a small step reduces the depth by that step (outside the box)
     step = 1e-3
     outside = signed_distance_to_box(points.astype(np.float64), box) > 2 * step
     moved = points.astype(np.float64) + step * out[:, 1:]
-    np.testing.assert_allclose(
-        (0.1 - signed_distance_to_box(moved, box))[outside], out[outside, 0] - step, atol=1e-5
-    )
+    np.testing.assert_allclose((0.1 - signed_distance_to_box(moved, box))[outside], out[outside, 0] - step, atol=1e-5)
 
 
 def test_box_resting_flat_on_a_box_gets_two_contacts_of_the_overlap_depth():

@@ -180,11 +180,7 @@ def test_tape_gradient_of_push_cost_matches_finite_differences():
             plus, minus = tensor.clone(), tensor.clone()
             plus.view(-1)[i] += eps
             minus.view(-1)[i] -= eps
-            args = (
-                ((plus, params), (minus, params))
-                if tensor is controls
-                else ((controls, plus), (controls, minus))
-            )
+            args = ((plus, params), (minus, params)) if tensor is controls else ((controls, plus), (controls, minus))
             numeric = (cost(*args[0]) - cost(*args[1])) / (2 * eps)
             assert abs(grad.view(-1)[i] - numeric) <= 2e-3 + 5e-2 * abs(numeric), (
                 i,

@@ -10,9 +10,7 @@ from physics.point_robot import DEFAULT_RANDOMISATION, PointRobot
 
 CIRCLES = [[1.0, 0.0, 0.3], [-0.6, 0.8, 0.25]]
 BOXES = [[0.0, -1.0, 0.4, 0.5, 0.2], [-1.2, -0.3, -0.3, 0.2, 0.4]]
-CONSTANTS = dict(
-    dt=0.05, substeps=4, max_speed=1.5, max_accel=5.0, time_constant=0.1, stiffness=1000.0, damping=20.0
-)
+CONSTANTS = dict(dt=0.05, substeps=4, max_speed=1.5, max_accel=5.0, time_constant=0.1, stiffness=1000.0, damping=20.0)
 
 
 def origin(pos=(0.0, 0.0), vel=(0.0, 0.0)):

@@ -19,9 +19,7 @@ def test_relative_uniform_randomisation_has_the_spec_range_and_moments():
 
 
 def test_additive_gaussian_size_noise_has_the_requested_std():
-    sim = PointRobot(
-        K, robot_radius=0.2, randomisation=Randomisation(additive_gaussian={"robot_radius": 0.003})
-    )
+    sim = PointRobot(K, robot_radius=0.2, randomisation=Randomisation(additive_gaussian={"robot_radius": 0.003}))
     radius = sim.params["robot_radius"]
     assert abs(radius.mean().item() - 0.2) < 1e-4
     assert abs(radius.std().item() - 0.003) < 1e-4

@@ -75,16 +75,19 @@ def test_prior_node_bt_succeeds_in_95_percent_of_100_episodes_of_both_scenarios(
 
 @pytest.mark.slow
 def test_noise_sweep_classical_tree_takes_more_wrong_transitions_at_high_noise():
-    metrics = retail_bt.run(retail_bt.Config(trials=1, sweep_trials=60, noise_levels=(0.0, 0.3),
-                                             scenarios=("scenario1",)))
+    metrics = retail_bt.run(
+        retail_bt.Config(trials=1, sweep_trials=60, noise_levels=(0.0, 0.3), scenarios=("scenario1",))
+    )
     sweep = metrics["noise_sweep"]["scenario1"]
     assert sweep["prior_node_bt"]["wrong_transitions"][0] == 0 and sweep["classical_bt"]["wrong_transitions"][0] == 0
     assert sweep["classical_bt"]["wrong_transitions"][1] > 1.5 * sweep["prior_node_bt"]["wrong_transitions"][1]
 
 
 def test_cli_run_writes_metrics_and_figures(tmp_path, capsys):
-    assert cli.main(["run", "retail-bt", "--trials", "5", "--out", str(tmp_path), "sweep_trials=3",
-                     "noise_levels=0,0.2"]) == 0
+    assert (
+        cli.main(["run", "retail-bt", "--trials", "5", "--out", str(tmp_path), "sweep_trials=3", "noise_levels=0,0.2"])
+        == 0
+    )
     record = json.loads((tmp_path / "metrics.json").read_text())
     assert record["config"]["trials"] == 5
     row = record["metrics"]["scenario1"]["prior_node_bt"]
@@ -97,8 +100,9 @@ def test_cli_run_writes_metrics_and_figures(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_noise_sweep_prior_node_tree_succeeds_at_least_as_often_with_fewer_false_successes():
-    metrics = retail_bt.run(retail_bt.Config(trials=1, sweep_trials=100, noise_levels=(0.2, 0.3),
-                                             scenarios=("scenario1",)))
+    metrics = retail_bt.run(
+        retail_bt.Config(trials=1, sweep_trials=100, noise_levels=(0.2, 0.3), scenarios=("scenario1",))
+    )
     prior, classical = (metrics["noise_sweep"]["scenario1"][tree] for tree in ("prior_node_bt", "classical_bt"))
     for level in range(2):
         assert prior["success_rate"][level] >= classical["success_rate"][level]

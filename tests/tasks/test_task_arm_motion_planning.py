@@ -36,8 +36,17 @@ def test_random_worlds_keep_the_arm_clear_at_start_and_goal_and_the_goal_far_eno
 def test_arm_motion_planning_cli_writes_metrics_a_figure_and_a_gif(tmp_path):
     from tasks.cli import main
 
-    args = ["run", "arm-motion-planning", "--out", str(tmp_path), "--trials", "1", "num_samples=8", "horizon=3",
-            "max_time_s=0.2"]
+    args = [
+        "run",
+        "arm-motion-planning",
+        "--out",
+        str(tmp_path),
+        "--trials",
+        "1",
+        "num_samples=8",
+        "horizon=3",
+        "max_time_s=0.2",
+    ]
     assert main(args) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())["metrics"]
     keys = {"success_rate", "time_to_goal", "path_length", "solver_time_ms", "contact_steps", "collisions"}

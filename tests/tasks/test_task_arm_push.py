@@ -70,8 +70,18 @@ def test_quaternion_helpers_and_the_thesis_final_cost():
 def test_arm_push_runs_end_to_end_and_writes_metrics_figures_and_a_gif(tmp_path):
     from tasks.cli import main
 
-    args = ["run", "arm-push", "--out", str(tmp_path), "--trials", "1", "cases=single", "num_samples=8",
-            "horizon=3", "max_time_s=0.2"]
+    args = [
+        "run",
+        "arm-push",
+        "--out",
+        str(tmp_path),
+        "--trials",
+        "1",
+        "cases=single",
+        "num_samples=8",
+        "horizon=3",
+        "max_time_s=0.2",
+    ]
     assert main(args) == 0
     record = json.loads((tmp_path / "metrics.json").read_text())
     metrics = record["metrics"]

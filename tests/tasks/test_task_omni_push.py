@@ -3,9 +3,7 @@ import math
 
 import pytest
 
-pytest.importorskip(
-    "physics.planar_push", reason="needs the Warp planar push simulator of the physics branch"
-)
+pytest.importorskip("physics.planar_push", reason="needs the Warp planar push simulator of the physics branch")
 
 import torch  # noqa: E402
 

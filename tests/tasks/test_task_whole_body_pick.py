@@ -53,8 +53,17 @@ def test_the_carried_cube_is_predicted_from_the_hand_pose():
 def test_whole_body_pick_cli_writes_metrics_a_figure_and_a_gif(tmp_path):
     from tasks.cli import main
 
-    args = ["run", "whole-body-pick", "--out", str(tmp_path), "--trials", "1", "num_samples=8", "horizon=3",
-            "max_time_s=0.2"]
+    args = [
+        "run",
+        "whole-body-pick",
+        "--out",
+        str(tmp_path),
+        "--trials",
+        "1",
+        "num_samples=8",
+        "horizon=3",
+        "max_time_s=0.2",
+    ]
     assert main(args) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())["metrics"]
     assert metrics["runs"] == 1 and metrics["thesis_time_to_deliver"] == 8.2
@@ -69,8 +78,15 @@ def test_the_cube_attaches_only_inside_the_capture_sphere_with_the_tool_down_and
     yawed = torch.tensor([0.0, 0.0, math.sin(0.2), math.cos(0.2)])  # cube yawed by 0.4 rad
 
     def observed(ee, quat=down):
-        return TensorDict({"ee_pos": torch.tensor(ee), "ee_quat": quat, "object_pos": torch.tensor([1.0, 0.0, 0.4]),
-                           "object_quat": yawed}, ())
+        return TensorDict(
+            {
+                "ee_pos": torch.tensor(ee),
+                "ee_quat": quat,
+                "object_pos": torch.tensor([1.0, 0.0, 0.4]),
+                "object_quat": yawed,
+            },
+            (),
+        )
 
     tilted = torch.tensor([math.cos(0.3), 0.0, math.sin(0.3), 0.0])  # tool 0.6 rad from straight down
     assert not task.Grasp().try_attach(observed([1.0, 0.0, 0.43]), 0.02, 0.3)

@@ -85,8 +85,14 @@ def test_the_page_draws_the_run_takes_a_slider_and_pauses(live_view, tmp_path):
             for _ in range(10):
                 slider.press("ArrowRight")
             _wait_for(lambda: live_view.adapter.values["w_Op"] > before + 1e-6, 20, "the slider value")
-            _wait_for(lambda: float(live_view.adapter.controller.model.cost.weights["object_to_goal"].detach())
-                      == pytest.approx(live_view.adapter.values["w_Op"]), 20, "the controller's weight")
+            _wait_for(
+                lambda: (
+                    float(live_view.adapter.controller.model.cost.weights["object_to_goal"].detach())
+                    == pytest.approx(live_view.adapter.values["w_Op"])
+                ),
+                20,
+                "the controller's weight",
+            )
 
             # Pause stops the state (of a trial still running)
             assert not live_view.adapter.finished

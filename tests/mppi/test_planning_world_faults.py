@@ -24,6 +24,14 @@ def _planner_and_state():
     return planner, start_state(PLANNER_SCENE.obj, 1, q)[0]
 
 
+def _controller(planner: NewtonWorlds) -> MPPI:
+    cost = arm_push_cost(torch.tensor([0.6, 0.1, 0.0]), 0.04)
+    return MPPI(
+        planner, cost, control_dim=7, num_samples=SAMPLES, horizon=HORIZON, noise_sigma=torch.full((7,), 0.5),
+        u_min=-1.0, u_max=1.0, seed=0, record=False,
+    )  # fmt: skip
+
+
 def test_a_nan_in_the_working_state_is_gone_at_the_next_rollout():
     planner, state = _planner_and_state()
     planner.reset(state)
@@ -42,11 +50,7 @@ def test_a_nan_in_the_working_state_is_gone_at_the_next_rollout():
 
 def test_exploded_or_nan_samples_get_infinite_cost_and_the_command_stays_finite_and_bounded():
     planner, state = _planner_and_state()
-    cost = arm_push_cost(torch.tensor([0.6, 0.1, 0.0]), 0.04)
-    controller = MPPI(
-        planner, cost, control_dim=7, num_samples=SAMPLES, horizon=HORIZON, noise_sigma=torch.full((7,), 0.5),
-        u_min=-1.0, u_max=1.0, seed=0, record=False,
-    )  # fmt: skip
+    controller = _controller(planner)
     clean_rollout = planner.rollout
     broken = {"calls": 0}
 
@@ -74,11 +78,7 @@ def test_exploded_or_nan_samples_get_infinite_cost_and_the_command_stays_finite_
 
 def test_every_sample_non_finite_keeps_the_previous_plan():
     planner, state = _planner_and_state()
-    cost = arm_push_cost(torch.tensor([0.6, 0.1, 0.0]), 0.04)
-    controller = MPPI(
-        planner, cost, control_dim=7, num_samples=SAMPLES, horizon=HORIZON, noise_sigma=torch.full((7,), 0.5),
-        u_min=-1.0, u_max=1.0, seed=0, record=False,
-    )  # fmt: skip
+    controller = _controller(planner)
     controller.command(state)
     clean_rollout = planner.rollout
 

@@ -90,18 +90,23 @@ class SplitWorlds(Simulator):
         ``(K, T)``, contact forces ``(K, T, C)``."""
         controls = self.check_controls(controls)
         self._prepare(controls.shape[1])
+        results = self._on_threads(lambda part, rows: part._run(controls[rows]))
+        record = torch.cat([record for record, _ in results])
+        forces = torch.cat([forces for _, forces in results])
+        return Rollout(self.parts[0]._split(record, tuple(record.shape[:2])), forces)
+
+    def _on_threads(self, work) -> list:
+        """``work(part, rows)`` for every chunk, chunk i on thread i; the results in chunk order."""
         results: list = [None] * len(self.parts)
 
         def task(i: int):
             def run() -> None:
-                results[i] = self.parts[i]._run(controls[self.slices[i]])
+                results[i] = work(self.parts[i], self.slices[i])
 
             return run
 
         self.team.run([task(i) for i in range(len(self.parts))])
-        record = torch.cat([record for record, _ in results])
-        forces = torch.cat([forces for _, forces in results])
-        return Rollout(self.parts[0]._split(record, tuple(record.shape[:2])), forces)
+        return results
 
     def _prepare(self, horizon: int) -> None:
         """Capture each part's graph of this horizon one after the other (Warp captures one graph per device at
@@ -113,15 +118,7 @@ class SplitWorlds(Simulator):
         """One control period with ``control`` ``(m,)`` or ``(K, m)``; the result becomes the observed state."""
         control = self.check_control(control)
         self._prepare(1)
-        results: list = [None] * len(self.parts)
-
-        def task(i: int):
-            def run() -> None:
-                results[i] = self.parts[i].step(control[self.slices[i]])
-
-            return run
-
-        self.team.run([task(i) for i in range(len(self.parts))])
+        results = self._on_threads(lambda part, rows: part.step(control[rows]))
         state = self._gather([result.state for result in results])
         forces = torch.cat([result.contact_forces.reshape(-1, len(self.contact_groups)) for result in results])
         return Step(state, forces[0] if self.num_worlds == 1 else forces)

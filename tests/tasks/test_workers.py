@@ -101,7 +101,9 @@ def test_two_workers_give_the_serial_metrics_of_a_behaviour_tree_task(ray_pool, 
     assert sum(entry["trials"] for entry in workers["workers"]["per_worker"].values()) == 6 + 3
 
 
-def test_a_killed_worker_has_its_trial_rerun_and_no_trial_is_lost_or_counted_twice(ray_pool, motion_serial, tmp_path):
+def _run_killing_one_worker(tmp_path) -> tuple[int, list]:
+    """4 motion-planning trials on 2 workers while a thread kills the first worker seen running a trial; the exit
+    status and the killed pids."""
     killed, stop = [], threading.Event()
     killer = threading.Thread(target=_kill_one_running_trial, args=(killed, stop))
     killer.start()
@@ -110,6 +112,11 @@ def test_a_killed_worker_has_its_trial_rerun_and_no_trial_is_lost_or_counted_twi
     finally:
         stop.set()
         killer.join()
+    return code, killed
+
+
+def test_a_killed_worker_has_its_trial_rerun_and_no_trial_is_lost_or_counted_twice(ray_pool, motion_serial, tmp_path):
+    code, killed = _run_killing_one_worker(tmp_path)
     assert killed, "no worker was found running a trial"
     assert code == 0
     record = _metrics(tmp_path)
@@ -126,14 +133,7 @@ def test_a_trial_that_cannot_finish_ends_the_run_without_metrics(ray_pool, tmp_p
     monkeypatch.setattr(_workers, "RETRIES", 0)  # the killed worker's trial is not rerun
     previous = '{"task": "motion-planning", "files": [], "metrics": {}}'
     (tmp_path / "metrics.json").write_text(previous)
-    killed, stop = [], threading.Event()
-    killer = threading.Thread(target=_kill_one_running_trial, args=(killed, stop))
-    killer.start()
-    try:
-        code = _run("motion-planning", 4, tmp_path, MOTION, "--workers", "2")
-    finally:
-        stop.set()
-        killer.join()
+    code, killed = _run_killing_one_worker(tmp_path)
     assert killed and code == 1
     assert "did not finish" in capsys.readouterr().err
     assert (tmp_path / "metrics.json").read_text() == previous  # the previous run's, untouched

@@ -52,23 +52,34 @@ def _faults(config: Config) -> dict[str, SensorFault]:
     }
 
 
-def simulate(config: Config, camera, fault: SensorFault | None, recover: bool, calibration=None, seed: int = 0):
-    """Run the scenario for ``config.trials`` arms. Without ``calibration`` (a healthy run) the monitor's filtered
-    residuals are collected; with it (``{key: (N, m)}``) the monitor detects, isolates and (maybe) recovers.
-    Returns the logged time series ``{name: (T, B, ...)}``."""
+def simulate(
+    config: Config,
+    camera,
+    faults: SensorFault | list[SensorFault] | None,
+    recover: bool | torch.Tensor,
+    calibration=None,
+    seed: int = 0,
+    arms: int | None = None,
+):
+    """Run the scenario for ``arms`` arms (default ``config.trials``) in one batch: every fault (its ``worlds`` mask
+    picks its arms) and ``recover`` (a bool, or ``(arms,)`` bool per arm) side by side. Without ``calibration`` (a
+    healthy run) the monitor's filtered residuals are collected; with it (``{key: (N, m)}``) the monitor detects,
+    isolates and (maybe) recovers. Returns the logged time series ``{name: (T, arms, ...)}``."""
+    arms = config.trials if arms is None else arms
+    faults = [] if faults is None else [faults] if isinstance(faults, SensorFault) else list(faults)
     generator = torch.Generator().manual_seed(seed)
-    arm = TwoLinkArm(config.trials, dt=config.dt)
-    sensors = ArmSensors(faults=[fault] if fault else [], generator=generator)
+    arm = TwoLinkArm(arms, dt=config.dt)
+    sensors = ArmSensors(faults=faults, generator=generator)
     controller, proprioceptive, visual = fault_tolerant_uaic(camera, config.dt)
     monitor = FaultMonitor(
         controller, proprioceptive, visual, alpha=config.alpha, residual_filter=config.residual_filter, recover=recover
     )
     if calibration is not None:
         monitor.calibrate(calibration)
-    state = initial_state(config.trials)
+    state = initial_state(arms)
     for estimator in (controller, proprioceptive, visual):
         estimator.reset(state.q.clone())
-    monitor.reset_monitor(config.trials)
+    monitor.reset_monitor(arms)
     steps = int(round((2 * config.segment + config.final_segment) / config.dt))
     log: dict[str, list] = {k: [] for k in ("q", "belief", "goal", "distance", "proprioceptive", "visual", "alarm")}
     residuals: dict[str, list] = {key: [] for key in monitor.detectors}
@@ -90,7 +101,7 @@ def simulate(config: Config, camera, fault: SensorFault | None, recover: bool, c
             state = arm.integrate(state, torque)
             log["q"].append(state.q)
             log["belief"].append(controller.belief[:, 0].clone())
-            log["goal"].append(goal.expand(config.trials, 2))
+            log["goal"].append(goal.expand(arms, 2))
     out = {key: torch.stack(value) for key, value in log.items() if value}
     out["time"] = torch.arange(steps, dtype=torch.float64) * config.dt
     if calibration is None:
@@ -164,17 +175,32 @@ def run(config: Config) -> dict:
     generator = torch.Generator().manual_seed(config.seed)
     arm = TwoLinkArm(1, dt=config.dt)
     camera = fit_camera(arm, ArmSensors(), config.camera_points, generator)
-    healthy = simulate(config, camera, None, recover=False, seed=config.seed + 1)
-    metrics, runs = {}, {}
-    for index, (fault_name, fault) in enumerate(_faults(config).items()):
-        metrics[fault_name] = {}
-        for mode in ("recovery", "no_recovery"):
-            fault_copy = SensorFault(fault.sensor, fault.kind, fault.start, value=fault.value, channels=fault.channels)
-            run_log = simulate(
-                config, camera, fault_copy, mode == "recovery", healthy["calibration"], seed=config.seed + 2 + index
+    healthy = simulate(config, camera, [], recover=False, seed=config.seed + 1)
+    # the four runs (each fault with and without recovery) as one batch of 4 x trials arms
+    cases = [(name, mode) for name in _faults(config) for mode in ("recovery", "no_recovery")]
+    case = torch.arange(len(cases)).repeat_interleave(config.trials)
+    faults = []
+    for name, fault in _faults(config).items():
+        faults.append(
+            SensorFault(
+                fault.sensor,
+                fault.kind,
+                fault.start,
+                value=fault.value,
+                channels=fault.channels,
+                worlds=torch.tensor([cases[int(c)][0] == name for c in case]),
             )
-            metrics[fault_name][mode] = _metrics(run_log, config)
-            runs[f"{fault_name}/{mode}"] = run_log
+        )
+    recover = torch.tensor([cases[int(c)][1] == "recovery" for c in case])
+    batch = simulate(
+        config, camera, faults, recover, healthy["calibration"], seed=config.seed + 2, arms=len(cases) * config.trials
+    )
+    metrics, runs = {name: {} for name in _faults(config)}, {}
+    for index, (fault_name, mode) in enumerate(cases):
+        arms = case == index
+        run_log = {key: value if key == "time" else value[:, arms] for key, value in batch.items()}
+        metrics[fault_name][mode] = _metrics(run_log, config)
+        runs[f"{fault_name}/{mode}"] = run_log
     metrics["sensor_names"] = ["q", "qd", "camera"]
     if config.out:
         out = Path(config.out)

@@ -152,7 +152,8 @@ class FaultMonitor(nn.Module):
     alpha : tolerated false-alarm probability.
     residual_filter : ``beta`` of the residual low-pass (1 = none).
     confirm_steps : alarm steps before isolation.
-    recover : apply ``P_fs = 0`` to the isolated sensor.
+    recover : apply ``P_fs = 0`` to the isolated sensor: ``True``/``False`` for every arm, or a ``(B,)`` bool tensor
+        per arm (arms with and without recovery side by side in one batch).
     """
 
     def __init__(
@@ -165,7 +166,7 @@ class FaultMonitor(nn.Module):
         alpha: float = 0.05,
         residual_filter: float = 1.0,
         confirm_steps: int = 20,
-        recover: bool = True,
+        recover: bool | torch.Tensor = True,
     ) -> None:
         super().__init__()
         for name, estimator in (("controller", controller), ("proprioceptive", proprioceptive), ("visual", visual)):
@@ -176,6 +177,13 @@ class FaultMonitor(nn.Module):
         if not 0 < residual_filter <= 1:
             raise ValueError(f"residual_filter: expected beta in (0, 1], got {residual_filter}")
         confirm_steps = positive_int(confirm_steps, "confirm_steps")
+        if isinstance(recover, torch.Tensor):
+            if recover.dtype != torch.bool or recover.dim() != 1:
+                raise ValueError(
+                    f"recover: expected a bool or a (B,) bool tensor, got {recover.dtype} {tuple(recover.shape)}"
+                )
+        elif not isinstance(recover, bool):
+            raise ValueError(f"recover: expected a bool or a (B,) bool tensor, got {recover!r}")
         if not proprioceptive_sensors or not visual_sensors:
             raise ValueError("proprioceptive_sensors, visual_sensors: expected at least one sensor in each group")
         for group, estimator, label in (
@@ -201,7 +209,7 @@ class FaultMonitor(nn.Module):
             float(alpha),
             float(residual_filter),
             confirm_steps,
-            recover,
+            recover.clone() if isinstance(recover, torch.Tensor) else recover,
         )
         self.reset_monitor(1)
 
@@ -255,6 +263,8 @@ class FaultMonitor(nn.Module):
         if self.alarm_steps.shape[0] != batch:
             monitored = self.alarm_steps.shape[0]
             raise ValueError(f"reset_monitor: expected {batch} arms (the controller's batch), got {monitored}")
+        if isinstance(self.recover, torch.Tensor) and self.recover.shape[0] != batch:
+            raise ValueError(f"recover: expected {batch} flags (the controller's batch), got {self.recover.shape[0]}")
         self.update_estimators(readings, action)
         residuals = self.residuals(readings)
         distance, _ = self.detectors["controller"].distance(residuals["controller"], self.isolated)
@@ -283,9 +293,11 @@ class FaultMonitor(nn.Module):
         newly = torch.where(lost, -1, newly)  # nothing to isolate against when no sensor is left
         if (newly >= 0).any():
             self.isolated = torch.where(newly >= 0, newly, self.isolated)
-            if self.recover:
+            if self.recover is not False:
                 for index, name in enumerate(names):
                     arms = newly == index
+                    if self.recover is not True:
+                        arms = arms & self.recover
                     if arms.any():
                         self.controller.disable_sensor(name, arms)
         return {

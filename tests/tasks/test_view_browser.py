@@ -73,7 +73,9 @@ def test_the_page_draws_the_run_takes_a_slider_and_pauses(live_view, tmp_path):
             page.get_by_text("per control step").first.wait_for(timeout=30_000)
             canvas = page.locator("canvas").first
             time.sleep(1.0)
-            shot = canvas.screenshot()
+            # a clip of the page, not the element's screenshot: that one waits for the always-redrawn canvas to be
+            # "stable", which a loaded machine may never grant within the timeout
+            shot = page.screenshot(clip=canvas.bounding_box(), timeout=60_000)
             assert _colour_pixels(shot, MODE_COLOURS[0][1], 60) > 20, "no rollouts drawn"
             assert _colour_pixels(shot, PLAN_COLOUR, 50) > 10, "no plan drawn"
 

@@ -39,10 +39,11 @@ browser:
 		  (sudo -n apt-get update -qq && sudo -n apt-get install -y -qq chromium chromium-driver) >/dev/null 2>&1 || \
 		  echo "make test: could not install chromium; the browser test of aiflow view will be skipped" )
 
+# the suite as CI runs it; its 15 slowest tests are listed at the end, so a test that grows is seen at once
 test: $(STAMP) browser
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q $(PARALLEL)
+	$(PY) -m pytest -q $(PARALLEL) --durations=15
 
 # the edit loop: the suite without the tests marked slow (each behaviour still has its fast test), under 2 minutes
 test-fast: $(STAMP)

@@ -70,7 +70,7 @@ class Config:
     seed: int = 0
     trials: int = 5
     out: str | None = None
-    num_samples: int = bounded(64, ge=4, le=MAX_SAMPLES)
+    num_samples: int = bounded(256, ge=4, le=MAX_SAMPLES)
     horizon: int = bounded(6, ge=1, le=MAX_HORIZON)
     dt: float = bounded(0.04, gt=0, le=1)
     substeps: int = bounded(2, ge=1, le=100)
@@ -83,7 +83,7 @@ class Config:
     w_Op: float = bounded(2.0, ge=0, le=MAX_WEIGHT)
     w_ee: float = bounded(1.0, ge=0, le=MAX_WEIGHT)
     w_c: float = bounded(0.1, ge=0, le=MAX_WEIGHT)
-    rollout_threads: int = bounded(1, ge=1, le=1024)
+    rollout_threads: int = bounded(2, ge=1, le=1024)
 
     rules = (at_most("dt", "max_time_s"), at_most("rollout_threads", "num_samples"))
 

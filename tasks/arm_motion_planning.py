@@ -61,10 +61,10 @@ class Config:
     seed: int = 0
     trials: int = 10
     out: str | None = None
-    num_samples: int = bounded(64, ge=4, le=MAX_SAMPLES)
+    num_samples: int = bounded(256, ge=4, le=MAX_SAMPLES)
     horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
     dt: float = bounded(0.04, gt=0, le=1)
-    noise_sigma: float = bounded(1.0, gt=0, le=100)
+    noise_sigma: float = bounded(0.5, gt=0, le=100)
     num_knots: int = bounded(4, ge=2, le=MAX_HORIZON)
     max_joint_speed: float = bounded(2.0, gt=0, le=100)
     max_time_s: float = bounded(6.0, gt=0, le=MAX_TIME_S)
@@ -74,7 +74,7 @@ class Config:
     clearance_check: float = bounded(0.03, ge=0, le=0.1)
     w_goal: float = bounded(1.0, ge=0, le=MAX_WEIGHT)
     w_collision: float = bounded(0.05, ge=0, le=MAX_WEIGHT)
-    rollout_threads: int = bounded(1, ge=1, le=1024)
+    rollout_threads: int = bounded(2, ge=1, le=1024)
 
     rules = (at_most("dt", "max_time_s"), at_most("rollout_threads", "num_samples"))
 

@@ -11,10 +11,15 @@ aiflow through ``from_pymdp``, so both libraries run the same model on the same 
   policy length 3 (125 plans).
 
 One step = state inference + expected free energy of every plan + plan posterior + action (+ the prior for the
-next step). aiflow is timed eagerly (``model(...)``) and through ``model.lean_step()`` (torch.compile); pymdp as
-one jitted function. The first step's plan posteriors of both libraries are compared (max |difference|).
-Targets: batch 1 at or below pymdp's jitted step, and >= 10x pymdp's agent-steps per second at batch 1000.
-Run: ``python benchmarks/discrete_vs_pymdp.py [--threads N] [--repeats N] [--models factors,tmaze,grid]``.
+next step). aiflow is timed three ways: ``ActiveInferenceAgent.step`` as a user's loop calls it (the tabulated step,
+eager), the differentiable ``forward`` (:meth:`differentiable_forward`, what training runs) and
+``model.lean_step()`` (torch.compile); pymdp as one jitted function. The first step's plan posteriors of both
+libraries are compared (max |difference|), and the first step of a fresh Python process is timed at batch 1 for
+the agent and for ``lean_step`` (compile, or inductor's cache load, included).
+Targets: ``agent.step`` at batch 1 at or below pymdp's jitted step; ``lean_step`` >= 1.5x pymdp at batch 1 and
+>= 10x at batch 1000.
+Run: ``python benchmarks/discrete_vs_pymdp.py [--threads N] [--repeats N] [--models factors,tmaze,grid]
+[--no-first-step]``.
 """
 
 from __future__ import annotations
@@ -166,10 +171,10 @@ def pymdp_step(problem: Problem, batch: int, repeats: int):
     return _timeit(step, repeats), first, np.asarray(policies)
 
 
-def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, np.ndarray]:
+def aiflow_model(problem: Problem, policies=None):
     from aiflow.discrete import from_pymdp
 
-    model = from_pymdp(
+    return from_pymdp(
         problem.A,
         problem.B,
         problem.C,
@@ -179,19 +184,36 @@ def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[
         policy_len=problem.policy_len,
         policies=policies,
     )
+
+
+def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, float, np.ndarray]:
+    """Seconds per step of ``ActiveInferenceAgent.step`` (the documented loop, as a user writes it: no
+    ``inference_mode``), of the differentiable ``forward`` and of ``lean_step`` (compiled), and the first step's plan
+    posterior."""
+    from aiflow.discrete import ActiveInferenceAgent
+
+    model = aiflow_model(problem, policies)
+    observation = model.observation_from_indices(torch.tensor([problem.observation] * batch))
+    agent = ActiveInferenceAgent(model, batch)
+    first = agent.step(observation)["plan_posterior"].numpy()
+    agent.reset()
+
+    def agent_step() -> None:
+        agent.step(observation)["action"].numpy()
+
+    agent_time = _timeit(agent_step, repeats)
     with torch.inference_mode():  # every input an inference tensor, as the steps' outputs (one compiled graph)
         observation = model.observation_from_indices(torch.tensor([problem.observation] * batch))
         initial = model.initial_state.expand(batch, -1, -1).contiguous()
-        first = model(observation, initial)["plan_posterior"].numpy()
     state = {"prior": initial}
 
-    def eager() -> None:
+    def differentiable() -> None:
         with torch.inference_mode():
-            out = model(observation, state["prior"])
+            out = model.differentiable_forward(observation, state["prior"])
             state["prior"] = out["prior_next"]
             out["action"].numpy()
 
-    eager_time = _timeit(eager, repeats)
+    differentiable_time = _timeit(differentiable, max(repeats // 10, 3))
     lean = model.lean_step()
     state["prior"] = initial
 
@@ -200,7 +222,41 @@ def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[
             action, state["prior"], _, _ = lean(observation, state["prior"])
             action.numpy()
 
-    return eager_time, _timeit(compiled, repeats), first
+    return agent_time, differentiable_time, _timeit(compiled, repeats), first
+
+
+FIRST_STEP = """
+import sys, time
+start = time.perf_counter()
+sys.path.insert(0, {root!r})
+import torch
+torch.set_num_threads({threads})
+from benchmarks.discrete_vs_pymdp import {builder}, aiflow_model
+from aiflow.discrete import ActiveInferenceAgent
+problem = {builder}()
+model = aiflow_model(problem)
+observation = model.observation_from_indices(torch.tensor([problem.observation]))
+ready = time.perf_counter()
+if {lean}:
+    with torch.inference_mode():
+        step = model.lean_step()
+        step(observation, model.initial_state.expand(1, -1, -1).contiguous())[0].numpy()
+else:
+    ActiveInferenceAgent(model).step(observation)["action"].numpy()
+print(time.perf_counter() - ready, ready - start)
+"""
+
+
+def first_step(name: str, threads: int, lean: bool) -> tuple[float, float]:
+    """Seconds of the first step at batch 1 in a fresh Python process (tables, or compile and cache load, included)
+    and of its imports and model building before it."""
+    import subprocess
+
+    root = str(Path(__file__).resolve().parents[1])
+    code = FIRST_STEP.format(root=root, threads=threads, builder=f"{name}_problem", lean=lean)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root)
+    step, setup = (float(x) for x in out.stdout.split())
+    return step, setup
 
 
 def main() -> None:
@@ -208,12 +264,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="CPU threads for torch (and XLA's intra-op pool)")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--models", default="factors,tmaze,grid")
+    parser.add_argument("--no-first-step", action="store_true", help="skip the fresh-process first-step runs")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     os.environ.setdefault("XLA_FLAGS", f"--xla_cpu_multi_thread_eigen={'true' if args.threads > 1 else 'false'}")
     builders = {"factors": factors_problem, "tmaze": tmaze_problem, "grid": grid_problem}
 
-    rows = []
+    rows, firsts = [], []
     for name in args.models.split(","):
         problem = builders[name]()
         for batch in (1, 1000):
@@ -222,40 +279,61 @@ def main() -> None:
                 theirs, their_first, policies = pymdp_step(problem, batch, max(repeats // 5, 3))
             except ImportError:
                 theirs, their_first, policies = None, None, None
-            eager, compiled, our_first = aiflow_steps(problem, batch, repeats, policies)
+            agent, differentiable, compiled, our_first = aiflow_steps(problem, batch, repeats, policies)
             difference = float(np.abs(our_first - their_first).max()) if their_first is not None else None
-            rows.append((name, batch, eager, compiled, theirs, difference))
+            rows.append((name, batch, agent, differentiable, compiled, theirs, difference))
             print(
-                f"measured {name} batch {batch}: eager {eager * 1e3:.3f} ms, lean_step {compiled * 1e3:.3f} ms, "
+                f"measured {name} batch {batch}: agent.step {agent * 1e3:.3f} ms, differentiable "
+                f"{differentiable * 1e3:.3f} ms, lean_step {compiled * 1e3:.3f} ms, "
                 f"pymdp {theirs * 1e3 if theirs else float('nan'):.3f} ms",
+                flush=True,
+            )
+        if not args.no_first_step:
+            agent_first, setup = first_step(name, args.threads, lean=False)
+            lean_first, _ = first_step(name, args.threads, lean=True)
+            firsts.append((name, agent_first, lean_first, setup))
+            print(
+                f"measured {name} first step of a fresh process: agent.step {agent_first * 1e3:.1f} ms, lean_step "
+                f"{lean_first:.2f} s (imports and model {setup:.2f} s before it)",
                 flush=True,
             )
 
     print(f"discrete Active Inference step, {args.threads} thread(s); ms per step (agent-steps per second)")
     print(
-        f"{'model':>8} | {'batch':>5} | {'aiflow eager':>20} | {'aiflow lean_step':>20} | {'pymdp jit':>20} | "
-        f"{'speed-up':>8} | {'max |dq(pi)|':>12}"
+        f"{'model':>8} | {'batch':>5} | {'agent.step':>20} | {'differentiable':>20} | {'lean_step':>20} | "
+        f"{'pymdp jit':>20} | {'agent':>6} | {'lean':>6} | {'max |dq(pi)|':>12}"
     )
-    print("-" * 112)
+    print("-" * 136)
 
     def cell(seconds, batch):
         return f"{seconds * 1e3:8.3f} ({batch / seconds:9.0f})" if seconds else f"{'n/a':>20}"
 
-    for name, batch, eager, compiled, theirs, difference in rows:
-        best = min(eager, compiled)
-        ratio = f"{theirs / best:7.1f}x" if theirs else f"{'n/a':>8}"
+    def ratio(theirs, ours):
+        return f"{theirs / ours:5.1f}x" if theirs else f"{'n/a':>6}"
+
+    for name, batch, agent, differentiable, compiled, theirs, difference in rows:
         diff = f"{difference:12.1e}" if difference is not None else f"{'n/a':>12}"
         print(
-            f"{name:>8} | {batch:>5} | {cell(eager, batch)} | {cell(compiled, batch)} | {cell(theirs, batch)} | "
-            f"{ratio} | {diff}"
+            f"{name:>8} | {batch:>5} | {cell(agent, batch)} | {cell(differentiable, batch)} | "
+            f"{cell(compiled, batch)} | {cell(theirs, batch)} | {ratio(theirs, agent)} | {ratio(theirs, compiled)} | "
+            f"{diff}"
         )
-    for name, batch, eager, compiled, theirs, _ in rows:
-        if theirs:
-            ratio = theirs / min(eager, compiled)
-            goal = ratio >= 1 if batch == 1 else ratio >= 10
+    for name, agent_first, lean_first, setup in firsts:
+        print(
+            f"first step, fresh process, batch 1, {name}: agent.step {agent_first * 1e3:.1f} ms, lean_step "
+            f"{lean_first:.2f} s (after {setup:.2f} s of imports and model building)"
+        )
+    for name, batch, agent, _, compiled, theirs, _ in rows:
+        if not theirs:
+            continue
+        goals = [("lean_step", compiled, 1.5 if batch == 1 else 10.0)]
+        if batch == 1:
+            goals.insert(0, ("agent.step", agent, 1.0))
+        for label, seconds, goal in goals:
+            met = theirs / seconds >= goal
             print(
-                f"target {name} batch {batch}: {'>= 1x' if batch == 1 else '>= 10x'} -> {ratio:.1f}x "
-                f"({'met' if goal else 'NOT met'})"
+                f"target {name} batch {batch} {label}: >= {goal:g}x pymdp -> {theirs / seconds:.1f}x "
+                f"({'met' if met else 'NOT met'})"
             )
 
 

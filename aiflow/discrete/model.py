@@ -49,6 +49,7 @@ from .planning import (
     sequence_prefixes,
 )
 from .policies import expectation
+from .tabulated import TabulatedStep
 from .validation import (
     STOCHASTIC_TOLERANCE,
     as_tensor,
@@ -83,7 +84,7 @@ def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[li
     return lists
 
 
-class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
+class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
     """POMDP generative model ``(A, B, C, D, E)`` with batched inference, expected free energy and plan selection.
 
     Its methods live in the rooms of its concepts: plan evaluation (``infer_policies``, ``evaluate_plans``,
@@ -359,6 +360,7 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
         first_controls = nn.functional.one_hot(plans[:, 0, :], N).to(dtype)  # (P, F, N)
         self.register_buffer("first_controls", first_controls)
         self._setup_dense()
+        self._setup_tabulated()
 
     # ------------------------------------------------------------------ normalised parameters
     @property
@@ -609,7 +611,33 @@ class CategoricalModel(LeanSteps, PlanEvaluation, DirichletLearning, nn.Module):
         TensorDict (batch ``B``): ``posterior`` ``(B, F, M)``, ``free_energy`` and ``expected_free_energy`` and
         ``plan_posterior`` ``(B, P)``, ``average_states`` ``(B, F, L + 1, M)`` (Bayesian model average),
         ``action`` ``(B, F)`` (first control of the chosen plan), ``prior_next`` ``(B, F, M)`` = ``B_a q(s)``.
+
+        When no gradient is needed (gradients disabled, or no parameter and neither input requiring one) and the
+        model has a tabulated step (:mod:`aiflow.discrete.tabulated`: transitions that depend on their own factor
+        only, over a small joint state), the inputs are checked in one reduction each and the step runs from tables
+        computed ahead from the parameters (the same numbers to float32 rounding, a few tens of tensor operations);
+        with ``preferences``, gradients, or a model without one, :meth:`differentiable_forward` runs.
         """
+        tables = None if preferences is not None or not self._tabulated else self._tabulated_tables()
+        if tables is not None:
+            out = self._tabulated_forward(tables, observation, prior, plan_mask, action_mode, generator)
+            if out is not None:
+                return TensorDict(out, batch_size=[out["plan_posterior"].shape[0]])
+        return self.differentiable_forward(observation, prior, preferences, plan_mask, action_mode, generator)
+
+    def differentiable_forward(
+        self,
+        observation: torch.Tensor,
+        prior=None,
+        preferences: torch.Tensor | None = None,
+        plan_mask: torch.Tensor | None = None,
+        action_mode: str = "max_plan",
+        generator: torch.Generator | None = None,
+    ) -> TensorDict:
+        """:meth:`forward` through the differentiable evaluation of the plans (:mod:`aiflow.discrete.plan_tree`):
+        gradients reach every parameter, and it takes any model and ``preferences``; same arguments and outputs.
+        """
+
         observation = self.check_observation(observation)
         batch = observation.shape[0]
         prior = self.initial_state.expand(batch, -1, -1) if prior is None else self.check_belief(prior, "prior", batch)

@@ -81,5 +81,5 @@ class ActiveInferenceAgent(nn.Module):
         :meth:`~aiflow.discrete.model.CategoricalModel.forward`."""
         result = self.model(observation, self.prior, **kwargs)
         self.posterior, self.plan_probabilities = result["posterior"], result["plan_posterior"]
-        self.prior = result["prior_next"].detach()
+        self._buffers["prior"] = result["prior_next"].detach()  # the registered buffer (nn.Module's setattr costs µs)
         return result

@@ -138,15 +138,18 @@ class TabulatedStep:
         sources = self._table_sources()
         if torch.is_grad_enabled() and any(t.requires_grad for t in sources):
             return None
-        key = tuple(x for t in sources for x in (id(t), _version(t), t.data_ptr()))
+        try:
+            key = [(t._version, t.data_ptr()) for t in sources]
+        except RuntimeError:  # an inference tensor keeps no version counter (and cannot change outside inference mode)
+            key = [(_version(t), t.data_ptr()) for t in sources]
         cache = self._tabulated_cache
-        if cache is not None and cache[0] == key:
+        if cache is not None and cache[0] == key and all(a is b for a, b in zip(cache[2], sources, strict=True)):
             return cache[1]
         if self.plans.device.type != "cpu" or sources[0].device.type != "cpu":
             return None
         with torch.no_grad():
             tables = self._make_tables()
-        self._tabulated_cache = (key, tables, sources)  # the sources are held so that their ids are not reused
+        self._tabulated_cache = (key, tables, sources)
         return tables
 
     def _make_tables(self) -> dict:

@@ -77,7 +77,7 @@ def _random_observation(model, batch: int, seed: int) -> torch.Tensor:
 
 def _assert_equals_forward(model, observation, prior, step=None):
     with torch.no_grad():
-        reference = model(observation, prior)
+        reference = model.differentiable_forward(observation, prior)
         action, prior_next, posterior, q_pi = (step or model.lean_step(compile=False))(observation, prior)
     torch.testing.assert_close(posterior, reference["posterior"], atol=1e-6, rtol=1e-5)
     # forward adds, with independent factors, the free energy F(pi) of the window, the same for every plan but for

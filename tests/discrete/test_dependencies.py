@@ -107,7 +107,7 @@ def test_lean_step_over_the_joint_equals_forward():
         observation = model.observation_from_indices([[2, 1], [0, -1], [-1, -1]])
         prior = model.initial_state.expand(3, -1, -1)
         with torch.no_grad():
-            reference = model(observation, prior)
+            reference = model.differentiable_forward(observation, prior)
             action, prior_next, posterior, q_pi = model.lean_step(compile=False)(observation, prior)
         assert torch.equal(action, reference["action"])
         torch.testing.assert_close(posterior, reference["posterior"])

@@ -83,7 +83,7 @@ def test_lean_step_equals_forward_on_the_fast_path():
     observation = random_observation(model, 3, 6)
     prior = model.initial_state.expand(3, -1, -1)
     with torch.no_grad():
-        reference = model(observation, prior)
+        reference = model.differentiable_forward(observation, prior)
         action, prior_next, posterior, q_pi = model.lean_step(compile=False)(observation, prior)
     assert torch.equal(action, reference["action"])
     torch.testing.assert_close(prior_next, reference["prior_next"])
@@ -97,7 +97,7 @@ def test_compiled_lean_step_equals_forward():
     observation = random_observation(model, 2, 8)
     prior = model.initial_state.expand(2, -1, -1).contiguous()
     with torch.inference_mode():
-        reference = model(observation, prior)
+        reference = model.differentiable_forward(observation, prior)
         action, prior_next, _, q_pi = model.lean_step()(observation, prior)
     assert torch.equal(action, reference["action"])
     torch.testing.assert_close(q_pi, reference["plan_posterior"], atol=1e-6, rtol=1e-5)
@@ -116,6 +116,6 @@ def test_compiled_lean_steps_of_several_models_pass_torch_recompile_limit(monkey
             observation = random_observation(model, batch, batch)
             prior = model.initial_state.expand(batch, -1, -1).contiguous()
             action, _, _, q_pi = model.lean_step()(observation, prior)
-            reference = model(observation, prior)
+            reference = model.differentiable_forward(observation, prior)
             assert torch.equal(action, reference["action"])
             torch.testing.assert_close(q_pi, reference["plan_posterior"], atol=1e-6, rtol=1e-5)

@@ -75,7 +75,7 @@ def test_lean_step_equals_forward_with_dependency_lists():
     observation = model.observation_from_indices([[CENTRE, NULL, NULL], [CUE, NULL, CUE_LEFT]])
     prior = model.initial_state.expand(2, -1, -1)
     with torch.no_grad():
-        reference = model(observation, prior)
+        reference = model.differentiable_forward(observation, prior)
         action, prior_next, _, q_pi = model.lean_step(compile=False)(observation, prior)
     assert torch.equal(action, reference["action"])
     torch.testing.assert_close(q_pi, reference["plan_posterior"])

@@ -1,0 +1,192 @@
+"""The tabulated step (``forward`` and ``ActiveInferenceAgent.step`` when no gradient is needed) gives the numbers of
+the differentiable step on random models and on the benchmark's three models, in each of its three kinds; the
+agent takes it exactly when no gradient is needed; bad inputs still fail naming the argument."""
+
+import pytest
+import torch
+from test_dense_lean_step import _random_joint_model, _random_observation, _random_prior, _random_single_factor_model
+
+from aiflow.discrete import ActiveInferenceAgent, CategoricalModel, from_pymdp
+from benchmarks.discrete_vs_pymdp import factors_problem, grid_problem, tmaze_problem
+
+KEYS = ("posterior", "free_energy", "expected_free_energy", "plan_posterior", "average_states", "prior_next")
+
+
+def _benchmark_model(problem):
+    p = problem()
+    return from_pymdp(p.A, p.B, p.C, p.D, A_dependencies=p.A_dependencies, B_dependencies=p.B_dependencies,
+                      policy_len=p.policy_len)  # fmt: skip
+
+
+def _categorical(generator, *shape):
+    x = torch.rand(*shape, generator=generator) + 0.05
+    return x / x.sum(0, keepdim=True)
+
+
+def _random_independent_model(seed: int, novelty: bool = False, **kwargs):
+    """Three independent factors (2, 3, 2 states; 2, 3, 1 controls), four modalities, one of them on factor 1."""
+    generator = torch.Generator().manual_seed(seed)
+    sizes, controls, factors = (2, 3, 2), (2, 3, 1), [0, 1, 1, 2]
+    A = [_categorical(generator, r, sizes[f]) for r, f in zip((3, 2, 4, 2), factors, strict=True)]
+    B = [_categorical(generator, m, m, n).movedim(-1, 0) for m, n in zip(sizes, controls, strict=True)]
+    C = [torch.rand(a.shape[0], generator=generator) for a in A]
+    extra = {"likelihood_concentration": [a * 4.0 + 0.5 for a in A]} if novelty else {}
+    return CategoricalModel(A, B, C, modality_factors=factors, preference_mode="probability", policy_len=2,
+                            transition_layout="control_first", **extra, **kwargs)  # fmt: skip
+
+
+def _assert_tabulated_equals_differentiable(model, observation, prior, **kwargs):
+    with torch.no_grad():
+        reference = model.differentiable_forward(observation, prior, **kwargs)
+        out = model(observation, prior, **kwargs)
+    assert model._tabulated_cache is not None  # the tabulated step ran
+    for key in KEYS:
+        # forward's free energy of the window, with independent factors, is a sum of ~16 n L and rounds to ~1e-5
+        torch.testing.assert_close(out[key], reference[key], atol=1e-5, rtol=1e-5, msg=key)
+    q = reference["plan_posterior"]
+    top = q >= q.max(-1, keepdim=True).values - 2e-5  # plans tied to rounding may share the top
+    chosen = (model.plans[None, :, 0, :] == out["action"][:, None, :]).all(-1)
+    assert bool((top & chosen).any(-1).all())
+    if int(top.sum(-1).max()) == 1:
+        assert torch.equal(out["action"], reference["action"])
+    return out
+
+
+def _kinds(model):
+    """The model in each kind of tabulated step it can take (the flat one also rolled out as a tree)."""
+    yield model
+    if model._tabulated == "flat":
+        model._tabulated, model._tabulated_cache = "tree", None
+        yield model
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_tabulated_step_equals_the_differentiable_one_on_random_models(seed):
+    for built in (_random_joint_model(seed), _random_single_factor_model(seed), _random_independent_model(seed)):
+        kinds = []
+        for model in _kinds(built):
+            kinds.append(model._tabulated)
+            for batch in (1, 4):
+                observation = _random_observation(model, batch, seed)
+                _assert_tabulated_equals_differentiable(model, observation, _random_prior(model, batch, seed))
+        assert kinds in (["flat", "tree"], ["factors"])
+
+
+def test_the_tabulated_step_equals_the_differentiable_one_with_novelty_and_partial_plans():
+    independent = _random_independent_model(3)
+    partial = independent.plans[torch.randperm(independent.num_plans, generator=torch.Generator().manual_seed(3))[:7]]
+    for built in (
+        _random_joint_model(4, novelty=True),
+        _random_independent_model(5, novelty=True),
+        _random_independent_model(6, plans=partial),
+        _random_joint_model(7, plans=_random_joint_model(7).plans[[5, 0, 17, 9]]),
+    ):
+        for model in _kinds(built):
+            observation = _random_observation(model, 3, 8)
+            _assert_tabulated_equals_differentiable(model, observation, _random_prior(model, 3, 9))
+
+
+@pytest.mark.parametrize("problem", [factors_problem, tmaze_problem, grid_problem])
+def test_the_benchmark_models_take_the_tabulated_step_and_carry_beliefs_as_the_differentiable_one(problem):
+    model = _benchmark_model(problem)
+    assert model._tabulated == {"factors": "factors", "tmaze": "flat", "grid": "tree"}[problem().name]
+    observation = model.observation_from_indices(torch.tensor([problem().observation] * 2))
+    prior = model.initial_state.expand(2, -1, -1)
+    for _ in range(3):  # carried beliefs hold probabilities near e^-64
+        prior = _assert_tabulated_equals_differentiable(model, observation, prior)["prior_next"]
+
+
+def test_the_sampled_action_modes_and_plan_masks_match_the_differentiable_step():
+    for model in (_random_joint_model(1), _random_independent_model(2)):
+        observation, prior = _random_observation(model, 5, 3), _random_prior(model, 5, 4)
+        mask = torch.rand(5, model.num_plans, generator=torch.Generator().manual_seed(5)) > 0.3
+        mask[:, 0] = True
+        _assert_tabulated_equals_differentiable(model, observation, prior, plan_mask=mask)
+        for mode in ("sample", "marginal", "sample_marginal"):
+            with torch.no_grad():
+                reference = model.differentiable_forward(
+                    observation, prior, action_mode=mode, generator=torch.Generator().manual_seed(6)
+                )
+                out = model(observation, prior, action_mode=mode, generator=torch.Generator().manual_seed(6))
+            assert torch.equal(out["action"], reference["action"])
+            torch.testing.assert_close(out["prior_next"], reference["prior_next"], atol=1e-6, rtol=1e-5)
+
+
+def test_the_tables_follow_parameters_changed_in_place_or_replaced():
+    model = _random_joint_model(2)
+    observation, prior = _random_observation(model, 2, 1), _random_prior(model, 2, 1)
+    before = _assert_tabulated_equals_differentiable(model, observation, prior)
+    with torch.no_grad():
+        model.log_preference.mul_(-3.0)
+    after = _assert_tabulated_equals_differentiable(model, observation, prior)
+    assert not torch.allclose(before["expected_free_energy"], after["expected_free_energy"])
+    model.log_habits = torch.nn.Parameter(torch.log_softmax(torch.randn(model.num_plans), -1), requires_grad=False)
+    _assert_tabulated_equals_differentiable(model, observation, prior)
+
+
+def test_the_agent_takes_the_tabulated_step_exactly_when_no_gradient_is_needed(monkeypatch):
+    calls = []
+    original = CategoricalModel._tabulated_forward
+
+    def spy(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        calls.append(out is not None)
+        return out
+
+    monkeypatch.setattr(CategoricalModel, "_tabulated_forward", spy)
+    model = _benchmark_model(tmaze_problem)
+    agent = ActiveInferenceAgent(model)
+    observation = model.observation_from_indices(torch.tensor([tmaze_problem().observation]))
+    agent.step(observation)  # gradients enabled, but nothing requires one
+    assert calls == [True]
+    trained = _benchmark_model(tmaze_problem)
+    trained.log_preference.requires_grad_(True)
+    out = ActiveInferenceAgent(trained).step(observation)
+    assert calls == [True] and out["expected_free_energy"].requires_grad  # the differentiable step ran
+    with torch.no_grad():
+        ActiveInferenceAgent(trained).step(observation)
+    assert calls == [True, True]
+    wanted = observation.clone().requires_grad_(True)  # a gradient to the observation: differentiable
+    assert model(wanted)["posterior"].requires_grad and calls == [True, True, False]
+    with torch.no_grad():  # preferences given: differentiable
+        model(observation, preferences=torch.zeros(3, 4))
+    assert len(calls) == 3
+
+
+def test_the_agent_loop_equals_the_differentiable_loop_on_the_tmaze():
+    model = _benchmark_model(tmaze_problem)
+    fast, slow = ActiveInferenceAgent(model), ActiveInferenceAgent(model)
+    for indices in ([0, 0, 0], [3, 0, 1], [1, 1, 0]):
+        observation = model.observation_from_indices(torch.tensor([indices]))
+        out = fast.step(observation)
+        reference = model.differentiable_forward(observation, slow.prior)
+        slow.prior = reference["prior_next"].detach()
+        torch.testing.assert_close(out["plan_posterior"], reference["plan_posterior"], atol=1e-6, rtol=1e-5)
+        assert torch.equal(out["action"], reference["action"])
+        torch.testing.assert_close(fast.prior, slow.prior, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("problem", [factors_problem, tmaze_problem, grid_problem])
+def test_bad_inputs_of_the_tabulated_step_fail_naming_the_argument(problem):
+    model = _benchmark_model(problem)
+    agent = ActiveInferenceAgent(model)
+    good = model.observation_from_indices(torch.tensor([problem().observation]))
+    for bad, message in (
+        (good * float("nan"), "observation: NaN"),
+        (good - 1.0, "observation: negative"),
+        (good[:, :, :1], "observation: expected shape"),
+        ("one-hot", "observation: expected a numeric array"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            agent.step(bad)
+        with pytest.raises(ValueError, match=message), torch.no_grad():
+            model(bad)
+    prior = model.initial_state.expand(1, -1, -1).clone()
+    with pytest.raises(ValueError, match="prior: contains NaN"):
+        model(good, prior * float("nan"))
+    with pytest.raises(ValueError, match="prior: expected shape"):
+        model(good, prior[..., :1])
+    with pytest.raises(ValueError, match="mode: expected one of"):
+        model(good, action_mode="best")
+    with pytest.raises(ValueError, match="plan_mask: every agent"):
+        model(good, plan_mask=torch.zeros(model.num_plans, dtype=torch.bool))

@@ -52,9 +52,10 @@ FLAT_TABLE_LIMIT = 2**15
 
 
 #: products with more multiply-adds than this run through torch (its threads, ``torch.set_num_threads``), the smaller
-#: ones in NumPy (a fraction of the call cost); NumPy's BLAS keeps a thread pool of its own, which on a busy machine
-#: contends with torch's and slowed the tree step of the benchmark's models tenfold
-NUMPY_PRODUCT_LIMIT = 2**14
+#: ones in NumPy (a fraction of the call cost); NumPy's BLAS (OpenBLAS) keeps a thread pool of its own, used from
+#: 9216 multiply-adds of a matrix-vector product, which on a busy machine contends with torch's and slowed the tree
+#: step of the benchmark's models tenfold
+NUMPY_PRODUCT_LIMIT = 2**13
 
 
 def _product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -65,8 +66,12 @@ def _product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _batched_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b`` for ``(B, n, k) @ (B, k, m)``, through torch (NumPy's batched product of strided arrays loops)."""
-    return torch.bmm(torch.from_numpy(np.ascontiguousarray(a)), torch.from_numpy(np.ascontiguousarray(b))).numpy()
+    """``a @ b`` for ``(B, n, k) @ (B, k, m)``: small in NumPy, large through torch (NumPy's batched product of
+    strided arrays loops in C without BLAS)."""
+    a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+    if a.shape[0] * a.shape[1] * a.shape[2] * b.shape[2] <= NUMPY_PRODUCT_LIMIT:
+        return np.matmul(a, b)
+    return torch.bmm(torch.from_numpy(a), torch.from_numpy(b)).numpy()
 
 
 def _version(tensor: torch.Tensor) -> int:
@@ -426,8 +431,7 @@ class TabulatedStep:
             "evidence_bias": torch.full((G * M + F * M,), LOG_EPSILON, dtype=dtype),
             "gather": gather,
             "padding": torch.where(self.state_mask, 0.0, MASKED).to(dtype).reshape(-1),  # (F M) masked_softmax
-            "incidence": self.factor_incidence,  # (F U, P)
-            "incidence_t": self.factor_incidence.T,
+            "plan_sequence": self.plan_index.T,  # (F, P): the sequence of each factor that each plan uses
             "log_habits": torch.log_softmax(self.log_habits, -1),
             "first_action": self.plans[:, 0, :],
         }
@@ -467,7 +471,7 @@ class TabulatedStep:
             surprise -= Y[..., count : 2 * count]
             count *= 2
         G_sequence = (o * surprise).reshape(F, batch, U, -1).sum(-1) + Y[..., count : count + U]  # (F, B, U)
-        G = _product(np.ascontiguousarray(G_sequence.transpose(1, 0, 2)).reshape(batch, -1), tables["incidence"])
+        G = np.take_along_axis(G_sequence, tables["plan_sequence"][:, None, :], axis=2).sum(0)  # sum_f G_f(u_f(pi))
         logits = tables["log_habits"] - tables["precision"] * G
         if plan_mask is not None:
             logits = np.where(self._check_plan_mask(plan_mask, batch).numpy(), logits, -np.inf)
@@ -484,7 +488,11 @@ class TabulatedStep:
         predictions = Y[..., start : start + U * (L + 1) * M].reshape(F, batch, U, -1)  # (F, B, U, (L + 1) M)
         children = Y[..., start + U * (L + 1) * M :].reshape(F, batch, -1, M)  # (F, B, N, M)
         prior_next = children[np.arange(F)[None, :], np.arange(batch)[:, None], action.numpy()]  # (B, F, M)
-        sequence = _product(q_pi, tables["incidence_t"]).reshape(batch, F, U).transpose(1, 0, 2)  # q_f(u)
+        # q_f(u) = sum_{pi: u_f(pi) = u} q(pi), (F, B, U)
+        pair = np.arange(F)[:, None, None] * batch + np.arange(batch)[None, :, None]  # (F, B, 1): factor, agent
+        index = tables["plan_sequence"][:, None, :] + pair * U  # (F, B, P) into (F B U)
+        sequence = np.bincount(index.ravel(), np.broadcast_to(q_pi, index.shape).ravel(), minlength=F * batch * U)
+        sequence = sequence.astype(q_pi.dtype).reshape(F, batch, U)
         average = _batched_product(sequence.reshape(F * batch, 1, U), predictions.reshape(F * batch, U, -1))
         return {
             "posterior": torch.from_numpy(posterior),

@@ -25,7 +25,8 @@ class ActiveInferenceAgent(nn.Module):
     3. :meth:`sample_action` picks each agent's action and sets ``prior_{t+1} = B_{a_t} q(s_t)``.
 
     :meth:`step` does all three at once through :meth:`~aiflow.discrete.model.CategoricalModel.forward` (one batched
-    call).
+    call): when no gradient is needed that is the model's tabulated step (:mod:`aiflow.discrete.tabulated`; the
+    inputs checked, then a few products with tables computed ahead, no compile), otherwise the differentiable one.
     """
 
     def __init__(self, model: CategoricalModel, batch_size: int = 1) -> None:

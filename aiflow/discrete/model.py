@@ -15,9 +15,10 @@ Each state factor f has ``m_f`` states and ``n_f`` controls; each observation mo
   factor only; beliefs are carried between steps as factor marginals (the mean-field factorisation of Friston et
   al. 2017, "Active inference: a process theory", Neural Computation 29(1), also pymdp's).
 
-The model is one class over four rooms: this module (the parameters, their checks, state inference and
-``forward``), :mod:`aiflow.discrete.plan_tree` (the differentiable plan evaluation), :mod:`aiflow.discrete.lean`
-(the compiled lean steps: dense and composed), :mod:`aiflow.discrete.learning` (Dirichlet learning);
+The model is one class over five rooms: this module (the parameters, their checks, state inference and
+``forward``), :mod:`aiflow.discrete.plan_tree` (the differentiable plan evaluation), :mod:`aiflow.discrete.tabulated`
+(the step ``forward`` takes when no gradient is needed), :mod:`aiflow.discrete.lean` (the compiled lean steps: dense
+and composed), :mod:`aiflow.discrete.learning` (Dirichlet learning);
 :class:`ActiveInferenceAgent` lives in :mod:`aiflow.discrete.agent` and is re-exported here.
 
 Preferences are explicit: ``preference_mode = "probability"`` reads ``C`` as the research's raw preferences

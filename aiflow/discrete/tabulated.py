@@ -431,7 +431,10 @@ class TabulatedStep:
             "evidence_bias": torch.full((G * M + F * M,), LOG_EPSILON, dtype=dtype),
             "gather": gather,
             "padding": torch.where(self.state_mask, 0.0, MASKED).to(dtype).reshape(-1),  # (F M) masked_softmax
-            "plan_sequence": self.plan_index.T,  # (F, P): the sequence of each factor that each plan uses
+            # (F P,): f U + the sequence of factor f that plan pi uses; and the same as the incidence (F U, P)
+            "plan_sequence": (self.plan_index.T + torch.arange(F)[:, None] * U).reshape(-1),
+            "incidence": self.factor_incidence,
+            "incidence_t": self.factor_incidence.T,
             "log_habits": torch.log_softmax(self.log_habits, -1),
             "first_action": self.plans[:, 0, :],
         }
@@ -471,7 +474,12 @@ class TabulatedStep:
             surprise -= Y[..., count : 2 * count]
             count *= 2
         G_sequence = (o * surprise).reshape(F, batch, U, -1).sum(-1) + Y[..., count : count + U]  # (F, B, U)
-        G = np.take_along_axis(G_sequence, tables["plan_sequence"][:, None, :], axis=2).sum(0)  # sum_f G_f(u_f(pi))
+        G_sequence = np.ascontiguousarray(G_sequence.transpose(1, 0, 2)).reshape(batch, F * U)
+        small = batch * F * self.num_plans <= NUMPY_PRODUCT_LIMIT  # gather per plan, else products with the incidence
+        if small:  # G(pi) = sum_f G_f(u_f(pi))
+            G = G_sequence[:, tables["plan_sequence"]].reshape(batch, F, -1).sum(1)
+        else:
+            G = _product(G_sequence, tables["incidence"])
         logits = tables["log_habits"] - tables["precision"] * G
         if plan_mask is not None:
             logits = np.where(self._check_plan_mask(plan_mask, batch).numpy(), logits, -np.inf)
@@ -488,11 +496,12 @@ class TabulatedStep:
         predictions = Y[..., start : start + U * (L + 1) * M].reshape(F, batch, U, -1)  # (F, B, U, (L + 1) M)
         children = Y[..., start + U * (L + 1) * M :].reshape(F, batch, -1, M)  # (F, B, N, M)
         prior_next = children[np.arange(F)[None, :], np.arange(batch)[:, None], action.numpy()]  # (B, F, M)
-        # q_f(u) = sum_{pi: u_f(pi) = u} q(pi), (F, B, U)
-        pair = np.arange(F)[:, None, None] * batch + np.arange(batch)[None, :, None]  # (F, B, 1): factor, agent
-        index = tables["plan_sequence"][:, None, :] + pair * U  # (F, B, P) into (F B U)
-        sequence = np.bincount(index.ravel(), np.broadcast_to(q_pi, index.shape).ravel(), minlength=F * batch * U)
-        sequence = sequence.astype(q_pi.dtype).reshape(F, batch, U)
+        if small:  # q_f(u) = sum_{pi: u_f(pi) = u} q(pi)
+            index = (tables["plan_sequence"][None, :] + (np.arange(batch) * (F * U))[:, None]).ravel()
+            sequence = np.bincount(index, np.tile(q_pi, (1, F)).ravel(), minlength=batch * F * U).astype(q_pi.dtype)
+        else:
+            sequence = _product(q_pi, tables["incidence_t"])
+        sequence = sequence.reshape(batch, F, U).transpose(1, 0, 2)  # (F, B, U)
         average = _batched_product(sequence.reshape(F * batch, 1, U), predictions.reshape(F * batch, U, -1))
         return {
             "posterior": torch.from_numpy(posterior),

@@ -90,10 +90,11 @@ def test_the_tabulated_step_equals_the_differentiable_one_with_novelty_and_parti
 def test_the_benchmark_models_take_the_tabulated_step_and_carry_beliefs_as_the_differentiable_one(problem):
     model = _benchmark_model(problem)
     assert model._tabulated == {"factors": "factors", "tmaze": "flat", "grid": "tree"}[problem().name]
-    observation = model.observation_from_indices(torch.tensor([problem().observation] * 2))
-    prior = model.initial_state.expand(2, -1, -1)
-    for _ in range(3):  # carried beliefs hold probabilities near e^-64
-        prior = _assert_tabulated_equals_differentiable(model, observation, prior)["prior_next"]
+    for batch in (1, 2):  # the factors' plans are summed by a gather at batch 1 and by products at 2
+        observation = model.observation_from_indices(torch.tensor([problem().observation] * batch))
+        prior = model.initial_state.expand(batch, -1, -1)
+        for _ in range(3):  # carried beliefs hold probabilities near e^-64
+            prior = _assert_tabulated_equals_differentiable(model, observation, prior)["prior_next"]
 
 
 def test_the_sampled_action_modes_and_plan_masks_match_the_differentiable_step():

@@ -81,6 +81,7 @@ class ActiveInferenceAgent(nn.Module):
         """Infer, plan and act for every agent; keyword arguments go to
         :meth:`~aiflow.discrete.model.CategoricalModel.forward`."""
         result = self.model(observation, self.prior, **kwargs)
-        self.posterior, self.plan_probabilities = result["posterior"], result["plan_posterior"]
-        self._buffers["prior"] = result["prior_next"].detach()  # the registered buffer (nn.Module's setattr costs µs)
+        # plain attributes and the registered buffer, set directly (nn.Module's __setattr__ costs microseconds each)
+        vars(self).update(posterior=result["posterior"], plan_probabilities=result["plan_posterior"])
+        self._buffers["prior"] = result["prior_next"].detach()
         return result

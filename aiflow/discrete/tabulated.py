@@ -327,7 +327,7 @@ class TabulatedStep:
             "free_energy": torch.from_numpy(tables["missing"] - log_evidence).expand(batch, P),
             "expected_free_energy": torch.from_numpy(G),
             "plan_posterior": torch.from_numpy(q_pi),
-            "average_states": torch.from_numpy(average).transpose(1, 2),
+            "average_states": torch.from_numpy(average.transpose(0, 2, 1, 3)),
             "action": action,
             "prior_next": torch.from_numpy(prior_next.reshape(batch, F, M)),
         }
@@ -508,7 +508,7 @@ class TabulatedStep:
             "free_energy": torch.from_numpy(tables["missing"] - log_evidence).expand(batch, self.num_plans),
             "expected_free_energy": torch.from_numpy(G),
             "plan_posterior": torch.from_numpy(q_pi),
-            "average_states": torch.from_numpy(average.reshape(F, batch, L + 1, M)).permute(1, 0, 2, 3),
+            "average_states": torch.from_numpy(average.reshape(F, batch, L + 1, M).transpose(1, 0, 2, 3)),
             "action": action,
             "prior_next": torch.from_numpy(prior_next),
         }

@@ -80,8 +80,11 @@ class ActiveInferenceAgent(nn.Module):
     def step(self, observation: torch.Tensor, **kwargs) -> TensorDict:
         """Infer, plan and act for every agent; keyword arguments go to
         :meth:`~aiflow.discrete.model.CategoricalModel.forward`."""
-        result = self.model(observation, self.prior, **kwargs)
-        # plain attributes and the registered buffer, set directly (nn.Module's __setattr__ costs microseconds each)
+        # the registered buffer and the plain attributes read and set directly (nn.Module's __getattr__ and
+        # __setattr__ cost microseconds each, a tenth of a tabulated step)
+        buffers = self._buffers
+        result = self.model(observation, buffers["prior"], **kwargs)
+        prior = result["prior_next"]
         vars(self).update(posterior=result["posterior"], plan_probabilities=result["plan_posterior"])
-        self._buffers["prior"] = result["prior_next"].detach()
+        buffers["prior"] = prior.detach() if prior.requires_grad else prior
         return result

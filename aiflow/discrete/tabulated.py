@@ -24,7 +24,7 @@ energy linear in the state), the block-diagonal likelihood of state inference an
 The arrays are small, so the step runs in NumPy on the tensors' memory (a NumPy call costs a fraction of a
 microsecond where a torch call costs microseconds); the outputs are torch tensors on that memory. It applies to
 models on the CPU whose transitions depend on their own factor only, over a small joint state
-(:meth:`TabulatedStep._setup_tabulated`), when no gradient is needed; the tables are recomputed when a parameter,
+(``_setup_tabulated``), when no gradient is needed; the tables are recomputed when a parameter,
 a Dirichlet concentration or a precision is replaced, moved or changed in place (its version counter).
 """
 

@@ -25,7 +25,8 @@ class ActiveInferenceAgent(nn.Module):
     3. :meth:`sample_action` picks each agent's action and sets ``prior_{t+1} = B_{a_t} q(s_t)``.
 
     :meth:`step` does all three at once through :meth:`~aiflow.discrete.model.CategoricalModel.forward` (one batched
-    call).
+    call): when no gradient is needed that is the model's tabulated step (:mod:`aiflow.discrete.tabulated`; the
+    inputs checked, then a few products with tables computed ahead, no compile), otherwise the differentiable one.
     """
 
     def __init__(self, model: CategoricalModel, batch_size: int = 1) -> None:
@@ -79,7 +80,11 @@ class ActiveInferenceAgent(nn.Module):
     def step(self, observation: torch.Tensor, **kwargs) -> TensorDict:
         """Infer, plan and act for every agent; keyword arguments go to
         :meth:`~aiflow.discrete.model.CategoricalModel.forward`."""
-        result = self.model(observation, self.prior, **kwargs)
-        self.posterior, self.plan_probabilities = result["posterior"], result["plan_posterior"]
-        self.prior = result["prior_next"].detach()
+        # the registered buffer and the plain attributes read and set directly (nn.Module's __getattr__ and
+        # __setattr__ cost microseconds each, a tenth of a tabulated step)
+        buffers = self._buffers
+        result = self.model(observation, buffers["prior"], **kwargs)
+        prior = result["prior_next"]
+        vars(self).update(posterior=result["posterior"], plan_probabilities=result["plan_posterior"])
+        buffers["prior"] = prior.detach() if prior.requires_grad else prior
         return result

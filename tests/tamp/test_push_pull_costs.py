@@ -199,7 +199,10 @@ def test_the_stacked_terminal_is_each_members_terminal_exactly(rows):
              CostToGo(side=1.0, reach_weight=5.0),  # reach without a finite bound: no terminal cost
              CostToGo(),
              CostToGo(side=-1.0, time_weight=30.0, tolerance=0.15, turn_rate=0.3, turn_distance=1.2),
-             CostToGo(side=1.0, time_weight=30.0, turn_rate=0.5)]  # fmt: skip
+             CostToGo(side=1.0, time_weight=30.0, turn_rate=0.5),
+             CostToGo(side=-1.0, time_weight=30.0, wall_bound=1.25, reach_weight=1000.0, bound=1.05),
+             CostToGo(side=1.0, time_weight=30.0, wall_bound=1.25, reach_weight=1000.0, bound=1.05,
+                      reach_side=-1.0)]  # fmt: skip
     members = [PushPullCost(GOAL, PUSH_WEIGHTS if i % 2 == 0 else PULL_WEIGHTS, cost_to_go=c)
                for i, c in enumerate(to_go)]  # fmt: skip
     stacked = PushPullCost.stack(members, rows=rows)
@@ -254,3 +257,58 @@ def test_the_turn_terms_gradient_is_the_time_weight_over_the_turn_rate():
     r.states["object_yaw"].requires_grad_(True)
     turn.terminal(r, torch.tensor(GOAL)).sum().backward()
     assert float(r.states["object_yaw"].grad) == pytest.approx(3.0 * 0.5 / 0.25, rel=1e-4)
+
+
+def test_the_drive_round_takes_the_far_side_where_a_wall_blocks_the_near_one():
+    """Box 0.2 m below a wall (the circle of R = 0.45 about it crosses the free-space bound 1.0 above it), robot
+    on its goal side at angle 0, push's contact point at 141 deg (itself a little beyond the bound, y = 1.08): the
+    shorter arc (ccw, 141 deg) passes the wall, so the drive round is the longer one (cw, 219 deg); without a
+    wall, or away from it, the shorter one."""
+    goal = torch.tensor(GOAL)
+    free = CostToGo(side=-1.0, time_weight=2.0, robot_speed=0.5, transport_speed=0.25, contact=0.45)
+    walled = CostToGo(side=-1.0, time_weight=2.0, robot_speed=0.5, transport_speed=0.25, contact=0.45, wall_bound=1.0)
+    box = (0.0, 0.8)
+    short = math.pi - math.atan2(0.8, 1.0)
+    carry = math.hypot(1.0, 0.8) / 0.25
+    beside = rollout((0.45, 0.8), box)
+    assert float(free.terminal(beside, goal)) == pytest.approx(2.0 * (0.45 * short / 0.5 + carry), rel=1e-5)
+    assert float(walled.terminal(beside, goal)) == pytest.approx(2.0 * (0.45 * (2 * math.pi - short) / 0.5 + carry),
+                                                                 rel=1e-5)  # fmt: skip
+    clear = rollout((0.45, 0.0), (0.0, 0.0))  # the circle stays 0.55 m inside every wall
+    assert float(walled.terminal(clear, goal)) == pytest.approx(float(free.terminal(clear, goal)), rel=1e-6)
+    # in a corner both arcs pass a wall: the shorter one (the reach term says the contact point is out of reach)
+    corner = rollout((-0.8 + 0.45 / math.sqrt(2), -0.8 + 0.45 / math.sqrt(2)), (-0.8, -0.8))
+    assert float(walled.terminal(corner, goal)) == pytest.approx(float(free.terminal(corner, goal)), rel=1e-6)
+    with pytest.raises(ValueError, match="wall_bound"):
+        CostToGo(wall_bound=0.0)
+
+
+def test_the_gradient_of_the_drive_round_points_the_robot_the_open_way():
+    """At the contact radius the approach changes by w_time / v_R per metre along the circle: with the wall above,
+    the cost falls as the robot moves down (round the far side), without it as the robot moves up."""
+    goal = torch.tensor(GOAL)
+    slopes = {}
+    for wall in (math.inf, 1.0):
+        to_go = CostToGo(side=-1.0, time_weight=2.0, robot_speed=0.5, contact=0.45, wall_bound=wall)
+        r = rollout((0.45, 0.8), (0.0, 0.8))
+        r.states["robot_pos"].requires_grad_(True)
+        to_go.terminal(r, goal).sum().backward()
+        slopes[wall] = float(r.states["robot_pos"].grad[0, 0, 0, 1])
+    assert slopes[math.inf] == pytest.approx(-2.0 / 0.5, rel=1e-4)
+    assert slopes[1.0] == pytest.approx(2.0 / 0.5, rel=1e-4)
+
+
+def test_the_reach_term_can_check_a_successors_contact_point():
+    """A pull that hands over to a push (reach_side = -1) is charged for the push's contact point behind the
+    object, not its own between object and goal."""
+    goal = torch.tensor(GOAL)
+    own = CostToGo(side=1.0, reach_weight=10.0, contact=0.45, bound=0.3)
+    successor = CostToGo(side=1.0, reach_weight=10.0, contact=0.45, bound=0.3, reach_side=-1.0)
+    ahead = rollout((0.0, 0.5), (0.2, 0.0))  # pull's point (0.65, 0) 0.35 out, push's (-0.25, 0) inside
+    behind = rollout((0.0, 0.5), (-0.2, 0.0))  # pull's point (0.25, 0) inside, push's (-0.65, 0) 0.35 out
+    assert float(own.terminal(ahead, goal)) == pytest.approx(3.5, rel=1e-5)
+    assert float(successor.terminal(ahead, goal)) == pytest.approx(0.0, abs=1e-6)
+    assert float(own.terminal(behind, goal)) == pytest.approx(0.0, abs=1e-6)
+    assert float(successor.terminal(behind, goal)) == pytest.approx(3.5, rel=1e-5)
+    with pytest.raises(ValueError, match="reach_side"):
+        CostToGo(reach_side=0.5)

@@ -74,6 +74,10 @@ def test_the_pull_sets_pull_has_no_turn_term_and_place_is_a_push():
     loop, _ = _push_pull.make_loop(config, _push_pull.CONFIGURATIONS["middle-corner"], "pull", 1)
     pull, place = (loop.registry.mode(name).cost for name in ("pull", "place"))
     assert pull.cost_to_go.turn_rate == 0.0 and place.cost_to_go.turn_rate == config.turn_rate
+    # pull leaves the box where place can push it: place's reach term on the push's contact point
+    assert pull.cost_to_go.reach_side == -1.0 and pull.cost_to_go.reach_weight == config.reach_weight
+    assert pull.cost_to_go.bound == place.cost_to_go.bound
+    assert place.cost_to_go.wall_bound == pull.cost_to_go.wall_bound == _push_pull.HALF - _push_pull.ROBOT_RADIUS
     assert place.cost_to_go.side == -1.0 and place.weights == _push_pull.configured_weights(config)["push"]
     assert loop.controller.num_samples == config.samples_per_mode * config.single_mode_factor
     with pytest.raises(ValueError, match="near_distance"):

@@ -71,8 +71,13 @@ class CostToGo:
 
     (drive round the object to the contact point at the robot speed ``v_R``, then carry the object to the goal at
     the skill's transport speed ``v_s``; ``f`` fades the approach out over the last ``d_f`` before the goal
-    tolerance ``d_tol``, where the contact point swings with every small move of the object and a pull into a
-    goal near a wall must leave the straight line; ``d_f = 0``: ``f = 1``). The goal is a pose: turning the
+    tolerance ``d_tol``, where the contact point swings with every small move of the object and a pull into a goal
+    near a wall must leave the straight line; ``d_f = 0``: ``f = 1``). The drive round takes the shorter arc ``phi``
+    unless that one passes a wall too close to the object to drive between them (the circle of radius ``R`` about
+    ``p_O`` leaves the robot centre's free space ``[-a, a]^2`` where it crosses that wall's normal, ``a`` =
+    ``wall_bound``) and the other arc does not: then ``phi`` is the longer arc ``2 pi - phi``. Counting the shorter
+    arc there held a robot in the gap between a box and the top wall, its cost rising either way round (multimodal
+    disturbance, corner-corner: the placing push after the pull along the top wall). The goal is a pose: turning the
     object's yaw home takes time too, ``tau_turn = n |d| / omega_s`` with the symmetric yaw error ``d = wrap(psi_O -
     psi_G)`` of the square (in ``[-pi/4, pi/4]``), the rate ``omega_s`` at which the skill turns the object
     (``turn_rate``; 0: no turn term) and ``n = min(max(D - ||p_G - p_O||, 0) / (D - d_tol), 1)``, which lets the
@@ -82,12 +87,16 @@ class CostToGo:
 
         C_T = w_time (tau + tau_turn) + w_reach f sum_i max(|p_c,i| - b, 0)
 
-    where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box
-    in a corner, cannot be reached); the fade ``f`` applies here too: near the goal the contact point swings with
-    every small move of the object, and unfaded the term held a box pushed along the top wall 0.15-0.25 m short of
-    a goal below it (its contact point above the bound; multimodal disturbance, corner-corner). The running cost
-    gains ``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| < d_speed]``, a soft speed limit of the skill while it
-    carries the object (e.g. the slower pull of a suction grip; the approach is not limited).
+    where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box in
+    a corner, cannot be reached) and ``p_c`` is the contact point of the side ``reach_side`` (default: the skill's
+    own ``s``; a pull that hands the object over to a placing push counts the push's contact point,
+    ``reach_side = -1``: it must leave the object where the push can take it; the pull along the top wall of the
+    disturbed corner-corner run left the box 0.1-0.2 m above the goal's line, and no push could bring it down); the
+    fade ``f`` applies here too: near the goal the contact point swings with every small move of the object, and
+    unfaded the term held a box pushed along the top wall 0.15-0.25 m short of a goal below it (its contact point
+    above the bound; multimodal disturbance, corner-corner). The running cost gains
+    ``w_speed max(||u_xy|| - v_max, 0) [||p_R - p_O|| < d_speed]``, a soft speed limit of the skill while it carries
+    the object (e.g. the slower pull of a suction grip; the approach is not limited).
     """
 
     side: float = -1.0
@@ -104,6 +113,8 @@ class CostToGo:
     speed_distance: float = math.inf
     turn_rate: float = 0.0
     turn_distance: float = math.inf
+    wall_bound: float = math.inf
+    reach_side: float = math.nan
 
     def __post_init__(self) -> None:
         if self.turn_rate < 0 or not math.isfinite(self.turn_rate):
@@ -111,6 +122,10 @@ class CostToGo:
         if self.turn_rate > 0 and not self.turn_distance > self.tolerance:
             raise ValueError(f"turn_distance: expected more than the tolerance {self.tolerance!r}, "
                              f"got {self.turn_distance!r}")  # fmt: skip
+        if not self.wall_bound > 0:
+            raise ValueError(f"wall_bound: expected > 0 (inf: no walls), got {self.wall_bound!r}")
+        if not (math.isnan(self.reach_side) or self.reach_side in (-1.0, 1.0)):
+            raise ValueError(f"reach_side: expected -1, +1 or nan (the skill's own side), got {self.reach_side!r}")
 
     def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
         """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)`` (the per-row evaluation of a stack, with one row of
@@ -131,7 +146,7 @@ class CostToGo:
 
 
 _TO_GO_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
-                 "reach_weight", "bound", "turn_rate", "turn_distance")  # fmt: skip
+                 "reach_weight", "bound", "turn_rate", "turn_distance", "wall_bound", "reach_side")  # fmt: skip
 
 
 @functools.lru_cache(maxsize=64)
@@ -146,6 +161,8 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
     table = {}
     for name in _TO_GO_FIELDS:
         values = [float(getattr(c, name)) for c in to_go]
+        if name == "reach_side":  # the skill's own contact point unless a successor's is named
+            values = [float(c.side) if math.isnan(v) else v for v, c in zip(values, to_go, strict=True)]
         if name == "reach_weight":  # no reach term without a finite bound
             values = [w if math.isfinite(c.bound) else 0.0 for w, c in zip(values, to_go, strict=True)]
         if name == "fade":
@@ -176,6 +193,7 @@ def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout,
     cos_phi = (relative * direction).sum(-1) / (rho + _EPS)
     phi = torch.acos(cos_phi.clamp(-1.0, 1.0))
     contact = table["contact"]
+    phi = _round_the_walls(phi, relative, direction, obj, contact, table["wall_bound"])
     approach = ((rho - contact).abs() + contact * phi) / table["robot_speed"]
     fade = ((distance - table["tolerance"]).clamp_min(0) / table["fade"]).clamp(max=1.0)
     approach = torch.where(table["fade_on"] > 0, approach * fade, approach)
@@ -186,10 +204,47 @@ def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout,
     near = torch.where(table["turn_near_on"] > 0, near.clamp(max=1.0), torch.ones_like(near))
     tau = tau + near * yaw.abs() * table["turn_time"]
     cost = table["time_weight"] * tau
-    point = obj + contact[..., None] * direction
+    point = obj + (contact * table["reach_side"])[..., None] * to_goal / (distance[..., None] + _EPS)
     reach = (point.abs() - table["bound"][..., None]).clamp_min(0).sum(-1)
     reach = torch.where(table["fade_on"] > 0, reach * fade, reach)
     return torch.where(table["reach_weight"] > 0, cost + table["reach_weight"] * reach, cost)
+
+
+def _arc_blocked(
+    start: torch.Tensor, span: torch.Tensor, obj: torch.Tensor, radius: torch.Tensor, bound: torch.Tensor
+) -> torch.Tensor:
+    """Whether the counter-clockwise arc from the angle ``start`` over ``span`` (rad, ``(R, K)``) of the circle of
+    ``radius`` about ``obj`` ``(R, K, 2)`` passes a wall too close to the object to drive between them: it holds
+    the angle ``beta`` (0, pi / 2, pi, 3 pi / 2) of a wall's outward normal where the circle leaves the square
+    ``[-bound, bound]^2`` (``n.p_O + radius > bound``). Only the crossing counts: an end of the arc just beyond
+    the bound (a contact point a little outside the free space) can still be neared from its own side."""
+    blocked = torch.zeros_like(span, dtype=torch.bool)
+    for k, clearance in enumerate((bound - obj[..., 0], bound - obj[..., 1], bound + obj[..., 0], bound + obj[..., 1])):
+        crosses = torch.remainder(k * math.pi / 2 - start, 2 * math.pi) < span
+        blocked |= crosses & (clearance < radius)
+    return blocked
+
+
+def _round_the_walls(
+    phi: torch.Tensor,
+    relative: torch.Tensor,
+    direction: torch.Tensor,
+    obj: torch.Tensor,
+    radius: torch.Tensor,
+    bound: torch.Tensor,
+) -> torch.Tensor:
+    """The angle ``(R, K)`` the robot drives round the object: the shorter arc ``phi`` from the robot's angle to the
+    contact point's, or the longer ``2 pi - phi`` where only the shorter one leaves the robot centre's free space
+    ``[-bound, bound]^2`` (a wall too close to the object to pass between them; ``bound`` infinite: never)."""
+    robot_angle = torch.atan2(relative[..., 1], relative[..., 0])
+    contact_angle = torch.atan2(direction[..., 1], direction[..., 0])
+    ccw = torch.remainder(contact_angle - robot_angle, 2 * math.pi)
+    ccw_blocked = _arc_blocked(robot_angle, ccw, obj, radius, bound)
+    cw_blocked = _arc_blocked(contact_angle, 2 * math.pi - ccw, obj, radius, bound)
+    short_is_ccw = ccw <= math.pi
+    short_blocked = torch.where(short_is_ccw, ccw_blocked, cw_blocked)
+    long_blocked = torch.where(short_is_ccw, cw_blocked, ccw_blocked)
+    return torch.where(short_blocked & ~long_blocked, 2 * math.pi - phi, phi)
 
 
 @wp.kernel(enable_backward=False)

@@ -149,9 +149,9 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
     and with it in ``names`` pull's postcondition is ``isNear(goal)``. The planner (Algorithm 5) then chains them:
     far from the goal place's missing precondition makes pull the alternative, near it place is. ``weights``:
     ``{skill: {term: w}}`` (default ``PUSH_WEIGHTS`` for push and place, ``PULL_WEIGHTS``); ``cost_to_go``:
-    ``{skill: CostToGo}`` (default: none); a pull beside place counts no turn term (:func:`counts_the_turn`) and
-    place's reach term on the push's contact point instead of its own (``CostToGo.reach_side``): it must leave the
-    box where place can push it."""
+    ``{skill: CostToGo}`` (default: none); a pull beside place counts no turn term (:func:`counts_the_turn`), and
+    its reach term (if it has one) checks the push's contact point instead of its own (``CostToGo.reach_side``): it
+    must leave the box where place can push it."""
     goal_tensor = torch.tensor(goal)
     weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS, "place": PUSH_WEIGHTS}
     cost_to_go = cost_to_go or {}
@@ -168,9 +168,7 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
         if to_go is not None and hands_over_to_place(skill, names):
             # no turn term (counts_the_turn); place's reach term on the push's contact point: the box must be left
             # where place can push it (pulled along the top wall it was left too high for any push to bring down)
-            place = cost_to_go.get("place", to_go)
-            to_go = dataclasses.replace(to_go, turn_rate=0.0, reach_side=-1.0, reach_weight=place.reach_weight,
-                                        bound=place.bound)  # fmt: skip
+            to_go = dataclasses.replace(to_go, turn_rate=0.0, reach_side=-1.0)
         return PushPullCost(goal, weights[skill], dt, margin, cost_to_go=to_go)
 
     skills = {
@@ -200,20 +198,23 @@ def configured_cost_to_go(config) -> dict[str, CostToGo]:
     ``config.cost_to_go_fade`` before ``config.tolerance``), push reach weight ``config.reach_weight``
     (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
     transport speeds ``config.push_speed`` / ``config.pull_speed``, the turn term ``config.turn_rate`` /
-    ``config.turn_distance``, the drive round the box by the side the walls leave open (``wall_bound``: the robot
-    centre's free space ``[-(HALF - r_R), HALF - r_R]^2``); pull also gets the soft speed limit
-    ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of the box.
-    Place is a push: its ``CostToGo`` is push's."""
+    ``config.turn_distance``, with ``config.wall_arc`` the drive round the box by the side the walls leave open
+    (``wall_bound``: the robot centre's free space ``[-(HALF - r_R), HALF - r_R]^2``); pull has the reach weight
+    ``config.pull_reach_weight`` (beside place, every skill set here, on place's contact point) and the soft speed
+    limit ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of
+    the box. Place is a push: its ``CostToGo`` is push's."""
     contact = ROBOT_RADIUS + OBJECT_HALF
     common = dict(time_weight=config.cost_to_go_weight, turn_rate=config.turn_rate,
                   turn_distance=config.turn_distance, robot_speed=config.max_speed, contact=contact,
                   tolerance=config.tolerance, fade=config.cost_to_go_fade,
-                  bound=HALF - ROBOT_RADIUS - config.reach_clearance, wall_bound=HALF - ROBOT_RADIUS)  # fmt: skip
+                  bound=HALF - ROBOT_RADIUS - config.reach_clearance,
+                  wall_bound=HALF - ROBOT_RADIUS if config.wall_arc else math.inf)  # fmt: skip
     push = CostToGo(side=-1.0, transport_speed=config.push_speed, reach_weight=config.reach_weight, **common)
     return {
         "push": push,
         "place": push,
         "pull": CostToGo(side=1.0, transport_speed=config.pull_speed, speed_weight=config.pull_speed_weight,
+                         reach_weight=config.pull_reach_weight,
                          max_speed=config.pull_speed, speed_distance=config.pull_speed_distance, **common),
     }  # fmt: skip
 

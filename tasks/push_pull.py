@@ -28,17 +28,19 @@ equal to float32 rounding; the numbers of the docs were measured with the torch 
 ``rollout_threads`` splits the planner's worlds over that many CPU threads
 (:meth:`physics.simulator.WarpSimulator.set_threads`; identical results).
 
-Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0
+Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reach_weight=0 pull_reach_weight=0
 pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
-time, both skills), ``turn_rate`` ``omega_s`` (rad/s; the yaw error over it is the time still needed to turn the
-box home, counted within ``turn_distance`` of the goal and fully at the tolerance; ``turn_rate=0`` switches it
-off), ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate),
-``cost_to_go_fade`` ``d_f`` (the approach term fades out over the last ``d_f`` before the goal tolerance),
-``reach_weight`` ``w_reach`` with ``reach_clearance`` (the push contact point must lie in the robot's free space
-shrunk by the clearance), ``pull_speed_weight`` ``w_speed`` (soft limit ``pull_speed`` on the commanded speed
-while pulling, within ``pull_speed_distance`` of the box). With equal time weights the global blend compares the
-skills on the time they still need beyond the horizon: multimodal pulls the box out of the corner and then pushes
-it.
+time, both skills), ``turn_rate`` ``omega_s`` (rad/s; the yaw error over it is the time still needed to turn the box
+home, counted within ``turn_distance`` of the goal and fully at the tolerance; ``turn_rate=0`` switches it off),
+``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate), ``cost_to_go_fade`` ``d_f``
+(the approach term fades out over the last ``d_f`` before the goal tolerance), ``reach_weight`` ``w_reach`` with
+``reach_clearance`` (the push contact point must lie in the robot's free space shrunk by the clearance),
+``pull_reach_weight`` (the same term for pull, on the contact point of the placing push it hands the box over to:
+the box must be left where place can push it), ``wall_arc`` (the drive round the box takes the side the walls leave
+open; false: always the shorter arc), ``pull_speed_weight`` ``w_speed`` (soft limit ``pull_speed`` on the commanded
+speed while pulling, within ``pull_speed_distance`` of the box). With equal time weights the global blend compares
+the skills on the time they still need beyond the horizon: multimodal pulls the box out of the corner and then
+pushes it.
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ class Config:
     cost_to_go_weight: float = bounded(30.0, ge=0, le=MAX_WEIGHT)
     reach_weight: float = bounded(1000.0, ge=0, le=MAX_WEIGHT)
     reach_clearance: float = bounded(0.2, ge=0, le=1)
+    pull_reach_weight: float = bounded(1000.0, ge=0, le=MAX_WEIGHT)
+    wall_arc: bool = True
     cost_to_go_fade: float = bounded(0.6, ge=0, le=10)
     push_speed: float = bounded(0.5, gt=0, le=100)
     pull_speed: float = bounded(0.3, gt=0, le=100)

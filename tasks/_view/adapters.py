@@ -40,6 +40,7 @@ from tasks._view.control import Parameter, weight_parameter
 
 EXPLORATION = ("noise_scale", "eta_min_fraction", "eta_max_fraction")
 TURN = ("turn_rate", "turn_distance")
+PULL_REACH = "pull_reach_weight"
 
 
 @dataclass
@@ -335,7 +336,8 @@ class PushPullView(TaskView):
     """``push-pull``: the first configuration of the config and its multimodal skill set if listed (else the first;
     ``disturbance=true``: multimodal), one trial; sliders per skill and term
     (``push.<term>``, ``pull.<term>``, ``place.<term>`` for the pull set), the cost-to-go's turn term
-    (``turn_rate``, ``turn_distance``, shared by the skills that count it), the exploration ones; snapshots add
+    (``turn_rate``, ``turn_distance``, shared by the skills that count it), pull's reach weight on place's contact
+    point (``pull_reach_weight``, where the set has pull), the exploration ones; snapshots add
     per-mode temperatures and shares, the dynamic obstacle, the planner's belief ``q(isAt(goal) = true)`` and its
     plan posterior ``q(a)``."""
 
@@ -352,7 +354,8 @@ class PushPullView(TaskView):
         defaults = _push_pull.configured_weights(config)
         weights = [weight_parameter(f"{skill}.{term}", defaults[skill].get(term, 0.0))
                    for skill in self.skills for term in _push_pull.TERMS]  # fmt: skip
-        super().__init__(config, [*weights, *turn_parameters(config), *exploration_parameters(config)])
+        reach = [weight_parameter(PULL_REACH, float(config.pull_reach_weight))] if "pull" in self.skills else []
+        super().__init__(config, [*weights, *turn_parameters(config), *reach, *exploration_parameters(config)])
         half = _push_pull.HALF
         self.scene = Scene((-half - 0.1, half + 0.1, -half - 0.1, half + 0.1), np.asarray(_push_pull.CIRCLES, float),
                            np.asarray(_push_pull.WALLS, float), np.asarray(self.configuration.goal, float),
@@ -388,11 +391,16 @@ class PushPullView(TaskView):
                 if self.module.counts_the_turn(skill, self.skills):
                     cost = registry.mode(skill).cost
                     cost.cost_to_go = dataclasses.replace(cost.cost_to_go, **turn)
+        if PULL_REACH in names and "pull" in self.skills:
+            cost = registry.mode("pull").cost
+            cost.cost_to_go = dataclasses.replace(cost.cost_to_go, reach_weight=self.values[PULL_REACH])
         self._apply_exploration(names)
 
     def _weight_values(self) -> dict[str, Any]:
         values: dict[str, Any] = {"configurations": self.configuration.name, "skills": self.skill_set}
         values.update({name: self.values[name] for name in TURN})
+        if "pull" in self.skills:
+            values[PULL_REACH] = self.values[PULL_REACH]
         for skill in self.skills:
             weights = self._skill_weights(skill)
             values[f"{skill}_weights"] = tuple(weights[term] for term in self.module.TERMS)

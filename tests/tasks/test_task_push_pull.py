@@ -74,10 +74,9 @@ def test_the_pull_sets_pull_has_no_turn_term_and_place_is_a_push():
     loop, _ = _push_pull.make_loop(config, _push_pull.CONFIGURATIONS["middle-corner"], "pull", 1)
     pull, place = (loop.registry.mode(name).cost for name in ("pull", "place"))
     assert pull.cost_to_go.turn_rate == 0.0 and place.cost_to_go.turn_rate == config.turn_rate
-    # pull leaves the box where place can push it: place's reach term on the push's contact point
-    assert pull.cost_to_go.reach_side == -1.0 and pull.cost_to_go.reach_weight == config.reach_weight
+    # pull leaves the box where place can push it: its reach term is on the push's contact point
+    assert pull.cost_to_go.reach_side == -1.0 and pull.cost_to_go.reach_weight == config.pull_reach_weight
     assert pull.cost_to_go.bound == place.cost_to_go.bound
-    assert place.cost_to_go.wall_bound == pull.cost_to_go.wall_bound == _push_pull.HALF - _push_pull.ROBOT_RADIUS
     assert place.cost_to_go.side == -1.0 and place.weights == _push_pull.configured_weights(config)["push"]
     assert loop.controller.num_samples == config.samples_per_mode * config.single_mode_factor
     with pytest.raises(ValueError, match="near_distance"):
@@ -144,14 +143,18 @@ def test_the_fused_m3p2i_path_follows_the_torch_stages_with_the_turn_term():
 
 
 def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
-    off = push_pull.Config(cost_to_go_weight=0.0, reach_weight=0.0, pull_speed_weight=0.0)
+    off = push_pull.Config(cost_to_go_weight=0.0, reach_weight=0.0, pull_reach_weight=0.0, pull_speed_weight=0.0)
     assert all(c.time_weight == 0 and c.reach_weight == 0 and c.speed_weight == 0
                for c in _push_pull.configured_cost_to_go(off).values())  # fmt: skip
     config = push_pull.Config()
     ctg = _push_pull.configured_cost_to_go(config)
     assert ctg["push"].side == -1.0 and ctg["pull"].side == 1.0
     assert ctg["push"].time_weight == ctg["pull"].time_weight == config.cost_to_go_weight > 0  # comparable
-    assert ctg["push"].reach_weight == config.reach_weight > 0 and ctg["pull"].reach_weight == 0.0
+    assert ctg["push"].reach_weight == config.reach_weight > 0
+    assert ctg["pull"].reach_weight == config.pull_reach_weight > 0 and ctg["pull"].bound == ctg["push"].bound
+    assert ctg["push"].wall_bound == ctg["pull"].wall_bound == _push_pull.HALF - _push_pull.ROBOT_RADIUS
+    shorter = _push_pull.configured_cost_to_go(push_pull.Config(wall_arc=False))
+    assert all(c.wall_bound == math.inf for c in shorter.values())  # always the shorter arc
     assert ctg["pull"].speed_weight > 0 and ctg["pull"].max_speed == config.pull_speed < config.max_speed
     assert ctg["push"].bound == pytest.approx(_push_pull.HALF - _push_pull.ROBOT_RADIUS - config.reach_clearance)
     assert ctg["push"].tolerance == config.tolerance and ctg["push"].fade == config.cost_to_go_fade

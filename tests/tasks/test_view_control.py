@@ -193,6 +193,20 @@ def test_the_turn_sliders_reach_every_skills_cost_to_go_and_are_saved(tmp_path):
     assert (config.turn_rate, config.turn_distance) == (0.6, 2.0)
 
 
+def test_the_pull_reach_slider_reaches_the_pulls_cost_to_go_and_is_saved(tmp_path):
+    view = adapters.for_task(push_pull, push_pull.Config(**SMALL_PUSH_PULL))
+    view.step()
+    view.apply({"pull_reach_weight": 300.0})
+    to_go = view.episodes.loop.registry.mode("pull").cost.cost_to_go
+    assert to_go.reach_weight == 300.0 and to_go.reach_side == -1.0  # on place's contact point
+    assert view.episodes.loop.registry.mode("push").cost.cost_to_go.reach_weight == 1000.0  # push keeps its own
+    path = write_config_file(tmp_path / "view.conf", "push-pull", view.config_values())
+    config = cli.build_config(push_pull, None, None, tmp_path, cli.read_config_file(path))
+    assert config.pull_reach_weight == 300.0
+    push_only = adapters.for_task(push_pull, push_pull.Config(**(SMALL_PUSH_PULL | {"skills": "push"})))
+    assert "pull_reach_weight" not in push_only.config_values()
+
+
 def test_the_pull_sets_view_has_place_sliders_and_keeps_pull_without_the_turn_term(tmp_path):
     view = adapters.for_task(push_pull, push_pull.Config(**(SMALL_PUSH_PULL | {"skills": "pull"})))
     view.step()

@@ -12,6 +12,8 @@ kernel) and returns a :class:`physics.protocol.Rollout`: states (TensorDict, bat
 * :class:`physics.diffdrive.DiffDrivePush` the same with a differential-drive robot, ``m = 2``.
 * :class:`physics.panda.PandaArm` torque-controlled 7-DOF Franka Emika Panda in Newton (Featherstone),
   ``m = 7``, URDF in ``physics/assets/panda.urdf``.
+* :class:`physics.newton.model.ModelWorlds` any URDF or MJCF model (K worlds in one Newton model, Featherstone),
+  inputs from the file's actuators (:class:`physics.newton.model.Actuator`), contact groups by body name.
 * :mod:`physics.contact` planar contact geometry and penalty contact with Coulomb friction (Warp functions).
 * :mod:`physics.simulator` shared machinery: per-world randomisation (:class:`Randomisation`), reset, ``step``
   for the nominal "real world" (``sim.clone()``), and ``rollout_differentiable`` (``wp.Tape`` -> torch autograd).
@@ -30,6 +32,8 @@ _EXPORTS = {
     "PlanarPush": "physics.planar_push",
     "PandaArm": "physics.panda",
     "DiffDrivePush": "physics.diffdrive",
+    "ModelWorlds": "physics.newton.model",
+    "Actuator": "physics.newton.model",
     "WarpSimulator": "physics.simulator",
     "Randomisation": "physics.protocol",
     "Rollout": "physics.protocol",

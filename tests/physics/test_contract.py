@@ -141,6 +141,42 @@ def _newton_gripper_states() -> list[TensorDict]:
     return [_td(q=at_cube, **cube), _td(q=closed, qd=[0.0, 0.3, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0], grasp=held, **cube)]
 
 
+def _model_cartpole(k: int, randomised: bool) -> Simulator:
+    import newton.examples
+
+    from physics.newton.model import ModelWorlds
+    from physics.protocol import Randomisation
+
+    spread = Randomisation({"mass": 0.3, "friction": 0.3}) if randomised else None
+    return ModelWorlds(newton.examples.get_asset("cartpole.urdf"), k, actuators=["slider_to_cart"], collide=False,
+                       randomisation=spread, seed=1)  # fmt: skip
+
+
+def _model_cartpole_states() -> list[TensorDict]:
+    return [_td(q=[0.0, math.pi, 0.0]), _td(q=[0.3, 2.5, -0.4], qd=[0.5, 1.0, -2.0])]
+
+
+def _model_quadruped(k: int, randomised: bool) -> Simulator:
+    import newton.examples
+
+    from physics.newton.model import ModelWorlds
+    from physics.protocol import Randomisation
+
+    feet = {"feet": ("LF_SHANK", "RF_SHANK", "LH_SHANK", "RH_SHANK"), "base": ("base",)}
+    spread = Randomisation({"mass": 0.3, "friction": 0.3}) if randomised else None
+    return ModelWorlds(newton.examples.get_asset("quadruped.urdf"), k, floating=True, ground=True,
+                       contact_groups=feet, randomisation=spread, seed=1)  # fmt: skip
+
+
+def _model_quadruped_states() -> list[TensorDict]:
+    legs = [0.2, 0.4, -0.6, -0.2, -0.4, 0.6, -0.2, 0.4, -0.6, 0.2, -0.4, 0.6]
+    # in the air, then with the shanks at the ground and moving
+    return [
+        _td(q=[0.0, 0.0, 0.7, 0.0, 0.0, 0.0, 1.0, *legs]),
+        _td(q=[0.1, 0.0, 0.45, 0.0, 0.0, 0.0, 1.0, *legs], qd=[0.1, 0.0, -0.2, 0.0, 0.0, 0.1] + [0.0] * 12),
+    ]
+
+
 CASES: dict[str, Case] = {
     "point_robot": Case(
         _point_robot,
@@ -163,6 +199,9 @@ CASES: dict[str, Case] = {
     # the same worlds as two models on two threads (physics.newton.split)
     "newton_push_threaded": Case(_newton_push_threaded, _newton_push_states, control_scale=0.3),
     "newton_gripper_threaded": Case(_newton_gripper_threaded, _newton_gripper_states, control_scale=0.1),
+    # any URDF / MJCF file (physics.newton.model): Newton's own example models, as they ship
+    "model_cartpole": Case(_model_cartpole, _model_cartpole_states, control_scale=20.0),
+    "model_quadruped": Case(_model_quadruped, _model_quadruped_states, control_scale=10.0),
 }
 
 _built: dict[tuple[str, int, bool], Simulator] = {}

@@ -18,6 +18,8 @@ from aiflow.mppi.costs import (
     OrientationToGoal,
     PositionToGoal,
     PushAlignment,
+    Residual,
+    ResidualCost,
     RobotToObject,
     WeightedCost,
     push_cost,
@@ -82,4 +84,6 @@ __all__ = [
     "ControlEffort",
     "push_cost",
     "wrap_angle",
+    "Residual",
+    "ResidualCost",
 ]

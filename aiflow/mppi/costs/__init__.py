@@ -6,12 +6,24 @@
   different term sets and goals);
 * :mod:`aiflow.mppi.costs.terms` generic terms (goal distance and orientation, distance between entries,
   circle clearance, contact force, effort);
+* :mod:`aiflow.mppi.costs.residuals` costs as residuals of named quantities (bodies, joints, contacts, inputs),
+  each with a norm and a weight, running and terminal (:class:`ResidualCost`);
 * :mod:`aiflow.mppi.costs.push` the planar pushing terms and :func:`push_cost`, with their fused Warp kernel
   beside them (:mod:`aiflow.mppi.costs.push_kernel`).
 """
 
 from aiflow.mppi.costs.base import CostStack, CostTerm, GoalTerm, WeightedCost, rollout_rows
 from aiflow.mppi.costs.push import FusedPushTerms, PushAlignment, RobotToObject, push_cost
+from aiflow.mppi.costs.residuals import (
+    Residual,
+    ResidualCost,
+    body_orientation,
+    body_position,
+    contact_force,
+    control,
+    joint_position,
+    joint_velocity,
+)
 from aiflow.mppi.costs.terms import (
     CircleClearance,
     ContactForce,
@@ -43,4 +55,12 @@ __all__ = [
     "PushAlignment",
     "FusedPushTerms",
     "push_cost",
+    "Residual",
+    "ResidualCost",
+    "body_position",
+    "body_orientation",
+    "joint_position",
+    "joint_velocity",
+    "contact_force",
+    "control",
 ]

@@ -115,7 +115,10 @@ def test_per_problem_weights_score_each_problem_with_its_row():
 @pytest.mark.parametrize(
     "residual, match",
     [
-        (body_position("tip", (0.0, 0.0, 1.0)), r"body 'tip' not in cartpole.urdf; known: \['cart', 'pole1', 'pole2'\]"),
+        (
+            body_position("tip", (0.0, 0.0, 1.0)),
+            r"body 'tip' not in cartpole.urdf; known: \['cart', 'pole1', 'pole2'\]",
+        ),
         (joint_position("hinge"), r"joint 'hinge' not in cartpole.urdf; known: \['slider_to_cart'"),
         (joint_velocity("hinge"), r"known: \['slider_to_cart', 'cart_to_pole1', 'pole1_to_pole2'\]"),
         (contact_force("feet"), r"contact groups \['feet'\] unknown; this simulator has \['cart'\]"),

@@ -50,8 +50,8 @@ def test_a_cart_force_moves_the_cart_between_the_rigid_and_the_free_limits():
 
 
 def test_position_actuator_holds_its_target():
-    sim = ModelWorlds(CARTPOLE, 1, collide=False, dt=0.02, substeps=4,
-                      actuators=[Actuator("slider_to_cart", "position", kp=400.0, kv=40.0, lower=-1, upper=1)])  # fmt: skip
+    servo = Actuator("slider_to_cart", "position", kp=400.0, kv=40.0, lower=-1, upper=1)
+    sim = ModelWorlds(CARTPOLE, 1, collide=False, dt=0.02, substeps=4, actuators=[servo])
     sim.reset(TensorDict({"q": torch.tensor([0.0, 0.0, 0.0])}, ()))
     out = sim.rollout(torch.full((1, 100, 1), 0.5))
     assert float(out.states["q"][0, -1, 0]) == pytest.approx(0.5, abs=0.05)

@@ -1,0 +1,160 @@
+"""Swing up and balance Newton's own double cart-pole (``newton/examples/assets/cartpole.urdf``, as it ships),
+with MPPI over K loaded planning worlds and a residual cost: a short file a user can copy for their robot.
+
+Model: :class:`physics.ModelWorlds` of the URDF, the cart's slider driven by a force (the other joints' effort
+limits make them actuated in the file; ``actuators=["slider_to_cart"]`` keeps only the cart), no collision
+detection (the shapes never touch). Cost: both poles' orientation residuals (``(1 - cos theta) / 4`` each, the
+poles' heights), the cart's distance from the centre, the poles' speeds and the force.
+
+A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
+runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright
+for ``hold`` s without a break, finished within ``duration``. Metrics: ``success_rate``, ``successes``,
+``time_to_success_s`` (mean over successes), ``controller_rate_hz`` (MPPI iterations per wall-clock second).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import newton.examples
+import torch
+from tensordict import TensorDict
+
+from aiflow.mppi import MPPI
+from aiflow.mppi.costs.residuals import ResidualCost, body_orientation, control, joint_position, joint_velocity
+from physics import ModelWorlds
+from tasks._bounds import MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
+from tasks._trials import run_serial
+
+NAME = "cartpole-swingup"
+DESCRIPTION = "swing up and balance Newton's double cart-pole URDF (MPPI on loaded Newton worlds, residual cost)"
+TIMINGS = ("controller_rate_hz",)
+
+
+@dataclass
+class Config:
+    """Settings of the swing-up (``aiflow run cartpole-swingup key=value``)."""
+
+    seed: int = 0
+    trials: int = 10
+    out: str | None = None
+    num_samples: int = bounded(256, ge=4, le=MAX_SAMPLES)
+    horizon: int = bounded(40, ge=2, le=400)
+    dt: float = bounded(0.04, gt=0, le=0.2)
+    substeps: int = bounded(2, ge=1, le=50)
+    noise_sigma: float = bounded(25.0, gt=0, le=1000)
+    force_limit: float = bounded(100.0, gt=0, le=1000)
+    upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
+    cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
+    duration: float = bounded(5.0, gt=0, le=MAX_TIME_S)
+    hold: float = bounded(2.0, gt=0, le=MAX_TIME_S)
+    tolerance: float = bounded(0.2, gt=0, le=math.pi)
+
+    rules = (at_most("hold", "duration"), at_most("dt", "duration"))
+
+
+def make_controller(config: Config, seed: int) -> tuple[MPPI, ModelWorlds]:
+    """MPPI over ``num_samples`` loaded worlds and the nominal world it controls."""
+    planner = ModelWorlds(newton.examples.get_asset("cartpole.urdf"), config.num_samples, dt=config.dt,
+                          substeps=config.substeps, actuators=["slider_to_cart"], collide=False)  # fmt: skip
+    up = dict(weight=config.upright_weight, terminal_weight=5 * config.upright_weight)
+    cost = ResidualCost(planner, [
+        body_orientation("pole1", **up),
+        body_orientation("pole2", **up),
+        joint_position("slider_to_cart", 0.0, weight=config.cart_weight),
+        joint_velocity("cart_to_pole1", weight=0.01),
+        joint_velocity("pole1_to_pole2", weight=0.01),
+        control(weight=1e-5),
+    ])  # fmt: skip
+    k = config.num_samples
+    limit = config.force_limit
+    controller = MPPI(planner, cost, control_dim=1, num_samples=k, horizon=config.horizon,
+                      noise_sigma=config.noise_sigma, eta_bounds=(max(1.0, 0.05 * k), max(1.0, 0.1 * k)),
+                      adaptation="bisection", u_min=-limit, u_max=limit, seed=seed)  # fmt: skip
+    return controller, planner.clone()
+
+
+def upright(q: torch.Tensor, tolerance: float) -> bool:
+    """Both poles' absolute angles ``q1``, ``q1 + q2`` within ``tolerance`` of upright."""
+    angles = torch.stack([q[1], q[1] + q[2]])
+    return bool((torch.atan2(angles.sin(), angles.cos()).abs() <= tolerance).all())
+
+
+def trial(config: Config, index: int) -> dict:
+    """One swing-up from a random hanging start (seeded by ``(seed, index)``); stops once it has held."""
+    generator = torch.Generator().manual_seed(config.seed * 1000 + index)
+    start = torch.tensor([0.0, math.pi, 0.0]) + torch.tensor([0.5, 0.3, 0.3]) * (
+        2 * torch.rand(3, generator=generator) - 1
+    )
+    controller, real = make_controller(config, seed=config.seed * 1000 + index)
+    real.reset(TensorDict({"q": start}, ()))
+    steps, needed = round(config.duration / config.dt), round(config.hold / config.dt)
+    run, path, clock = 0, [start.clone()], time.perf_counter()
+    success_time = None
+    for step in range(steps):
+        state, _ = real.step(controller.command(real.state.select("q", "qd")))
+        path.append(state["q"].clone())
+        run = run + 1 if upright(state["q"], config.tolerance) else 0
+        if run >= needed:
+            success_time = (step + 1) * config.dt
+            break
+    return {"success_time": success_time, "path": torch.stack(path).numpy(),
+            "rate": (step + 1) / (time.perf_counter() - clock)}  # fmt: skip
+
+
+def summarise(config: Config, records: list[dict]) -> dict:
+    """The metrics of the module docstring (and the figures of trial 0, into ``out``)."""
+    times = [r["success_time"] for r in records if r["success_time"] is not None]
+    if config.out:
+        figures(Path(config.out), records[0]["path"], config.dt)
+    return {
+        "success_rate": len(times) / len(records),
+        "successes": len(times),
+        "trials": len(records),
+        "time_to_success_s": sum(times) / len(times) if times else None,
+        "controller_rate_hz": sum(r["rate"] for r in records) / len(records),
+    }
+
+
+def run(config: Config) -> dict:
+    """Every trial, then :func:`summarise`."""
+    import sys
+
+    return run_serial(sys.modules[__name__], config)
+
+
+def figures(out: Path, path, dt: float) -> None:
+    """``swingup.png`` (the poles' absolute angles) and ``swingup.gif`` (the cart-pole seen along its pivot)."""
+    import numpy as np
+    from matplotlib import animation
+    from matplotlib.figure import Figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    time_s = np.arange(len(path)) * dt
+    wrap = lambda a: np.arctan2(np.sin(a), np.cos(a))  # noqa: E731
+    fig = Figure(figsize=(6, 3))
+    ax = fig.subplots()
+    ax.plot(time_s, wrap(path[:, 1]), label="pole 1")
+    ax.plot(time_s, wrap(path[:, 1] + path[:, 2]), label="pole 2")
+    ax.set(xlabel="time [s]", ylabel="angle from upright [rad]")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "swingup.png", dpi=100)
+    fig = Figure(figsize=(5, 3))
+    ax = fig.subplots()
+    ax.set(xlim=(-4, 4), ylim=(-2.2, 2.2), aspect="equal")
+    ax.axhline(0.0, color="0.6", lw=1)
+    (line,) = ax.plot([], [], "o-", lw=3)
+
+    def update(i):
+        x, a, b = path[i]
+        elbow = (x - math.sin(a), math.cos(a))  # y = -sin(q1): the pole turns about +x
+        tip = (elbow[0] - math.sin(a + b), elbow[1] + math.cos(a + b))
+        line.set_data([x, elbow[0], tip[0]], [0.0, elbow[1], tip[1]])
+        return [line]
+
+    frames = range(0, len(path), max(1, len(path) // 60))
+    animation.FuncAnimation(fig, update, frames=frames).save(out / "swingup.gif", writer=animation.PillowWriter(fps=12))

@@ -150,3 +150,18 @@ def test_mppi_and_a_cost_stack_plan_with_residual_costs():
     start = TensorDict({"q": torch.tensor([0.0, math.pi, 0.0])}, ())
     action = ctrl.command(start.expand(2))
     assert action.shape == (2, 1) and bool(torch.isfinite(action).all())
+
+
+def test_m3p2i_blends_two_residual_cost_modes_towards_the_cheaper():
+    from aiflow.mppi import M3P2I, Mode
+
+    sim = cartpole().clone(num_worlds=16)
+    left = ResidualCost(sim, [joint_position("slider_to_cart", -1.0, weight=10.0, terminal_weight=10.0)])
+    right = ResidualCost(sim, [joint_position("slider_to_cart", 1.0, weight=10.0, terminal_weight=10.0)])
+    # the right goal is the only one in reach of a cart pushed right: both modes sample, one wins the blend
+    start = TensorDict({"q": torch.tensor([0.8, math.pi, 0.0]), "qd": torch.tensor([1.0, 0.0, 0.0])}, ())
+    ctrl = M3P2I(sim, [Mode("left", left), Mode("right", right)], control_dim=1, num_samples=8, horizon=5,
+                 noise_sigma=10.0, eta_bounds=(2.0, 4.0), alpha_u=1.0, seed=0)  # fmt: skip
+    ctrl.command(start)
+    share = ctrl.mode_share
+    assert torch.allclose(share.sum(-1), torch.ones(1)) and float(share[0, 1]) > 0.9

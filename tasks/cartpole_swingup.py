@@ -1,10 +1,12 @@
 """Swing up and balance Newton's own double cart-pole (``newton/examples/assets/cartpole.urdf``, as it ships),
 with MPPI over K loaded planning worlds and a residual cost: a short file a user can copy for their robot.
 
-Model: :class:`physics.ModelWorlds` of the URDF, the cart's slider driven by a force (the other joints' effort
+Model: :class:`~physics.newton.model.ModelWorlds` of the URDF, the cart's slider driven by a force (the other joints' effort
 limits make them actuated in the file; ``actuators=["slider_to_cart"]`` keeps only the cart), no collision
 detection (the shapes never touch). Cost: both poles' orientation residuals (``(1 - cos theta) / 4`` each, the
-poles' heights), the cart's distance from the centre, the poles' speeds and the force.
+poles' heights), the cart's distance from the centre (running and terminal) and speed, the poles' speeds (terminal:
+a plan must end at rest) and the force. The control period is 0.02 s: at 0.04 s the controller did not hold
+the poles from near upright (noise 25 N or 5 N, one run each), at 0.02 s (5 N) it held them for 2 s.
 
 A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
 runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright
@@ -32,6 +34,7 @@ from tasks._trials import run_serial
 NAME = "cartpole-swingup"
 DESCRIPTION = "swing up and balance Newton's double cart-pole URDF (MPPI on loaded Newton worlds, residual cost)"
 TIMINGS = ("controller_rate_hz",)
+CART_TERMINAL, CART_SPEED = 5.0, 0.1
 
 
 @dataclass
@@ -42,13 +45,19 @@ class Config:
     trials: int = 10
     out: str | None = None
     num_samples: int = bounded(256, ge=4, le=MAX_SAMPLES)
-    horizon: int = bounded(40, ge=2, le=400)
-    dt: float = bounded(0.04, gt=0, le=0.2)
-    substeps: int = bounded(2, ge=1, le=50)
-    noise_sigma: float = bounded(25.0, gt=0, le=1000)
+    horizon: int = bounded(60, ge=2, le=400)
+    dt: float = bounded(0.02, gt=0, le=0.2)
+    substeps: int = bounded(1, ge=1, le=50)
+    noise_sigma: float = bounded(10.0, gt=0, le=1000)
+    #: eta bounds of the temperature search as fractions of K: (eta_fraction K, 2 eta_fraction K)
+    eta_fraction: float = bounded(0.02, gt=0, le=0.5)
     force_limit: float = bounded(100.0, gt=0, le=1000)
     upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
     cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
+    cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
+    cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)
+    #: terminal weight of both poles' joint speeds (a plan must end at rest, not swinging through upright)
+    speed_terminal_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     duration: float = bounded(5.0, gt=0, le=MAX_TIME_S)
     hold: float = bounded(2.0, gt=0, le=MAX_TIME_S)
     tolerance: float = bounded(0.2, gt=0, le=math.pi)
@@ -64,15 +73,16 @@ def make_controller(config: Config, seed: int) -> tuple[MPPI, ModelWorlds]:
     cost = ResidualCost(planner, [
         body_orientation("pole1", **up),
         body_orientation("pole2", **up),
-        joint_position("slider_to_cart", 0.0, weight=config.cart_weight),
-        joint_velocity("cart_to_pole1", weight=0.01),
-        joint_velocity("pole1_to_pole2", weight=0.01),
+        joint_position("slider_to_cart", 0.0, weight=config.cart_weight, terminal_weight=config.cart_terminal_weight),
+        joint_velocity("slider_to_cart", weight=config.cart_speed_weight),
+        joint_velocity("cart_to_pole1", weight=0.01, terminal_weight=config.speed_terminal_weight),
+        joint_velocity("pole1_to_pole2", weight=0.01, terminal_weight=config.speed_terminal_weight),
         control(weight=1e-5),
     ])  # fmt: skip
     k = config.num_samples
-    limit = config.force_limit
+    limit, eta = config.force_limit, config.eta_fraction
     controller = MPPI(planner, cost, control_dim=1, num_samples=k, horizon=config.horizon,
-                      noise_sigma=config.noise_sigma, eta_bounds=(max(1.0, 0.05 * k), max(1.0, 0.1 * k)),
+                      noise_sigma=config.noise_sigma, eta_bounds=(max(1.0, eta * k), max(1.0, 2 * eta * k)),
                       adaptation="bisection", u_min=-limit, u_max=limit, seed=seed)  # fmt: skip
     return controller, planner.clone()
 

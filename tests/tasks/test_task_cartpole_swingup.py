@@ -13,7 +13,7 @@ import torch
 from tasks import _bounds, cartpole_swingup
 from tasks.cartpole_swingup import Config, summarise, trial, upright
 
-SHORT = dict(num_samples=16, horizon=4, duration=0.2, hold=0.1, trials=1)
+SHORT = dict(num_samples=16, horizon=4, dt=0.04, duration=0.2, hold=0.1, trials=1)
 
 
 def test_a_short_closed_loop_moves_the_cart_and_records_the_path():

@@ -16,8 +16,9 @@ actuators; control period ``dt`` split into ``substeps`` steps of ``h = dt / sub
       position:  tau = kp (u - q) - kv qd
       velocity:  tau = kv (u - qd)
 
-  MJCF: the ``<actuator>`` block (``motor``, ``position``, ``velocity``, ``general``; ``gear``, ``ctrlrange``,
-  ``kp``, ``kv``, ``forcerange``). URDF: every prismatic or revolute joint with a positive ``effort`` limit, a
+  MJCF: the ``<actuator>`` block (``motor`` and ``general``, read as a torque ``gear u``; ``position``,
+  ``velocity``; ``gear``, ``ctrlrange``, ``kp``, ``kv``, ``forcerange``; tendon, site and body transmissions are
+  left out). URDF: every prismatic or revolute joint with a positive ``effort`` limit, a
   torque (force) actuator bounded by that effort. ``actuators=`` picks or overrides them by joint name.
 * Contact groups (``(K, T, C)`` mean over the control period of the summed contact force magnitude on the named
   bodies' shapes, N): ``contact_groups={"feet": ("foot_1", "foot_2")}``, or a sequence of body names (one
@@ -41,7 +42,7 @@ Quick start::
 
     import newton.examples
     from physics.newton.model import ModelWorlds
-    sim = ModelWorlds(newton.examples.get_asset("cartpole.urdf"), 256, collide=False)
+    sim = ModelWorlds(newton.examples.get_asset("cartpole.urdf"), 256, actuators=["slider_to_cart"], collide=False)
     sim.reset(TensorDict({"q": torch.tensor([0.0, 3.1, 0.0])}, ()))
     out = sim.rollout(controls)            # (256, T, 1) cart force [N] -> out.states["q"] (256, T, 3)
 """

@@ -1,12 +1,13 @@
 """Swing up and balance Newton's own double cart-pole (``newton/examples/assets/cartpole.urdf``, as it ships),
 with MPPI over K loaded planning worlds and a residual cost: a short file a user can copy for their robot.
 
-Model: :class:`~physics.newton.model.ModelWorlds` of the URDF, the cart's slider driven by a force (the other joints' effort
-limits make them actuated in the file; ``actuators=["slider_to_cart"]`` keeps only the cart), no collision
-detection (the shapes never touch). Cost: both poles' orientation residuals (``(1 - cos theta) / 4`` each, the
-poles' heights), the cart's distance from the centre (running and terminal) and speed, the poles' speeds (terminal:
-a plan must end at rest) and the force. The control period is 0.02 s: at 0.04 s the controller did not hold
-the poles from near upright (noise 25 N or 5 N, one run each), at 0.02 s (5 N) it held them for 2 s.
+Model: :class:`~physics.newton.model.ModelWorlds` of the URDF, the cart's slider driven by a force (the other
+joints' effort limits make them actuated in the file; ``actuators=["slider_to_cart"]`` keeps only the cart), no
+collision detection (the shapes never touch). Cost: both poles' orientation residuals (with the quadratic
+``upright_norm``, ``(1 - cos theta) / 4`` each: the poles' heights), the cart's distance from the centre
+(running and terminal) and speed, the poles' speeds (terminal: a plan must end at rest) and the force. The
+control period is 0.02 s: at 0.04 s the controller did not hold the poles from near upright (noise 25 N or 5 N,
+one run each), at 0.02 s (5 N) it held them for 2 s.
 
 A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
 runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright
@@ -26,7 +27,14 @@ import torch
 from tensordict import TensorDict
 
 from aiflow.mppi import MPPI
-from aiflow.mppi.costs.residuals import ResidualCost, body_orientation, control, joint_position, joint_velocity
+from aiflow.mppi.costs.residuals import (
+    NORMS,
+    ResidualCost,
+    body_orientation,
+    control,
+    joint_position,
+    joint_velocity,
+)
 from physics import ModelWorlds
 from tasks._bounds import MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks._trials import run_serial
@@ -53,6 +61,7 @@ class Config:
     eta_fraction: float = bounded(0.02, gt=0, le=0.5)
     force_limit: float = bounded(100.0, gt=0, le=1000)
     upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
+    upright_norm: str = bounded("quadratic", choices=NORMS)
     cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)
@@ -69,7 +78,7 @@ def make_controller(config: Config, seed: int) -> tuple[MPPI, ModelWorlds]:
     """MPPI over ``num_samples`` loaded worlds and the nominal world it controls."""
     planner = ModelWorlds(newton.examples.get_asset("cartpole.urdf"), config.num_samples, dt=config.dt,
                           substeps=config.substeps, actuators=["slider_to_cart"], collide=False)  # fmt: skip
-    up = dict(weight=config.upright_weight, terminal_weight=5 * config.upright_weight)
+    up = dict(weight=config.upright_weight, terminal_weight=5 * config.upright_weight, norm=config.upright_norm)
     cost = ResidualCost(planner, [
         body_orientation("pole1", **up),
         body_orientation("pole2", **up),

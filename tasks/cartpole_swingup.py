@@ -7,7 +7,8 @@ collision detection (the shapes never touch). Cost: both poles' orientation resi
 ``upright_norm``, ``(1 - cos theta) / 4`` each: the poles' heights), the cart's distance from the centre
 (running and terminal) and speed, the poles' speeds (terminal: a plan must end at rest) and the force. The
 control period is 0.02 s: at 0.04 s the controller did not hold the poles from near upright (noise 25 N or 5 N,
-one run each), at 0.02 s (5 N) it held them for 2 s.
+one run each), at 0.02 s (5 N) it held them for 2 s. The ``"smooth"`` upright norm (``sqrt(|r|^2 + 0.01) - 0.1``,
+steeper near upright) swung up and held 7 of seed 1's 10 starts where the quadratic one held 1.
 
 A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
 runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright
@@ -61,7 +62,7 @@ class Config:
     eta_fraction: float = bounded(0.02, gt=0, le=0.5)
     force_limit: float = bounded(100.0, gt=0, le=1000)
     upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
-    upright_norm: str = bounded("quadratic", choices=NORMS)
+    upright_norm: str = bounded("smooth", choices=NORMS)
     cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)

@@ -7,6 +7,13 @@ friction +-90 % (re-drawn per episode batch), and ``B`` real worlds that are ran
 (the real object's parameters are not the planner's). Inputs: the 7 joint velocities, Halton-spline noise.
 Cost: the thesis arm-push cost and weights (:func:`tasks._newton_arm.arm_push_cost`).
 
+MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
+a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
+whatever K is. Both were measured (docs/experiments/arm-push.md): with sigma 0.5 the tip hovered 1-4 cm behind
+the box for seconds without pushing it the last 3-4 cm, and bounds of 5-10 % of K average 25-50 samples at
+K = 500, where more samples made the push worse instead of better (the box at the goal but 0.2 rad off its
+orientation).
+
 Cases: ``single`` the square box (10 cm, 0.5 kg, orientation told apart, i.e. a 90 degree goal is a real
 rotation) to a goal rotated 0 and 90 degrees (thesis final cost ``1.5 (|dx| + |dy|) + 0.01 |dpsi|`` 0.029 / 0.03
 in 7.7 / 8.4 s); ``objects`` five objects of different shapes and masses to three goal poses each (thesis
@@ -73,11 +80,15 @@ class Config:
     out: str | None = None
     cases: str = bounded("single,objects", subset_of=("single", "objects"))
     objects: str = bounded("cube,long_box,cylinder,small_heavy_cube,flat_box", subset_of=tuple(OBJECTS))
-    num_samples: int = bounded(100, ge=4, le=MAX_SAMPLES)
+    num_samples: int = bounded(500, ge=4, le=MAX_SAMPLES)
     horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
     dt: float = bounded(0.04, gt=0, le=1)
     substeps: int = bounded(2, ge=1, le=100)
-    noise_sigma: float = bounded(0.5, gt=0, le=100)
+    noise_sigma: float = bounded(0.25, gt=0, le=100)
+    #: bounds of the effective sample count eta of the MPPI weights (the temperature is searched to keep it
+    #: inside; clamped to num_samples): a count, not a share of K (see the module docstring)
+    eta_min: float = bounded(5.0, ge=1, le=MAX_SAMPLES)
+    eta_max: float = bounded(10.0, ge=1, le=MAX_SAMPLES)
     max_joint_speed: float = bounded(1.0, gt=0, le=100)
     max_time_s: float = bounded(15.0, gt=0, le=MAX_TIME_S)
     objects_max_time_s: float = bounded(8.0, gt=0, le=MAX_TIME_S)
@@ -86,13 +97,19 @@ class Config:
     objects_position_tolerance: float = bounded(0.05, gt=0, le=1)
     objects_orientation_tolerance: float = bounded(0.17, gt=0, le=math.pi)
     push_height: float = bounded(0.04, ge=0, le=0.5)
-    rollout_threads: int = bounded(1, ge=1, le=1024)
+    rollout_threads: int = bounded(2, ge=1, le=1024)
 
     rules = (
         at_most("dt", "max_time_s"),
         at_most("dt", "objects_max_time_s"),
         at_most("rollout_threads", "num_samples"),
+        at_most("eta_min", "eta_max"),
     )
+
+
+def effective_sample_bounds(config: Config) -> tuple[float, float]:
+    """``(eta_min, eta_max)`` of the MPPI temperature search, each clamped to ``num_samples``."""
+    return min(config.eta_min, config.num_samples), min(config.eta_max, config.num_samples)
 
 
 def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDict:
@@ -130,7 +147,7 @@ def run_pushes(
         noise_sigma=torch.full((7,), config.noise_sigma),
         sampler="halton",
         num_knots=min(4, config.horizon),
-        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)),
+        eta_bounds=effective_sample_bounds(config),
         adaptation="bisection",
         u_min=-speed,
         u_max=speed,

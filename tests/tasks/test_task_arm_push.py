@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from physics.protocol import Rollout
+from tasks import _bounds, arm_push
 from tasks._newton_arm import arm_push_cost, final_cost, quaternion_yaw, tool_axis
 
 DOWN = [1.0, 0.0, 0.0, 0.0]  # rotation by pi about x: the tool z axis points down
@@ -64,6 +65,19 @@ def test_quaternion_helpers_and_the_thesis_final_cost():
     goal = torch.tensor([[0.6, 0.1, 0.0]])
     value = final_cost(torch.tensor([[0.61, 0.08, 0.05]]), torch.tensor([0.2]), goal)
     assert float(value) == pytest.approx(1.5 * 0.03 + 0.01 * 0.2, abs=1e-6)
+
+
+def test_the_effective_sample_bounds_are_counts_independent_of_the_sample_budget_and_clamped_to_it():
+    # a share of K (the former 5-10 %) averaged 25-50 samples at K = 500 and the push stalled short of the goal
+    for samples in (100, 500, 2000):
+        assert arm_push.effective_sample_bounds(arm_push.Config(num_samples=samples)) == (5.0, 10.0)
+    assert arm_push.effective_sample_bounds(arm_push.Config(num_samples=8)) == (5.0, 8.0)
+    assert arm_push.effective_sample_bounds(arm_push.Config(num_samples=4, eta_min=6, eta_max=9)) == (4, 4)
+
+
+def test_an_effective_sample_range_whose_minimum_exceeds_its_maximum_is_refused_naming_both():
+    with pytest.raises(ValueError, match="eta_min.*eta_max"):
+        _bounds.check(arm_push.Config(eta_min=12.0, eta_max=10.0))
 
 
 @pytest.mark.slow

@@ -63,10 +63,10 @@ _AXES = {"x": 0, "y": 1, "z": 2}
 
 @dataclass(frozen=True)
 class Residual:
-    """One residual: ``quantity`` (one of :data:`QUANTITIES`) of the body, joint, contact group or input named
+    """One residual: ``quantity`` (one of ``QUANTITIES``) of the body, joint, contact group or input named
     ``of`` (``None`` for ``control``: every input), minus ``target``; ``axes`` keeps some components of a body
     position (``"xz"``); ``wrap`` wraps a joint angle's difference to ``[-pi, pi)``; ``norm`` (one of
-    :data:`NORMS`, ``scale`` for ``"smooth"``); running ``weight`` and ``terminal_weight`` (>= 0); ``name``
+    ``NORMS``, ``scale`` for ``"smooth"``); running ``weight`` and ``terminal_weight`` (>= 0); ``name``
     (default ``quantity:of``)."""
 
     quantity: str

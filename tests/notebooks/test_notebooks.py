@@ -21,6 +21,13 @@ def test_notebook_is_valid_with_a_unique_id_per_cell(path):
     assert nbformat.validator.normalize(notebook)[0] == 0  # nothing for nbformat to repair
 
 
+def test_your_robot_notebook_is_under_40_lines_of_code():
+    """Notebook 05 promises a model file to a planned GIF in under 40 lines (blank and comment lines not counted)."""
+    notebook = nbformat.read(ROOT / "notebooks" / "05_your_robot.ipynb", as_version=4)
+    code = [line for cell in notebook.cells if cell.cell_type == "code" for line in cell.source.splitlines()]
+    assert len([line for line in code if line.strip() and not line.strip().startswith("#")]) < 40
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):

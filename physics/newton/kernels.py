@@ -82,6 +82,33 @@ def place_links(
     body_qd[target[tid]] = link_qd[source[tid]]
 
 
+@wp.func
+def contact_separation(
+    c: int,
+    body_a: int,
+    body_b: int,
+    body_q: wp.array(dtype=wp.transform),
+    point0: wp.array(dtype=wp.vec3),
+    point1: wp.array(dtype=wp.vec3),
+    offset0: wp.array(dtype=wp.vec3),
+    offset1: wp.array(dtype=wp.vec3),
+    margin0: wp.array(dtype=wp.float32),
+    margin1: wp.array(dtype=wp.float32),
+    normal: wp.array(dtype=wp.vec3),
+):
+    """Signed separation ``d_c = n_c . (p_1 - p_0) - (m_0 + m_1)`` of the two surfaces of contact ``c``: its points in
+    world coordinates from the bodies' poses (a body index < 0 is the static world), minus both margins."""
+    pose_a = wp.transform_identity()
+    pose_b = wp.transform_identity()
+    if body_a >= 0:
+        pose_a = body_q[body_a]
+    if body_b >= 0:
+        pose_b = body_q[body_b]
+    p0 = wp.transform_point(pose_a, point0[c] + offset0[c])
+    p1 = wp.transform_point(pose_b, point1[c] + offset1[c])
+    return wp.dot(normal[c], p1 - p0) - (margin0[c] + margin1[c])
+
+
 @wp.kernel(enable_backward=False)
 def accumulate_contact_groups(
     contact_count: wp.array(dtype=wp.int32),
@@ -125,15 +152,9 @@ def accumulate_contact_groups(
     dynamic_b = body_b >= 0 and body_inv_mass[body_b] > 0.0
     magnitude = wp.length(wp.spatial_top(contact_force[c]))
     if not dynamic_a and not dynamic_b:
-        pose_a = wp.transform_identity()
-        pose_b = wp.transform_identity()
-        if body_a >= 0:
-            pose_a = body_q[body_a]
-        if body_b >= 0:
-            pose_b = body_q[body_b]
-        p0 = wp.transform_point(pose_a, point0[c] + offset0[c])
-        p1 = wp.transform_point(pose_b, point1[c] + offset1[c])
-        separation = wp.dot(normal[c], p1 - p0) - (margin0[c] + margin1[c])
+        separation = contact_separation(
+            c, body_a, body_b, body_q, point0, point1, offset0, offset1, margin0, margin1, normal
+        )
         magnitude = stiffness * wp.max(0.0, -separation)
     if magnitude <= 0.0:
         return

@@ -60,6 +60,7 @@ import torch
 import warp as wp
 from tensordict import TensorDict
 
+from physics.newton.kernels import contact_separation
 from physics.protocol import ControlSpec, Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
 
 __all__ = ["Actuator", "ModelWorlds", "RANDOMISED"]
@@ -185,15 +186,9 @@ def _accumulate_contacts(
     groups = shape_groups[a] | shape_groups[b]
     if groups == 0:
         return
-    pose_a = wp.transform_identity()
-    pose_b = wp.transform_identity()
-    if shape_body[a] >= 0:
-        pose_a = body_q[shape_body[a]]
-    if shape_body[b] >= 0:
-        pose_b = body_q[shape_body[b]]
-    p0 = wp.transform_point(pose_a, point0[c] + offset0[c])
-    p1 = wp.transform_point(pose_b, point1[c] + offset1[c])
-    separation = wp.dot(normal[c], p1 - p0) - (margin0[c] + margin1[c])
+    separation = contact_separation(
+        c, shape_body[a], shape_body[b], body_q, point0, point1, offset0, offset1, margin0, margin1, normal
+    )
     magnitude = 0.5 * (shape_ke[a] + shape_ke[b]) * wp.max(0.0, -separation)
     if magnitude <= 0.0:
         return

@@ -109,6 +109,12 @@ def simulate(
     return out
 
 
+def select_arms(log: dict, arms) -> dict:
+    """The logged series of some arms of a batched :func:`simulate` run: ``arms`` a ``(B,)`` bool mask or a slice of
+    the arm axis (axis 1 of every series); ``time`` ``(T,)`` is shared."""
+    return {key: value if key == "time" else value[:, arms] for key, value in log.items()}
+
+
 def _metrics(run: dict, config: Config) -> dict:
     time, q, goal, belief = run["time"], run["q"], run["goal"], run["belief"]
     fault_time = 2 * config.segment
@@ -176,29 +182,20 @@ def run(config: Config) -> dict:
     arm = TwoLinkArm(1, dt=config.dt)
     camera = fit_camera(arm, ArmSensors(), config.camera_points, generator)
     healthy = simulate(config, camera, [], recover=False, seed=config.seed + 1)
-    # the four runs (each fault with and without recovery) as one batch of 4 x trials arms
-    cases = [(name, mode) for name in _faults(config) for mode in ("recovery", "no_recovery")]
+    # the four runs (each fault with and without recovery) as one batch of 4 x trials arms; fresh faults
+    faults = _faults(config)
+    cases = [(name, mode) for name in faults for mode in ("recovery", "no_recovery")]
     case = torch.arange(len(cases)).repeat_interleave(config.trials)
-    faults = []
-    for name, fault in _faults(config).items():
-        faults.append(
-            SensorFault(
-                fault.sensor,
-                fault.kind,
-                fault.start,
-                value=fault.value,
-                channels=fault.channels,
-                worlds=torch.tensor([cases[int(c)][0] == name for c in case]),
-            )
-        )
-    recover = torch.tensor([cases[int(c)][1] == "recovery" for c in case])
+    names = [cases[c][0] for c in case.tolist()]
+    for name, fault in faults.items():
+        fault.worlds = torch.tensor([arm == name for arm in names])
+    recover = torch.tensor([cases[c][1] == "recovery" for c in case.tolist()])
     batch = simulate(
-        config, camera, faults, recover, healthy["calibration"], seed=config.seed + 2, arms=len(cases) * config.trials
+        config, camera, list(faults.values()), recover, healthy["calibration"], seed=config.seed + 2, arms=len(case)
     )
-    metrics, runs = {name: {} for name in _faults(config)}, {}
+    metrics, runs = {name: {} for name in faults}, {}
     for index, (fault_name, mode) in enumerate(cases):
-        arms = case == index
-        run_log = {key: value if key == "time" else value[:, arms] for key, value in batch.items()}
+        run_log = select_arms(batch, case == index)
         metrics[fault_name][mode] = _metrics(run_log, config)
         runs[f"{fault_name}/{mode}"] = run_log
     metrics["sensor_names"] = ["q", "qd", "camera"]

@@ -138,6 +138,9 @@ class PandaArm(Simulator):
         import newton
         import warp as wp
 
+        from physics.newton.compile import compile_forward_only
+
+        compile_forward_only()  # Featherstone's kernels without adjoints: this simulator records no tape
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: expected a positive int, got {num_worlds!r}")
         self._wp, self._newton = wp, newton

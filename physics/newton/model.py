@@ -353,6 +353,9 @@ class ModelWorlds(Simulator):
     ) -> None:
         import newton
 
+        from physics.newton.compile import compile_forward_only
+
+        compile_forward_only()
         path, kind = _checked_path(path)
         if isinstance(num_worlds, bool) or not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: expected a positive int, got {num_worlds!r}")

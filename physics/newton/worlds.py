@@ -125,6 +125,9 @@ class NewtonWorlds(Simulator):
         import newton
         import warp as wp
 
+        from physics.newton.compile import compile_forward_only
+
+        compile_forward_only()
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: expected a positive int, got {num_worlds!r}")
         first, total = part if part is not None else (0, num_worlds)

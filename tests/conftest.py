@@ -7,6 +7,11 @@ import torch
 
 # Small-tensor code runs fastest single-threaded, and CI machines are shared: avoid OpenMP oversubscription.
 torch.set_num_threads(1)
+# ... in the processes the tests start too (README blocks, notebook kernels, the CLI, the docs build): ``make test``
+# runs two workers on two cores, and a child with torch's default of one OpenMP thread per core spins on the core
+# the other worker uses (README block 3, 8000 control steps: 102 s of CPU with the default, 13 s with one thread,
+# on the loaded 2-core machine).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 

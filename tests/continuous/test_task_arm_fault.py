@@ -8,7 +8,7 @@ from tasks import arm_fault
 @pytest.fixture(scope="module")
 def metrics(tmp_path_factory):
     out = tmp_path_factory.mktemp("arm_fault")
-    config = arm_fault.Config(trials=1, segment=2.0, final_segment=4.0, out=str(out))
+    config = arm_fault.Config(trials=1, segment=1.0, final_segment=3.0, out=str(out))  # fault at 2 s
     return arm_fault.run(config), out, config
 
 

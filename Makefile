@@ -10,9 +10,10 @@ LATEST := .venv-latest
 export WARP_CACHE_PATH ?= $(CURDIR)/.warp_cache
 export MPLBACKEND ?= Agg
 # test processes (pytest-xdist): whole files per worker, so a file's fixtures and Warp modules are built once;
-# Warp's kernel cache is shared between the workers (tests/conftest.py: one worker builds a module, the other waits)
+# Warp's kernel cache is shared between the workers (tests/conftest.py: one worker builds a module, the other waits);
+# the files keep the collection order, in which tests/conftest.py puts the longest first
 WORKERS ?= 2
-PARALLEL := -n $(WORKERS) --dist loadfile
+PARALLEL := -n $(WORKERS) --dist loadfile --no-loadscope-reorder
 comma := ,
 
 .PHONY: demo test test-fast test-latest constraints bench lint install docs browser

@@ -78,8 +78,28 @@ SLOW_TESTS = {
 }
 
 
+#: the files that take longest in ``make test`` (its ``--durations`` list), longest first. Under ``--dist loadfile``
+#: a file is one work unit; ``make test`` keeps the collection order (``--no-loadscope-reorder``: xdist's default
+#: orders files by their number of tests, which put these few-test, long files last) and this list moves them to
+#: the front, so the short files fill the gaps and no worker is left with a long file while the other idles.
+LONGEST_FIRST = (
+    "tests/physics/test_contract.py",
+    "tests/notebooks/test_notebooks.py",
+    "tests/test_docs.py",
+    "tests/test_readme.py",
+    "tests/tasks/test_workers.py",
+    "tests/continuous/test_task_arm_fault.py",
+    "tests/discrete/test_dense_lean_step.py",
+    "tests/continuous/test_task_arm_collision.py",
+    "tests/tasks/test_view_browser.py",
+)
+
+
 def pytest_collection_modifyitems(config, items):
-    """Mark the tests of :data:`SLOW_MODULES` and :data:`SLOW_TESTS` slow."""
+    """Mark the tests of :data:`SLOW_MODULES` and :data:`SLOW_TESTS` slow; put the files of :data:`LONGEST_FIRST`
+    first, in its order (a stable sort: the order inside a file and of the other files is kept)."""
     for item in items:
         if item.nodeid.split("::")[0] in SLOW_MODULES or item.nodeid.split("[")[0] in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
+    rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))

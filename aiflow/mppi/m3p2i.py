@@ -14,8 +14,8 @@ one batched call. One call of :meth:`M3P2I.command`:
    :mod:`aiflow.mppi.temperature`, from the stored ``beta_i``), ``w_i(V_k) = exp(-(S_i - rho_i) / beta_i) /
    eta_i``, ``mu_i <- sum_k w_i(V_k) V_k``;
 4. globally: concatenate the ``N K`` costs ``S~``, adapt the global temperature ``beta`` the same way (bounds
-   ``global_eta_bounds``, default N times the per-mode bounds), ``w~_k = exp(-(S~_k - rho) / beta) / eta`` and
-   blend
+   ``global_eta_bounds``, default ``global_eta_factor`` times the per-mode bounds, N times where no factor is
+   given), ``w~_k = exp(-(S~_k - rho) / beta) / eta`` and blend
 
        U_t <- (1 - alpha_u) U_t + alpha_u sum_{k=1}^{N K} w~_k V_{t,k},      t = 0 .. T-1,
 
@@ -103,7 +103,13 @@ class M3P2I(MPPI):
     modes : the initial modes (N >= 1, unique names).
     control_dim, num_samples, horizon, noise_sigma : m, K (per mode), T, noise as in :class:`MPPI`.
     alpha_u : blending step in (0, 1] (source default 0.98).
-    global_eta_bounds : eta bounds of the global blend over ``N K`` samples (default: N times ``eta_bounds``).
+    global_eta_bounds : eta bounds of the global blend over ``N K`` samples (default: ``global_eta_factor``
+        times ``eta_bounds``).
+    global_eta_factor : the global blend's eta bounds as a multiple of one mode's (None, the default: N, the
+        number of modes, so the blend averages the same fraction of the ``N K`` samples as a mode does of its
+        K). 1: the blend averages as many samples as one mode's update, wherever they come from; where one mode
+        carries the global weight (the others' samples cost more), N times would average N times the fraction
+        of that mode's samples, a smoother and slower command than the mode's own.
     episodes : E independent episodes (states ``(E, n)`` / TensorDict batch ``(E,)``; commands ``(E, m)``).
     **kwargs : every other :class:`MPPI` option (sampler, gamma, beta, eta_bounds, adaptation, u_min, u_max,
         special samples, seed, ...), applied per mode.
@@ -120,6 +126,7 @@ class M3P2I(MPPI):
         *,
         alpha_u: float = 0.98,
         global_eta_bounds: tuple[float, float] | None = None,
+        global_eta_factor: float | None = None,
         episodes: int = 1,
         **kwargs,
     ):
@@ -128,6 +135,8 @@ class M3P2I(MPPI):
             raise ValueError(f"alpha_u: expected 0 < alpha_u <= 1, got {alpha_u}")
         if episodes < 1:
             raise ValueError(f"episodes: expected >= 1, got {episodes}")
+        if global_eta_factor is not None and not global_eta_factor > 0:
+            raise ValueError(f"global_eta_factor: expected > 0 or None, got {global_eta_factor}")
         if "batch" in kwargs or "cost" in kwargs:
             raise ValueError("M3P2I sets batch (modes x episodes) and the costs (modes) itself")
         self.episodes, self.alpha_u = episodes, alpha_u
@@ -144,6 +153,7 @@ class M3P2I(MPPI):
         )
         self.initial_log_beta = float(self.log_beta[0])
         self._global_bounds_given = global_eta_bounds
+        self.global_eta_factor = global_eta_factor
         self.global_eta_bounds = self._global_bounds(len(modes))
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
@@ -182,7 +192,8 @@ class M3P2I(MPPI):
             return self._global_bounds_given
         if self.eta_bounds is None:
             return None
-        return tuple(num_modes * bound for bound in self.eta_bounds)
+        factor = num_modes if self.global_eta_factor is None else self.global_eta_factor
+        return tuple(factor * bound for bound in self.eta_bounds)
 
     @property
     def mode_names(self) -> list[str]:

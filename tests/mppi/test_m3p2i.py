@@ -62,6 +62,24 @@ def test_the_blend_moves_the_command_towards_the_winning_mode():
     assert per_mode[0, 0, :, 0].mean() < per_mode[0, 1, :, 0].mean()
 
 
+def test_the_global_eta_factor_sets_how_many_samples_the_blend_averages():
+    modes = [Mode("cheap", to_target(1.0)), Mode("expensive", to_target(1.0, offset=1000.0))]
+    default = M3P2I(double_integrator, modes, eta_bounds=(3.0, 6.0), seed=0, **COMMON)
+    one = M3P2I(double_integrator, modes, eta_bounds=(3.0, 6.0), global_eta_factor=1.0, seed=0, **COMMON)
+    assert default.global_eta_bounds == (6.0, 12.0)  # N = 2 times a mode's
+    assert one.global_eta_bounds == (3.0, 6.0)
+    x = torch.tensor([0.0, 0.0])
+    for _ in range(3):
+        default.command(x), one.command(x)
+    # only the cheap mode's samples carry weight: factor 1 averages as many of them as the mode's own update
+    assert 3.0 - 1e-6 <= float(one.info["global_eta"][0]) <= 6.0 + 1e-6
+    assert 6.0 - 1e-6 <= float(default.info["global_eta"][0]) <= 12.0 + 1e-6
+    one.set_modes(modes + [Mode("third", to_target(-1.0))])
+    assert one.global_eta_bounds == (3.0, 6.0)  # the factor, not the number of modes
+    with pytest.raises(ValueError, match="global_eta_factor"):
+        M3P2I(double_integrator, modes, global_eta_factor=0.0, **COMMON)
+
+
 def test_alpha_u_smooths_the_blended_plan_across_calls():
     modes = [Mode("a", to_target(1.0))]
     smooth = M3P2I(double_integrator, modes, alpha_u=0.5, seed=2, **COMMON)

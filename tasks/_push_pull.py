@@ -122,6 +122,36 @@ def symmetric_phi(orientation: torch.Tensor) -> torch.Tensor:
     return 2 - 2 * torch.maximum(orientation.cos().abs(), orientation.sin().abs())
 
 
+class NearGoal:
+    """The observation ``isNear(goal)`` with hysteresis ``(E,) bool``: a box enters it within ``enter`` (m) of the
+    goal position and leaves it only beyond ``leave`` >= ``enter``::
+
+        near_t = d_t <= leave   if near_{t-1}   else   d_t <= enter
+
+    (``d_t`` the position error of :func:`pose_errors` at planner tick t; the first call, and a call with another
+    batch, has no previous value: ``d <= enter``). ``leave = enter`` is the memoryless rule. Memoryless, the
+    pull-only set lost 3 of 20 middle-corner trials at seed 0: place pushed the box out beyond 0.5 m while it
+    drove round the box, pull took it back in, and the hand-over went back and forth until the time-out."""
+
+    def __init__(self, enter: float, leave: float):
+        if not enter > 0:
+            raise ValueError(f"enter: expected > 0 m, got {enter!r}")
+        if not leave >= enter:
+            raise ValueError(f"leave: expected at least enter {enter!r} m, got {leave!r}")
+        self.enter, self.leave = float(enter), float(leave)
+        self.near: torch.Tensor | None = None
+
+    def __call__(self, position: torch.Tensor) -> torch.Tensor:
+        """``isNear(goal)`` ``(E,) bool`` from the position errors ``(E,)`` (m); remembers it for the next call."""
+        entered = position <= self.enter
+        if self.near is None or self.near.shape != position.shape:
+            near = entered
+        else:
+            near = torch.where(self.near, position <= self.leave, entered)
+        self.near = near
+        return near
+
+
 def hands_over_to_place(skill: str, names) -> bool:
     """Whether ``skill`` in the skill set ``names`` carries the box only to where ``place`` takes it over: pull
     beside place (postcondition ``isNear(goal)``)."""
@@ -137,7 +167,8 @@ def counts_the_turn(skill: str, names) -> bool:
 
 def registry(goal: tuple[float, float, float], tolerance: float, dt: float, names=("push", "pull"),
              weights: dict | None = None, margin: float = 1.0, cost_to_go: dict | None = None,
-             ori_tolerance: float = math.pi / 4, near_distance: float = 0.5) -> SkillRegistry:  # fmt: skip
+             ori_tolerance: float = math.pi / 4, near_distance: float = 0.5,
+             near_leave_distance: float | None = None) -> SkillRegistry:  # fmt: skip
     """Skills ``push`` / ``pull`` / ``place``: template, cost factory, observer and behaviours.
 
     ``push`` and ``pull`` have the postcondition ``isAt(goal) <=> ||p_G - p_O|| <= tolerance and |wrap(psi_O -
@@ -145,9 +176,11 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
     preconditions; pull switches suction on. ``place`` is the final placing push of a skill set whose transport
     cannot finish (a pull into a goal near two walls: the robot between box and goal cannot get close enough;
     in the multimodal set a disturbed box pulled along the top wall stalled 0.2-0.4 m short of the goal): it
-    has the postcondition ``isAt(goal)`` and the precondition ``isNear(goal) <=> ||p_G - p_O|| <= near_distance``,
-    and with it in ``names`` pull's postcondition is ``isNear(goal)``. The planner (Algorithm 5) then chains them:
-    far from the goal place's missing precondition makes pull the alternative, near it place is. ``weights``:
+    has the postcondition ``isAt(goal)`` and the precondition ``isNear(goal)``: ``||p_G - p_O|| <= near_distance``
+    to enter it, ``||p_G - p_O|| > near_leave_distance`` (default ``near_distance``) to leave it (:class:`NearGoal`;
+    the registry's observer keeps its memory), and with it in ``names`` pull's postcondition is ``isNear(goal)``.
+    The planner (Algorithm 5) then chains them: far from the goal place's missing precondition makes pull the
+    alternative, near it place is. ``weights``:
     ``{skill: {term: w}}`` (default ``PUSH_WEIGHTS`` for push and place, ``PULL_WEIGHTS``); ``cost_to_go``:
     ``{skill: CostToGo}`` (default: none); a pull beside place counts no turn term (:func:`counts_the_turn`), and
     its reach term (if it has one) checks the push's contact point instead of its own (``CostToGo.reach_side``): it
@@ -155,12 +188,13 @@ def registry(goal: tuple[float, float, float], tolerance: float, dt: float, name
     goal_tensor = torch.tensor(goal)
     weights = weights or {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS, "place": PUSH_WEIGHTS}
     cost_to_go = cost_to_go or {}
+    near_goal = NearGoal(near_distance, near_distance if near_leave_distance is None else near_leave_distance)
 
     def at_goal(state: TensorDict) -> dict[str, torch.Tensor]:
         position, orientation = pose_errors(state, goal_tensor)
         observed = {AT_GOAL: at_pose(position, orientation, tolerance, ori_tolerance)}
         if "place" in names:  # the factor exists only where a skill needs it
-            observed[NEAR_GOAL] = position <= near_distance
+            observed[NEAR_GOAL] = near_goal(position)
         return observed
 
     def cost(skill: str) -> PushPullCost:
@@ -235,7 +269,8 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
     names = SKILL_SETS[skill_set]
     skills = registry(configuration.goal, config.tolerance, config.dt, names, weights=configured_weights(config),
                       margin=config.alignment_margin, cost_to_go=configured_cost_to_go(config),
-                      ori_tolerance=config.ori_tolerance, near_distance=config.near_distance)  # fmt: skip
+                      ori_tolerance=config.ori_tolerance, near_distance=config.near_distance,
+                      near_leave_distance=config.near_leave_distance)  # fmt: skip
     transport = [name for name in names if name in TRANSPORT]  # one transport skill: it gets the whole budget
     samples = config.samples_per_mode * (1 if len(transport) > 1 else config.single_mode_factor)
     planner, real = simulators(trials, len(names), samples, config.dt, config.seed)
@@ -246,6 +281,7 @@ def make_loop(config, configuration: Configuration, skill_set: str, trials: int)
         noise_sigma=torch.tensor(config.noise_sigma), sampler="halton", num_knots=min(4, config.horizon),
         eta_bounds=(max(1.0, config.eta_min_fraction * samples), max(1.0, config.eta_max_fraction * samples)),
         adaptation="bisection", u_min=-limits, u_max=limits, alpha_u=config.alpha_u, episodes=trials,
+        global_eta_factor=getattr(config, "global_eta_factor", None),
         seed=config.seed, record=False, fused=getattr(config, "fused", False),
     )  # fmt: skip
     planner_period = max(1, round(1.0 / (config.planner_hz * config.dt)))

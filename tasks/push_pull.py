@@ -77,12 +77,14 @@ class Config:
     noise_sigma: tuple[float, ...] = bounded((0.4, 0.4, 0.8), length=3, ge=0, le=100)
     eta_min_fraction: float = bounded(0.05, gt=0, le=1)
     eta_max_fraction: float = bounded(0.10, gt=0, le=1)
+    global_eta_factor: float = bounded(1.0, gt=0, le=100)
     alpha_u: float = bounded(0.98, gt=0, le=1)
     max_speed: float = bounded(0.5, gt=0, le=100)
     max_yaw_rate: float = bounded(1.0, gt=0, le=100)
     tolerance: float = bounded(0.15, gt=0, le=10)
     ori_tolerance: float = bounded(0.03, gt=0, le=math.pi / 4)
     near_distance: float = bounded(0.5, gt=0, le=10)
+    near_leave_distance: float = bounded(0.7, gt=0, le=10)
     alignment_margin: float = bounded(1.0, ge=0, le=2)
     cost_to_go_weight: float = bounded(30.0, ge=0, le=MAX_WEIGHT)
     reach_weight: float = bounded(1000.0, ge=0, le=MAX_WEIGHT)
@@ -110,6 +112,7 @@ class Config:
         at_most("dt", "max_time_s"),
         at_most("eta_min_fraction", "eta_max_fraction"),
         less("tolerance", "near_distance"),
+        at_most("near_distance", "near_leave_distance"),
         less("tolerance", "turn_distance"),
     )
 

@@ -53,6 +53,37 @@ def test_the_pull_set_chains_pull_to_near_the_goal_and_a_placing_push_from_there
     assert _push_pull.counts_the_turn("place", _push_pull.SKILL_SETS["pull"])
 
 
+def test_is_near_the_goal_has_hysteresis_entered_within_near_distance_and_left_beyond_the_leave_distance():
+    near = _push_pull.NearGoal(enter=0.5, leave=0.7)
+    assert near(torch.tensor([0.55, 0.45, 0.65])).tolist() == [False, True, False]  # no memory yet: enter rule
+    assert near(torch.tensor([0.55, 0.55, 0.45])).tolist() == [False, True, True]  # the second stays near at 0.55
+    assert near(torch.tensor([0.45, 0.69, 0.75])).tolist() == [True, True, False]  # the third left beyond 0.7
+    assert near(torch.tensor([0.6, 0.6])).tolist() == [False, False]  # another batch: no memory
+    memoryless = _push_pull.NearGoal(enter=0.5, leave=0.5)
+    memoryless(torch.tensor([0.45]))
+    assert memoryless(torch.tensor([0.55])).tolist() == [False]
+    with pytest.raises(ValueError, match="leave"):
+        _push_pull.NearGoal(enter=0.5, leave=0.4)
+
+
+def test_the_pull_sets_placing_push_keeps_the_box_it_pushed_out_to_the_leave_distance():
+    """Traced (seed 0, middle-corner, pull set): place pushed the box out to 0.51-0.57 m while it turned it, pull
+    took it back; with the hysteresis the planner keeps offering place there."""
+    from aiflow.bt import AdaptiveActionSelector
+
+    skills = _push_pull.registry((1.0, 1.0, 0.0), 0.15, 0.04, _push_pull.SKILL_SETS["pull"], ori_tolerance=0.03,
+                                 near_distance=0.5, near_leave_distance=0.7)  # fmt: skip
+    state = _push_pull.start_states(_push_pull.CONFIGURATIONS["middle-corner"], 1, torch.Generator().manual_seed(0))
+    selector = AdaptiveActionSelector(skills.symbolic_model())
+    steps = ((0.8, ["pull"]), (0.45, ["place"]), (0.55, ["place"]), (0.75, ["pull"]), (0.55, ["pull"]))
+    for distance, expected in steps:
+        state["object_pos"] = torch.tensor([[1.0 - distance, 1.0]])
+        selector.observe({name: bool(values[0]) for name, values in skills.observe(state).items()})
+        assert selector.alternatives({_push_pull.AT_GOAL: True}) == expected, distance
+    with pytest.raises(ValueError, match="near_leave_distance"):
+        _bounds.check(push_pull.Config(near_distance=0.5, near_leave_distance=0.4))
+
+
 def test_the_multimodal_set_offers_push_and_pull_far_from_the_goal_and_push_and_place_near_it():
     """The multimodal set chains like the pull set: near the goal a pull that cannot finish is no alternative."""
     from aiflow.bt import AdaptiveActionSelector

@@ -23,6 +23,11 @@ Metrics per configuration and skill set (``<configuration>/<skill set>``): ``suc
 ``push_weights`` / ``pull_weights`` (one number per term of ``aiflow.mppi.costs.push_pull.TERMS``, 0 switches
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
+``near_distance`` / ``near_leave_distance``: the box enters ``isNear(goal)`` (place's precondition) within the
+first and leaves it beyond the second (hysteresis: without it the pull set's hand-over went back and forth across
+0.5 m). ``global_eta_factor``: M3P2I's global blend averages this many times one mode's eta bounds of samples (1:
+as many as one mode's update; M3P2I's default, the number of modes, made the multimodal command smoother and slower
+than push-only's where push alone carried the weight).
 ``fused=true`` runs M3P2I's temperature searches, weights and blend as one Warp launch each (``M3P2I(fused=True)``;
 equal to float32 rounding; the numbers of the docs were measured with the torch stages, the default).
 ``rollout_threads`` splits the planner's worlds over that many CPU threads

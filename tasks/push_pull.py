@@ -23,6 +23,11 @@ Metrics per configuration and skill set (``<configuration>/<skill set>``): ``suc
 ``push_weights`` / ``pull_weights`` (one number per term of ``aiflow.mppi.costs.push_pull.TERMS``, 0 switches
 a term off; e.g. saved by the live view ``aiflow view push-pull``) replace the skills' default weights
 (``PUSH_WEIGHTS``, ``PULL_WEIGHTS``); empty (the default): those.
+``near_distance`` / ``near_leave_distance``: the box enters ``isNear(goal)`` (place's precondition) within the
+first and leaves it beyond the second (hysteresis: without it the pull set's hand-over went back and forth across
+0.5 m). ``global_eta_factor``: M3P2I's global blend averages this many times one mode's eta bounds of samples (1:
+as many as one mode's update; M3P2I's default, the number of modes, made the multimodal command smoother and slower
+than push-only's where push alone carried the weight).
 ``fused=true`` runs M3P2I's temperature searches, weights and blend as one Warp launch each (``M3P2I(fused=True)``;
 equal to float32 rounding; the numbers of the docs were measured with the torch stages, the default).
 ``rollout_threads`` splits the planner's worlds over that many CPU threads
@@ -77,12 +82,14 @@ class Config:
     noise_sigma: tuple[float, ...] = bounded((0.4, 0.4, 0.8), length=3, ge=0, le=100)
     eta_min_fraction: float = bounded(0.05, gt=0, le=1)
     eta_max_fraction: float = bounded(0.10, gt=0, le=1)
+    global_eta_factor: float = bounded(1.0, gt=0, le=100)
     alpha_u: float = bounded(0.98, gt=0, le=1)
     max_speed: float = bounded(0.5, gt=0, le=100)
     max_yaw_rate: float = bounded(1.0, gt=0, le=100)
     tolerance: float = bounded(0.15, gt=0, le=10)
     ori_tolerance: float = bounded(0.03, gt=0, le=math.pi / 4)
     near_distance: float = bounded(0.5, gt=0, le=10)
+    near_leave_distance: float = bounded(0.7, gt=0, le=10)
     alignment_margin: float = bounded(1.0, ge=0, le=2)
     cost_to_go_weight: float = bounded(30.0, ge=0, le=MAX_WEIGHT)
     reach_weight: float = bounded(1000.0, ge=0, le=MAX_WEIGHT)
@@ -110,6 +117,7 @@ class Config:
         at_most("dt", "max_time_s"),
         at_most("eta_min_fraction", "eta_max_fraction"),
         less("tolerance", "near_distance"),
+        at_most("near_distance", "near_leave_distance"),
         less("tolerance", "turn_distance"),
     )
 

@@ -20,6 +20,13 @@ from aiflow.mppi.costs import CostTerm, GoalTerm, WeightedCost, wrap_angle
 _EPS = 1e-9
 
 
+def effective_sample_bounds(config) -> tuple[float, float]:
+    """``(eta_min, eta_max)`` of the MPPI temperature search, each clamped to ``config.num_samples``: counts of
+    samples, not shares of K (bounds of 5-10 % of K keep 25-50 samples in the weighted mean at K = 500, which
+    made the arm push worse with more samples; docs/experiments/arm-push.md)."""
+    return min(config.eta_min, config.num_samples), min(config.eta_max, config.num_samples)
+
+
 def quaternion_yaw(quat: torch.Tensor) -> torch.Tensor:
     """Yaw ``(...)`` [rad] of quaternions ``(..., 4)`` (x, y, z, w)."""
     x, y, z, w = quat.unbind(-1)

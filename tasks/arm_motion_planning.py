@@ -12,6 +12,11 @@ what keeps the real arm clear).
 Cost per step: ``w_goal ||p_EE - p_G|| + w_collision F_obstacles`` (``F_obstacles`` the mean contact force of the
 ``obstacles`` group over the step: the penalty ``k d`` of a link ``d`` deep in a sphere).
 
+MPPI: K = 256 on 2 rollout threads, T = 8, Halton splines with 4 knots, joint-velocity noise sigma 0.5 rad/s and
+a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
+whatever K is: bounds of 5-10 % of K (13-26 samples at K = 256) averaged the plan over more samples and reached
+the goals slower (docs/experiments/arm-motion-planning.md).
+
 World: start in Franka's ready pose (end effector at (0.31, 0, 0.59)); goal uniform in a box in front of the arm,
 at least ``min_goal_distance`` away and reachable with the tool down (inverse kinematics); sphere centres drawn
 around the straight start-goal segment (radius 4-7 cm), each rejected if the arm at the start or at the goal's
@@ -40,6 +45,7 @@ from physics.newton import NewtonWorlds, Robot, Scene, Sphere
 from physics.newton.worlds import ASSETS, READY
 from tasks import _bounds
 from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
+from tasks._newton_arm import effective_sample_bounds
 from tasks.motion_planning import summarise_runs
 
 NAME = "arm-motion-planning"
@@ -74,9 +80,13 @@ class Config:
     clearance_check: float = bounded(0.03, ge=0, le=0.1)
     w_goal: float = bounded(1.0, ge=0, le=MAX_WEIGHT)
     w_collision: float = bounded(0.05, ge=0, le=MAX_WEIGHT)
+    #: bounds of the effective sample count eta of the MPPI weights (clamped to num_samples): a count, not a
+    #: share of K
+    eta_min: float = bounded(5.0, ge=1, le=MAX_SAMPLES)
+    eta_max: float = bounded(10.0, ge=1, le=MAX_SAMPLES)
     rollout_threads: int = bounded(2, ge=1, le=1024)
 
-    rules = (at_most("dt", "max_time_s"), at_most("rollout_threads", "num_samples"))
+    rules = (at_most("dt", "max_time_s"), at_most("rollout_threads", "num_samples"), at_most("eta_min", "eta_max"))
 
 
 def _obstacle_scene(config: Config) -> Scene:
@@ -156,7 +166,7 @@ def _episode(planner: NewtonWorlds, real: NewtonWorlds, goal, centres, radii, co
         noise_sigma=torch.full((7,), config.noise_sigma),
         sampler="halton",
         num_knots=min(config.num_knots, config.horizon),
-        eta_bounds=(max(1.0, 0.05 * samples), max(1.0, 0.1 * samples)),
+        eta_bounds=effective_sample_bounds(config),
         adaptation="bisection",
         u_min=-speed,
         u_max=speed,

@@ -37,7 +37,7 @@ from physics.newton import Box, FreeObject, NewtonWorlds, Scene
 from physics.protocol import Randomisation
 from tasks import _bounds
 from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, at_most, bounded
-from tasks._newton_arm import arm_push_cost, final_cost, quaternion_yaw
+from tasks._newton_arm import arm_push_cost, effective_sample_bounds, final_cost, quaternion_yaw
 
 NAME = "arm-push"
 DESCRIPTION = "Panda with a stick pushes objects to goal poses on a table (MPPI on batched Newton worlds)"
@@ -105,11 +105,6 @@ class Config:
         at_most("rollout_threads", "num_samples"),
         at_most("eta_min", "eta_max"),
     )
-
-
-def effective_sample_bounds(config: Config) -> tuple[float, float]:
-    """``(eta_min, eta_max)`` of the MPPI temperature search, each clamped to ``num_samples``."""
-    return min(config.eta_min, config.num_samples), min(config.eta_max, config.num_samples)
 
 
 def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDict:

@@ -12,10 +12,12 @@ what keeps the real arm clear).
 Cost per step: ``w_goal ||p_EE - p_G|| + w_collision F_obstacles`` (``F_obstacles`` the mean contact force of the
 ``obstacles`` group over the step: the penalty ``k d`` of a link ``d`` deep in a sphere).
 
-MPPI: K = 256 on 2 rollout threads, T = 8, Halton splines with 4 knots, joint-velocity noise sigma 0.5 rad/s and
-a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
-whatever K is: bounds of 5-10 % of K (13-26 samples at K = 256) averaged the plan over more samples and reached
-the goals slower (docs/experiments/arm-motion-planning.md).
+MPPI: K = 500 (the thesis's budget) on 2 rollout threads, T = 8, Halton splines with 4 knots, joint-velocity
+noise sigma 0.5 rad/s and a temperature searched so that the weights have an effective sample count ``eta`` of 5
+to 10 samples, a count whatever K is. Both were measured (docs/experiments/arm-motion-planning.md): bounds of
+5-10 % of K (13-26 samples at K = 256) averaged the plan over more samples and reached the goals slower, and with
+the count at K = 256 the arm lost some goals it had nearly reached (drifting back from 4 to 15 cm, the same
+with the collision weight 5x smaller), which K = 500 reached.
 
 World: start in Franka's ready pose (end effector at (0.31, 0, 0.59)); goal uniform in a box in front of the arm,
 at least ``min_goal_distance`` away and reachable with the tool down (inverse kinematics); sphere centres drawn
@@ -67,7 +69,7 @@ class Config:
     seed: int = 0
     trials: int = 10
     out: str | None = None
-    num_samples: int = bounded(256, ge=4, le=MAX_SAMPLES)
+    num_samples: int = bounded(500, ge=4, le=MAX_SAMPLES)
     horizon: int = bounded(8, ge=1, le=MAX_HORIZON)
     dt: float = bounded(0.04, gt=0, le=1)
     noise_sigma: float = bounded(0.5, gt=0, le=100)

@@ -6,10 +6,13 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
+from tasks import _bounds
 from tasks import arm_motion_planning as task
+from tasks._newton_arm import effective_sample_bounds
 
 
 def test_random_worlds_keep_the_arm_clear_at_start_and_goal_and_the_goal_far_enough():
@@ -59,17 +62,11 @@ def test_arm_motion_planning_cli_writes_metrics_a_figure_and_a_gif(tmp_path):
 
 def test_the_effective_sample_bounds_are_counts_whatever_the_sample_budget_and_clamped_to_it():
     # 5-10 % of K kept 13-26 samples in the weighted mean at K = 256 and the arm reached its goals slower
-    from tasks._newton_arm import effective_sample_bounds
-
     for samples in (64, 256, 1024):
         assert effective_sample_bounds(task.Config(num_samples=samples)) == (5.0, 10.0)
     assert effective_sample_bounds(task.Config(num_samples=8)) == (5.0, 8.0)
 
 
 def test_an_effective_sample_range_whose_minimum_exceeds_its_maximum_is_refused():
-    import pytest
-
-    from tasks import _bounds
-
     with pytest.raises(ValueError, match="eta_min.*eta_max"):
         _bounds.check(task.Config(eta_min=12.0, eta_max=10.0))

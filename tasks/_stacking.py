@@ -360,6 +360,16 @@ def case_samples(config, case: Case) -> int:
     return config.samples_per_mode
 
 
+def effective_sample_bounds(bounds: tuple[float, float], samples: int) -> tuple[float, float]:
+    """``(eta_min, eta_max)`` of the MPPI temperature search over ``samples`` weighted samples: the counts
+    ``bounds``, each clamped to ``samples``. Counts, not shares of K: the blend of 10-20 samples that worked at
+    K = 96 (then 10-20 % of K) stays as sharp at K = 192, where a share would average twice as many samples and
+    flatten the command (the arm-push lesson)."""
+    if samples < 1:
+        raise ValueError(f"samples: expected a positive count, got {samples}")
+    return tuple(min(float(bound), float(samples)) for bound in bounds)
+
+
 def make_loop(config, case: Case, trials: int):
     """The slot loop, the M3P2I controller and the real worlds of one case."""
     names = [t.name for t in templates(case.multimodal)]
@@ -379,12 +389,12 @@ def make_loop(config, case: Case, trials: int):
     modes = [Mode(f"slot{j}", slot) for j, slot in enumerate(slots)]
     lower, upper = planner.control_spec.bounds()
     sigma = torch.tensor([config.joint_sigma] * 7 + [config.finger_sigma])
-    eta_bounds = tuple(max(1.0, fraction * samples) for fraction in config.eta_fractions)
+    eta_bounds = effective_sample_bounds(config.eta_bounds, samples)
     # several modes: a sharper global blend, so the real robot follows the winning mode rather than an average
     # of a top and a side approach (one mode: the global blend is the mode's own, M3P2I's default bounds)
     global_eta = None
     if slots_count > 1:
-        global_eta = tuple(max(1.0, fraction * slots_count * samples) for fraction in config.global_eta_fractions)
+        global_eta = effective_sample_bounds(config.global_eta_bounds, slots_count * samples)
     controller = M3P2I(
         planner, modes, control_dim=8, num_samples=samples, horizon=config.horizon, noise_sigma=sigma,
         sampler="halton", num_knots=min(4, config.horizon), eta_bounds=eta_bounds, adaptation="bisection",

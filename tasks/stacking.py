@@ -37,26 +37,28 @@ class Config:
     """``case``: a case name, a comma-separated list or ``all``; ``samples_per_mode`` K per M3P2I mode (the
     single-grasp ablation ``shelf-top`` uses ``single_mode_factor`` times as many, the multimodal case's total:
     ``tasks._stacking.case_samples``); noise std of the joint velocities [rad/s] and of the (here
-    overridden) opening rate [m/s]; per-mode and, with several modes, global eta bounds as fractions of the
-    samples; ``weights`` overrides of :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS`."""
+    overridden) opening rate [m/s]; per-mode and, with several modes, global bounds of the effective sample count
+    eta of the MPPI weights, counts clamped to the samples they weigh (:func:`tasks._stacking.effective_sample_bounds`:
+    a share of K would blend more samples, and so flatten the command, as K grows); ``weights`` overrides of
+    :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS`."""
 
     seed: int = 0
     trials: int = 50
     out: str | None = None
     case: str = bounded("vanilla", subset_of=(*CASES, "all"))
-    samples_per_mode: int = bounded(96, ge=4, le=MAX_SAMPLES)
+    samples_per_mode: int = bounded(192, ge=4, le=MAX_SAMPLES)
     single_mode_factor: int = bounded(2, ge=1, le=100)
     horizon: int = bounded(6, ge=1, le=MAX_HORIZON)
     dt: float = bounded(0.04, gt=0, le=1)
     planner_hz: float = bounded(5.0, gt=0, le=1000)
     joint_sigma: float = bounded(0.25, gt=0, le=100)
     finger_sigma: float = bounded(0.1, gt=0, le=100)
-    eta_fractions: tuple[float, float] = bounded((0.1, 0.2), length=2, gt=0, le=1, ordered=True)
-    global_eta_fractions: tuple[float, float] = bounded((0.02, 0.05), length=2, gt=0, le=1, ordered=True)
+    eta_bounds: tuple[float, float] = bounded((10.0, 20.0), length=2, ge=1, le=MAX_SAMPLES, ordered=True)
+    global_eta_bounds: tuple[float, float] = bounded((4.0, 10.0), length=2, ge=1, le=MAX_SAMPLES, ordered=True)
     alpha_u: float = bounded(0.98, gt=0, le=1)
     max_time_s: float = bounded(20.0, gt=0, le=MAX_TIME_S)
     collision_force: float = bounded(5.0, gt=0, le=1e6)
-    rollout_threads: int = bounded(1, ge=1, le=1024)
+    rollout_threads: int = bounded(2, ge=1, le=1024)
     weights: dict = field(default_factory=dict)
     gif: bool = True
 

@@ -252,8 +252,18 @@ def test_a_single_alternative_blends_with_the_per_mode_bounds_and_competing_ones
     loop.plan(None)
     controller = loop.controller
     lower, upper = controller.global_eta_bounds
-    sharp = [max(1.0, f * 2 * 8) for f in config.global_eta_fractions]
+    sharp = _stacking.effective_sample_bounds(config.global_eta_bounds, 2 * 8)
     own = controller.eta_bounds
     assert lower.tolist() == pytest.approx([sharp[0], own[0]]) and upper.tolist() == pytest.approx([sharp[1], own[1]])
     assert controller.active.T.tolist() == [[True, True], [True, False]]
     assert [int(slot.skill[1]) for slot in loop.slots] == [loop.skill_names.index("pick(A)"), 1]
+
+
+def test_the_effective_sample_bounds_are_counts_independent_of_k_and_clamped_to_the_samples():
+    config = stacking.Config()
+    for samples in (96, 192, 500):
+        assert _stacking.effective_sample_bounds(config.eta_bounds, samples) == (10.0, 20.0)
+    assert _stacking.effective_sample_bounds(config.eta_bounds, 16) == (10.0, 16.0)
+    assert _stacking.effective_sample_bounds((4.0, 10.0), 2 * 4) == (4.0, 8.0)
+    with pytest.raises(ValueError, match="samples"):
+        _stacking.effective_sample_bounds(config.eta_bounds, 0)

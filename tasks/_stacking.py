@@ -27,8 +27,16 @@ B) with the cube released. The behaviour tree's goal is ``isPlaced(A) = True``.
 Hand: each skill drives the gripper as a discrete command (the ``gripper`` behaviour of
 :mod:`physics.newton.gripper`: reach and place open it, pick and pre-place close it, at the full 0.1 m/s), in the
 planner worlds of its slot and, for the slot holding most of the global weight, in the real world; M3P2I samples
-the 7 joint velocities (the opening-rate input is overridden), so the opening terms of ``C_pick`` and ``C_place``
-rank no samples here and are kept for the equations' sake.
+the 7 joint velocities (the opening-rate input is overridden), so the opening terms of ``C_reach``, ``C_preplace``
+and ``C_place`` rank no samples here and are kept for the equations' sake; ``C_pick`` scores the grasp model's held
+flag, which the samples' hand motion decides.
+
+Real world (the plant): the same scene with ``config.real_substeps`` XPBD steps per control period (4, against the
+planner worlds' 2). A cube released 2 cm above cube B (the place skill's drop) and tilted by 0.03 rad lands on an
+edge; with 2 sub-steps (h = 20 ms) it sank 2.4 mm into B, XPBD pushed it out with a pop and it still moved at
+0.6 m/s 0.6 s later; with 4 it lies still (0.1 mm/s) within 1 mm of the stacked pose (tests/physics/test_gripper.py).
+In the task's step traces (shelf, seed 1) released cubes bounced back up by up to 2 cm and landed off B. The
+planner worlds keep 2: the place skill only opens the hand, so their cube's landing ranks no samples.
 
 Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots*, best first;
 the cost of a slot is :class:`SkillSwitchCost`, which scores each episode's rows with that episode's current skill
@@ -44,7 +52,7 @@ call per control step and ``E`` nominal real worlds.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -378,7 +386,7 @@ def make_loop(config, case: Case, trials: int):
     world = scene(case, config.dt)
     planner = GripperWorlds.threaded(slots_count * trials * samples, world, PLANNER_RANDOMISATION, seed=config.seed,
                                      threads=config.rollout_threads)  # fmt: skip
-    real = GripperWorlds(trials, world)
+    real = GripperWorlds(trials, replace(world, substeps=config.real_substeps))
     robot_column, object_column = planner.contact_group_indices(("robot", "object"))
     slots = []
     for j in range(slots_count):

@@ -59,6 +59,8 @@ class Config:
     max_time_s: float = bounded(20.0, gt=0, le=MAX_TIME_S)
     collision_force: float = bounded(5.0, gt=0, le=1e6)
     rollout_threads: int = bounded(2, ge=1, le=1024)
+    #: XPBD sub-steps per control period of the real worlds (the planner worlds: 2; tasks._stacking docstring)
+    real_substeps: int = bounded(4, ge=1, le=100)
     weights: dict = field(default_factory=dict)
     gif: bool = True
 

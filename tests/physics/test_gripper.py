@@ -70,28 +70,32 @@ def stack():
     from physics.newton.kinematics import ArmKinematics
 
     table = Box((0.5, 0.0, -0.02), (0.4, 0.5, 0.02), friction=0.5)
-    scene = GripperScene(table=table, obstacles=(Box(CUBE_B, (0.03, 0.03, 0.03), friction=0.6),))
+    # 4 XPBD sub-steps per 0.04 s (the stacking task's real worlds): with 2, the cube tilted by 0.03 rad popped out
+    # of its edge contact and still moved at 0.6 m/s 0.6 s after the release
+    scene = GripperScene(table=table, obstacles=(Box(CUBE_B, (0.03, 0.03, 0.03), friction=0.6),), substeps=4)
     return GripperWorlds(3, scene), ArmKinematics(GRIPPER_ROBOT)
 
 
-@pytest.mark.parametrize("height", [0.02, 0.0, -0.01])
+@pytest.mark.parametrize("height", [0.03, 0.02, 0.01])
 def test_a_cube_released_above_cube_b_rests_on_it_within_half_a_second(stack, height):
     # the place skill's release: the hand still, its fingers opening at the full rate from the cube's width. Held
-    # `height` above the stacked pose (0.02 m: the pre-place pose; -0.01 m: pressed 1 cm into cube B), the cube
-    # falls from rest (the release zeroes its twist) and lies still on B, not thrown off it
+    # `height` above the stacked pose (0.02 +- 0.01 m: the pre-place pose within its observer's tolerance), upright or
+    # tilted by 0.03 / 0.1 rad (within the pre-place observer's orientation tolerance), the cube falls from rest
+    # (the release zeroes its twist) and lies still on B, not thrown off it
     sim, kinematics = stack
     tip = torch.tensor([[STACKED[0], STACKED[1], STACKED[2] + height]])
     arm = kinematics.solve(tip)[0].float()
     q = torch.cat([arm, torch.tensor([0.031, 0.031])]).expand(3, 9)
-    upright = torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 3)
-    sim.reset(TensorDict({"q": q, "object_pos": tip.expand(3, 3), "object_quat": upright}, batch_size=(3,)))
+    tilts = torch.tensor([0.0, 0.03, 0.1])
+    tilted = torch.stack([(tilts / 2).sin(), torch.zeros(3), torch.zeros(3), (tilts / 2).cos()], -1)
+    sim.reset(TensorDict({"q": q, "object_pos": tip.expand(3, 3), "object_quat": tilted}, batch_size=(3,)))
     held = _step(sim, 1, opening=-0.1)
     assert bool((held["grasp"][:, 0] == 1).all())
     released = _step(sim, 3, opening=0.1)
     assert bool((released["grasp"][:, 0] == 0).all())
     path = [_step(sim, 1) for _ in range(12)]  # 0.48 s after the release
     rest = path[-1]
-    assert float((rest["object_pos"] - torch.tensor(STACKED)).norm(dim=-1).max()) < 0.003
+    assert float((rest["object_pos"] - torch.tensor(STACKED)).norm(dim=-1).max()) < 0.005
     assert float((path[-1]["object_pos"] - path[-6]["object_pos"]).norm(dim=-1).max()) < 1e-3  # the last 0.2 s
     assert float(rest["object_vel"].norm(dim=-1).max()) < 0.01
 

@@ -144,8 +144,11 @@ def test_skill_costs_follow_their_equations():
     controls[..., 0] = 0.5
     reach = costs.reach_cost(1.0, (0,))(rollout, controls)
     assert float(reach) == pytest.approx(w["w_d"] * 0.1 + w["w_g"] * 0.5 + w["w_v"] * 0.25, rel=1e-5)
-    pick = costs.pick_cost()(rollout, controls)
-    assert float(pick) == pytest.approx(w["w_close"] * 0.5 + w["w_d"] * 0.1 + w["w_u"] * 0.25, rel=1e-5)
+    for held in (0.0, 1.0):
+        grasped = _rollout(ee_pos=(0.5, 0.15, 0.13), object_pos=(0.5, 0.15, 0.03), q=q, grasp=[held] + [0.0] * 7)
+        pick = costs.pick_cost()(grasped, controls)
+        expected = w["w_close"] * (1 - held) + w["w_d"] * 0.1 + w["w_u"] * 0.25
+        assert float(pick) == pytest.approx(expected, rel=1e-5)
     place = costs.place_cost()(rollout, controls)
     assert float(place) == pytest.approx(w["w_close"] * 0.5 + w["w_u"] * 0.25, rel=1e-5)
     pose = (0.5, 0.15, 0.0, 0.0, 0.0, 0.0, 1.0)

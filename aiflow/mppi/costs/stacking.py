@@ -2,7 +2,7 @@
 Zhang, Pezzato, Trevisan, Salmi et al., "Multi-Modal MPPI and Active Inference for Reactive Task and Motion
 Planning", RA-L 2024), over rollouts with the state keys of :mod:`physics.newton.gripper`: ``ee_pos`` ``(B, K,
 T, 3)`` (fingertip centre), ``ee_quat`` ``(B, K, T, 4)`` (x, y, z, w), ``object_pos``, ``object_quat``, ``q``
-``(B, K, T, 9)`` (fingers last).
+``(B, K, T, 9)`` (fingers last), ``grasp`` ``(B, K, T, 8)`` (held flag first).
 
 With the gripper opening ``o = (q_8 + q_9) / d_max`` in ``[0, 1]`` (``d_max = 0.08`` m), the tool axis ``z_EE`` and
 the cube's axes ``a_i`` (columns of ``R_O``), the skills' step costs are
@@ -11,8 +11,12 @@ the cube's axes ``a_i`` (columns of ``R_O``), the skills' step costs are
   w_v ||u_arm||^2``, ``psi = 1`` for a top grasp (tool axis along the cube's vertical axis), ``psi = 0`` for a
   side grasp; the opening term opens the hand on the way (a closed hand cannot grasp), the contact term keeps the
   hand off the shelf, the small effort term damps the jitter of the weighted mean near the cube;
-* pick: ``C_pick = w_close o + w_d ||p_EE,t - p_O,0|| + w_u ||u_arm||^2`` (close, while staying at the cube
-  where it is at the first step of the horizon);
+* pick: ``C_pick = w_close (1 - h) + w_d ||p_EE,t - p_O,0|| + w_u ||u_arm||^2`` with ``h`` the grasp model's
+  held flag (hold the cube, while staying at the cube where it is at the first step of the horizon). Not
+  ``w_close o``: with the hand closing at the full rate in every sample, the opening ranks only whether the
+  fingers stop on the cube (``o = 0.75``) or close on nothing (``o -> 0``), so it paid the samples that moved the
+  hand out of the capture radius just before the fingers reached the cube (step traces of the ``shelf`` side
+  picks: the hand drifted away in the last two control steps of the closing);
 * pre-place: ``C_preplace = w_p ||p_O - p_P|| + w_o phi(R_O, R_P) + w_g o + w_c (F_robot + F_object) +
   w_v ||u_arm||^2``, the
   symmetric orientation error ``phi = sum_j (1 - max_i |a_i . t_j|)`` (zero iff the cube's axes are a signed
@@ -113,6 +117,14 @@ class GripperOpening(CostTerm):
         return 1 - opening if self.penalise_closed else opening
 
 
+class NotHolding(CostTerm):
+    """``1 - h`` ``(B, K, T)``: 1 while the grasp model holds nothing (``grasp[..., 0]``, the held flag of
+    :mod:`physics.newton.gripper`), 0 while it holds the object."""
+
+    def forward(self, rollout, controls):
+        return 1.0 - rollout.states["grasp"][..., 0]
+
+
 class ObjectToPose(GoalTerm):
     """``||p_O - p_P||`` ``(B, K, T)`` to a target pose ``[x, y, z, qx, qy, qz, qw]`` (shared or per problem)."""
 
@@ -166,10 +178,10 @@ def reach_cost(psi: float, contact_groups: tuple[int, ...], weights: dict | None
 
 
 def pick_cost(weights: dict | None = None) -> WeightedCost:
-    """``C_pick = w_close o + w_d ||p_EE,t - p_O,0|| + w_u ||u_arm||^2``."""
+    """``C_pick = w_close (1 - h) + w_d ||p_EE,t - p_O,0|| + w_u ||u_arm||^2`` (``h`` the held flag)."""
     w = _weights(weights)
-    terms = {"close": GripperOpening(), "distance": HandToInitialObject(), "still": ArmEffort()}
-    return WeightedCost(terms, {"close": w["w_close"], "distance": w["w_d"], "still": w["w_u"]})
+    terms = {"hold": NotHolding(), "distance": HandToInitialObject(), "still": ArmEffort()}
+    return WeightedCost(terms, {"hold": w["w_close"], "distance": w["w_d"], "still": w["w_u"]})
 
 
 def preplace_cost(pose, contact_groups: tuple[int, ...], weights: dict | None = None) -> WeightedCost:

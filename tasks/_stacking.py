@@ -27,8 +27,16 @@ B) with the cube released. The behaviour tree's goal is ``isPlaced(A) = True``.
 Hand: each skill drives the gripper as a discrete command (the ``gripper`` behaviour of
 :mod:`physics.newton.gripper`: reach and place open it, pick and pre-place close it, at the full 0.1 m/s), in the
 planner worlds of its slot and, for the slot holding most of the global weight, in the real world; M3P2I samples
-the 7 joint velocities (the opening-rate input is overridden), so the opening terms of ``C_pick`` and ``C_place``
-rank no samples here and are kept for the equations' sake.
+the 7 joint velocities (the opening-rate input is overridden), so the opening terms of ``C_reach``, ``C_preplace``
+and ``C_place`` rank no samples here and are kept for the equations' sake; ``C_pick`` scores the grasp model's held
+flag, which the samples' hand motion decides.
+
+Real world (the plant): the same scene with ``config.real_substeps`` XPBD steps per control period (4, against the
+planner worlds' 2). A cube released 2 cm above cube B (the place skill's drop) and tilted by 0.03 rad lands on an
+edge; with 2 sub-steps (h = 20 ms) it sank 2.4 mm into B, XPBD pushed it out with a pop and it still moved at
+0.6 m/s 0.6 s later; with 4 it lies still (0.1 mm/s) within 1 mm of the stacked pose (tests/physics/test_gripper.py).
+In the task's step traces (shelf, seed 1) released cubes bounced back up by up to 2 cm and landed off B. The
+planner worlds keep 2: the place skill only opens the hand, so their cube's landing ranks no samples.
 
 Modes: each episode's alternatives (at most two: top and side reach) fill M3P2I's mode *slots*, best first;
 the cost of a slot is :class:`SkillSwitchCost`, which scores each episode's rows with that episode's current skill
@@ -44,7 +52,7 @@ call per control step and ``E`` nominal real worlds.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -360,6 +368,16 @@ def case_samples(config, case: Case) -> int:
     return config.samples_per_mode
 
 
+def effective_sample_bounds(bounds: tuple[float, float], samples: int) -> tuple[float, float]:
+    """``(eta_min, eta_max)`` of the MPPI temperature search over ``samples`` weighted samples: the counts
+    ``bounds``, each clamped to ``samples``. Counts, not shares of K: the blend of 10-20 samples that worked at
+    K = 96 (then 10-20 % of K) stays as sharp at K = 192, where a share would average twice as many samples and
+    flatten the command (the arm-push lesson)."""
+    if samples < 1:
+        raise ValueError(f"samples: expected a positive count, got {samples}")
+    return tuple(min(float(bound), float(samples)) for bound in bounds)
+
+
 def make_loop(config, case: Case, trials: int):
     """The slot loop, the M3P2I controller and the real worlds of one case."""
     names = [t.name for t in templates(case.multimodal)]
@@ -368,7 +386,7 @@ def make_loop(config, case: Case, trials: int):
     world = scene(case, config.dt)
     planner = GripperWorlds.threaded(slots_count * trials * samples, world, PLANNER_RANDOMISATION, seed=config.seed,
                                      threads=config.rollout_threads)  # fmt: skip
-    real = GripperWorlds(trials, world)
+    real = GripperWorlds(trials, replace(world, substeps=config.real_substeps))
     robot_column, object_column = planner.contact_group_indices(("robot", "object"))
     slots = []
     for j in range(slots_count):
@@ -379,12 +397,12 @@ def make_loop(config, case: Case, trials: int):
     modes = [Mode(f"slot{j}", slot) for j, slot in enumerate(slots)]
     lower, upper = planner.control_spec.bounds()
     sigma = torch.tensor([config.joint_sigma] * 7 + [config.finger_sigma])
-    eta_bounds = tuple(max(1.0, fraction * samples) for fraction in config.eta_fractions)
+    eta_bounds = effective_sample_bounds(config.eta_bounds, samples)
     # several modes: a sharper global blend, so the real robot follows the winning mode rather than an average
     # of a top and a side approach (one mode: the global blend is the mode's own, M3P2I's default bounds)
     global_eta = None
     if slots_count > 1:
-        global_eta = tuple(max(1.0, fraction * slots_count * samples) for fraction in config.global_eta_fractions)
+        global_eta = effective_sample_bounds(config.global_eta_bounds, slots_count * samples)
     controller = M3P2I(
         planner, modes, control_dim=8, num_samples=samples, horizon=config.horizon, noise_sigma=sigma,
         sampler="halton", num_knots=min(4, config.horizon), eta_bounds=eta_bounds, adaptation="bisection",

@@ -144,8 +144,11 @@ def test_skill_costs_follow_their_equations():
     controls[..., 0] = 0.5
     reach = costs.reach_cost(1.0, (0,))(rollout, controls)
     assert float(reach) == pytest.approx(w["w_d"] * 0.1 + w["w_g"] * 0.5 + w["w_v"] * 0.25, rel=1e-5)
-    pick = costs.pick_cost()(rollout, controls)
-    assert float(pick) == pytest.approx(w["w_close"] * 0.5 + w["w_d"] * 0.1 + w["w_u"] * 0.25, rel=1e-5)
+    for held in (0.0, 1.0):
+        grasped = _rollout(ee_pos=(0.5, 0.15, 0.13), object_pos=(0.5, 0.15, 0.03), q=q, grasp=[held] + [0.0] * 7)
+        pick = costs.pick_cost()(grasped, controls)
+        expected = w["w_close"] * (1 - held) + w["w_d"] * 0.1 + w["w_u"] * 0.25
+        assert float(pick) == pytest.approx(expected, rel=1e-5)
     place = costs.place_cost()(rollout, controls)
     assert float(place) == pytest.approx(w["w_close"] * 0.5 + w["w_u"] * 0.25, rel=1e-5)
     pose = (0.5, 0.15, 0.0, 0.0, 0.0, 0.0, 1.0)
@@ -252,8 +255,18 @@ def test_a_single_alternative_blends_with_the_per_mode_bounds_and_competing_ones
     loop.plan(None)
     controller = loop.controller
     lower, upper = controller.global_eta_bounds
-    sharp = [max(1.0, f * 2 * 8) for f in config.global_eta_fractions]
+    sharp = _stacking.effective_sample_bounds(config.global_eta_bounds, 2 * 8)
     own = controller.eta_bounds
     assert lower.tolist() == pytest.approx([sharp[0], own[0]]) and upper.tolist() == pytest.approx([sharp[1], own[1]])
     assert controller.active.T.tolist() == [[True, True], [True, False]]
     assert [int(slot.skill[1]) for slot in loop.slots] == [loop.skill_names.index("pick(A)"), 1]
+
+
+def test_the_effective_sample_bounds_are_counts_independent_of_k_and_clamped_to_the_samples():
+    config = stacking.Config()
+    for samples in (96, 192, 500):
+        assert _stacking.effective_sample_bounds(config.eta_bounds, samples) == (10.0, 20.0)
+    assert _stacking.effective_sample_bounds(config.eta_bounds, 16) == (10.0, 16.0)
+    assert _stacking.effective_sample_bounds((4.0, 10.0), 2 * 4) == (4.0, 8.0)
+    with pytest.raises(ValueError, match="samples"):
+        _stacking.effective_sample_bounds(config.eta_bounds, 0)

@@ -58,6 +58,9 @@ class Config:
     dt: float = bounded(0.02, gt=0, le=0.2)
     substeps: int = bounded(1, ge=1, le=50)
     noise_sigma: float = bounded(10.0, gt=0, le=1000)
+    #: the noise of the samples: i.i.d. per step ("gaussian") or Halton splines of ``num_knots`` knots ("halton")
+    sampler: str = bounded("gaussian", choices=("gaussian", "halton"))
+    num_knots: int = bounded(8, ge=2, le=40)
     #: eta bounds of the temperature search as fractions of K: (eta_fraction K, 2 eta_fraction K)
     eta_fraction: float = bounded(0.02, gt=0, le=0.5)
     force_limit: float = bounded(100.0, gt=0, le=1000)
@@ -75,12 +78,10 @@ class Config:
     rules = (at_most("hold", "duration"), at_most("dt", "duration"))
 
 
-def make_controller(config: Config, seed: int) -> tuple[MPPI, ModelWorlds]:
-    """MPPI over ``num_samples`` loaded worlds and the nominal world it controls."""
-    planner = ModelWorlds(newton.examples.get_asset("cartpole.urdf"), config.num_samples, dt=config.dt,
-                          substeps=config.substeps, actuators=["slider_to_cart"], collide=False)  # fmt: skip
+def residuals(config: Config) -> list:
+    """The cost's residuals and weights (module docstring)."""
     up = dict(weight=config.upright_weight, terminal_weight=5 * config.upright_weight, norm=config.upright_norm)
-    cost = ResidualCost(planner, [
+    return [
         body_orientation("pole1", **up),
         body_orientation("pole2", **up),
         joint_position("slider_to_cart", 0.0, weight=config.cart_weight, terminal_weight=config.cart_terminal_weight),
@@ -88,13 +89,29 @@ def make_controller(config: Config, seed: int) -> tuple[MPPI, ModelWorlds]:
         joint_velocity("cart_to_pole1", weight=0.01, terminal_weight=config.speed_terminal_weight),
         joint_velocity("pole1_to_pole2", weight=0.01, terminal_weight=config.speed_terminal_weight),
         control(weight=1e-5),
-    ])  # fmt: skip
+    ]
+
+
+def make_controller(config: Config, seed: int) -> tuple[MPPI, ModelWorlds]:
+    """MPPI over ``num_samples`` loaded worlds and the nominal world it controls."""
+    planner = ModelWorlds(newton.examples.get_asset("cartpole.urdf"), config.num_samples, dt=config.dt,
+                          substeps=config.substeps, actuators=["slider_to_cart"], collide=False)  # fmt: skip
+    cost = ResidualCost(planner, residuals(config))
     k = config.num_samples
     limit, eta = config.force_limit, config.eta_fraction
     controller = MPPI(planner, cost, control_dim=1, num_samples=k, horizon=config.horizon,
-                      noise_sigma=config.noise_sigma, eta_bounds=(max(1.0, eta * k), max(1.0, 2 * eta * k)),
-                      adaptation="bisection", u_min=-limit, u_max=limit, seed=seed)  # fmt: skip
+                      noise_sigma=config.noise_sigma, sampler=config.sampler, num_knots=config.num_knots,
+                      eta_bounds=(max(1.0, eta * k), max(1.0, 2 * eta * k)), adaptation="bisection",
+                      u_min=-limit, u_max=limit, seed=seed)  # fmt: skip
     return controller, planner.clone()
+
+
+def start_state(config: Config, index: int) -> torch.Tensor:
+    """Trial ``index``'s hanging start ``q = (x, pi + a, b)`` (module docstring), seeded by ``(seed, index)``."""
+    generator = torch.Generator().manual_seed(config.seed * 1000 + index)
+    return torch.tensor([0.0, math.pi, 0.0]) + torch.tensor([0.5, 0.3, 0.3]) * (
+        2 * torch.rand(3, generator=generator) - 1
+    )
 
 
 def upright(q: torch.Tensor, tolerance: float) -> bool:
@@ -103,26 +120,42 @@ def upright(q: torch.Tensor, tolerance: float) -> bool:
     return bool((torch.atan2(angles.sin(), angles.cos()).abs() <= tolerance).all())
 
 
+class Swingup:
+    """One trial as a stepping loop from :func:`start_state` ``(config, index)`` (:func:`trial` and the live view
+    step it): ``step()`` takes one control step, ``finished`` once both poles have held for ``hold`` s or the
+    ``duration`` is up."""
+
+    def __init__(self, config: Config, index: int):
+        self.config, self.start = config, start_state(config, index)
+        self.controller, self.real = make_controller(config, seed=config.seed * 1000 + index)
+        self.real.reset(TensorDict({"q": self.start}, ()))
+        self.steps, self.held, self.success_time, self.path = 0, 0, None, [self.start.clone()]
+
+    @property
+    def finished(self) -> bool:
+        """Held (``success_time`` set) or out of time."""
+        return self.success_time is not None or self.steps >= round(self.config.duration / self.config.dt)
+
+    def step(self) -> bool:
+        """One control step (none once finished); False once the trial has ended."""
+        if self.finished:
+            return False
+        state, _ = self.real.step(self.controller.command(self.real.state.select("q", "qd")))
+        self.steps += 1
+        self.path.append(state["q"].clone())
+        self.held = self.held + 1 if upright(state["q"], self.config.tolerance) else 0
+        if self.held >= round(self.config.hold / self.config.dt):
+            self.success_time = self.steps * self.config.dt
+        return not self.finished
+
+
 def trial(config: Config, index: int) -> dict:
     """One swing-up from a random hanging start (seeded by ``(seed, index)``); stops once it has held."""
-    generator = torch.Generator().manual_seed(config.seed * 1000 + index)
-    start = torch.tensor([0.0, math.pi, 0.0]) + torch.tensor([0.5, 0.3, 0.3]) * (
-        2 * torch.rand(3, generator=generator) - 1
-    )
-    controller, real = make_controller(config, seed=config.seed * 1000 + index)
-    real.reset(TensorDict({"q": start}, ()))
-    steps, needed = round(config.duration / config.dt), round(config.hold / config.dt)
-    run, path, clock = 0, [start.clone()], time.perf_counter()
-    success_time = None
-    for step in range(steps):
-        state, _ = real.step(controller.command(real.state.select("q", "qd")))
-        path.append(state["q"].clone())
-        run = run + 1 if upright(state["q"], config.tolerance) else 0
-        if run >= needed:
-            success_time = (step + 1) * config.dt
-            break
-    return {"success_time": success_time, "path": torch.stack(path).numpy(),
-            "rate": (step + 1) / (time.perf_counter() - clock)}  # fmt: skip
+    episode, clock = Swingup(config, index), time.perf_counter()
+    while episode.step():
+        pass
+    return {"success_time": episode.success_time, "path": torch.stack(episode.path).numpy(),
+            "rate": episode.steps / (time.perf_counter() - clock)}  # fmt: skip
 
 
 def summarise(config: Config, records: list[dict]) -> dict:

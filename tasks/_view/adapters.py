@@ -69,12 +69,16 @@ class Snapshot:
     heaviest sample; ``plan`` ``(T + 1, 2)`` the robot path of the plan; ``scalars`` named values for the plots
     (cost terms ``cost/<term>``, ``eta``, ``beta``, per mode ``eta/<mode>``, ``beta/<mode>``, ``share/<mode>``,
     ``belief/<factor>``, ``posterior/<action>``); ``obstacle`` ``[x, y]`` of the dynamic obstacle (or None).
+
+    A 3-D task (its adapter's ``scene`` a :class:`tasks._view.world.WorldScene`) sets ``robot`` and ``object``
+    to None and ``bodies`` to the world's body poses ``(B, 7)`` rows ``[x, y, z, qx, qy, qz, qw]``; its paths
+    (``rollouts`` ``(S, T + 1, 3)``, ``plan``, ``best_object`` ``(T + 1, 3)``) are 3-D points.
     """
 
     step: int
     time_s: float
-    robot: np.ndarray
-    object: np.ndarray
+    robot: np.ndarray | None
+    object: np.ndarray | None
     rollouts: np.ndarray
     rollout_weights: np.ndarray
     rollout_modes: np.ndarray
@@ -84,6 +88,7 @@ class Snapshot:
     modes: list[str] = field(default_factory=list)
     obstacle: np.ndarray | None = None
     status: str = ""
+    bodies: np.ndarray | None = None
 
 
 def select_samples(weights: torch.Tensor, count: int) -> torch.Tensor:
@@ -481,6 +486,133 @@ class PushPullView(TaskView):
                         obstacle=episodes.obstacle_pos[0].numpy().copy(), status=status, **frame)  # fmt: skip
 
 
+# ---------------------------------------------------------------------------------------------------- 3-D tasks
+def world_frame(controller, controls, rollouts: int, points: torch.Tensor, start: torch.Tensor, rows: slice):
+    """Drawn samples of the problems ``rows`` of a 3-D task's last iteration: ``points`` ``(B, K, T, 3)`` the
+    traced point in every rollout, ``start`` ``(3,)`` where it is now. Returns the frame fields of
+    :class:`Snapshot` with 3-D paths (``rollouts`` ``(S, T + 1, 3)``, weights, modes) and ``plan`` ``(T + 1, 3)``,
+    the zero-noise sample's path (the warm-started plan ``U`` the iteration refined) of the heaviest problem."""
+    weights = controller.info["weights"][rows].float().nan_to_num(0.0)  # (N, K)
+    index = select_samples(weights, rollouts)  # (N, S)
+    points = points[rows]
+    picked = torch.gather(points, 1, index[:, :, None, None].expand(-1, -1, *points.shape[2:]))
+    first = start.reshape(1, 1, 1, 3).expand(picked.shape[0], picked.shape[1], 1, 3)
+    paths = torch.cat([first, picked], dim=2)
+    heaviest = weights.max(dim=1, keepdim=True).values.clamp_min(1e-30)
+    drawn = torch.gather(weights, 1, index) / heaviest
+    best = int(weights.max(dim=1).values.argmax())
+    plan = torch.cat([start.reshape(1, 3), points[best, 0]]) if controller.zero_noise_sample else paths[best, 0]
+    modes = torch.arange(paths.shape[0])[:, None].expand_as(index)
+    return {"rollouts": paths.reshape(-1, *paths.shape[2:]).numpy(), "rollout_weights": drawn.reshape(-1).numpy(),
+            "rollout_modes": modes.reshape(-1).numpy(), "plan": plan.numpy(),
+            "best_object": plan[:1].numpy()}  # fmt: skip
+
+
+def empty_world_frame(start: torch.Tensor) -> dict[str, np.ndarray]:
+    """The frame fields before the first control step (no rollouts, the plan a point)."""
+    here = start.reshape(1, 3).numpy()
+    return {"rollouts": np.zeros((0, 1, 3)), "rollout_weights": np.zeros(0), "rollout_modes": np.zeros(0, int),
+            "best_object": here, "plan": here}  # fmt: skip
+
+
+def best_terms(controller, controls: torch.Tensor, row: int = 0) -> dict[str, float]:
+    """``cost/<term>``: the weighted running cost terms of problem ``row``'s cheapest sample, summed over the
+    horizon (a cost with the ``term_values`` / ``log_weights`` interface of
+    :class:`~aiflow.mppi.costs.WeightedCost`)."""
+    info, cost = controller.info, controller.model.cost
+    best = int(info["costs"][row].argmin())
+    rollout = controller.model.last_rollout
+    one = type(rollout)(rollout.states[row : row + 1, best : best + 1],
+                        rollout.contact_forces[row : row + 1, best : best + 1])  # fmt: skip
+    terms = cost.term_values(one, controls[row : row + 1, best : best + 1]).sum(2)[0, 0]  # (I,)
+    weights = cost.log_weights.exp()
+    weighted = terms * (weights[row] if weights.ndim == 2 else weights)
+    return {f"cost/{name}": value for name, value in zip(cost.names, weighted.tolist(), strict=True)}
+
+
+class CartPoleView(TaskView):
+    """``cartpole-swingup``: trial ``index=0`` of the config's seed, the Newton world of the loaded
+    ``cartpole.urdf`` drawn from its model's shapes; sliders for the config's cost weights (:data:`WEIGHTS`, the
+    residuals rebuilt by the task's ``residuals(config)``: running and terminal weights), ``noise_scale`` and
+    ``eta_fraction`` (eta bounds ``(f K, 2 f K)`` as the task builds them); the sampled paths are those of the
+    tip of pole 2."""
+
+    name = "cartpole-swingup"
+    WEIGHTS = ("upright_weight", "cart_weight", "cart_terminal_weight", "cart_speed_weight", "speed_terminal_weight")
+    TIP = ("pole2", (0.0, 0.0, 1.0))
+
+    def __init__(self, config: Any):
+        from tasks import cartpole_swingup
+        from tasks._view.world import WorldScene, model_shapes
+
+        self.module = cartpole_swingup
+        fraction = float(config.eta_fraction)
+        parameters = [weight_parameter(name, float(getattr(config, name))) for name in self.WEIGHTS]
+        parameters += [Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+                       Parameter("eta_fraction", "exploration", fraction, min(0.005, fraction), max(0.5, fraction),
+                                 0.005)]  # fmt: skip
+        super().__init__(config, parameters)
+        real = self.episodes.real
+        self.tip = real.body_index(self.TIP[0])
+        self.scene = WorldScene(tuple(model_shapes(real.model)), len(real.body_names), look_at=(0.0, 0.0, 0.6),
+                                camera=(7.5, 0.0, 1.8), path="tip of pole 2")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The trial's :class:`~aiflow.mppi.MPPI`."""
+        return self.episodes.controller
+
+    def _build(self):
+        episode = self.module.Swingup(self.config, 0)
+        episode.controller.record = False
+        return episode
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.WEIGHTS):
+            config = dataclasses.replace(self.config, **{name: self.values[name] for name in self.WEIGHTS})
+            residuals = self.module.residuals(config)
+            cost = self.controller.model.cost
+            cost.set_weights(torch.tensor([max(r.weight, 1e-6) for r in residuals]).log())
+            with torch.no_grad():
+                cost.log_terminal_weights.copy_(torch.tensor([max(r.terminal_weight, 1e-6) for r in residuals]).log())
+        if names & {"noise_scale", "eta_fraction"}:
+            controller = self.controller
+            controller.sampler.set_noise_sigma(
+                torch.tensor(float(self.config.noise_sigma)) * self.values["noise_scale"]
+            )
+            k, fraction = controller.num_samples, self.values["eta_fraction"]
+            controller.eta_bounds = (max(1.0, fraction * k), max(1.0, 2 * fraction * k))
+
+    def _exploration_values(self) -> dict[str, Any]:
+        return {"noise_sigma": float(self.config.noise_sigma) * self.values["noise_scale"],
+                "eta_fraction": self.values["eta_fraction"]}  # fmt: skip
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {name: self.values[name] for name in self.WEIGHTS}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import body_point, poses
+
+        episode, controller = self.episodes, self.controller
+        state = episode.real.state
+        body, offset = self.tip, self.TIP[1]
+        tip = body_point(state["body_pos"], state["body_quat"], body, offset)
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            rollout = controller.model.last_rollout.states
+            points = body_point(rollout["body_pos"], rollout["body_quat"], body, offset)  # (1, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, tip, slice(0, 1))
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            scalars.update(best_terms(controller, self.controls))
+        else:
+            frame = empty_world_frame(tip)
+        held = f"upright for {episode.held * self.dt:.2f} s"
+        status = "held: success" if episode.success_time is not None else ("time is up" if episode.finished else held)
+        return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
+                        status=status, bodies=poses(state["body_pos"], state["body_quat"]), **frame)  # fmt: skip
+
+
 def turn_parameters(config: Any) -> list[Parameter]:
     """``push-pull``'s sliders ``turn_rate`` (rad/s, in [0, max(2, 4 x the config's)], 0: no turn term) and
     ``turn_distance`` (m, from just above the position tolerance to max(4, 2 x the config's))."""
@@ -503,7 +635,7 @@ def exploration_parameters(config: Any) -> list[Parameter]:
     ]
 
 
-VIEWS = {"omni-push": OmniPushView, "push-pull": PushPullView}
+VIEWS = {"omni-push": OmniPushView, "push-pull": PushPullView, "cartpole-swingup": CartPoleView}
 
 
 def for_task(module: Any, config: Any) -> TaskView:
@@ -515,5 +647,6 @@ def for_task(module: Any, config: Any) -> TaskView:
     return VIEWS[name](config)
 
 
-__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "for_task", "select_samples",
+__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "CartPoleView", "for_task",
+           "select_samples", "world_frame", "empty_world_frame", "best_terms",
            "integrate_plan", "exploration_parameters", "turn_parameters"]  # fmt: skip

@@ -32,6 +32,7 @@ import viser
 
 from tasks._view.adapters import Snapshot, TaskView
 from tasks._view.control import Pacer, ViewControl, write_config_file
+from tasks._view.world import Shape, WorldScene
 
 SPEEDS = {"0.1x": 0.1, "0.25x": 0.25, "0.5x": 0.5, "1x (real time)": 1.0, "2x": 2.0, "max": math.inf}
 MODE_COLOURS = (((205, 215, 240), (10, 50, 220)), ((245, 220, 200), (230, 100, 0)))  # (light, heavy) per mode
@@ -44,13 +45,13 @@ def _yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
 
 
 def rollout_segments(snapshot: Snapshot, height: float = 0.16) -> tuple[np.ndarray, np.ndarray]:
-    """Line segments ``(S T, 2, 3)`` of the drawn rollouts at ``height`` and their colours ``(S T, 2, 3)`` uint8
-    (per mode a ramp from light to saturated by weight), in one vectorised pass."""
-    paths = snapshot.rollouts  # (S, T + 1, 2)
+    """Line segments ``(S T, 2, 3)`` of the drawn rollouts (planar paths at ``height``) and their colours
+    ``(S T, 2, 3)`` uint8 (per mode a ramp from light to saturated by weight), in one vectorised pass."""
+    paths = snapshot.rollouts  # (S, T + 1, 2) or 3-D points (S, T + 1, 3)
     count, points = paths.shape[0], paths.shape[1]
     if count == 0 or points < 2:
         return np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
-    xyz = np.concatenate([paths, np.full((count, points, 1), height)], axis=-1)
+    xyz = paths if paths.shape[-1] == 3 else np.concatenate([paths, np.full((count, points, 1), height)], axis=-1)
     segments = np.stack([xyz[:, :-1], xyz[:, 1:]], axis=2).reshape(-1, 2, 3)
     ramps = np.asarray(MODE_COLOURS, float)  # (modes, 2, 3)
     mode = np.minimum(snapshot.rollout_modes, len(ramps) - 1)
@@ -61,10 +62,35 @@ def rollout_segments(snapshot: Snapshot, height: float = 0.16) -> tuple[np.ndarr
 
 
 def _path_segments(path: np.ndarray, height: float) -> np.ndarray:
-    xyz = np.concatenate([path, np.full((len(path), 1), height)], axis=-1)
+    xyz = path if path.shape[-1] == 3 else np.concatenate([path, np.full((len(path), 1), height)], axis=-1)
     if len(xyz) < 2:
         xyz = np.concatenate([xyz, xyz])
     return np.stack([xyz[:-1], xyz[1:]], axis=1).astype(np.float32)
+
+
+def add_shape(scene, name: str, shape: Shape):
+    """Add one :class:`~tasks._view.world.Shape` to ``scene`` as ``name`` (a capsule as a cylinder and two
+    spheres under a frame; a plane as a thin box of its width and length, 8 m where Newton's is infinite)."""
+    sx, sy, sz = shape.size
+    common = dict(position=shape.position, wxyz=shape.wxyz)
+    colour, opacity = shape.colour, shape.opacity
+    if shape.kind == "box":
+        return scene.add_box(name, colour, (2 * sx, 2 * sy, 2 * sz), opacity=opacity, **common)
+    if shape.kind == "sphere":
+        return scene.add_icosphere(name, sx, colour, opacity=opacity, **common)
+    if shape.kind == "cylinder":
+        return scene.add_cylinder(name, sx, 2 * sy, colour, opacity=opacity, **common)
+    if shape.kind == "capsule":
+        frame = scene.add_frame(name, show_axes=False, **common)
+        scene.add_cylinder(f"{name}/body", sx, 2 * sy, colour, opacity=opacity)
+        for end, z in (("top", sy), ("bottom", -sy)):
+            scene.add_icosphere(f"{name}/{end}", sx, colour, opacity=opacity, position=(0.0, 0.0, z))
+        return frame
+    if shape.kind == "plane":
+        width, length = (sx if sx > 0 else 8.0), (sy if sy > 0 else 8.0)
+        return scene.add_box(name, (200, 200, 200) if sx <= 0 else colour, (width, length, 0.002),
+                             opacity=0.5 if sx <= 0 else opacity, **common)  # fmt: skip
+    return scene.add_mesh_simple(name, shape.vertices, shape.faces, color=colour, opacity=opacity, **common)
 
 
 class _Plot:
@@ -166,6 +192,10 @@ class LiveView:
 
     # ------------------------------------------------------------------ page
     def _build_scene(self) -> None:
+        if isinstance(self.adapter.scene, WorldScene):
+            self._build_world(self.adapter.scene)
+            return
+        self.bodies = None
         scene, geometry = self.server.scene, self.adapter.scene
         x0, x1, y0, y1 = geometry.limits
         scene.set_up_direction("+z")
@@ -204,6 +234,26 @@ class LiveView:
             self.obstacle = scene.add_cylinder("/dynamic_obstacle", radius=geometry.obstacle_radius, height=0.15,
                                                color=(250, 170, 30), position=(0.0, 0.0, 0.075))  # fmt: skip
         # the lines are updated in place (their points and colours), cheaper than a new node per frame
+        empty, black = np.zeros((1, 2, 3), np.float32), np.zeros((1, 2, 3), np.uint8)
+        self.rollout_lines = scene.add_line_segments("/rollouts", empty, colors=black, thickness=0.008)
+        self.plan_line = scene.add_line_segments("/plan", empty, colors=PLAN_COLOUR, thickness=0.025)
+        self.object_line = scene.add_line_segments("/best_object", empty, colors=BEST_OBJECT_COLOUR, thickness=0.015)
+
+    def _build_world(self, geometry: WorldScene) -> None:
+        """A 3-D task's scene: one frame per body with its shapes, the static shapes, the markers, the lines."""
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        self.server.initial_camera.position = geometry.camera
+        self.server.initial_camera.look_at = geometry.look_at
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        scene.add_grid("/grid", width=8.0, height=8.0, cell_size=0.25, section_size=1.0)
+        self.robot = self.object = self.obstacle = None
+        self.bodies = [scene.add_frame(f"/world/body{b}", show_axes=False) for b in range(geometry.bodies)]
+        for i, shape in enumerate(geometry.shapes):
+            parent = f"/world/body{shape.body}" if shape.body >= 0 else "/world/static"
+            add_shape(scene, f"{parent}/shape{i}", shape)
+        for i, shape in enumerate(geometry.markers):
+            add_shape(scene, f"/markers/marker{i}", shape)
         empty, black = np.zeros((1, 2, 3), np.float32), np.zeros((1, 2, 3), np.uint8)
         self.rollout_lines = scene.add_line_segments("/rollouts", empty, colors=black, thickness=0.008)
         self.plan_line = scene.add_line_segments("/plan", empty, colors=PLAN_COLOUR, thickness=0.025)
@@ -284,10 +334,15 @@ class LiveView:
     def draw(self, snapshot: Snapshot) -> None:
         """Send one frame to the page (scene poses, rollouts, plan, plots, status)."""
         with self._draw_lock, self.server.atomic():
-            self.robot.position = (float(snapshot.robot[0]), float(snapshot.robot[1]), 0.0)
-            self.robot.wxyz = _yaw_quaternion(float(snapshot.robot[2]))
-            self.object.position = (float(snapshot.object[0]), float(snapshot.object[1]), 0.0)
-            self.object.wxyz = _yaw_quaternion(float(snapshot.object[2]))
+            if self.bodies is not None and snapshot.bodies is not None:
+                for frame, (x, y, z, qx, qy, qz, qw) in zip(self.bodies, snapshot.bodies.tolist(), strict=True):
+                    frame.position, frame.wxyz = (x, y, z), (qw, qx, qy, qz)
+            if self.robot is not None and snapshot.robot is not None:
+                self.robot.position = (float(snapshot.robot[0]), float(snapshot.robot[1]), 0.0)
+                self.robot.wxyz = _yaw_quaternion(float(snapshot.robot[2]))
+            if self.object is not None and snapshot.object is not None:
+                self.object.position = (float(snapshot.object[0]), float(snapshot.object[1]), 0.0)
+                self.object.wxyz = _yaw_quaternion(float(snapshot.object[2]))
             if self.obstacle is not None and snapshot.obstacle is not None:
                 self.obstacle.position = (float(snapshot.obstacle[0]), float(snapshot.obstacle[1]), 0.075)
             segments, colours = rollout_segments(snapshot)

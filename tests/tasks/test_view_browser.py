@@ -109,3 +109,57 @@ def test_the_page_draws_the_run_takes_a_slider_and_pauses(live_view, tmp_path):
             _wait_for(lambda: live_view.adapter.steps == steps + 1, 20, "one step")
         finally:
             browser.close()
+
+
+@pytest.fixture
+def cartpole_view(tmp_path):
+    from tasks import cartpole_swingup
+
+    # few samples and a quarter of real time: the 5 s trial outlasts the test
+    config = cartpole_swingup.Config(num_samples=16, horizon=30)
+    view = LiveView(adapters.for_task(cartpole_swingup, config), port=0, speed=0.25, rollouts=16, update_hz=10,
+                    save_path=tmp_path / "view.conf")  # fmt: skip
+    loop = threading.Thread(target=view.run, daemon=True)
+    loop.start()
+    yield view
+    view.close()
+    loop.join(timeout=10)
+
+
+def test_a_3d_task_draws_its_newton_world_and_takes_a_slider(cartpole_view):
+    with playwright_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(cartpole_view.url)
+            page.wait_for_selector("canvas", timeout=60_000)
+            _wait_for(
+                lambda: cartpole_view.frames_drawn > 5 and cartpole_view.adapter.steps > 5, 60, "the first frames"
+            )
+            page.get_by_text("per control step").first.wait_for(timeout=30_000)
+            canvas = page.locator("canvas").first
+            time.sleep(1.0)
+            shot = page.screenshot(clip=canvas.bounding_box(), timeout=60_000)
+            # the URDF's pole colour (0.1, 0.1, 0.3), the tip paths of the samples and the plan
+            assert _colour_pixels(shot, (26, 26, 77), 40) > 50, "no poles drawn"
+            assert _colour_pixels(shot, MODE_COLOURS[0][1], 60) > 20, "no rollouts drawn"
+            assert _colour_pixels(shot, PLAN_COLOUR, 50) > 10, "no plan drawn"
+
+            label = page.locator("label", has_text="upright_weight").first
+            slider = page.locator(f"[id='{label.get_attribute('for')}'] [role=slider]")
+            before = cartpole_view.adapter.values["upright_weight"]
+            slider.focus()
+            for _ in range(10):
+                slider.press("ArrowRight")
+            cost = cartpole_view.adapter.controller.model.cost
+            _wait_for(lambda: cartpole_view.adapter.values["upright_weight"] > before + 1e-6, 20, "the slider value")
+            _wait_for(
+                lambda: (
+                    float(cost.weights["body_quat:pole1"].detach())
+                    == pytest.approx(cartpole_view.adapter.values["upright_weight"])
+                ),
+                20,
+                "the controller's weight",
+            )
+        finally:
+            browser.close()

@@ -88,6 +88,18 @@ def test_running_and_terminal_costs_are_the_weighted_sums():
     assert float(cost.terminal_weights["joint_pos:cart_to_pole1"].detach()) == 0.0
 
 
+def test_set_terminal_weights_switches_a_terminal_term_on_and_off():
+    sim = cartpole()
+    q = torch.tensor([[0.5, 1.0, 0.0], [0.2, 0.4, 0.1]])
+    cost = ResidualCost(sim, [joint_position("slider_to_cart", weight=2.0, terminal_weight=10.0),
+                              joint_position("cart_to_pole1", weight=3.0)])  # fmt: skip
+    cost.set_terminal_weights([0.0, 4.0])
+    torch.testing.assert_close(cost.terminal(rollout(q))[0, 0], torch.tensor(4.0 * 0.5 * 0.4**2))
+    assert float(cost.terminal_weights["joint_pos:slider_to_cart"].detach()) == 0.0
+    with pytest.raises(ValueError, match="2 finite terminal weights >= 0"):
+        cost.set_terminal_weights([1.0, -1.0])
+
+
 def test_gradients_reach_the_running_and_terminal_weights():
     sim = cartpole()
     q = torch.tensor([[0.5, 1.0, 0.0], [0.2, 0.4, 0.1]])

@@ -233,6 +233,16 @@ class ResidualCost(nn.Module):
             raise ValueError("log_weights: contains NaN or inf")
         self.log_weights = nn.Parameter(log_weights.clone())
 
+    def set_terminal_weights(self, weights: Sequence[float] | torch.Tensor) -> None:
+        """Replace the terminal weights by ``(I,)`` values >= 0 (a zero switches a residual's terminal term off,
+        a positive one on), e.g. from a live slider."""
+        weights = torch.as_tensor(weights, dtype=self.log_terminal_weights.dtype)
+        if weights.shape != (len(self.names),) or not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
+            raise ValueError(f"weights: expected {len(self.names)} finite terminal weights >= 0, got {weights}")
+        with torch.no_grad():
+            self.log_terminal_weights.copy_(weights.clamp_min(1e-6).log())
+        self._terminal_active.copy_(weights > 0)
+
     # ------------------------------------------------------------------ evaluation
     def _residual(self, i: int, rollout: Rollout, controls: torch.Tensor | None) -> torch.Tensor:
         """``r_i`` ``(B, K, T, d)`` (``controls`` None: the end of the rollout, input residuals zero)."""

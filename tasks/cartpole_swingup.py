@@ -70,6 +70,8 @@ class Config:
     cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)
+    #: terminal weight of the cart's speed (0: none; a plan that ends with the cart moving drifts beyond it)
+    cart_speed_terminal_weight: float = bounded(0.0, ge=0, le=MAX_WEIGHT)
     #: terminal weight of both poles' joint speeds (a plan must end at rest, not swinging through upright)
     speed_terminal_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     duration: float = bounded(5.0, gt=0, le=MAX_TIME_S)
@@ -86,7 +88,9 @@ def residuals(config: Config) -> list:
         body_orientation("pole1", **up),
         body_orientation("pole2", **up),
         joint_position("slider_to_cart", 0.0, weight=config.cart_weight, terminal_weight=config.cart_terminal_weight),
-        joint_velocity("slider_to_cart", weight=config.cart_speed_weight),
+        joint_velocity(
+            "slider_to_cart", weight=config.cart_speed_weight, terminal_weight=config.cart_speed_terminal_weight
+        ),
         joint_velocity("cart_to_pole1", weight=0.01, terminal_weight=config.speed_terminal_weight),
         joint_velocity("pole1_to_pole2", weight=0.01, terminal_weight=config.speed_terminal_weight),
         control(weight=1e-5),

@@ -36,8 +36,8 @@ from aiflow.mppi import MPPI
 from physics.newton import Box, FreeObject, NewtonWorlds, Scene
 from physics.protocol import Randomisation
 from tasks import _bounds
-from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, at_most, bounded
-from tasks._newton_arm import arm_push_cost, final_cost, quaternion_yaw
+from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
+from tasks._newton_arm import THESIS_PUSH_WEIGHTS, arm_push_cost, final_cost, quaternion_yaw
 
 NAME = "arm-push"
 DESCRIPTION = "Panda with a stick pushes objects to goal poses on a table (MPPI on batched Newton worlds)"
@@ -55,6 +55,7 @@ PLANNER_SCENE = Scene(
     collide_each_substep=False,
 )
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3, "table_friction": 0.9})
+WEIGHT_NAMES = tuple(THESIS_PUSH_WEIGHTS)  # the order of Config.weights
 OBJECT_START = (0.45, 0.0)
 TIP_START = (0.32, 0.0, 0.10)
 #: name -> (object, rotational symmetry for the orientation error; 0: orientation ignored)
@@ -97,6 +98,8 @@ class Config:
     objects_position_tolerance: float = bounded(0.05, gt=0, le=1)
     objects_orientation_tolerance: float = bounded(0.17, gt=0, le=math.pi)
     push_height: float = bounded(0.04, ge=0, le=0.5)
+    #: the cost weights in the order of WEIGHT_NAMES (e.g. saved by ``aiflow view arm-push``); empty: the thesis's
+    weights: tuple[float, ...] = bounded((), length=(0, len(THESIS_PUSH_WEIGHTS)), ge=0, le=MAX_WEIGHT)
     rollout_threads: int = bounded(2, ge=1, le=1024)
 
     rules = (
@@ -124,56 +127,70 @@ def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDic
     )
 
 
-def run_pushes(
-    obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances, max_time_s: float, seed: int
-) -> dict:
-    """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems; per-episode results ``(B,)``
-    and the trajectory of episode 0."""
-    from physics.newton.kinematics import ArmKinematics
+class Pushes:
+    """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems, stepped one control step at a
+    time (:func:`run_pushes` and the live view step it); per-episode results ``(B,)`` by :meth:`result`."""
 
-    batch, samples = goals.shape[0], config.num_samples
-    scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
-    planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
-                                    threads=config.rollout_threads)  # fmt: skip
-    real = NewtonWorlds(batch, scene, randomisation=PLANNER_RANDOMISATION, seed=seed + 7919)
-    cost = arm_push_cost(goals, config.push_height, symmetry=max(symmetry, 1))
-    speed = config.max_joint_speed
-    controller = MPPI(
-        planner,
-        cost,
-        control_dim=7,
-        num_samples=samples,
-        horizon=config.horizon,
-        noise_sigma=torch.full((7,), config.noise_sigma),
-        sampler="halton",
-        num_knots=min(4, config.horizon),
-        eta_bounds=effective_sample_bounds(config),
-        adaptation="bisection",
-        u_min=-speed,
-        u_max=speed,
-        batch=batch,
-        seed=seed,
-        record=False,
-    )
-    kinematics = ArmKinematics(scene.robot)
-    q_start = kinematics.solve(torch.tensor([TIP_START]))[0]
-    real.reset(start_state(obj, batch, q_start))
-    position_tolerance, orientation_tolerance = tolerances
-    steps = int(round(max_time_s / config.dt))
-    done = torch.zeros(batch, dtype=torch.bool)
-    time_s = torch.full((batch,), max_time_s)
-    final = torch.zeros(batch)
-    errors = torch.zeros(batch, 2)
-    trajectory, solver_ms = [], []
-    import time
+    def __init__(self, obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances,
+                 max_time_s: float, seed: int):  # fmt: skip
+        from physics.newton.kinematics import ArmKinematics
 
-    state = real.state
-    for step in range(steps):
+        batch, samples = goals.shape[0], config.num_samples
+        scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
+        planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
+                                        threads=config.rollout_threads)  # fmt: skip
+        self.real = NewtonWorlds(batch, scene, randomisation=PLANNER_RANDOMISATION, seed=seed + 7919)
+        weights = dict(zip(WEIGHT_NAMES, config.weights, strict=True)) if config.weights else None
+        cost = arm_push_cost(goals, config.push_height, weights, symmetry=max(symmetry, 1))
+        speed = config.max_joint_speed
+        self.controller = MPPI(
+            planner,
+            cost,
+            control_dim=7,
+            num_samples=samples,
+            horizon=config.horizon,
+            noise_sigma=torch.full((7,), config.noise_sigma),
+            sampler="halton",
+            num_knots=min(4, config.horizon),
+            eta_bounds=effective_sample_bounds(config),
+            adaptation="bisection",
+            u_min=-speed,
+            u_max=speed,
+            batch=batch,
+            seed=seed,
+            record=False,
+        )
+        self.kinematics = ArmKinematics(scene.robot)
+        q_start = self.kinematics.solve(torch.tensor([TIP_START]))[0]
+        self.real.reset(start_state(obj, batch, q_start))
+        self.obj, self.symmetry, self.goals, self.dt = obj, symmetry, goals, config.dt
+        self.position_tolerance, self.orientation_tolerance = tolerances
+        self.max_steps = int(round(max_time_s / config.dt))
+        self.done = torch.zeros(batch, dtype=torch.bool)
+        self.time_s = torch.full((batch,), max_time_s)
+        self.final = torch.zeros(batch)
+        self.errors = torch.zeros(batch, 2)
+        self.trajectory, self.solver_ms, self.steps = [], [], 0
+        self.state = self.real.state
+
+    @property
+    def finished(self) -> bool:
+        """Every episode has reached its goal, or the time is up."""
+        return bool(self.done.all()) or self.steps >= self.max_steps
+
+    def step(self) -> bool:
+        """One control step of every episode (none once finished); False once all have ended."""
+        import time
+
+        if self.finished:
+            return False
+        batch, goals, symmetry = self.goals.shape[0], self.goals, self.symmetry
         start = time.perf_counter()
-        action = controller.command(state).reshape(batch, 7)
-        solver_ms.append(1e3 * (time.perf_counter() - start))
-        state, _ = real.step(action)
-        state = state.reshape(batch)
+        action = self.controller.command(self.state).reshape(batch, 7)
+        self.solver_ms.append(1e3 * (time.perf_counter() - start))
+        state, _ = self.real.step(action)
+        self.state = state = state.reshape(batch)
+        self.steps += 1
         yaw = quaternion_yaw(state["object_quat"])
         position_error = (state["object_pos"][:, :2] - goals[:, :2]).norm(dim=-1)
         if symmetry == 0:
@@ -182,13 +199,14 @@ def run_pushes(
             from aiflow.mppi.costs import wrap_angle
 
             orientation_error = wrap_angle(yaw - goals[:, 2], symmetry).abs()
-        running = ~done
-        final = torch.where(running, final_cost(state["object_pos"], yaw, goals, max(symmetry, 1)), final)
-        errors = torch.where(running[:, None], torch.stack([position_error, orientation_error], -1), errors)
-        reached = (position_error < position_tolerance) & (orientation_error < orientation_tolerance) & running
-        time_s = torch.where(reached, torch.full_like(time_s, (step + 1) * config.dt), time_s)
+        running = ~self.done
+        self.final = torch.where(running, final_cost(state["object_pos"], yaw, goals, max(symmetry, 1)), self.final)
+        self.errors = torch.where(running[:, None], torch.stack([position_error, orientation_error], -1), self.errors)
+        reached = (position_error < self.position_tolerance) & (orientation_error < self.orientation_tolerance)
+        reached &= running
+        self.time_s = torch.where(reached, torch.full_like(self.time_s, self.steps * self.dt), self.time_s)
         if bool(running[0]):
-            trajectory.append(
+            self.trajectory.append(
                 (
                     state["q"][0].numpy().copy(),
                     state["object_pos"][0].numpy().copy(),
@@ -196,20 +214,33 @@ def run_pushes(
                     state["ee_pos"][0].numpy().copy(),
                 )
             )
-        done |= reached
-        if bool(done.all()):
-            break
-    return {
-        "success": done,
-        "time_s": time_s,
-        "final_cost": final,
-        "final_pos_error": errors[:, 0],
-        "final_ori_error": errors[:, 1],
-        "trajectory": trajectory,
-        "kinematics": kinematics,
-        "solver_ms": float(np.median(solver_ms)),
-        "half_extents": _half_extents(obj),
-    }
+        self.done |= reached
+        return not self.finished
+
+    def result(self) -> dict:
+        """Per-episode ``success``, ``time_s``, ``final_cost``, final errors, episode 0's trajectory."""
+        return {
+            "success": self.done,
+            "time_s": self.time_s,
+            "final_cost": self.final,
+            "final_pos_error": self.errors[:, 0],
+            "final_ori_error": self.errors[:, 1],
+            "trajectory": self.trajectory,
+            "kinematics": self.kinematics,
+            "solver_ms": float(np.median(self.solver_ms)),
+            "half_extents": _half_extents(self.obj),
+        }
+
+
+def run_pushes(
+    obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances, max_time_s: float, seed: int
+) -> dict:
+    """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems (:class:`Pushes`); per-episode
+    results ``(B,)`` and the trajectory of episode 0."""
+    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed)
+    while pushes.step():
+        pass
+    return pushes.result()
 
 
 def _half_extents(obj: FreeObject) -> tuple[float, float, float]:

@@ -29,6 +29,7 @@ the others (one gather, no loop over samples). The plan is the warm-started mean
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -538,7 +539,8 @@ class CartPoleView(TaskView):
     tip of pole 2."""
 
     name = "cartpole-swingup"
-    WEIGHTS = ("upright_weight", "cart_weight", "cart_terminal_weight", "cart_speed_weight", "speed_terminal_weight")
+    WEIGHTS = ("upright_weight", "cart_weight", "cart_terminal_weight", "cart_speed_weight",
+               "cart_speed_terminal_weight", "speed_terminal_weight")  # fmt: skip
     TIP = ("pole2", (0.0, 0.0, 1.0))
 
     def __init__(self, config: Any):
@@ -573,8 +575,7 @@ class CartPoleView(TaskView):
             residuals = self.module.residuals(config)
             cost = self.controller.model.cost
             cost.set_weights(torch.tensor([max(r.weight, 1e-6) for r in residuals]).log())
-            with torch.no_grad():
-                cost.log_terminal_weights.copy_(torch.tensor([max(r.terminal_weight, 1e-6) for r in residuals]).log())
+            cost.set_terminal_weights([r.terminal_weight for r in residuals])
         if names & {"noise_scale", "eta_fraction"}:
             controller = self.controller
             controller.sampler.set_noise_sigma(
@@ -613,6 +614,90 @@ class CartPoleView(TaskView):
                         status=status, bodies=poses(state["body_pos"], state["body_quat"]), **frame)  # fmt: skip
 
 
+class ArmPushView(TaskView):
+    """``arm-push``: one push of the square box to the first goal of the ``single`` case (``SINGLE_GOALS[0]``),
+    the Newton worlds drawn from their models' shapes (the Panda's links, the box, the table) with the goal as a
+    translucent box; sliders for the six thesis weights (``w_t`` .. ``w_ee_h``, saved as ``weights=``), the noise
+    scale and the eta bounds (``eta_min``, ``eta_max``: counts, as the task has them); the sampled paths are
+    those of the stick's tip (``ee_pos``)."""
+
+    name = "arm-push"
+
+    def __init__(self, config: Any):
+        from tasks import arm_push
+        from tasks._newton_arm import THESIS_PUSH_WEIGHTS
+        from tasks._view.world import Shape, WorldScene, arm_world_shapes
+
+        self.module = arm_push
+        given = dict(zip(arm_push.WEIGHT_NAMES, config.weights, strict=True)) if config.weights else {}
+        weights = {**THESIS_PUSH_WEIGHTS, **given}
+        parameters = [weight_parameter(name, float(weights[name])) for name in arm_push.WEIGHT_NAMES]
+        top = max(50.0, float(config.eta_max))
+        parameters += [Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+                       Parameter("eta_min", "exploration", float(config.eta_min), 1.0, top, 0.5),
+                       Parameter("eta_max", "exploration", float(config.eta_max), 1.0, top, 0.5)]  # fmt: skip
+        super().__init__(config, parameters)
+        shapes, bodies = arm_world_shapes(self.episodes.real)
+        obj = self.episodes.obj
+        half = arm_push._half_extents(obj)
+        gx, gy, gyaw = (float(v) for v in arm_push.SINGLE_GOALS[0])
+        top_z = arm_push.TABLE.position[2] + arm_push.TABLE.half_extents[2]
+        goal = Shape("box", half, -1, (gx, gy, top_z + half[2]), (math.cos(gyaw / 2), 0.0, 0.0, math.sin(gyaw / 2)),
+                     (40, 190, 70), 0.4)  # fmt: skip
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.45, 0.0, 0.1), camera=(1.6, -1.1, 1.0),
+                                markers=(goal,), path="stick tip")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The push's :class:`~aiflow.mppi.MPPI`."""
+        return self.episodes.controller
+
+    def _build(self):
+        module, config = self.module, self.config
+        obj, _ = module.OBJECTS["cube"]
+        goals = torch.tensor(module.SINGLE_GOALS[:1]).float()
+        tolerances = (config.position_tolerance, config.orientation_tolerance)
+        return module.Pushes(obj, 1, goals, config, tolerances, config.max_time_s, config.seed)
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.module.WEIGHT_NAMES):
+            weights = [self.values[name] for name in self.module.WEIGHT_NAMES]
+            self.controller.model.cost.set_weights(torch.tensor(weights).clamp_min(1e-6).log())
+        if names & {"noise_scale", "eta_min", "eta_max"}:
+            controller = self.controller
+            controller.sampler.set_noise_sigma(torch.full((7,), float(self.config.noise_sigma)) *
+                                               self.values["noise_scale"])  # fmt: skip
+            low, high = sorted((self.values["eta_min"], self.values["eta_max"]))
+            samples = controller.num_samples
+            controller.eta_bounds = (min(low, samples), min(high, samples))
+
+    def _exploration_values(self) -> dict[str, Any]:
+        low, high = sorted((self.values["eta_min"], self.values["eta_max"]))
+        return {"noise_sigma": float(self.config.noise_sigma) * self.values["noise_scale"], "eta_min": low,
+                "eta_max": high}  # fmt: skip
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {"cases": "single", "weights": tuple(self.values[name] for name in self.module.WEIGHT_NAMES)}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import arm_world_poses
+
+        episode, controller = self.episodes, self.controller
+        tip = episode.state["ee_pos"].reshape(-1, 3)[0]  # batch () before the first step, (1,) after
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            points = controller.model.last_rollout.states["ee_pos"]  # (1, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, tip, slice(0, 1))
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            scalars.update(best_terms(controller, self.controls))
+        else:
+            frame = empty_world_frame(tip)
+        status = "goal reached" if bool(episode.done[0]) else ("time is up" if episode.finished else "running")
+        return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
+                        status=status, bodies=arm_world_poses(episode.real), **frame)  # fmt: skip
+
+
 def turn_parameters(config: Any) -> list[Parameter]:
     """``push-pull``'s sliders ``turn_rate`` (rad/s, in [0, max(2, 4 x the config's)], 0: no turn term) and
     ``turn_distance`` (m, from just above the position tolerance to max(4, 2 x the config's))."""
@@ -635,7 +720,12 @@ def exploration_parameters(config: Any) -> list[Parameter]:
     ]
 
 
-VIEWS = {"omni-push": OmniPushView, "push-pull": PushPullView, "cartpole-swingup": CartPoleView}
+VIEWS = {
+    "omni-push": OmniPushView,
+    "push-pull": PushPullView,
+    "cartpole-swingup": CartPoleView,
+    "arm-push": ArmPushView,
+}
 
 
 def for_task(module: Any, config: Any) -> TaskView:
@@ -647,6 +737,6 @@ def for_task(module: Any, config: Any) -> TaskView:
     return VIEWS[name](config)
 
 
-__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "CartPoleView", "for_task",
+__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "CartPoleView", "ArmPushView", "for_task",
            "select_samples", "world_frame", "empty_world_frame", "best_terms",
            "integrate_plan", "exploration_parameters", "turn_parameters"]  # fmt: skip

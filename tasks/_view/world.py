@@ -90,6 +90,31 @@ def model_shapes(model, body_offset: int = 0, skip_bodies: tuple[int, ...] = ())
     return shapes
 
 
+def arm_world_shapes(worlds) -> tuple[list[Shape], int]:
+    """Shapes and body count of world 0 of a :class:`physics.newton.NewtonWorlds` (or a subclass): every link of
+    its kinematic model (rows ``0 .. L-1``, the arm as the URDF draws it, not only its colliding links), then the
+    contact world's bodies (rows ``L ..``) without its robot links (the same links again)."""
+    links = worlds.links_per_world
+    robot = tuple(b for b, label in enumerate(worlds.model.body_label) if label.split("/")[-1].startswith("robot_"))
+    shapes = model_shapes(worlds.kinematic_model) + model_shapes(worlds.model, body_offset=links, skip_bodies=robot)
+    return shapes, links + worlds.bodies_per_world
+
+
+def arm_world_poses(worlds) -> np.ndarray:
+    """Body poses ``(L + B, 7)`` of world 0 of ``worlds`` at its observed state, in the rows of
+    :func:`arm_world_shapes`: the links by the kinematic model's forward kinematics, the object from the state
+    (the robot rows of the contact world repeat the last link; their shapes are not drawn)."""
+    worlds.end_effector_pose()  # forward kinematics of the observed joints into kinematic_state
+    import warp as wp
+
+    links = wp.to_torch(worlds.kinematic_state.body_q)[: worlds.links_per_world].double()
+    rows = links[-1:].expand(worlds.bodies_per_world, 7).clone()
+    if worlds.object_body >= 0:
+        rows[worlds.object_body, :3] = worlds._object_q0[0, :3].double()
+        rows[worlds.object_body, 3:] = worlds._object_q0[0, 3:].double()
+    return torch.cat([links, rows]).numpy()
+
+
 def rotate(quat: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
     """``R(q) v`` for unit quaternions ``quat`` ``(..., 4)`` (x, y, z, w) and vectors ``(..., 3)`` (broadcast):
     ``v + 2 w (u x v) + 2 u x (u x v)`` with ``u`` the vector part."""
@@ -112,4 +137,5 @@ def poses(body_pos: torch.Tensor, body_quat: torch.Tensor) -> np.ndarray:
     return torch.cat([body_pos.reshape(-1, 3), body_quat.reshape(-1, 4)], dim=-1).numpy().astype(np.float64)
 
 
-__all__ = ["KINDS", "Shape", "WorldScene", "body_point", "model_shapes", "poses", "rotate"]
+__all__ = ["KINDS", "Shape", "WorldScene", "arm_world_poses", "arm_world_shapes", "body_point", "model_shapes",
+           "poses", "rotate"]  # fmt: skip

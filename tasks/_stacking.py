@@ -396,6 +396,98 @@ def make_loop(config, case: Case, trials: int):
     return loop, real
 
 
+class Episodes:
+    """All ``trials`` episodes of one case in one batch, stepped one control step at a time (:func:`run_episodes`
+    and the live view step it); the results by :meth:`result` (the rules in :func:`run_episodes`)."""
+
+    def __init__(self, config, case: Case, trials: int):
+        generator = torch.Generator().manual_seed(config.seed)
+        self.config, self.case, self.trials = config, case, trials
+        self.start = start = start_states(trials, generator, case.start_q)
+        self.loop, self.real = make_loop(config, case, trials)
+        self.real.reset(start)
+        self.dt, self.max_steps, self.steps = config.dt, int(round(config.max_time_s / config.dt)), 0
+        self.target = target = torch.tensor(TARGET)
+        self.done_at = torch.full((trials,), -1)
+        self.error = pose_cost(start, target)
+        self.position_error = (start["object_pos"] - target[:3]).norm(dim=-1)
+        self.hit = torch.zeros(trials, dtype=torch.bool)
+        self.move_at = (torch.rand(trials, generator=generator) * 1.5 + 0.5) / self.dt if case.disturbed else None
+        self.moved = torch.zeros(trials, dtype=torch.bool)
+        self.held_at = torch.full((trials,), -1)
+        self.taken = torch.zeros(trials, dtype=torch.bool)
+        angle = 2 * math.pi * torch.rand(trials, generator=generator)
+        self.shift = 0.10 * torch.stack([angle.cos(), angle.sin()], -1)
+        self.drop = torch.tensor(CUBE_A[:2]) + 0.04 * (2 * torch.rand(trials, 2, generator=generator) - 1)
+        self.trajectory, self.actions, self.dominant = [], [], []
+        self.obstacle_column = self.real.contact_group_indices(("obstacles",))[0] if case.shelf else None
+
+    @property
+    def state(self) -> TensorDict:
+        """The real worlds' state ``(E,)``."""
+        return self.real.state if self.trials > 1 else self.real.state.unsqueeze(0)
+
+    @property
+    def finished(self) -> bool:
+        """Every episode has placed its cube, or the time is up."""
+        return self.steps >= self.max_steps or not bool((self.done_at < 0).any())
+
+    def step(self) -> bool:
+        """One control step of every running episode (none once finished); False once all have ended."""
+        if self.finished:
+            return False
+        config, case, trials, loop, real = self.config, self.case, self.trials, self.loop, self.real
+        step, running = self.steps, self.done_at < 0
+        command = loop.step(self.state)
+        command = torch.where(running[:, None], command, torch.zeros_like(command))
+        skill = loop.dominant_skills()
+        real.set_behaviour("gripper", loop.gripper_drive[skill] * running)
+        new_state, forces = real.step(command)
+        new_state = new_state if trials > 1 else new_state.unsqueeze(0)
+        forces = forces.reshape(trials, -1)
+        if self.obstacle_column is not None:
+            # the shelf's contact with the robot (cube B is an obstacle too but only the cube touches it)
+            shelf_contact = forces[:, self.obstacle_column] > config.collision_force
+            self.hit |= shelf_contact & running & (new_state["ee_pos"][:, 1] > 0)
+        if case.disturbed:
+            new_state = _disturb(real, new_state, step, self.move_at, self.moved, self.held_at, self.taken,
+                                 self.shift, self.drop, running, round(TAKE_AFTER_S / self.dt))  # fmt: skip
+        observed = observe(new_state)
+        placed = observed[PLACED] & running
+        self.done_at = torch.where(placed, torch.full_like(self.done_at, step + 1), self.done_at)
+        self.error = torch.where(running, pose_cost(new_state, self.target), self.error)
+        distance = (new_state["object_pos"] - self.target[:3]).norm(dim=-1)
+        self.position_error = torch.where(running, distance, self.position_error)
+        self.trajectory.append(torch.cat([new_state["ee_pos"], new_state["object_pos"], new_state["q"][:, -2:].sum(
+            -1, keepdim=True), new_state["grasp"][:, :1]], -1).numpy())  # fmt: skip
+        self.actions.append([alts[0] if alts and running[e] else "" for e, alts in enumerate(loop.alternatives)])
+        self.dominant.append(skill.masked_fill(~running, -1))
+        self.steps += 1
+        return not self.finished
+
+    def result(self) -> dict:
+        """The per-episode results of :func:`run_episodes`."""
+        done_at, trials, loop = self.done_at, self.trials, self.loop
+        success = (done_at >= 0) & ~self.hit
+        time_s = torch.where(done_at >= 0, done_at.float() * self.dt, torch.full((trials,), self.config.max_time_s))
+        return {
+            "success": success,
+            "time_s": time_s,
+            "position_error": self.position_error,
+            "pose_cost": self.error,
+            "hit": self.hit,
+            "replans": loop.replans.clone(),
+            "plans": [list(sequence) for sequence in loop.chosen],
+            "trajectory": np.stack(self.trajectory),  # (steps, E, 8): ee (3), cube (3), finger distance, held
+            "actions": self.actions,  # (steps, E) first alternative
+            "dominant": torch.stack(self.dominant),  # (steps, E) skill index of the mode holding most global weight
+            "skill_names": list(loop.skill_names),
+            "start": self.start,
+            "moved": self.moved.clone(),
+            "taken": self.taken.clone(),
+        }
+
+
 def run_episodes(config, case: Case, trials: int) -> dict:
     """All ``trials`` episodes of one case in one batch.
 
@@ -408,72 +500,10 @@ def run_episodes(config, case: Case, trials: int) -> dict:
     once, ``TAKE_AFTER_S`` (0.48 s) after it is first held: put back on the table at a random place near its
     start, the grasp cleared and the fingers closed to 0.04 m (a force-controlled hand closing on nothing).
     """
-    generator = torch.Generator().manual_seed(config.seed)
-    start = start_states(trials, generator, case.start_q)
-    loop, real = make_loop(config, case, trials)
-    real.reset(start)
-    dt, steps = config.dt, int(round(config.max_time_s / config.dt))
-    target = torch.tensor(TARGET)
-    done_at = torch.full((trials,), -1)
-    error = pose_cost(start, target)
-    position_error = (start["object_pos"] - target[:3]).norm(dim=-1)
-    hit = torch.zeros(trials, dtype=torch.bool)
-    move_at = (torch.rand(trials, generator=generator) * 1.5 + 0.5) / dt if case.disturbed else None
-    moved = torch.zeros(trials, dtype=torch.bool)
-    held_at = torch.full((trials,), -1)
-    taken = torch.zeros(trials, dtype=torch.bool)
-    angle = 2 * math.pi * torch.rand(trials, generator=generator)
-    shift = 0.10 * torch.stack([angle.cos(), angle.sin()], -1)
-    drop = torch.tensor(CUBE_A[:2]) + 0.04 * (2 * torch.rand(trials, 2, generator=generator) - 1)
-    trajectory, actions, dominant = [], [], []
-    obstacle_column = real.contact_group_indices(("obstacles",))[0] if case.shelf else None
-    for step in range(steps):
-        state = real.state if trials > 1 else real.state.unsqueeze(0)
-        running = done_at < 0
-        if not bool(running.any()):
-            break
-        command = loop.step(state)
-        command = torch.where(running[:, None], command, torch.zeros_like(command))
-        skill = loop.dominant_skills()
-        real.set_behaviour("gripper", loop.gripper_drive[skill] * running)
-        new_state, forces = real.step(command)
-        new_state = new_state if trials > 1 else new_state.unsqueeze(0)
-        forces = forces.reshape(trials, -1)
-        if obstacle_column is not None:
-            # the shelf's contact with the robot (cube B is an obstacle too but only the cube touches it)
-            shelf_contact = forces[:, obstacle_column] > config.collision_force
-            hit |= shelf_contact & running & (new_state["ee_pos"][:, 1] > 0)
-        if case.disturbed:
-            new_state = _disturb(
-                real, new_state, step, move_at, moved, held_at, taken, shift, drop, running, round(TAKE_AFTER_S / dt)
-            )
-        observed = observe(new_state)
-        placed = observed[PLACED] & running
-        done_at = torch.where(placed, torch.full_like(done_at, step + 1), done_at)
-        error = torch.where(running, pose_cost(new_state, target), error)
-        position_error = torch.where(running, (new_state["object_pos"] - target[:3]).norm(dim=-1), position_error)
-        trajectory.append(torch.cat([new_state["ee_pos"], new_state["object_pos"], new_state["q"][:, -2:].sum(-1,
-                                     keepdim=True), new_state["grasp"][:, :1]], -1).numpy())  # fmt: skip
-        actions.append([alts[0] if alts and running[e] else "" for e, alts in enumerate(loop.alternatives)])
-        dominant.append(skill.masked_fill(~running, -1))
-    success = (done_at >= 0) & ~hit
-    time_s = torch.where(done_at >= 0, done_at.float() * dt, torch.full((trials,), config.max_time_s))
-    return {
-        "success": success,
-        "time_s": time_s,
-        "position_error": position_error,
-        "pose_cost": error,
-        "hit": hit,
-        "replans": loop.replans.clone(),
-        "plans": [list(sequence) for sequence in loop.chosen],
-        "trajectory": np.stack(trajectory),  # (steps, E, 8): ee (3), cube (3), finger distance, held
-        "actions": actions,  # (steps, E) first alternative
-        "dominant": torch.stack(dominant),  # (steps, E) skill index of the mode holding most global weight
-        "skill_names": list(loop.skill_names),
-        "start": start,
-        "moved": moved.clone(),
-        "taken": taken.clone(),
-    }
+    episodes = Episodes(config, case, trials)
+    while episodes.step():
+        pass
+    return episodes.result()
 
 
 def _disturb(real, state, step, move_at, moved, held_at, taken, shift, drop, running, take_after) -> TensorDict:

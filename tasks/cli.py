@@ -74,6 +74,11 @@ def _coerce(value: str, annotation: Any, name: str) -> Any:
     """Convert the text of a ``key=value`` override to the type of the config field (raises ConfigError)."""
     annotation = _resolve(annotation)
     origin = typing.get_origin(annotation)
+    if annotation is dict or origin is dict:  # name:number pairs, e.g. weights=w_d:10,w_p:5
+        pairs = [item.split(":", 1) for item in value.split(",") if item.strip()]
+        if not pairs or any(len(pair) != 2 or not pair[0].strip() for pair in pairs):
+            raise ConfigError(f"override {name}={value!r}: expected comma-separated name:number pairs")
+        return {key.strip(): _coerce(number, float, name) for key, number in pairs}
     if origin in (tuple, list):
         args = typing.get_args(annotation)
         items = [item for item in value.split(",") if item.strip()]

@@ -698,6 +698,118 @@ class ArmPushView(TaskView):
                         status=status, bodies=arm_world_poses(episode.real), **frame)  # fmt: skip
 
 
+class StackingView(TaskView):
+    """``stacking``: one episode of the first case of ``config.case`` (``case=shelf``: the multimodal grasp, two
+    M3P2I slots), the Panda with its gripper, cube A, cube B, the table (and the shelf) drawn from their Newton
+    models with the target pose as a translucent cube; sliders for the weights of
+    :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS` (every skill's cost rebuilt with them, saved as
+    ``weights=``), the noise scale (of ``joint_sigma`` and ``finger_sigma``) and the per-mode eta fractions;
+    the status line names the planner's current action (and its alternatives), the plots add the mode shares
+    (each slot labelled by the skill it runs); the sampled paths are the hand's (``ee_pos``) per slot."""
+
+    name = "stacking"
+
+    def __init__(self, config: Any):
+        from aiflow.mppi.costs.stacking import STACKING_WEIGHTS
+        from tasks import _stacking
+        from tasks._view.world import Shape, WorldScene, arm_world_shapes
+
+        self.module = _stacking
+        self.case = _stacking.CASES[next(iter(_stacking.CASES)) if config.case == "all" else config.case.split(",")[0]]
+        weights = {**STACKING_WEIGHTS, **config.weights}
+        self.weight_names = tuple(STACKING_WEIGHTS)
+        low, high = (float(v) for v in config.eta_fractions)
+        parameters = [weight_parameter(name, float(weights[name])) for name in self.weight_names]
+        parameters += [
+            Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+            Parameter("eta_min_fraction", "exploration", low, min(0.005, low), max(0.5, high), 0.005),
+            Parameter("eta_max_fraction", "exploration", high, min(0.005, low), max(0.5, high), 0.005),
+        ]
+        if self.case.multimodal:
+            self.skills = tuple(t.name for t in _stacking.templates(True))  # the page plots the mode shares
+        super().__init__(config, parameters)
+        shapes, bodies = arm_world_shapes(self.episodes.real)
+        half = _stacking.HALF
+        x, y, z, qx, qy, qz, qw = _stacking.TARGET
+        target = Shape("box", (half, half, half), -1, (x, y, z), (qw, qx, qy, qz), (40, 190, 70), 0.35)
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.5, 0.0, 0.15), camera=(1.6, -1.2, 1.0),
+                                markers=(target,), path="hand")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The episode's :class:`~aiflow.mppi.M3P2I` (inside the slot loop)."""
+        return self.episodes.loop.controller
+
+    def _build(self):
+        config = dataclasses.replace(self.config, trials=1)
+        episodes = self.module.Episodes(config, self.case, 1)
+        self.columns = episodes.real.contact_group_indices(("robot", "object"))
+        return episodes
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.weight_names):
+            weights = {name: self.values[name] for name in self.weight_names}
+            fresh = self.module.skill_costs(*self.columns, weights)
+            for slot in self.episodes.loop.slots:
+                for cost, skill in zip(slot.costs, self.episodes.loop.skill_names, strict=True):
+                    cost.set_weights(fresh[skill].log_weights.detach())
+        if names & {"noise_scale", "eta_min_fraction", "eta_max_fraction"}:
+            controller, scale = self.controller, self.values["noise_scale"]
+            sigma = torch.tensor([self.config.joint_sigma] * 7 + [self.config.finger_sigma]) * scale
+            controller.sampler.set_noise_sigma(sigma)
+            low, high = self.eta_fractions()
+            samples = controller.num_samples
+            controller.eta_bounds = (max(1.0, low * samples), max(1.0, high * samples))
+
+    def _exploration_values(self) -> dict[str, Any]:
+        scale = self.values["noise_scale"]
+        return {
+            "joint_sigma": float(self.config.joint_sigma) * scale,
+            "finger_sigma": float(self.config.finger_sigma) * scale,
+            "eta_fractions": self.eta_fractions(),
+        }
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {"case": self.case.name, "weights": {name: self.values[name] for name in self.weight_names}}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import arm_world_poses
+
+        episodes, controller, loop = self.episodes, self.controller, self.episodes.loop
+        hand = episodes.state["ee_pos"][0]
+        scalars: dict[str, float] = {}
+        alternatives = list(loop.alternatives[0]) if loop.alternatives else []
+        slots = len(loop.slots)
+        modes = [alternatives[j] if j < len(alternatives) else f"slot{j}" for j in range(slots)]
+        if controller.info and self.controls is not None and "mode_share" in controller.info:
+            points = controller.model.last_rollout.states["ee_pos"]  # (N, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, hand, slice(0, controller.batch))
+            info = controller.info
+            share = info["mode_share"][0]
+            for n, mode in enumerate(modes[: share.numel()]):
+                scalars[f"eta/{mode}"], scalars[f"beta/{mode}"] = float(info["eta"][n]), float(info["beta"][n])
+                scalars[f"share/{mode}"] = float(share[n])
+            scalars["eta"], scalars["beta"] = float(info["global_eta"][0]), float(info["global_beta"][0])
+            dominant = int(share.argmax())
+            slot = loop.slots[dominant]
+            skill = slot.costs[int(slot.skill[0])]
+            best = int(info["costs"][dominant].argmin())
+            rollout = controller.model.last_rollout
+            one = type(rollout)(rollout.states[dominant : dominant + 1, best : best + 1],
+                                rollout.contact_forces[dominant : dominant + 1, best : best + 1])  # fmt: skip
+            terms = skill.term_values(one, self.controls[dominant : dominant + 1, best : best + 1]).sum(2)[0, 0]
+            for name, value in zip(skill.names, (terms * skill.log_weights.exp()).tolist(), strict=True):
+                scalars[f"cost/{name}"] = value
+        else:
+            frame = empty_world_frame(hand)
+        action = alternatives[0] if alternatives else "none"
+        status = f"action {action}" + (f" (alternatives: {', '.join(alternatives)})" if len(alternatives) > 1 else "")
+        if episodes.finished:
+            status = "cube placed" if bool(episodes.done_at[0] >= 0) else "time is up"
+        return Snapshot(episodes.steps, episodes.steps * self.dt, None, None, scalars=scalars, modes=modes,
+                        status=status, bodies=arm_world_poses(episodes.real), **frame)  # fmt: skip
+
+
 def turn_parameters(config: Any) -> list[Parameter]:
     """``push-pull``'s sliders ``turn_rate`` (rad/s, in [0, max(2, 4 x the config's)], 0: no turn term) and
     ``turn_distance`` (m, from just above the position tolerance to max(4, 2 x the config's))."""
@@ -725,6 +837,7 @@ VIEWS = {
     "push-pull": PushPullView,
     "cartpole-swingup": CartPoleView,
     "arm-push": ArmPushView,
+    "stacking": StackingView,
 }
 
 
@@ -737,6 +850,6 @@ def for_task(module: Any, config: Any) -> TaskView:
     return VIEWS[name](config)
 
 
-__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "CartPoleView", "ArmPushView", "for_task",
-           "select_samples", "world_frame", "empty_world_frame", "best_terms",
+__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "CartPoleView", "ArmPushView",
+           "StackingView", "for_task", "select_samples", "world_frame", "empty_world_frame", "best_terms",
            "integrate_plan", "exploration_parameters", "turn_parameters"]  # fmt: skip

@@ -203,7 +203,12 @@ class Pacer:
 # ---------------------------------------------------------------------------------------------------- config file
 def format_value(value: Any) -> str:
     """The ``key=value`` text of a config value that :func:`tasks.cli.build_config` parses back to it: tuples as
-    comma lists, booleans as ``true`` / ``false``, floats with ``repr`` precision."""
+    comma lists, dicts as ``name:number`` comma lists, booleans as ``true`` / ``false``, floats with ``repr``
+    precision."""
+    if isinstance(value, dict):
+        if not value:
+            raise ValueError("value: an empty dict cannot be written (leave the key out)")
+        return ",".join(f"{key}:{format_value(float(item))}" for key, item in value.items())
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (tuple, list)):

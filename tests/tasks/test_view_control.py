@@ -220,15 +220,26 @@ def test_the_pull_sets_view_has_place_sliders_and_keeps_pull_without_the_turn_te
     assert _push_pull.configured_weights(config)["place"]["collision"] == 20.0 and config.skills == "pull"
 
 
+def test_saved_stacking_weights_are_a_dict_the_cli_parses(tmp_path):
+    from tasks import stacking
+
+    values = {"case": "shelf", "weights": {"w_d": 20.0, "w_p": 5.0}, "eta_fractions": (0.1, 0.2)}
+    path = write_config_file(tmp_path / "view.conf", "stacking", values)
+    config = cli.build_config(stacking, None, None, tmp_path, cli.read_config_file(path))
+    assert config.weights == {"w_d": 20.0, "w_p": 5.0} and config.case == "shelf"
+    with pytest.raises(cli.ConfigError, match="name:number pairs"):
+        cli.build_config(stacking, None, None, tmp_path, ["weights=w_d"])
+
+
 def test_the_view_supports_only_its_tasks():
-    from tasks import arm_push
+    from tasks import diffdrive_push
 
     with pytest.raises(ValueError, match="supports omni-push, push-pull"):
-        adapters.for_task(arm_push, None)
+        adapters.for_task(diffdrive_push, None)
 
 
 def test_aiflow_view_rejects_a_task_it_does_not_support_before_any_work(capsys):
-    assert cli.main(["view", "arm-push"]) == 2
+    assert cli.main(["view", "diffdrive-push"]) == 2
     assert "supports omni-push, push-pull" in capsys.readouterr().err
 
 

@@ -58,9 +58,9 @@ class Config:
     dt: float = bounded(0.02, gt=0, le=0.2)
     substeps: int = bounded(1, ge=1, le=50)
     noise_sigma: float = bounded(10.0, gt=0, le=1000)
-    #: the noise of the samples: Halton splines of ``num_knots`` knots over the horizon ("halton", module
-    #: docstring) or i.i.d. per step ("gaussian")
-    sampler: str = bounded("halton", choices=("gaussian", "halton"))
+    #: the noise of the samples: i.i.d. per step ("gaussian") or Halton splines of ``num_knots`` knots over the
+    #: horizon ("halton": held 1 of seed 0's starts 0-2 where "gaussian" held all three)
+    sampler: str = bounded("gaussian", choices=("gaussian", "halton"))
     num_knots: int = bounded(8, ge=2, le=40)
     #: eta bounds of the temperature search as fractions of K: (eta_fraction K, 2 eta_fraction K)
     eta_fraction: float = bounded(0.02, gt=0, le=0.5)

@@ -67,7 +67,9 @@ class Config:
     force_limit: float = bounded(100.0, gt=0, le=1000)
     upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
     upright_norm: str = bounded("smooth", choices=NORMS)
-    cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
+    #: running weight of the cart's distance from the centre: 2, not 0.5, keeps it off the rail's ends (+-4 m),
+    #: where every measured failure of the weaker weight lost the poles (docs/your-robot.md)
+    cart_weight: float = bounded(2.0, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)
     #: terminal weight of the cart's speed (0: none; a plan that ends with the cart moving drifts beyond it)

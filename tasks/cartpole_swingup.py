@@ -8,7 +8,10 @@ collision detection (the shapes never touch). Cost: both poles' orientation resi
 (running and terminal) and speed, the poles' speeds (terminal: a plan must end at rest) and the force. The
 control period is 0.02 s: at 0.04 s the controller did not hold the poles from near upright (noise 25 N or 5 N,
 one run each), at 0.02 s (5 N) it held them for 2 s. The ``"smooth"`` upright norm (``sqrt(|r|^2 + 0.01) - 0.1``,
-steeper near upright) swung up and held 7 of seed 1's 10 starts where the quadratic one held 1.
+steeper near upright) swung up and held 7 of seed 1's 10 starts where the quadratic one held 1. Every failure
+traced after that ran the cart into the end of its rail (+-4 m) after the poles were up; the cart's running
+weight is 2 (was 0.5) to keep it off the ends. Noise: i.i.d. Gaussian per step (Halton splines, ``sampler=halton``,
+held fewer of the starts measured).
 
 A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
 runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright

@@ -2,7 +2,9 @@
 
 An adapter (:class:`TaskView`) builds the task's stepping loop for a single trial (``omni-push``:
 :class:`tasks._push.PushEpisodes` of the first case in ``config.cases``; ``push-pull``:
-:class:`tasks._push_pull.PushPullEpisodes` of the first configuration, multimodal where listed), applies slider
+:class:`tasks._push_pull.PushPullEpisodes` of the first configuration, multimodal where listed; the 3-D tasks
+``cartpole-swingup``, ``arm-push``, ``stacking``: the task's own stepping class, ``Swingup``, ``Pushes``,
+``Episodes``, their scenes a :class:`tasks._view.world.WorldScene`), applies slider
 values to the running controller (:meth:`TaskView.apply`, between control steps) and takes a :class:`Snapshot` of
 it (:meth:`TaskView.snapshot`) that the page draws. Nothing here imports a GUI library.
 

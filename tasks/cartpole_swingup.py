@@ -9,9 +9,9 @@ collision detection (the shapes never touch). Cost: both poles' orientation resi
 control period is 0.02 s: at 0.04 s the controller did not hold the poles from near upright (noise 25 N or 5 N,
 one run each), at 0.02 s (5 N) it held them for 2 s. The ``"smooth"`` upright norm (``sqrt(|r|^2 + 0.01) - 0.1``,
 steeper near upright) swung up and held 7 of seed 1's 10 starts where the quadratic one held 1. Every failure
-traced after that ran the cart into the end of its rail (+-4 m) after the poles were up; the cart's running
-weight is 2 (was 0.5) to keep it off the ends. Noise: i.i.d. Gaussian per step (Halton splines, ``sampler=halton``,
-held fewer of the starts measured).
+traced with Halton-spline noise (``sampler=halton``) ran the cart into the end of its rail (+-4 m) after the
+poles were up; a running cart weight of 2 (``cart_weight=2``) kept the cart within 2.6 m but the poles fell on
+other starts. Noise: i.i.d. Gaussian per step (Halton splines held fewer of the starts measured).
 
 A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
 runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright
@@ -70,9 +70,9 @@ class Config:
     force_limit: float = bounded(100.0, gt=0, le=1000)
     upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
     upright_norm: str = bounded("smooth", choices=NORMS)
-    #: running weight of the cart's distance from the centre: 2, not 0.5, keeps it off the rail's ends (+-4 m),
-    #: where every measured failure of the weaker weight lost the poles (docs/your-robot.md)
-    cart_weight: float = bounded(2.0, ge=0, le=MAX_WEIGHT)
+    #: running weight of the cart's distance from the centre (2 kept the cart off the rail's ends but held 2 of 4
+    #: starts where 0.5 held 3: docs/your-robot.md)
+    cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)
     #: terminal weight of the cart's speed (0: none; a plan that ends with the cart moving drifts beyond it)

@@ -70,8 +70,8 @@ class Config:
     force_limit: float = bounded(100.0, gt=0, le=1000)
     upright_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
     upright_norm: str = bounded("smooth", choices=NORMS)
-    #: running weight of the cart's distance from the centre (2 kept the cart off the rail's ends but held 2 of 4
-    #: starts where 0.5 held 3: docs/your-robot.md)
+    #: running weight of the cart's distance from the centre (2 kept the cart off the rail's ends but held 3 of
+    #: the 5 starts measured, as 0.5 did, other ones: docs/your-robot.md)
     cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)

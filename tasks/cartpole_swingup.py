@@ -75,8 +75,9 @@ class Config:
     cart_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     cart_terminal_weight: float = bounded(CART_TERMINAL, ge=0, le=MAX_WEIGHT)
     cart_speed_weight: float = bounded(CART_SPEED, ge=0, le=MAX_WEIGHT)
-    #: terminal weight of the cart's speed (0: none; a plan that ends with the cart moving drifts beyond it)
-    cart_speed_terminal_weight: float = bounded(0.0, ge=0, le=MAX_WEIGHT)
+    #: terminal weight of the cart's speed: a plan must end with the cart at rest, not drifting beyond the horizon
+    #: (2 held the four starts of seeds 0 and 1 that 0 lost: docs/your-robot.md)
+    cart_speed_terminal_weight: float = bounded(2.0, ge=0, le=MAX_WEIGHT)
     #: terminal weight of both poles' joint speeds (a plan must end at rest, not swinging through upright)
     speed_terminal_weight: float = bounded(0.5, ge=0, le=MAX_WEIGHT)
     duration: float = bounded(5.0, gt=0, le=MAX_TIME_S)

@@ -4,14 +4,17 @@ with MPPI over K loaded planning worlds and a residual cost: a short file a user
 Model: :class:`~physics.newton.model.ModelWorlds` of the URDF, the cart's slider driven by a force (the other
 joints' effort limits make them actuated in the file; ``actuators=["slider_to_cart"]`` keeps only the cart), no
 collision detection (the shapes never touch). Cost: both poles' orientation residuals (with the quadratic
-``upright_norm``, ``(1 - cos theta) / 4`` each: the poles' heights), the cart's distance from the centre
-(running and terminal) and speed, the poles' speeds (terminal: a plan must end at rest) and the force. The
+``upright_norm``, ``(1 - cos theta) / 4`` each: the poles' heights), the cart's distance from the centre and
+its speed (running and terminal), the poles' speeds (terminal: a plan must end at rest) and the force. The
 control period is 0.02 s: at 0.04 s the controller did not hold the poles from near upright (noise 25 N or 5 N,
 one run each), at 0.02 s (5 N) it held them for 2 s. The ``"smooth"`` upright norm (``sqrt(|r|^2 + 0.01) - 0.1``,
 steeper near upright) swung up and held 7 of seed 1's 10 starts where the quadratic one held 1. Every failure
 traced with Halton-spline noise (``sampler=halton``) ran the cart into the end of its rail (+-4 m) after the
 poles were up; a running cart weight of 2 (``cart_weight=2``) kept the cart within 2.6 m but the poles fell on
-other starts. Noise: i.i.d. Gaussian per step (Halton splines held fewer of the starts measured).
+other starts. The terminal residual on the cart's speed (weight 2: the plan ends with the cart at rest, not
+drifting on beyond the horizon) held the four starts of seeds 0 and 1 lost without it; with it 9 / 10 at seed 0
+and 10 / 10 at seed 1 (docs/your-robot.md). Noise: i.i.d. Gaussian per step (Halton splines held fewer of the
+starts measured).
 
 A trial starts hanging, ``q = (x, pi + a, b)`` with ``x ~ U(-0.5, 0.5)`` m and ``a, b ~ U(-0.3, 0.3)`` rad, and
 runs ``duration`` s. Success: both poles (absolute angles ``q1`` and ``q1 + q2``) within ``tolerance`` of upright

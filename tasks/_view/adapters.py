@@ -2,7 +2,9 @@
 
 An adapter (:class:`TaskView`) builds the task's stepping loop for a single trial (``omni-push``:
 :class:`tasks._push.PushEpisodes` of the first case in ``config.cases``; ``push-pull``:
-:class:`tasks._push_pull.PushPullEpisodes` of the first configuration, multimodal where listed), applies slider
+:class:`tasks._push_pull.PushPullEpisodes` of the first configuration, multimodal where listed; the 3-D tasks
+``cartpole-swingup``, ``arm-push``, ``stacking``: the task's own stepping class, ``Swingup``, ``Pushes``,
+``Episodes``, their scenes a :class:`tasks._view.world.WorldScene`), applies slider
 values to the running controller (:meth:`TaskView.apply`, between control steps) and takes a :class:`Snapshot` of
 it (:meth:`TaskView.snapshot`) that the page draws. Nothing here imports a GUI library.
 
@@ -29,6 +31,7 @@ the others (one gather, no loop over samples). The plan is the warm-started mean
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -69,12 +72,16 @@ class Snapshot:
     heaviest sample; ``plan`` ``(T + 1, 2)`` the robot path of the plan; ``scalars`` named values for the plots
     (cost terms ``cost/<term>``, ``eta``, ``beta``, per mode ``eta/<mode>``, ``beta/<mode>``, ``share/<mode>``,
     ``belief/<factor>``, ``posterior/<action>``); ``obstacle`` ``[x, y]`` of the dynamic obstacle (or None).
+
+    A 3-D task (its adapter's ``scene`` a :class:`tasks._view.world.WorldScene`) sets ``robot`` and ``object``
+    to None and ``bodies`` to the world's body poses ``(B, 7)`` rows ``[x, y, z, qx, qy, qz, qw]``; its paths
+    (``rollouts`` ``(S, T + 1, 3)``, ``plan``, ``best_object`` ``(T + 1, 3)``) are 3-D points.
     """
 
     step: int
     time_s: float
-    robot: np.ndarray
-    object: np.ndarray
+    robot: np.ndarray | None
+    object: np.ndarray | None
     rollouts: np.ndarray
     rollout_weights: np.ndarray
     rollout_modes: np.ndarray
@@ -84,6 +91,7 @@ class Snapshot:
     modes: list[str] = field(default_factory=list)
     obstacle: np.ndarray | None = None
     status: str = ""
+    bodies: np.ndarray | None = None
 
 
 def select_samples(weights: torch.Tensor, count: int) -> torch.Tensor:
@@ -481,6 +489,329 @@ class PushPullView(TaskView):
                         obstacle=episodes.obstacle_pos[0].numpy().copy(), status=status, **frame)  # fmt: skip
 
 
+# ---------------------------------------------------------------------------------------------------- 3-D tasks
+def world_frame(controller, controls, rollouts: int, points: torch.Tensor, start: torch.Tensor, rows: slice):
+    """Drawn samples of the problems ``rows`` of a 3-D task's last iteration: ``points`` ``(B, K, T, 3)`` the
+    traced point in every rollout, ``start`` ``(3,)`` where it is now. Returns the frame fields of
+    :class:`Snapshot` with 3-D paths (``rollouts`` ``(S, T + 1, 3)``, weights, modes) and ``plan`` ``(T + 1, 3)``,
+    the zero-noise sample's path (the warm-started plan ``U`` the iteration refined) of the heaviest problem."""
+    weights = controller.info["weights"][rows].float().nan_to_num(0.0)  # (N, K)
+    index = select_samples(weights, rollouts)  # (N, S)
+    points = points[rows]
+    picked = torch.gather(points, 1, index[:, :, None, None].expand(-1, -1, *points.shape[2:]))
+    first = start.reshape(1, 1, 1, 3).expand(picked.shape[0], picked.shape[1], 1, 3)
+    paths = torch.cat([first, picked], dim=2)
+    heaviest = weights.max(dim=1, keepdim=True).values.clamp_min(1e-30)
+    drawn = torch.gather(weights, 1, index) / heaviest
+    best = int(weights.max(dim=1).values.argmax())
+    plan = torch.cat([start.reshape(1, 3), points[best, 0]]) if controller.zero_noise_sample else paths[best, 0]
+    modes = torch.arange(paths.shape[0])[:, None].expand_as(index)
+    return {"rollouts": paths.reshape(-1, *paths.shape[2:]).numpy(), "rollout_weights": drawn.reshape(-1).numpy(),
+            "rollout_modes": modes.reshape(-1).numpy(), "plan": plan.numpy(),
+            "best_object": plan[:1].numpy()}  # fmt: skip
+
+
+def empty_world_frame(start: torch.Tensor) -> dict[str, np.ndarray]:
+    """The frame fields before the first control step (no rollouts, the plan a point)."""
+    here = start.reshape(1, 3).numpy()
+    return {"rollouts": np.zeros((0, 1, 3)), "rollout_weights": np.zeros(0), "rollout_modes": np.zeros(0, int),
+            "best_object": here, "plan": here}  # fmt: skip
+
+
+def best_terms(controller, controls: torch.Tensor, row: int = 0) -> dict[str, float]:
+    """``cost/<term>``: the weighted running cost terms of problem ``row``'s cheapest sample, summed over the
+    horizon (a cost with the ``term_values`` / ``log_weights`` interface of
+    :class:`~aiflow.mppi.costs.WeightedCost`)."""
+    info, cost = controller.info, controller.model.cost
+    best = int(info["costs"][row].argmin())
+    rollout = controller.model.last_rollout
+    one = type(rollout)(rollout.states[row : row + 1, best : best + 1],
+                        rollout.contact_forces[row : row + 1, best : best + 1])  # fmt: skip
+    terms = cost.term_values(one, controls[row : row + 1, best : best + 1]).sum(2)[0, 0]  # (I,)
+    weights = cost.log_weights.exp()
+    weighted = terms * (weights[row] if weights.ndim == 2 else weights)
+    return {f"cost/{name}": value for name, value in zip(cost.names, weighted.tolist(), strict=True)}
+
+
+class CartPoleView(TaskView):
+    """``cartpole-swingup``: trial ``index=0`` of the config's seed, the Newton world of the loaded
+    ``cartpole.urdf`` drawn from its model's shapes; sliders for the config's cost weights (:data:`WEIGHTS`, the
+    residuals rebuilt by the task's ``residuals(config)``: running and terminal weights), ``noise_scale`` and
+    ``eta_fraction`` (eta bounds ``(f K, 2 f K)`` as the task builds them); the sampled paths are those of the
+    tip of pole 2."""
+
+    name = "cartpole-swingup"
+    WEIGHTS = ("upright_weight", "cart_weight", "cart_terminal_weight", "cart_speed_weight",
+               "cart_speed_terminal_weight", "speed_terminal_weight")  # fmt: skip
+    TIP = ("pole2", (0.0, 0.0, 1.0))
+
+    def __init__(self, config: Any):
+        from tasks import cartpole_swingup
+        from tasks._view.world import WorldScene, model_shapes
+
+        self.module = cartpole_swingup
+        fraction = float(config.eta_fraction)
+        parameters = [weight_parameter(name, float(getattr(config, name))) for name in self.WEIGHTS]
+        parameters += [Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+                       Parameter("eta_fraction", "exploration", fraction, min(0.005, fraction), max(0.5, fraction),
+                                 0.005)]  # fmt: skip
+        super().__init__(config, parameters)
+        real = self.episodes.real
+        self.tip = real.body_index(self.TIP[0])
+        self.scene = WorldScene(tuple(model_shapes(real.model)), len(real.body_names), look_at=(0.0, 0.0, 0.6),
+                                camera=(7.5, 0.0, 1.8), path="tip of pole 2")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The trial's :class:`~aiflow.mppi.MPPI`."""
+        return self.episodes.controller
+
+    def _build(self):
+        episode = self.module.Swingup(self.config, 0)
+        episode.controller.record = False
+        return episode
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.WEIGHTS):
+            config = dataclasses.replace(self.config, **{name: self.values[name] for name in self.WEIGHTS})
+            residuals = self.module.residuals(config)
+            cost = self.controller.model.cost
+            cost.set_weights(torch.tensor([max(r.weight, 1e-6) for r in residuals]).log())
+            cost.set_terminal_weights([r.terminal_weight for r in residuals])
+        if names & {"noise_scale", "eta_fraction"}:
+            controller = self.controller
+            controller.sampler.set_noise_sigma(
+                torch.tensor(float(self.config.noise_sigma)) * self.values["noise_scale"]
+            )
+            k, fraction = controller.num_samples, self.values["eta_fraction"]
+            controller.eta_bounds = (max(1.0, fraction * k), max(1.0, 2 * fraction * k))
+
+    def _exploration_values(self) -> dict[str, Any]:
+        return {"noise_sigma": float(self.config.noise_sigma) * self.values["noise_scale"],
+                "eta_fraction": self.values["eta_fraction"]}  # fmt: skip
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {name: self.values[name] for name in self.WEIGHTS}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import body_point, poses
+
+        episode, controller = self.episodes, self.controller
+        state = episode.real.state
+        body, offset = self.tip, self.TIP[1]
+        tip = body_point(state["body_pos"], state["body_quat"], body, offset)
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            rollout = controller.model.last_rollout.states
+            points = body_point(rollout["body_pos"], rollout["body_quat"], body, offset)  # (1, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, tip, slice(0, 1))
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            scalars.update(best_terms(controller, self.controls))
+        else:
+            frame = empty_world_frame(tip)
+        held = f"upright for {episode.held * self.dt:.2f} s"
+        status = "held: success" if episode.success_time is not None else ("time is up" if episode.finished else held)
+        return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
+                        status=status, bodies=poses(state["body_pos"], state["body_quat"]), **frame)  # fmt: skip
+
+
+class ArmPushView(TaskView):
+    """``arm-push``: one push of the square box to the first goal of the ``single`` case (``SINGLE_GOALS[0]``),
+    the Newton worlds drawn from their models' shapes (the Panda's links, the box, the table) with the goal as a
+    translucent box; sliders for the six thesis weights (``w_t`` .. ``w_ee_h``, saved as ``weights=``), the noise
+    scale and the eta bounds (``eta_min``, ``eta_max``: counts, as the task has them); the sampled paths are
+    those of the stick's tip (``ee_pos``)."""
+
+    name = "arm-push"
+
+    def __init__(self, config: Any):
+        from tasks import arm_push
+        from tasks._newton_arm import THESIS_PUSH_WEIGHTS
+        from tasks._view.world import Shape, WorldScene, arm_world_shapes
+
+        self.module = arm_push
+        given = dict(zip(arm_push.WEIGHT_NAMES, config.weights, strict=True)) if config.weights else {}
+        weights = {**THESIS_PUSH_WEIGHTS, **given}
+        parameters = [weight_parameter(name, float(weights[name])) for name in arm_push.WEIGHT_NAMES]
+        top = max(50.0, float(config.eta_max))
+        parameters += [Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+                       Parameter("eta_min", "exploration", float(config.eta_min), 1.0, top, 0.5),
+                       Parameter("eta_max", "exploration", float(config.eta_max), 1.0, top, 0.5)]  # fmt: skip
+        super().__init__(config, parameters)
+        shapes, bodies = arm_world_shapes(self.episodes.real)
+        obj = self.episodes.obj
+        half = arm_push._half_extents(obj)
+        gx, gy, gyaw = (float(v) for v in arm_push.SINGLE_GOALS[0])
+        top_z = arm_push.TABLE.position[2] + arm_push.TABLE.half_extents[2]
+        goal = Shape("box", half, -1, (gx, gy, top_z + half[2]), (math.cos(gyaw / 2), 0.0, 0.0, math.sin(gyaw / 2)),
+                     (40, 190, 70), 0.4)  # fmt: skip
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.45, 0.0, 0.1), camera=(1.6, -1.1, 1.0),
+                                markers=(goal,), path="stick tip")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The push's :class:`~aiflow.mppi.MPPI`."""
+        return self.episodes.controller
+
+    def _build(self):
+        module, config = self.module, self.config
+        obj, _ = module.OBJECTS["cube"]
+        goals = torch.tensor(module.SINGLE_GOALS[:1]).float()
+        tolerances = (config.position_tolerance, config.orientation_tolerance)
+        return module.Pushes(obj, 1, goals, config, tolerances, config.max_time_s, config.seed)
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.module.WEIGHT_NAMES):
+            weights = [self.values[name] for name in self.module.WEIGHT_NAMES]
+            self.controller.model.cost.set_weights(torch.tensor(weights).clamp_min(1e-6).log())
+        if names & {"noise_scale", "eta_min", "eta_max"}:
+            controller = self.controller
+            controller.sampler.set_noise_sigma(torch.full((7,), float(self.config.noise_sigma)) *
+                                               self.values["noise_scale"])  # fmt: skip
+            low, high = sorted((self.values["eta_min"], self.values["eta_max"]))
+            samples = controller.num_samples
+            controller.eta_bounds = (min(low, samples), min(high, samples))
+
+    def _exploration_values(self) -> dict[str, Any]:
+        low, high = sorted((self.values["eta_min"], self.values["eta_max"]))
+        return {"noise_sigma": float(self.config.noise_sigma) * self.values["noise_scale"], "eta_min": low,
+                "eta_max": high}  # fmt: skip
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {"cases": "single", "weights": tuple(self.values[name] for name in self.module.WEIGHT_NAMES)}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import arm_world_poses
+
+        episode, controller = self.episodes, self.controller
+        tip = episode.state["ee_pos"].reshape(-1, 3)[0]  # batch () before the first step, (1,) after
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            points = controller.model.last_rollout.states["ee_pos"]  # (1, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, tip, slice(0, 1))
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            scalars.update(best_terms(controller, self.controls))
+        else:
+            frame = empty_world_frame(tip)
+        status = "goal reached" if bool(episode.done[0]) else ("time is up" if episode.finished else "running")
+        return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
+                        status=status, bodies=arm_world_poses(episode.real), **frame)  # fmt: skip
+
+
+class StackingView(TaskView):
+    """``stacking``: one episode of the first case of ``config.case`` (``case=shelf``: the multimodal grasp, two
+    M3P2I slots), the Panda with its gripper, cube A, cube B, the table (and the shelf) drawn from their Newton
+    models with the target pose as a translucent cube; sliders for the weights of
+    :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS` (every skill's cost rebuilt with them, saved as
+    ``weights=``), the noise scale (of ``joint_sigma`` and ``finger_sigma``) and the per-mode eta fractions;
+    the status line names the planner's current action (and its alternatives), the plots add the mode shares
+    (each slot labelled by the skill it runs); the sampled paths are the hand's (``ee_pos``) per slot."""
+
+    name = "stacking"
+
+    def __init__(self, config: Any):
+        from aiflow.mppi.costs.stacking import STACKING_WEIGHTS
+        from tasks import _stacking
+        from tasks._view.world import Shape, WorldScene, arm_world_shapes
+
+        self.module = _stacking
+        self.case = _stacking.CASES[next(iter(_stacking.CASES)) if config.case == "all" else config.case.split(",")[0]]
+        weights = {**STACKING_WEIGHTS, **config.weights}
+        self.weight_names = tuple(STACKING_WEIGHTS)
+        low, high = (float(v) for v in config.eta_fractions)
+        parameters = [weight_parameter(name, float(weights[name])) for name in self.weight_names]
+        parameters += [
+            Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+            Parameter("eta_min_fraction", "exploration", low, min(0.005, low), max(0.5, high), 0.005),
+            Parameter("eta_max_fraction", "exploration", high, min(0.005, low), max(0.5, high), 0.005),
+        ]
+        if self.case.multimodal:
+            self.skills = tuple(t.name for t in _stacking.templates(True))  # the page plots the mode shares
+        super().__init__(config, parameters)
+        shapes, bodies = arm_world_shapes(self.episodes.real)
+        half = _stacking.HALF
+        x, y, z, qx, qy, qz, qw = _stacking.TARGET
+        target = Shape("box", (half, half, half), -1, (x, y, z), (qw, qx, qy, qz), (40, 190, 70), 0.35)
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.5, 0.0, 0.15), camera=(1.6, -1.2, 1.0),
+                                markers=(target,), path="hand")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The episode's :class:`~aiflow.mppi.M3P2I` (inside the slot loop)."""
+        return self.episodes.loop.controller
+
+    def _build(self):
+        config = dataclasses.replace(self.config, trials=1)
+        episodes = self.module.Episodes(config, self.case, 1)
+        self.columns = episodes.real.contact_group_indices(("robot", "object"))
+        return episodes
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.weight_names):
+            weights = {name: self.values[name] for name in self.weight_names}
+            fresh = self.module.skill_costs(*self.columns, weights)
+            for slot in self.episodes.loop.slots:
+                for cost, skill in zip(slot.costs, self.episodes.loop.skill_names, strict=True):
+                    cost.set_weights(fresh[skill].log_weights.detach())
+        if names & {"noise_scale", "eta_min_fraction", "eta_max_fraction"}:
+            controller, scale = self.controller, self.values["noise_scale"]
+            sigma = torch.tensor([self.config.joint_sigma] * 7 + [self.config.finger_sigma]) * scale
+            controller.sampler.set_noise_sigma(sigma)
+            low, high = self.eta_fractions()
+            samples = controller.num_samples
+            controller.eta_bounds = (max(1.0, low * samples), max(1.0, high * samples))
+
+    def _exploration_values(self) -> dict[str, Any]:
+        scale = self.values["noise_scale"]
+        return {
+            "joint_sigma": float(self.config.joint_sigma) * scale,
+            "finger_sigma": float(self.config.finger_sigma) * scale,
+            "eta_fractions": self.eta_fractions(),
+        }
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {"case": self.case.name, "weights": {name: self.values[name] for name in self.weight_names}}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import arm_world_poses
+
+        episodes, controller, loop = self.episodes, self.controller, self.episodes.loop
+        hand = episodes.state["ee_pos"][0]
+        scalars: dict[str, float] = {}
+        alternatives = list(loop.alternatives[0]) if loop.alternatives else []
+        slots = len(loop.slots)
+        modes = [alternatives[j] if j < len(alternatives) else f"slot{j}" for j in range(slots)]
+        if controller.info and self.controls is not None and "mode_share" in controller.info:
+            points = controller.model.last_rollout.states["ee_pos"]  # (N, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, hand, slice(0, controller.batch))
+            info = controller.info
+            share = info["mode_share"][0]
+            for n, mode in enumerate(modes[: share.numel()]):
+                scalars[f"eta/{mode}"], scalars[f"beta/{mode}"] = float(info["eta"][n]), float(info["beta"][n])
+                scalars[f"share/{mode}"] = float(share[n])
+            scalars["eta"], scalars["beta"] = float(info["global_eta"][0]), float(info["global_beta"][0])
+            dominant = int(share.argmax())
+            slot = loop.slots[dominant]
+            skill = slot.costs[int(slot.skill[0])]
+            best = int(info["costs"][dominant].argmin())
+            rollout = controller.model.last_rollout
+            one = type(rollout)(rollout.states[dominant : dominant + 1, best : best + 1],
+                                rollout.contact_forces[dominant : dominant + 1, best : best + 1])  # fmt: skip
+            terms = skill.term_values(one, self.controls[dominant : dominant + 1, best : best + 1]).sum(2)[0, 0]
+            for name, value in zip(skill.names, (terms * skill.log_weights.exp()).tolist(), strict=True):
+                scalars[f"cost/{name}"] = value
+        else:
+            frame = empty_world_frame(hand)
+        action = alternatives[0] if alternatives else "none"
+        status = f"action {action}" + (f" (alternatives: {', '.join(alternatives)})" if len(alternatives) > 1 else "")
+        if episodes.finished:
+            status = "cube placed" if bool(episodes.done_at[0] >= 0) else "time is up"
+        return Snapshot(episodes.steps, episodes.steps * self.dt, None, None, scalars=scalars, modes=modes,
+                        status=status, bodies=arm_world_poses(episodes.real), **frame)  # fmt: skip
+
+
 def turn_parameters(config: Any) -> list[Parameter]:
     """``push-pull``'s sliders ``turn_rate`` (rad/s, in [0, max(2, 4 x the config's)], 0: no turn term) and
     ``turn_distance`` (m, from just above the position tolerance to max(4, 2 x the config's))."""
@@ -503,7 +834,13 @@ def exploration_parameters(config: Any) -> list[Parameter]:
     ]
 
 
-VIEWS = {"omni-push": OmniPushView, "push-pull": PushPullView}
+VIEWS = {
+    "omni-push": OmniPushView,
+    "push-pull": PushPullView,
+    "cartpole-swingup": CartPoleView,
+    "arm-push": ArmPushView,
+    "stacking": StackingView,
+}
 
 
 def for_task(module: Any, config: Any) -> TaskView:
@@ -515,5 +852,6 @@ def for_task(module: Any, config: Any) -> TaskView:
     return VIEWS[name](config)
 
 
-__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "for_task", "select_samples",
+__all__ = ["Scene", "Snapshot", "TaskView", "OmniPushView", "PushPullView", "CartPoleView", "ArmPushView",
+           "StackingView", "for_task", "select_samples", "world_frame", "empty_world_frame", "best_terms",
            "integrate_plan", "exploration_parameters", "turn_parameters"]  # fmt: skip

@@ -20,11 +20,14 @@ from aiflow.mppi.costs import CostTerm, GoalTerm, WeightedCost, wrap_angle
 _EPS = 1e-9
 
 
-def effective_sample_bounds(config) -> tuple[float, float]:
-    """``(eta_min, eta_max)`` of the MPPI temperature search, each clamped to ``config.num_samples``: counts of
-    samples, not shares of K (bounds of 5-10 % of K keep 25-50 samples in the weighted mean at K = 500, which
-    made the arm push worse with more samples; docs/experiments/arm-push.md)."""
-    return min(config.eta_min, config.num_samples), min(config.eta_max, config.num_samples)
+def effective_sample_bounds(bounds: tuple[float, float], samples: int) -> tuple[float, float]:
+    """``(eta_min, eta_max)`` of the MPPI temperature search over ``samples`` weighted samples: the counts
+    ``bounds``, each clamped to ``samples``. Counts, not shares of K: bounds of 5-10 % of K keep 25-50 samples in the
+    weighted mean at K = 500, which made the arm push worse with more samples (docs/experiments/arm-push.md); the
+    stacking blend of 10-20 samples that worked at K = 96 stays as sharp at K = 192."""
+    if samples < 1:
+        raise ValueError(f"samples: expected a positive count, got {samples}")
+    return tuple(min(float(bound), float(samples)) for bound in bounds)
 
 
 def quaternion_yaw(quat: torch.Tensor) -> torch.Tensor:

@@ -74,6 +74,7 @@ from aiflow.tamp import PlannerControllerLoop, Skill, SkillRegistry
 from physics.newton import Box
 from physics.newton.gripper import READY_OPEN, GripperScene, GripperWorlds
 from physics.protocol import Randomisation
+from tasks._newton_arm import effective_sample_bounds
 
 EDGE = 0.06
 HALF = EDGE / 2
@@ -366,16 +367,6 @@ def case_samples(config, case: Case) -> int:
     if case.shelf and not case.multimodal:
         return config.samples_per_mode * config.single_mode_factor
     return config.samples_per_mode
-
-
-def effective_sample_bounds(bounds: tuple[float, float], samples: int) -> tuple[float, float]:
-    """``(eta_min, eta_max)`` of the MPPI temperature search over ``samples`` weighted samples: the counts
-    ``bounds``, each clamped to ``samples``. Counts, not shares of K: the blend of 10-20 samples that worked at
-    K = 96 (then 10-20 % of K) stays as sharp at K = 192, where a share would average twice as many samples and
-    flatten the command (the arm-push lesson)."""
-    if samples < 1:
-        raise ValueError(f"samples: expected a positive count, got {samples}")
-    return tuple(min(float(bound), float(samples)) for bound in bounds)
 
 
 def make_loop(config, case: Case, trials: int):

@@ -168,7 +168,7 @@ def _episode(planner: NewtonWorlds, real: NewtonWorlds, goal, centres, radii, co
         noise_sigma=torch.full((7,), config.noise_sigma),
         sampler="halton",
         num_knots=min(config.num_knots, config.horizon),
-        eta_bounds=effective_sample_bounds(config),
+        eta_bounds=effective_sample_bounds((config.eta_min, config.eta_max), config.num_samples),
         adaptation="bisection",
         u_min=-speed,
         u_max=speed,

@@ -147,7 +147,7 @@ class Pushes:
             noise_sigma=torch.full((7,), config.noise_sigma),
             sampler="halton",
             num_knots=min(4, config.horizon),
-            eta_bounds=effective_sample_bounds(config),
+            eta_bounds=effective_sample_bounds((config.eta_min, config.eta_max), config.num_samples),
             adaptation="bisection",
             u_min=-speed,
             u_max=speed,

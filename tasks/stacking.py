@@ -38,8 +38,9 @@ class Config:
     single-grasp ablation ``shelf-top`` uses ``single_mode_factor`` times as many, the multimodal case's total:
     ``tasks._stacking.case_samples``); noise std of the joint velocities [rad/s] and of the (here
     overridden) opening rate [m/s]; per-mode and, with several modes, global bounds of the effective sample count
-    eta of the MPPI weights, counts clamped to the samples they weigh (:func:`tasks._stacking.effective_sample_bounds`:
-    a share of K would blend more samples, and so flatten the command, as K grows); ``weights`` overrides of
+    eta of the MPPI weights, counts clamped to the samples they weigh
+    (:func:`tasks._newton_arm.effective_sample_bounds`: a share of K would blend more samples, and so flatten the
+    command, as K grows); ``weights`` overrides of
     :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS`."""
 
     seed: int = 0

@@ -63,8 +63,8 @@ def test_arm_motion_planning_cli_writes_metrics_a_figure_and_a_gif(tmp_path):
 def test_the_effective_sample_bounds_are_counts_whatever_the_sample_budget_and_clamped_to_it():
     # 5-10 % of K kept 13-26 samples in the weighted mean at K = 256 and the arm reached its goals slower
     for samples in (64, 256, 1024):
-        assert effective_sample_bounds(task.Config(num_samples=samples)) == (5.0, 10.0)
-    assert effective_sample_bounds(task.Config(num_samples=8)) == (5.0, 8.0)
+        assert effective_sample_bounds((5, 10), samples) == (5.0, 10.0)
+    assert effective_sample_bounds((5, 10), 8) == (5.0, 8.0)
 
 
 def test_an_effective_sample_range_whose_minimum_exceeds_its_maximum_is_refused():

@@ -70,9 +70,9 @@ def test_quaternion_helpers_and_the_thesis_final_cost():
 def test_the_effective_sample_bounds_are_counts_independent_of_the_sample_budget_and_clamped_to_it():
     # a share of K (the former 5-10 %) averaged 25-50 samples at K = 500 and the push stalled short of the goal
     for samples in (100, 500, 2000):
-        assert arm_push.effective_sample_bounds(arm_push.Config(num_samples=samples)) == (5.0, 10.0)
-    assert arm_push.effective_sample_bounds(arm_push.Config(num_samples=8)) == (5.0, 8.0)
-    assert arm_push.effective_sample_bounds(arm_push.Config(num_samples=4, eta_min=6, eta_max=9)) == (4, 4)
+        assert arm_push.effective_sample_bounds((5, 10), samples) == (5.0, 10.0)
+    assert arm_push.effective_sample_bounds((5, 10), 8) == (5.0, 8.0)
+    assert arm_push.effective_sample_bounds((6, 9), 4) == (4, 4)
 
 
 def test_an_effective_sample_range_whose_minimum_exceeds_its_maximum_is_refused_naming_both():

@@ -12,6 +12,7 @@ from aiflow.bt import AdaptiveActionSelector
 from aiflow.mppi.costs import stacking as costs
 from physics.protocol import Rollout
 from tasks import _stacking, cli, stacking
+from tasks._newton_arm import effective_sample_bounds
 
 GOAL = _stacking.GOAL
 
@@ -255,7 +256,7 @@ def test_a_single_alternative_blends_with_the_per_mode_bounds_and_competing_ones
     loop.plan(None)
     controller = loop.controller
     lower, upper = controller.global_eta_bounds
-    sharp = _stacking.effective_sample_bounds(config.global_eta_bounds, 2 * 8)
+    sharp = effective_sample_bounds(config.global_eta_bounds, 2 * 8)
     own = controller.eta_bounds
     assert lower.tolist() == pytest.approx([sharp[0], own[0]]) and upper.tolist() == pytest.approx([sharp[1], own[1]])
     assert controller.active.T.tolist() == [[True, True], [True, False]]
@@ -265,8 +266,8 @@ def test_a_single_alternative_blends_with_the_per_mode_bounds_and_competing_ones
 def test_the_effective_sample_bounds_are_counts_independent_of_k_and_clamped_to_the_samples():
     config = stacking.Config()
     for samples in (96, 192, 500):
-        assert _stacking.effective_sample_bounds(config.eta_bounds, samples) == (10.0, 20.0)
-    assert _stacking.effective_sample_bounds(config.eta_bounds, 16) == (10.0, 16.0)
-    assert _stacking.effective_sample_bounds((4.0, 10.0), 2 * 4) == (4.0, 8.0)
+        assert effective_sample_bounds(config.eta_bounds, samples) == (10.0, 20.0)
+    assert effective_sample_bounds(config.eta_bounds, 16) == (10.0, 16.0)
+    assert effective_sample_bounds((4.0, 10.0), 2 * 4) == (4.0, 8.0)
     with pytest.raises(ValueError, match="samples"):
-        _stacking.effective_sample_bounds(config.eta_bounds, 0)
+        effective_sample_bounds(config.eta_bounds, 0)

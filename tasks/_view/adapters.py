@@ -705,7 +705,8 @@ class StackingView(TaskView):
     M3P2I slots), the Panda with its gripper, cube A, cube B, the table (and the shelf) drawn from their Newton
     models with the target pose as a translucent cube; sliders for the weights of
     :data:`aiflow.mppi.costs.stacking.STACKING_WEIGHTS` (every skill's cost rebuilt with them, saved as
-    ``weights=``), the noise scale (of ``joint_sigma`` and ``finger_sigma``) and the per-mode eta fractions;
+    ``weights=``), the noise scale (of ``joint_sigma`` and ``finger_sigma``) and the per-mode eta bounds (counts of
+    samples, ``eta_bounds``);
     the status line names the planner's current action (and its alternatives), the plots add the mode shares
     (each slot labelled by the skill it runs); the sampled paths are the hand's (``ee_pos``) per slot."""
 
@@ -720,12 +721,12 @@ class StackingView(TaskView):
         self.case = _stacking.CASES[next(iter(_stacking.CASES)) if config.case == "all" else config.case.split(",")[0]]
         weights = {**STACKING_WEIGHTS, **config.weights}
         self.weight_names = tuple(STACKING_WEIGHTS)
-        low, high = (float(v) for v in config.eta_fractions)
+        low, high = (float(v) for v in config.eta_bounds)
         parameters = [weight_parameter(name, float(weights[name])) for name in self.weight_names]
         parameters += [
             Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
-            Parameter("eta_min_fraction", "exploration", low, min(0.005, low), max(0.5, high), 0.005),
-            Parameter("eta_max_fraction", "exploration", high, min(0.005, low), max(0.5, high), 0.005),
+            Parameter("eta_min", "exploration", low, 1.0, max(100.0, high), 1.0),
+            Parameter("eta_max", "exploration", high, 1.0, max(100.0, high), 1.0),
         ]
         if self.case.multimodal:
             self.skills = tuple(t.name for t in _stacking.templates(True))  # the page plots the mode shares
@@ -755,20 +756,25 @@ class StackingView(TaskView):
             for slot in self.episodes.loop.slots:
                 for cost, skill in zip(slot.costs, self.episodes.loop.skill_names, strict=True):
                     cost.set_weights(fresh[skill].log_weights.detach())
-        if names & {"noise_scale", "eta_min_fraction", "eta_max_fraction"}:
+        if names & {"noise_scale", "eta_min", "eta_max"}:
+            from tasks._newton_arm import effective_sample_bounds
+
             controller, scale = self.controller, self.values["noise_scale"]
             sigma = torch.tensor([self.config.joint_sigma] * 7 + [self.config.finger_sigma]) * scale
             controller.sampler.set_noise_sigma(sigma)
-            low, high = self.eta_fractions()
-            samples = controller.num_samples
-            controller.eta_bounds = (max(1.0, low * samples), max(1.0, high * samples))
+            controller.eta_bounds = effective_sample_bounds(self.eta_counts(), controller.num_samples)
+
+    def eta_counts(self) -> tuple[float, float]:
+        """The per-mode eta bounds ``(low, high)``, counts of samples (the sliders may cross)."""
+        a, b = self.values["eta_min"], self.values["eta_max"]
+        return min(a, b), max(a, b)
 
     def _exploration_values(self) -> dict[str, Any]:
         scale = self.values["noise_scale"]
         return {
             "joint_sigma": float(self.config.joint_sigma) * scale,
             "finger_sigma": float(self.config.finger_sigma) * scale,
-            "eta_fractions": self.eta_fractions(),
+            "eta_bounds": self.eta_counts(),
         }
 
     def _weight_values(self) -> dict[str, Any]:

@@ -223,10 +223,11 @@ def test_the_pull_sets_view_has_place_sliders_and_keeps_pull_without_the_turn_te
 def test_saved_stacking_weights_are_a_dict_the_cli_parses(tmp_path):
     from tasks import stacking
 
-    values = {"case": "shelf", "weights": {"w_d": 20.0, "w_p": 5.0}, "eta_fractions": (0.1, 0.2)}
+    values = {"case": "shelf", "weights": {"w_d": 20.0, "w_p": 5.0}, "eta_bounds": (12.0, 24.0)}
     path = write_config_file(tmp_path / "view.conf", "stacking", values)
     config = cli.build_config(stacking, None, None, tmp_path, cli.read_config_file(path))
     assert config.weights == {"w_d": 20.0, "w_p": 5.0} and config.case == "shelf"
+    assert tuple(config.eta_bounds) == (12.0, 24.0)
     with pytest.raises(cli.ConfigError, match="name:number pairs"):
         cli.build_config(stacking, None, None, tmp_path, ["weights=w_d"])
 

@@ -46,18 +46,23 @@ def _colour_pixels(png: bytes, colour, tolerance: int = 40) -> int:
     return int((np.abs(pixels - np.asarray(colour)).max(-1) <= tolerance).sum())
 
 
-@pytest.fixture
-def live_view(tmp_path):
-    # a long horizon draws long rollouts; few samples keep it quick; a slow robot at a quarter of real time does not
-    # reach the goal (which ends the trial) before the test is done
-    config = omni_push.Config(trials=1, num_samples=32, horizon=20, cases="box_A", max_time_s=120.0, max_speed=0.1)
-    view = LiveView(adapters.for_task(omni_push, config), port=0, speed=0.25, rollouts=16, update_hz=10,
+def _serve(module, config, tmp_path):
+    """The live view of ``module`` with ``config`` at a quarter of real time, served from a thread until closed."""
+    view = LiveView(adapters.for_task(module, config), port=0, speed=0.25, rollouts=16, update_hz=10,
                     save_path=tmp_path / "view.conf")  # fmt: skip
     loop = threading.Thread(target=view.run, daemon=True)
     loop.start()
     yield view
     view.close()
     loop.join(timeout=10)
+
+
+@pytest.fixture
+def live_view(tmp_path):
+    # a long horizon draws long rollouts; few samples keep it quick; a slow robot at a quarter of real time does not
+    # reach the goal (which ends the trial) before the test is done
+    config = omni_push.Config(trials=1, num_samples=32, horizon=20, cases="box_A", max_time_s=120.0, max_speed=0.1)
+    yield from _serve(omni_push, config, tmp_path)
 
 
 def test_the_page_draws_the_run_takes_a_slider_and_pauses(live_view, tmp_path):
@@ -116,14 +121,7 @@ def cartpole_view(tmp_path):
     from tasks import cartpole_swingup
 
     # few samples and a quarter of real time: the 5 s trial outlasts the test
-    config = cartpole_swingup.Config(num_samples=16, horizon=30)
-    view = LiveView(adapters.for_task(cartpole_swingup, config), port=0, speed=0.25, rollouts=16, update_hz=10,
-                    save_path=tmp_path / "view.conf")  # fmt: skip
-    loop = threading.Thread(target=view.run, daemon=True)
-    loop.start()
-    yield view
-    view.close()
-    loop.join(timeout=10)
+    yield from _serve(cartpole_swingup, cartpole_swingup.Config(num_samples=16, horizon=30), tmp_path)
 
 
 def test_a_3d_task_draws_its_newton_world_and_takes_a_slider(cartpole_view):

@@ -1,5 +1,6 @@
 import contextlib
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -103,3 +104,17 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
     rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
+
+
+def _sigint_default() -> None:
+    """In the child, before it starts: SIGINT back to its default action. A test run started with SIGINT ignored
+    (a background job of a non-interactive shell, as a CI runner may start it) passes that on to every process it
+    starts, and Python installs no KeyboardInterrupt handler for an ignored SIGINT: the test's Ctrl-C would then
+    reach a process that ignores it (a notebook kernel's start resets it in its worker, so it failed by file order)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.fixture
+def takes_ctrl_c():
+    """``preexec_fn`` for a child process a test interrupts with SIGINT (:func:`_sigint_default`)."""
+    return _sigint_default

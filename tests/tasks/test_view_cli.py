@@ -16,27 +16,19 @@ pytest.importorskip("viser", reason="needs the view extra: pip install 'aiflow[v
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _takes_ctrl_c() -> None:
-    """In the child, before it starts: SIGINT back to its default action. A test run started with SIGINT ignored
-    (a background job of a non-interactive shell, as a CI runner may start it) passes that on to every process it
-    starts, and Python installs no KeyboardInterrupt handler for an ignored SIGINT: the test's Ctrl-C would then
-    reach a process that ignores it (a notebook kernel's start resets it in its worker, so it failed by file order)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def _free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
 
 
-def test_aiflow_view_serves_its_page_until_interrupted(tmp_path):
+def test_aiflow_view_serves_its_page_until_interrupted(tmp_path, takes_ctrl_c):
     port = _free_port()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     command = [sys.executable, "-c", "import sys; from tasks.cli import main; sys.exit(main())", "view", "omni-push",
                "--port", str(port), "--paused", "num_samples=16", "horizon=4"]  # fmt: skip
     process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               preexec_fn=_takes_ctrl_c,
+                               preexec_fn=takes_ctrl_c,
                                text=True)  # fmt: skip
     try:
         deadline, page = time.monotonic() + 120, None

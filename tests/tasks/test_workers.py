@@ -19,14 +19,6 @@ RETAIL = ["sweep_trials=3", "noise_levels=0,0.2", "max_ticks=120"]
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _takes_ctrl_c() -> None:
-    """In the child, before it starts: SIGINT back to its default action. A test run started with SIGINT ignored
-    (a background job of a non-interactive shell, as a CI runner may start it) passes that on to every process it
-    starts, and Python installs no KeyboardInterrupt handler for an ignored SIGINT: the test's Ctrl-C would then
-    reach a process that ignores it (a notebook kernel's start resets it in its worker, so it failed by file order)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 @pytest.fixture(scope="module")
 def ray_pool():
     """One local two-worker Ray for the module's runs (the runner uses a Ray that is already initialised)."""
@@ -172,12 +164,12 @@ def test_serial_run_is_the_trial_functions(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_the_workers_and_leaves_no_metrics(tmp_path):
+def test_ctrl_c_stops_the_workers_and_leaves_no_metrics(tmp_path, takes_ctrl_c):
     pytest.importorskip("ray")
     command = [sys.executable, "-m", "tasks.cli", "run", "motion-planning", "--trials", "8", "--out", str(tmp_path),
                "--workers", "2", *MOTION]  # fmt: skip
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                               preexec_fn=_takes_ctrl_c)  # fmt: skip
+                               preexec_fn=takes_ctrl_c)  # fmt: skip
     try:
         deadline, workers = time.monotonic() + 120, []
         while not workers and time.monotonic() < deadline and process.poll() is None:

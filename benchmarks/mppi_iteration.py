@@ -1,0 +1,187 @@
+"""What an MPPI iteration costs beyond its rollout, in one run: omni-push MPPI K = 500 and push-pull M3P2I 2 x 250
+(and push-pull MPPI K = 500 as its baseline), T = 8, on this machine's CPU.
+
+Every controller closes the loop from its task's start (box A of ``omni-push``; ``middle-corner`` of ``push-pull``
+with the task's push and pull modes and costs-to-go), the real world a nominal planar-push simulator stepped with
+each input, for ``--steps`` control steps after a warm-up of 10; the controller and the real world are reset at the
+start of every round, and the rounds of all rows are interleaved (``--rounds``) so that load from other processes
+hits all rows alike. Rows: each controller with the torch stages and with ``fused=True``, with the planning worlds
+on 1 and on 2 rollout threads (:meth:`physics.simulator.WarpSimulator.set_threads`).
+
+Per row, medians over all steps of all rounds of:
+
+* ``iteration``: one ``command`` call (the real world's step excluded);
+* ``rollout``: the ``planner.rollout`` call inside it (reset excluded), the rollout alone;
+* both in CPU time of the calling thread (``time.thread_time``: robust to other processes; with 2 threads it misses
+  the worker's share, so only the one-thread rows use it) and in wall-clock time.
+
+Ratios printed: iteration / rollout on one thread (CPU), the speed-up of the iteration and of the rollout from 1 to
+2 threads (wall), M3P2I 2 x 250 / push-pull MPPI K = 500 (CPU, one thread). With ``--pytorch-mppi`` the script also
+times pytorch_mppi under ``torch.compile`` on the same physics in torch (:mod:`mppi_vs_pytorch_mppi`, omni-push
+box A, K = 500, T = 8) against both aiflow paths, command by command on the same states (CPU time), compile time
+reported apart. The load average (``os.getloadavg``) at the start and at the end is printed.
+
+Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--pytorch-mppi]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from m3p2i_rate import controllers as push_pull_controllers  # noqa: E402
+
+from tasks import _push_pull, omni_push  # noqa: E402
+from tasks._push import initial_state, make_controller  # noqa: E402
+
+SAMPLES, HORIZON = 500, 8
+
+
+class Row:
+    """One controller in its closed loop, with its planner's rollout timed from inside ``command``."""
+
+    def __init__(self, name, controller, real, start):
+        self.name, self.controller, self.real, self.start = name, controller, real, start
+        self.planner = controller.model.simulator
+        self.cpu: dict[int, list[float]] = {}
+        self.wall: dict[int, list[float]] = {}
+        self.rollout_cpu: dict[int, list[float]] = {}
+        self.rollout_wall: dict[int, list[float]] = {}
+        self._rollout = self.planner.rollout
+        self._inside: list[tuple[float, float]] = []
+
+        def timed(controls):
+            wall, cpu = time.perf_counter(), time.thread_time()
+            out = self._rollout(controls)
+            self._inside.append((time.thread_time() - cpu, time.perf_counter() - wall))
+            return out
+
+        self.planner.rollout = timed
+
+    def round(self, threads: int, steps: int) -> None:
+        """One closed loop of ``steps`` timed steps (after 10 untimed) with ``threads`` rollout threads."""
+        if self.planner.threads != threads:
+            self.planner.set_threads(threads)
+        self.controller.reset()
+        self.real.reset(self.start)
+        for key in (self.cpu, self.wall, self.rollout_cpu, self.rollout_wall):
+            key.setdefault(threads, [])
+        for step in range(steps + 10):
+            state = self.real.state
+            self._inside.clear()
+            wall, cpu = time.perf_counter(), time.thread_time()
+            action = self.controller.command(state)
+            cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
+            self.real.step(action)
+            if step >= 10:
+                self.cpu[threads].append(cpu)
+                self.wall[threads].append(wall)
+                self.rollout_cpu[threads].append(self._inside[0][0])
+                self.rollout_wall[threads].append(self._inside[0][1])
+
+
+def omni_push_row(fused: bool) -> Row:
+    config = omni_push.Config(trials=1, num_samples=SAMPLES, horizon=HORIZON)
+    case = omni_push.cases()["box_A"]
+    planner, real = omni_push.simulators(case, 1, config)
+    controller = make_controller(
+        case, planner, 1, SAMPLES, HORIZON, config.noise_sigma,
+        (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu", fused=fused,
+    )  # fmt: skip
+    controller.record = False
+    start = initial_state(case, 1, 0.0, torch.Generator())[0]
+    return Row(f"omni-push MPPI K={SAMPLES}" + (" fused" if fused else ""), controller, real, start)
+
+
+def push_pull_rows(fused: bool) -> list[Row]:
+    configuration = _push_pull.CONFIGURATIONS["middle-corner"]
+    start = _push_pull.start_states(configuration, 1, torch.Generator().manual_seed(0))[0]
+    built = push_pull_controllers(configuration.goal, 0.04, fused)
+    suffix = " fused" if fused else ""
+    rows = []
+    for name in ("MPPI K=500", "M3P2I 2x250 (push, pull)"):
+        real = _push_pull.simulators(1, 1, 1, 0.04, 0)[1]
+        rows.append(Row(f"push-pull {name}{suffix}", built[name], real, start))
+    return rows
+
+
+def median_ms(values: list[float]) -> float:
+    return 1e3 * statistics.median(values)
+
+
+def pytorch_mppi_table(iterations: int) -> None:
+    """pytorch_mppi + torch.compile on the torch planar push against aiflow's two paths (omni-push box A)."""
+    from mppi_vs_pytorch_mppi import TorchController, build, paired_iterations
+
+    case = omni_push.cases()["box_A"]
+    config = omni_push.Config(trials=1, num_samples=SAMPLES)
+    limits = torch.tensor([config.max_speed, config.max_speed, 1.0])
+    start = initial_state(case, 1, 0.0, torch.Generator().manual_seed(0))
+    aiflow, planner, real, dynamics, cost = build(SAMPLES, config, case, 0)
+    fused, *_ = build(SAMPLES, config, case, 0)
+    fused.fused = True
+    torch.manual_seed(0)
+    compiled = TorchController(dynamics, cost, SAMPLES, config.horizon, config.noise_sigma, 0.05, limits, True)
+    began = time.perf_counter()
+    compiled.command(start[0])
+    compile_s = time.perf_counter() - began
+    controllers = {"aiflow torch stages": aiflow, "aiflow fused": fused, "pytorch_mppi + torch.compile": compiled}
+    with torch.no_grad():
+        times = paired_iterations(controllers, real, start[0], iterations)
+    print(f"\nomni-push box A, K={SAMPLES}, T={config.horizon}, one thread, {iterations} commands on the same states, "
+          f"CPU ms per command (median); pytorch_mppi compile {compile_s:.0f} s (lambda_ 0.05)")  # fmt: skip
+    print("| controller | CPU ms | pytorch_mppi + compile / this (median of the per-command ratios) |")
+    print("|---|---|---|")
+    for name, samples in times.items():
+        ratios = [t / a for t, a in zip(times["pytorch_mppi + torch.compile"]["cpu"], samples["cpu"], strict=True)]
+        print(f"| {name} | {statistics.median(samples['cpu']):.3f} | {statistics.median(ratios):.2f}x |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--pytorch-mppi", action="store_true", help="also pytorch_mppi + torch.compile")
+    parser.add_argument("--iterations", type=int, default=40, help="commands of the pytorch_mppi comparison")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    load_start = os.getloadavg()
+    print(f"torch {torch.__version__}, warp {__import__('warp').config.version}, load average at start "
+          f"{load_start[0]:.2f} / {load_start[1]:.2f} / {load_start[2]:.2f} (1 / 5 / 15 min)")  # fmt: skip
+    rows = [omni_push_row(False), omni_push_row(True), *push_pull_rows(False), *push_pull_rows(True)]
+    for _ in range(args.rounds):
+        for threads in (1, 2):
+            for row in rows:
+                row.round(threads, args.steps)
+    print(f"\n{args.rounds} rounds x {args.steps} steps per row and thread count, T={HORIZON}; medians in ms")
+    print("| controller | iteration CPU (1 thread) | rollout CPU (1 thread) | iteration / rollout | iteration wall "
+          "1 / 2 threads | speed-up | rollout wall 1 / 2 threads | rollout speed-up |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    cpu = {}
+    for row in rows:
+        iteration, rollout = median_ms(row.cpu[1]), median_ms(row.rollout_cpu[1])
+        cpu[row.name] = iteration
+        walls = [median_ms(row.wall[n]) for n in (1, 2)]
+        rollout_walls = [median_ms(row.rollout_wall[n]) for n in (1, 2)]
+        print(f"| {row.name} | {iteration:.3f} | {rollout:.3f} | {iteration / rollout:.2f}x | {walls[0]:.3f} / "
+              f"{walls[1]:.3f} | {walls[0] / walls[1]:.2f}x | {rollout_walls[0]:.3f} / {rollout_walls[1]:.3f} | "
+              f"{rollout_walls[0] / rollout_walls[1]:.2f}x |")  # fmt: skip
+    for suffix in ("", " fused"):
+        ratio = cpu[f"push-pull M3P2I 2x250 (push, pull){suffix}"] / cpu[f"push-pull MPPI K=500{suffix}"]
+        print(f"M3P2I 2x250 / MPPI K=500 (push-pull, CPU, one thread){suffix}: {ratio:.3f}")
+    if args.pytorch_mppi:
+        pytorch_mppi_table(args.iterations)
+    load_end = os.getloadavg()
+    print(f"\nload average at the end {load_end[0]:.2f} / {load_end[1]:.2f} / {load_end[2]:.2f} (1 / 5 / 15 min)")
+
+
+if __name__ == "__main__":
+    main()

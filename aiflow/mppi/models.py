@@ -7,6 +7,7 @@ batched call (candidates of a tuner, modes of M3P2I); with B = 1 it is plain MPP
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 
@@ -122,14 +123,56 @@ class SimulatorModel(nn.Module):
 
 
 def non_finite_worlds(rollout: Rollout) -> torch.Tensor | None:
-    """``None`` if every state entry and contact force of ``rollout`` is finite (one sum per entry), else the
-    worlds ``(K,)`` (bool) with a NaN or infinite value anywhere in their rollout ``(K, T, ...)``: their samples
-    get an infinite cost (weight zero), and their next rollout starts from the observed state again."""
+    """``None`` if every state entry and contact force of ``rollout`` is finite, else the worlds ``(K,)`` (bool)
+    with a NaN or infinite value anywhere in their rollout ``(K, T, ...)``: their samples get an infinite cost
+    (weight zero), and their next rollout starts from the observed state again. The test is one sum per entry, or
+    one over the buffer whose columns the entries tile (a simulator's state rows)."""
     leaves = [value for _, value in rollout.states.items(include_nested=True, leaves_only=True)]
     leaves.append(rollout.contact_forces)
-    if all(all_finite(leaf) for leaf in leaves):
+    if all(all_finite(block) for block in _covering_blocks(leaves)):
         return None
     broken = torch.zeros(rollout.contact_forces.shape[0], dtype=torch.bool, device=rollout.contact_forces.device)
     for leaf in leaves:
         broken |= ~torch.isfinite(leaf.detach()).flatten(1).all(dim=1)
     return broken if bool(broken.any()) else None
+
+
+def _covering_blocks(leaves: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Tensors whose entries are exactly the entries of ``leaves``: leaves that are column blocks of one
+    contiguous buffer ``(..., D)`` and tile its last axis exactly (a simulator's state entries, views of its
+    ``(K, T, D)`` rows) are replaced by that buffer, so one sum checks them all; every other leaf stands for itself."""
+    groups: dict[int, tuple[torch.Tensor, list[torch.Tensor]]] = {}
+    for leaf in leaves:
+        base = leaf._base
+        groups.setdefault(id(leaf) if base is None else id(base), (leaf if base is None else base, []))[1].append(leaf)
+    blocks = []
+    for base, members in groups.values():
+        if len(members) > 1 and base.is_contiguous() and base.ndim >= 1 and _tiles_columns(base, members):
+            blocks.append(base)
+        else:
+            blocks.extend(members)
+    return blocks
+
+
+def _tiles_columns(base: torch.Tensor, members: list[torch.Tensor]) -> bool:
+    """Whether ``members`` are exactly the column blocks ``base.view(rows, D)[:, a_i:b_i]`` (in any leading shape)
+    of disjoint ranges that cover ``[0, D)``."""
+    width = base.shape[-1]
+    rows = base.numel() // width if width else 0
+    spans = []
+    for member in members:
+        if member.dtype != base.dtype or member.ndim < 1:
+            return False
+        start, span = member.storage_offset() - base.storage_offset(), member.shape[-1]
+        if not (0 <= start and start + span <= width and span >= 1) or (span > 1 and member.stride(-1) != 1):
+            return False
+        expected = width  # the leading axes must walk the rows of base in order, one row of D per step
+        for size, stride in zip(reversed(member.shape[:-1]), reversed(member.stride()[:-1]), strict=True):
+            if size != 1 and stride != expected:
+                return False
+            expected *= size
+        if expected != width * rows:
+            return False
+        spans.append((start, start + span))
+    spans.sort()
+    return spans[0][0] == 0 and spans[-1][1] == width and all(a[1] == b[0] for a, b in itertools.pairwise(spans))

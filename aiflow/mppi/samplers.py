@@ -216,6 +216,11 @@ class HaltonSplineSampler(NoiseSampler):
     ``cov(E[b, k, t]) = Sigma`` exactly in expectation while neighbouring steps are strongly correlated.
     Drawing noise for all samples is one matrix product ``(B K m, n) @ (n, T)``.
 
+    Noise is drawn in banks: one call draws the noise of the next ``bank`` calls of the same shape (each with its
+    own shift, in the order the calls would have drawn them, so the values are those of call-by-call draws) and
+    the calls return its slices in turn; the bank is dropped when the shape or Sigma changes. On the control-rate
+    path this pays the dozen tensor operations of a draw once per ``bank`` iterations.
+
     Parameters
     ----------
     control_dim : int
@@ -228,6 +233,9 @@ class HaltonSplineSampler(NoiseSampler):
         n; at most T (and ``n * m <= 46``, the Halton dimensions available).
     table_size : int
         number of precomputed Halton points, used in turn.
+    bank : int
+        calls whose noise one draw makes in advance (1: every call draws its own; banks are capped at
+        ``2^22`` noise values).
     """
 
     def __init__(
@@ -240,8 +248,11 @@ class HaltonSplineSampler(NoiseSampler):
         device="cpu",
         seed: int = 0,
         table_size: int = 1 << 15,
+        bank: int = 16,
     ):
         super().__init__()
+        if isinstance(bank, bool) or not isinstance(bank, int) or bank < 1:
+            raise ValueError(f"bank: expected an int >= 1, got {bank!r}")
         if not 1 <= num_knots <= horizon:
             raise ValueError(f"num_knots: expected 1 <= num_knots <= horizon={horizon}, got {num_knots}")
         if num_knots * control_dim > len(_PRIMES):
@@ -259,31 +270,53 @@ class HaltonSplineSampler(NoiseSampler):
         self.register_buffer("points", points.to(dtype=dtype, device=device))  # float32: 2^-24 is fine for u
         self._next_index = 0
         self._seed = seed
+        self.bank = bank
+        self._drawn: torch.Tensor | None = None  # (n, B, K, T, m) noise of the next calls
+        self._drawn_shape: tuple[int, int] | None = None
+        self._drawn_next = 0
+
+    def set_noise_sigma(self, noise_sigma: torch.Tensor | float) -> None:
+        """As :meth:`NoiseSampler.set_noise_sigma`; noise drawn in advance with the old Sigma is dropped."""
+        super().set_noise_sigma(noise_sigma)
+        self._drawn = None
 
     def forward(self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Draw ``E`` ``(batch, samples, horizon, m)``; ``horizon`` must equal the T given at construction."""
+        """Draw ``E`` ``(batch, samples, horizon, m)``; ``horizon`` must equal the T given at construction. The result
+        is a slice of the current bank: the caller may change it in place, no later call returns it again."""
         if horizon != self.horizon:
             raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
-        count, dims = batch * samples, self.num_knots * self.control_dim
-        table = self.points.shape[0]
+        if self._drawn is None or self._drawn_shape != (batch, samples) or self._drawn_next == self._drawn.shape[0]:
+            calls = max(1, min(self.bank, (1 << 22) // max(1, batch * samples * horizon * self.control_dim)))
+            self._drawn = self._draw(calls, batch, samples, generator)
+            self._drawn_shape, self._drawn_next = (batch, samples), 0
+        out = self._drawn[self._drawn_next]
+        self._drawn_next += 1
+        return out
+
+    def _draw(self, calls: int, batch: int, samples: int, generator: torch.Generator | None) -> torch.Tensor:
+        """The noise of ``calls`` successive calls ``(calls, B, K, T, m)``: consecutive table points, one random
+        shift per call (drawn in call order)."""
+        horizon, count, dims = self.horizon, batch * samples, self.num_knots * self.control_dim
+        table, total = self.points.shape[0], calls * count
         first = self._next_index
-        if first + count <= table:  # a view of the table; gather only where it wraps around
-            points = self.points[first : first + count]
+        if first + total <= table:  # a view of the table; gather only where it wraps around
+            points = self.points[first : first + total]
         else:
-            points = self.points[torch.arange(first, first + count, device=self.points.device) % table]
-        self._next_index = (first + count) % table
-        shift = torch.rand(dims, generator=generator, dtype=torch.float64).to(self.points.dtype)
-        u = (points + shift.to(self.points.device)).remainder_(1.0)
-        u = u.clamp_(1e-7, 1 - 1e-7)
+            points = self.points[torch.arange(first, first + total, device=self.points.device) % table]
+        self._next_index = (first + total) % table
+        shifts = torch.stack([torch.rand(dims, generator=generator, dtype=torch.float64) for _ in range(calls)])
+        u = points.view(calls, count, dims) + shifts.to(self.points.dtype).to(self.points.device)[:, None]
+        u = u.remainder_(1.0).clamp_(1e-7, 1 - 1e-7)
         z = u.mul_(2).sub_(1).erfinv_().mul_(math.sqrt(2.0))
-        # Halton dimension j * n + i is knot i of input j: one 2-D product (B K m, n) @ (n, T) (a broadcast
+        # Halton dimension j * n + i is knot i of input j: one 2-D product (calls B K m, n) @ (n, T) (a broadcast
         # (T, n) @ (B, K, n, m) would run B K small products)
         smooth = (
-            (z.view(count * self.control_dim, self.num_knots) @ self.basis.T)
-            .view(batch, samples, self.control_dim, horizon)
+            (z.view(total * self.control_dim, self.num_knots) @ self.basis.T)
+            .view(calls, batch, samples, self.control_dim, horizon)
             .transpose(-1, -2)
-        )  # (B, K, T, m), not contiguous
-        if self._diagonal:  # the scale writes the contiguous (B, K, T, m) noise: one pass instead of copy + scale
-            out = torch.empty(batch, samples, horizon, self.control_dim, dtype=smooth.dtype, device=smooth.device)
+        )  # (calls, B, K, T, m), not contiguous
+        if self._diagonal:  # the scale writes the contiguous noise: one pass instead of copy + scale
+            out = torch.empty(calls, batch, samples, horizon, self.control_dim, dtype=smooth.dtype,
+                              device=smooth.device)  # fmt: skip
             return torch.mul(smooth, self._stds, out=out)
         return smooth.contiguous() @ self.scale_tril.T

@@ -312,3 +312,38 @@ def test_the_reach_term_can_check_a_successors_contact_point():
     assert float(successor.terminal(behind, goal)) == pytest.approx(3.5, rel=1e-5)
     with pytest.raises(ValueError, match="reach_side"):
         CostToGo(reach_side=0.5)
+
+
+@pytest.mark.parametrize("rows", [1, 5])
+def test_the_fused_cost_to_go_equals_the_torch_reference(rows):
+    """The one-launch terminal cost (no gradient, float32) against the torch evaluation, on every kind of member
+    (fade, reach with and without a bound, turn with a finite and an infinite distance, walls, a successor's contact
+    point), at random final states across the free space and beyond it."""
+    from aiflow.mppi.costs.push_pull import _cost_to_go_rows, _stacked_cost_to_go, _stacked_cost_to_go_reference
+
+    to_go = (CostToGo(side=-1.0, time_weight=30.0, reach_weight=1000.0, bound=0.9, fade=0.6, tolerance=0.15),
+             CostToGo(side=1.0, time_weight=30.0, transport_speed=0.3, speed_weight=20.0, max_speed=0.3),
+             CostToGo(side=-1.0, time_weight=30.0, tolerance=0.15, turn_rate=0.3, turn_distance=1.2),
+             CostToGo(side=1.0, time_weight=30.0, turn_rate=0.5),
+             CostToGo(side=-1.0, time_weight=30.0, wall_bound=1.25, reach_weight=1000.0, bound=1.05),
+             CostToGo(side=1.0, time_weight=30.0, wall_bound=1.0, reach_weight=1000.0, bound=1.05,
+                      reach_side=-1.0))  # fmt: skip
+    table = _cost_to_go_rows(to_go, rows, torch.device("cpu"))
+    generator = torch.Generator().manual_seed(rows)
+    n = len(to_go) * rows
+    states = TensorDict(
+        {"robot_pos": 3 * torch.rand(n, 400, 3, 2, generator=generator) - 1.5,
+         "object_pos": 3 * torch.rand(n, 400, 3, 2, generator=generator) - 1.5,
+         "object_yaw": 6 * torch.rand(n, 400, 3, 1, generator=generator) - 3},
+        batch_size=(n, 400, 3),
+    )  # fmt: skip
+    r = Rollout(states, torch.zeros(n, 400, 3, 2))
+    goal = torch.tensor([0.6, -0.4, 0.3])
+    fused = _stacked_cost_to_go(table, r, goal)
+    reference = _stacked_cost_to_go_reference(table, r, goal)
+    close = torch.isclose(fused, reference, rtol=1e-5, atol=1e-3)
+    # where a final state lies within rounding of an arc's wall crossing the two may pick different arcs
+    assert float(close.float().mean()) > 0.9995, int((~close).sum())
+    torch.testing.assert_close(fused[close], reference[close], rtol=1e-5, atol=1e-3)
+    r.states["robot_pos"].requires_grad_(True)  # a gradient asked for: the torch evaluation
+    assert torch.equal(_stacked_cost_to_go(table, r, goal).detach(), reference)

@@ -175,7 +175,132 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
             table["turn_near_on"] = torch.tensor([float(f) for f in finite]).repeat_interleave(rows)[:, None]
             values = [v if f else 1.0 for v, f in zip(values, finite, strict=True)]
         table[name] = torch.tensor(values).repeat_interleave(rows)[:, None]
-    return {key: value.to(device=device, dtype=torch.float32) for key, value in table.items()}
+    table = {key: value.to(device=device, dtype=torch.float32) for key, value in table.items()}
+    table["packed"] = torch.cat([table[name] for name in _KERNEL_FIELDS], dim=1).contiguous()  # the kernel's rows
+    return table
+
+
+#: the columns of the per-row parameters ``(R, 15)`` that :func:`cost_to_go_kernel` reads
+_KERNEL_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
+                  "fade_on", "reach_weight", "bound", "turn_time", "turn_distance", "turn_near_on", "wall_bound",
+                  "reach_side")  # fmt: skip
+
+
+@wp.func
+def _remainder(value: float, period: float) -> float:
+    """``value mod period`` with the sign of the (positive) divisor, as ``torch.remainder`` (fmod, then shifted)."""
+    r = wp.mod(value, period)
+    if r != 0.0 and r < 0.0:
+        r += period
+    return r
+
+
+@wp.func
+def _arc_blocked_at(start: float, span: float, ox: float, oy: float, radius: float, bound: float) -> bool:
+    """:func:`_arc_blocked` of one sample."""
+    blocked = False
+    for k in range(4):
+        clearance = bound - ox
+        if k == 1:
+            clearance = bound - oy
+        elif k == 2:
+            clearance = bound + ox
+        elif k == 3:
+            clearance = bound + oy
+        if _remainder(float(k) * (0.5 * wp.pi) - start, 2.0 * wp.pi) < span and clearance < radius:
+            blocked = True
+    return blocked
+
+
+@wp.kernel(enable_backward=False)
+def cost_to_go_kernel(
+    robot_pos: wp.array4d(dtype=float),
+    object_pos: wp.array4d(dtype=float),
+    object_yaw: wp.array4d(dtype=float),
+    table: wp.array2d(dtype=float),
+    goal: wp.array(dtype=float),
+    out: wp.array2d(dtype=float),
+):
+    """Thread ``(b, k)``: ``C_T`` of :class:`CostToGo` (the equations of :func:`_stacked_cost_to_go`) from the final
+    step of sample k of problem b, with the parameters of row ``min(b, rows - 1)`` of ``table`` (``_KERNEL_FIELDS``)."""
+    b, k = wp.tid()
+    r = wp.min(b, table.shape[0] - 1)
+    t = robot_pos.shape[2] - 1
+    side = table[r, 0]
+    contact = table[r, 4]
+    tolerance = table[r, 5]
+    ox = object_pos[b, k, t, 0]
+    oy = object_pos[b, k, t, 1]
+    gx = goal[0] - ox
+    gy = goal[1] - oy
+    distance = wp.sqrt(gx * gx + gy * gy)
+    dx = side * gx / (distance + 1.0e-9)
+    dy = side * gy / (distance + 1.0e-9)
+    rx = robot_pos[b, k, t, 0] - ox
+    ry = robot_pos[b, k, t, 1] - oy
+    rho = wp.sqrt(rx * rx + ry * ry)
+    phi = wp.acos(wp.clamp((rx * dx + ry * dy) / (rho + 1.0e-9), -1.0, 1.0))
+    # drive round by the longer arc where only the shorter one passes a wall (_round_the_walls)
+    robot_angle = wp.atan2(ry, rx)
+    contact_angle = wp.atan2(dy, dx)
+    ccw = _remainder(contact_angle - robot_angle, 2.0 * wp.pi)
+    wall_bound = table[r, 13]
+    ccw_blocked = _arc_blocked_at(robot_angle, ccw, ox, oy, contact, wall_bound)
+    cw_blocked = _arc_blocked_at(contact_angle, 2.0 * wp.pi - ccw, ox, oy, contact, wall_bound)
+    short_blocked = cw_blocked
+    long_blocked = ccw_blocked
+    if ccw <= wp.pi:
+        short_blocked = ccw_blocked
+        long_blocked = cw_blocked
+    if short_blocked and not long_blocked:
+        phi = 2.0 * wp.pi - phi
+    approach = (wp.abs(rho - contact) + contact * phi) / table[r, 2]
+    fade = wp.min(wp.max(distance - tolerance, 0.0) / table[r, 6], 1.0)
+    fade_on = table[r, 7] > 0.0
+    if fade_on:
+        approach = approach * fade
+    tau = approach + distance / table[r, 3]
+    yaw = _remainder(object_yaw[b, k, t, 0] - goal[2] + wp.pi / 4.0, wp.pi / 2.0) - wp.pi / 4.0
+    turn_distance = table[r, 11]
+    near = float(1.0)  # noqa: UP018 (a Warp dynamic variable)
+    if table[r, 12] > 0.0:
+        near = wp.min(wp.max(turn_distance - distance, 0.0) / (turn_distance - tolerance), 1.0)
+    tau = tau + near * wp.abs(yaw) * table[r, 10]
+    cost = table[r, 1] * tau
+    reach_weight = table[r, 8]
+    if reach_weight > 0.0:
+        scale = contact * table[r, 14] / (distance + 1.0e-9)
+        bound = table[r, 9]
+        reach = wp.max(wp.abs(ox + scale * gx) - bound, 0.0) + wp.max(wp.abs(oy + scale * gy) - bound, 0.0)
+        if fade_on:
+            reach = reach * fade
+        cost = cost + reach_weight * reach
+    out[b, k] = cost
+
+
+#: one recorded launch of :func:`cost_to_go_kernel` per Warp device
+_RECORDED_TO_GO: dict[str, RecordedLaunch] = {}
+
+
+def _fused_cost_to_go(packed: torch.Tensor, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
+    """:func:`cost_to_go_kernel` over a float32 rollout ``(R, K, T)``: ``C_T`` ``(R, K)``, forward only."""
+    wp.init()  # no-op once Warp is initialised (a cost may run before any simulator was built)
+    states = rollout.states
+    robot = states["robot_pos"]
+    batch, samples = robot.shape[:2]
+    out = torch.empty(batch, samples, dtype=torch.float32, device=robot.device)
+    arrays = [robot.detach(), states["object_pos"].detach(), states["object_yaw"].detach(), packed, goal.detach()]
+    device = str(wp.device_from_torch(robot.device))
+    launch = _RECORDED_TO_GO.get(device)
+    if launch is None:
+        launch = _RECORDED_TO_GO[device] = RecordedLaunch(cost_to_go_kernel, (batch, samples),
+                                                          [wp.from_torch(x) for x in arrays], [wp.from_torch(out)],
+                                                          device)  # fmt: skip
+    launch.set_dim((batch, samples))
+    launch.set_arrays(0, [float_array(value) for value in arrays])
+    launch.set_arrays(len(arrays), [float_array(out)])
+    launch.run(robot.device)
+    return out
 
 
 def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
@@ -183,6 +308,17 @@ def _stacked_cost_to_go(table: dict[str, torch.Tensor] | None, rollout: Rollout,
     (``_cost_to_go_rows``', ``(R, 1)`` or one row ``(1, 1)`` broadcast) in one pass."""
     if table is None:
         return torch.zeros(rollout.contact_forces.shape[:2], device=rollout.contact_forces.device)
+    states = rollout.states
+    leaves = (states["robot_pos"], states["object_pos"], states["object_yaw"], goal)
+    if all(x.dtype == torch.float32 for x in leaves) and not (
+        torch.is_grad_enabled() and any(x.requires_grad for x in leaves)
+    ):  # the control path: one launch (the torch below stays the reference and the autograd path)
+        return _fused_cost_to_go(table["packed"], rollout, goal)
+    return _stacked_cost_to_go_reference(table, rollout, goal)
+
+
+def _stacked_cost_to_go_reference(table: dict[str, torch.Tensor], rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
+    """The torch evaluation of :func:`_stacked_cost_to_go` (differentiable)."""
     states = rollout.states
     robot, obj = states["robot_pos"][:, :, -1], states["object_pos"][:, :, -1]
     to_goal = goal[:2] - obj

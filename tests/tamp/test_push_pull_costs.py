@@ -91,8 +91,10 @@ def random_rollout(batch, samples, horizon, seed=0):
 
 
 @pytest.mark.parametrize("weights", [PUSH_WEIGHTS, PULL_WEIGHTS])
-def test_fused_kernel_equals_the_torch_terms(weights):
-    cost = PushPullCost((0.8, -0.3, 0.4), weights, actuation_distance=2.0)
+@pytest.mark.parametrize("speed_limit", [None, CostToGo(speed_weight=20.0, max_speed=0.3, speed_distance=1.5),
+                                         CostToGo(speed_weight=5.0, max_speed=0.2)])  # fmt: skip
+def test_fused_kernel_equals_the_torch_terms(weights, speed_limit):
+    cost = PushPullCost((0.8, -0.3, 0.4), weights, actuation_distance=2.0, cost_to_go=speed_limit)
     cost.set_obstacle(torch.tensor([[0.1, 0.2], [-0.5, 0.3]]), torch.tensor([[0.3, 0.0], [0.0, -0.2]]))
     rollout, controls = random_rollout(2, 32, 6)
     torch.testing.assert_close(cost(rollout, controls), cost.reference(rollout, controls), atol=1e-4, rtol=1e-4)

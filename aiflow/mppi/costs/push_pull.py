@@ -41,7 +41,6 @@ import torch
 import warp as wp
 from torch import nn
 
-from aiflow.mppi.costs.base import rollout_rows
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 from physics.replay import RecordedLaunch
@@ -393,16 +392,20 @@ def push_pull_kernel(
     weights: wp.array2d(dtype=float),
     goal: wp.array(dtype=float),
     obstacle: wp.array2d(dtype=float),
+    speed_limit: wp.array2d(dtype=float),
     dt: float,
     margin: float,
     actuation_distance: float,
     out: wp.array3d(dtype=float),
 ):
     """Thread ``(b, k)``: the step cost of the module docstring for every step t, weights of row
-    ``min(b, rows - 1)`` (one row shared or one per problem), obstacle ``[x, y, v_x, v_y]`` likewise."""
+    ``min(b, rows - 1)`` (one row shared or one per problem), obstacle ``[x, y, v_x, v_y]`` likewise, plus the soft
+    speed limit of :meth:`CostToGo.running` with the row ``[w_speed, v_max, d_speed]`` of ``speed_limit`` (likewise;
+    ``w_speed = 0``: none)."""
     b, k = wp.tid()
     r = wp.min(b, weights.shape[0] - 1)
     o = wp.min(b, obstacle.shape[0] - 1)
+    s = wp.min(b, speed_limit.shape[0] - 1)
     gx = goal[0]
     gy = goal[1]
     for t in range(robot_pos.shape[2]):
@@ -441,13 +444,28 @@ def push_pull_kernel(
             + weights[r, 6] * wp.exp(-wp.sqrt(px * px + py * py))
             + weights[r, 7] * force
         )
+        speed_weight = speed_limit[s, 0]
+        if speed_weight > 0.0 and robot_object < speed_limit[s, 2]:
+            out[b, k, t] += speed_weight * wp.max(wp.sqrt(ux * ux + uy * uy) - speed_limit[s, 1], 0.0)
 
 
 #: one recorded launch of :func:`push_pull_kernel` per Warp device, replayed with every argument set per call
 _RECORDED: dict[str, RecordedLaunch] = {}
 
 
-def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt, margin, gate) -> torch.Tensor:
+@functools.lru_cache(maxsize=64)
+def _speed_limit_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.device) -> torch.Tensor:
+    """``[w_speed, v_max, d_speed]`` ``(N rows, 3)`` of the members' speed limits (row block n from ``to_go[n]``;
+    ``w_speed = 0`` where :meth:`CostToGo.running` adds nothing), read-only (cached: ``CostToGo`` is frozen)."""
+    values = [[c.speed_weight if c.speed_weight > 0 and math.isfinite(c.max_speed) else 0.0, c.max_speed,
+               c.speed_distance] for c in to_go]  # fmt: skip
+    table = torch.tensor(values, dtype=torch.float32).repeat_interleave(rows, dim=0)
+    return table.to(device).contiguous()
+
+
+def _fused(
+    rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, speed_limit, dt, margin, gate
+) -> torch.Tensor:
     """The kernel over a rollout ``(B, K, T)``. The launch is recorded once per device and replayed with all its
     arguments swapped in as ctypes (array descriptors of the possibly strided state views), which removes most of
     Warp's per-launch Python cost (a dozen ``wp.from_torch`` calls) from the control-rate path."""
@@ -457,7 +475,7 @@ def _fused(rollout: Rollout, controls: torch.Tensor, weights, goal, obstacle, dt
     batch, samples, horizon = robot.shape[:3]
     out = torch.empty(batch, samples, horizon, dtype=torch.float32, device=robot.device)
     arrays = [x.float() for x in (robot, states["object_pos"], states["object_yaw"], rollout.contact_forces,
-                                  controls, weights, goal, obstacle)]  # fmt: skip
+                                  controls, weights, goal, obstacle, speed_limit)]  # fmt: skip
     device = str(wp.device_from_torch(robot.device))
     launch = _RECORDED.get(device)
     if launch is None:
@@ -557,10 +575,9 @@ class PushPullCost(nn.Module):
         """Step costs ``(B, K, T)``: the fused Warp kernel, or the torch terms below where a gradient must flow."""
         if _needs_grad(rollout, controls):
             return self.reference(rollout, controls)
-        out = _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), self.dt, self.margin,
-                     self.actuation_distance)  # fmt: skip
-        extra = self.cost_to_go.running(rollout, controls)
-        return out if extra is None else out + extra
+        speed_limit = _speed_limit_rows((self.cost_to_go,), 1, controls.device)
+        return _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), speed_limit, self.dt,
+                      self.margin, self.actuation_distance)  # fmt: skip
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal cost-to-go ``(B, K)`` (``CostToGo``)."""
@@ -646,15 +663,9 @@ class StackedPushPullCost(nn.Module):
             self._obstacle = torch.cat([c.obstacle_rows().expand(self.rows, 4) for c in self.members]).contiguous()
             self._versions = versions
         obstacle = self._obstacle
-        out = _fused(rollout, controls, self.weights, first.goal, obstacle, first.dt, first.margin,
-                     first.actuation_distance)  # fmt: skip
-        n = self.rows
-        extras = [cost.cost_to_go.running(rollout_rows(rollout, slice(i * n, (i + 1) * n)), controls[i * n:(i + 1) * n])
-                  for i, cost in enumerate(self.members)]  # fmt: skip
-        if any(extra is not None for extra in extras):
-            out = out + torch.cat([torch.zeros_like(out[i * n:(i + 1) * n]) if extra is None else extra
-                                   for i, extra in enumerate(extras)])  # fmt: skip
-        return out
+        speed_limit = _speed_limit_rows(tuple(c.cost_to_go for c in self.members), self.rows, controls.device)
+        return _fused(rollout, controls, self.weights, first.goal, obstacle, speed_limit, first.dt, first.margin,
+                      first.actuation_distance)  # fmt: skip
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo`` (``CostToGo.terminal``'s

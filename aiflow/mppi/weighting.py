@@ -156,6 +156,11 @@ def _constant(value: float, batch: int, device: torch.device) -> torch.Tensor:
     return torch.full((batch,), float(value), dtype=torch.float32, device=device)
 
 
+@functools.lru_cache(maxsize=16)
+def _log(value: float) -> float:
+    return math.log(value)
+
+
 def _bound(value, batch: int, device: torch.device) -> torch.Tensor:
     if isinstance(value, int | float):
         return _constant(float(value), batch, device)
@@ -206,26 +211,33 @@ def fused_update(
     device = costs.device
     if best is None:  # written by the kernel, read by nobody
         best = torch.empty(batch, horizon, m, dtype=torch.float32, device=device)
-    checks = (("costs", costs, None), ("controls", controls, None), ("log_beta", log_beta, (batch,)),
-              ("best", best, (batch, horizon, m)), ("fallback", fallback, (batch, horizon, m)))  # fmt: skip
-    for name, value, shape in checks:
-        if value.dtype != torch.float32 or value.device != device or (shape is not None and value.shape != shape):
-            raise ValueError(f"{name}: expected a float32 tensor on {device} of shape {shape or tuple(value.shape)}, "
-                             f"got {value.dtype} on {value.device} of shape {tuple(value.shape)}")  # fmt: skip
+    float32 = torch.float32
+    if not (costs.dtype == controls.dtype == log_beta.dtype == best.dtype == fallback.dtype == float32
+            and costs.device == controls.device == log_beta.device == best.device == fallback.device
+            and log_beta.shape == (batch,) and best.shape == fallback.shape == (batch, horizon, m)):  # fmt: skip
+        # one comparison chain on the control-rate path; the message names the first argument that differs
+        checks = (("costs", costs, None), ("controls", controls, None), ("log_beta", log_beta, (batch,)),
+                  ("best", best, (batch, horizon, m)), ("fallback", fallback, (batch, horizon, m)))  # fmt: skip
+        for name, value, shape in checks:
+            if value.dtype != float32 or value.device != device or (shape is not None and value.shape != shape):
+                raise ValueError(f"{name}: expected a float32 tensor on {device} of shape "
+                                 f"{shape or tuple(value.shape)}, got {value.dtype} on {value.device} of shape "
+                                 f"{tuple(value.shape)}")  # fmt: skip
     if not (best.is_contiguous() and log_beta.is_contiguous()):
         raise ValueError("best and log_beta: expected contiguous tensors (they are updated in place)")
     adapt = eta_bounds is not None
     eta_min, eta_max = (_bound(v, batch, device) for v in (eta_bounds if adapt else (1.0, 1.0)))
     out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=device)
-    arrays = (costs.detach(), controls.detach().reshape(batch, samples, width), fallback.detach().reshape(batch, width),
-              best.detach().view(batch, width), log_beta.detach(), eta_min, eta_max)  # fmt: skip
-    scalars = (int(adapt), int(points), int(iterations), float(bracket), math.log(beta_min), math.log(beta_max), m)
+    # descriptors hold no autograd state: the tensors need no detach (no gradient flows out of this launch)
+    arrays = (costs, controls.reshape(batch, samples, width), fallback.reshape(batch, width), best.view(batch, width),
+              log_beta, eta_min, eta_max)  # fmt: skip
+    scalars = (int(adapt), int(points), int(iterations), float(bracket), _log(beta_min), _log(beta_max), m)
     launch = _RECORDED.get(device)
     if launch is None:
         wp.init()  # no-op once Warp is initialised
         wp_device = str(wp.device_from_torch(device))
-        launch = _RECORDED[device] = RecordedLaunch(weighting_kernel, batch, [wp.from_torch(x) for x in arrays]
-                                                    + list(scalars), [wp.from_torch(out)], wp_device)  # fmt: skip
+        inputs = [wp.from_torch(x.detach()) for x in arrays] + list(scalars)
+        launch = _RECORDED[device] = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out)], wp_device)
     launch.set_dim(batch)
     launch.set_arrays(0, [cached_descriptor(value) for value in arrays])
     launch.set_scalars(len(arrays), scalars)

@@ -111,6 +111,14 @@ def test_a_cost_stack_scores_each_row_with_its_own_module():
     assert torch.equal(terminal[0], torch.zeros(16)) and torch.allclose(terminal[1:], effort.terminal(rollout)[1:])
 
 
+def test_a_cost_stack_of_one_module_gives_that_modules_terminal_costs():
+    _, effort = _two_costs()
+    rollout = _random_rollout(3)
+    assert torch.equal(CostStack([effort] * 3).terminal(rollout), effort.terminal(rollout))
+    reach = CostStack([_two_costs()[0]] * 3)  # a module without terminal costs: zeros
+    assert torch.equal(reach.terminal(rollout), torch.zeros(3, 16))
+
+
 def test_a_cost_stack_can_change_its_modules_and_checks_the_rows():
     reach, effort = _two_costs()
     stack = CostStack([reach, effort])

@@ -229,6 +229,8 @@ class CostStack(nn.Module):
         """Terminal costs ``(B, K)``, row b from ``costs[b].terminal`` (zero where a module has none)."""
         batch, samples = rollout.contact_forces.shape[:2]
         self._check(batch)
+        if len(self._runs) == 1 and hasattr(self._runs[0][1], "terminal"):  # one module: no row views, no copy
+            return self._runs[0][1].terminal(rollout)
         parts = []
         for rows, cost in self._runs:
             part = rollout_rows(rollout, rows)

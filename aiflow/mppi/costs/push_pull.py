@@ -43,7 +43,7 @@ from torch import nn
 
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
-from physics.replay import RecordedLaunch
+from physics.replay import RecordedLaunch, cached_descriptor
 
 __all__ = ["PUSH_WEIGHTS", "PULL_WEIGHTS", "TERMS", "CostToGo", "PushPullCost", "StackedPushPullCost",
            "push_pull_kernel"]  # fmt: skip
@@ -288,15 +288,15 @@ def _fused_cost_to_go(packed: torch.Tensor, rollout: Rollout, goal: torch.Tensor
     robot = states["robot_pos"]
     batch, samples = robot.shape[:2]
     out = torch.empty(batch, samples, dtype=torch.float32, device=robot.device)
-    arrays = [robot.detach(), states["object_pos"].detach(), states["object_yaw"].detach(), packed, goal.detach()]
+    arrays = [robot, states["object_pos"], states["object_yaw"], packed, goal]
     device = str(wp.device_from_torch(robot.device))
     launch = _RECORDED_TO_GO.get(device)
     if launch is None:
-        launch = _RECORDED_TO_GO[device] = RecordedLaunch(cost_to_go_kernel, (batch, samples),
-                                                          [wp.from_torch(x) for x in arrays], [wp.from_torch(out)],
-                                                          device)  # fmt: skip
+        inputs = [wp.from_torch(x.detach()) for x in arrays]
+        launch = RecordedLaunch(cost_to_go_kernel, (batch, samples), inputs, [wp.from_torch(out)], device)
+        _RECORDED_TO_GO[device] = launch
     launch.set_dim((batch, samples))
-    launch.set_arrays(0, [float_array(value) for value in arrays])
+    launch.set_arrays(0, [*(float_array(value) for value in arrays[:3]), *(cached_descriptor(v) for v in arrays[3:])])
     launch.set_arrays(len(arrays), [float_array(out)])
     launch.run(robot.device)
     return out
@@ -484,7 +484,8 @@ def _fused(
                                 [wp.from_torch(out)], device)  # fmt: skip
         _RECORDED[device] = launch
     launch.set_dim((batch, samples))
-    launch.set_arrays(0, [float_array(value.detach()) for value in arrays])
+    # the rollout's views change every call; weights, goal, obstacle and speed limits are persistent buffers
+    launch.set_arrays(0, [*(float_array(value) for value in arrays[:5]), *(cached_descriptor(v) for v in arrays[5:])])
     launch.set_scalars(len(arrays), [float(value) for value in (dt, margin, gate)])
     launch.set_arrays(len(arrays) + 3, [float_array(out)])
     launch.run(robot.device)

@@ -218,8 +218,9 @@ class HaltonSplineSampler(NoiseSampler):
 
     Noise is drawn in banks: one call draws the noise of the next ``bank`` calls of the same shape (each with its
     own shift, in the order the calls would have drawn them, so the values are those of call-by-call draws) and
-    the calls return its slices in turn; the bank is dropped when the shape or Sigma changes. On the control-rate
-    path this pays the dozen tensor operations of a draw once per ``bank`` iterations.
+    the calls return its slices in turn; the bank is dropped when the shape, the device or the dtype changes or Sigma
+    is set (:meth:`set_noise_sigma`). On the control-rate path this pays the dozen tensor operations of a draw once
+    per ``bank`` iterations.
 
     Parameters
     ----------
@@ -285,7 +286,9 @@ class HaltonSplineSampler(NoiseSampler):
         is a slice of the current bank: the caller may change it in place, no later call returns it again."""
         if horizon != self.horizon:
             raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
-        if self._drawn is None or self._drawn_shape != (batch, samples) or self._drawn_next == self._drawn.shape[0]:
+        drawn = self._drawn
+        if (drawn is None or self._drawn_shape != (batch, samples) or self._drawn_next == drawn.shape[0]
+                or drawn.device != self.basis.device or drawn.dtype != self.basis.dtype):  # fmt: skip
             calls = max(1, min(self.bank, (1 << 22) // max(1, batch * samples * horizon * self.control_dim)))
             self._drawn = self._draw(calls, batch, samples, generator)
             self._drawn_shape, self._drawn_next = (batch, samples), 0

@@ -74,3 +74,9 @@ def test_a_new_noise_sigma_or_shape_is_used_by_the_next_draw_despite_the_bank():
     after = sampler(1, 4000, 6, generator=generator)
     assert 0.08 < float(after.std()) < 0.12 < 0.8 < float(before.std())
     assert sampler(2, 300, 6, generator=generator).shape == (2, 300, 6, 1)
+
+
+def test_a_sampler_moved_to_another_dtype_draws_anew_in_that_dtype():
+    sampler = HaltonSplineSampler(2, 0.5, horizon=6, num_knots=3, bank=16)
+    assert sampler(1, 10, 6).dtype == torch.float32
+    assert sampler.double()(1, 10, 6).dtype == torch.float64

@@ -69,7 +69,7 @@ constraints: $(STAMP)
 		> constraints.txt.new && mv constraints.txt.new constraints.txt
 
 bench: $(STAMP)
-	for script in discrete_vs_pymdp continuous_control physics_rollout mppi_rate m3p2i_rate newton_rate; do \
+	for script in discrete_vs_pymdp continuous_control physics_rollout mppi_rate m3p2i_rate mppi_iteration newton_rate; do \
 		PYTHONPATH=. $(PY) benchmarks/$$script.py || exit 1; done
 	PYTHONPATH=. $(PY) benchmarks/mppi_vs_pytorch_mppi.py --quick
 	PYTHONPATH=. $(PY) benchmarks/mujoco_anchor.py --quick

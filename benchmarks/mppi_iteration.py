@@ -19,9 +19,14 @@ Ratios printed: iteration / rollout on one thread (CPU), the speed-up of the ite
 2 threads (wall), M3P2I 2 x 250 / push-pull MPPI K = 500 (CPU, one thread). With ``--pytorch-mppi`` the script also
 times pytorch_mppi under ``torch.compile`` on the same physics in torch (:mod:`mppi_vs_pytorch_mppi`, omni-push
 box A, K = 500, T = 8) against both aiflow paths, command by command on the same states (CPU time), compile time
-reported apart. The load average (``os.getloadavg``) at the start and at the end is printed.
+reported apart. With ``--phases`` a last round (one thread, after the table's rounds, so it does not slow them)
+times the stages of every fused row from inside ``command``: the state check, the sampling stage, the simulator's
+reset, the rollout, the step and terminal costs, the finiteness test of the rollout and the fused updates (M3P2I:
+per mode and the global blend), each as the median CPU time per iteration; "rest" is the iteration minus their sum
+(the plan shift, TensorDicts, bookkeeping, Python). The load average (``os.getloadavg``) at the start and at the end
+is printed.
 
-Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--pytorch-mppi]``.
+Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--phases] [--pytorch-mppi]``.
 """
 
 from __future__ import annotations
@@ -88,6 +93,73 @@ class Row:
                 self.rollout_wall[threads].append(self._inside[0][1])
 
 
+def _cpu_timed(owner, name: str, times: list[float]) -> None:
+    """Replace ``owner.name`` by a wrapper that appends the CPU time of each call to ``times``."""
+    function = getattr(owner, name)
+
+    def timed(*args, **kwargs):
+        began = time.thread_time()
+        out = function(*args, **kwargs)
+        times.append(time.thread_time() - began)
+        return out
+
+    setattr(owner, name, timed)
+
+
+PHASES = ("state check", "sample", "reset", "rollout", "step costs", "terminal costs", "finiteness", "fused update")
+
+
+def phases_table(rows: list[Row], steps: int) -> None:
+    """Median CPU ms per iteration of each stage of the fused rows (one thread), from a round of their own."""
+    import aiflow.mppi.m3p2i as m3p2i_module
+    import aiflow.mppi.models as models_module
+    import aiflow.mppi.mppi as mppi_module
+
+    print(f"\nstages of the fused iteration, one thread, {steps} steps, median CPU ms per iteration")
+    print("| controller | " + " | ".join(PHASES) + " | rest | iteration |")
+    print("|---|" + "---|" * (len(PHASES) + 2))
+    for row in rows:
+        if not row.name.endswith("fused"):
+            continue
+        times: dict[str, list[float]] = {name: [] for name in PHASES}
+        controller, planner, cost = row.controller, row.planner, row.controller.model.cost
+        originals = [(controller, "_check_state"), (controller, "sample_controls"), (planner, "reset"),
+                     (planner, "rollout"), (cost, "forward"), (cost, "terminal"),
+                     (models_module, "non_finite_worlds"), (mppi_module, "fused_update"),
+                     (m3p2i_module, "fused_update")]  # fmt: skip
+        saved = [(owner, name, getattr(owner, name)) for owner, name in originals]
+        names = [*PHASES[:-1], PHASES[-1], PHASES[-1]]
+        for (owner, attribute), phase in zip(originals, names, strict=True):
+            _cpu_timed(owner, attribute, times[phase])
+        counts = {name: 0 for name in PHASES}
+        iterations = []
+        row.controller.reset()
+        row.real.reset(row.start)
+        if planner.threads != 1:
+            planner.set_threads(1)
+        for step in range(steps + 10):
+            before = {name: len(values) for name, values in times.items()}
+            state = row.real.state
+            began = time.thread_time()
+            action = controller.command(state)
+            iterations.append(time.thread_time() - began)
+            row.real.step(action)
+            if step < 10:  # warm-up: drop this step's samples
+                for name, values in times.items():
+                    del values[before[name] :]
+            else:
+                for name, values in times.items():
+                    counts[name] = max(counts[name], len(values) - before[name])
+        for owner, attribute, function in saved:
+            setattr(owner, attribute, function)
+        # a stage called n times per iteration counts n times its median call
+        per_iteration = {name: counts[name] * median_ms(values) if values else 0.0 for name, values in times.items()}
+        iteration = median_ms(iterations[10:])
+        rest = iteration - sum(per_iteration.values())
+        cells = " | ".join(f"{per_iteration[name]:.3f}" for name in PHASES)
+        print(f"| {row.name} | {cells} | {rest:.3f} | {iteration:.3f} |")
+
+
 def omni_push_row(fused: bool) -> Row:
     config = omni_push.Config(trials=1, num_samples=SAMPLES, horizon=HORIZON)
     case = omni_push.cases()["box_A"]
@@ -150,6 +222,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--pytorch-mppi", action="store_true", help="also pytorch_mppi + torch.compile")
+    parser.add_argument("--phases", action="store_true", help="also the stages of the fused rows (one thread)")
     parser.add_argument("--iterations", type=int, default=40, help="commands of the pytorch_mppi comparison")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -177,6 +250,8 @@ def main() -> None:
     for suffix in ("", " fused"):
         ratio = cpu[f"push-pull M3P2I 2x250 (push, pull){suffix}"] / cpu[f"push-pull MPPI K=500{suffix}"]
         print(f"M3P2I 2x250 / MPPI K=500 (push-pull, CPU, one thread){suffix}: {ratio:.3f}")
+    if args.phases:
+        phases_table(rows, args.steps)
     if args.pytorch_mppi:
         pytorch_mppi_table(args.iterations)
     load_end = os.getloadavg()

@@ -196,7 +196,7 @@ def _remainder(value: float, period: float) -> float:
 
 @wp.func
 def _arc_blocked_at(start: float, span: float, ox: float, oy: float, radius: float, bound: float) -> bool:
-    """:func:`_arc_blocked` of one sample."""
+    """``_arc_blocked`` of one sample."""
     blocked = False
     for k in range(4):
         clearance = bound - ox
@@ -220,7 +220,7 @@ def cost_to_go_kernel(
     goal: wp.array(dtype=float),
     out: wp.array2d(dtype=float),
 ):
-    """Thread ``(b, k)``: ``C_T`` of :class:`CostToGo` (the equations of :func:`_stacked_cost_to_go`) from the final
+    """Thread ``(b, k)``: ``C_T`` of :class:`CostToGo` (the equations of ``_stacked_cost_to_go``) from the final
     step of sample k of problem b, with the parameters of row ``min(b, rows - 1)`` of ``table`` (``_KERNEL_FIELDS``)."""
     b, k = wp.tid()
     r = wp.min(b, table.shape[0] - 1)

@@ -95,3 +95,18 @@ def test_bad_inputs_raise_value_errors():
         PushTermsModel([1.0, 0.0], 0.0, symmetry=0)
     with pytest.raises(ValueError, match="contact_groups"):
         PushTermsModel([1.0, 0.0], 0.0, contact_groups=(-1,))
+
+
+@pytest.mark.parametrize("rows", [1, 3])
+def test_the_weighted_launch_gives_the_weighted_sum_of_the_terms(rows):
+    rollout = _rollout(3)
+    model = PushTermsModel(torch.tensor([1.0, 0.0]), 0.3, symmetry=4)
+    states = rollout.states
+    args = (model, states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+    weights = torch.rand(rows, 5, generator=torch.Generator().manual_seed(rows)) + 0.1
+    expected = push_terms(*args) @ weights.T if rows == 1 else (push_terms(*args) * weights[:, None, None]).sum(-1)
+    costs = push_terms(*args, weights[0] if rows == 1 else weights)
+    assert costs.shape == (3, 64, 8)
+    torch.testing.assert_close(costs, expected.reshape(3, 64, 8), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="weights"):
+        push_terms(*args, torch.ones(2, 5))

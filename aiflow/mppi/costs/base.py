@@ -97,8 +97,9 @@ class WeightedCost(nn.Module):
     fused : optional module ``(rollout, controls) -> (B, K, T, I)`` that computes all terms at once (the
         columns in the order of ``terms``, e.g. :class:`aiflow.mppi.costs.FusedPushTerms`), used in place of the
         term modules whenever no gradient must flow into the rollout or the controls; the step cost is then one
-        product ``c = phi @ exp(log_w)`` (per problem for ``(B, I)`` weights). Gradients with respect to the
-        log-weights flow on both paths.
+        product ``c = phi @ exp(log_w)`` (per problem for ``(B, I)`` weights), or, where ``fused`` has a
+        ``weighted(rollout, controls, weights)`` method and no gradient is asked for the log-weights either, the
+        weighted sum inside its launch. Gradients with respect to the log-weights flow on both paths.
     """
 
     def __init__(
@@ -158,6 +159,8 @@ class WeightedCost(nn.Module):
         (``(B, K T, I) @ (B or 1, I, 1)``), otherwise accumulated term by term (no stacked intermediate)."""
         weights = self.log_weights.exp()
         if self._use_fused(rollout, controls):
+            if hasattr(self.fused, "weighted") and not (torch.is_grad_enabled() and weights.requires_grad):
+                return self.fused.weighted(rollout, controls, weights)  # the weighted sum inside the launch
             terms = self.fused(rollout, controls)
             batch, samples, horizon, count = terms.shape
             product = terms.view(batch, samples * horizon, count) @ weights.view(-1, count, 1)

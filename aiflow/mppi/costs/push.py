@@ -97,13 +97,19 @@ class FusedPushTerms(nn.Module):
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
         """``phi`` ``(B, K, T, 5)`` of a rollout ``(B, K, T)`` (``controls`` unused)."""
+        return self.weighted(rollout, controls, None)
+
+    def weighted(self, rollout: Rollout, controls: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+        """The step costs ``sum_i w_i phi_i`` ``(B, K, T)`` for ``weights`` ``(5,)`` or ``(B, 5)`` in the same launch
+        (the terms are never stored); ``phi`` ``(B, K, T, 5)`` for None."""
         from aiflow.mppi.costs.push_kernel import push_terms
 
         states = rollout.states
         model = self._terms_model(rollout.contact_forces.shape[-1])
         return push_terms(
-            model, states[self.robot_key], states[self.object_key], states[self.yaw_key], rollout.contact_forces
-        )
+            model, states[self.robot_key], states[self.object_key], states[self.yaw_key], rollout.contact_forces,
+            weights,
+        )  # fmt: skip
 
 
 def push_cost(

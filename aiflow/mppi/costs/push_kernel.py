@@ -18,7 +18,8 @@ infeasible sample.
 Data-oriented split: :class:`PushTermsModel` holds what is fixed while a batch of rollouts is scored (goals,
 symmetry n, the counted contact groups); the rollout arrays are the state; :func:`push_terms` is the pure
 evaluation. Inputs are read zero-copy from torch (``wp.from_torch`` of the possibly strided state views of a
-rollout); the launch is recorded once per model and replayed with the per-call arrays (rollout and goals) swapped in.
+rollout); each launch (the terms, or the weighted step costs) is recorded once per model and replayed with the
+per-call arrays (rollout, goals, weights) swapped in.
 """
 
 from __future__ import annotations
@@ -42,6 +43,40 @@ def wrap_symmetric(angle: float, period: float) -> float:
     return shifted - period * wp.floor(shifted / period) - 0.5 * period
 
 
+@wp.func
+def _push_terms_at(
+    robot_pos: wp.array4d(dtype=float),
+    object_pos: wp.array4d(dtype=float),
+    object_yaw: wp.array4d(dtype=float),
+    contact_forces: wp.array4d(dtype=float),
+    groups: wp.array(dtype=int),
+    b: int,
+    k: int,
+    t: int,
+    goal: wp.vec2,
+    alignment: wp.vec2,
+    psi_goal: float,
+    period: float,
+):
+    """The five terms (module docstring) of step t of sample k of problem b."""
+    ox = object_pos[b, k, t, 0]
+    oy = object_pos[b, k, t, 1]
+    rx = robot_pos[b, k, t, 0] - ox
+    ry = robot_pos[b, k, t, 1] - oy
+    to_robot = wp.sqrt(rx * rx + ry * ry)
+    dx = goal[0] - ox
+    dy = goal[1] - oy
+    to_goal = wp.sqrt(dx * dx + dy * dy)
+    orientation = wp.abs(wrap_symmetric(object_yaw[b, k, t, 0] - psi_goal, period))
+    ux = alignment[0] - ox
+    uy = alignment[1] - oy
+    cosine = (rx * ux + ry * uy) / (to_robot * wp.sqrt(ux * ux + uy * uy) + ALIGNMENT_EPS)
+    force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    for i in range(groups.shape[0]):
+        force += wp.abs(contact_forces[b, k, t, groups[i]])
+    return to_robot, to_goal, orientation, cosine + 1.0, force
+
+
 @wp.kernel(enable_backward=False)
 def push_terms_kernel(
     robot_pos: wp.array4d(dtype=float),
@@ -59,31 +94,51 @@ def push_terms_kernel(
     b, k = wp.tid()
     g = wp.min(b, goal_pos.shape[0] - 1)  # one goal row shared by all problems, or one per problem
     a = wp.min(b, alignment_goal.shape[0] - 1)
-    y = wp.min(b, goal_yaw.shape[0] - 1)
-    gx = goal_pos[g, 0]
-    gy = goal_pos[g, 1]
-    ax = alignment_goal[a, 0]
-    ay = alignment_goal[a, 1]
-    psi_goal = goal_yaw[y]
+    goal = wp.vec2(goal_pos[g, 0], goal_pos[g, 1])
+    alignment = wp.vec2(alignment_goal[a, 0], alignment_goal[a, 1])
+    psi_goal = goal_yaw[wp.min(b, goal_yaw.shape[0] - 1)]
     for t in range(robot_pos.shape[2]):
-        ox = object_pos[b, k, t, 0]
-        oy = object_pos[b, k, t, 1]
-        rx = robot_pos[b, k, t, 0] - ox
-        ry = robot_pos[b, k, t, 1] - oy
-        to_robot = wp.sqrt(rx * rx + ry * ry)
-        terms[b, k, t, 0] = to_robot
-        dx = gx - ox
-        dy = gy - oy
-        terms[b, k, t, 1] = wp.sqrt(dx * dx + dy * dy)
-        terms[b, k, t, 2] = wp.abs(wrap_symmetric(object_yaw[b, k, t, 0] - psi_goal, period))
-        ux = ax - ox
-        uy = ay - oy
-        cosine = (rx * ux + ry * uy) / (to_robot * wp.sqrt(ux * ux + uy * uy) + ALIGNMENT_EPS)
-        terms[b, k, t, 3] = cosine + 1.0
-        force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
-        for i in range(groups.shape[0]):
-            force += wp.abs(contact_forces[b, k, t, groups[i]])
-        terms[b, k, t, 4] = force
+        phi_0, phi_1, phi_2, phi_3, phi_4 = _push_terms_at(
+            robot_pos, object_pos, object_yaw, contact_forces, groups, b, k, t, goal, alignment, psi_goal, period
+        )
+        terms[b, k, t, 0] = phi_0
+        terms[b, k, t, 1] = phi_1
+        terms[b, k, t, 2] = phi_2
+        terms[b, k, t, 3] = phi_3
+        terms[b, k, t, 4] = phi_4
+
+
+@wp.kernel(enable_backward=False)
+def push_cost_kernel(
+    robot_pos: wp.array4d(dtype=float),
+    object_pos: wp.array4d(dtype=float),
+    object_yaw: wp.array4d(dtype=float),
+    contact_forces: wp.array4d(dtype=float),
+    goal_pos: wp.array2d(dtype=float),
+    alignment_goal: wp.array2d(dtype=float),
+    goal_yaw: wp.array(dtype=float),
+    groups: wp.array(dtype=int),
+    period: float,
+    weights: wp.array2d(dtype=float),
+    costs: wp.array3d(dtype=float),
+):
+    """Thread ``(b, k)``: the step costs ``c = sum_i w_i phi_i`` of sample k of problem b, with the weights of row
+    ``min(b, rows - 1)`` (one row shared, or one per problem)."""
+    b, k = wp.tid()
+    g = wp.min(b, goal_pos.shape[0] - 1)
+    a = wp.min(b, alignment_goal.shape[0] - 1)
+    r = wp.min(b, weights.shape[0] - 1)
+    goal = wp.vec2(goal_pos[g, 0], goal_pos[g, 1])
+    alignment = wp.vec2(alignment_goal[a, 0], alignment_goal[a, 1])
+    psi_goal = goal_yaw[wp.min(b, goal_yaw.shape[0] - 1)]
+    for t in range(robot_pos.shape[2]):
+        phi_0, phi_1, phi_2, phi_3, phi_4 = _push_terms_at(
+            robot_pos, object_pos, object_yaw, contact_forces, groups, b, k, t, goal, alignment, psi_goal, period
+        )
+        costs[b, k, t] = (
+            weights[r, 0] * phi_0 + weights[r, 1] * phi_1 + weights[r, 2] * phi_2 + weights[r, 3] * phi_3
+            + weights[r, 4] * phi_4
+        )  # fmt: skip
 
 
 def _goal_rows(value, width: int, name: str, device: torch.device) -> torch.Tensor:
@@ -134,7 +189,7 @@ class PushTermsModel:
         self.period = 2 * math.pi / symmetry
         self._groups = torch.tensor(groups, dtype=torch.int32, device=self.torch_device)
         self._groups_ctype = wp.from_torch(self._groups, dtype=wp.int32, return_ctype=True)
-        self._recorded_launch = None
+        self._recorded_launches: dict[bool, RecordedLaunch] = {}  # the terms' launch and the weighted one
         self.set_goal(goal_pos, goal_yaw, alignment_goal)
 
     def set_goal(self, goal_pos, goal_yaw, alignment_goal=None) -> None:
@@ -173,8 +228,10 @@ def push_terms(
     object_pos: torch.Tensor,
     object_yaw: torch.Tensor,
     contact_forces: torch.Tensor,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The five push terms ``phi`` ``(B, K, T, 5)`` (module docstring) in one launch.
+    """The five push terms ``phi`` ``(B, K, T, 5)`` (module docstring) in one launch, or with ``weights`` the step
+    costs ``c = sum_i w_i phi_i`` ``(B, K, T)`` (the terms are then never stored).
 
     Parameters
     ----------
@@ -182,6 +239,7 @@ def push_terms(
     robot_pos, object_pos : ``(B, K, T, 2)`` float32 (views with any strides, e.g. of a rollout's rows).
     object_yaw : ``(B, K, T, 1)`` or ``(B, K, T)``.
     contact_forces : ``(B, K, T, C)`` with every counted group ``< C``.
+    weights : ``(5,)``, ``(1, 5)`` or ``(B, 5)`` float32 weights w, or None for the terms.
     """
     if not isinstance(robot_pos, torch.Tensor) or robot_pos.ndim != 4:
         raise ValueError(f"robot_pos: expected a (B, K, T, 2) tensor, got {getattr(robot_pos, 'shape', robot_pos)}")
@@ -200,21 +258,32 @@ def push_terms(
         raise ValueError(f"contact_forces: has {groups} groups, the model counts groups {model.contact_groups}")
     if model.num_problems not in (1, batch):
         raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
-    terms = torch.empty(batch, samples, horizon, NUM_PUSH_TERMS, device=device)
+    if weights is not None:
+        weights = weights.reshape(-1, NUM_PUSH_TERMS) if weights.ndim == 1 else weights
+        _check("weights", weights, (weights.shape[0], NUM_PUSH_TERMS), device)
+        if weights.shape[0] not in (1, batch):
+            raise ValueError(f"weights: expected 1 or B={batch} rows, got {weights.shape[0]}")
+        weights = weights.detach().contiguous()
+        out = torch.empty(batch, samples, horizon, device=device)
+    else:
+        out = torch.empty(batch, samples, horizon, NUM_PUSH_TERMS, device=device)
     if batch * samples == 0:
-        return terms
+        return out
     arrays = (robot_pos, object_pos, object_yaw, contact_forces)
-    if model._recorded_launch is None:
-        inputs = [wp.from_torch(x.detach()) for x in arrays]
-        inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
+    goals = (model.goal_pos, model.alignment_goal, model.goal_yaw)
+    weighted = weights is not None
+    launch = model._recorded_launches.get(weighted)
+    if launch is None:
+        kernel = push_cost_kernel if weighted else push_terms_kernel
+        inputs = [wp.from_torch(x.detach()) for x in arrays] + [wp.from_torch(x) for x in goals]
         inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
-        model._recorded_launch = RecordedLaunch(
-            push_terms_kernel, (batch, samples), inputs, [wp.from_torch(terms)], model.device
+        inputs += [wp.from_torch(weights)] if weighted else []
+        launch = model._recorded_launches[weighted] = RecordedLaunch(
+            kernel, (batch, samples), inputs, [wp.from_torch(out)], model.device
         )
-    launch = model._recorded_launch
     launch.set_dim((batch, samples))
     launch.set_arrays(0, [*(array_descriptor(x) for x in arrays), *model._goal_ctypes, model._groups_ctype])
     launch.set_scalars(8, (model.period,))
-    launch.set_arrays(9, (array_descriptor(terms),))
+    launch.set_arrays(9, (array_descriptor(weights), array_descriptor(out)) if weighted else (array_descriptor(out),))
     launch.run(device)
-    return terms
+    return out

@@ -216,11 +216,11 @@ class HaltonSplineSampler(NoiseSampler):
     ``cov(E[b, k, t]) = Sigma`` exactly in expectation while neighbouring steps are strongly correlated.
     Drawing noise for all samples is one matrix product ``(B K m, n) @ (n, T)``.
 
-    Noise is drawn in banks: one call draws the noise of the next ``bank`` calls of the same shape (each with its
-    own shift, in the order the calls would have drawn them, so the values are those of call-by-call draws) and
-    the calls return its slices in turn; the bank is dropped when the shape, the device or the dtype changes or Sigma
-    is set (:meth:`set_noise_sigma`). On the control-rate path this pays the dozen tensor operations of a draw once
-    per ``bank`` iterations.
+    Noise is drawn in banks: one call draws the noise of the next ``bank`` calls of the same shape, each with its
+    own shift drawn from the drawing call's generator in the order the calls would have drawn them (so with one
+    generator the values are those of call-by-call draws), and the calls return its slices in turn; the bank is
+    dropped when the shape, the device or the dtype changes or Sigma is set (:meth:`set_noise_sigma`). On the
+    control-rate path this pays the dozen tensor operations of a draw once per ``bank`` iterations.
 
     Parameters
     ----------

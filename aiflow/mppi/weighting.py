@@ -243,6 +243,6 @@ def fused_update(
     launch.set_scalars(len(arrays), scalars)
     launch.set_arrays(len(arrays) + len(scalars), [array_descriptor(out)])
     launch.run(device)
-    stats = out[:, samples + width :]
-    return (out[:, samples:samples + width].view(batch, horizon, m), out[:, :samples], stats[:, 0], stats[:, 1],
-            stats[:, 2] > 0.5)  # fmt: skip
+    weights, optimal, stats = out.split((samples, width, 3), dim=1)  # one op for the views (control-rate path)
+    eta, rho, feasible = stats.unbind(1)
+    return optimal.view(batch, horizon, m), weights, eta, rho, feasible > 0.5

@@ -189,7 +189,7 @@ _KERNEL_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "cont
 def _remainder(value: float, period: float) -> float:
     """``value mod period`` with the sign of the (positive) divisor, as ``torch.remainder`` (fmod, then shifted)."""
     r = wp.mod(value, period)
-    if r != 0.0 and r < 0.0:
+    if r < 0.0:
         r += period
     return r
 

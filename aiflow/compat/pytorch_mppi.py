@@ -26,12 +26,19 @@ commands equal pytorch_mppi's to float rounding (``tests/compat/test_pytorch_mpp
 Where aiflow and pytorch_mppi differ on purpose: a NaN or infinite sample cost is an infeasible sample (weight 0)
 and, if no sample is finite, ``U`` is kept (pytorch_mppi's update becomes NaN); ``noise_sigma`` must be
 symmetric positive definite and bad input fails at the boundary with a ``ValueError`` naming the argument.
-``SMPPI``, ``KMPPI`` and ``MPPI_Batched`` have no matching aiflow sampler or update: constructing one raises
-``NotImplementedError`` saying what to use instead.
+
+The variants are here too, on the same stages: :class:`SMPPI` (smooth MPPI: samples and updates the inputs' rates,
+commands their integral, with a cost on input differences), :class:`KMPPI` (samples and updates support points,
+the inputs their kernel interpolation, :class:`RBFKernel`) and :class:`MPPI_Batched` (N problems, one rollout call
+per step for all of them), plus pytorch_mppi's ``handle_batch_input`` decorator. With the same seed their commands
+equal pytorch_mppi's to float rounding, with one difference on purpose: :class:`SMPPI`'s ``u_min`` / ``u_max``
+bound the sampled rates (pytorch_mppi 0.9.1 clips the rates but integrates the unclipped ones, so its rate bounds
+have no effect on the inputs).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -46,7 +53,18 @@ from aiflow.mppi.samplers import GaussianSampler
 from aiflow.mppi.temperature import importance_weights
 from physics.protocol import Simulator
 
-__all__ = ["KMPPI", "MPPI", "MPPI_Batched", "SMPPI", "SpecificActionSampler", "StateSpaceRollout", "run_mppi"]
+__all__ = [
+    "KMPPI",
+    "MPPI",
+    "MPPI_Batched",
+    "RBFKernel",
+    "SMPPI",
+    "SpecificActionSampler",
+    "StateSpaceRollout",
+    "TimeKernel",
+    "handle_batch_input",
+    "run_mppi",
+]
 
 
 class SpecificActionSampler:
@@ -438,25 +456,34 @@ class MPPI:
         controls = stages.sample_controls(self.sampler, plan, self.K, None, zero_noise_sample=False,
                                           null_sample=self.sample_null_action, u_min=u_min, u_max=u_max)  # fmt: skip
         if self.specific_action_sampler is not None:
-            first = int(self.sample_null_action)
-            actions = torch.as_tensor(self.specific_action_sampler.sample_trajectories(state, self.info))
-            actions = actions.to(dtype=self.dtype, device=self.d).reshape(-1, self.T, self.nu)
-            if first + actions.shape[0] > self.K:
-                raise ValueError(f"specific_action_sampler: {actions.shape[0]} sequences do not fit in K={self.K}")
-            controls[0, first : first + actions.shape[0]] = actions
-            self.specific_action_sampler.register_sample_start_end(first, first + actions.shape[0])
+            controls = self._specific_actions(state, controls)
             if u_min is not None or u_max is not None:
                 controls.clamp_(u_min, u_max)
         return controls
 
-    def _perturbation_cost(self, noise: torch.Tensor) -> torch.Tensor:
-        """pytorch_mppi's ``lambda sum_t U_t^T Sigma^-1 eps_t`` ``(1, K)`` of the noise ``eps`` ``(1, K, T, nu)``."""
+    def _specific_actions(self, state, actions: torch.Tensor) -> torch.Tensor:
+        """The specific action sampler's sequences in place of the first samples (after the null one)."""
+        if self.specific_action_sampler is None:
+            return actions
+        first = int(self.sample_null_action)
+        given = torch.as_tensor(self.specific_action_sampler.sample_trajectories(state, self.info))
+        given = given.to(dtype=self.dtype, device=self.d).reshape(-1, self.T, self.nu)
+        if first + given.shape[0] > self.K:
+            raise ValueError(f"specific_action_sampler: {given.shape[0]} sequences do not fit in K={self.K}")
+        actions[0, first : first + given.shape[0]] = given
+        self.specific_action_sampler.register_sample_start_end(first, first + given.shape[0])
+        return actions
+
+    def _perturbation_cost(self, noise: torch.Tensor, plan: torch.Tensor | None = None) -> torch.Tensor:
+        """pytorch_mppi's ``lambda sum_t U_t^T Sigma^-1 eps_t`` ``(B, K)`` of the noise ``eps`` ``(B, K, T, nu)``
+        around ``plan`` U ``(T, nu)`` or ``(B, 1, T, nu)`` (default the plan ``U``)."""
+        plan = self.U if plan is None else plan
         noise = noise.abs() if self.noise_abs_cost else noise
         if self._diagonal_sigma:
             action_cost = self.lambda_ * noise * torch.diagonal(self.noise_sigma_inv)
         else:
             action_cost = self.lambda_ * noise @ self.noise_sigma_inv
-        return torch.sum(self.U * action_cost, dim=(2, 3))
+        return torch.sum(plan * action_cost, dim=(2, 3))
 
     def command(self, state, shift_nominal_trajectory: bool = True, info: Any = None) -> torch.Tensor:
         """Shift the plan (unless ``shift_nominal_trajectory`` is False: refine it in place), run one iteration
@@ -466,24 +493,41 @@ class MPPI:
         if shift_nominal_trajectory:
             self.shift_nominal_trajectory()
         self.state = state = self._observe(state)
+        self._iterate(state)
+        action = self.get_action_sequence()[: self.u_per_command].clone()
+        return action[0] if self.u_per_command == 1 else action
+
+    def _iterate(self, state) -> None:
+        """One iteration on the plan ``U``: sample, evaluate, weigh, ``U <- sum_k omega_k V_k``."""
         controls = self._sample(state)
-        step_costs, terminal = self.model(state, controls)
         noise = controls - self.U
-        costs = stages.discounted_costs(step_costs, terminal, 1.0) + self._perturbation_cost(noise)
-        lambda_ = torch.full((1,), float(self.lambda_), dtype=costs.dtype, device=costs.device)
-        weights, eta, feasible = importance_weights(costs, lambda_)
+        costs = self._rollout_costs(state, controls) + self._perturbation_cost(noise)
+        weights, feasible = self._weigh(costs)
         self.U = stages.weighted_plan(controls, weights, feasible, self.U[None])[0]
-        self.feasible = bool(feasible[0])
-        self.cost_total, self.omega = costs[0], weights[0]
-        self.cost_total_non_zero = weights[0] * eta[0]
         self.perturbed_action, self.noise = controls[0], noise[0]
+
+    def _rollout_costs(self, state, controls: torch.Tensor) -> torch.Tensor:
+        """Stage 2: the summed step and terminal costs ``(1, K)`` of ``controls`` ``(1, K, T, nu)`` from ``state``;
+        keeps the rollout's ``states`` and ``actions``."""
+        step_costs, terminal = self.model(state, controls)
         if self.simulator is None:
             self.states = self.model.states
             self.actions = None if self.model.actions is None else self.model.actions / self.u_scale
         else:
             self.states, self.actions = self.model.last_rollout.states, controls
-        action = self.U[: self.u_per_command].clone()
-        return action[0] if self.u_per_command == 1 else action
+        return stages.discounted_costs(step_costs, terminal, 1.0)
+
+    def _weigh(self, costs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stage 3: ``omega_k = exp(-(S_k - rho) / lambda) / eta`` of the costs ``(B, K)`` -> weights ``(B, K)`` and
+        feasible ``(B,)`` (some cost finite); keeps ``cost_total``, ``omega``, ``cost_total_non_zero``,
+        ``feasible`` (squeezed where ``B = 1``)."""
+        lambda_ = torch.full((costs.shape[0],), float(self.lambda_), dtype=costs.dtype, device=costs.device)
+        weights, eta, feasible = importance_weights(costs, lambda_)
+        one = costs.shape[0] == 1
+        self.feasible = bool(feasible.all())
+        self.cost_total, self.omega = (costs[0], weights[0]) if one else (costs, weights)
+        self.cost_total_non_zero = self.omega * (eta[0] if one else eta[:, None])
+        return weights, feasible
 
     def get_rollouts(self, state, num_rollouts: int = 1, U: torch.Tensor | None = None):
         """The states ``(num_rollouts, T, nx)`` visited under ``U`` (default the plan) from ``state`` (``(nx,)``
@@ -504,28 +548,422 @@ class MPPI:
         return self.model.trajectory(state, controls)
 
 
-def _not_here(name: str, instead: str):
-    def __init__(self, *args, **kwargs):
-        raise NotImplementedError(f"{name}: aiflow has no matching sampler or update; {instead}")
+def _number(value, name: str, *, positive: bool) -> float:
+    """``value`` as a finite float (``> 0`` if ``positive``, else ``>= 0``), or a ``ValueError`` naming it."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        number = math.nan
+    if not (math.isfinite(number) and (number > 0 if positive else number >= 0)):
+        raise ValueError(f"{name}: expected a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
+    return number
 
-    doc = f"pytorch_mppi's ``{name}``: not available on aiflow's engine (constructing it raises); {instead}."
-    return type(name, (), {"__init__": __init__, "__doc__": doc, "__module__": __name__})
+
+def _box(lower, upper, names: tuple[str, str], nu: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, ...]:
+    """Bounds ``(lower, upper)``, one alone mirrored (``lower = -upper``), unbounded (``-inf, inf``) if neither."""
+    if lower is None and upper is None:
+        return (torch.tensor(-math.inf, dtype=dtype, device=device), torch.tensor(math.inf, dtype=dtype, device=device))
+    if lower is None:
+        upper = _as_bound(upper, names[1], nu, dtype, device)
+        lower = -upper
+    elif upper is None:
+        lower = _as_bound(lower, names[0], nu, dtype, device)
+        upper = -lower
+    lower, upper = _as_bound(lower, names[0], nu, dtype, device), _as_bound(upper, names[1], nu, dtype, device)
+    if bool((lower > upper).any()):
+        raise ValueError(f"{names[0]}, {names[1]}: expected {names[0]} <= {names[1]}, got {lower} and {upper} "
+                         f"(one bound alone is mirrored: {names[1]} = -{names[0]})")  # fmt: skip
+    return lower, upper
 
 
-SMPPI = _not_here(
-    "SMPPI",
-    "for smooth inputs use aiflow.mppi.MPPI(sampler='halton', num_knots=...) (Halton-spline noise) or put a cost "
-    "on input differences in running_cost",
-)
-KMPPI = _not_here(
-    "KMPPI",
-    "aiflow.mppi.MPPI(sampler='halton', num_knots=...) draws smooth noise through knots (natural cubic splines), "
-    "but it updates the plan itself, not kernel support points",
-)
-MPPI_Batched = _not_here(
-    "MPPI_Batched",
-    "aiflow.mppi.MPPI(batch=N) solves N problems in one batched rollout (with independent noise per problem)",
-)
+class SMPPI(MPPI):
+    """pytorch_mppi's ``SMPPI``: smooth MPPI in a lifted input space (Kim et al., "Smooth Model Predictive Path
+    Integral Control without Smoothing", IEEE RA-L 2022).
+
+    The sampled and updated plan ``U`` ``(T, nu)`` is the input's rate of change; the commanded inputs are its
+    integral, the action sequence ``A`` ``(T, nu)``. One iteration draws ``E ~ N(mu, Sigma)`` ``(K, T, nu)`` and
+
+    - rates ``D_k = clip(U + E_k, u_min, u_max)`` and actions ``A_k = clip(A + dt D_k, action_min, action_max)``
+      (``dt = delta_t``), the noise after both clips ``eps_k = (A_k - A) / dt - U``;
+    - cost ``S_k = sum_t c(x_t, A_k,t) [+ terminal] + lambda sum_t U_t^T Sigma^-1 eps_k,t
+      + w sum_t ||s (A_k,t+1 - A_k,t)||^2`` (``w = w_action_seq_cost``, ``s = u_scale``);
+    - ``U <- U + sum_k omega_k eps_k`` (``omega`` as :class:`MPPI`) and ``A <- A + dt U``; the command is ``A_0``.
+
+    The shift moves both sequences one step (``U`` ends with ``u_init``, ``A`` repeats its last input). With no
+    finite sample cost both are kept. ``u_min`` / ``u_max`` bound the rates, ``action_min`` / ``action_max`` the
+    inputs (one alone is mirrored); ``U_init`` is the first action sequence (default zeros; ``U`` starts at zero).
+    Other arguments as :class:`MPPI` (callable dynamics only: a simulator takes :class:`MPPI`).
+    """
+
+    def __init__(
+        self,
+        *args,
+        w_action_seq_cost: float = 1.0,
+        delta_t: float = 1.0,
+        U_init: torch.Tensor | None = None,
+        action_min: torch.Tensor | float | None = None,
+        action_max: torch.Tensor | float | None = None,
+        **kwargs,
+    ):
+        self.w_action_seq_cost = _number(w_action_seq_cost, "w_action_seq_cost", positive=False)
+        self.delta_t = _number(delta_t, "delta_t", positive=True)
+        super().__init__(*args, U_init=U_init, **kwargs)
+        if self.simulator is not None:
+            raise ValueError("dynamics: SMPPI takes callable dynamics; for a simulator use MPPI")
+        self.action_min, self.action_max = _box(
+            action_min, action_max, ("action_min", "action_max"), self.nu, self.dtype, self.d
+        )
+        self.action_sequence = torch.zeros_like(self.U) if U_init is None else self.U.clone()
+        self.U = torch.zeros_like(self.U)
+
+    def get_params(self) -> str:
+        """:meth:`MPPI.get_params` with the smoothness weight ``w`` and the step ``t``."""
+        return f"{super().get_params()} w={self.w_action_seq_cost} t={self.delta_t}"
+
+    def get_action_sequence(self) -> torch.Tensor:
+        """The action sequence ``A`` ``(T, nu)`` (the integral of the plan ``U``), the object itself."""
+        return self.action_sequence
+
+    def shift_nominal_trajectory(self) -> None:
+        """``U <- [U_1, .., U_{T-1}, u_init]`` and ``A <- [A_1, .., A_{T-1}, A_{T-1}]``."""
+        super().shift_nominal_trajectory()
+        self.action_sequence = torch.roll(self.action_sequence, -1, dims=0)
+        if self.T > 1:
+            self.action_sequence[-1] = self.action_sequence[-2]
+
+    def reset(self) -> None:
+        """``U`` and ``A`` back to zero."""
+        self.U = torch.zeros_like(self.U)
+        self.action_sequence = torch.zeros_like(self.U)
+
+    def change_horizon(self, horizon: int) -> None:
+        """Truncate ``U`` and ``A`` to ``horizon`` steps or extend them (``U`` with ``u_init``, ``A`` with its last
+        input)."""
+        previous = self.action_sequence
+        super().change_horizon(horizon)
+        if horizon <= previous.shape[0]:
+            self.action_sequence = previous[:horizon]
+        else:
+            self.action_sequence = torch.cat((previous, previous[-1].repeat(horizon - previous.shape[0], 1)))
+
+    def _iterate(self, state) -> None:
+        plan, sequence, dt = self.U, self.action_sequence, self.delta_t
+        rates = (self.sampler(1, self.K, self.T) + (plan + self.noise_mu)).clamp_(self.u_min, self.u_max)
+        actions = sequence + dt * rates  # (1, K, T, nu)
+        if self.sample_null_action:
+            actions[0, 0] = 0
+        actions = self._specific_actions(state, actions).clamp_(self.action_min, self.action_max)
+        rates = (actions - sequence) / dt  # what the clipped inputs' rates are
+        noise = rates - plan
+        smoothness = (self.u_scale * torch.diff(actions, dim=-2)).square().sum(dim=(2, 3))
+        costs = (
+            self._rollout_costs(state, actions) + self._perturbation_cost(noise)
+            + self.w_action_seq_cost * smoothness
+        )  # fmt: skip
+        weights, feasible = self._weigh(costs)
+        if bool(feasible[0]):
+            self.U = stages.weighted_plan(rates, weights, feasible, plan[None])[0]  # = U + sum_k omega_k eps_k
+            self.action_sequence = sequence + dt * self.U
+        self.perturbed_control, self.perturbed_action, self.noise = rates[0], actions[0], noise[0]
+
+
+class TimeKernel:
+    """A kernel ``k(t, t')`` on the time axis of input sequences (for :class:`KMPPI`'s interpolation): called with
+    times ``t`` ``(n, d)`` and ``t'`` ``(m, d)`` it returns the Gram matrix ``(n, m)``."""
+
+    def __call__(self, t: torch.Tensor, tk: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError("TimeKernel: a subclass returns the (n, m) Gram matrix of t (n, d) and tk (m, d)")
+
+
+class RBFKernel(TimeKernel):
+    """The squared-exponential kernel ``k(t, t') = exp(-||t - t'||^2 / (2 sigma^2 + 1e-8))``.
+
+    ``t`` ``(n, d)`` (or ``(n,)``) and ``tk`` ``(m, d)`` (or ``(m,)``), any leading batch dimensions shared ->
+    ``(.., n, m)``.
+    """
+
+    def __init__(self, sigma: float = 1.0):
+        self.sigma = _number(sigma, "sigma", positive=True)
+
+    def __repr__(self) -> str:
+        return f"RBFKernel(sigma={self.sigma})"
+
+    def __call__(self, t: torch.Tensor, tk: torch.Tensor) -> torch.Tensor:
+        t, tk = torch.as_tensor(t), torch.as_tensor(tk)
+        t = t[..., None] if t.ndim == 1 else t
+        tk = tk[..., None] if tk.ndim == 1 else tk
+        distance = (t[..., :, None, :] - tk[..., None, :, :]).square().sum(-1)
+        return torch.exp(-distance / (1e-8 + 2 * self.sigma**2))
+
+
+class KMPPI(MPPI):
+    """pytorch_mppi's ``KMPPI``: MPPI over kernel-interpolated support points (Miura et al., "Kernel-Based
+    Smoothing for MPPI", 2024).
+
+    The plan is ``n = num_support_pts`` support points ``theta`` ``(n, nu)`` at the times ``t^k = linspace(0, T - 1,
+    n)``; the input sequence is their interpolation ``U = K(t, t^k) K(t^k, t^k)^-1 theta`` ``(T, nu)`` at
+    ``t = 0 .. T - 1`` with the kernel ``K`` (default :class:`RBFKernel`). One iteration draws
+    ``E ~ N(mu, Sigma)`` ``(K, n, nu)`` and
+
+    - points ``P_k = clip(theta + E_k, u_min, u_max)``, inputs ``V_k = clip(W P_k, u_min, u_max)`` (``W`` the
+      ``(T, n)`` interpolation matrix), ``eps_k = V_k - U``;
+    - cost ``S_k`` as :class:`MPPI` (rollout and ``lambda sum_t U_t^T Sigma^-1 eps_k,t``);
+    - ``theta <- sum_k omega_k P_k`` and ``U <- W theta``.
+
+    The shift moves ``U`` one step (ending with ``u_init``) and ``theta`` to its interpolant at ``t^k + 1``; a new
+    horizon re-fits ``theta`` to the new support times. Other arguments as :class:`MPPI` (callable dynamics only).
+    """
+
+    def __init__(self, *args, num_support_pts: int | None = None, kernel: TimeKernel | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.simulator is not None:
+            raise ValueError("dynamics: KMPPI takes callable dynamics; for a simulator use MPPI")
+        if num_support_pts is None:
+            num_support_pts = max(1, self.T // 2)
+        if isinstance(num_support_pts, bool) or not isinstance(num_support_pts, int) or num_support_pts < 1:
+            raise ValueError(f"num_support_pts: expected an int >= 1, got {num_support_pts!r}")
+        self.interpolation_kernel = RBFKernel() if kernel is None else kernel
+        if not callable(self.interpolation_kernel):
+            raise ValueError(f"kernel: expected a TimeKernel (t (n, d), tk (m, d)) -> (n, m), got {kernel!r}")
+        self.num_support_pts = num_support_pts
+        self.theta = torch.zeros((num_support_pts, self.nu), dtype=self.dtype, device=self.d)
+        self.prepare_vmap_interpolation()
+
+    def get_params(self) -> str:
+        """:meth:`MPPI.get_params` with the number of support points and the kernel."""
+        return f"{super().get_params()} num_support_pts={self.num_support_pts} kernel={self.interpolation_kernel!r}"
+
+    def _interpolation(self, t: torch.Tensor, tk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``W = K(t, t^k) K(t^k, t^k)^-1`` ``(len t, len t^k)`` and ``K(t, t^k)``."""
+        gram = self.interpolation_kernel(t[:, None], tk[:, None])
+        support = self.interpolation_kernel(tk[:, None], tk[:, None])
+        weights = torch.linalg.solve(support, gram, left=False)
+        if not bool(torch.isfinite(weights).all()):
+            raise ValueError(f"kernel: its Gram matrix of the {tk.shape[0]} support points is singular")
+        return weights, gram
+
+    def prepare_vmap_interpolation(self) -> None:
+        """Compute the support times ``Tk`` ``(K, n)``, the sequence times ``Hs`` ``(K, T)`` (one row per sample,
+        as pytorch_mppi keeps them) and the interpolation matrix for the current horizon and kernel."""
+        tk = torch.linspace(0, self.T - 1, self.num_support_pts, dtype=self.dtype, device=self.d)
+        t = torch.linspace(0, self.T - 1, self.T, dtype=self.dtype, device=self.d)
+        self.Tk, self.Hs = tk.expand(self.K, -1), t.expand(self.K, -1)
+        self._weights, self._gram = self._interpolation(t, tk)
+        self._shift, _ = self._interpolation(tk + 1, tk)
+
+    def do_kernel_interpolation(
+        self, t: torch.Tensor, tk: torch.Tensor, c: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The interpolant through values ``c`` ``(m, nu)`` at ``tk`` ``(m,)``, evaluated at ``t`` ``(n,)``:
+        ``(K(t, tk) K(tk, tk)^-1 c`` ``(n, nu)``, ``K(t, tk)`` ``(n, m))``."""
+        weights, gram = self._interpolation(torch.as_tensor(t, dtype=self.dtype), torch.as_tensor(tk, dtype=self.dtype))
+        return weights @ c, gram
+
+    def deparameterize_to_trajectory_single(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The input sequence ``(T, nu)`` of support points ``theta`` ``(n, nu)``, and ``K(t, t^k)`` ``(T, n)``."""
+        if theta.shape != (self.num_support_pts, self.nu):
+            raise ValueError(f"theta: expected ({self.num_support_pts}, {self.nu}), got {tuple(theta.shape)}")
+        return self._weights @ theta, self._gram
+
+    def deparameterize_to_trajectory_batch(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The input sequences ``(K, T, nu)`` of ``K`` sets of support points ``(K, n, nu)``, and ``K(t, t^k)``
+        ``(K, T, n)``."""
+        if theta.shape != (self.K, self.num_support_pts, self.nu):
+            raise ValueError(f"theta: expected ({self.K}, {self.num_support_pts}, {self.nu}), got {tuple(theta.shape)}")
+        return self._weights @ theta, self._gram.expand(self.K, -1, -1)
+
+    def reset(self) -> None:
+        """:meth:`MPPI.reset` and the support points back to zero."""
+        super().reset()
+        self.theta = torch.zeros_like(self.theta)
+
+    def shift_nominal_trajectory(self) -> None:
+        """``U`` one step on (ending with ``u_init``) and ``theta`` to its interpolant at ``t^k + 1``."""
+        super().shift_nominal_trajectory()
+        self.theta = self._shift @ self.theta
+
+    def change_horizon(self, horizon: int) -> None:
+        """:meth:`MPPI.change_horizon`, the support times spread over the new horizon, ``theta`` re-fitted to
+        them (the old interpolant at the new times) and ``U`` its interpolation."""
+        old_tk = self.Tk[0]
+        super().change_horizon(horizon)
+        tk = torch.linspace(0, self.T - 1, self.num_support_pts, dtype=self.dtype, device=self.d)
+        refit, _ = self._interpolation(tk, old_tk)
+        self.theta = refit @ self.theta
+        self.prepare_vmap_interpolation()
+        self.U = self._weights @ self.theta
+
+    def compile(self, **kwargs) -> None:
+        """:meth:`MPPI.compile` (the interpolation is one matrix product)."""
+        super().compile(**kwargs)
+
+    def _iterate(self, state) -> None:
+        theta = self.theta
+        noise = self.sampler(1, self.K, self.num_support_pts) + self.noise_mu  # (1, K, n, nu)
+        points = (theta + noise).clamp_(self.u_min, self.u_max)
+        actions = self._weights @ points  # (1, K, T, nu)
+        if self.sample_null_action:
+            actions[0, 0] = 0
+        actions = self._specific_actions(state, actions).clamp_(self.u_min, self.u_max)
+        noise = actions - self.U
+        costs = self._rollout_costs(state, actions) + self._perturbation_cost(noise)
+        weights, feasible = self._weigh(costs)
+        self.theta = stages.weighted_plan(points, weights, feasible, theta[None])[0]  # theta + sum omega (P - theta)
+        self.U = self._weights @ self.theta
+        self.noise_theta, self.perturbed_action, self.noise = points[0] - theta, actions[0], noise[0]
+
+
+class MPPI_Batched(MPPI):  # noqa: N801 (pytorch_mppi's name)
+    """pytorch_mppi's ``MPPI_Batched``: N independent problems (environments) solved at once, every step of all
+    ``N K`` samples in one dynamics and one cost call ``(N K, nx)``.
+
+    The plans ``U`` ``(N, T, nu)``; one draw ``E ~ N(mu, Sigma)`` ``(K, T, nu)`` is shared by the N problems (as
+    pytorch_mppi), ``V_n,k = clip(U_n + E_k, u_min, u_max)``; costs ``S_n,k`` (rollout from state ``x_n`` plus
+    ``lambda sum_t U_n,t^T Sigma^-1 eps_n,k,t``), weights ``omega_n,k`` per problem at the temperature ``lambda_``,
+    ``U_n <- sum_k omega_n,k V_n,k`` (a problem without a finite cost keeps its plan). ``command(states (N, nx))``
+    returns ``(N, nu)`` (``(N, u_per_command, nu)``). For independent noise per problem, time-varying
+    temperatures and simulators use the native ``aiflow.mppi.MPPI(..., batch=N)``.
+    """
+
+    def __init__(
+        self,
+        dynamics: Callable,
+        running_cost: Callable,
+        nx: int,
+        noise_sigma: torch.Tensor,
+        num_envs: int,
+        num_samples: int = 100,
+        horizon: int = 15,
+        device: str | torch.device = "cpu",
+        lambda_: float = 1.0,
+        noise_mu: torch.Tensor | None = None,
+        u_min: torch.Tensor | float | None = None,
+        u_max: torch.Tensor | float | None = None,
+        u_init: torch.Tensor | None = None,
+        u_scale: float = 1,
+        u_per_command: int = 1,
+        step_dependent_dynamics: bool = False,
+        noise_abs_cost: bool = False,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
+        if isinstance(dynamics, Simulator):
+            raise ValueError("dynamics: MPPI_Batched takes callable dynamics; for simulators use aiflow.mppi.MPPI")
+        sigma = torch.as_tensor(noise_sigma)
+        nu = 1 if sigma.ndim == 0 else sigma.shape[0]
+        zeros = torch.zeros(horizon if isinstance(horizon, int) else 1, nu, dtype=sigma.dtype)
+        super().__init__(dynamics, running_cost, nx, noise_sigma, num_samples, horizon, device, lambda_=lambda_,
+                         noise_mu=noise_mu, u_min=u_min, u_max=u_max, u_init=u_init, U_init=zeros, u_scale=u_scale,
+                         u_per_command=u_per_command, step_dependent_dynamics=step_dependent_dynamics,
+                         noise_abs_cost=noise_abs_cost)  # fmt: skip
+        self.N = num_envs
+        self.reset()
+
+    def get_params(self) -> str:
+        """:meth:`MPPI.get_params` with the number of problems."""
+        return f"N={self.N} {super().get_params()}"
+
+    def reset(self) -> None:
+        """Every plan a fresh draw of the noise ``(N, T, nu)``."""
+        self.U = self.sampler(1, self.N, self.T)[0] + self.noise_mu
+
+    def shift_nominal_trajectory(self) -> None:
+        """Every plan one step on, ending with ``u_init``."""
+        self.U = torch.roll(self.U, -1, dims=1)
+        self.U[:, -1] = self.u_init
+
+    def change_horizon(self, horizon: int) -> None:
+        """Truncate the plans to ``horizon`` steps or extend them with ``u_init``."""
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < max(1, self.u_per_command):
+            raise ValueError(f"horizon: expected an int >= max(1, u_per_command={self.u_per_command}), got {horizon!r}")
+        if horizon < self.U.shape[1]:
+            self.U = self.U[:, :horizon]
+        elif horizon > self.U.shape[1]:
+            extension = self.u_init.expand(self.N, horizon - self.U.shape[1], self.nu)
+            self.U = torch.cat((self.U, extension), dim=1)
+        self.T = horizon
+
+    def command(self, states, shift_nominal_trajectory: bool = True, info: Any = None) -> torch.Tensor:
+        """One iteration for every problem from ``states`` ``(N, nx)``; the first inputs ``(N, nu)``
+        (``(N, u_per_command, nu)``)."""
+        self.info = info
+        states = torch.as_tensor(states).to(dtype=self.dtype, device=self.d)
+        if states.shape != (self.N, self.nx):
+            raise ValueError(f"states: expected (num_envs, nx) = ({self.N}, {self.nx}), got {tuple(states.shape)}")
+        if not bool(torch.isfinite(states).all()):
+            raise ValueError("states: contains NaN or inf")
+        if shift_nominal_trajectory:
+            self.shift_nominal_trajectory()
+        self.state = states
+        N, K, T, nu = self.N, self.K, self.T, self.nu
+        noise = self.sampler(1, K, T) + self.noise_mu  # (1, K, T, nu): one draw for all problems
+        controls = (self.U[:, None] + noise).clamp_(self.u_min, self.u_max)  # (N, K, T, nu)
+        eps = controls - self.U[:, None]
+        starts = states[:, None].expand(N, K, self.nx).reshape(N * K, self.nx)
+        step_costs, _ = self.model(starts, controls.reshape(1, N * K, T, nu))
+        costs = step_costs.reshape(N, K, T).sum(-1) + self._perturbation_cost(eps, self.U[:, None])
+        weights, feasible = self._weigh(costs)
+        self.U = stages.weighted_plan(controls, weights, feasible, self.U)
+        self.perturbed_action, self.noise = controls, eps
+        action = self.U[:, : self.u_per_command].clone()
+        return action[:, 0] if self.u_per_command == 1 else action
+
+    def get_rollouts(self, state, num_rollouts: int = 1, U: torch.Tensor | None = None):
+        """Not part of pytorch_mppi's ``MPPI_Batched``: roll one problem's plan out with :class:`MPPI`."""
+        raise NotImplementedError("get_rollouts: MPPI_Batched has none (pytorch_mppi's neither); use MPPI")
+
+    def _weigh(self, costs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        weights, feasible = super()._weigh(costs)
+        if self.N == 1:  # keep the (N, K) layout for one problem too
+            self.cost_total, self.omega = costs, weights
+            self.cost_total_non_zero = self.cost_total_non_zero[None]
+        return weights, feasible
+
+
+def handle_batch_input(n: int = 2) -> Callable:
+    """pytorch_mppi's decorator for a function of ``n``-dimensional tensors (e.g. ``n = 2``: ``(B, x)`` rows).
+
+    Tensor arguments with more than ``n`` dimensions ``(b_1, .., b_j, d_1, .., d_{n-1})`` are flattened to
+    ``(b_1 .. b_j, d_1, .., d_{n-1})`` for the call, and every tensor result ``(b_1 .. b_j, ...)`` is given back the
+    batch dimensions (``(b_1, .., b_j, ...)``: a result of ``n`` dimensions keeps its last ``n - 1``, a smaller one
+    becomes ``(b_1, .., b_j)``); arguments with fewer than ``n`` dimensions get leading ones for the call, removed
+    from the results. The first tensor argument decides.
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n: expected an int >= 1, got {n!r}")
+
+    def decorate(function: Callable) -> Callable:
+        @functools.wraps(function)
+        def wrapper(*args, **kwargs):
+            first = next((a for a in args if isinstance(a, torch.Tensor)), None)
+            if first is None or first.ndim == n:
+                return function(*args, **kwargs)
+            if first.ndim < n:
+                missing = n - first.ndim
+                args = [a.reshape(*([1] * missing), *a.shape) if isinstance(a, torch.Tensor) else a for a in args]
+
+                def restore(value):
+                    if isinstance(value, torch.Tensor) and value.ndim >= missing:
+                        return value.reshape(value.shape[missing:])
+                    return value
+            else:
+                batch = first.shape[: first.ndim - n + 1]
+                args = [a.reshape(-1, *a.shape[a.ndim - n + 1 :]) if isinstance(a, torch.Tensor) and a.ndim > n else a
+                        for a in args]  # fmt: skip
+
+                def restore(value):
+                    if not isinstance(value, torch.Tensor) or value.ndim == 0:
+                        return value
+                    return value.reshape(*batch, *value.shape[1:])
+
+            result = function(*args, **kwargs)
+            if isinstance(result, tuple):
+                return tuple(restore(v) for v in result)
+            return restore(result)
+
+        return wrapper
+
+    return decorate
 
 
 def run_mppi(mppi, env, retrain_dynamics: Callable, retrain_after_iter: int = 50, iter: int = 1000,

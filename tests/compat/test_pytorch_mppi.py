@@ -387,10 +387,168 @@ def test_run_mppi_fills_its_dataset_and_retrains_every_retrain_after_iter_steps(
 # what aiflow does not have, and aiflow's own additions ------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("cls", "hint"), [(SMPPI, "halton"), (KMPPI, "halton"), (MPPI_Batched, "batch=N")])
-def test_variants_without_an_aiflow_sampler_say_what_to_use(cls, hint):
-    with pytest.raises(NotImplementedError, match=hint):
-        cls(linear_dynamics, quadratic_cost, 2, torch.eye(2, dtype=DTYPE))
+# SMPPI, KMPPI, MPPI_Batched and handle_batch_input ------------------------------------------------------------
+
+
+def make_variant(cls, **kwargs):
+    settings = dict(dynamics=linear_dynamics, running_cost=quadratic_cost, nx=2, noise_sigma=torch.eye(2, dtype=DTYPE),
+                    num_samples=100, horizon=10, device="cpu", lambda_=1.0)  # fmt: skip
+    settings.update(kwargs)
+    return cls(**settings)
+
+
+def test_smppi_samples_rates_and_commands_their_integral():
+    torch.manual_seed(SEED)
+    rate_max = torch.tensor([0.3, 0.3], dtype=DTYPE)
+    ctrl = make_variant(SMPPI, u_max=rate_max, delta_t=0.5, w_action_seq_cost=2.0)
+    before = ctrl.action_sequence.clone()
+    action = ctrl.command(START)
+    # the rates of every sample and of the plan stay inside their bounds; the sequence is A + dt U
+    rates = (ctrl.perturbed_action - before) / 0.5
+    assert (rates.abs() <= rate_max + 1e-12).all() and (ctrl.U.abs() <= rate_max + 1e-12).all()
+    assert torch.allclose(ctrl.action_sequence, before + 0.5 * ctrl.U)
+    assert torch.equal(action, ctrl.action_sequence[0]) and ctrl.get_action_sequence() is ctrl.action_sequence
+    # S_k = rollout + lambda sum_t U_t^T Sigma^-1 eps_k,t + w sum_t ||A_k,t+1 - A_k,t||^2, with the plan before
+    # the update (zero here: the first command starts from U = 0, so the perturbation term vanishes)
+    x, rollout = START.expand(100, 2), torch.zeros(100, dtype=DTYPE)
+    for t in range(10):
+        x = linear_dynamics(x, ctrl.perturbed_action[:, t])
+        rollout += quadratic_cost(x, None)
+    smooth = ctrl.perturbed_action.diff(dim=1).square().sum(dim=(1, 2))
+    assert torch.allclose(ctrl.cost_total, rollout + 2.0 * smooth)
+
+
+def test_smppi_bounds_the_commanded_inputs_and_shifts_both_sequences():
+    torch.manual_seed(SEED)
+    ctrl = make_variant(SMPPI, action_max=torch.tensor([0.5, 0.5], dtype=DTYPE))
+    assert torch.equal(ctrl.action_min, -ctrl.action_max)
+    state = START.clone()
+    for _ in range(6):
+        action = ctrl.command(state)
+        assert (action.abs() <= 0.5 + 1e-12).all() and (ctrl.perturbed_action.abs() <= 0.5 + 1e-12).all()
+        state = linear_dynamics(state[None], action[None])[0]
+    U, A = ctrl.U.clone(), ctrl.action_sequence.clone()
+    ctrl.shift_nominal_trajectory()
+    assert torch.equal(ctrl.U[:-1], U[1:]) and torch.equal(ctrl.U[-1], ctrl.u_init)
+    assert torch.equal(ctrl.action_sequence[:-1], A[1:]) and torch.equal(ctrl.action_sequence[-1], A[-1])
+
+
+def test_smppi_keeps_both_sequences_when_no_sample_is_finite():
+    torch.manual_seed(SEED)
+    ctrl = make_variant(SMPPI, running_cost=lambda x, u: torch.full((x.shape[0],), math.nan, dtype=DTYPE))
+    ctrl.command(START)
+    assert not ctrl.feasible
+    assert torch.equal(ctrl.U, torch.zeros(10, 2, dtype=DTYPE))
+    assert torch.equal(ctrl.action_sequence, torch.zeros(10, 2, dtype=DTYPE))
+
+
+def test_rbf_kernel_is_the_squared_exponential():
+    kernel = mppi.RBFKernel(sigma=2.0)
+    t, tk = torch.tensor([[0.0], [1.0], [3.0]], dtype=DTYPE), torch.tensor([[0.0], [2.0]], dtype=DTYPE)
+    expected = torch.exp(-((t - tk.T) ** 2) / (1e-8 + 8.0))
+    assert torch.allclose(kernel(t, tk), expected) and kernel(t, tk).shape == (3, 2)
+    assert torch.allclose(kernel(t[:, 0], tk[:, 0]), expected)  # times as vectors
+    assert repr(kernel) == "RBFKernel(sigma=2.0)"
+    with pytest.raises(ValueError, match="sigma"):
+        mppi.RBFKernel(sigma=0.0)
+
+
+def test_kmppi_interpolates_its_support_points():
+    torch.manual_seed(SEED)
+    ctrl = make_variant(KMPPI, num_support_pts=4, kernel=mppi.RBFKernel(sigma=2.0))
+    theta = torch.randn(4, 2, dtype=DTYPE)
+    tk = ctrl.Tk[0]
+    through, _ = ctrl.do_kernel_interpolation(tk, tk, theta)  # the interpolant passes through its points
+    assert torch.allclose(through, theta, atol=1e-8)
+    U, gram = ctrl.deparameterize_to_trajectory_single(theta)
+    expected, _ = ctrl.do_kernel_interpolation(ctrl.Hs[0], tk, theta)
+    assert U.shape == (10, 2) and gram.shape == (10, 4) and torch.allclose(U, expected)
+    batch, _ = ctrl.deparameterize_to_trajectory_batch(theta.expand(100, 4, 2))
+    assert batch.shape == (100, 10, 2) and torch.allclose(batch[7], U)
+    with pytest.raises(ValueError, match="theta"):
+        ctrl.deparameterize_to_trajectory_single(torch.zeros(3, 2, dtype=DTYPE))
+
+
+def test_kmppi_updates_the_support_points_and_shifts_them_in_time():
+    torch.manual_seed(SEED)
+    ctrl = make_variant(KMPPI, num_samples=300, u_max=torch.tensor([0.5, 0.5], dtype=DTYPE))
+    assert ctrl.num_support_pts == 5  # T // 2
+    ctrl.command(START)
+    U, _ = ctrl.deparameterize_to_trajectory_single(ctrl.theta)
+    assert torch.allclose(ctrl.U, U) and (ctrl.perturbed_action.abs() <= 0.5 + 1e-12).all()
+    assert torch.allclose(ctrl.omega.sum(), torch.ones((), dtype=DTYPE))
+    theta = ctrl.theta.clone()
+    ctrl.shift_nominal_trajectory()
+    shifted, _ = ctrl.do_kernel_interpolation(ctrl.Tk[0] + 1, ctrl.Tk[0], theta)
+    assert torch.allclose(ctrl.theta, shifted)
+    ctrl.change_horizon(6)
+    assert ctrl.U.shape == (6, 2) and ctrl.Tk.shape == (300, 5) and ctrl.Hs.shape == (300, 6)
+    assert ctrl.command(START).shape == (2,)
+    ctrl.reset()
+    assert torch.equal(ctrl.theta, torch.zeros(5, 2, dtype=DTYPE))
+
+
+def test_batched_problems_are_weighed_each_on_its_own():
+    torch.manual_seed(SEED)
+    ctrl = make_variant(MPPI_Batched, num_envs=3, num_samples=200)
+    states = torch.tensor([[-3.0, -2.0], [2.0, 2.0], [5.0, 5.0]], dtype=DTYPE)
+    first = ctrl.U.clone()
+    torch.manual_seed(7)
+    actions = ctrl.command(states)
+    assert actions.shape == (3, 2) and ctrl.U.shape == (3, 10, 2) and ctrl.cost_total.shape == (3, 200)
+    assert torch.allclose(ctrl.omega.sum(dim=1), torch.ones(3, dtype=DTYPE))
+    # each problem's plan is the weighted mean of its own samples: the same draw with the other problems
+    # replaced by copies of the second gives the second the same plan
+    single = make_variant(MPPI_Batched, num_envs=3, num_samples=200)
+    single.U = first[[1, 1, 1]].clone()
+    torch.manual_seed(7)
+    single.command(states[[1, 1, 1]])
+    assert torch.allclose(single.U[0], ctrl.U[1], atol=1e-12)
+    with pytest.raises(ValueError, match="num_envs"):
+        make_variant(MPPI_Batched, num_envs=0)
+    with pytest.raises(ValueError, match="states"):
+        ctrl.command(torch.zeros(2, 2, dtype=DTYPE))
+
+
+def test_a_batched_problem_without_a_finite_cost_keeps_its_plan():
+    torch.manual_seed(SEED)
+
+    def cost(x, u):  # infeasible where the state's first coordinate is above 100 (the second problem)
+        c = quadratic_cost(x, u)
+        return torch.where(x[:, 0] > 100, torch.full_like(c, math.nan), c)
+
+    ctrl = make_variant(MPPI_Batched, num_envs=2, running_cost=cost, u_max=torch.tensor([1.0, 1.0], dtype=DTYPE))
+    ctrl.shift_nominal_trajectory()
+    kept = ctrl.U[1].clone()
+    ctrl.command(torch.tensor([[0.0, 0.0], [500.0, 0.0]], dtype=DTYPE), shift_nominal_trajectory=False)
+    assert torch.equal(ctrl.U[1], kept) and not ctrl.feasible and torch.isfinite(ctrl.U).all()
+
+
+@mppi.handle_batch_input(n=2)
+def _add_rows(a, b):
+    assert a.ndim == 2 and b.ndim == 2
+    return a + b, (a * b).sum(-1)
+
+
+def test_handle_batch_input_flattens_and_restores_batch_dimensions():
+    a, b = torch.randn(4, 3, 5), torch.randn(4, 3, 5)
+    total, dot = _add_rows(a, b)
+    assert torch.allclose(total, a + b) and torch.allclose(dot, (a * b).sum(-1)) and dot.shape == (4, 3)
+    total, dot = _add_rows(a[0, 0], b[0, 0])  # one row: a leading one for the call, removed after
+    assert total.shape == (5,) and dot.shape == () and torch.allclose(dot, (a[0, 0] * b[0, 0]).sum())
+    with pytest.raises(ValueError, match="n:"):
+        mppi.handle_batch_input(n=0)
+
+
+@pytest.mark.parametrize(
+    ("cls", "option", "match"),
+    [(SMPPI, {"w_action_seq_cost": -1.0}, "w_action_seq_cost"), (SMPPI, {"delta_t": 0.0}, "delta_t"),
+     (SMPPI, {"action_min": torch.tensor([1.0, 1.0], dtype=DTYPE)}, "action_min"),
+     (KMPPI, {"num_support_pts": 0}, "num_support_pts"), (KMPPI, {"kernel": "rbf"}, "kernel")],
+)  # fmt: skip
+def test_variant_settings_fail_with_their_names(cls, option, match):
+    with pytest.raises(ValueError, match=match):
+        make_variant(cls, **option)
 
 
 def test_noise_sigma_is_a_covariance():
@@ -539,3 +697,49 @@ def test_same_seed_same_first_float32_command_as_pytorch_mppi(seed):
         runs.append((ctrl.command(START.float()), ctrl.omega))
     assert torch.allclose(runs[1][0], runs[0][0], rtol=0, atol=1e-5)
     assert torch.allclose(runs[1][1], runs[0][1], rtol=1e-4, atol=1e-6)
+
+
+def _variant_loop(library, name, steps, **option):
+    torch.manual_seed(SEED)
+    kernel = option.pop("kernel_sigma", None)
+    if kernel is not None:
+        option["kernel"] = library.RBFKernel(sigma=kernel)
+    ctrl = make_variant(getattr(library, name), **option)
+    actions, _, _ = closed_loop(ctrl, START.clone(), steps)
+    return actions, ctrl.cost_total, ctrl.omega, ctrl.get_action_sequence()
+
+
+@pytest.mark.parametrize(
+    ("name", "option"),
+    [("SMPPI", {}), ("SMPPI", {"w_action_seq_cost": 5.0, "delta_t": 0.5, "action_max": torch.tensor([0.5, 0.5])}),
+     ("KMPPI", {}), ("KMPPI", {"num_support_pts": 3, "kernel_sigma": 2.0}),
+     ("KMPPI", {"u_max": torch.tensor([0.5, 0.5], dtype=DTYPE)})],
+    ids=["smppi", "smppi weight, step and action bounds", "kmppi", "kmppi 3 points, sigma 2", "kmppi u_max"],
+)  # fmt: skip
+def test_same_seed_same_smooth_variant_commands_as_pytorch_mppi(name, option):
+    reference = pytest.importorskip("pytorch_mppi.mppi")
+    option = {k: v.to(DTYPE) if isinstance(v, torch.Tensor) else v for k, v in option.items()}
+    theirs = _variant_loop(reference, name, 15, **dict(option))
+    ours = _variant_loop(mppi, name, 15, **dict(option))
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.allclose(a, b, rtol=COMMAND_TOLERANCE, atol=COMMAND_TOLERANCE)
+
+
+@pytest.mark.parametrize(
+    "option",
+    [{}, {"u_max": torch.tensor([0.5, 0.5], dtype=DTYPE)}, {"noise_abs_cost": True, "lambda_": 0.3}],
+    ids=["plain", "u_max", "abs cost"],
+)
+def test_same_seed_same_batched_commands_as_pytorch_mppi(option):
+    reference = pytest.importorskip("pytorch_mppi.mppi")
+    runs = []
+    for library in (reference, mppi):
+        torch.manual_seed(SEED)
+        ctrl = make_variant(library.MPPI_Batched, num_envs=3, **option)
+        states, actions = torch.tensor([[-3.0, -2.0], [0.0, 0.0], [1.0, -1.0]], dtype=DTYPE), []
+        for _ in range(10):
+            actions.append(ctrl.command(states))
+            states = linear_dynamics(states, actions[-1])
+        runs.append((torch.stack(actions), ctrl.U))
+    for ours, theirs in zip(runs[1], runs[0], strict=True):
+        assert torch.allclose(ours, theirs, rtol=COMMAND_TOLERANCE, atol=COMMAND_TOLERANCE)

@@ -83,6 +83,8 @@ class ActiveInferenceAgent(nn.Module):
         # the registered buffer and the plain attributes read and set directly (nn.Module's __getattr__ and
         # __setattr__ cost microseconds each, a tenth of a tabulated step)
         buffers = self._buffers
+        if type(observation) is torch.Tensor and observation.ndim == 3 and observation.shape[0] != self.batch_size:
+            raise ValueError(f"observation: expected a batch of {self.batch_size}, got {observation.shape[0]}")
         result = self.model(observation, buffers["prior"], **kwargs)
         prior = result["prior_next"]
         vars(self).update(posterior=result["posterior"], plan_probabilities=result["plan_posterior"])

@@ -466,7 +466,12 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
 
     def observation_from_indices(self, indices: torch.Tensor) -> torch.Tensor:
         """One-hot observations ``(B, G, R)`` from outcome indices ``(B, G)`` (``-1`` = missing)."""
-        indices = torch.as_tensor(indices, dtype=torch.long)
+        given = torch.as_tensor(indices)
+        if given.dtype == torch.bool or given.is_complex():
+            raise ValueError(f"indices: expected integer outcome indices, got dtype {given.dtype}")
+        if given.is_floating_point() and not bool((given == given.round()).all()):
+            raise ValueError("indices: expected integer outcome indices, got fractional or non-finite values")
+        indices = given.to(torch.long)
         if indices.ndim == 1:
             indices = indices.unsqueeze(0)
         limits = torch.tensor(self.outcome_sizes)

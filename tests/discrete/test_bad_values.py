@@ -36,3 +36,20 @@ def test_a_plan_set_that_would_not_fit_names_its_size_and_the_remedies():
 def test_an_empty_plan_set_is_rejected_by_name():
     with pytest.raises(ValueError, match=r"plans: expected shape \(P, L, 1\) with P, L >= 1"):
         CategoricalModel(A, B, C, preference_mode="probability", plans=torch.zeros(0, 1, 1, dtype=torch.long))
+
+
+@pytest.mark.parametrize("indices", [[[0.5]], [[math.nan]], [[True]]], ids=["fraction", "nan", "bool"])
+def test_observation_indices_must_be_integers(indices):
+    model = CategoricalModel(A, B, C, preference_mode="probability")
+    with pytest.raises(ValueError, match="indices: expected integer outcome indices"):
+        model.observation_from_indices(torch.tensor(indices))
+    assert torch.equal(model.observation_from_indices(torch.tensor([[1.0]])), torch.tensor([[[0.0, 1.0]]]))
+
+
+def test_an_agent_step_takes_only_its_own_batch():
+    from aiflow.discrete import ActiveInferenceAgent
+
+    agent = ActiveInferenceAgent(CategoricalModel(A, B, C, preference_mode="probability"), batch_size=1)
+    with pytest.raises(ValueError, match="observation: expected a batch of 1, got 2"):
+        agent.step(torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]]]))
+    assert agent.step(torch.tensor([[[1.0, 0.0]]]))["action"].shape == (1, 1)

@@ -11,12 +11,13 @@ aiflow through ``from_pymdp``, so both libraries run the same model on the same 
   policy length 3 (125 plans).
 
 One step = state inference + expected free energy of every plan + plan posterior + action (+ the prior for the
-next step). aiflow is timed three ways: ``ActiveInferenceAgent.step`` as a user's loop calls it (the tabulated step,
-eager), the differentiable ``forward`` (:meth:`differentiable_forward`, what training runs) and
-``model.lean_step()`` (torch.compile); pymdp as one jitted function. The first step's plan posteriors of both
-libraries are compared (max |difference|), and the first step of a fresh Python process is timed at batch 1 for
-the agent and for ``lean_step`` (compile, or inductor's cache load, included).
-Targets: ``agent.step`` at batch 1 at or below pymdp's jitted step; ``lean_step`` >= 1.5x pymdp at batch 1 and
+next step). aiflow is timed four ways: ``ActiveInferenceAgent.step`` as a user's loop calls it (the tabulated step,
+eager), the differentiable ``forward`` (:meth:`differentiable_forward`, what training runs), ``model.lean_step()``
+(torch.compile) and ``model.lean_step(ahead_of_time=True)`` (exported, compiled by AOTInductor, cached on disk);
+pymdp as one jitted function. The first step's plan posteriors of both libraries are compared (max |difference|),
+and the first step of a fresh Python process is timed at batch 1 for the agent and for both lean steps (compile,
+or the cache load, included; the benchmark's own run has filled both caches just before).
+Targets: ``agent.step`` at batch 1 at or below pymdp's jitted step; a lean step >= 1.5x pymdp at batch 1 and
 >= 10x at batch 1000.
 Run: ``python benchmarks/discrete_vs_pymdp.py [--threads N] [--repeats N] [--models factors,tmaze,grid]
 [--no-first-step]``.
@@ -186,10 +187,10 @@ def aiflow_model(problem: Problem, policies=None):
     )
 
 
-def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, float, np.ndarray]:
+def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, float, float, np.ndarray]:
     """Seconds per step of ``ActiveInferenceAgent.step`` (the documented loop, as a user writes it: no
-    ``inference_mode``), of the differentiable ``forward`` and of ``lean_step`` (compiled), and the first step's plan
-    posterior."""
+    ``inference_mode``), of the differentiable ``forward``, of ``lean_step`` (torch.compile) and of
+    ``lean_step(ahead_of_time=True)``, and the first step's plan posterior."""
     from aiflow.discrete import ActiveInferenceAgent
 
     model = aiflow_model(problem, policies)
@@ -222,7 +223,16 @@ def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[
             action, state["prior"], _, _ = lean(observation, state["prior"])
             action.numpy()
 
-    return agent_time, differentiable_time, _timeit(compiled, repeats), first
+    compiled_time = _timeit(compiled, repeats)
+    ahead = model.lean_step(ahead_of_time=True)
+    state["prior"] = initial
+
+    def ahead_of_time() -> None:
+        with torch.inference_mode():
+            action, state["prior"], _, _ = ahead(observation, state["prior"])
+            action.numpy()
+
+    return agent_time, differentiable_time, compiled_time, _timeit(ahead_of_time, repeats), first
 
 
 FIRST_STEP = """
@@ -237,9 +247,9 @@ problem = {builder}()
 model = aiflow_model(problem)
 observation = model.observation_from_indices(torch.tensor([problem.observation]))
 ready = time.perf_counter()
-if {lean}:
+if {lean!r}:
     with torch.inference_mode():
-        step = model.lean_step()
+        step = model.lean_step(ahead_of_time={lean!r} == "aot")
         step(observation, model.initial_state.expand(1, -1, -1).contiguous())[0].numpy()
 else:
     ActiveInferenceAgent(model).step(observation)["action"].numpy()
@@ -247,7 +257,7 @@ print(time.perf_counter() - ready, ready - start)
 """
 
 
-def first_step(name: str, threads: int, lean: bool) -> tuple[float, float]:
+def first_step(name: str, threads: int, lean: bool | str) -> tuple[float, float]:
     """Seconds of the first step at batch 1 in a fresh Python process (tables, or compile and cache load, included)
     and of its imports and model building before it."""
     import subprocess
@@ -279,31 +289,32 @@ def main() -> None:
                 theirs, their_first, policies = pymdp_step(problem, batch, max(repeats // 5, 3))
             except ImportError:
                 theirs, their_first, policies = None, None, None
-            agent, differentiable, compiled, our_first = aiflow_steps(problem, batch, repeats, policies)
+            agent, differentiable, compiled, ahead, our_first = aiflow_steps(problem, batch, repeats, policies)
             difference = float(np.abs(our_first - their_first).max()) if their_first is not None else None
-            rows.append((name, batch, agent, differentiable, compiled, theirs, difference))
+            rows.append((name, batch, agent, differentiable, compiled, ahead, theirs, difference))
             print(
                 f"measured {name} batch {batch}: agent.step {agent * 1e3:.3f} ms, differentiable "
-                f"{differentiable * 1e3:.3f} ms, lean_step {compiled * 1e3:.3f} ms, "
-                f"pymdp {theirs * 1e3 if theirs else float('nan'):.3f} ms",
+                f"{differentiable * 1e3:.3f} ms, lean_step {compiled * 1e3:.3f} ms, ahead of time "
+                f"{ahead * 1e3:.3f} ms, pymdp {theirs * 1e3 if theirs else float('nan'):.3f} ms",
                 flush=True,
             )
         if not args.no_first_step:
             agent_first, setup = first_step(name, args.threads, lean=False)
             lean_first, _ = first_step(name, args.threads, lean=True)
-            firsts.append((name, agent_first, lean_first, setup))
+            ahead_first, _ = first_step(name, args.threads, lean="aot")
+            firsts.append((name, agent_first, lean_first, ahead_first, setup))
             print(
                 f"measured {name} first step of a fresh process: agent.step {agent_first * 1e3:.1f} ms, lean_step "
-                f"{lean_first:.2f} s (imports and model {setup:.2f} s before it)",
+                f"{lean_first:.2f} s, ahead of time {ahead_first:.2f} s (imports and model {setup:.2f} s before it)",
                 flush=True,
             )
 
     print(f"discrete Active Inference step, {args.threads} thread(s); ms per step (agent-steps per second)")
     print(
         f"{'model':>8} | {'batch':>5} | {'agent.step':>20} | {'differentiable':>20} | {'lean_step':>20} | "
-        f"{'pymdp jit':>20} | {'agent':>6} | {'lean':>6} | {'max |dq(pi)|':>12}"
+        f"{'ahead of time':>20} | {'pymdp jit':>20} | {'agent':>6} | {'lean':>6} | {'ahead':>6} | {'max |dq(pi)|':>12}"
     )
-    print("-" * 136)
+    print("-" * 168)
 
     def cell(seconds, batch):
         return f"{seconds * 1e3:8.3f} ({batch / seconds:9.0f})" if seconds else f"{'n/a':>20}"
@@ -311,22 +322,24 @@ def main() -> None:
     def ratio(theirs, ours):
         return f"{theirs / ours:5.1f}x" if theirs else f"{'n/a':>6}"
 
-    for name, batch, agent, differentiable, compiled, theirs, difference in rows:
+    for name, batch, agent, differentiable, compiled, ahead, theirs, difference in rows:
         diff = f"{difference:12.1e}" if difference is not None else f"{'n/a':>12}"
         print(
             f"{name:>8} | {batch:>5} | {cell(agent, batch)} | {cell(differentiable, batch)} | "
-            f"{cell(compiled, batch)} | {cell(theirs, batch)} | {ratio(theirs, agent)} | {ratio(theirs, compiled)} | "
-            f"{diff}"
+            f"{cell(compiled, batch)} | {cell(ahead, batch)} | {cell(theirs, batch)} | {ratio(theirs, agent)} | "
+            f"{ratio(theirs, compiled)} | {ratio(theirs, ahead)} | {diff}"
         )
-    for name, agent_first, lean_first, setup in firsts:
+    for name, agent_first, lean_first, ahead_first, setup in firsts:
         print(
             f"first step, fresh process, batch 1, {name}: agent.step {agent_first * 1e3:.1f} ms, lean_step "
-            f"{lean_first:.2f} s (after {setup:.2f} s of imports and model building)"
+            f"{lean_first:.2f} s, ahead of time {ahead_first:.2f} s (after {setup:.2f} s of imports and model "
+            "building; both caches filled by this run)"
         )
-    for name, batch, agent, _, compiled, theirs, _ in rows:
+    for name, batch, agent, _, compiled, ahead, theirs, _ in rows:
         if not theirs:
             continue
-        goals = [("lean_step", compiled, 1.5 if batch == 1 else 10.0)]
+        goal = 1.5 if batch == 1 else 10.0
+        goals = [("lean_step", compiled, goal), ("lean_step(ahead_of_time=True)", ahead, goal)]
         if batch == 1:
             goals.insert(0, ("agent.step", agent, 1.0))
         for label, seconds, goal in goals:

@@ -466,7 +466,7 @@ class LeanSteps:
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
         return action, self.predict_next(out["posterior"], action), out["posterior"], q_pi, None
 
-    def lean_step(self, compile: bool = True):
+    def lean_step(self, compile: bool = True, ahead_of_time: bool = False, cache_dir: str | None = None):
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.
 
         The same numbers as :meth:`~aiflow.discrete.model.CategoricalModel.forward` with ``action_mode="max_plan"`` and
@@ -493,7 +493,18 @@ class LeanSteps:
         step flushes subnormal values to zero during its own call (``torch.set_flush_denormal``, restored
         afterwards; values below ``1.2e-38`` in float32), which leaves every result unchanged at any tolerance the
         tests use.
+
+        ``ahead_of_time=True`` compiles the same step ahead of time instead (:mod:`aiflow.discrete.ahead`): exported
+        with ``torch.export`` as a pure function of the inputs and the model's tensors and compiled by AOTInductor
+        into a library cached on disk under ``cache_dir`` (default :func:`aiflow.discrete.ahead.default_cache_dir`)
+        by a hash of the exported program; a call is one call into that library, several times cheaper than the
+        ``torch.compile`` step at small batches. The first call per batch size exports the step (seconds) and
+        compiles it (tens of seconds) or, in a later process, loads it.
         """
+        if ahead_of_time:
+            from .ahead import AheadOfTimeStep
+
+            return AheadOfTimeStep(self, cache_dir)
         if not compile:
 
             def eager(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:

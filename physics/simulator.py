@@ -129,7 +129,7 @@ class WarpSimulator(Simulator):
         self.num_contact_groups = len(self.contact_groups)
         self._initial = torch.zeros(num_worlds, self.state_dim, dtype=torch.float32, device=self.torch_device)
         self._initial_wp = wp.from_torch(self._initial)
-        self._launches, self._descriptors = None, None
+        self._launches, self._descriptors, self._pointers = None, None, None
         self.threads, self._team, self._balance, self._sizes = 1, None, None, None
         if randomisation is not None:
             self.resample()
@@ -174,9 +174,22 @@ class WarpSimulator(Simulator):
         check_finite("state", rows)
         return rows
 
+    def state_entries(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The named state entries (``state_layout``) of state rows ``(..., D)``, as views of ``rows``."""
+        return self._pack(rows)
+
     def reset(self, state: TensorDict) -> None:
         """Set every world to the observed ``state`` (batch ``()``, broadcast to all K worlds; batch ``(K,)``
         sets each world)."""
+        if isinstance(state, TensorDict) and not state.batch_size:
+            # the control-rate case, one observed state with every entry in place: one cat, one finiteness sum
+            values = [state.get(name, None) for name, _ in self.state_layout]
+            if all(v is not None and v.dtype == torch.float32 and v.shape == (size,) and v.device == self.torch_device
+                   for v, (_, size) in zip(values, self.state_layout, strict=True)):  # fmt: skip
+                rows = torch.cat(values)
+                check_finite("state", rows)
+                self._initial.copy_(rows)
+                return
         self._initial.copy_(self._unpack(state))
 
     @property
@@ -202,6 +215,22 @@ class WarpSimulator(Simulator):
         with torch_stream(self.torch_device):
             self._launch_fused(controls, states, contacts, horizon)
         return Rollout(TensorDict(self._pack(states), batch_size=(k, horizon)), contacts)
+
+    def rollout_into(self, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor) -> None:
+        """:meth:`rollout` into the caller's buffers, without TensorDicts: ``controls`` ``(K, T, m)``, state rows
+        ``states`` ``(K, T, D)`` (laid out by ``state_layout``; :meth:`state_entries` names them) and ``contacts``
+        ``(K, T, C)``, all float32, contiguous, on the simulator's device (a control loop that keeps its buffers
+        between calls). The controls are not tested for finiteness: non-finite inputs give non-finite rows."""
+        k, horizon = self.num_worlds, controls.shape[1] if controls.dim() == 3 else 0
+        expected = ((k, horizon, self.control_dim), (k, horizon, self.state_dim), (k, horizon, self.num_contact_groups))
+        for name, value, shape in zip(("controls", "states", "contacts"), (controls, states, contacts), expected,
+                                      strict=True):  # fmt: skip
+            if (tuple(value.shape) != shape or value.dtype != torch.float32 or not value.is_contiguous()
+                    or value.device != self.torch_device or horizon < 1):  # fmt: skip
+                raise ValueError(f"{name}: expected a contiguous float32 tensor {shape} on {self.torch_device} "
+                                 f"(T >= 1), got {value.dtype} {tuple(value.shape)} on {value.device}")  # fmt: skip
+        with torch_stream(self.torch_device):
+            self._launch_fused(controls, states, contacts, horizon)
 
     def step(self, control: torch.Tensor) -> Step:
         """Advance the worlds by one control step with ``control`` ``(m,)`` (one world) or ``(K, m)``, keep
@@ -285,6 +314,7 @@ class WarpSimulator(Simulator):
             chunks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
             self._launches = [(self._record(controls, states, contacts, horizon, rows), rows) for rows in chunks]
             self._descriptors = None
+            self._pointers = None
         tensors = (controls, states, contacts)
         key = tuple((t.shape, t.stride()) for t in tensors)
         if self._descriptors is None or self._descriptors[0] != key:
@@ -295,14 +325,17 @@ class WarpSimulator(Simulator):
                     descriptor._ref = descriptor._gradref = None
                 per_chunk.append([(d, d.data - t.data_ptr()) for d, t in zip(descriptors, tensors, strict=True)])
             self._descriptors = (key, per_chunk)
-        pointers = [t.data_ptr() for t in tensors]
-        per_chunk = self._descriptors[1]
-        for ((launch, controls_index, horizon_index), _), chunk in zip(self._launches, per_chunk, strict=True):
-            for (descriptor, offset), pointer in zip(chunk, pointers, strict=True):
-                descriptor.data = pointer + offset
-            launch.set_arrays(controls_index, (chunk[0][0],))
-            launch.set_scalars(horizon_index, (horizon,))
-            launch.set_arrays(horizon_index + 1, (chunk[1][0], chunk[2][0]))
+            self._pointers = None
+        pointers = (controls.data_ptr(), states.data_ptr(), contacts.data_ptr(), horizon)
+        if pointers != self._pointers:  # persistent buffers (a recorded evaluation) skip the re-pointing
+            per_chunk = self._descriptors[1]
+            for ((launch, controls_index, horizon_index), _), chunk in zip(self._launches, per_chunk, strict=True):
+                for (descriptor, offset), pointer in zip(chunk, pointers[:3], strict=True):
+                    descriptor.data = pointer + offset
+                launch.set_arrays(controls_index, (chunk[0][0],))
+                launch.set_scalars(horizon_index, (horizon,))
+                launch.set_arrays(horizon_index + 1, (chunk[1][0], chunk[2][0]))
+            self._pointers = pointers
         if self._team is None:
             self._launches[0][0][0].run(self.torch_device)
         else:

@@ -311,11 +311,17 @@ class M3P2I(MPPI):
         ``(E,)``) and the applied input ``U_0``: ``(m,)`` if E = 1 else ``(E, m)``. Per-mode means and the
         blended plan are back-shifted; ``info`` holds per-mode ``eta``, ``beta`` ``(N E,)`` and the global
         ``global_beta``, ``global_eta``, ``mode_share`` ``(E, N)``."""
-        state = self._check_state(self._stack_state(state))
+        state = self._stack_state(state)
+        recorded = self.recorded_evaluation(state)
+        if recorded is None:  # the recorded path tests the state in the simulator's reset
+            state = self._check_state(state)
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         with torch.no_grad():
-            controls = self.sample_controls()  # (N E, K, T, m)
-            costs = self.evaluate(state, controls)  # (N E, K)
+            if recorded is None:
+                controls = self.sample_controls()  # (N E, K, T, m)
+                costs = self.evaluate(state, controls)  # (N E, K)
+            else:  # the same stages as recorded launches (fused, one observed state)
+                controls, costs = self._evaluate_recorded(recorded, state)
             if not bool(self.active.all()):
                 costs = costs.masked_fill(~self.active.reshape(-1, 1), math.inf)
             fused = self._fusable(costs, controls)

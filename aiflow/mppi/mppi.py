@@ -27,6 +27,7 @@ from torch import nn
 
 from aiflow.mppi import stages
 from aiflow.mppi.models import CallableModel, SimulatorModel
+from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.stages import control_cost, discounted_costs, shift_plan
 from aiflow.mppi.temperature import all_finite, importance_weights
@@ -195,6 +196,7 @@ class MPPI(nn.Module):
         if seed is not None:
             self.generator.manual_seed(seed)
         self.info: dict[str, torch.Tensor] = {}
+        self._recorded: dict[int, RecordedEvaluation] = {}  # by simulator (M3P2I keeps one per mode count)
         self.history: list[dict[str, torch.Tensor]] = []
 
     def set_exploration(
@@ -365,12 +367,60 @@ class MPPI(nn.Module):
             raise ValueError("state: contains NaN or inf")
         return state
 
+    def recorded_evaluation(self, state: torch.Tensor | TensorDict) -> RecordedEvaluation | None:
+        """The stages 1 and 2 on persistent buffers (:class:`aiflow.mppi.recorded_evaluation.RecordedEvaluation`:
+        the same sampling, rollout and trajectory costs without per-call TensorDicts, the rollout's launch bound
+        once) that :meth:`command` uses for ``state``, or None where the general stages run. It applies with
+        ``fused``, float32, no control-cost term, a Warp simulator (``rollout_into``), one observed state (a
+        TensorDict of batch ``()`` with exactly the simulator's entries: its reset then tests all of them), the
+        bisection search (or no eta bounds) and the stages of this class (none replaced on the class or the
+        instance, as a view that taps ``sample_controls`` does). Built once per simulator, shape and discount."""
+        simulator = getattr(self.model, "simulator", None)
+        if not (self.fused and not self.use_control_cost and self.dtype == torch.float32
+                and isinstance(state, TensorDict) and not state.batch_size and hasattr(simulator, "rollout_into")
+                and len(state.keys()) == len(simulator.state_layout)
+                and self._fused_search(self.eta_bounds) and "sample_controls" not in self.__dict__
+                and "evaluate" not in self.__dict__ and type(self).sample_controls is MPPI.sample_controls
+                and type(self).evaluate is MPPI.evaluate):  # fmt: skip
+            return None
+        shape = (self.batch, self.num_samples, self.horizon, self.control_dim)
+        recorded = self._recorded.get(id(simulator))
+        if recorded is None or not recorded.matches(simulator, *shape, self.gamma):
+            recorded = self._recorded[id(simulator)] = RecordedEvaluation(simulator, *shape, self.gamma)
+        return recorded
+
+    def _evaluate_recorded(self, recorded: RecordedEvaluation, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reset to ``state``, then stages 1 and 2 by ``recorded``: ``(controls (B, K, T, m), costs (B, K))``;
+        ``model.last_rollout`` is its rollout of views of persistent buffers (valid until the next call)."""
+        try:
+            recorded.simulator.reset(state)
+        except ValueError:
+            self._check_state(state)  # names the entry that is not finite
+            raise
+        controls, costs = recorded.evaluate(
+            self.sampler, self.generator, self.plan, self.best_sample if self.previous_plan_sample else None,
+            self.noise_scale if self._scaled_noise else None, self.u_min, self.u_max, self.zero_noise_sample,
+            self.null_sample, self.model.cost,
+        )  # fmt: skip
+        self.model.last_rollout = recorded.rollout
+        return controls, costs
+
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """Optimise from the observed ``state`` and return the first input ``u*_0``: ``(m,)`` if B = 1 else
-        ``(B, m)``; the plan is warm-started by shifting."""
-        state = self._check_state(state)
+        ``(B, m)``; the plan is warm-started by shifting. With ``fused`` stages 1 and 2 run on persistent buffers
+        where they can (:meth:`recorded_evaluation`), then stages 3 and 4 as one launch (:meth:`fused_step`)."""
+        recorded = self.recorded_evaluation(state)
+        if recorded is None:  # the recorded path tests the state in the simulator's reset
+            state = self._check_state(state)
         with torch.no_grad():
-            optimal = self.optimise(state)
+            if recorded is None:
+                optimal = self.optimise(state)
+            else:
+                controls, costs = self._evaluate_recorded(recorded, state)
+                if self._fusable(costs, controls):
+                    optimal = self.fused_step(controls, costs)
+                else:  # float64 costs (an overflowing float32 sum): the torch stages
+                    optimal = self.update(controls, costs, *self.weigh(costs))
             self.plan.copy_(shift_plan(optimal))
         # a convex combination of clipped samples (or the previous plan): inside the bounds up to rounding
         action = self._clip(optimal[:, 0])

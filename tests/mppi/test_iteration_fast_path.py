@@ -1,5 +1,6 @@
 """The control-rate shortcuts of the MPPI iteration give the results of the plain computation: the finiteness test
-of a rollout over its state buffer, and Halton-spline noise drawn in banks."""
+of a rollout over its state buffer, Halton-spline noise drawn in banks, and the fused controllers' stages 1 and 2
+on persistent buffers (:mod:`aiflow.mppi.recorded_evaluation`) against the general stages, in closed loop."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from aiflow.mppi import HaltonSplineSampler
+from aiflow.mppi import MPPI, HaltonSplineSampler
 from aiflow.mppi.models import _covering_blocks, non_finite_worlds
 from physics.planar_push import DEFAULT_RANDOMISATION, PlanarPush
 from physics.protocol import Rollout
@@ -80,3 +81,197 @@ def test_a_sampler_moved_to_another_dtype_draws_anew_in_that_dtype():
     sampler = HaltonSplineSampler(2, 0.5, horizon=6, num_knots=3, bank=16)
     assert sampler(1, 10, 6).dtype == torch.float32
     assert sampler.double()(1, 10, 6).dtype == torch.float64
+
+
+# ---------------------------------------------------------------- the recorded evaluation (MPPI.command, fused)
+
+SAMPLES, HORIZON = 48, 6
+
+
+def _omni_push(rollout_threads: int = 1):
+    """An omni-push MPPI (box A, fused) with its nominal real world and start state."""
+    from tasks import omni_push
+    from tasks._push import initial_state, make_controller
+
+    config = omni_push.Config(trials=1, num_samples=SAMPLES, horizon=HORIZON)
+    case = omni_push.cases()["box_A"]
+    planner, real = omni_push.simulators(case, 1, config)
+    planner.set_threads(rollout_threads)
+    controller = make_controller(case, planner, 1, SAMPLES, HORIZON, config.noise_sigma,
+                                 (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu", fused=True)  # fmt: skip
+    real.reset(initial_state(case, 1, 0.0, torch.Generator())[0])
+    return controller, real
+
+
+def _push_pull_m3p2i():
+    """The push-pull task's two modes (push; pull with suction) as a fused M3P2I, with its real world."""
+    from aiflow.mppi import M3P2I, Mode
+    from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
+    from tasks import _push_pull, push_pull
+
+    configuration = _push_pull.CONFIGURATIONS["middle-corner"]
+    to_go = _push_pull.configured_cost_to_go(push_pull.Config())
+    planner, real = _push_pull.simulators(1, 2, SAMPLES, 0.04, 0)
+    goal = configuration.goal
+    modes = [Mode("push", PushPullCost(goal, PUSH_WEIGHTS, 0.04, cost_to_go=to_go["push"])),
+             Mode("pull", PushPullCost(goal, PULL_WEIGHTS, 0.04, cost_to_go=to_go["pull"]),
+                  behaviours={"suction": 1.0})]  # fmt: skip
+    limits = torch.tensor([0.5, 0.5, 1.0])
+    controller = M3P2I(planner, modes, control_dim=3, num_samples=SAMPLES, horizon=HORIZON,
+                       noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler="halton", num_knots=4,
+                       eta_bounds=(0.05 * SAMPLES, 0.1 * SAMPLES), adaptation="bisection", u_min=-limits,
+                       u_max=limits, seed=0, fused=True)  # fmt: skip
+    real.reset(_push_pull.start_states(configuration, 1, torch.Generator().manual_seed(0))[0])
+    return controller, real
+
+
+def _general(controller):
+    """The same controller forced onto the general stages (the reference)."""
+    controller.recorded_evaluation = lambda state: None
+    return controller
+
+
+@pytest.mark.parametrize("build", [_omni_push, _push_pull_m3p2i], ids=["omni-push MPPI", "push-pull M3P2I"])
+def test_the_recorded_evaluation_gives_the_general_stages_commands_in_closed_loop(build):
+    (recorded, real_a), (general, real_b) = build(), build()
+    _general(general)
+    real_a.step(torch.zeros(3))  # a state with every entry (velocities included), as the loop observes it
+    real_b.step(torch.zeros(3))
+    for _ in range(12):
+        state_a, state_b = real_a.state, real_b.state
+        assert recorded.recorded_evaluation(state_a) is not None
+        command_a, command_b = recorded.command(state_a), general.command(state_b)
+        assert torch.allclose(command_a, command_b, atol=1e-6), (command_a, command_b)
+        assert torch.allclose(recorded.info["costs"], general.info["costs"], rtol=1e-6, atol=1e-5)
+        assert torch.allclose(recorded.plan, general.plan, atol=1e-6)
+        assert torch.allclose(recorded.log_beta, general.log_beta, atol=1e-6)
+        real_a.step(command_a)
+        real_b.step(command_b)
+    rollout = recorded.model.last_rollout
+    assert rollout.states["robot_pos"].shape == (recorded.batch, SAMPLES, HORIZON, 2)
+
+
+def test_the_recorded_evaluation_with_two_rollout_threads_gives_the_same_commands():
+    (one, real_a), (two, real_b) = _omni_push(1), _omni_push(2)
+    real_a.step(torch.zeros(3))
+    real_b.step(torch.zeros(3))
+    for _ in range(6):
+        command_a, command_b = one.command(real_a.state), two.command(real_b.state)
+        assert torch.equal(command_a, command_b)
+        real_a.step(command_a)
+        real_b.step(command_b)
+
+
+def _break_worlds(planner):
+    """Make world 1's state NaN and world 3's contact force infinite in every rollout (into the caller's
+    buffers or not)."""
+    rollout_into, rollout = planner.rollout_into, planner.rollout
+
+    def broken_into(controls, states, contacts):
+        rollout_into(controls, states, contacts)
+        states[1, -1, 6] = math.nan
+        contacts[3, 2, 0] = math.inf
+
+    def broken(controls):
+        out = rollout(controls)
+        out.states["object_pos"][1, -1, 0] = math.nan
+        out.contact_forces[3, 2, 0] = math.inf
+        return out
+
+    planner.rollout_into, planner.rollout = broken_into, broken
+
+
+def test_a_world_that_blows_up_gets_an_infinite_cost_and_the_command_stays_finite_and_bounded():
+    (recorded, real_a), (general, real_b) = _omni_push(), _omni_push()
+    _general(general)
+    for controller in (recorded, general):
+        _break_worlds(controller.model.simulator)
+    real_a.step(torch.zeros(3))
+    real_b.step(torch.zeros(3))
+    for _ in range(3):
+        command_a, command_b = recorded.command(real_a.state), general.command(real_b.state)
+        for controller, command in ((recorded, command_a), (general, command_b)):
+            costs = controller.info["costs"][0]
+            assert costs[1] == math.inf and costs[3] == math.inf
+            assert bool(torch.isfinite(costs[4:]).all()) and bool(controller.info["feasible"].all())
+            assert bool(torch.isfinite(command).all()) and bool((command.abs() <= controller.u_max + 1e-6).all())
+        assert torch.allclose(command_a, command_b, atol=1e-6)
+        real_a.step(command_a)
+        real_b.step(command_b)
+
+
+def test_a_non_finite_observed_state_is_rejected_naming_its_entry_on_the_recorded_path():
+    controller, real = _omni_push()
+    real.step(torch.zeros(3))
+    state = real.state
+    state["object_vel"][1] = math.nan
+    assert controller.recorded_evaluation(state) is not None
+    with pytest.raises(ValueError, match="object_vel"):
+        controller.command(state)
+
+
+def test_the_general_stages_run_where_the_recorded_evaluation_does_not_apply():
+    controller, real = _omni_push()
+    real.step(torch.zeros(3))
+    state = real.state
+    assert controller.recorded_evaluation(state) is not None
+    partial = state.exclude("robot_vel", "object_vel")  # velocities left out: the general validation fills them
+    assert controller.recorded_evaluation(partial) is None
+    assert controller.recorded_evaluation(state.unsqueeze(0)) is None  # a batch of states
+    controller.fused = False
+    assert controller.recorded_evaluation(state) is None
+    controller.fused = True
+    controller.sample_controls = controller.sample_controls  # tapped on the instance (the live view does)
+    assert controller.recorded_evaluation(state) is None
+
+
+def test_step_costs_whose_float32_sum_overflows_take_the_float64_sum_on_the_recorded_path():
+    from torch import nn
+
+    class Huge(nn.Module):
+        def forward(self, rollout, controls):
+            distance = rollout.states["robot_pos"].norm(dim=-1)
+            return 1e38 * (1.0 + distance)  # finite per step, the sum over the horizon exceeds float32
+
+    planner = PlanarPush(SAMPLES, randomisation=DEFAULT_RANDOMISATION, seed=0)
+    controller = MPPI(planner, Huge(), control_dim=3, num_samples=SAMPLES, horizon=HORIZON, noise_sigma=0.3,
+                      u_min=-0.5, u_max=0.5, fused=True, seed=0)  # fmt: skip
+    planner.reset(TensorDict({"robot_pos": torch.tensor([-0.5, 0.0]), "robot_yaw": torch.zeros(1),
+                              "object_pos": torch.zeros(2), "object_yaw": torch.zeros(1)}, batch_size=()))  # fmt: skip
+    state = planner.state[0]
+    assert controller.recorded_evaluation(state) is not None
+    command = controller.command(state)
+    assert controller.info["costs"].dtype == torch.float64 and bool(torch.isfinite(controller.info["costs"]).all())
+    assert bool(torch.isfinite(command).all()) and bool((command.abs() <= 0.5).all())
+
+
+def test_a_rollout_into_the_callers_buffers_is_the_rollout():
+    planner = PlanarPush(6, randomisation=DEFAULT_RANDOMISATION, seed=0)
+    planner.reset(TensorDict({"robot_pos": torch.tensor([-0.5, 0.0]), "robot_yaw": torch.zeros(1),
+                              "object_pos": torch.zeros(2), "object_yaw": torch.zeros(1)}, batch_size=()))  # fmt: skip
+    controls = 0.3 * torch.randn(6, 4, 3, generator=torch.Generator().manual_seed(0))
+    rollout = planner.rollout(controls)
+    states, contacts = torch.empty(6, 4, planner.state_dim), torch.empty(6, 4, 2)
+    planner.rollout_into(controls, states, contacts)
+    for key, value in planner.state_entries(states).items():
+        assert torch.equal(value, rollout.states[key]), key
+    assert torch.equal(contacts, rollout.contact_forces)
+    with pytest.raises(ValueError, match="states"):
+        planner.rollout_into(controls, torch.empty(6, 4, planner.state_dim + 1), contacts)
+
+
+def test_the_reset_of_one_full_state_is_the_general_reset():
+    planner = PlanarPush(3)
+    state = TensorDict({"robot_pos": torch.tensor([-0.5, 0.1]), "robot_yaw": torch.tensor([0.2]),
+                        "robot_vel": torch.tensor([0.1, 0.0, 0.3]), "object_pos": torch.tensor([0.0, 0.2]),
+                        "object_yaw": torch.tensor([0.4]), "object_vel": torch.tensor([0.0, 0.1, 0.0])},
+                       batch_size=())  # fmt: skip
+    planner.reset(state)
+    fast = planner.state
+    planner.reset(state.apply(lambda value: value.double()))  # float64 entries: the general validation
+    general = planner.state
+    for key in fast.keys():
+        assert torch.equal(fast[key], general[key]), key
+    state["robot_yaw"][0] = math.inf
+    with pytest.raises(ValueError, match="state"):
+        planner.reset(state)

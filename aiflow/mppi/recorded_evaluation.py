@@ -1,0 +1,128 @@
+"""Stages 1 and 2 of the MPPI iteration (sample, roll out, cost) on persistent buffers, for the no-gradient control
+path over a Warp simulator: the same stages as :func:`aiflow.mppi.stages.sample_controls`,
+:class:`aiflow.mppi.models.SimulatorModel` and :meth:`aiflow.mppi.MPPI.evaluate`, without the per-call
+TensorDicts, validation and allocations of the general path.
+
+For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` worlds, one call of
+:meth:`RecordedEvaluation.evaluate`:
+
+1. starts from the worlds' reset state (the caller resets them to the observed state,
+   :meth:`physics.simulator.WarpSimulator.reset`, which also tests it for finiteness);
+2. samples ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first
+   (:func:`aiflow.mppi.stages.sample_controls`, the same noise stream);
+3. rolls ``V`` out into persistent state rows ``(B K, T, D)`` and contact forces ``(B K, T, C)``
+   (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its arguments bound
+   once);
+4. calls the cost module on one :class:`~physics.protocol.Rollout` of views of those buffers (built once: the
+   same object every call) for the step costs ``c`` ``(B, K, T)`` and, if it has one, the terminal cost;
+5. ``S_k = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` (:func:`aiflow.mppi.stages.discounted_costs`), with
+   ``S_k = +inf`` for a world whose rollout has a NaN or infinite state entry or contact force anywhere (tested
+   by one sum over each buffer; the worlds are found only when a sum is not finite), and the float64 sum where
+   finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.MPPI.evaluate` does.
+
+The results are those of the general path (the same operations on the same values). Stages 2 and 5 stay torch
+operations: written as Warp CPU kernels (one thread per sample, tried while building this) they took 0.06 ms
+and 0.19 ms at K = 500, T = 8, against 0.05 ms and 0.03 ms for the torch operations: a Warp CPU thread walks
+its elements one by one, while torch's element-wise operations and sums are vectorised.
+
+The state buffers are overwritten by the next call: :attr:`RecordedEvaluation.rollout` is valid until then (the
+controls and costs are fresh tensors every call, as on the general path). The general path remains the reference
+and the differentiable path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from aiflow.mppi import stages
+from aiflow.mppi.temperature import all_finite
+from physics.protocol import Rollout
+
+__all__ = ["RecordedEvaluation"]
+
+
+class RecordedEvaluation:
+    """Persistent buffers of stages 1 and 2 for one simulator and shape (module docstring).
+
+    Parameters
+    ----------
+    simulator : a :class:`physics.simulator.WarpSimulator` with ``B K`` worlds.
+    batch, samples, horizon, control_dim : B, K, T, m.
+    gamma : the discount.
+    """
+
+    def __init__(self, simulator, batch: int, samples: int, horizon: int, control_dim: int, gamma: float):
+        if simulator.num_worlds != batch * samples:
+            raise ValueError(f"simulator: expected B*K={batch * samples} worlds, got {simulator.num_worlds}")
+        self.simulator, self.gamma = simulator, float(gamma)
+        self.shape = (batch, samples, horizon, control_dim)
+        device = self.device = simulator.torch_device
+        worlds, state_dim, groups = batch * samples, simulator.state_dim, simulator.num_contact_groups
+        self.states = torch.empty(worlds, horizon, state_dim, dtype=torch.float32, device=device)
+        self.contacts = torch.empty(worlds, horizon, groups, dtype=torch.float32, device=device)
+        rows = self.states.view(batch, samples, horizon, state_dim)
+        self.rollout = Rollout(
+            TensorDict(simulator.state_entries(rows), batch_size=(batch, samples, horizon)),
+            self.contacts.view(batch, samples, horizon, groups),
+        )
+
+    def matches(self, simulator, batch: int, samples: int, horizon: int, control_dim: int, gamma: float) -> bool:
+        """Whether these buffers serve this simulator, shape and discount."""
+        return (
+            simulator is self.simulator
+            and self.shape == (batch, samples, horizon, control_dim)
+            and self.gamma == float(gamma)
+            and simulator.torch_device == self.device
+        )
+
+    def evaluate(
+        self,
+        sampler: nn.Module,
+        generator: torch.Generator,
+        plan: torch.Tensor,
+        best: torch.Tensor | None,
+        noise_scale: torch.Tensor | None,
+        u_min: torch.Tensor | None,
+        u_max: torch.Tensor | None,
+        zero_noise_sample: bool,
+        null_sample: bool,
+        cost: nn.Module,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One evaluation (module docstring): ``(controls V (B, K, T, m), costs S (B, K))`` from float32 ``plan``
+        and ``best`` ``(B, T, m)`` (None: no best sample) and ``noise_scale`` ``(B,)`` (None: 1), the arguments of
+        :func:`aiflow.mppi.stages.sample_controls`; ``cost`` as for :class:`aiflow.mppi.models.SimulatorModel`.
+        Rolls out from the simulator's reset state; call it without gradient."""
+        batch, samples, horizon, control_dim = self.shape
+        controls = stages.sample_controls(
+            sampler, plan, samples, generator, noise_scale=noise_scale, best=best,
+            zero_noise_sample=zero_noise_sample, null_sample=null_sample, u_min=u_min, u_max=u_max,
+        )  # fmt: skip
+        if controls.dtype != torch.float32 or not controls.is_contiguous():
+            controls = controls.float().contiguous()
+        self.simulator.rollout_into(controls.view(batch * samples, horizon, control_dim), self.states, self.contacts)
+        rollout = self.rollout
+        step_costs = cost(rollout, controls)
+        if not isinstance(step_costs, torch.Tensor) or tuple(step_costs.shape) != (batch, samples, horizon):
+            got = getattr(step_costs, "shape", step_costs)
+            raise ValueError(f"cost: expected step costs (B, K, T) = {(batch, samples, horizon)}, got {got}")
+        terminal = None
+        if hasattr(cost, "terminal"):
+            terminal = cost.terminal(rollout)
+            if not isinstance(terminal, torch.Tensor) or tuple(terminal.shape) != (batch, samples):
+                raise ValueError(
+                    f"cost.terminal: expected (B, K) = {(batch, samples)}, got {getattr(terminal, 'shape', terminal)}"
+                )
+        if not (all_finite(self.states) and all_finite(self.contacts)):
+            # a world that blew up must not steer the plan, whatever the cost reads of it
+            broken = ~(torch.isfinite(self.states).flatten(1).all(1) & torch.isfinite(self.contacts).flatten(1).all(1))
+            step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
+        costs = stages.discounted_costs(step_costs, terminal, self.gamma)
+        if not all_finite(costs) and all_finite(step_costs) and (terminal is None or all_finite(terminal)):
+            # finite step costs whose float32 sum overflowed: summed in float64 (MPPI.evaluate)
+            costs = stages.discounted_costs(step_costs.double(), None if terminal is None else terminal.double(),
+                                            self.gamma)  # fmt: skip
+        return controls, costs

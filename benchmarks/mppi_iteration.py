@@ -11,20 +11,25 @@ on 1 and on 2 rollout threads (:meth:`physics.simulator.WarpSimulator.set_thread
 Per row, medians over all steps of all rounds of:
 
 * ``iteration``: one ``command`` call (the real world's step excluded);
-* ``rollout``: the ``planner.rollout`` call inside it (reset excluded), the rollout alone;
-* both in CPU time of the calling thread (``time.thread_time``: robust to other processes; with 2 threads it misses
-  the worker's share, so only the one-thread rows use it) and in wall-clock time.
+* ``rollout``: the simulator's rollout call inside it (reset excluded): ``planner.rollout`` on the general
+  stages, ``planner.rollout_into`` (the same launch into persistent buffers, without the TensorDict) on the fused
+  controllers' recorded evaluation (:mod:`aiflow.mppi.recorded_evaluation`);
+* ``rollout() alone``: the public ``planner.rollout`` of the same inputs from the same reset state, called on its
+  own right after ``command`` (CPU time, one thread): the same denominator for every row;
+* iteration and rollout in CPU time of the calling thread (``time.thread_time``: robust to other processes; with 2
+  threads it misses the worker's share, so only the one-thread rows use it) and in wall-clock time.
 
-Ratios printed: iteration / rollout on one thread (CPU), the speed-up of the iteration and of the rollout from 1 to
-2 threads (wall), M3P2I 2 x 250 / push-pull MPPI K = 500 (CPU, one thread). With ``--pytorch-mppi`` the script also
-times pytorch_mppi under ``torch.compile`` on the same physics in torch (:mod:`mppi_vs_pytorch_mppi`, omni-push
-box A, K = 500, T = 8) against both aiflow paths, command by command on the same states (CPU time), compile time
-reported apart. With ``--phases`` a last round (one thread, after the table's rounds, so it does not slow them)
-times the stages of every fused row from inside ``command``: the state check, the sampling stage, the simulator's
-reset, the rollout, the step and terminal costs, the finiteness test of the rollout and the fused updates (M3P2I:
-per mode and the global blend), each as the median CPU time per iteration; "rest" is the iteration minus their sum
-(the plan shift, TensorDicts, bookkeeping, Python). The load average (``os.getloadavg``) at the start and at the end
-is printed.
+Ratios printed: iteration / rollout and iteration / rollout() alone on one thread (CPU), the speed-up of the
+iteration and of the rollout from 1 to 2 threads (wall), M3P2I 2 x 250 / push-pull MPPI K = 500 (CPU, one thread).
+With ``--pytorch-mppi`` the script also times pytorch_mppi under ``torch.compile`` on the same physics in torch
+(:mod:`mppi_vs_pytorch_mppi`, omni-push box A, K = 500, T = 8) against both aiflow paths, command by command on
+the same states (CPU time), compile time reported apart. With ``--phases`` a last round (one thread, after the
+table's rounds, so it does not slow them) times the stages of every fused row from inside ``command``: the state
+check (none on the recorded evaluation: the simulator's reset tests the state), the sampling stage, the
+simulator's reset, the rollout, the step and terminal costs, the finiteness test of the rollout and the fused
+updates (M3P2I: per mode and the global blend), each as the median CPU time per iteration; "rest" is the iteration
+minus their sum (the sums over time, the plan shift, TensorDicts, bookkeeping, Python). The load average
+(``os.getloadavg``) at the start and at the end is printed.
 
 Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--phases] [--pytorch-mppi]``.
 """
@@ -60,16 +65,25 @@ class Row:
         self.wall: dict[int, list[float]] = {}
         self.rollout_cpu: dict[int, list[float]] = {}
         self.rollout_wall: dict[int, list[float]] = {}
+        self.alone_cpu: dict[int, list[float]] = {}
         self._rollout = self.planner.rollout
         self._inside: list[tuple[float, float]] = []
+        self._controls: list[torch.Tensor] = []
 
-        def timed(controls):
-            wall, cpu = time.perf_counter(), time.thread_time()
-            out = self._rollout(controls)
-            self._inside.append((time.thread_time() - cpu, time.perf_counter() - wall))
-            return out
+        def timed(function):
+            def call(controls, *buffers):
+                wall, cpu = time.perf_counter(), time.thread_time()
+                out = function(controls, *buffers)
+                self._inside.append((time.thread_time() - cpu, time.perf_counter() - wall))
+                self._controls.append(controls.clone())
+                return out
 
-        self.planner.rollout = timed
+            return call
+
+        # the general stages call rollout, the fused controllers' recorded evaluation rollout_into
+        self.planner.rollout = timed(self.planner.rollout)
+        if hasattr(self.planner, "rollout_into"):
+            self.planner.rollout_into = timed(self.planner.rollout_into)
 
     def round(self, threads: int, steps: int) -> None:
         """One closed loop of ``steps`` timed steps (after 10 untimed) with ``threads`` rollout threads."""
@@ -77,20 +91,26 @@ class Row:
             self.planner.set_threads(threads)
         self.controller.reset()
         self.real.reset(self.start)
-        for key in (self.cpu, self.wall, self.rollout_cpu, self.rollout_wall):
+        for key in (self.cpu, self.wall, self.rollout_cpu, self.rollout_wall, self.alone_cpu):
             key.setdefault(threads, [])
         for step in range(steps + 10):
             state = self.real.state
             self._inside.clear()
+            self._controls.clear()
             wall, cpu = time.perf_counter(), time.thread_time()
             action = self.controller.command(state)
             cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
+            # the public rollout of the same inputs on its own, from the same reset state (the same for every row)
+            alone = time.thread_time()
+            self._rollout(self._controls[0])
+            alone = time.thread_time() - alone
             self.real.step(action)
             if step >= 10:
                 self.cpu[threads].append(cpu)
                 self.wall[threads].append(wall)
                 self.rollout_cpu[threads].append(self._inside[0][0])
                 self.rollout_wall[threads].append(self._inside[0][1])
+                self.alone_cpu[threads].append(alone)
 
 
 def _cpu_timed(owner, name: str, times: list[float]) -> None:
@@ -114,6 +134,12 @@ def phases_table(rows: list[Row], steps: int) -> None:
     import aiflow.mppi.m3p2i as m3p2i_module
     import aiflow.mppi.models as models_module
     import aiflow.mppi.mppi as mppi_module
+    import aiflow.mppi.stages as stages_module
+
+    try:
+        from aiflow.mppi.recorded_evaluation import RecordedEvaluation
+    except ImportError:  # the code before the recorded evaluation (a before / after comparison)
+        RecordedEvaluation = None
 
     print(f"\nstages of the fused iteration, one thread, {steps} steps, median CPU ms per iteration")
     print("| controller | " + " | ".join(PHASES) + " | rest | iteration |")
@@ -123,12 +149,16 @@ def phases_table(rows: list[Row], steps: int) -> None:
             continue
         times: dict[str, list[float]] = {name: [] for name in PHASES}
         controller, planner, cost = row.controller, row.planner, row.controller.model.cost
-        originals = [(controller, "_check_state"), (controller, "sample_controls"), (planner, "reset"),
-                     (planner, "rollout"), (cost, "forward"), (cost, "terminal"),
-                     (models_module, "non_finite_worlds"), (mppi_module, "fused_update"),
-                     (m3p2i_module, "fused_update")]  # fmt: skip
+        # (owner, attribute, phase): the general stages' calls and the recorded evaluation's alike
+        timed = [(controller, "_check_state", "state check"), (stages_module, "sample_controls", "sample"),
+                 (planner, "reset", "reset"), (planner, "rollout", "rollout"), (planner, "rollout_into", "rollout"),
+                 (cost, "forward", "step costs"), (cost, "terminal", "terminal costs"),
+                 (models_module, "non_finite_worlds", "finiteness"),
+                 (RecordedEvaluation, "non_finite_worlds", "finiteness"), (mppi_module, "fused_update", "fused update"),
+                 (m3p2i_module, "fused_update", "fused update")]  # fmt: skip
+        timed = [entry for entry in timed if entry[0] is not None and hasattr(entry[0], entry[1])]
+        originals, names = [entry[:2] for entry in timed], [entry[2] for entry in timed]
         saved = [(owner, name, getattr(owner, name)) for owner, name in originals]
-        names = [*PHASES[:-1], PHASES[-1], PHASES[-1]]
         for (owner, attribute), phase in zip(originals, names, strict=True):
             _cpu_timed(owner, attribute, times[phase])
         counts = {name: 0 for name in PHASES}
@@ -235,17 +265,20 @@ def main() -> None:
             for row in rows:
                 row.round(threads, args.steps)
     print(f"\n{args.rounds} rounds x {args.steps} steps per row and thread count, T={HORIZON}; medians in ms")
-    print("| controller | iteration CPU (1 thread) | rollout CPU (1 thread) | iteration / rollout | iteration wall "
-          "1 / 2 threads | speed-up | rollout wall 1 / 2 threads | rollout speed-up |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+    print("| controller | iteration CPU (1 thread) | rollout CPU (1 thread) | iteration / rollout | rollout() alone "
+          "CPU | iteration / rollout() alone | iteration wall 1 / 2 threads | speed-up | rollout wall 1 / 2 threads "
+          "| rollout speed-up |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     cpu = {}
     for row in rows:
         iteration, rollout = median_ms(row.cpu[1]), median_ms(row.rollout_cpu[1])
+        alone = median_ms(row.alone_cpu[1])
         cpu[row.name] = iteration
         walls = [median_ms(row.wall[n]) for n in (1, 2)]
         rollout_walls = [median_ms(row.rollout_wall[n]) for n in (1, 2)]
-        print(f"| {row.name} | {iteration:.3f} | {rollout:.3f} | {iteration / rollout:.2f}x | {walls[0]:.3f} / "
-              f"{walls[1]:.3f} | {walls[0] / walls[1]:.2f}x | {rollout_walls[0]:.3f} / {rollout_walls[1]:.3f} | "
+        print(f"| {row.name} | {iteration:.3f} | {rollout:.3f} | {iteration / rollout:.2f}x | {alone:.3f} | "
+              f"{iteration / alone:.2f}x | {walls[0]:.3f} / {walls[1]:.3f} | {walls[0] / walls[1]:.2f}x | "
+              f"{rollout_walls[0]:.3f} / {rollout_walls[1]:.3f} | "
               f"{rollout_walls[0] / rollout_walls[1]:.2f}x |")  # fmt: skip
     for suffix in ("", " fused"):
         ratio = cpu[f"push-pull M3P2I 2x250 (push, pull){suffix}"] / cpu[f"push-pull MPPI K=500{suffix}"]

@@ -79,6 +79,13 @@ class RecordedEvaluation:
             and simulator.torch_device == self.device
         )
 
+    def non_finite_worlds(self) -> torch.Tensor | None:
+        """None if the last rollout's state rows and contact forces are all finite (one sum over each buffer),
+        else the worlds ``(B K,)`` (bool) with a NaN or infinite entry anywhere in their rollout."""
+        if all_finite(self.states) and all_finite(self.contacts):
+            return None
+        return ~(torch.isfinite(self.states).flatten(1).all(1) & torch.isfinite(self.contacts).flatten(1).all(1))
+
     def evaluate(
         self,
         sampler: nn.Module,
@@ -116,9 +123,8 @@ class RecordedEvaluation:
                 raise ValueError(
                     f"cost.terminal: expected (B, K) = {(batch, samples)}, got {getattr(terminal, 'shape', terminal)}"
                 )
-        if not (all_finite(self.states) and all_finite(self.contacts)):
-            # a world that blew up must not steer the plan, whatever the cost reads of it
-            broken = ~(torch.isfinite(self.states).flatten(1).all(1) & torch.isfinite(self.contacts).flatten(1).all(1))
+        broken = self.non_finite_worlds()
+        if broken is not None:  # a world that blew up must not steer the plan, whatever the cost reads of it
             step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
         costs = stages.discounted_costs(step_costs, terminal, self.gamma)
         if not all_finite(costs) and all_finite(step_costs) and (terminal is None or all_finite(terminal)):

@@ -75,7 +75,7 @@ class Row:
                 wall, cpu = time.perf_counter(), time.thread_time()
                 out = function(controls, *buffers)
                 self._inside.append((time.thread_time() - cpu, time.perf_counter() - wall))
-                self._controls.append(controls.clone())
+                self._controls.append(controls)  # a fresh tensor of every call: no copy in the timed call
                 return out
 
             return call

@@ -31,7 +31,11 @@ updates (M3P2I: per mode and the global blend), each as the median CPU time per 
 minus their sum (the sums over time, the plan shift, TensorDicts, bookkeeping, Python). The load average
 (``os.getloadavg``) at the start and at the end is printed.
 
-Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--phases] [--pytorch-mppi]``.
+With ``--general-fused`` every fused controller also runs as a row of its own with stages 1 and 2 on the general
+path (its recorded evaluation switched off): the in-run reference of the recorded evaluation, at the same load.
+
+Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--phases] [--general-fused]
+[--pytorch-mppi]``.
 """
 
 from __future__ import annotations
@@ -215,6 +219,13 @@ def push_pull_rows(fused: bool) -> list[Row]:
     return rows
 
 
+def general_stages(row: Row) -> Row:
+    """``row`` with its controller's stages 1 and 2 on the general path (its recorded evaluation switched off)."""
+    row.controller.recorded_evaluation = lambda state: None
+    row.name += " (general stages 1-2)"
+    return row
+
+
 def median_ms(values: list[float]) -> float:
     return 1e3 * statistics.median(values)
 
@@ -253,6 +264,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--pytorch-mppi", action="store_true", help="also pytorch_mppi + torch.compile")
     parser.add_argument("--phases", action="store_true", help="also the stages of the fused rows (one thread)")
+    parser.add_argument("--general-fused", action="store_true",
+                        help="also every fused controller with stages 1 and 2 on the general path")  # fmt: skip
     parser.add_argument("--iterations", type=int, default=40, help="commands of the pytorch_mppi comparison")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -260,6 +273,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, warp {__import__('warp').config.version}, load average at start "
           f"{load_start[0]:.2f} / {load_start[1]:.2f} / {load_start[2]:.2f} (1 / 5 / 15 min)")  # fmt: skip
     rows = [omni_push_row(False), omni_push_row(True), *push_pull_rows(False), *push_pull_rows(True)]
+    if args.general_fused:
+        rows += [general_stages(row) for row in (omni_push_row(True), *push_pull_rows(True))]
     for _ in range(args.rounds):
         for threads in (1, 2):
             for row in rows:

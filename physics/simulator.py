@@ -326,16 +326,17 @@ class WarpSimulator(Simulator):
                 per_chunk.append([(d, d.data - t.data_ptr()) for d, t in zip(descriptors, tensors, strict=True)])
             self._descriptors = (key, per_chunk)
             self._pointers = None
-        pointers = (controls.data_ptr(), states.data_ptr(), contacts.data_ptr(), horizon)
-        if pointers != self._pointers:  # persistent buffers (a recorded evaluation) skip the re-pointing
-            per_chunk = self._descriptors[1]
-            for ((launch, controls_index, horizon_index), _), chunk in zip(self._launches, per_chunk, strict=True):
-                for (descriptor, offset), pointer in zip(chunk, pointers[:3], strict=True):
+        pointers = (controls.data_ptr(), states.data_ptr(), contacts.data_ptr())
+        last = self._pointers or (None, None, None)
+        per_chunk = self._descriptors[1]
+        for ((launch, controls_index, horizon_index), _), chunk in zip(self._launches, per_chunk, strict=True):
+            positions = (controls_index, horizon_index + 1, horizon_index + 2)
+            for (descriptor, offset), pointer, previous, position in zip(chunk, pointers, last, positions, strict=True):
+                if pointer != previous:  # only the arguments whose tensor moved (persistent outputs stay bound)
                     descriptor.data = pointer + offset
-                launch.set_arrays(controls_index, (chunk[0][0],))
-                launch.set_scalars(horizon_index, (horizon,))
-                launch.set_arrays(horizon_index + 1, (chunk[1][0], chunk[2][0]))
-            self._pointers = pointers
+                    launch.set_arrays(position, (descriptor,))
+            launch.set_scalars(horizon_index, (horizon,))
+        self._pointers = pointers
         if self._team is None:
             self._launches[0][0][0].run(self.torch_device)
         else:

@@ -1,6 +1,6 @@
 """Stages 1 and 2 of the MPPI iteration (sample, roll out, cost) on persistent buffers, for the no-gradient control
 path over a Warp simulator: the same stages as :func:`aiflow.mppi.stages.sample_controls`,
-:class:`aiflow.mppi.models.SimulatorModel` and :meth:`aiflow.mppi.MPPI.evaluate`, without the per-call
+:class:`aiflow.mppi.models.SimulatorModel` and :meth:`aiflow.mppi.mppi.MPPI.evaluate`, without the per-call
 TensorDicts, validation and allocations of the general path.
 
 For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` worlds, one call of
@@ -11,23 +11,23 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
 2. samples ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first
    (:func:`aiflow.mppi.stages.sample_controls`, the same noise stream);
 3. rolls ``V`` out into persistent state rows ``(B K, T, D)`` and contact forces ``(B K, T, C)``
-   (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its arguments bound
+   (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its outputs bound
    once);
 4. calls the cost module on one :class:`~physics.protocol.Rollout` of views of those buffers (built once: the
    same object every call) for the step costs ``c`` ``(B, K, T)`` and, if it has one, the terminal cost;
 5. ``S_k = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` (:func:`aiflow.mppi.stages.discounted_costs`), with
    ``S_k = +inf`` for a world whose rollout has a NaN or infinite state entry or contact force anywhere (tested
    by one sum over each buffer; the worlds are found only when a sum is not finite), and the float64 sum where
-   finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.MPPI.evaluate` does.
+   finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.mppi.MPPI.evaluate` does.
 
 The results are those of the general path (the same operations on the same values). Stages 2 and 5 stay torch
 operations: written as Warp CPU kernels (one thread per sample, tried while building this) they took 0.06 ms
-and 0.19 ms at K = 500, T = 8, against 0.05 ms and 0.03 ms for the torch operations: a Warp CPU thread walks
+and 0.19 ms at K = 500, T = 8, against about 0.05 ms each for the torch operations: a Warp CPU thread walks
 its elements one by one, while torch's element-wise operations and sums are vectorised.
 
-The state buffers are overwritten by the next call: :attr:`RecordedEvaluation.rollout` is valid until then (the
-controls and costs are fresh tensors every call, as on the general path). The general path remains the reference
-and the differentiable path.
+The state buffers are overwritten by the next call: ``rollout`` is valid until then (the controls and costs are
+fresh tensors every call, as on the general path). The general path remains the reference and the differentiable
+path.
 """
 
 from __future__ import annotations

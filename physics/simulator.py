@@ -192,6 +192,18 @@ class WarpSimulator(Simulator):
                 return
         self._initial.copy_(self._unpack(state))
 
+    def reset_rows(self, rows: torch.Tensor) -> None:
+        """:meth:`reset` from state rows (laid out by ``state_layout``), without a TensorDict: ``rows`` ``(B, D)``
+        float32 with ``K = B G``, world ``b G + g`` starting from row b (``B = K``: one row per world; ``B = 1``:
+        one state for all), e.g. B problems of G samples each. The rows are tested for finiteness."""
+        batch = rows.shape[0] if rows.dim() == 2 else 0
+        if (rows.dim() != 2 or rows.shape[1] != self.state_dim or batch < 1 or self.num_worlds % batch
+                or rows.dtype != torch.float32):  # fmt: skip
+            raise ValueError(f"rows: expected float32 state rows (B, {self.state_dim}) with B dividing "
+                             f"K={self.num_worlds}, got {rows.dtype} {tuple(rows.shape)}")  # fmt: skip
+        check_finite("state", rows)
+        self._initial.view(batch, self.num_worlds // batch, self.state_dim).copy_(rows[:, None])
+
     @property
     def state(self) -> TensorDict:
         """The current (reset or stepped) state: batch ``()`` for one world, ``(K,)`` otherwise."""

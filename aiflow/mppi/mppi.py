@@ -374,18 +374,24 @@ class MPPI(nn.Module):
         """The stages 1 and 2 on persistent buffers (:class:`aiflow.mppi.recorded_evaluation.RecordedEvaluation`:
         the same sampling, rollout and trajectory costs without per-call TensorDicts, the rollout's launch bound
         once) that :meth:`command` uses for ``state``, or None where the general stages run. It applies with
-        ``fused``, float32, no control-cost term, a Warp simulator (``rollout_into``), one observed state (a
-        TensorDict of batch ``()`` with exactly the simulator's entries: its reset then tests all of them), the
-        bisection search (or no eta bounds) and the stages of this class (none replaced on the class or the
-        instance, as a view that taps ``sample_controls`` does). Built once per simulator, shape and discount."""
+        ``fused``, float32, no control-cost term, a Warp simulator (``rollout_into``), the observed state a
+        TensorDict of exactly the simulator's entries (the reset then tests all of them) of batch ``()`` (one state
+        for all problems) or ``(B,)`` (one per problem, entries ``(B, size)``), the bisection search (or no eta
+        bounds) and the stages of this class (none replaced on the class or the instance, as a view that taps
+        ``sample_controls`` does). Built once per simulator, shape and discount."""
         simulator = getattr(self.model, "simulator", None)
         if not (self.fused and not self.use_control_cost and self.dtype == torch.float32
-                and isinstance(state, TensorDict) and not state.batch_size and hasattr(simulator, "rollout_into")
-                and len(state.keys()) == len(simulator.state_layout)
+                and isinstance(state, TensorDict) and tuple(state.batch_size) in ((), (self.batch,))
+                and hasattr(simulator, "rollout_into") and len(state.keys()) == len(simulator.state_layout)
                 and self._fused_search(self.eta_bounds) and "sample_controls" not in self.__dict__
                 and "evaluate" not in self.__dict__ and type(self).sample_controls is MPPI.sample_controls
                 and type(self).evaluate is MPPI.evaluate):  # fmt: skip
             return None
+        if state.batch_size:  # one state per problem: every entry in place, else the general validation names it
+            for name, size in simulator.state_layout:
+                value = state.get(name, None)
+                if not isinstance(value, torch.Tensor) or value.shape != (self.batch, size):
+                    return None
         shape = (self.batch, self.num_samples, self.horizon, self.control_dim)
         recorded = self._recorded.get(id(simulator))
         if recorded is None or not recorded.matches(simulator, *shape, self.gamma):
@@ -395,8 +401,14 @@ class MPPI(nn.Module):
     def _evaluate_recorded(self, recorded: RecordedEvaluation, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
         """Reset to ``state``, then stages 1 and 2 by ``recorded``: ``(controls (B, K, T, m), costs (B, K))``;
         ``model.last_rollout`` is its rollout of views of persistent buffers (valid until the next call)."""
+        simulator = recorded.simulator
         try:
-            recorded.simulator.reset(state)
+            if state.batch_size:  # one state per problem, for its K samples
+                values = [state.get(name) for name, _ in simulator.state_layout]
+                simulator.reset_rows(torch.cat([v.to(device=simulator.torch_device, dtype=torch.float32)
+                                                for v in values], dim=-1))  # fmt: skip
+            else:
+                simulator.reset(state)
         except ValueError:
             self._check_state(state)  # names the entry that is not finite
             raise

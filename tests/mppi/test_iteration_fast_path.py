@@ -88,30 +88,33 @@ def test_a_sampler_moved_to_another_dtype_draws_anew_in_that_dtype():
 SAMPLES, HORIZON = 48, 6
 
 
-def _omni_push(rollout_threads: int = 1):
-    """An omni-push MPPI (box A, fused) with its nominal real world and start state."""
+def _omni_push(rollout_threads: int = 1, episodes: int = 1):
+    """An omni-push MPPI (box A, fused) over ``episodes`` problems with their nominal real worlds and start
+    states."""
     from tasks import omni_push
     from tasks._push import initial_state, make_controller
 
     config = omni_push.Config(trials=1, num_samples=SAMPLES, horizon=HORIZON)
     case = omni_push.cases()["box_A"]
-    planner, real = omni_push.simulators(case, 1, config)
+    planner, real = omni_push.simulators(case, episodes, config)
     planner.set_threads(rollout_threads)
-    controller = make_controller(case, planner, 1, SAMPLES, HORIZON, config.noise_sigma,
+    controller = make_controller(case, planner, episodes, SAMPLES, HORIZON, config.noise_sigma,
                                  (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu", fused=True)  # fmt: skip
-    real.reset(initial_state(case, 1, 0.0, torch.Generator())[0])
+    start = initial_state(case, episodes, 0.0, torch.Generator().manual_seed(0))
+    real.reset(start[0] if episodes == 1 else start)
     return controller, real
 
 
-def _push_pull_m3p2i():
-    """The push-pull task's two modes (push; pull with suction) as a fused M3P2I, with its real world."""
+def _push_pull_m3p2i(episodes: int = 1):
+    """The push-pull task's two modes (push; pull with suction) as a fused M3P2I over ``episodes`` episodes, with
+    their real worlds."""
     from aiflow.mppi import M3P2I, Mode
     from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
     from tasks import _push_pull, push_pull
 
     configuration = _push_pull.CONFIGURATIONS["middle-corner"]
     to_go = _push_pull.configured_cost_to_go(push_pull.Config())
-    planner, real = _push_pull.simulators(1, 2, SAMPLES, 0.04, 0)
+    planner, real = _push_pull.simulators(episodes, 2, SAMPLES, 0.04, 0)
     goal = configuration.goal
     modes = [Mode("push", PushPullCost(goal, PUSH_WEIGHTS, 0.04, cost_to_go=to_go["push"])),
              Mode("pull", PushPullCost(goal, PULL_WEIGHTS, 0.04, cost_to_go=to_go["pull"]),
@@ -120,8 +123,9 @@ def _push_pull_m3p2i():
     controller = M3P2I(planner, modes, control_dim=3, num_samples=SAMPLES, horizon=HORIZON,
                        noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler="halton", num_knots=4,
                        eta_bounds=(0.05 * SAMPLES, 0.1 * SAMPLES), adaptation="bisection", u_min=-limits,
-                       u_max=limits, seed=0, fused=True)  # fmt: skip
-    real.reset(_push_pull.start_states(configuration, 1, torch.Generator().manual_seed(0))[0])
+                       u_max=limits, seed=0, fused=True, episodes=episodes)  # fmt: skip
+    start = _push_pull.start_states(configuration, episodes, torch.Generator().manual_seed(0))
+    real.reset(start[0] if episodes == 1 else start)
     return controller, real
 
 
@@ -131,15 +135,18 @@ def _general(controller):
     return controller
 
 
+@pytest.mark.parametrize("episodes", [1, 3])
 @pytest.mark.parametrize("build", [_omni_push, _push_pull_m3p2i], ids=["omni-push MPPI", "push-pull M3P2I"])
-def test_the_recorded_evaluation_gives_the_general_stages_commands_in_closed_loop(build):
-    (recorded, real_a), (general, real_b) = build(), build()
+def test_the_recorded_evaluation_gives_the_general_stages_commands_in_closed_loop(build, episodes):
+    (recorded, real_a), (general, real_b) = build(episodes=episodes), build(episodes=episodes)
     _general(general)
-    real_a.step(torch.zeros(3))  # a state with every entry (velocities included), as the loop observes it
-    real_b.step(torch.zeros(3))
+    stop = torch.zeros(3) if episodes == 1 else torch.zeros(episodes, 3)
+    real_a.step(stop)  # a state with every entry (velocities included), as the loop observes it
+    real_b.step(stop)
     for _ in range(12):
         state_a, state_b = real_a.state, real_b.state
-        assert recorded.recorded_evaluation(state_a) is not None
+        stacked = recorded._stack_state(state_a) if hasattr(recorded, "_stack_state") else state_a  # M3P2I: per mode
+        assert recorded.recorded_evaluation(stacked) is not None
         command_a, command_b = recorded.command(state_a), general.command(state_b)
         assert torch.allclose(command_a, command_b, atol=1e-6), (command_a, command_b)
         assert torch.allclose(recorded.info["costs"], general.info["costs"], rtol=1e-6, atol=1e-5)
@@ -217,7 +224,7 @@ def test_the_general_stages_run_where_the_recorded_evaluation_does_not_apply():
     assert controller.recorded_evaluation(state) is not None
     partial = state.exclude("robot_vel", "object_vel")  # velocities left out: the general validation fills them
     assert controller.recorded_evaluation(partial) is None
-    assert controller.recorded_evaluation(state.unsqueeze(0)) is None  # a batch of states
+    assert controller.recorded_evaluation(state.expand(2)) is None  # a batch of states, not one per problem
     controller.fused = False
     assert controller.recorded_evaluation(state) is None
     controller.fused = True
@@ -275,3 +282,17 @@ def test_the_reset_of_one_full_state_is_the_general_reset():
     state["robot_yaw"][0] = math.inf
     with pytest.raises(ValueError, match="state"):
         planner.reset(state)
+
+
+def test_a_reset_from_rows_in_groups_is_the_reset_of_every_world():
+    planner = PlanarPush(6)
+    rows = torch.randn(3, planner.state_dim, generator=torch.Generator().manual_seed(0))
+    planner.reset_rows(rows)
+    grouped = planner.state
+    planner.reset(TensorDict(planner.state_entries(rows.repeat_interleave(2, dim=0)), batch_size=(6,)))
+    for key in grouped.keys():
+        assert torch.equal(grouped[key], planner.state[key]), key
+    with pytest.raises(ValueError, match="rows"):
+        planner.reset_rows(torch.zeros(4, planner.state_dim))  # 4 does not divide 6
+    with pytest.raises(ValueError, match="NaN"):
+        planner.reset_rows(torch.full((1, planner.state_dim), math.nan))

@@ -63,7 +63,7 @@ class MPPI(nn.Module):
     fused : run stages 3 and 4 (temperature search, weights, weighted plan, best sample) in one Warp launch
         (:func:`aiflow.mppi.weighting.fused_update`: the same bisection search and formulas, equal to float32
         rounding) whenever no gradient flows into the costs and they are float32; needs ``adaptation="bisection"``
-        (or no ``eta_bounds``). Over a Warp simulator with one observed state, :meth:`command` then also runs stages
+        (or no ``eta_bounds``). Over a Warp simulator and a TensorDict state, :meth:`command` then also runs stages
         1 and 2 on persistent buffers (:meth:`recorded_evaluation`: the same results without per-call TensorDicts;
         ``model.last_rollout`` is then a view of buffers that the next call overwrites). False: the torch stages,
         the reference.

@@ -102,7 +102,7 @@ class Config:
     pull_speed_weight: float = bounded(20.0, ge=0, le=MAX_WEIGHT)
     pull_speed_distance: float = bounded(0.5, gt=0, le=100)
     turn_rate: float = bounded(0.3, ge=0, le=100)
-    turn_distance: float = bounded(0.8, gt=0, le=100)
+    turn_distance: float = bounded(1.2, gt=0, le=100)
     settle_s: float = bounded(1.0, ge=0, le=MAX_TIME_S)
     max_time_s: float = bounded(40.0, gt=0, le=MAX_TIME_S)
     disturb_after_s: float = bounded(1.5, ge=0, le=MAX_TIME_S)

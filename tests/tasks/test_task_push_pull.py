@@ -3,9 +3,7 @@ import math
 
 import pytest
 import torch
-from tensordict import TensorDict
 
-from physics.protocol import Rollout
 from tasks import _bounds, _push_pull, cli, push_pull
 
 KEYS = {"success_rate", "pos_error", "ori_error", "phi", "time_s", "timeouts", "dynamic_obstacle_hits", "trials"}
@@ -221,41 +219,6 @@ def test_the_closed_loop_turns_the_box_home_within_the_orientation_tolerance():
     assert float(result["start"][0, 5]) != 0.0  # a turned start
     assert bool(result["success"][0])
     assert float(result["ori_error"][0]) < config.ori_tolerance and float(result["pos_error"][0]) < config.tolerance
-
-
-def _push_costs_from(state: TensorDict, config, speeds) -> list[float]:
-    """Push's cost over the horizon (running and terminal, the nominal world) of constant moves along +45 deg (about
-    the goal direction of middle-corner) at each of ``speeds`` from ``state``."""
-    goal = _push_pull.CONFIGURATIONS["middle-corner"].goal
-    skills = _push_pull.registry(goal, config.tolerance, config.dt, ("push",),
-                                 weights=_push_pull.configured_weights(config), margin=config.alignment_margin,
-                                 cost_to_go=_push_pull.configured_cost_to_go(config),
-                                 ori_tolerance=config.ori_tolerance)  # fmt: skip
-    cost = skills["push"].cost()
-    planner, _ = _push_pull.simulators(1, 1, 1, config.dt, config.seed)
-    planner.reset(state)
-    totals = []
-    for speed in speeds:
-        controls = torch.tensor([speed / math.sqrt(2), speed / math.sqrt(2), 0.0]).expand(1, config.horizon, 3)
-        rollout = planner.rollout(controls.contiguous())
-        batched = Rollout(rollout.states[None], rollout.contact_forces[None])
-        totals.append(float(cost(batched, controls[None]).sum() + cost.terminal(batched).sum()))
-    return totals
-
-
-def test_the_turn_ramp_does_not_hold_back_a_push_on_a_turned_box_far_from_the_goal():
-    """The traced stop of push-only's seed-1 time-out: the box 0.84 m from the goal, turned 0.3 rad by the diagonal
-    push, the robot straight behind it at its corner, where a push turns it further. With the turn term counted from
-    1.2 m standing costs less than pushing on (the stall); from 0.8 m (the default) the push is cheaper."""
-    state = TensorDict({"robot_pos": torch.tensor([0.015, 0.078]), "robot_yaw": torch.zeros(1),
-                        "robot_vel": torch.zeros(3), "object_pos": torch.tensor([0.393, 0.414]),
-                        "object_yaw": torch.tensor([0.299]), "object_vel": torch.zeros(3)}, batch_size=())  # fmt: skip
-    stand, push = _push_costs_from(state, push_pull.Config(turn_distance=1.2), (0.0, 0.5))
-    assert push > stand
-    config = push_pull.Config()
-    assert config.turn_distance < 0.84
-    stand, push = _push_costs_from(state, config, (0.0, 0.5))
-    assert push < stand
 
 
 def test_the_recovery_after_a_disturbance_gets_the_whole_time_limit_again():

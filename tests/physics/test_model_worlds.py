@@ -10,6 +10,7 @@ import os
 import newton.examples
 import pytest
 import torch
+import warp as wp
 from tensordict import TensorDict
 
 from physics.newton.model import Actuator, ModelWorlds
@@ -154,3 +155,30 @@ def test_the_state_reports_body_poses_by_forward_kinematics():
     # hanging: the elbow (pole2's frame) 1 m below the pivot, the pivot 0.12 m in front of the cart's origin
     torch.testing.assert_close(state["body_pos"][sim.body_index("pole2")], torch.tensor([0.12, 0.3, -1.0]),
                                atol=1e-5, rtol=0)  # fmt: skip
+
+
+def test_armature_is_added_to_every_joint_and_body_and_a_negative_one_is_refused():
+    plain = ModelWorlds(QUADRUPED, 1, floating=True, ground=True)
+    padded = ModelWorlds(QUADRUPED, 1, floating=True, ground=True, armature=0.01, body_armature=0.02)
+    torch.testing.assert_close(wp.to_torch(padded.model.joint_armature) - wp.to_torch(plain.model.joint_armature),
+                               torch.full((18,), 0.01))  # fmt: skip
+    extra = wp.to_torch(padded.model.body_inertia) - wp.to_torch(plain.model.body_inertia)
+    torch.testing.assert_close(extra, 0.02 * torch.eye(3).expand(13, 3, 3), atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="body_armature: expected a finite number >= 0"):
+        ModelWorlds(QUADRUPED, 1, floating=True, body_armature=-1.0)
+
+
+def test_a_light_legged_robot_with_armature_lands_and_stands_in_finite_states():
+    legs = [0.2, 0.4, -0.6, -0.2, -0.4, 0.6, -0.2, 0.4, -0.6, 0.2, -0.4, 0.6]
+    hold = [Actuator(j, "position", kp=100.0, kv=2.0, force_limit=80.0) for j in
+            ("LF_HAA", "LF_HFE", "LF_KFE", "RF_HAA", "RF_HFE", "RF_KFE", "LH_HAA", "LH_HFE", "LH_KFE", "RH_HAA",
+             "RH_HFE", "RH_KFE")]  # fmt: skip
+    results = []
+    for tile_gemm in (False, True):
+        sim = ModelWorlds(QUADRUPED, 2, floating=True, ground=True, actuators=hold, dt=0.04, armature=0.01,
+                          body_armature=0.01, tile_gemm=tile_gemm)  # fmt: skip
+        sim.reset(TensorDict({"q": torch.tensor([0.0, 0.0, 0.7, 0.0, 0.0, 0.0, 1.0, *legs])}, ()))
+        results.append(sim.rollout(torch.tensor(legs).expand(2, 50, 12)).states["q"])  # 2 s: falls, lands, stands
+    for q in results:
+        assert bool(torch.isfinite(q).all()) and 0.3 < float(q[0, -1, 2]) < 0.5
+    torch.testing.assert_close(results[0], results[1], atol=1e-3, rtol=0)  # the tile products: the same dynamics

@@ -1,28 +1,34 @@
-"""Stand Newton's own quadruped (``newton/examples/assets/quadruped.urdf``, as it ships) up from lying on its belly
-and hold it standing, with MPPI over K loaded planning worlds and a residual cost: a short file a user can copy.
+"""Stand Newton's own quadruped (``newton/examples/assets/quadruped.urdf``, as it ships) up from lying on its side
+or back and hold it standing, with MPPI over K loaded planning worlds and a residual cost: a short file a user can copy.
 
-Model: :class:`~physics.ModelWorlds` of the URDF on a free base over a ground plane, its twelve hinges driven by
-position actuators (``tau = kp (u - q) - kv qd``, clipped to the file's 80 N m effort; the input ``u`` is the
-joint's target angle), the four shanks a contact group. The file's legs are light (1e-3 kg m^2 links), so each
-joint and body gets 0.01 kg m^2 of armature (as Newton's own URDF example does): without it a fall from 0.7 m
-went non-finite after 1.5 s; with it, 5 ms Featherstone steps held a standing quadruped over 3 s. The control
-period is 0.04 s of four 10 ms steps.
+Model: :class:`~physics.newton.model.ModelWorlds` of the URDF on a free base over a ground plane, its twelve
+hinges driven by position actuators (``tau = kp (u - q) - kv qd``, clipped to the file's 80 N m effort; the input
+``u`` is the joint's target angle), the four shanks a contact group. The file's legs are light (1e-3 kg m^2
+links), so each joint and body gets 0.01 kg m^2 of armature (as Newton's own URDF example does): without it a fall
+from 0.7 m went non-finite after 1.5 s; with it, 5 ms Featherstone steps held a standing quadruped over 3 s. The
+control period is 0.04 s of four 10 ms steps.
 
-Why this task: standing up is the legged skill that a position-controlled robot needs before any gait, its
-success is a state that can be checked (height and tilt), and it is not won by a fixed posture: commanding the
-standing pose at once (:func:`stand_in_place`, no planner) threw the robot up and over (docs/your-robot.md).
+Why this task: standing up is the legged skill a position-controlled robot needs before any gait, its success is
+a state that can be checked (the base's height and tilt), and from a side or the back it is not won by a fixed
+posture: commanding the standing pose at once (:func:`stand_in_place`, no planner) stood none of the starts
+(docs/your-robot.md), where from the belly with the legs splayed (``start=belly``) it stood 9 of 10, so that start
+is kept only as an option.
 
-Cost: the base's height (target ``height``), its orientation (upright, at the yaw it lay at: the yaw is free), the
-base's twist, and the targets' distance from the standing pose (running and terminal).
+Cost: the base's height (target ``height``), its orientation (upright at the yaw it started at: the heading is
+free), the base's twist (running and terminal), and the targets' distance from the standing pose (running). The
+noise is Halton splines of 3 knots over the horizon (smooth target paths): with i.i.d. noise per step the robot
+got up as fast but its base wobbled past the tilt tolerance while standing.
 
-A trial starts lying: the base at rest on the ground at a random yaw (``U(-pi, pi)``), the legs splayed out
-sideways (hips at +-1.4 rad) with every joint perturbed by ``U(-0.3, 0.3)`` rad, let settle for ``settle`` s with
-those targets; the robot that is controlled is one world drawn with its own masses and frictions
-(``Randomisation({"mass": mass_spread, "friction": friction_spread})``), the planning worlds are nominal.
-Success: the base at least ``min_height`` m high and tilted at most ``tolerance`` rad from upright for ``hold`` s
-without a break, finished within ``duration``. Metrics: ``success_rate``, ``successes``, ``time_to_success_s``
-(mean over successes), ``diverged`` (trials whose robot state became non-finite), ``controller_rate_hz`` (MPPI
-iterations per wall-clock second).
+A trial starts lying (``start="side"``): the base dropped from 0.13 m rolled by +-pi/2 (the side drawn) +-0.2 rad
+at a random yaw (``U(-pi, pi)``), the joints at the standing pose perturbed by ``U(-0.3, 0.3)`` rad, then let
+settle for ``settle`` s with those targets (it ends on a side or, rolling on, on its back); the robot that is
+controlled is one world drawn with its own masses and frictions (``Randomisation({"mass": mass_spread,
+"friction": friction_spread})``), the planning worlds are nominal. Success: the base at least ``min_height`` m
+high and tilted at most ``tolerance`` rad from upright (0.3 m, 0.3 rad: lying is below 0.12 m, kneeling on a side
+0.22-0.26 m at about 0.5 rad) for ``hold`` s without a break, within ``duration``. Metrics: ``success_rate``,
+``successes``, ``time_to_success_s`` (mean over successes), ``diverged`` (trials whose robot state became
+non-finite; a planning world that does gets an infinite cost), ``controller_rate_hz`` (MPPI iterations per
+wall-clock second).
 """
 
 from __future__ import annotations

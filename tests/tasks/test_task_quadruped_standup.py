@@ -53,7 +53,7 @@ def test_a_planning_world_that_blows_up_gets_an_infinite_cost(monkeypatch):
 
     monkeypatch.setattr(planner, "rollout", broken)
     state = planner.clone().state.select("q", "qd")
-    costs = controller.evaluate(state, torch.zeros(1, 6, 3, 12) + torch.tensor(quadruped_standup.STAND))
+    costs = controller.evaluate(state, torch.zeros(1, 6, 3, 12) + torch.tensor(quadruped_standup.STAND)).detach()
     assert math.isinf(float(costs[0, 2])) and bool(torch.isfinite(costs[0, [0, 1, 3, 4, 5]]).all())
 
 

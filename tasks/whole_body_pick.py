@@ -190,55 +190,78 @@ def start_state() -> TensorDict:
     )
 
 
-def _episode(planner: NewtonWorlds, real: NewtonWorlds, config: Config, seed: int) -> dict:
-    goal = torch.tensor(GOAL)
-    grasp = Grasp()
-    (robot_group,) = planner.contact_group_indices(["robot"])
-    sigma = torch.full((12,), config.noise_sigma)
-    sigma[10:] = 1e-3  # the fingers follow the grasp rule, not the plan
-    lower, upper = torch.tensor(real.control_spec.lower), torch.tensor(real.control_spec.upper)
-    controller = MPPI(
-        planner,
-        pick_cost(goal, grasp, robot_group, config),
-        control_dim=12,
-        num_samples=config.num_samples,
-        horizon=config.horizon,
-        noise_sigma=sigma,
-        sampler="halton",
-        num_knots=min(3, config.horizon),
-        eta_bounds=(max(1.0, 0.05 * config.num_samples), max(1.0, 0.1 * config.num_samples)),
-        adaptation="bisection",
-        u_min=lower,
-        u_max=upper,
-        seed=seed,
-        record=False,
-    )
-    real.reset(start_state())
-    state = real.state
-    rows, solver_times, contact_steps = [], [], 0
-    grasped_at = delivered_at = None
-    half_width = CUBE.size[1]
-    for step in range(int(round(config.max_time_s / config.dt))):
+def scene(config: Config) -> Scene:
+    """The task's scene: the mobile Panda, the table and the cube; the cost reads the links' contact with the table
+    and the cube ("robot"); the cube rests on the table."""
+    return Scene(robot=ROBOT, table=TABLE, obj=CUBE, dt=config.dt, substeps=config.substeps,
+                 contact_pairs=("object-table", "object-robot", "robot-table"))  # fmt: skip
+
+
+class Pick:
+    """One run as a stepping loop (:func:`_episode` and the live view step it): MPPI over ``planner`` acting on
+    ``real`` from :func:`start_state`; ``step()`` takes one control step (the grasp rule and the attachment
+    included), ``finished`` once the cube is delivered or ``max_time_s`` is up."""
+
+    def __init__(self, planner: NewtonWorlds, real: NewtonWorlds, config: Config, seed: int):
+        self.planner, self.real, self.config = planner, real, config
+        self.goal, self.grasp = torch.tensor(GOAL), Grasp()
+        (self.robot_group,) = planner.contact_group_indices(["robot"])
+        sigma = torch.full((12,), config.noise_sigma)
+        sigma[10:] = 1e-3  # the fingers follow the grasp rule, not the plan
+        lower, upper = torch.tensor(real.control_spec.lower), torch.tensor(real.control_spec.upper)
+        self.controller = MPPI(
+            planner,
+            pick_cost(self.goal, self.grasp, self.robot_group, config),
+            control_dim=12,
+            num_samples=config.num_samples,
+            horizon=config.horizon,
+            noise_sigma=sigma,
+            sampler="halton",
+            num_knots=min(3, config.horizon),
+            eta_bounds=(max(1.0, 0.05 * config.num_samples), max(1.0, 0.1 * config.num_samples)),
+            adaptation="bisection",
+            u_min=lower,
+            u_max=upper,
+            seed=seed,
+            record=False,
+        )
+        real.reset(start_state())
+        self.state = real.state
+        self.rows, self.solver_times, self.contact_steps = [], [], 0
+        self.steps, self.grasped_at, self.delivered_at = 0, None, None
+
+    @property
+    def finished(self) -> bool:
+        """Delivered or out of time."""
+        return self.delivered_at is not None or self.steps >= int(round(self.config.max_time_s / self.config.dt))
+
+    def step(self) -> bool:
+        """One control step (none once finished); False once the run has ended."""
+        if self.finished:
+            return False
+        config, controller, real, grasp, state = self.config, self.controller, self.real, self.grasp, self.state
         observed = state.clone()
-        if grasped_at is not None:  # the planning worlds leave the carried cube out of the scene
+        if self.grasped_at is not None:  # the planning worlds leave the carried cube out of the scene
             observed["object_pos"] = torch.tensor(PARKED)
             observed["object_vel"] = torch.zeros(6)
         began = time.perf_counter()
         action = controller.command(observed).clone()
-        solver_times.append(time.perf_counter() - began)
-        closing = grasped_at is not None and bool((state["q"][10:] > half_width).any())
-        action[10:] = -FINGER_SPEED if closing else (0.0 if grasped_at is not None else FINGER_SPEED)
+        self.solver_times.append(time.perf_counter() - began)
+        closing = self.grasped_at is not None and bool((state["q"][10:] > CUBE.size[1]).any())
+        action[10:] = -FINGER_SPEED if closing else (0.0 if self.grasped_at is not None else FINGER_SPEED)
         state, forces = real.step(action)
-        contact_steps += int(forces[robot_group] > 0)
-        if grasped_at is not None:  # the attachment rule: the cube keeps its pose relative to the hand
+        self.steps += 1
+        self.contact_steps += int(forces[self.robot_group] > 0)
+        if self.grasped_at is not None:  # the attachment rule: the cube keeps its pose relative to the hand
             pose = state.clone()
             pose["object_pos"], pose["object_quat"] = grasp.carried_pose(state)
             pose["object_vel"] = torch.zeros(6)
             real.reset(pose)
             state = real.state
         elif grasp.try_attach(state, config.capture_radius, config.capture_tilt):
-            grasped_at = step + 1
-        rows.append(
+            self.grasped_at = self.steps
+        self.state = state
+        self.rows.append(
             (
                 state["q"].numpy().copy(),
                 state["object_pos"].numpy().copy(),
@@ -246,18 +269,30 @@ def _episode(planner: NewtonWorlds, real: NewtonWorlds, config: Config, seed: in
                 state["ee_pos"].numpy().copy(),
             )
         )
-        if (state["object_pos"] - goal).norm() < config.goal_tolerance:
-            delivered_at = step + 1
-            break
-    return {
-        "success": delivered_at is not None,
-        "time_to_deliver": None if delivered_at is None else delivered_at * config.dt,
-        "time_to_grasp": None if grasped_at is None else grasped_at * config.dt,
-        "solver_time_ms": 1e3 * float(np.mean(solver_times[1:] if len(solver_times) > 1 else solver_times)),
-        "final_distance": float((state["object_pos"] - goal).norm()),
-        "contact_steps": contact_steps,
-        "rows": rows,
-    }
+        if (state["object_pos"] - self.goal).norm() < config.goal_tolerance:
+            self.delivered_at = self.steps
+        return not self.finished
+
+    def record(self) -> dict:
+        """The run's record (the metrics of the module docstring, and the rows of the figures)."""
+        dt, times = self.config.dt, self.solver_times
+        return {
+            "success": self.delivered_at is not None,
+            "time_to_deliver": None if self.delivered_at is None else self.delivered_at * dt,
+            "time_to_grasp": None if self.grasped_at is None else self.grasped_at * dt,
+            "solver_time_ms": 1e3 * float(np.mean(times[1:] if len(times) > 1 else times)),
+            "final_distance": float((self.state["object_pos"] - self.goal).norm()),
+            "contact_steps": self.contact_steps,
+            "rows": self.rows,
+        }
+
+
+def _episode(planner: NewtonWorlds, real: NewtonWorlds, config: Config, seed: int) -> dict:
+    """One run of :class:`Pick` to its end; its record."""
+    pick = Pick(planner, real, config, seed)
+    while pick.step():
+        pass
+    return pick.record()
 
 
 def _summary(records: list[dict]) -> dict:
@@ -285,12 +320,9 @@ def run(config: Config) -> dict:
     _bounds.check(config)
     wp.config.quiet = True
     torch.set_num_threads(1)
-    # the cost reads the links' contact with the table and the cube ("robot"); the cube rests on the table
-    scene = Scene(robot=ROBOT, table=TABLE, obj=CUBE, dt=config.dt, substeps=config.substeps,
-                  contact_pairs=("object-table", "object-robot", "robot-table"))  # fmt: skip
-    planner = NewtonWorlds.threaded(config.num_samples, scene, PLANNER_RANDOMISATION, seed=config.seed,
+    planner = NewtonWorlds.threaded(config.num_samples, scene(config), PLANNER_RANDOMISATION, seed=config.seed,
                                     threads=config.rollout_threads)  # fmt: skip
-    real = NewtonWorlds(1, scene)
+    real = NewtonWorlds(1, scene(config))
     records = [_episode(planner, real, config, config.seed * 1000 + trial) for trial in range(config.trials)]
     if config.out:
         figures(Path(config.out), records[0])

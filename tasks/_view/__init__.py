@@ -6,9 +6,9 @@ scene, sampled rollouts, plots and sliders in the browser.
   shared between the page's thread and the control loop) and the config file that ``aiflow run --config``
   reads;
 * :mod:`tasks._view.adapters` one adapter per task (``omni-push``, ``push-pull``, ``cartpole-swingup``,
-  ``arm-push``, ``stacking``): builds the stepping loop of a single trial, applies slider values to the running
-  controller and takes a :class:`~tasks._view.adapters.Snapshot` (poses, a subset of the rollouts with their
-  weights, the plan, cost terms, temperatures, mode shares, beliefs);
+  ``quadruped-standup``, ``arm-push``, ``stacking``, ``whole-body-pick``): builds the stepping loop of a single
+  trial, applies slider values to the running controller and takes a :class:`~tasks._view.adapters.Snapshot`
+  (poses, a subset of the rollouts with their weights, the plan, cost terms, temperatures, mode shares, beliefs);
 * :mod:`tasks._view.world` the 3-D tasks' scenes: a Newton world drawn from its model's shapes, one frame per
   body;
 * :mod:`tasks._view.server` the page itself, served by `viser <https://viser.studio>`_ (optional dependency,

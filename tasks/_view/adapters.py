@@ -3,8 +3,9 @@
 An adapter (:class:`TaskView`) builds the task's stepping loop for a single trial (``omni-push``:
 :class:`tasks._push.PushEpisodes` of the first case in ``config.cases``; ``push-pull``:
 :class:`tasks._push_pull.PushPullEpisodes` of the first configuration, multimodal where listed; the 3-D tasks
-``cartpole-swingup``, ``arm-push``, ``stacking``: the task's own stepping class, ``Swingup``, ``Pushes``,
-``Episodes``, their scenes a :class:`tasks._view.world.WorldScene`), applies slider
+``cartpole-swingup``, ``quadruped-standup``, ``arm-push``, ``stacking``, ``whole-body-pick``: the task's own
+stepping class, ``Swingup``, ``Standup``, ``Pushes``, ``Episodes``, ``Pick``, their scenes a
+:class:`tasks._view.world.WorldScene`), applies slider
 values to the running controller (:meth:`TaskView.apply`, between control steps) and takes a :class:`Snapshot` of
 it (:meth:`TaskView.snapshot`) that the page draws. Nothing here imports a GUI library.
 
@@ -616,6 +617,62 @@ class CartPoleView(TaskView):
                         status=status, bodies=poses(state["body_pos"], state["body_quat"]), **frame)  # fmt: skip
 
 
+class QuadrupedView(CartPoleView):
+    """``quadruped-standup``: trial ``index=0`` of the config's seed, the Newton world of the loaded
+    ``quadruped.urdf`` (and its ground) drawn from its model's shapes; sliders for the config's cost weights
+    (:data:`WEIGHTS`, the residuals rebuilt by the task's ``residuals(config)``), ``noise_scale`` and
+    ``eta_fraction``; the sampled paths are those of the base."""
+
+    name = "quadruped-standup"
+    WEIGHTS = ("height_weight", "upright_weight", "twist_weight", "pose_weight")
+
+    def __init__(self, config: Any):
+        from tasks import quadruped_standup
+        from tasks._view.world import WorldScene, model_shapes
+
+        self.module = quadruped_standup
+        fraction = float(config.eta_fraction)
+        parameters = [weight_parameter(name, float(getattr(config, name))) for name in self.WEIGHTS]
+        parameters += [Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
+                       Parameter("eta_fraction", "exploration", fraction, min(0.005, fraction), max(0.5, fraction),
+                                 0.005)]  # fmt: skip
+        TaskView.__init__(self, config, parameters)
+        real = self.episodes.real
+        self.tip = real.body_index("base")
+        self.scene = WorldScene(tuple(model_shapes(real.model)), len(real.body_names), look_at=(0.0, 0.0, 0.2),
+                                camera=(2.0, -2.0, 1.2), path="base")  # fmt: skip
+
+    def _build(self):
+        episode = self.module.Standup(self.config, 0)
+        episode.controller.record = False
+        return episode
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import body_point, poses
+
+        episode, controller = self.episodes, self.controller
+        state = episode.real.state
+        base = body_point(state["body_pos"], state["body_quat"], self.tip)
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            rollout = controller.model.last_rollout.states
+            points = body_point(rollout["body_pos"], rollout["body_quat"], self.tip)  # (1, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, base, slice(0, 1))
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            scalars.update(best_terms(controller, self.controls))
+        else:
+            frame = empty_world_frame(base)
+        if episode.success_time is not None:
+            status = "stood: success"
+        elif episode.diverged:
+            status = "the robot's state became non-finite"
+        else:
+            status = "time is up" if episode.finished else f"standing for {episode.held * self.dt:.2f} s"
+        return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
+                        status=status, bodies=poses(state["body_pos"], state["body_quat"]), **frame)  # fmt: skip
+
+
 class ArmPushView(TaskView):
     """``arm-push``: one push of the square box to the first goal of the ``single`` case (``SINGLE_GOALS[0]``),
     the Newton worlds drawn from their models' shapes (the Panda's links, the box, the table) with the goal as a
@@ -818,6 +875,82 @@ class StackingView(TaskView):
                         status=status, bodies=arm_world_poses(episodes.real), **frame)  # fmt: skip
 
 
+class WholeBodyPickView(TaskView):
+    """``whole-body-pick``: run 0 of the config's seed, the mobile Panda, the table and the cube drawn from their
+    Newton models with the goal as a translucent sphere; sliders for the four thesis weights (``w_t``, ``w_Op``,
+    ``w_ee``, ``w_c``, the config's fields) and the noise scale (of the ten base and arm velocities; the fingers
+    follow the grasp rule); the sampled paths are the hand's (``ee_pos``)."""
+
+    name = "whole-body-pick"
+    WEIGHTS = ("w_t", "w_Op", "w_ee", "w_c")
+
+    def __init__(self, config: Any):
+        from tasks import whole_body_pick
+        from tasks._view.world import Shape, WorldScene, arm_world_shapes
+
+        self.module = whole_body_pick
+        parameters = [weight_parameter(name, float(getattr(config, name))) for name in self.WEIGHTS]
+        parameters.append(Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01))
+        super().__init__(config, parameters)
+        shapes, bodies = arm_world_shapes(self.episodes.real)
+        radius = float(config.goal_tolerance)
+        goal = Shape("sphere", (radius, radius, radius), -1, tuple(float(v) for v in whole_body_pick.GOAL),
+                     colour=(40, 190, 70), opacity=0.4)  # fmt: skip
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.7, -0.2, 0.3), camera=(2.6, -2.4, 1.8),
+                                markers=(goal,), path="hand")  # fmt: skip
+
+    @property
+    def controller(self):
+        """The run's :class:`~aiflow.mppi.MPPI`."""
+        return self.episodes.controller
+
+    def _build(self):
+        from physics.newton import NewtonWorlds
+
+        module, config = self.module, self.config
+        planner = NewtonWorlds.threaded(config.num_samples, module.scene(config), module.PLANNER_RANDOMISATION,
+                                        seed=config.seed, threads=config.rollout_threads)  # fmt: skip
+        return module.Pick(planner, NewtonWorlds(1, module.scene(config)), config, config.seed * 1000)
+
+    def _apply(self, names: set[str]) -> None:
+        if names & set(self.WEIGHTS):  # the cost's terms in pick_cost's order: w_t, w_Op, w_ee, w_c
+            weights = torch.tensor([self.values[name] for name in self.WEIGHTS])
+            self.controller.model.cost.set_weights(weights.clamp_min(1e-6).log())
+        if "noise_scale" in names:
+            sigma = torch.full((12,), float(self.config.noise_sigma) * self.values["noise_scale"])
+            sigma[10:] = 1e-3  # as the task: the fingers are not planned
+            self.controller.sampler.set_noise_sigma(sigma)
+
+    def _exploration_values(self) -> dict[str, Any]:
+        return {"noise_sigma": float(self.config.noise_sigma) * self.values["noise_scale"]}
+
+    def _weight_values(self) -> dict[str, Any]:
+        return {name: self.values[name] for name in self.WEIGHTS}
+
+    def _snapshot(self, rollouts: int) -> Snapshot:
+        from tasks._view.world import arm_world_poses
+
+        episode, controller = self.episodes, self.controller
+        hand = episode.state["ee_pos"].reshape(-1, 3)[0]
+        scalars: dict[str, float] = {}
+        if controller.info and self.controls is not None:
+            points = controller.model.last_rollout.states["ee_pos"]  # (1, K, T, 3)
+            frame = world_frame(controller, self.controls, rollouts, points, hand, slice(0, 1))
+            info = controller.info
+            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
+            scalars.update(best_terms(controller, self.controls))
+        else:
+            frame = empty_world_frame(hand)
+        if episode.delivered_at is not None:
+            status = "cube delivered"
+        elif episode.finished:
+            status = "time is up"
+        else:
+            status = "carrying the cube" if episode.grasped_at is not None else "reaching for the cube"
+        return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
+                        status=status, bodies=arm_world_poses(episode.real), **frame)  # fmt: skip
+
+
 def turn_parameters(config: Any) -> list[Parameter]:
     """``push-pull``'s sliders ``turn_rate`` (rad/s, in [0, max(2, 4 x the config's)], 0: no turn term) and
     ``turn_distance`` (m, from just above the position tolerance to max(4, 2 x the config's))."""
@@ -844,8 +977,10 @@ VIEWS = {
     "omni-push": OmniPushView,
     "push-pull": PushPullView,
     "cartpole-swingup": CartPoleView,
+    "quadruped-standup": QuadrupedView,
     "arm-push": ArmPushView,
     "stacking": StackingView,
+    "whole-body-pick": WholeBodyPickView,
 }
 
 

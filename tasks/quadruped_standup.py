@@ -4,8 +4,9 @@ or back and hold it standing, with MPPI over K loaded planning worlds and a resi
 Model: :class:`~physics.newton.model.ModelWorlds` of the URDF on a free base over a ground plane, its twelve
 hinges driven by position actuators (``tau = kp (u - q) - kv qd``, clipped to the file's 80 N m effort; the input
 ``u`` is the joint's target angle), the four shanks a contact group. The file's legs are light (1e-3 kg m^2
-links), so each joint and body gets 0.01 kg m^2 of armature (as Newton's own URDF example does): without it a fall
-from 0.7 m went non-finite after 1.5 s; with it, 5 ms Featherstone steps held a standing quadruped over 3 s. The
+links), so each joint and body gets 0.01 kg m^2 of armature, as Newton's own URDF example does (a limp fall from
+0.7 m without it went non-finite after 1.5 s; held by the actuators at the standing pose, 3 s of 5 ms
+Featherstone steps stayed finite with or without it, without it sliding 0.6 m, and 10 ms steps with it). The
 control period is 0.04 s of four 10 ms steps.
 
 Why this task: standing up is the legged skill a position-controlled robot needs before any gait, its success is

@@ -330,7 +330,8 @@ class ModelWorlds(Simulator):
     ignore : MJCF element names to leave out (e.g. a file's own ``"floor"`` where ``ground`` replaces it).
     collide : run collision detection (``False`` for a model whose shapes never touch, e.g. a cart-pole).
     armature, body_armature : added to every joint DOF's armature and to every body's rotational inertia
-        (``+ a I``) [kg m^2]; light links (a leg of ``quadruped.urdf``) need it for a stable explicit step.
+        (``+ a I``) [kg m^2]: they regularise light links (Newton's own URDF example adds 0.01 to the 1e-3 kg m^2
+        legs of ``quadruped.urdf``, as ``quadruped-standup`` does).
     tile_gemm : Featherstone's mass matrix by Warp's tile matrix products (one kernel compiled per articulation
         size): at K = 128 quadrupeds (18 DOF each) a 5 ms step took 11 ms with it, 91 ms without (83 ms of them
         the naive dense product), on this CPU.
@@ -405,7 +406,6 @@ class ModelWorlds(Simulator):
         for name, value in (("armature", armature), ("body_armature", body_armature)):
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0 [kg m^2], got {value!r}")
-        # light links (a leg's 1e-3 kg m^2) make the explicit Featherstone step stiff; armature regularises them
         if armature > 0:
             robot.joint_armature = [a + float(armature) for a in robot.joint_armature]
         if body_armature > 0:

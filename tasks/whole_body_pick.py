@@ -198,7 +198,7 @@ def scene(config: Config) -> Scene:
 
 
 class Pick:
-    """One run as a stepping loop (:func:`_episode` and the live view step it): MPPI over ``planner`` acting on
+    """One run as a stepping loop (:func:`run` and the live view step it): MPPI over ``planner`` acting on
     ``real`` from :func:`start_state`; ``step()`` takes one control step (the grasp rule and the attachment
     included), ``finished`` once the cube is delivered or ``max_time_s`` is up."""
 

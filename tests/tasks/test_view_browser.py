@@ -161,3 +161,44 @@ def test_a_3d_task_draws_its_newton_world_and_takes_a_slider(cartpole_view):
             )
         finally:
             browser.close()
+
+
+@pytest.fixture
+def pick_view(tmp_path):
+    from tasks import whole_body_pick
+
+    # few samples and a quarter of real time: the 20 s run outlasts the test
+    yield from _serve(whole_body_pick, whole_body_pick.Config(num_samples=16, rollout_threads=1), tmp_path)
+
+
+def test_whole_body_pick_draws_its_arm_world_and_takes_a_weight_slider(pick_view):
+    with playwright_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(pick_view.url)
+            page.wait_for_selector("canvas", timeout=60_000)
+            _wait_for(lambda: pick_view.frames_drawn > 5 and pick_view.adapter.steps > 5, 60, "the first frames")
+            canvas = page.locator("canvas").first
+            time.sleep(1.0)
+            shot = page.screenshot(clip=canvas.bounding_box(), timeout=60_000)
+            assert _colour_pixels(shot, MODE_COLOURS[0][1], 60) > 20, "no hand paths drawn"
+            assert _colour_pixels(shot, PLAN_COLOUR, 50) > 10, "no plan drawn"
+
+            label = page.locator("label", has_text="w_Op").first
+            slider = page.locator(f"[id='{label.get_attribute('for')}'] [role=slider]")
+            before = pick_view.adapter.values["w_Op"]
+            slider.focus()
+            for _ in range(10):
+                slider.press("ArrowRight")
+            cost = pick_view.adapter.controller.model.cost
+            _wait_for(lambda: pick_view.adapter.values["w_Op"] > before + 1e-6, 20, "the slider value")
+            _wait_for(
+                lambda: (
+                    float(cost.weights["object_to_goal"].detach()) == pytest.approx(pick_view.adapter.values["w_Op"])
+                ),
+                20,
+                "the controller's weight",
+            )
+        finally:
+            browser.close()

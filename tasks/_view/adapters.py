@@ -896,7 +896,7 @@ class WholeBodyPickView(TaskView):
         radius = float(config.goal_tolerance)
         goal = Shape("sphere", (radius, radius, radius), -1, tuple(float(v) for v in whole_body_pick.GOAL),
                      colour=(40, 190, 70), opacity=0.4)  # fmt: skip
-        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.7, -0.2, 0.3), camera=(2.6, -2.4, 1.8),
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(1.0, -0.2, 0.3), camera=(0.2, -3.0, 1.9),
                                 markers=(goal,), path="hand")  # fmt: skip
 
     @property

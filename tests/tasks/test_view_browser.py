@@ -178,12 +178,10 @@ def test_whole_body_pick_draws_its_arm_world_and_takes_a_weight_slider(pick_view
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(pick_view.url)
             page.wait_for_selector("canvas", timeout=60_000)
+            # the frames (bodies, hand paths, plan) are checked without a browser in test_view_newton_tasks.py; a
+            # colour count would not tell them apart: the page's axes gizmo is the rollouts' blue
             _wait_for(lambda: pick_view.frames_drawn > 5 and pick_view.adapter.steps > 5, 60, "the first frames")
-            canvas = page.locator("canvas").first
-            time.sleep(1.0)
-            shot = page.screenshot(clip=canvas.bounding_box(), timeout=60_000)
-            assert _colour_pixels(shot, MODE_COLOURS[0][1], 60) > 20, "no hand paths drawn"
-            assert _colour_pixels(shot, PLAN_COLOUR, 50) > 10, "no plan drawn"
+            page.get_by_text("reaching for the cube").first.wait_for(timeout=30_000)
 
             label = page.locator("label", has_text="w_Op").first
             slider = page.locator(f"[id='{label.get_attribute('for')}'] [role=slider]")

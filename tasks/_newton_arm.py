@@ -74,16 +74,61 @@ class TipToObject(CostTerm):
 
 
 class TipAlignment(GoalTerm):
-    """``cos alpha + 1`` in x-y: zero with the tip right behind the object as seen from the goal."""
+    """``cos alpha + 1`` in x-y: zero with the tip right behind the object as seen from the goal.
 
-    def __init__(self, goal):
+    ``fade`` ``(r_0, r_1)`` [m], optional: the term times ``clamp((d - r_0) / (r_1 - r_0), 0, 1)`` with ``d =
+    ||p_G - p_O||``, so it vanishes within ``r_0`` of the goal. There the box-to-goal direction is a millimetre
+    residual's: it parks the tip on whichever side that residual points to, not where a rotation needs it, and
+    the orientation term is left to decide where the tip goes (docs/experiments/arm-push.md)."""
+
+    def __init__(self, goal, fade: tuple[float, float] | None = None):
         super().__init__(goal, (3,))
+        if fade is not None and not (len(fade) == 2 and 0 <= fade[0] < fade[1] and math.isfinite(fade[1])):
+            raise ValueError(f"fade: expected (r_0, r_1) with 0 <= r_0 < r_1 finite, got {fade}")
+        self.fade = None if fade is None else (float(fade[0]), float(fade[1]))
 
     def forward(self, rollout, controls):
         tip, obj, goal = rollout.states["ee_pos"], rollout.states["object_pos"], self.broadcast_goal()
         rx, ry = tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1]
         gx, gy = goal[..., 0] - obj[..., 0], goal[..., 1] - obj[..., 1]
-        return (rx * gx + ry * gy) / (torch.hypot(rx, ry) * torch.hypot(gx, gy) + _EPS) + 1
+        distance = torch.hypot(gx, gy)
+        value = (rx * gx + ry * gy) / (torch.hypot(rx, ry) * distance + _EPS) + 1
+        if self.fade is None:
+            return value
+        inner, outer = self.fade
+        return value * ((distance - inner) / (outer - inner)).clamp(0.0, 1.0)
+
+
+class TipReach(CostTerm):
+    """``max(0, ||p_R - p_O|| - r)`` in x-y: the tip's distance beyond ``radius`` [m] from the object. With
+    ``r`` a few centimetres beyond the object's footprint it is zero while the tip pushes or goes round the
+    object, and pulls a tip that has lost the object back (``w_t ||p_R - p_O||`` alone, at the thesis's weight,
+    left it standing 6-19 cm off the box for seconds)."""
+
+    def __init__(self, radius: float):
+        super().__init__()
+        if not (math.isfinite(radius) and radius >= 0):
+            raise ValueError(f"radius: expected a finite distance >= 0 [m], got {radius}")
+        self.radius = float(radius)
+
+    def forward(self, rollout, controls):
+        tip, obj = rollout.states["ee_pos"], rollout.states["object_pos"]
+        return (torch.hypot(tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1]) - self.radius).clamp_min(0.0)
+
+
+class ObjectHeight(CostTerm):
+    """``|p_O,z - h_0|``: the object's height off its resting height ``h_0`` [m]. Zero while the object slides
+    on the table; it grows when the object tips over (its centre rises over an edge), is lifted on the stick or
+    falls off the table."""
+
+    def __init__(self, rest_height: float):
+        super().__init__()
+        if not math.isfinite(rest_height):
+            raise ValueError(f"rest_height: expected a finite height [m], got {rest_height}")
+        self.rest_height = float(rest_height)
+
+    def forward(self, rollout, controls):
+        return (rollout.states["object_pos"][..., 2] - self.rest_height).abs()
 
 
 class ToolTilt(CostTerm):
@@ -109,15 +154,28 @@ class TipHeight(CostTerm):
 THESIS_PUSH_WEIGHTS = {"w_t": 1.0, "w_Op": 16.0, "w_Or": 2.0, "w_a": 0.8, "w_ee_r": 0.5, "w_ee_h": 8.0}
 
 
-def arm_push_cost(goal, push_height: float, weights: dict | None = None, symmetry: int = 1) -> WeightedCost:
+def arm_push_cost(
+    goal,
+    push_height: float,
+    weights: dict | None = None,
+    symmetry: int = 1,
+    alignment_fade: tuple[float, float] | None = None,
+    reach: tuple[float, float] | None = None,
+    object_height: tuple[float, float] | None = None,
+) -> WeightedCost:
     """The thesis arm-push cost as a :class:`~aiflow.mppi.costs.WeightedCost`; ``goal`` ``(3,)`` or ``(B, 3)``
-    rows ``[x, y, yaw]``."""
+    rows ``[x, y, yaw]``.
+
+    Opt-in additions (none by default, so the cost is the thesis's): ``alignment_fade`` ``(r_0, r_1)`` fades the
+    alignment term near the goal (:class:`TipAlignment`); ``reach`` ``(weight, radius)`` adds
+    :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height)`` adds :class:`ObjectHeight` as
+    ``object_height``."""
     w = {**THESIS_PUSH_WEIGHTS, **(weights or {})}
     terms = {
         "tip_to_object": TipToObject(),
         "object_to_goal": PlanarGoalDistance(goal),
         "object_orientation": GoalYaw(goal, symmetry),
-        "push_alignment": TipAlignment(goal),
+        "push_alignment": TipAlignment(goal, alignment_fade),
         "tool_tilt": ToolTilt(),
         "tip_height": TipHeight(push_height),
     }
@@ -129,7 +187,12 @@ def arm_push_cost(goal, push_height: float, weights: dict | None = None, symmetr
         tool_tilt="w_ee_r",
         tip_height="w_ee_h",
     )
-    return WeightedCost(terms, {term: w[key] for term, key in names.items()})
+    term_weights = {term: w[key] for term, key in names.items()}
+    if reach is not None:
+        terms["tip_reach"], term_weights["tip_reach"] = TipReach(reach[1]), float(reach[0])
+    if object_height is not None:
+        terms["object_height"], term_weights["object_height"] = ObjectHeight(object_height[1]), float(object_height[0])
+    return WeightedCost(terms, term_weights)
 
 
 def final_cost(position: torch.Tensor, yaw: torch.Tensor, goal: torch.Tensor, symmetry: int = 1) -> torch.Tensor:

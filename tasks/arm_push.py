@@ -57,6 +57,7 @@ PLANNER_SCENE = Scene(
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3, "table_friction": 0.9})
 WEIGHT_NAMES = tuple(THESIS_PUSH_WEIGHTS)  # the order of Config.weights
 OBJECT_START = (0.45, 0.0)
+STICK_RADIUS = 0.015  # the push stick of panda_stick.urdf [m]
 TIP_START = (0.32, 0.0, 0.10)
 #: name -> (object, rotational symmetry for the orientation error; 0: orientation ignored)
 OBJECTS = {
@@ -98,6 +99,15 @@ class Config:
     objects_position_tolerance: float = bounded(0.05, gt=0, le=1)
     objects_orientation_tolerance: float = bounded(0.17, gt=0, le=math.pi)
     push_height: float = bounded(0.04, ge=0, le=0.5)
+    #: the five objects' push height [m] (the single push keeps ``push_height``)
+    objects_push_height: float = bounded(0.04, ge=0, le=0.5)
+    #: the alignment term fades out from the position tolerance in to this fraction of it (1: no fade)
+    alignment_fade: float = bounded(0.5, ge=0, le=1)
+    #: weight of the tip's distance beyond ``reach_margin`` off the object's footprint and the stick (0: off)
+    reach_weight: float = bounded(8.0, ge=0, le=MAX_WEIGHT)
+    reach_margin: float = bounded(0.02, ge=0, le=1)
+    #: weight of the object's height off its resting height (tipping over, lifted, off the table; 0: off)
+    object_height_weight: float = bounded(50.0, ge=0, le=MAX_WEIGHT)
     #: the cost weights in the order of WEIGHT_NAMES (e.g. saved by ``aiflow view arm-push``); empty: the thesis's
     weights: tuple[float, ...] = bounded((), length=(0, len(THESIS_PUSH_WEIGHTS)), ge=0, le=MAX_WEIGHT)
     rollout_threads: int = bounded(2, ge=1, le=1024)
@@ -110,8 +120,18 @@ class Config:
     )
 
 
+def rest_height(obj: FreeObject) -> float:
+    """The height [m] of the object's centre resting upright on the table."""
+    return obj.half_height + TABLE.position[2] + TABLE.half_extents[2]
+
+
+def footprint_radius(obj: FreeObject) -> float:
+    """The radius [m] of the object's footprint on the table: its farthest point from the centre in x-y."""
+    return math.hypot(obj.size[0], obj.size[1]) if obj.shape == "box" else obj.size[0]
+
+
 def start_state(obj: FreeObject, batch: int, q_start: torch.Tensor) -> TensorDict:
-    z = obj.half_height + TABLE.position[2] + TABLE.half_extents[2]
+    z = rest_height(obj)
     return TensorDict(
         {
             "q": q_start.float().expand(batch, 7).clone(),
@@ -127,16 +147,28 @@ class Pushes:
     time (:func:`run_pushes` and the live view step it); per-episode results ``(B,)`` by :meth:`result`."""
 
     def __init__(self, obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances,
-                 max_time_s: float, seed: int):  # fmt: skip
+                 max_time_s: float, seed: int, push_height: float | None = None):  # fmt: skip
         from physics.newton.kinematics import ArmKinematics
 
         batch, samples = goals.shape[0], config.num_samples
+        push_height = config.push_height if push_height is None else push_height
         scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
         planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
                                         threads=config.rollout_threads)  # fmt: skip
         self.real = NewtonWorlds(batch, scene, randomisation=PLANNER_RANDOMISATION, seed=seed + 7919)
         weights = dict(zip(WEIGHT_NAMES, config.weights, strict=True)) if config.weights else None
-        cost = arm_push_cost(goals, config.push_height, weights, symmetry=max(symmetry, 1))
+        tolerance, fade = tolerances[0], config.alignment_fade
+        cost = arm_push_cost(
+            goals,
+            push_height,
+            weights,
+            symmetry=max(symmetry, 1),
+            alignment_fade=None if fade >= 1 else (fade * tolerance, tolerance),
+            reach=(config.reach_weight, footprint_radius(obj) + STICK_RADIUS + config.reach_margin)
+            if config.reach_weight > 0
+            else None,
+            object_height=(config.object_height_weight, rest_height(obj)) if config.object_height_weight > 0 else None,
+        )
         speed = config.max_joint_speed
         self.controller = MPPI(
             planner,
@@ -228,11 +260,18 @@ class Pushes:
 
 
 def run_pushes(
-    obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances, max_time_s: float, seed: int
+    obj: FreeObject,
+    symmetry: int,
+    goals: torch.Tensor,
+    config: Config,
+    tolerances,
+    max_time_s: float,
+    seed: int,
+    push_height: float | None = None,
 ) -> dict:
     """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems (:class:`Pushes`); per-episode
     results ``(B,)`` and the trajectory of episode 0."""
-    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed)
+    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed, push_height)
     while pushes.step():
         pass
     return pushes.result()
@@ -332,7 +371,10 @@ def run(config: Config) -> dict:
             obj, symmetry = OBJECTS[name]
             goals = torch.tensor(OBJECT_GOALS).repeat_interleave(config.trials, 0).float()
             tolerances = (config.objects_position_tolerance, config.objects_orientation_tolerance)
-            result = run_pushes(obj, symmetry, goals, config, tolerances, config.objects_max_time_s, config.seed)
+            result = run_pushes(
+                obj, symmetry, goals, config, tolerances, config.objects_max_time_s, config.seed,
+                config.objects_push_height,
+            )  # fmt: skip
             metrics[f"object_{name}"] = {**_summary(result), "thesis_success_rate": THESIS["objects_success"][name]}
             if out:
                 figures(out, f"object_{name}", result, OBJECT_GOALS[0])

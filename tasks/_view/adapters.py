@@ -664,7 +664,10 @@ class ArmPushView(TaskView):
     def _apply(self, names: set[str]) -> None:
         if names & set(self.module.WEIGHT_NAMES):
             weights = [self.values[name] for name in self.module.WEIGHT_NAMES]
-            self.controller.model.cost.set_weights(torch.tensor(weights).clamp_min(1e-6).log())
+            cost = self.controller.model.cost
+            log_weights = cost.log_weights.detach().clone()  # the thesis terms first, then the task's own
+            log_weights[..., : len(weights)] = torch.tensor(weights).clamp_min(1e-6).log()
+            cost.set_weights(log_weights)
         if names & {"noise_scale", "eta_min", "eta_max"}:
             controller = self.controller
             controller.sampler.set_noise_sigma(torch.full((7,), float(self.config.noise_sigma)) *

@@ -11,7 +11,15 @@ from tensordict import TensorDict
 
 from physics.protocol import Rollout
 from tasks import _bounds, arm_push
-from tasks._newton_arm import arm_push_cost, final_cost, quaternion_yaw, tool_axis
+from tasks._newton_arm import (
+    ObjectHeight,
+    TipAlignment,
+    TipReach,
+    arm_push_cost,
+    final_cost,
+    quaternion_yaw,
+    tool_axis,
+)
 
 DOWN = [1.0, 0.0, 0.0, 0.0]  # rotation by pi about x: the tool z axis points down
 
@@ -55,6 +63,65 @@ def test_cost_grows_with_tilt_height_misalignment_and_goal_distance():
     assert float(cost(rollout_of([0.43, 0.0, 0.04], DOWN, [0.5, 0.0, 0.05]), zero)) == pytest.approx(
         base + 16 * 0.1, abs=1e-4
     )
+
+
+def test_the_alignment_fades_out_inside_the_fade_band_and_is_the_thesis_term_beyond_it():
+    goal = torch.tensor([0.6, 0.0, 0.0])
+    zero = torch.zeros(1, 1, 1, 7)
+    plain, faded = TipAlignment(goal), TipAlignment(goal, fade=(0.01, 0.02))
+    # tip in front of the object (between it and the goal): cos alpha + 1 = 2 whatever the distance to the goal
+    for distance, factor in ((0.05, 1.0), (0.02, 1.0), (0.015, 0.5), (0.008, 0.0), (0.004, 0.0)):
+        rollout = rollout_of([0.6 - distance + 0.07, 0.0, 0.04], DOWN, [0.6 - distance, 0.0, 0.05])
+        assert float(plain(rollout, zero)) == pytest.approx(2.0, abs=1e-5)
+        assert float(faded(rollout, zero)) == pytest.approx(2.0 * factor, abs=1e-4), distance
+    # inside the band the gradient along the object-to-goal distance is the term over the band's width
+    obj = torch.tensor([0.585, 0.0, 0.05], requires_grad=True)
+    rollout = rollout_of([0.655, 0.0, 0.04], DOWN, [0.0, 0.0, 0.0])
+    rollout.states["object_pos"] = obj.view(1, 1, 1, 3)
+    faded(rollout, zero).sum().backward()
+    # d/dx_O of (2 (d - r_0) / (r_1 - r_0)) with d = 0.6 - x_O (cos alpha is constant on the line): -2 / 0.01
+    assert float(obj.grad[0]) == pytest.approx(-200.0, rel=1e-3)
+    with pytest.raises(ValueError, match="fade"):
+        TipAlignment(goal, fade=(0.02, 0.01))
+
+
+def test_the_reach_term_is_zero_within_its_radius_and_the_distance_beyond_it_with_a_unit_gradient():
+    term, zero = TipReach(0.1), torch.zeros(1, 1, 1, 7)
+    assert float(term(rollout_of([0.5 + 0.08, 0.0, 0.04], DOWN, [0.5, 0.0, 0.05]), zero)) == 0.0
+    tip = torch.tensor([0.5 + 0.09, 0.12, 0.04], requires_grad=True)
+    rollout = rollout_of([0.0, 0.0, 0.0], DOWN, [0.5, 0.0, 0.05])
+    rollout.states["ee_pos"] = tip.view(1, 1, 1, 3)
+    value = term(rollout, zero)
+    assert float(value.detach()) == pytest.approx(0.15 - 0.1, abs=1e-6)
+    value.sum().backward()
+    torch.testing.assert_close(tip.grad, torch.tensor([0.6, 0.8, 0.0]))  # the unit vector from the object
+    with pytest.raises(ValueError, match="radius"):
+        TipReach(-0.01)
+
+
+def test_the_object_height_term_is_the_distance_off_the_rest_height_with_its_sign_as_gradient():
+    term, zero = ObjectHeight(0.05), torch.zeros(1, 1, 1, 7)
+    assert float(term(rollout_of([0.4, 0.0, 0.04], DOWN, [0.5, 0.0, 0.05]), zero)) == pytest.approx(0.0, abs=1e-7)
+    for z, expected, slope in ((0.0707, 0.0207, 1.0), (-0.3, 0.35, -1.0)):  # tipped onto an edge; off the table
+        obj = torch.tensor([0.5, 0.0, z], requires_grad=True)
+        rollout = rollout_of([0.4, 0.0, 0.04], DOWN, [0.0, 0.0, 0.0])
+        rollout.states["object_pos"] = obj.view(1, 1, 1, 3)
+        value = term(rollout, zero)
+        assert float(value.detach()) == pytest.approx(expected, abs=1e-6)
+        value.sum().backward()
+        torch.testing.assert_close(obj.grad, torch.tensor([0.0, 0.0, slope]))
+
+
+def test_the_task_cost_adds_reach_and_object_height_to_the_thesis_terms_only_when_asked():
+    goal = torch.tensor([0.6, 0.0, 0.0])
+    assert len(arm_push_cost(goal, 0.04).names) == len(arm_push.WEIGHT_NAMES)  # the thesis's six by default
+    cost = arm_push_cost(goal, 0.04, alignment_fade=(0.01, 0.02), reach=(8.0, 0.1), object_height=(50.0, 0.05))
+    assert cost.names[-2:] == ["tip_reach", "object_height"]
+    weights = cost.weights
+    assert float(weights["tip_reach"]) == pytest.approx(8.0) and float(weights["object_height"]) == pytest.approx(50.0)
+    obj, _ = arm_push.OBJECTS["long_box"]
+    assert arm_push.footprint_radius(obj) == pytest.approx(math.hypot(0.08, 0.04))
+    assert arm_push.rest_height(obj) == pytest.approx(0.04)
 
 
 def test_quaternion_helpers_and_the_thesis_final_cost():

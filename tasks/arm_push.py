@@ -98,9 +98,12 @@ class Config:
     orientation_tolerance: float = bounded(0.1, gt=0, le=math.pi)
     objects_position_tolerance: float = bounded(0.05, gt=0, le=1)
     objects_orientation_tolerance: float = bounded(0.17, gt=0, le=math.pi)
+    #: an episode counts as reached only with the object's centre within this of its resting height [m]: on
+    #: the table and not part-way through tipping over (a long box rolling over the goal crossed it mid-roll)
+    settle_tolerance: float = bounded(0.01, gt=0, le=1)
     push_height: float = bounded(0.04, ge=0, le=0.5)
     #: the five objects' push height [m] (the single push keeps ``push_height``)
-    objects_push_height: float = bounded(0.04, ge=0, le=0.5)
+    objects_push_height: float = bounded(0.02, ge=0, le=0.5)
     #: the alignment term fades out from the position tolerance in to this fraction of it (1: no fade)
     alignment_fade: float = bounded(0.5, ge=0, le=1)
     #: weight of the tip's distance beyond ``reach_margin`` off the object's footprint and the stick (0: off)
@@ -192,6 +195,7 @@ class Pushes:
         self.real.reset(start_state(obj, batch, q_start))
         self.obj, self.symmetry, self.goals, self.dt = obj, symmetry, goals, config.dt
         self.position_tolerance, self.orientation_tolerance = tolerances
+        self.rest_height, self.settle_tolerance = rest_height(obj), config.settle_tolerance
         self.max_steps = int(round(max_time_s / config.dt))
         self.done = torch.zeros(batch, dtype=torch.bool)
         self.time_s = torch.full((batch,), max_time_s)
@@ -230,6 +234,7 @@ class Pushes:
         self.final = torch.where(running, final_cost(state["object_pos"], yaw, goals, max(symmetry, 1)), self.final)
         self.errors = torch.where(running[:, None], torch.stack([position_error, orientation_error], -1), self.errors)
         reached = (position_error < self.position_tolerance) & (orientation_error < self.orientation_tolerance)
+        reached &= (state["object_pos"][:, 2] - self.rest_height).abs() < self.settle_tolerance
         reached &= running
         self.time_s = torch.where(reached, torch.full_like(self.time_s, self.steps * self.dt), self.time_s)
         if bool(running[0]):

@@ -265,3 +265,14 @@ def test_the_plotted_push_pull_cost_terms_add_up_to_the_skill_cost():
     total = float(view.episodes.loop.registry.mode("push").cost(one, controls).sum())
     assert set(terms) == set(view.episodes.loop.registry.mode("push").cost.weights)
     assert sum(terms.values()) == pytest.approx(total, rel=1e-5)
+
+
+def test_an_arm_push_weight_slider_sets_a_thesis_weight_and_keeps_the_task_terms_weights():
+    from tasks import arm_push
+
+    view = adapters.for_task(arm_push, arm_push.Config(num_samples=8, horizon=2, rollout_threads=1))
+    view.apply({"w_Op": 7.5})
+    weights = view.controller.model.cost.weights
+    assert float(weights["object_to_goal"].detach()) == pytest.approx(7.5)
+    assert float(weights["tip_reach"].detach()) == pytest.approx(arm_push.Config.reach_weight)
+    assert float(weights["object_height"].detach()) == pytest.approx(arm_push.Config.object_height_weight)

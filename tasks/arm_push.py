@@ -5,7 +5,13 @@ Model: :class:`physics.newton.NewtonWorlds` (kinematic joint-velocity Panda with
 object on a static table), ``B * K`` planning worlds with mass and object friction randomised +-30 % and table
 friction +-90 % (re-drawn per episode batch), and ``B`` real worlds that are randomised the same way per episode
 (the real object's parameters are not the planner's). Inputs: the 7 joint velocities, Halton-spline noise.
-Cost: the thesis arm-push cost and weights (:func:`tasks._newton_arm.arm_push_cost`).
+Cost: the thesis arm-push cost and weights (:func:`tasks._newton_arm.arm_push_cost`) with three changes, each
+from a step trace (docs/experiments/arm-push.md): the alignment term fades out inside the position tolerance
+(with the object at the goal its direction is a millimetre residual's, and it parked the tip where no rotation
+came from); the tip's distance beyond a few centimetres off the object's footprint is a cost (``reach_weight``;
+a tip that had lost the box stood off it for seconds); and the object's height off its resting height is a cost
+(``object_height_weight``: cylinders and long boxes tipped over, one cylinder was thrown off the table). The
+five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre.
 
 MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
 a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
@@ -18,8 +24,8 @@ Cases: ``single`` the square box (10 cm, 0.5 kg, orientation told apart, i.e. a 
 rotation) to a goal rotated 0 and 90 degrees (thesis final cost ``1.5 (|dx| + |dy|) + 0.01 |dpsi|`` 0.029 / 0.03
 in 7.7 / 8.4 s); ``objects`` five objects of different shapes and masses to three goal poses each (thesis
 success 100 / 93 / 97 / 100 / 67 % over 10 pushes). An episode ends when the object is within
-``position_tolerance`` and ``orientation_tolerance`` (the object's symmetry respected) of the goal; success =
-ended before ``max_time_s``.
+``position_tolerance`` and ``orientation_tolerance`` (the object's symmetry respected) of the goal, resting (its
+centre within ``settle_tolerance`` of its resting height); success = ended before ``max_time_s``.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ from a step trace (docs/experiments/arm-push.md): the alignment term fades out i
 came from); the tip's distance beyond a few centimetres off the object's footprint is a cost (``reach_weight``;
 a tip that had lost the box stood off it for seconds); and the object's height off its resting height is a cost
 (``object_height_weight``: cylinders and long boxes tipped over, one cylinder was thrown off the table). The
-stick's tip is held at 2 cm (``push_height``), below every object's centre.
+five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre.
 
 MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
 a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
@@ -107,9 +107,9 @@ class Config:
     #: an episode counts as reached only with the object's centre within this of its resting height [m]: on
     #: the table and not part-way through tipping over (a long box rolling over the goal crossed it mid-roll)
     settle_tolerance: float = bounded(0.01, gt=0, le=1)
-    #: the stick tip's height [m]: 2 cm, below the centre of every object (at 4 cm the stick touched the 8 cm long
-    #: box and the 10 cm box from their centres up, and sideways pushes rolled them over)
-    push_height: float = bounded(0.02, ge=0, le=0.5)
+    push_height: float = bounded(0.04, ge=0, le=0.5)
+    #: the five objects' push height [m] (the single push keeps ``push_height``)
+    objects_push_height: float = bounded(0.02, ge=0, le=0.5)
     #: the alignment term fades out from the position tolerance in to this fraction of it (1: no fade)
     alignment_fade: float = bounded(0.5, ge=0, le=1)
     #: weight of the tip's distance beyond ``reach_margin`` off the object's footprint and the stick (0: off)
@@ -156,10 +156,11 @@ class Pushes:
     time (:func:`run_pushes` and the live view step it); per-episode results ``(B,)`` by :meth:`result`."""
 
     def __init__(self, obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances,
-                 max_time_s: float, seed: int):  # fmt: skip
+                 max_time_s: float, seed: int, push_height: float | None = None):  # fmt: skip
         from physics.newton.kinematics import ArmKinematics
 
         batch, samples = goals.shape[0], config.num_samples
+        push_height = config.push_height if push_height is None else push_height
         scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
         planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
                                         threads=config.rollout_threads)  # fmt: skip
@@ -168,7 +169,7 @@ class Pushes:
         tolerance, fade = tolerances[0], config.alignment_fade
         cost = arm_push_cost(
             goals,
-            config.push_height,
+            push_height,
             weights,
             symmetry=max(symmetry, 1),
             alignment_fade=None if fade >= 1 else (fade * tolerance, tolerance),
@@ -277,10 +278,11 @@ def run_pushes(
     tolerances,
     max_time_s: float,
     seed: int,
+    push_height: float | None = None,
 ) -> dict:
     """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems (:class:`Pushes`); per-episode
     results ``(B,)`` and the trajectory of episode 0."""
-    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed)
+    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed, push_height)
     while pushes.step():
         pass
     return pushes.result()
@@ -380,7 +382,10 @@ def run(config: Config) -> dict:
             obj, symmetry = OBJECTS[name]
             goals = torch.tensor(OBJECT_GOALS).repeat_interleave(config.trials, 0).float()
             tolerances = (config.objects_position_tolerance, config.objects_orientation_tolerance)
-            result = run_pushes(obj, symmetry, goals, config, tolerances, config.objects_max_time_s, config.seed)
+            result = run_pushes(
+                obj, symmetry, goals, config, tolerances, config.objects_max_time_s, config.seed,
+                config.objects_push_height,
+            )  # fmt: skip
             metrics[f"object_{name}"] = {**_summary(result), "thesis_success_rate": THESIS["objects_success"][name]}
             if out:
                 figures(out, f"object_{name}", result, OBJECT_GOALS[0])

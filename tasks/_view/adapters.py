@@ -534,6 +534,19 @@ def best_terms(controller, controls: torch.Tensor, row: int = 0) -> dict[str, fl
     return {f"cost/{name}": value for name, value in zip(cost.names, weighted.tolist(), strict=True)}
 
 
+def mppi_world_frame(controller, controls, rollouts: int, points, start: torch.Tensor) -> tuple[dict, dict[str, float]]:
+    """The 3-D frame and the scalars of an MPPI controller's last iteration (problem 0): ``points(states)`` maps the
+    last rollout's states to the drawn points ``(1, K, T, 3)``, ``start`` ``(3,)`` is where the paths begin; before
+    the first iteration (or without recorded controls) an empty frame at ``start`` and no scalars."""
+    if not controller.info or controls is None:
+        return empty_world_frame(start), {}
+    drawn = points(controller.model.last_rollout.states)
+    frame = world_frame(controller, controls, rollouts, drawn, start, slice(0, 1))
+    info = controller.info
+    scalars = {"eta": float(info["eta"][0]), "beta": float(info["beta"][0]), **best_terms(controller, controls)}
+    return frame, scalars
+
+
 class CartPoleView(TaskView):
     """``cartpole-swingup``: trial ``index=0`` of the config's seed, the Newton world of the loaded
     ``cartpole.urdf`` drawn from its model's shapes; sliders for the config's cost weights (:data:`WEIGHTS`, the
@@ -601,16 +614,11 @@ class CartPoleView(TaskView):
         state = episode.real.state
         body, offset = self.tip, self.TIP[1]
         tip = body_point(state["body_pos"], state["body_quat"], body, offset)
-        scalars: dict[str, float] = {}
-        if controller.info and self.controls is not None:
-            rollout = controller.model.last_rollout.states
-            points = body_point(rollout["body_pos"], rollout["body_quat"], body, offset)  # (1, K, T, 3)
-            frame = world_frame(controller, self.controls, rollouts, points, tip, slice(0, 1))
-            info = controller.info
-            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
-            scalars.update(best_terms(controller, self.controls))
-        else:
-            frame = empty_world_frame(tip)
+
+        def tips(r):
+            return body_point(r["body_pos"], r["body_quat"], body, offset)  # (1, K, T, 3)
+
+        frame, scalars = mppi_world_frame(controller, self.controls, rollouts, tips, tip)
         held = f"upright for {episode.held * self.dt:.2f} s"
         status = "held: success" if episode.success_time is not None else ("time is up" if episode.finished else held)
         return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
@@ -653,16 +661,11 @@ class QuadrupedView(CartPoleView):
         episode, controller = self.episodes, self.controller
         state = episode.real.state
         base = body_point(state["body_pos"], state["body_quat"], self.tip)
-        scalars: dict[str, float] = {}
-        if controller.info and self.controls is not None:
-            rollout = controller.model.last_rollout.states
-            points = body_point(rollout["body_pos"], rollout["body_quat"], self.tip)  # (1, K, T, 3)
-            frame = world_frame(controller, self.controls, rollouts, points, base, slice(0, 1))
-            info = controller.info
-            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
-            scalars.update(best_terms(controller, self.controls))
-        else:
-            frame = empty_world_frame(base)
+
+        def bases(r):
+            return body_point(r["body_pos"], r["body_quat"], self.tip)  # (1, K, T, 3)
+
+        frame, scalars = mppi_world_frame(controller, self.controls, rollouts, bases, base)
         if episode.success_time is not None:
             status = "stood: success"
         elif episode.diverged:
@@ -746,15 +749,7 @@ class ArmPushView(TaskView):
 
         episode, controller = self.episodes, self.controller
         tip = episode.state["ee_pos"].reshape(-1, 3)[0]  # batch () before the first step, (1,) after
-        scalars: dict[str, float] = {}
-        if controller.info and self.controls is not None:
-            points = controller.model.last_rollout.states["ee_pos"]  # (1, K, T, 3)
-            frame = world_frame(controller, self.controls, rollouts, points, tip, slice(0, 1))
-            info = controller.info
-            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
-            scalars.update(best_terms(controller, self.controls))
-        else:
-            frame = empty_world_frame(tip)
+        frame, scalars = mppi_world_frame(controller, self.controls, rollouts, lambda r: r["ee_pos"], tip)
         status = "goal reached" if bool(episode.done[0]) else ("time is up" if episode.finished else "running")
         return Snapshot(episode.steps, episode.steps * self.dt, None, None, scalars=scalars, modes=["mppi"],
                         status=status, bodies=arm_world_poses(episode.real), **frame)  # fmt: skip
@@ -935,15 +930,7 @@ class WholeBodyPickView(TaskView):
 
         episode, controller = self.episodes, self.controller
         hand = episode.state["ee_pos"].reshape(-1, 3)[0]
-        scalars: dict[str, float] = {}
-        if controller.info and self.controls is not None:
-            points = controller.model.last_rollout.states["ee_pos"]  # (1, K, T, 3)
-            frame = world_frame(controller, self.controls, rollouts, points, hand, slice(0, 1))
-            info = controller.info
-            scalars["eta"], scalars["beta"] = float(info["eta"][0]), float(info["beta"][0])
-            scalars.update(best_terms(controller, self.controls))
-        else:
-            frame = empty_world_frame(hand)
+        frame, scalars = mppi_world_frame(controller, self.controls, rollouts, lambda r: r["ee_pos"], hand)
         if episode.delivered_at is not None:
             status = "cube delivered"
         elif episode.finished:

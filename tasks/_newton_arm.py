@@ -36,23 +36,6 @@ def quaternion_yaw(quat: torch.Tensor) -> torch.Tensor:
     return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def object_yaw(quat: torch.Tensor) -> torch.Tensor:
-    """Yaw ``(...)`` [rad] of an object's orientation ``(..., 4)`` (x, y, z, w) that stays defined on every face it
-    can rest on: ``atan2(R_10 - R_20^2 R_01, R_00 + R_20^2 R_11)``, the heading of the body x axis plus, weighted by
-    ``R_20^2`` (the square of that axis's vertical component), the heading of the body y axis turned back by 90 deg.
-
-    Upright, upside down or rolled about its x axis (``R_20 = 0``) it is :func:`quaternion_yaw`, the heading of the
-    x axis; tipped onto a face with the x axis vertical, where that heading is a rounding error's (a box at rest
-    there read yaws from -2.5 to 0.6 rad in the arm-push trace, docs/experiments/arm-push.md), it is the heading of
-    the y axis less 90 deg, the yaw that a tip about the y axis leaves unchanged. Smooth wherever the sum is not
-    zero, which needs the x axis more than 52 deg off the horizontal, none of the resting orientations."""
-    x, y, z, w = quat.unbind(-1)
-    r00, r10, r20 = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)
-    r01, r11 = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z)
-    blend = r20 * r20
-    return torch.atan2(r10 - blend * r01, r00 + blend * r11)
-
-
 def tool_axis(quat: torch.Tensor) -> torch.Tensor:
     """The link's z axis in the world ``(..., 3)`` for quaternions ``(..., 4)`` (x, y, z, w)."""
     x, y, z, w = quat.unbind(-1)
@@ -71,14 +54,14 @@ class PlanarGoalDistance(GoalTerm):
 
 
 class GoalYaw(GoalTerm):
-    """``|wrap(psi_O - psi_G, n)|`` with the object's n-fold symmetry; ``psi_O`` by :func:`object_yaw`."""
+    """``|wrap(psi_O - psi_G, n)|`` with the object's n-fold symmetry."""
 
     def __init__(self, goal, symmetry: int = 1):
         super().__init__(goal, (3,))
         self.symmetry = symmetry
 
     def forward(self, rollout, controls):
-        yaw = object_yaw(rollout.states["object_quat"])
+        yaw = quaternion_yaw(rollout.states["object_quat"])
         return wrap_angle(yaw - self.broadcast_goal()[..., 2], self.symmetry).abs()
 
 

@@ -45,7 +45,7 @@ from physics.newton import Box, FreeObject, NewtonWorlds, Scene
 from physics.protocol import Randomisation
 from tasks import _bounds
 from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
-from tasks._newton_arm import THESIS_PUSH_WEIGHTS, arm_push_cost, effective_sample_bounds, final_cost, object_yaw
+from tasks._newton_arm import THESIS_PUSH_WEIGHTS, arm_push_cost, effective_sample_bounds, final_cost, quaternion_yaw
 
 NAME = "arm-push"
 DESCRIPTION = "Panda with a stick pushes objects to goal poses on a table (MPPI on batched Newton worlds)"
@@ -230,7 +230,7 @@ class Pushes:
         state, _ = self.real.step(action)
         self.state = state = state.reshape(batch)
         self.steps += 1
-        yaw = object_yaw(state["object_quat"])
+        yaw = quaternion_yaw(state["object_quat"])
         position_error = (state["object_pos"][:, :2] - goals[:, :2]).norm(dim=-1)
         if symmetry == 0:
             orientation_error = torch.zeros(batch)

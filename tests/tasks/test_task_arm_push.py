@@ -9,7 +9,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from aiflow.mppi.costs import wrap_angle
 from physics.protocol import Rollout
 from tasks import _bounds, arm_push
 from tasks._newton_arm import (
@@ -18,7 +17,6 @@ from tasks._newton_arm import (
     TipReach,
     arm_push_cost,
     final_cost,
-    object_yaw,
     quaternion_yaw,
     tool_axis,
 )
@@ -134,58 +132,6 @@ def test_quaternion_helpers_and_the_thesis_final_cost():
     goal = torch.tensor([[0.6, 0.1, 0.0]])
     value = final_cost(torch.tensor([[0.61, 0.08, 0.05]]), torch.tensor([0.2]), goal)
     assert float(value) == pytest.approx(1.5 * 0.03 + 0.01 * 0.2, abs=1e-6)
-
-
-def _quat_product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    ax, ay, az, aw = a.unbind(-1)
-    bx, by, bz, bw = b.unbind(-1)
-    return torch.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        -1,
-    )
-
-
-def _about(axis: int, angle: torch.Tensor) -> torch.Tensor:
-    quat = torch.zeros(*angle.shape, 4, dtype=angle.dtype)
-    quat[..., axis], quat[..., 3] = torch.sin(angle / 2), torch.cos(angle / 2)
-    return quat
-
-
-def test_the_object_yaw_is_the_heading_on_every_resting_face_where_the_euler_yaw_is_lost():
-    psi = torch.linspace(-3.0, 3.0, 13, dtype=torch.float64)
-    heading = _about(2, psi)
-    torch.testing.assert_close(object_yaw(heading), psi)
-    for roll in (0.4, math.pi / 2, math.pi, -math.pi / 2):  # rolled about its x axis, upside down included
-        tipped = _quat_product(heading, _about(0, torch.full_like(psi, roll)))
-        torch.testing.assert_close(object_yaw(tipped), psi)
-    for pitch in (math.pi / 2, -math.pi / 2):  # tipped onto a face with the x axis vertical
-        tipped = _quat_product(heading, _about(1, torch.full_like(psi, pitch)))
-        torch.testing.assert_close(object_yaw(tipped), psi)
-        # a rounding error off that face: the Euler yaw is lost, the object's yaw moves by as little
-        nudged = _quat_product(tipped, _about(2, torch.full_like(psi, 1e-4)))
-        nudged = _quat_product(nudged, _about(0, torch.full_like(psi, 1e-4)))
-        assert (object_yaw(nudged) - psi).abs().max() < 1e-3
-        assert (wrap_angle(quaternion_yaw(nudged) - psi, 1)).abs().max() > 0.5
-
-
-def test_the_object_yaw_has_the_gradient_of_its_formula_away_from_its_singular_orientations():
-    torch.manual_seed(0)
-    quat = torch.nn.functional.normalize(torch.randn(64, 4, dtype=torch.float64), dim=-1)
-    x, y, z, w = quat.unbind(-1)
-    r20 = 2 * (x * z - w * y)
-    quat = quat[r20.abs() < 0.7].clone().requires_grad_(True)  # the singular set needs |R_20| > 0.786
-    assert quat.shape[0] > 20
-    assert torch.autograd.gradcheck(object_yaw, (quat,))
-    # upright it is the Euler yaw, gradient included
-    upright = _about(2, torch.tensor([0.3], dtype=torch.float64)).requires_grad_(True)
-    (g_object,) = torch.autograd.grad(object_yaw(upright).sum(), upright)
-    (g_euler,) = torch.autograd.grad(quaternion_yaw(upright).sum(), upright)
-    torch.testing.assert_close(g_object, g_euler)
 
 
 def test_the_effective_sample_bounds_are_counts_independent_of_the_sample_budget_and_clamped_to_it():

@@ -11,9 +11,7 @@ from a step trace (docs/experiments/arm-push.md): the alignment term fades out i
 came from); the tip's distance beyond a few centimetres off the object's footprint is a cost (``reach_weight``;
 a tip that had lost the box stood off it for seconds); and the object's height off its resting height is a cost
 (``object_height_weight``: cylinders and long boxes tipped over, one cylinder was thrown off the table). The
-five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre. The object's yaw, in the
-cost and in the success rule, is :func:`tasks._newton_arm.object_yaw`, defined on every face the object can come
-to rest on (a box tipped onto a face with its x axis vertical has no Euler yaw).
+five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre.
 
 MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
 a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count

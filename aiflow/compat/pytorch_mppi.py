@@ -295,21 +295,7 @@ class MPPI:
         if self.u_init.shape != (nu,) or not bool(torch.isfinite(self.u_init).all()):
             raise ValueError(f"u_init: expected finite values of shape ({nu},), got {tuple(self.u_init.shape)}")
 
-        if u_max is not None and u_min is None:
-            u_max = _as_bound(u_max, "u_max", nu, self.dtype, device)
-            u_min = -u_max
-        elif u_min is not None and u_max is None:
-            u_min = _as_bound(u_min, "u_min", nu, self.dtype, device)
-            u_max = -u_min
-        if u_min is None:
-            self.u_min = torch.tensor(-math.inf, dtype=self.dtype, device=device)
-            self.u_max = torch.tensor(math.inf, dtype=self.dtype, device=device)
-        else:
-            self.u_min = _as_bound(u_min, "u_min", nu, self.dtype, device)
-            self.u_max = _as_bound(u_max, "u_max", nu, self.dtype, device)
-            if bool((self.u_min > self.u_max).any()):
-                raise ValueError(f"u_min, u_max: expected u_min <= u_max, got {self.u_min} and {self.u_max} "
-                                 "(one bound alone is mirrored: u_max = -u_min)")  # fmt: skip
+        self.u_min, self.u_max = _box(u_min, u_max, ("u_min", "u_max"), nu, self.dtype, device)
 
         self.u_scale, self.u_per_command = u_scale, u_per_command
         self.step_dependency = step_dependent_dynamics
@@ -792,10 +778,6 @@ class KMPPI(MPPI):
         self.theta = refit @ self.theta
         self.prepare_vmap_interpolation()
         self.U = self._weights @ self.theta
-
-    def compile(self, **kwargs) -> None:
-        """:meth:`MPPI.compile` (the interpolation is one matrix product)."""
-        super().compile(**kwargs)
 
     def _iterate(self, state) -> None:
         theta = self.theta

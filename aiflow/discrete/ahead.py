@@ -31,7 +31,7 @@ import torch.utils._pytree as pytree
 from torch import nn
 from torch.nn.utils.stateless import _reparametrize_module
 
-_SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
+from .lean import _ONE, _SUBNORMAL
 
 
 def default_cache_dir() -> Path:
@@ -96,7 +96,7 @@ class AheadOfTimeStep:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.compiled = self.loaded = 0
         self._runners: dict[int, tuple] = {}
-        self._slots = _tensor_slots(model)
+        self._slots: list[tuple[str, dict, str, bool]] = []  # set by each export (_build)
 
     def _tensors(self) -> list[torch.Tensor]:
         return [owner[key] for _, owner, key, _ in self._slots]

@@ -86,7 +86,8 @@ class ActiveInferenceAgent(nn.Module):
         if type(observation) is torch.Tensor and observation.ndim == 3 and observation.shape[0] != self.batch_size:
             raise ValueError(f"observation: expected a batch of {self.batch_size}, got {observation.shape[0]}")
         result = self.model(observation, buffers["prior"], **kwargs)
-        prior = result["prior_next"]
-        vars(self).update(posterior=result["posterior"], plan_probabilities=result["plan_posterior"])
+        entries = getattr(result, "_tensordict", result)  # a TensorDict's own dict: its item access costs microseconds
+        prior = entries["prior_next"]
+        vars(self).update(posterior=entries["posterior"], plan_probabilities=entries["plan_posterior"])
         buffers["prior"] = prior.detach() if prior.requires_grad else prior
         return result

@@ -63,6 +63,10 @@ PARAMETERS = ("A", "B", "C", "D", "E")
 PREFERENCE_MODES = ("probability", "log")
 TRANSITION_LAYOUTS = ("control_first", "pymdp")
 
+#: TensorDict's constructor without its checks of the entries' batch dimensions and devices (a third of its cost,
+#: microseconds per step) where the library has it; the public constructor otherwise
+_new_tensordict = getattr(TensorDict, "_new_unsafe", TensorDict)
+
 
 def _stochastic_along(tensor: torch.Tensor, axis: int) -> bool:
     return bool(((tensor.sum(dim=axis) - 1.0).abs() <= STOCHASTIC_TOLERANCE).all()) and bool((tensor >= 0).all())
@@ -627,8 +631,8 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
         tables = None if preferences is not None or not self._tabulated else self._tabulated_tables()
         if tables is not None:
             out = self._tabulated_forward(tables, observation, prior, plan_mask, action_mode, generator)
-            if out is not None:
-                return TensorDict(out, batch_size=[out["plan_posterior"].shape[0]])
+            if out is not None:  # the step's own tensors, of the batch's size: no checks needed
+                return _new_tensordict(out, torch.Size([out["plan_posterior"].shape[0]]))
         return self.differentiable_forward(observation, prior, preferences, plan_mask, action_mode, generator)
 
     def differentiable_forward(

@@ -225,6 +225,7 @@ class TabulatedStep:
         arrays["initial"] = np.ascontiguousarray(self.initial_state.detach().numpy())
         arrays["missing"] = missing
         arrays["num_controls"], arrays["num_outcomes"] = N, A.shape[0]
+        arrays["num_plans"], arrays["plan_length"] = P, self.plans.shape[1]
         if self._tabulated == "tree":
             arrays["select"] = [None if t is None else t.numpy() for t in self._tabulated_select]
             arrays["prefixes"] = [None if p is None else p.numpy() for p in self._tabulated_prefixes]
@@ -248,7 +249,7 @@ class TabulatedStep:
             prior = None if prior is None else self.check_belief(prior, "prior", batch)
         if observation.requires_grad or (prior is not None and prior.requires_grad):
             return None
-        if observation.device.type != "cpu" or (prior is not None and prior.device.type != "cpu"):
+        if not observation.is_cpu or (prior is not None and not prior.is_cpu):
             return None
         o = observation.numpy().reshape(batch, -1)
         q = np.broadcast_to(tables["initial"], (batch, *self._belief_shape)) if prior is None else prior.numpy()
@@ -288,10 +289,10 @@ class TabulatedStep:
         S = joint.shape[1]
         posterior = joint if F == 1 and M == S else _product(joint, tables["marginal"])  # (B, F M)
         X = joint if F == 1 else posterior[:, tables["joint_index"]].prod(-1)  # X_0 = q_1 ⊗ .. ⊗ q_F (B, S)
-        N, O, P = tables["num_controls"], tables["num_outcomes"], self.num_plans
+        N, O, P = tables["num_controls"], tables["num_outcomes"], tables["num_plans"]
         if self._tabulated == "flat":
             Y = _product(X, tables["flat"])
-            count = P * self.plans.shape[1] * O
+            count = P * tables["plan_length"] * O
             o = Y[:, :count]
             surprise = np.log(o + LOG_EPSILON)
             if self.novelty:
@@ -324,7 +325,7 @@ class TabulatedStep:
             average = predictions(q_pi)
         return {
             "posterior": torch.from_numpy(posterior.reshape(batch, F, M)),
-            "free_energy": torch.from_numpy(tables["missing"] - log_evidence).expand(batch, P),
+            "free_energy": torch.from_numpy(np.repeat(tables["missing"] - log_evidence, P, axis=1)),
             "expected_free_energy": torch.from_numpy(G),
             "plan_posterior": torch.from_numpy(q_pi),
             "average_states": torch.from_numpy(average.transpose(0, 2, 1, 3)),
@@ -444,6 +445,7 @@ class TabulatedStep:
         arrays["initial"] = np.ascontiguousarray(self.initial_state.detach().numpy())
         arrays["missing"] = missing
         arrays["sequences"], arrays["steps"] = U, L
+        arrays["num_plans"] = self.num_plans
         return arrays
 
     def _factor_forward(
@@ -475,7 +477,7 @@ class TabulatedStep:
             count *= 2
         G_sequence = (o * surprise).reshape(F, batch, U, -1).sum(-1) + Y[..., count : count + U]  # (F, B, U)
         G_sequence = np.ascontiguousarray(G_sequence.transpose(1, 0, 2)).reshape(batch, F * U)
-        small = batch * F * self.num_plans <= NUMPY_PRODUCT_LIMIT  # gather per plan, else products with the incidence
+        small = batch * F * tables["num_plans"] <= NUMPY_PRODUCT_LIMIT  # gather per plan, else products with incidence
         if small:  # G(pi) = sum_f G_f(u_f(pi))
             G = G_sequence[:, tables["plan_sequence"]].reshape(batch, F, -1).sum(1)
         else:
@@ -505,7 +507,7 @@ class TabulatedStep:
         average = _batched_product(sequence.reshape(F * batch, 1, U), predictions.reshape(F * batch, U, -1))
         return {
             "posterior": torch.from_numpy(posterior),
-            "free_energy": torch.from_numpy(tables["missing"] - log_evidence).expand(batch, self.num_plans),
+            "free_energy": torch.from_numpy(np.repeat(tables["missing"] - log_evidence, tables["num_plans"], axis=1)),
             "expected_free_energy": torch.from_numpy(G),
             "plan_posterior": torch.from_numpy(q_pi),
             "average_states": torch.from_numpy(average.reshape(F, batch, L + 1, M).transpose(1, 0, 2, 3)),

@@ -232,14 +232,16 @@ def configured_cost_to_go(config) -> dict[str, CostToGo]:
     ``config.cost_to_go_fade`` before ``config.tolerance``), push reach weight ``config.reach_weight``
     (free space of the robot centre ``[-(HALF - r_R), HALF - r_R]^2``), robot speed ``config.max_speed``,
     transport speeds ``config.push_speed`` / ``config.pull_speed``, the turn term ``config.turn_rate`` /
-    ``config.turn_distance``, with ``config.wall_arc`` the drive round the box by the side the walls leave open
-    (``wall_bound``: the robot centre's free space ``[-(HALF - r_R), HALF - r_R]^2``); pull has the reach weight
+    ``config.turn_distance`` (made while carrying with ``config.concurrent_turn``), with ``config.wall_arc`` the
+    drive round the box by the side the walls leave open (``wall_bound``: the robot centre's free space
+    ``[-(HALF - r_R), HALF - r_R]^2``); pull has the reach weight
     ``config.pull_reach_weight`` (beside place, every skill set here, on place's contact point) and the soft speed
     limit ``config.pull_speed`` with weight ``config.pull_speed_weight`` within ``config.pull_speed_distance`` of
     the box. Place is a push: its ``CostToGo`` is push's."""
     contact = ROBOT_RADIUS + OBJECT_HALF
     common = dict(time_weight=config.cost_to_go_weight, turn_rate=config.turn_rate,
-                  turn_distance=config.turn_distance, robot_speed=config.max_speed, contact=contact,
+                  turn_distance=config.turn_distance, concurrent_turn=getattr(config, "concurrent_turn", True),
+                  robot_speed=config.max_speed, contact=contact,
                   tolerance=config.tolerance, fade=config.cost_to_go_fade,
                   bound=HALF - ROBOT_RADIUS - config.reach_clearance,
                   wall_bound=HALF - ROBOT_RADIUS if config.wall_arc else math.inf)  # fmt: skip

@@ -37,6 +37,8 @@ Cost-to-go (``aiflow.mppi.costs.push_pull.CostToGo``; ``cost_to_go_weight=0 reac
 pull_speed_weight=0`` switches it off): ``cost_to_go_weight`` ``w_time`` (cost per second of estimated remaining
 time, both skills), ``turn_rate`` ``omega_s`` (rad/s; the yaw error over it is the time still needed to turn the box
 home, counted within ``turn_distance`` of the goal and fully at the tolerance; ``turn_rate=0`` switches it off),
+``concurrent_turn`` (the turn is made while the box is carried: the two times combine as ``sqrt(tau_c^2 +
+tau_turn^2)``; false: in series, their sum),
 ``push_speed`` / ``pull_speed`` (the skills' transport speeds ``v_s`` in that estimate), ``cost_to_go_fade`` ``d_f``
 (the approach term fades out over the last ``d_f`` before the goal tolerance), ``reach_weight`` ``w_reach`` with
 ``reach_clearance`` (the push contact point must lie in the robot's free space shrunk by the clearance),
@@ -103,6 +105,7 @@ class Config:
     pull_speed_distance: float = bounded(0.5, gt=0, le=100)
     turn_rate: float = bounded(0.3, ge=0, le=100)
     turn_distance: float = bounded(1.2, gt=0, le=100)
+    concurrent_turn: bool = True
     settle_s: float = bounded(1.0, ge=0, le=MAX_TIME_S)
     max_time_s: float = bounded(40.0, gt=0, le=MAX_TIME_S)
     disturb_after_s: float = bounded(1.5, ge=0, le=MAX_TIME_S)

@@ -204,7 +204,9 @@ def test_the_stacked_terminal_is_each_members_terminal_exactly(rows):
              CostToGo(side=1.0, time_weight=30.0, turn_rate=0.5),
              CostToGo(side=-1.0, time_weight=30.0, wall_bound=1.25, reach_weight=1000.0, bound=1.05),
              CostToGo(side=1.0, time_weight=30.0, wall_bound=1.25, reach_weight=1000.0, bound=1.05,
-                      reach_side=-1.0)]  # fmt: skip
+                      reach_side=-1.0),
+             CostToGo(side=-1.0, time_weight=30.0, tolerance=0.15, turn_rate=0.3, turn_distance=1.2,
+                      concurrent_turn=True)]  # fmt: skip
     members = [PushPullCost(GOAL, PUSH_WEIGHTS if i % 2 == 0 else PULL_WEIGHTS, cost_to_go=c)
                for i, c in enumerate(to_go)]  # fmt: skip
     stacked = PushPullCost.stack(members, rows=rows)
@@ -259,6 +261,35 @@ def test_the_turn_terms_gradient_is_the_time_weight_over_the_turn_rate():
     r.states["object_yaw"].requires_grad_(True)
     turn.terminal(r, torch.tensor(GOAL)).sum().backward()
     assert float(r.states["object_yaw"].grad) == pytest.approx(3.0 * 0.5 / 0.25, rel=1e-4)
+
+
+def test_the_concurrent_turn_counts_the_hypot_of_carry_and_turn_time():
+    """With ``concurrent_turn`` the carry and the turn take time together: ``C_T = w_time (tau_a + sqrt(tau_c^2 +
+    tau_turn^2))`` (robot at the contact point: ``tau_a = 0``); without a yaw error it is the serial cost."""
+    goal = torch.tensor(GOAL)
+    kwargs = dict(side=-1.0, time_weight=2.0, tolerance=0.1, turn_rate=0.5, turn_distance=0.6, transport_speed=0.5)
+    serial, concurrent = CostToGo(**kwargs), CostToGo(**kwargs, concurrent_turn=True)
+    r = rollout((0.2, 0.0), (0.65, 0.0), yaw=0.2)  # 0.35 m out: carry 0.7 s, ramp 0.5, turn 0.5 * 0.2 / 0.5 = 0.2 s
+    assert float(serial.terminal(r, goal)) == pytest.approx(2.0 * (0.7 + 0.2), rel=1e-5)
+    assert float(concurrent.terminal(r, goal)) == pytest.approx(2.0 * math.hypot(0.7, 0.2), rel=1e-5)
+    square = rollout((0.2, 0.0), (0.65, 0.0), yaw=0.0)
+    assert float(concurrent.terminal(square, goal)) == pytest.approx(float(serial.terminal(square, goal)), rel=1e-5)
+    symmetric = rollout((0.2, 0.0), (0.65, 0.0), yaw=-math.pi / 2 + 0.2)
+    assert float(concurrent.terminal(symmetric, goal)) == pytest.approx(float(concurrent.terminal(r, goal)), rel=1e-5)
+
+
+def test_the_concurrent_turns_yaw_gradient_is_scaled_by_the_turns_share_of_the_time():
+    """d C_T / d psi_O = w_time (tau_turn / sqrt(tau_c^2 + tau_turn^2)) n sign(d) / omega_s: a yaw error costs
+    little while the carry is long, almost the serial slope once the turn dominates."""
+    concurrent = CostToGo(side=-1.0, time_weight=2.0, tolerance=0.1, turn_rate=0.5, turn_distance=0.6,
+                          transport_speed=0.5, concurrent_turn=True)  # fmt: skip
+    for yaw, sign in ((0.2, 1.0), (-0.3, -1.0)):
+        r = rollout((0.2, 0.0), (0.65, 0.0), yaw=yaw)
+        r.states["object_yaw"].requires_grad_(True)
+        concurrent.terminal(r, torch.tensor(GOAL)).sum().backward()
+        turn = 0.5 * abs(yaw) / 0.5
+        expected = 2.0 * turn / math.hypot(0.7, turn) * 0.5 * sign / 0.5
+        assert float(r.states["object_yaw"].grad) == pytest.approx(expected, rel=1e-4)
 
 
 def test_the_drive_round_takes_the_far_side_where_a_wall_blocks_the_near_one():
@@ -320,7 +351,7 @@ def test_the_reach_term_can_check_a_successors_contact_point():
 def test_the_fused_cost_to_go_equals_the_torch_reference(rows):
     """The one-launch terminal cost (no gradient, float32) against the torch evaluation, on every kind of member
     (fade, reach with and without a bound, turn with a finite and an infinite distance, walls, a successor's contact
-    point), at random final states across the free space and beyond it."""
+    point, the concurrent turn), at random final states across the free space and beyond it."""
     from aiflow.mppi.costs.push_pull import _cost_to_go_rows, _stacked_cost_to_go, _stacked_cost_to_go_reference
 
     to_go = (CostToGo(side=-1.0, time_weight=30.0, reach_weight=1000.0, bound=0.9, fade=0.6, tolerance=0.15),
@@ -329,7 +360,9 @@ def test_the_fused_cost_to_go_equals_the_torch_reference(rows):
              CostToGo(side=1.0, time_weight=30.0, turn_rate=0.5),
              CostToGo(side=-1.0, time_weight=30.0, wall_bound=1.25, reach_weight=1000.0, bound=1.05),
              CostToGo(side=1.0, time_weight=30.0, wall_bound=1.0, reach_weight=1000.0, bound=1.05,
-                      reach_side=-1.0))  # fmt: skip
+                      reach_side=-1.0),
+             CostToGo(side=-1.0, time_weight=30.0, tolerance=0.15, turn_rate=0.3, turn_distance=1.2,
+                      concurrent_turn=True))  # fmt: skip
     table = _cost_to_go_rows(to_go, rows, torch.device("cpu"))
     generator = torch.Generator().manual_seed(rows)
     n = len(to_go) * rows

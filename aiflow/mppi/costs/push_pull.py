@@ -86,6 +86,14 @@ class CostToGo:
 
         C_T = w_time (tau + tau_turn) + w_reach f sum_i max(|p_c,i| - b, 0)
 
+    or, with ``concurrent_turn``, ``w_time (tau_a + sqrt(tau_c^2 + tau_turn^2)) + ...`` (``tau_a`` the approach,
+    ``tau_c = ||p_G - p_O|| / v_s`` the carry): the turn is made while the object is carried (an off-centre push
+    turns it as it moves it), so far from the goal, where the carry takes longer than the turn, a yaw error costs
+    little time (``d/d tau_turn = tau_turn / sqrt(...)``) and near it the turn dominates. Counted in series, a push
+    that turned the object further (a diagonal push turns a square towards 45 deg) cost more turn time than the
+    carry it saved: the robot stopped behind the object's corner 0.84 m from the goal for the rest of the episode
+    (push-only, middle-corner, seed 1).
+
     where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box in
     a corner, cannot be reached) and ``p_c`` is the contact point of the side ``reach_side`` (default: the skill's
     own ``s``; a pull that hands the object over to a placing push counts the push's contact point,
@@ -114,6 +122,7 @@ class CostToGo:
     turn_distance: float = math.inf
     wall_bound: float = math.inf
     reach_side: float = math.nan
+    concurrent_turn: bool = False
 
     def __post_init__(self) -> None:
         if self.turn_rate < 0 or not math.isfinite(self.turn_rate):
@@ -145,7 +154,8 @@ class CostToGo:
 
 
 _TO_GO_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
-                 "reach_weight", "bound", "turn_rate", "turn_distance", "wall_bound", "reach_side")  # fmt: skip
+                 "reach_weight", "bound", "turn_rate", "turn_distance", "wall_bound", "reach_side",
+                 "concurrent_turn")  # fmt: skip
 
 
 @functools.lru_cache(maxsize=64)
@@ -153,8 +163,8 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
     """Per-row ``(N rows, 1)`` parameters of the members' cost-to-go (row block n from ``to_go[n]``; a fade of 0
     becomes a factor of 1 through ``fade_on``; the reach weight is 0 without a finite bound; the turn rate becomes
     ``turn_time`` ``1 / omega_s`` (0: no turn term) and an infinite turn distance a factor of 1 through
-    ``turn_near_on``), or None when no member has a terminal cost. Cached (read-only tensors): ``CostToGo`` is
-    frozen, so equal members give equal tables."""
+    ``turn_near_on``; ``concurrent_turn`` is 0 without a turn term), or None when no member has a terminal cost.
+    Cached (read-only tensors): ``CostToGo`` is frozen, so equal members give equal tables."""
     if all(c.time_weight <= 0 and c.reach_weight <= 0 for c in to_go):
         return None
     table = {}
@@ -167,6 +177,8 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
         if name == "fade":
             table["fade_on"] = torch.tensor([float(v > 0) for v in values]).repeat_interleave(rows)[:, None]
             values = [v if v > 0 else 1.0 for v in values]
+        if name == "concurrent_turn":  # without a turn term the serial sum is the exact carry
+            values = [float(v > 0 and c.turn_rate > 0) for v, c in zip(values, to_go, strict=True)]
         if name == "turn_rate":
             name, values = "turn_time", [1.0 / v if v > 0 else 0.0 for v in values]
         if name == "turn_distance":  # the ramp's span D - d_tol (1 where the turn counts everywhere)
@@ -179,10 +191,10 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
     return table
 
 
-#: the columns of the per-row parameters ``(R, 15)`` that :func:`cost_to_go_kernel` reads
+#: the columns of the per-row parameters ``(R, 16)`` that :func:`cost_to_go_kernel` reads
 _KERNEL_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
                   "fade_on", "reach_weight", "bound", "turn_time", "turn_distance", "turn_near_on", "wall_bound",
-                  "reach_side")  # fmt: skip
+                  "reach_side", "concurrent_turn")  # fmt: skip
 
 
 @wp.func
@@ -258,13 +270,16 @@ def cost_to_go_kernel(
     fade_on = table[r, 7] > 0.0
     if fade_on:
         approach = approach * fade
-    tau = approach + distance / table[r, 3]
+    carry = distance / table[r, 3]
     yaw = _remainder(object_yaw[b, k, t, 0] - goal[2] + wp.pi / 4.0, wp.pi / 2.0) - wp.pi / 4.0
     turn_distance = table[r, 11]
     near = float(1.0)  # noqa: UP018 (a Warp dynamic variable)
     if table[r, 12] > 0.0:
         near = wp.min(wp.max(turn_distance - distance, 0.0) / (turn_distance - tolerance), 1.0)
-    tau = tau + near * wp.abs(yaw) * table[r, 10]
+    turn = near * wp.abs(yaw) * table[r, 10]
+    tau = approach + carry + turn
+    if table[r, 15] > 0.0:
+        tau = approach + wp.sqrt(carry * carry + turn * turn + 1.0e-12)
     cost = table[r, 1] * tau
     reach_weight = table[r, 8]
     if reach_weight > 0.0:
@@ -332,12 +347,14 @@ def _stacked_cost_to_go_reference(table: dict[str, torch.Tensor], rollout: Rollo
     approach = ((rho - contact).abs() + contact * phi) / table["robot_speed"]
     fade = ((distance - table["tolerance"]).clamp_min(0) / table["fade"]).clamp(max=1.0)
     approach = torch.where(table["fade_on"] > 0, approach * fade, approach)
-    tau = approach + distance / table["transport_speed"]
+    carry = distance / table["transport_speed"]
     yaw = states["object_yaw"][:, :, -1, 0] - goal[2]
     yaw = torch.remainder(yaw + math.pi / 4, math.pi / 2) - math.pi / 4
     near = (table["turn_distance"] - distance).clamp_min(0) / (table["turn_distance"] - table["tolerance"])
     near = torch.where(table["turn_near_on"] > 0, near.clamp(max=1.0), torch.ones_like(near))
-    tau = tau + near * yaw.abs() * table["turn_time"]
+    turn = near * yaw.abs() * table["turn_time"]
+    concurrent = (carry.square() + turn.square() + 1e-12).sqrt()
+    tau = torch.where(table["concurrent_turn"] > 0, approach + concurrent, approach + carry + turn)
     cost = table["time_weight"] * tau
     point = obj + (contact * table["reach_side"])[..., None] * to_goal / (distance[..., None] + _EPS)
     reach = (point.abs() - table["bound"][..., None]).clamp_min(0).sum(-1)

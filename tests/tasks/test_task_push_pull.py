@@ -195,6 +195,9 @@ def test_the_cost_to_go_is_configured_per_skill_and_switches_off():
         _bounds.check(push_pull.Config(cost_to_go_weight=-1.0))
     assert ctg["push"].turn_rate == ctg["pull"].turn_rate == config.turn_rate > 0
     assert ctg["push"].turn_distance == config.turn_distance > config.tolerance
+    assert ctg["push"].concurrent_turn and ctg["pull"].concurrent_turn  # the turn is made while carrying
+    serial = _push_pull.configured_cost_to_go(push_pull.Config(concurrent_turn=False))
+    assert not any(c.concurrent_turn for c in serial.values())
     with pytest.raises(ValueError, match="turn_distance"):
         _bounds.check(push_pull.Config(turn_distance=0.1))
     with pytest.raises(ValueError, match="turn_rate"):

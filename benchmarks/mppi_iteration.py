@@ -45,6 +45,7 @@ import os
 import statistics
 import sys
 import time
+import types
 from pathlib import Path
 
 import torch
@@ -160,6 +161,18 @@ def phases_table(rows: list[Row], steps: int) -> None:
                  (models_module, "non_finite_worlds", "finiteness"),
                  (RecordedEvaluation, "non_finite_worlds", "finiteness"), (mppi_module, "fused_update", "fused update"),
                  (m3p2i_module, "fused_update", "fused update")]  # fmt: skip
+        try:  # the bound fused updates (their class's call) and the recorded evaluation's bound cost
+            from aiflow.mppi.weighting import BoundFusedUpdate
+
+            timed.append((BoundFusedUpdate, "__call__", "fused update"))
+        except ImportError:  # the code before the bound launches (a before / after comparison)
+            pass
+        recorded = list(getattr(controller, "_recorded", {}).values())
+        bound_costs = [(r, r._bound) for r in recorded if getattr(r, "_bound", None) is not None]
+        for r, _ in bound_costs:  # a NamedTuple of two callables: timed through a holder object
+            holder = types.SimpleNamespace(step_costs=r._bound.step_costs, terminal=r._bound.terminal)
+            timed += [(holder, "step_costs", "step costs"), (holder, "terminal", "terminal costs")]
+            r._bound = holder
         timed = [entry for entry in timed if entry[0] is not None and hasattr(entry[0], entry[1])]
         originals, names = [entry[:2] for entry in timed], [entry[2] for entry in timed]
         saved = [(owner, name, getattr(owner, name)) for owner, name in originals]
@@ -186,6 +199,8 @@ def phases_table(rows: list[Row], steps: int) -> None:
                     counts[name] = max(counts[name], len(values) - before[name])
         for owner, attribute, function in saved:
             setattr(owner, attribute, function)
+        for r, bound in bound_costs:
+            r._bound = bound
         # a stage called n times per iteration counts n times its median call
         per_iteration = {name: counts[name] * median_ms(values) if values else 0.0 for name, values in times.items()}
         iteration = median_ms(iterations[10:])

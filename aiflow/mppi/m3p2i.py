@@ -54,7 +54,7 @@ from aiflow.mppi.costs import CostStack
 from aiflow.mppi.models import SimulatorModel
 from aiflow.mppi.mppi import MPPI
 from aiflow.mppi.temperature import importance_weights
-from aiflow.mppi.weighting import fused_update
+from aiflow.mppi.weighting import BoundFusedUpdate
 from physics.protocol import Simulator
 
 __all__ = ["M3P2I", "Mode", "mode_major"]
@@ -157,6 +157,7 @@ class M3P2I(MPPI):
         self.global_eta_bounds = self._global_bounds(len(modes))
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
+        self._bound_blend: BoundFusedUpdate | None = None  # the global blend's launch, bound to blend and beta
         self.register_buffer("active", torch.ones(len(modes), episodes, dtype=torch.bool))
         self._simulators: dict[int, Simulator] = {}
         if simulator is not None:
@@ -333,9 +334,13 @@ class M3P2I(MPPI):
             global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
             global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
             if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
-                blended, weights, eta, _, feasible = fused_update(
-                    global_costs, global_controls, self.log_global_beta, None, self.blend, self.global_eta_bounds
-                )
+                bound = self._bound_blend
+                if bound is None or not bound.matches(modes * samples, self.log_global_beta, None, self.blend,
+                                                      self.global_eta_bounds):  # fmt: skip
+                    bound = self._bound_blend = BoundFusedUpdate(
+                        modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds
+                    )
+                blended, weights, eta, _, feasible = bound(global_costs, global_controls)
                 global_beta = self.log_global_beta.exp()
             else:
                 global_beta = stages.adapt_temperature(

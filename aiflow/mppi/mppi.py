@@ -31,7 +31,7 @@ from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.stages import control_cost, discounted_costs, shift_plan
 from aiflow.mppi.temperature import all_finite, importance_weights
-from aiflow.mppi.weighting import fused_update
+from aiflow.mppi.weighting import BoundFusedUpdate
 from physics.protocol import Simulator
 
 __all__ = ["MPPI", "control_cost", "discounted_costs", "shift_plan"]
@@ -199,6 +199,7 @@ class MPPI(nn.Module):
         if seed is not None:
             self.generator.manual_seed(seed)
         self.info: dict[str, torch.Tensor] = {}
+        self._bound_update: BoundFusedUpdate | None = None  # fused_step's launch, bound to plan, beta, best
         self._recorded: dict[int, RecordedEvaluation] = {}  # by simulator (M3P2I keeps one per mode count)
         self.history: list[dict[str, torch.Tensor]] = []
 
@@ -343,9 +344,13 @@ class MPPI(nn.Module):
         stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)``
         (the previous plan where no sample is feasible). Float32 ``controls`` ``(B, K, T, m)`` and ``costs``
         ``(B, K)``, no gradient."""
-        optimal, weights, eta, rho, feasible = fused_update(
-            costs, controls, self.log_beta, self.best_sample, self.plan, self.eta_bounds
-        )
+        bound = self._bound_update
+        if bound is None or not bound.matches(costs.shape[1], self.log_beta, self.best_sample, self.plan,
+                                              self.eta_bounds):  # fmt: skip
+            bound = self._bound_update = BoundFusedUpdate(
+                costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
+            )
+        optimal, weights, eta, rho, feasible = bound(costs, controls)
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal
 

@@ -65,6 +65,7 @@ class RecordedEvaluation:
         self.states = torch.empty(worlds, horizon, state_dim, dtype=torch.float32, device=device)
         self.contacts = torch.empty(worlds, horizon, groups, dtype=torch.float32, device=device)
         rows = self.states.view(batch, samples, horizon, state_dim)
+        self._bound, self._bound_for = None, None  # the cost module bound to the rollout (cost.bind)
         self.rollout = Rollout(
             TensorDict(simulator.state_entries(rows), batch_size=(batch, samples, horizon)),
             self.contacts.view(batch, samples, horizon, groups),
@@ -112,14 +113,21 @@ class RecordedEvaluation:
             controls = controls.float().contiguous()
         self.simulator.rollout_into(controls.view(batch * samples, horizon, control_dim), self.states, self.contacts)
         rollout = self.rollout
-        step_costs = cost(rollout, controls)
-        if not isinstance(step_costs, torch.Tensor) or tuple(step_costs.shape) != (batch, samples, horizon):
+        if cost is not self._bound_for:  # bound once per cost module (None: it cannot bind)
+            self._bound = cost.bind(rollout) if hasattr(cost, "bind") else None
+            self._bound_for = cost
+        bound = self._bound
+        step_costs = cost(rollout, controls) if bound is None else bound.step_costs(controls)
+        if not isinstance(step_costs, torch.Tensor) or step_costs.shape != (batch, samples, horizon):
             got = getattr(step_costs, "shape", step_costs)
             raise ValueError(f"cost: expected step costs (B, K, T) = {(batch, samples, horizon)}, got {got}")
         terminal = None
-        if hasattr(cost, "terminal"):
+        if bound is not None:
+            terminal = bound.terminal()
+        elif hasattr(cost, "terminal"):
             terminal = cost.terminal(rollout)
-            if not isinstance(terminal, torch.Tensor) or tuple(terminal.shape) != (batch, samples):
+        if terminal is not None:
+            if not isinstance(terminal, torch.Tensor) or terminal.shape != (batch, samples):
                 raise ValueError(
                     f"cost.terminal: expected (B, K) = {(batch, samples)}, got {getattr(terminal, 'shape', terminal)}"
                 )

@@ -79,10 +79,10 @@ def sample_controls(
 def discounted_costs(step_costs: torch.Tensor, terminal: torch.Tensor | None, gamma: float) -> torch.Tensor:
     """``S = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` from ``step_costs`` ``(B, K, T)`` and ``terminal``
     ``(B, K)`` (None: no terminal cost)."""
+    if gamma == 1.0:
+        return step_costs.sum(-1) if terminal is None else step_costs.sum(-1) + terminal
     if terminal is None:
         terminal = torch.zeros((), dtype=step_costs.dtype, device=step_costs.device)
-    if gamma == 1.0:
-        return step_costs.sum(-1) + terminal
     horizon = step_costs.shape[-1]
     discount = gamma ** torch.arange(horizon + 1, dtype=step_costs.dtype, device=step_costs.device)
     return (step_costs * discount[:horizon]).sum(-1) + discount[horizon] * terminal

@@ -30,7 +30,7 @@ import warp as wp
 
 from physics.replay import RecordedLaunch, array_descriptor, cached_descriptor
 
-__all__ = ["fused_update", "weighting_kernel"]
+__all__ = ["BoundFusedUpdate", "fused_update", "weighting_kernel"]
 
 # exp(-87) = 1.6e-38 is still a normal float32 (see aiflow.mppi.temperature): sums floor their exponents there
 _EXP_FLOOR = -87.0
@@ -246,3 +246,110 @@ def fused_update(
     weights, optimal, stats = out.split((samples, width, 3), dim=1)  # one op for the views (control-rate path)
     eta, rho, feasible = stats.unbind(1)
     return optimal.view(batch, horizon, m), weights, eta, rho, feasible > 0.5
+
+
+class BoundFusedUpdate:
+    """:func:`fused_update` bound to one controller's persistent tensors, for the control-rate loop: the launch is
+    recorded once with ``log_beta``, ``best``, ``fallback`` and the eta bounds bound, so that a call sets only the
+    costs, the controls and a fresh output (no argument checks beyond one shape and dtype comparison, no
+    descriptor look-ups). The same kernel and arguments as :func:`fused_update`, hence the same results.
+
+    Parameters
+    ----------
+    samples : K.
+    log_beta : ``(B,)`` float32 contiguous, updated in place by every call.
+    best : ``(B, T, m)`` float32 contiguous, updated in place, or None (no best sample kept).
+    fallback : ``(B, T, m)`` float32 contiguous, read by every call (e.g. the controller's plan).
+    eta_bounds : as for :func:`fused_update`; tensor bounds are read again by every call (in-place edits count).
+    points, iterations, bracket, beta_min, beta_max : the search of :func:`fused_update`.
+    """
+
+    def __init__(
+        self,
+        samples: int,
+        log_beta: torch.Tensor,
+        best: torch.Tensor | None,
+        fallback: torch.Tensor,
+        eta_bounds: tuple[float | torch.Tensor, float | torch.Tensor] | None,
+        *,
+        points: int = 16,
+        iterations: int = 3,
+        bracket: float = 8.0,
+        beta_min: float = 1e-8,
+        beta_max: float = 1e8,
+    ):
+        batch, horizon, m = fallback.shape
+        device = fallback.device
+        if best is None:
+            best = torch.empty(batch, horizon, m, dtype=torch.float32, device=device)
+        for name, value, shape in (("log_beta", log_beta, (batch,)), ("best", best, fallback.shape),
+                                   ("fallback", fallback, fallback.shape)):  # fmt: skip
+            if (
+                value.dtype != torch.float32
+                or value.device != device
+                or value.shape != shape
+                or not (value.is_contiguous())
+            ):
+                raise ValueError(f"{name}: expected a contiguous float32 tensor {tuple(shape)} on {device}, got "
+                                 f"{value.dtype} {tuple(value.shape)} on {value.device}")  # fmt: skip
+        if points < 2 or iterations < 1:
+            raise ValueError(f"points and iterations: expected >= 2 and >= 1, got {points} and {iterations}")
+        self.shape, self.device = (batch, samples, horizon, m), device
+        self.bound = (log_beta, best, fallback, eta_bounds)
+        self._width = horizon * m
+        adapt = eta_bounds is not None
+        self._tensor_bounds = adapt and not all(isinstance(v, int | float) for v in eta_bounds)
+        if self._tensor_bounds:  # copied in every call, so that in-place edits of the caller's bounds count
+            self._eta = torch.empty(2, batch, dtype=torch.float32, device=device)
+        else:
+            values = eta_bounds if adapt else (1.0, 1.0)
+            self._eta = torch.tensor([[float(v)] * batch for v in values], dtype=torch.float32, device=device)
+        costs = torch.zeros(batch, samples, dtype=torch.float32, device=device)
+        controls = torch.zeros(batch, samples, self._width, dtype=torch.float32, device=device)
+        out = torch.empty(batch, samples + self._width + 3, dtype=torch.float32, device=device)
+        scalars = [int(adapt), int(points), int(iterations), float(bracket), math.log(beta_min), math.log(beta_max), m]
+        bound = (fallback.view(batch, self._width), best.view(batch, self._width), log_beta, self._eta[0],
+                 self._eta[1])  # fmt: skip
+        wp.init()
+        inputs = [wp.from_torch(x) for x in (costs, controls, *bound)] + scalars
+        self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out)],
+                                      str(wp.device_from_torch(device)))  # fmt: skip
+        self._keep = bound  # the bound views stay alive with the launch
+        self._outputs = 7 + len(scalars)
+
+    def matches(self, samples: int, log_beta, best, fallback, eta_bounds) -> bool:
+        """Whether this launch serves these tensors (the same objects, unmoved) and eta bounds."""
+        bound_log_beta, bound_best, bound_fallback, bound_eta = self.bound
+        return (
+            self.shape[1] == samples
+            and log_beta is bound_log_beta
+            and fallback is bound_fallback
+            and (best is None or best is bound_best)
+            and eta_bounds is bound_eta
+            and log_beta.data_ptr() == self._keep[2].data_ptr()
+            and fallback.data_ptr() == self._keep[0].data_ptr()
+            and bound_best.data_ptr() == self._keep[1].data_ptr()
+        )
+
+    def __call__(self, costs: torch.Tensor, controls: torch.Tensor):
+        """:func:`fused_update` of float32 ``costs`` ``(B, K)`` and ``controls`` ``(B, K, T, m)`` (any strides)
+        with the bound tensors: ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,), feasible (B,) bool)``, views
+        of a fresh buffer."""
+        batch, samples, horizon, m = self.shape
+        if not (costs.shape == (batch, samples) and controls.shape == self.shape
+                and costs.dtype == controls.dtype == torch.float32):  # fmt: skip
+            raise ValueError(f"costs and controls: expected float32 {(batch, samples)} and {self.shape}, got "
+                             f"{costs.dtype} {tuple(costs.shape)} and {controls.dtype} "
+                             f"{tuple(controls.shape)}")  # fmt: skip
+        if self._tensor_bounds:
+            for row, value in zip(self._eta, self.bound[3], strict=True):
+                row.copy_(torch.as_tensor(value, dtype=torch.float32, device=self.device).expand(batch))
+        width = self._width
+        out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=self.device)
+        launch = self._launch
+        launch.set_arrays(0, (array_descriptor(costs), array_descriptor(controls.reshape(batch, samples, width))))
+        launch.set_arrays(self._outputs, (array_descriptor(out),))
+        launch.run(self.device)
+        stats = out[:, samples + width :]
+        return (out[:, samples : samples + width].view(batch, horizon, m), out[:, :samples], stats[:, 0],
+                stats[:, 1], stats[:, 2] > 0.5)  # fmt: skip

@@ -110,3 +110,54 @@ def test_the_weighted_launch_gives_the_weighted_sum_of_the_terms(rows):
     torch.testing.assert_close(costs, expected.reshape(3, 64, 8), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="weights"):
         push_terms(*args, torch.ones(2, 5))
+
+
+def test_a_cost_bound_to_its_rollout_is_its_forward_and_follows_new_goals_weights_and_contents():
+    rollout = _rollout(2)
+    cost = push_cost([1.0, 0.0], 0.3, 1.0, 2.0, 0.5, 0.3, 0.1, symmetry=4)
+    bound = cost.bind(rollout)
+    with torch.no_grad():
+        assert torch.equal(bound.step_costs(None), cost(rollout, None))
+        assert bound.terminal() is None  # no terminal weight: nothing to add
+        cost.terms["object_to_goal"].set_goal([0.0, 1.0])  # a new goal of one term
+        cost.terms["push_alignment"].set_goal([0.0, 1.0])
+        cost.set_weights(torch.log(torch.tensor([[1.0, 1.0, 1.0, 1.0, 1.0], [2.0, 0.5, 0.1, 3.0, 1.0]])))
+        rollout.states["object_pos"].add_(0.1)  # the buffers' contents change between calls
+        assert torch.equal(bound.step_costs(None), cost(rollout, None))
+        cost.terminal_weight = 2.0
+        assert torch.equal(bound.terminal(), cost.terminal(rollout))
+    costs = bound.step_costs(None)  # a gradient asked for the log-weights: the differentiable forward
+    assert costs.requires_grad
+    costs.sum().backward()
+    assert cost.log_weights.grad is not None
+
+
+def test_a_bound_cost_rejects_weights_of_the_wrong_shape():
+    from aiflow.mppi.costs.push_kernel import BoundPushCost
+
+    rollout = _rollout(2)
+    states = rollout.states
+    bound = BoundPushCost(states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+    model = PushTermsModel(torch.tensor([1.0, 0.0]), 0.3, symmetry=4)
+    assert bound(model, torch.ones(5)).shape == (2, 64, 8)
+    with pytest.raises(ValueError, match="weights"):
+        bound(model, torch.ones(3, 5))
+    with pytest.raises(ValueError, match="goals"):
+        bound(PushTermsModel(torch.zeros(3, 2), torch.zeros(3)), torch.ones(5))
+
+
+def test_a_bound_cost_stack_follows_new_modules():
+    from aiflow.mppi.costs import CostStack
+
+    rollout = _rollout(2)
+    first = push_cost([1.0, 0.0], 0.3, 1.0, 2.0, 0.5, 0.3, 0.1, symmetry=4)
+    second = push_cost([0.0, 1.0], 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, symmetry=4)
+    stack = CostStack([first, first])
+    bound = stack.bind(rollout)
+    controls = torch.zeros(2, 64, 8, 3)
+    with torch.no_grad():
+        assert torch.equal(bound.step_costs(controls), first(rollout, controls))
+        stack.set_costs([second, second])
+        assert torch.equal(bound.step_costs(controls), second(rollout, controls))
+        assert torch.equal(bound.terminal(), stack.terminal(rollout))
+    assert CostStack([first, second]).bind(rollout) is None  # two modules: the stack is called as usual

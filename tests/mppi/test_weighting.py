@@ -152,3 +152,32 @@ def test_fused_m3p2i_equals_the_torch_stages_to_rounding():
         assert torch.allclose(plain.mode_share, quick.mode_share, atol=1e-5)
         assert torch.allclose(plain.log_global_beta, quick.log_global_beta, atol=1e-4)
         assert torch.allclose(plain.blend, quick.blend, atol=1e-5)
+
+
+@pytest.mark.parametrize("bounds", ["scalar", "per_problem", "none"])
+def test_the_bound_fused_update_is_the_fused_update(bounds):
+    from aiflow.mppi.weighting import BoundFusedUpdate
+
+    generator = torch.Generator().manual_seed(7)
+    per_problem = (torch.tensor([2.0, 10.0, 1.0]), torch.tensor([4.0, 20.0, 1.5]))
+    eta_bounds = {"scalar": (10.0, 20.0), "per_problem": per_problem, "none": None}[bounds]
+    log_beta, best, plan = torch.randn(B, generator=generator), torch.randn(B, T, M), torch.randn(B, T, M)
+    reference_log_beta, reference_best = log_beta.clone(), best.clone()
+    bound = BoundFusedUpdate(K, log_beta, best, plan, eta_bounds)
+    for case in ("plain", "inf_nan", "infeasible", "spread"):
+        costs = degenerate_costs(case, generator)
+        controls = torch.randn(B, K, T, M, generator=generator)
+        expected = fused_update(costs, controls, reference_log_beta, reference_best, plan, eta_bounds)
+        got = bound(costs, controls)
+        for value, reference in zip(got, expected, strict=True):
+            assert torch.equal(value, reference)
+        assert torch.equal(log_beta, reference_log_beta) and torch.equal(best, reference_best)
+    if bounds == "per_problem":  # bounds edited in place are read by the next call
+        per_problem[1].mul_(2)
+        costs, controls = degenerate_costs("plain", generator), torch.randn(B, K, T, M, generator=generator)
+        expected = fused_update(costs, controls, reference_log_beta, reference_best, plan, eta_bounds)
+        assert torch.equal(bound(costs, controls)[2], expected[2])
+    assert bound.matches(K, log_beta, best, plan, eta_bounds)
+    assert not bound.matches(K, log_beta.clone(), best, plan, eta_bounds)
+    with pytest.raises(ValueError, match="costs and controls"):
+        bound(torch.zeros(B, K + 1), torch.zeros(B, K + 1, T, M))

@@ -9,7 +9,8 @@ controller (one cost module each, :class:`CostStack`).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -172,6 +173,31 @@ class WeightedCost(nn.Module):
             total = term if total is None else total.add_(term)
         return total
 
+    def bind(self, rollout: Rollout) -> BoundCost | None:
+        """This cost bound to ``rollout`` ``(B, K, T)``, whose buffers persist between calls (the recorded
+        evaluation's): where ``fused`` can bind its weighted launch (``fused.bind(rollout)``, e.g.
+        :meth:`aiflow.mppi.costs.FusedPushTerms.bind`), the step costs are that launch with the current weights
+        ``exp(log_w)`` (the same values as :meth:`forward` on its launch path) and the terminal cost is None while
+        ``terminal_weight`` is 0 (its zeros add nothing); None where ``fused`` cannot bind. A call that needs the
+        log-weights' gradient, or a ``fused`` replaced since, takes :meth:`forward`."""
+        fused = self.fused
+        if fused is None or not hasattr(fused, "bind") or rollout.contact_forces.dtype != torch.float32:
+            return None
+        if _rollout_requires_grad(rollout, None):
+            return None
+        launch = fused.bind(rollout)
+
+        def step_costs(controls: torch.Tensor) -> torch.Tensor:
+            log_weights = self.log_weights
+            if self.fused is not fused or (torch.is_grad_enabled() and log_weights.requires_grad):
+                return self(rollout, controls)
+            return launch(log_weights.detach().exp())
+
+        def terminal() -> torch.Tensor | None:
+            return None if self.terminal_weight == 0 else self.terminal(rollout)
+
+        return BoundCost(step_costs, terminal)
+
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """``terminal_weight * c_{T-1}`` ``(B, K)`` (the last step's cost again, weighted)."""
         batch, samples = rollout.contact_forces.shape[:2]
@@ -180,6 +206,16 @@ class WeightedCost(nn.Module):
         last = Rollout(states=rollout.states[..., -1:], contact_forces=rollout.contact_forces[..., -1:, :])
         zeros = torch.zeros(batch, samples, 1, 0, device=rollout.contact_forces.device)
         return self.terminal_weight * self.forward(last, zeros)[..., 0]
+
+
+class BoundCost(NamedTuple):
+    """A cost module bound to one rollout ``(B, K, T)`` whose buffers persist between calls (``cost.bind(rollout)``,
+    used by :class:`aiflow.mppi.recorded_evaluation.RecordedEvaluation`): ``step_costs(controls (B, K, T, m)) ->
+    (B, K, T)`` and ``terminal() -> (B, K)`` or None (no terminal cost), both of the rollout's current contents and
+    equal to the module's ``forward`` and ``terminal``."""
+
+    step_costs: Callable[[torch.Tensor], torch.Tensor]
+    terminal: Callable[[], torch.Tensor | None]
 
 
 def rollout_rows(rollout: Rollout, rows: slice) -> Rollout:
@@ -227,6 +263,27 @@ class CostStack(nn.Module):
         if len(self._runs) == 1:
             return self._runs[0][1](rollout, controls)
         return torch.cat([cost(rollout_rows(rollout, rows), controls[rows]) for rows, cost in self._runs])
+
+    def bind(self, rollout: Rollout) -> BoundCost | None:
+        """Where one module scores every row and can bind (``bind(rollout)``), that module's
+        :class:`BoundCost`; else None (the stack is then called as usual)."""
+        module = self._runs[0][1]
+        if len(self._runs) != 1 or not hasattr(module, "bind"):
+            return None
+        bound = module.bind(rollout)
+        if bound is None:
+            return None
+        runs = self._runs
+
+        def step_costs(controls: torch.Tensor) -> torch.Tensor:
+            if self._runs is not runs:  # set_costs replaced the modules since
+                return self(rollout, controls)
+            return bound.step_costs(controls)
+
+        def terminal() -> torch.Tensor | None:
+            return bound.terminal() if self._runs is runs else self.terminal(rollout)
+
+        return BoundCost(step_costs, terminal)
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal costs ``(B, K)``, row b from ``costs[b].terminal`` (zero where a module has none)."""

@@ -111,6 +111,23 @@ class FusedPushTerms(nn.Module):
             weights,
         )  # fmt: skip
 
+    def bind(self, rollout: Rollout):
+        """The weighted step costs of ``rollout`` ``(B, K, T)`` (whose buffers persist between calls, e.g. the
+        recorded evaluation's) as a callable ``weights (5,) or (B, 5) -> (B, K, T)``: the launch of
+        :meth:`weighted` bound once to the rollout's arrays (:class:`~aiflow.mppi.costs.push_kernel.BoundPushCost`),
+        the goals read on every call as there. Forward only."""
+        from aiflow.mppi.costs.push_kernel import BoundPushCost
+
+        states = rollout.states
+        contacts = rollout.contact_forces
+        launch = BoundPushCost(states[self.robot_key], states[self.object_key], states[self.yaw_key], contacts)
+        groups = contacts.shape[-1]
+
+        def weighted(weights: torch.Tensor) -> torch.Tensor:
+            return launch(self._terms_model(groups), weights)
+
+        return weighted
+
 
 def push_cost(
     goal_pos,

@@ -287,3 +287,82 @@ def push_terms(
     launch.set_arrays(9, (array_descriptor(weights), array_descriptor(out)) if weighted else (array_descriptor(out),))
     launch.run(device)
     return out
+
+
+class BoundPushCost:
+    """The weighted launch of :func:`push_terms` bound to one rollout whose buffers persist between calls (the
+    recorded evaluation's, :mod:`aiflow.mppi.recorded_evaluation`): the rollout's arrays are validated and bound
+    once, so that a call sets only the goals (when the model replaced them), the weights and a fresh output. The
+    same kernel and arguments as ``push_terms(model, ..., weights)``, hence the same step costs.
+
+    Parameters
+    ----------
+    robot_pos, object_pos, object_yaw, contact_forces : the rollout's views, as for :func:`push_terms` (they must
+        keep their storage: the launch reads them where they are at binding).
+    """
+
+    def __init__(
+        self,
+        robot_pos: torch.Tensor,
+        object_pos: torch.Tensor,
+        object_yaw: torch.Tensor,
+        contact_forces: torch.Tensor,
+    ) -> None:
+        if not isinstance(robot_pos, torch.Tensor) or robot_pos.ndim != 4:
+            raise ValueError(f"robot_pos: expected a (B, K, T, 2) tensor, got {getattr(robot_pos, 'shape', robot_pos)}")
+        batch, samples, horizon, _ = robot_pos.shape
+        device = robot_pos.device
+        if object_yaw.ndim == 3:
+            object_yaw = object_yaw[..., None]
+        _check("robot_pos", robot_pos, (batch, samples, horizon, 2), device)
+        _check("object_pos", object_pos, (batch, samples, horizon, 2), device)
+        _check("object_yaw", object_yaw, (batch, samples, horizon, 1), device)
+        if not isinstance(contact_forces, torch.Tensor) or contact_forces.ndim != 4:
+            raise ValueError("contact_forces: expected a (B, K, T, C) tensor")
+        _check("contact_forces", contact_forces, (batch, samples, horizon, contact_forces.shape[-1]), device)
+        self.shape, self.torch_device = (batch, samples, horizon), device
+        self.groups = contact_forces.shape[-1]
+        self._arrays = (robot_pos, object_pos, object_yaw, contact_forces)  # kept alive with the launch
+        self._launch: RecordedLaunch | None = None
+        self._model: PushTermsModel | None = None
+        self._goals = None
+
+    def __call__(self, model: PushTermsModel, weights: torch.Tensor) -> torch.Tensor:
+        """The step costs ``c = sum_i w_i phi_i`` ``(B, K, T)`` of the bound rollout for the goals of ``model``
+        and float32 ``weights`` ``(5,)``, ``(1, 5)`` or ``(B, 5)``."""
+        batch, samples, horizon = self.shape
+        device = self.torch_device
+        if model is not self._model:
+            if model.torch_device != device:
+                raise ValueError(f"model: expected the rollout's device {device}, got {model.torch_device}")
+            if model.contact_groups and max(model.contact_groups) >= self.groups:
+                raise ValueError(f"contact_forces: has {self.groups} groups, the model counts {model.contact_groups}")
+            if model.num_problems not in (1, batch):
+                raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
+            self._model, self._goals = model, None
+            if self._launch is None:
+                out = torch.empty(batch, samples, horizon, device=device)
+                inputs = [wp.from_torch(x.detach()) for x in self._arrays]
+                inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
+                inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
+                inputs += [wp.from_torch(torch.zeros(1, NUM_PUSH_TERMS, device=device))]
+                self._launch = RecordedLaunch(push_cost_kernel, (batch, samples), inputs, [wp.from_torch(out)],
+                                              model.device)  # fmt: skip
+                self._launch.set_arrays(0, [array_descriptor(x) for x in self._arrays])
+            self._launch.set_arrays(7, (model._groups_ctype,))
+            self._launch.set_scalars(8, (model.period,))
+        if model._goal_ctypes is not self._goals:  # set_goal made new goal rows
+            if model.num_problems not in (1, batch):
+                raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
+            self._launch.set_arrays(4, model._goal_ctypes)
+            self._goals = model._goal_ctypes
+        if weights.ndim == 1:
+            weights = weights.view(1, -1)
+        if not (weights.ndim == 2 and weights.shape[1] == NUM_PUSH_TERMS and weights.shape[0] in (1, batch)
+                and weights.dtype == torch.float32 and weights.device == device):  # fmt: skip
+            raise ValueError(f"weights: expected float32 (5,), (1, 5) or (B={batch}, 5) on {device}, got "
+                             f"{weights.dtype} {tuple(weights.shape)}")  # fmt: skip
+        out = torch.empty(batch, samples, horizon, device=device)
+        self._launch.set_arrays(9, (array_descriptor(weights), array_descriptor(out)))
+        self._launch.run(device)
+        return out

@@ -199,6 +199,7 @@ class MPPI(nn.Module):
         if seed is not None:
             self.generator.manual_seed(seed)
         self.info: dict[str, torch.Tensor] = {}
+        self._step_bounds = None  # ((u_min, u_max), their versions, both tiled over the horizon): step_bounds()
         self._bound_update: BoundFusedUpdate | None = None  # fused_step's launch, bound to plan, beta, best
         self._recorded: dict[int, RecordedEvaluation] = {}  # by simulator (M3P2I keeps one per mode count)
         self.history: list[dict[str, torch.Tensor]] = []
@@ -222,6 +223,19 @@ class MPPI(nn.Module):
                 raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max, got {eta_bounds}")
             self.eta_bounds = (eta_min, eta_max)
 
+    def step_bounds(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(u_min, u_max)`` tiled over the horizon, ``(T, m)`` each (None where unbounded): the bounds of the
+        sampling stage (the same clip as the ``(m,)`` bounds, on a faster path of
+        :func:`aiflow.mppi.stages.sample_controls`); rebuilt when a bound is replaced or edited in place."""
+        bounds = (self.u_min, self.u_max)
+        versions = tuple(None if u is None else u._version for u in bounds)
+        cached = self._step_bounds
+        if cached is None or cached[0][0] is not bounds[0] or cached[0][1] is not bounds[1] or cached[1] != versions:
+            tiled = tuple(None if u is None else u.expand(self.horizon, self.control_dim).contiguous()
+                          for u in (self.u_min, self.u_max))  # fmt: skip
+            cached = self._step_bounds = (bounds, versions, tiled)  # holds the bounds: no identity reused
+        return cached[2]
+
     def _clip(self, controls: torch.Tensor) -> torch.Tensor:
         """``clip(controls, u_min, u_max)`` where bounds are set."""
         if self.u_min is None and self.u_max is None:
@@ -242,6 +256,7 @@ class MPPI(nn.Module):
     def sample_controls(self) -> torch.Tensor:
         """Stage 1: draw ``V`` ``(B, K, T, m)``: special samples first, then ``clip(U + s_b E)``
         (:func:`aiflow.mppi.stages.sample_controls`)."""
+        step_bounds = self.step_bounds()
         return stages.sample_controls(
             self.sampler,
             self.plan,
@@ -251,8 +266,8 @@ class MPPI(nn.Module):
             best=self.best_sample if self.previous_plan_sample else None,
             zero_noise_sample=self.zero_noise_sample,
             null_sample=self.null_sample,
-            u_min=self.u_min,
-            u_max=self.u_max,
+            u_min=step_bounds[0],
+            u_max=step_bounds[1],
         )
 
     def evaluate(self, state: torch.Tensor | TensorDict, controls: torch.Tensor) -> torch.Tensor:
@@ -419,7 +434,7 @@ class MPPI(nn.Module):
             raise
         controls, costs = recorded.evaluate(
             self.sampler, self.generator, self.plan, self.best_sample if self.previous_plan_sample else None,
-            self.noise_scale if self._scaled_noise else None, self.u_min, self.u_max, self.zero_noise_sample,
+            self.noise_scale if self._scaled_noise else None, *self.step_bounds(), self.zero_noise_sample,
             self.null_sample, self.model.cost,
         )  # fmt: skip
         self.model.last_rollout = recorded.rollout

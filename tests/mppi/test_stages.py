@@ -62,3 +62,28 @@ def test_optimise_is_the_composition_of_the_stages():
     assert torch.equal(got, expected)
     assert torch.equal(by_stages.log_beta, by_optimise.log_beta)
     assert torch.equal(by_stages.best_sample, by_optimise.best_sample)
+
+
+def test_per_step_bounds_clip_as_the_input_bounds():
+    sampler = GaussianSampler(3, 2.0)
+    plan = torch.randn(2, 5, 3, generator=torch.Generator().manual_seed(0))
+    u_min, u_max = torch.tensor([-0.5, -1.0, 0.0]), torch.tensor([0.5, 1.0, 2.0])
+    draws = []
+    for low, high in ((u_min, u_max), (u_min.expand(5, 3).contiguous(), u_max.expand(5, 3).contiguous())):
+        draws.append(sample_controls(sampler, plan, 40, torch.Generator().manual_seed(1), u_min=low, u_max=high))
+    assert torch.equal(draws[0], draws[1])
+    one_sided = sample_controls(sampler, plan, 40, torch.Generator().manual_seed(1), u_max=u_max.expand(5, 3))
+    assert bool((one_sided <= u_max).all()) and bool((one_sided < u_min).any())
+
+
+def test_the_controllers_step_bounds_follow_edited_and_replaced_bounds():
+    ctrl = MPPI(lambda x, u: x + u, lambda x, u: (x**2).sum(-1), control_dim=2, num_samples=8, horizon=4,
+                u_min=-1.0, u_max=1.0)  # fmt: skip
+    low, high = ctrl.step_bounds()
+    assert low.shape == high.shape == (4, 2) and bool((high == 1).all())
+    ctrl.u_max.fill_(0.5)  # edited in place
+    assert bool((ctrl.step_bounds()[1] == 0.5).all())
+    ctrl.u_max = torch.tensor([2.0, 3.0])  # replaced
+    assert torch.equal(ctrl.step_bounds()[1], torch.tensor([[2.0, 3.0]] * 4))
+    ctrl.u_min = None
+    assert ctrl.step_bounds()[0] is None

@@ -296,3 +296,31 @@ def test_a_reset_from_rows_in_groups_is_the_reset_of_every_world():
         planner.reset_rows(torch.zeros(4, planner.state_dim))  # 4 does not divide 6
     with pytest.raises(ValueError, match="NaN"):
         planner.reset_rows(torch.full((1, planner.state_dim), math.nan))
+
+
+def test_push_pull_costs_bound_to_their_rollout_are_their_forward_and_terminal():
+    from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
+    from tasks import _push_pull, push_pull
+
+    to_go = _push_pull.configured_cost_to_go(push_pull.Config())
+    goal = _push_pull.CONFIGURATIONS["middle-corner"].goal
+    push = PushPullCost(goal, PUSH_WEIGHTS, 0.04, cost_to_go=to_go["push"])
+    pull = PushPullCost(goal, PULL_WEIGHTS, 0.04, cost_to_go=to_go["pull"])
+    generator = torch.Generator().manual_seed(0)
+    rows = torch.randn(4 * SAMPLES, HORIZON, 12, generator=generator)
+    states = TensorDict({key: rows[..., a:b].view(4, SAMPLES, HORIZON, b - a)
+                         for key, (a, b) in {"robot_pos": (0, 2), "object_pos": (6, 8), "object_yaw": (8, 9)}.items()},
+                        batch_size=(4, SAMPLES, HORIZON))  # fmt: skip
+    rollout = Rollout(states, torch.rand(4, SAMPLES, HORIZON, 2, generator=generator))
+    controls = torch.randn(4, SAMPLES, HORIZON, 3, generator=generator)
+    for cost in (push, PushPullCost.stack([push, pull], 2)):
+        bound = cost.bind(rollout)
+        with torch.no_grad():
+            assert torch.equal(bound.step_costs(controls), cost(rollout, controls))
+            assert torch.equal(bound.terminal(), cost.terminal(rollout))
+            push.set_weights({**PUSH_WEIGHTS, "robot_to_object": 3.0})  # seen by the next call
+            push.set_obstacle(torch.tensor([0.1, 0.2]), torch.tensor([0.5, 0.0]))
+            rows.mul_(0.9)  # new contents of the same buffers
+            assert torch.equal(bound.step_costs(controls), cost(rollout, controls))
+            assert torch.equal(bound.terminal(), cost.terminal(rollout))
+    assert PushPullCost(goal, PUSH_WEIGHTS).bind(rollout).terminal() is None  # no cost-to-go: nothing to add

@@ -41,6 +41,7 @@ import torch
 import warp as wp
 from torch import nn
 
+from aiflow.mppi.costs.base import BoundCost
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 from physics.replay import RecordedLaunch, cached_descriptor
@@ -492,6 +493,76 @@ def _fused(
     return out
 
 
+class _BoundLaunches:
+    """The step-cost and cost-to-go launches bound to one float32 rollout ``(B, K, T)`` whose buffers persist between
+    calls (the recorded evaluation's): the rollout's four arrays are bound once, a call sets the controls, the
+    persistent parameter tables (cached descriptors), the scalars and a fresh output. The same kernels and
+    arguments as :func:`_fused` and :func:`_fused_cost_to_go`, hence the same values."""
+
+    def __init__(self, rollout: Rollout) -> None:
+        wp.init()
+        states = rollout.states
+        self.arrays = (states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+        self.shape = tuple(self.arrays[0].shape[:3])
+        self.torch_device = self.arrays[0].device
+        self.device = str(wp.device_from_torch(self.torch_device))
+        self._step: RecordedLaunch | None = None
+        self._to_go: RecordedLaunch | None = None
+
+    def step_costs(self, controls: torch.Tensor, *parameters) -> torch.Tensor:
+        """:func:`_fused` of the bound rollout: step costs ``(B, K, T)``; ``parameters`` the cost's
+        ``_kernel_arguments`` (weights, goal, obstacle, speed limits, dt, margin, gate)."""
+        out = torch.empty(self.shape, dtype=torch.float32, device=self.torch_device)
+        *tables, dt, margin, gate = parameters
+        launch = self._step
+        if launch is None:
+            inputs = [wp.from_torch(x.detach()) for x in (*self.arrays, controls, *tables)]
+            launch = self._step = RecordedLaunch(push_pull_kernel, self.shape[:2], [*inputs, dt, margin, gate],
+                                                 [wp.from_torch(out)], self.device)  # fmt: skip
+            launch.set_arrays(0, [float_array(value) for value in self.arrays])
+        launch.set_arrays(4, [float_array(controls), *(cached_descriptor(value) for value in tables)])
+        launch.set_scalars(9, (float(dt), float(margin), float(gate)))
+        launch.set_arrays(12, (float_array(out),))
+        launch.run(self.torch_device)
+        return out
+
+    def cost_to_go(self, packed: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """:func:`_fused_cost_to_go` of the bound rollout: ``C_T`` ``(B, K)``."""
+        out = torch.empty(self.shape[:2], dtype=torch.float32, device=self.torch_device)
+        launch = self._to_go
+        if launch is None:
+            inputs = [wp.from_torch(x.detach()) for x in (*self.arrays[:3], packed, goal)]
+            launch = self._to_go = RecordedLaunch(cost_to_go_kernel, self.shape[:2], inputs, [wp.from_torch(out)],
+                                                  self.device)  # fmt: skip
+            launch.set_arrays(0, [float_array(value) for value in self.arrays[:3]])
+        launch.set_arrays(3, (cached_descriptor(packed), cached_descriptor(goal), float_array(out)))
+        launch.run(self.torch_device)
+        return out
+
+
+def _bind(cost: nn.Module, rollout: Rollout, to_go: tuple[CostToGo, ...], rows: int) -> BoundCost | None:
+    """``cost.bind(rollout)`` of the push-pull costs: their step costs (``cost._kernel_arguments``) and cost-to-go
+    (members ``to_go``, ``rows`` rows each) through :class:`_BoundLaunches`; the cost's ``forward`` where a
+    gradient must flow; the terminal cost None where no member has one (its zeros add nothing)."""
+    states = rollout.states
+    leaves = (states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+    if any(x.dtype != torch.float32 for x in leaves) or _needs_grad(rollout, leaves[0]):
+        return None
+    launches = _BoundLaunches(rollout)
+    shape = launches.shape
+
+    def step_costs(controls: torch.Tensor) -> torch.Tensor:
+        if controls.dtype != torch.float32 or controls.shape[:3] != shape or _needs_grad(rollout, controls):
+            return cost(rollout, controls)
+        return launches.step_costs(controls, *cost._kernel_arguments(controls.device))
+
+    def terminal() -> torch.Tensor | None:
+        table = _cost_to_go_rows(to_go, rows, launches.torch_device)
+        return None if table is None else launches.cost_to_go(table["packed"], cost._goal)
+
+    return BoundCost(step_costs, terminal)
+
+
 def _needs_grad(rollout: Rollout, controls: torch.Tensor) -> bool:
     return torch.is_grad_enabled() and (
         controls.requires_grad
@@ -576,9 +647,24 @@ class PushPullCost(nn.Module):
         """Step costs ``(B, K, T)``: the fused Warp kernel, or the torch terms below where a gradient must flow."""
         if _needs_grad(rollout, controls):
             return self.reference(rollout, controls)
-        speed_limit = _speed_limit_rows((self.cost_to_go,), 1, controls.device)
-        return _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), speed_limit, self.dt,
-                      self.margin, self.actuation_distance)  # fmt: skip
+        return _fused(rollout, controls, *self._kernel_arguments(controls.device))
+
+    def _kernel_arguments(self, device: torch.device) -> tuple:
+        """The kernel's parameters after the rollout and the controls: weights, goal, obstacle, speed limits, dt,
+        margin, gate."""
+        speed_limit = _speed_limit_rows((self.cost_to_go,), 1, device)
+        return (self.weight_row, self.goal, self.obstacle_rows(), speed_limit, self.dt, self.margin,
+                self.actuation_distance)  # fmt: skip
+
+    @property
+    def _goal(self) -> torch.Tensor:
+        return self.goal
+
+    def bind(self, rollout: Rollout) -> BoundCost | None:
+        """This cost bound to ``rollout`` ``(B, K, T)``, whose buffers persist between calls (the recorded
+        evaluation's): the same step costs and terminal cost-to-go (None where there is none) from launches bound
+        once to the rollout (:class:`aiflow.mppi.costs.base.BoundCost`); None for a rollout that is not float32."""
+        return _bind(self, rollout, (self.cost_to_go,), 1)
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal cost-to-go ``(B, K)`` (``CostToGo``)."""
@@ -651,7 +737,6 @@ class StackedPushPullCost(nn.Module):
         return self.weight_rows
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        first = self.members[0]
         if _needs_grad(rollout, controls):
             n = self.rows
             return torch.cat([
@@ -659,14 +744,27 @@ class StackedPushPullCost(nn.Module):
                                controls[i * n:(i + 1) * n])
                 for i, cost in enumerate(self.members)
             ])  # fmt: skip
+        return _fused(rollout, controls, *self._kernel_arguments(controls.device))
+
+    def _kernel_arguments(self, device: torch.device) -> tuple:
+        """The kernel's parameters after the rollout and the controls: per-row weights, goal, per-row obstacles and
+        speed limits, dt, margin, gate."""
+        first = self.members[0]
         versions = tuple(c.obstacle_version for c in self.members)
         if versions != self._versions:  # the members' obstacles changed: rebuild the per-row table
             self._obstacle = torch.cat([c.obstacle_rows().expand(self.rows, 4) for c in self.members]).contiguous()
             self._versions = versions
-        obstacle = self._obstacle
-        speed_limit = _speed_limit_rows(tuple(c.cost_to_go for c in self.members), self.rows, controls.device)
-        return _fused(rollout, controls, self.weights, first.goal, obstacle, speed_limit, first.dt, first.margin,
-                      first.actuation_distance)  # fmt: skip
+        speed_limit = _speed_limit_rows(tuple(c.cost_to_go for c in self.members), self.rows, device)
+        return (self.weights, first.goal, self._obstacle, speed_limit, first.dt, first.margin,
+                first.actuation_distance)  # fmt: skip
+
+    @property
+    def _goal(self) -> torch.Tensor:
+        return self.members[0].goal
+
+    def bind(self, rollout: Rollout) -> BoundCost | None:
+        """As :meth:`PushPullCost.bind`, for the stacked rows (per-row weights, obstacles and cost-to-go)."""
+        return _bind(self, rollout, tuple(cost.cost_to_go for cost in self.members), self.rows)
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo`` (``CostToGo.terminal``'s

@@ -158,6 +158,7 @@ class M3P2I(MPPI):
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
         self._bound_blend: BoundFusedUpdate | None = None  # the global blend's launch, bound to blend and beta
+        self._active_cache = None  # (active, its version, all active): _all_active()
         self.register_buffer("active", torch.ones(len(modes), episodes, dtype=torch.bool))
         self._simulators: dict[int, Simulator] = {}
         if simulator is not None:
@@ -291,6 +292,15 @@ class M3P2I(MPPI):
         was feasible)."""
         return self.info["mode_share"]
 
+    def _all_active(self) -> bool:
+        """Whether every mode is active in every episode (tested again only when ``active`` was replaced or edited
+        in place)."""
+        active = self.active
+        cached = self._active_cache
+        if cached is None or cached[0] is not active or cached[1] != active._version:
+            cached = self._active_cache = (active, active._version, bool(active.all()))
+        return cached[2]
+
     def _stack_state(self, state):
         """The observed state of every episode, repeated for every mode (problem-major rows)."""
         modes, episodes = self.num_modes, self.episodes
@@ -323,7 +333,7 @@ class M3P2I(MPPI):
                 costs = self.evaluate(state, controls)  # (N E, K)
             else:  # the same stages as recorded launches (fused, one observed state)
                 controls, costs = self._evaluate_recorded(recorded, state)
-            if not bool(self.active.all()):
+            if not self._all_active():
                 costs = costs.masked_fill(~self.active.reshape(-1, 1), math.inf)
             fused = self._fusable(costs, controls)
             means = self.fused_step(controls, costs) if fused else self.update(controls, costs, *self.weigh(costs))

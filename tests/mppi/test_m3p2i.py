@@ -121,6 +121,16 @@ def test_an_inactive_mode_gets_no_weight():
     assert float(share[0, 1]) == 0.0 and torch.allclose(share.sum(-1), torch.ones(2))
 
 
+def test_a_mode_switched_off_in_place_gets_no_weight_from_the_next_call():
+    modes = [Mode("a", to_target(1.0)), Mode("b", to_target(-1.0))]
+    ctrl = M3P2I(double_integrator, modes, eta_bounds=(3.0, 6.0), seed=0, episodes=2, **COMMON)
+    ctrl.command(torch.zeros(2, 2))
+    assert bool((ctrl.mode_share > 0).all())
+    ctrl.active[1, 0] = False  # (N, E): mode b of episode 0, edited in place
+    ctrl.command(torch.zeros(2, 2))
+    assert float(ctrl.mode_share[0, 1]) == 0.0 and float(ctrl.mode_share[1, 1]) > 0.0
+
+
 def constant_cost(value):
     return lambda x, u: torch.full((x.shape[0],), value)
 

@@ -228,7 +228,7 @@ class MPPI(nn.Module):
         sampling stage (the same clip as the ``(m,)`` bounds, on a faster path of
         :func:`aiflow.mppi.stages.sample_controls`); rebuilt when a bound is replaced or edited in place."""
         bounds = (self.u_min, self.u_max)
-        versions = tuple(None if u is None else u._version for u in bounds)
+        versions = (self.horizon, *(None if u is None else u._version for u in bounds))
         cached = self._step_bounds
         if cached is None or cached[0][0] is not bounds[0] or cached[0][1] is not bounds[1] or cached[1] != versions:
             tiled = tuple(None if u is None else u.expand(self.horizon, self.control_dim).contiguous()

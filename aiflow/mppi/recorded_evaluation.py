@@ -14,7 +14,10 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
    (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its outputs bound
    once);
 4. calls the cost module on one :class:`~physics.protocol.Rollout` of views of those buffers (built once: the
-   same object every call) for the step costs ``c`` ``(B, K, T)`` and, if it has one, the terminal cost;
+   same object every call) for the step costs ``c`` ``(B, K, T)`` and, if it has one, the terminal cost; a module
+   with ``bind(rollout)`` (:meth:`aiflow.mppi.costs.WeightedCost.bind`, the push-pull costs) is bound to that
+   rollout once and scores it through launches whose rollout arguments are set only then
+   (:class:`aiflow.mppi.costs.base.BoundCost`: the same values, a terminal cost of None where it would be zero);
 5. ``S_k = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` (:func:`aiflow.mppi.stages.discounted_costs`), with
    ``S_k = +inf`` for a world whose rollout has a NaN or infinite state entry or contact force anywhere (tested
    by one sum over each buffer; the worlds are found only when a sum is not finite), and the float64 sum where

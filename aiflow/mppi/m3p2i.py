@@ -189,6 +189,8 @@ class M3P2I(MPPI):
             return CostStack([stack(costs, episodes)] * (len(modes) * episodes))
         return CostStack([cost for cost in costs for _ in range(episodes)])
 
+    _launch_caches = (*MPPI._launch_caches, "_bound_blend")
+
     def _global_bounds(self, num_modes: int):
         if self._global_bounds_given is not None:
             return self._global_bounds_given

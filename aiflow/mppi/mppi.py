@@ -204,6 +204,18 @@ class MPPI(nn.Module):
         self._recorded: dict[int, RecordedEvaluation] = {}  # by simulator (M3P2I keeps one per mode count)
         self.history: list[dict[str, torch.Tensor]] = []
 
+    #: attributes holding recorded Warp launches (ctypes pointers): dropped from copies, rebuilt on their next call
+    _launch_caches: tuple[str, ...] = ("_bound_update",)
+
+    def __getstate__(self) -> dict:
+        """The state that ``copy.deepcopy`` and pickling take: everything but the recorded launches
+        (``_launch_caches``), which cannot be copied and are rebound by the copy's next call."""
+        state = super().__getstate__()  # a copy of the instance dict (nn.Module's)
+        for name in self._launch_caches:
+            if name in state:
+                state[name] = None
+        return state
+
     def set_exploration(
         self,
         noise_scale: torch.Tensor | float | None = None,

@@ -181,3 +181,16 @@ def test_the_bound_fused_update_is_the_fused_update(bounds):
     assert not bound.matches(K, log_beta.clone(), best, plan, eta_bounds)
     with pytest.raises(ValueError, match="costs and controls"):
         bound(torch.zeros(B, K + 1), torch.zeros(B, K + 1, T, M))
+
+
+def test_a_fused_controller_with_bound_launches_can_still_be_deep_copied():
+    import copy
+
+    for ctrl in (MPPI(double_integrator, to_target(1.0), fused=True, **COMMON),
+                 M3P2I(double_integrator, [Mode("a", to_target(1.0)), Mode("b", to_target(-1.0))], fused=True,
+                       **COMMON)):  # fmt: skip
+        x = torch.tensor([0.0, 0.0])
+        ctrl.command(x)  # binds its launches
+        twin = copy.deepcopy(ctrl)
+        assert torch.equal(twin.command(x), ctrl.command(x))  # the copy rebinds to its own tensors
+        assert torch.equal(twin.plan, ctrl.plan) and twin.plan.data_ptr() != ctrl.plan.data_ptr()

@@ -120,6 +120,8 @@ class RecordedEvaluation:
             self._bound = cost.bind(rollout) if hasattr(cost, "bind") else None
             self._bound_for = cost
         bound = self._bound
+        if bound is not None and (getattr(cost, "_forward_hooks", None) or getattr(cost, "_forward_pre_hooks", None)):
+            bound = None  # a hooked module is called as a module, so that its hooks run
         step_costs = cost(rollout, controls) if bound is None else bound.step_costs(controls)
         if not isinstance(step_costs, torch.Tensor) or step_costs.shape != (batch, samples, horizon):
             got = getattr(step_costs, "shape", step_costs)

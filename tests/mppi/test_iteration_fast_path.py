@@ -324,3 +324,13 @@ def test_push_pull_costs_bound_to_their_rollout_are_their_forward_and_terminal()
             assert torch.equal(bound.step_costs(controls), cost(rollout, controls))
             assert torch.equal(bound.terminal(), cost.terminal(rollout))
     assert PushPullCost(goal, PUSH_WEIGHTS).bind(rollout).terminal() is None  # no cost-to-go: nothing to add
+
+
+def test_a_cost_with_a_forward_hook_is_called_as_a_module_on_the_recorded_path():
+    controller, real = _omni_push()
+    real.step(torch.zeros(3))
+    calls = []
+    controller.model.cost.register_forward_hook(lambda module, args, out: calls.append(out.shape))
+    assert controller.recorded_evaluation(real.state) is not None
+    controller.command(real.state)
+    assert calls == [(1, SAMPLES, HORIZON)]

@@ -54,7 +54,7 @@ from aiflow.mppi.costs import CostStack
 from aiflow.mppi.models import SimulatorModel
 from aiflow.mppi.mppi import MPPI
 from aiflow.mppi.temperature import importance_weights
-from aiflow.mppi.weighting import fused_update
+from aiflow.mppi.weighting import BoundFusedUpdate
 from physics.protocol import Simulator
 
 __all__ = ["M3P2I", "Mode", "mode_major"]
@@ -157,6 +157,8 @@ class M3P2I(MPPI):
         self.global_eta_bounds = self._global_bounds(len(modes))
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
+        self._bound_blend: BoundFusedUpdate | None = None  # the global blend's launch, bound to blend and beta
+        self._active_cache = None  # (active, its version, all active): _all_active()
         self.register_buffer("active", torch.ones(len(modes), episodes, dtype=torch.bool))
         self._simulators: dict[int, Simulator] = {}
         if simulator is not None:
@@ -186,6 +188,8 @@ class M3P2I(MPPI):
         if len(modes) > 1 and stack is not None and all(type(cost) is type(costs[0]) for cost in costs):
             return CostStack([stack(costs, episodes)] * (len(modes) * episodes))
         return CostStack([cost for cost in costs for _ in range(episodes)])
+
+    _launch_caches = (*MPPI._launch_caches, "_bound_blend")
 
     def _global_bounds(self, num_modes: int):
         if self._global_bounds_given is not None:
@@ -290,6 +294,15 @@ class M3P2I(MPPI):
         was feasible)."""
         return self.info["mode_share"]
 
+    def _all_active(self) -> bool:
+        """Whether every mode is active in every episode (tested again only when ``active`` was replaced or edited
+        in place)."""
+        active = self.active
+        cached = self._active_cache
+        if cached is None or cached[0] is not active or cached[1] != active._version:
+            cached = self._active_cache = (active, active._version, bool(active.all()))
+        return cached[2]
+
     def _stack_state(self, state):
         """The observed state of every episode, repeated for every mode (problem-major rows)."""
         modes, episodes = self.num_modes, self.episodes
@@ -322,7 +335,7 @@ class M3P2I(MPPI):
                 costs = self.evaluate(state, controls)  # (N E, K)
             else:  # the same stages as recorded launches (fused, one observed state)
                 controls, costs = self._evaluate_recorded(recorded, state)
-            if not bool(self.active.all()):
+            if not self._all_active():
                 costs = costs.masked_fill(~self.active.reshape(-1, 1), math.inf)
             fused = self._fusable(costs, controls)
             means = self.fused_step(controls, costs) if fused else self.update(controls, costs, *self.weigh(costs))
@@ -333,9 +346,13 @@ class M3P2I(MPPI):
             global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
             global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
             if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
-                blended, weights, eta, _, feasible = fused_update(
-                    global_costs, global_controls, self.log_global_beta, None, self.blend, self.global_eta_bounds
-                )
+                bound = self._bound_blend
+                if bound is None or not bound.matches(modes * samples, self.log_global_beta, None, self.blend,
+                                                      self.global_eta_bounds):  # fmt: skip
+                    bound = self._bound_blend = BoundFusedUpdate(
+                        modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds
+                    )
+                blended, weights, eta, _, feasible = bound(global_costs, global_controls)
                 global_beta = self.log_global_beta.exp()
             else:
                 global_beta = stages.adapt_temperature(

@@ -14,7 +14,10 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
    (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its outputs bound
    once);
 4. calls the cost module on one :class:`~physics.protocol.Rollout` of views of those buffers (built once: the
-   same object every call) for the step costs ``c`` ``(B, K, T)`` and, if it has one, the terminal cost;
+   same object every call) for the step costs ``c`` ``(B, K, T)`` and, if it has one, the terminal cost; a module
+   with ``bind(rollout)`` (:meth:`aiflow.mppi.costs.WeightedCost.bind`, the push-pull costs) is bound to that
+   rollout once and scores it through launches whose rollout arguments are set only then
+   (:class:`aiflow.mppi.costs.base.BoundCost`: the same values, a terminal cost of None where it would be zero);
 5. ``S_k = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` (:func:`aiflow.mppi.stages.discounted_costs`), with
    ``S_k = +inf`` for a world whose rollout has a NaN or infinite state entry or contact force anywhere (tested
    by one sum over each buffer; the worlds are found only when a sum is not finite), and the float64 sum where
@@ -65,6 +68,7 @@ class RecordedEvaluation:
         self.states = torch.empty(worlds, horizon, state_dim, dtype=torch.float32, device=device)
         self.contacts = torch.empty(worlds, horizon, groups, dtype=torch.float32, device=device)
         rows = self.states.view(batch, samples, horizon, state_dim)
+        self._bound, self._bound_for = None, None  # the cost module bound to the rollout (cost.bind)
         self.rollout = Rollout(
             TensorDict(simulator.state_entries(rows), batch_size=(batch, samples, horizon)),
             self.contacts.view(batch, samples, horizon, groups),
@@ -112,14 +116,23 @@ class RecordedEvaluation:
             controls = controls.float().contiguous()
         self.simulator.rollout_into(controls.view(batch * samples, horizon, control_dim), self.states, self.contacts)
         rollout = self.rollout
-        step_costs = cost(rollout, controls)
-        if not isinstance(step_costs, torch.Tensor) or tuple(step_costs.shape) != (batch, samples, horizon):
+        if cost is not self._bound_for:  # bound once per cost module (None: it cannot bind)
+            self._bound = cost.bind(rollout) if hasattr(cost, "bind") else None
+            self._bound_for = cost
+        bound = self._bound
+        if bound is not None and (getattr(cost, "_forward_hooks", None) or getattr(cost, "_forward_pre_hooks", None)):
+            bound = None  # a hooked module is called as a module, so that its hooks run
+        step_costs = cost(rollout, controls) if bound is None else bound.step_costs(controls)
+        if not isinstance(step_costs, torch.Tensor) or step_costs.shape != (batch, samples, horizon):
             got = getattr(step_costs, "shape", step_costs)
             raise ValueError(f"cost: expected step costs (B, K, T) = {(batch, samples, horizon)}, got {got}")
         terminal = None
-        if hasattr(cost, "terminal"):
+        if bound is not None:
+            terminal = bound.terminal()
+        elif hasattr(cost, "terminal"):
             terminal = cost.terminal(rollout)
-            if not isinstance(terminal, torch.Tensor) or tuple(terminal.shape) != (batch, samples):
+        if terminal is not None:
+            if not isinstance(terminal, torch.Tensor) or terminal.shape != (batch, samples):
                 raise ValueError(
                     f"cost.terminal: expected (B, K) = {(batch, samples)}, got {getattr(terminal, 'shape', terminal)}"
                 )

@@ -132,27 +132,29 @@ class ObjectHeight(CostTerm):
 
 
 class TipApproachHeight(CostTerm):
-    """``max(0, p_R,z - d_h) * clamp(1 - (||p_R - p_O|| - r_c) / r_f, 0, 1)``: the tip's height above the push
-    height ``d_h``, in full within the contact radius ``r_c`` of the object (x-y distances; the footprint radius
-    plus the stick's), fading to zero ``r_f`` beyond it. Far from the object the tip may travel high; near it, it
-    must come down first: a tip still descending to ``d_h`` met the box above its centre and tipped it onto a face
-    (docs/experiments/arm-push.md). Weighted well above ``w_ee_h`` it makes the approach a descent, then a push."""
+    """``max(0, p_R,z - h_c) * clamp(1 - (||p_R - p_O|| - r_c) / r_f, 0, 1)``: the tip's height above a ceiling
+    ``h_c`` (the task's: the object's resting centre height), in full within the contact radius ``r_c`` of the
+    object (x-y distances; the footprint radius plus the stick's), fading to zero ``r_f`` beyond it. Far from the
+    object the tip may travel high; near it, it must be below the object's centre: pushed from above its centre
+    with the table's friction a box tips over (it does once ``h mu > a``, half-width ``a``, friction ``mu``), and
+    a tip still coming down from its start met the box 2.6-3.9 cm above its centre and tipped it onto a face
+    (docs/experiments/arm-push.md). Zero at the push height below the ceiling, so it leaves the push alone."""
 
-    def __init__(self, height: float, contact_radius: float, fade: float):
+    def __init__(self, ceiling: float, contact_radius: float, fade: float):
         super().__init__()
-        if not math.isfinite(height):
-            raise ValueError(f"height: expected a finite height [m], got {height}")
+        if not math.isfinite(ceiling):
+            raise ValueError(f"ceiling: expected a finite height [m], got {ceiling}")
         if not (math.isfinite(contact_radius) and contact_radius >= 0):
             raise ValueError(f"contact_radius: expected a finite distance >= 0 [m], got {contact_radius}")
         if not (math.isfinite(fade) and fade > 0):
             raise ValueError(f"fade: expected a finite distance > 0 [m], got {fade}")
-        self.height, self.contact_radius, self.fade = float(height), float(contact_radius), float(fade)
+        self.ceiling, self.contact_radius, self.fade = float(ceiling), float(contact_radius), float(fade)
 
     def forward(self, rollout, controls):
         tip, obj = rollout.states["ee_pos"], rollout.states["object_pos"]
         distance = torch.hypot(tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1])
         nearness = (1 - (distance - self.contact_radius) / self.fade).clamp(0.0, 1.0)
-        return (tip[..., 2] - self.height).clamp_min(0.0) * nearness
+        return (tip[..., 2] - self.ceiling).clamp_min(0.0) * nearness
 
 
 class ToolTilt(CostTerm):
@@ -186,7 +188,7 @@ def arm_push_cost(
     alignment_fade: tuple[float, float] | None = None,
     reach: tuple[float, float] | None = None,
     object_height: tuple[float, float] | None = None,
-    approach: tuple[float, float, float] | None = None,
+    approach: tuple[float, float, float, float] | None = None,
 ) -> WeightedCost:
     """The thesis arm-push cost as a :class:`~aiflow.mppi.costs.WeightedCost`; ``goal`` ``(3,)`` or ``(B, 3)``
     rows ``[x, y, yaw]``.
@@ -194,8 +196,8 @@ def arm_push_cost(
     Opt-in additions (none by default, so the cost is the thesis's): ``alignment_fade`` ``(r_0, r_1)`` fades the
     alignment term near the goal (:class:`TipAlignment`); ``reach`` ``(weight, radius)`` adds
     :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height)`` adds :class:`ObjectHeight` as
-    ``object_height``; ``approach`` ``(weight, contact radius, fade)`` adds :class:`TipApproachHeight` (at
-    ``push_height``) as ``approach_height``."""
+    ``object_height``; ``approach`` ``(weight, ceiling, contact radius, fade)`` adds :class:`TipApproachHeight` as
+    ``approach_height``."""
     w = {**THESIS_PUSH_WEIGHTS, **(weights or {})}
     terms = {
         "tip_to_object": TipToObject(),
@@ -219,7 +221,7 @@ def arm_push_cost(
     if object_height is not None:
         terms["object_height"], term_weights["object_height"] = ObjectHeight(object_height[1]), float(object_height[0])
     if approach is not None:
-        term = TipApproachHeight(push_height, approach[1], approach[2])
+        term = TipApproachHeight(approach[1], approach[2], approach[3])
         terms["approach_height"], term_weights["approach_height"] = term, float(approach[0])
     return WeightedCost(terms, term_weights)
 

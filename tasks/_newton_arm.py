@@ -131,32 +131,6 @@ class ObjectHeight(CostTerm):
         return (rollout.states["object_pos"][..., 2] - self.rest_height).abs()
 
 
-class TipApproachHeight(CostTerm):
-    """``max(0, p_R,z - h_c) * clamp(1 - (||p_R - p_O|| - r_c) / r_f, 0, 1)``: the tip's height above a ceiling
-    ``h_c`` (the task's: the object's resting centre height), in full within the contact radius ``r_c`` of the
-    object (x-y distances; the footprint radius plus the stick's), fading to zero ``r_f`` beyond it. Far from the
-    object the tip may travel high; near it, it must be below the object's centre: pushed from above its centre
-    with the table's friction a box tips over (it does once ``h mu > a``, half-width ``a``, friction ``mu``), and
-    a tip still coming down from its start met the box 2.6-3.9 cm above its centre and tipped it onto a face
-    (docs/experiments/arm-push.md). Zero at the push height below the ceiling, so it leaves the push alone."""
-
-    def __init__(self, ceiling: float, contact_radius: float, fade: float):
-        super().__init__()
-        if not math.isfinite(ceiling):
-            raise ValueError(f"ceiling: expected a finite height [m], got {ceiling}")
-        if not (math.isfinite(contact_radius) and contact_radius >= 0):
-            raise ValueError(f"contact_radius: expected a finite distance >= 0 [m], got {contact_radius}")
-        if not (math.isfinite(fade) and fade > 0):
-            raise ValueError(f"fade: expected a finite distance > 0 [m], got {fade}")
-        self.ceiling, self.contact_radius, self.fade = float(ceiling), float(contact_radius), float(fade)
-
-    def forward(self, rollout, controls):
-        tip, obj = rollout.states["ee_pos"], rollout.states["object_pos"]
-        distance = torch.hypot(tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1])
-        nearness = (1 - (distance - self.contact_radius) / self.fade).clamp(0.0, 1.0)
-        return (tip[..., 2] - self.ceiling).clamp_min(0.0) * nearness
-
-
 class ToolTilt(CostTerm):
     """``||[roll, pitch]||`` of the tool axis ``a`` from straight down: ``(atan2(a_y, -a_z), atan2(a_x, -a_z))``."""
 
@@ -188,7 +162,6 @@ def arm_push_cost(
     alignment_fade: tuple[float, float] | None = None,
     reach: tuple[float, float] | None = None,
     object_height: tuple[float, float] | None = None,
-    approach: tuple[float, float, float, float] | None = None,
 ) -> WeightedCost:
     """The thesis arm-push cost as a :class:`~aiflow.mppi.costs.WeightedCost`; ``goal`` ``(3,)`` or ``(B, 3)``
     rows ``[x, y, yaw]``.
@@ -196,8 +169,7 @@ def arm_push_cost(
     Opt-in additions (none by default, so the cost is the thesis's): ``alignment_fade`` ``(r_0, r_1)`` fades the
     alignment term near the goal (:class:`TipAlignment`); ``reach`` ``(weight, radius)`` adds
     :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height)`` adds :class:`ObjectHeight` as
-    ``object_height``; ``approach`` ``(weight, ceiling, contact radius, fade)`` adds :class:`TipApproachHeight` as
-    ``approach_height``."""
+    ``object_height``."""
     w = {**THESIS_PUSH_WEIGHTS, **(weights or {})}
     terms = {
         "tip_to_object": TipToObject(),
@@ -220,9 +192,6 @@ def arm_push_cost(
         terms["tip_reach"], term_weights["tip_reach"] = TipReach(reach[1]), float(reach[0])
     if object_height is not None:
         terms["object_height"], term_weights["object_height"] = ObjectHeight(object_height[1]), float(object_height[0])
-    if approach is not None:
-        term = TipApproachHeight(approach[1], approach[2], approach[3])
-        terms["approach_height"], term_weights["approach_height"] = term, float(approach[0])
     return WeightedCost(terms, term_weights)
 
 

@@ -5,15 +5,13 @@ Model: :class:`physics.newton.NewtonWorlds` (kinematic joint-velocity Panda with
 object on a static table), ``B * K`` planning worlds with mass and object friction randomised +-30 % and table
 friction +-90 % (re-drawn per episode batch), and ``B`` real worlds that are randomised the same way per episode
 (the real object's parameters are not the planner's). Inputs: the 7 joint velocities, Halton-spline noise.
-Cost: the thesis arm-push cost and weights (:func:`tasks._newton_arm.arm_push_cost`) with four changes, each
+Cost: the thesis arm-push cost and weights (:func:`tasks._newton_arm.arm_push_cost`) with three changes, each
 from a step trace (docs/experiments/arm-push.md): the alignment term fades out inside the position tolerance
 (with the object at the goal its direction is a millimetre residual's, and it parked the tip where no rotation
 came from); the tip's distance beyond a few centimetres off the object's footprint is a cost (``reach_weight``;
 a tip that had lost the box stood off it for seconds); and the object's height off its resting height is a cost
-(``object_height_weight``: cylinders and long boxes tipped over, one cylinder was thrown off the table); and the
-tip's height above the object's centre is a cost near the object (``approach_weight``: a tip still coming down
-from its 10 cm start met the box above its centre and tipped it onto a face). The five objects are pushed at 2 cm
-(``objects_push_height``), below the long box's centre.
+(``object_height_weight``: cylinders and long boxes tipped over, one cylinder was thrown off the table). The
+five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre.
 
 MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
 a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
@@ -119,10 +117,6 @@ class Config:
     reach_margin: float = bounded(0.02, ge=0, le=1)
     #: weight of the object's height off its resting height (tipping over, lifted, off the table; 0: off)
     object_height_weight: float = bounded(50.0, ge=0, le=MAX_WEIGHT)
-    #: weight of the tip's height above the object's resting centre near the object (full within the object's
-    #: footprint and the stick, fading out ``approach_fade`` beyond; 0: off)
-    approach_weight: float = bounded(100.0, ge=0, le=MAX_WEIGHT)
-    approach_fade: float = bounded(0.05, gt=0, le=1)
     #: the cost weights in the order of WEIGHT_NAMES (e.g. saved by ``aiflow view arm-push``); empty: the thesis's
     weights: tuple[float, ...] = bounded((), length=(0, len(THESIS_PUSH_WEIGHTS)), ge=0, le=MAX_WEIGHT)
     rollout_threads: int = bounded(2, ge=1, le=1024)
@@ -183,14 +177,6 @@ class Pushes:
             if config.reach_weight > 0
             else None,
             object_height=(config.object_height_weight, rest_height(obj)) if config.object_height_weight > 0 else None,
-            approach=(
-                config.approach_weight,
-                rest_height(obj),
-                footprint_radius(obj) + STICK_RADIUS,
-                config.approach_fade,
-            )
-            if config.approach_weight > 0
-            else None,
         )
         speed = config.max_joint_speed
         self.controller = MPPI(

@@ -45,7 +45,6 @@ from tasks._view.control import Parameter, weight_parameter
 EXPLORATION = ("noise_scale", "eta_min_fraction", "eta_max_fraction")
 TURN = ("turn_rate", "turn_distance")
 PULL_REACH = "pull_reach_weight"
-APPROACH = "approach_weight"  # arm-push's approach-height weight (tasks.arm_push.Config)
 
 
 @dataclass
@@ -680,10 +679,9 @@ class QuadrupedView(CartPoleView):
 class ArmPushView(TaskView):
     """``arm-push``: one push of the square box to the first goal of the ``single`` case (``SINGLE_GOALS[0]``),
     the Newton worlds drawn from their models' shapes (the Panda's links, the box, the table) with the goal as a
-    translucent box; sliders for the six thesis weights (``w_t`` .. ``w_ee_h``, saved as ``weights=``), the
-    approach-height weight (``approach_weight``, where the task has the term), the noise scale and the eta bounds
-    (``eta_min``, ``eta_max``: counts, as the task has them); the sampled paths are those of the stick's tip
-    (``ee_pos``)."""
+    translucent box; sliders for the six thesis weights (``w_t`` .. ``w_ee_h``, saved as ``weights=``), the noise
+    scale and the eta bounds (``eta_min``, ``eta_max``: counts, as the task has them); the sampled paths are
+    those of the stick's tip (``ee_pos``)."""
 
     name = "arm-push"
 
@@ -696,8 +694,6 @@ class ArmPushView(TaskView):
         given = dict(zip(arm_push.WEIGHT_NAMES, config.weights, strict=True)) if config.weights else {}
         weights = {**THESIS_PUSH_WEIGHTS, **given}
         parameters = [weight_parameter(name, float(weights[name])) for name in arm_push.WEIGHT_NAMES]
-        if config.approach_weight > 0:  # the term is in the cost only with a positive weight
-            parameters.append(weight_parameter(APPROACH, float(config.approach_weight)))
         top = max(50.0, float(config.eta_max))
         parameters += [Parameter("noise_scale", "exploration", 1.0, 0.1, 3.0, 0.01),
                        Parameter("eta_min", "exploration", float(config.eta_min), 1.0, top, 0.5),
@@ -732,11 +728,6 @@ class ArmPushView(TaskView):
             log_weights = cost.log_weights.detach().clone()  # the thesis terms first, then the task's own
             log_weights[..., : len(weights)] = torch.tensor(weights).clamp_min(1e-6).log()
             cost.set_weights(log_weights)
-        if APPROACH in names:
-            cost = self.controller.model.cost
-            log_weights = cost.log_weights.detach().clone()
-            log_weights[..., cost.names.index("approach_height")] = math.log(max(self.values[APPROACH], 1e-6))
-            cost.set_weights(log_weights)
         if names & {"noise_scale", "eta_min", "eta_max"}:
             controller = self.controller
             controller.sampler.set_noise_sigma(torch.full((7,), float(self.config.noise_sigma)) *
@@ -751,10 +742,7 @@ class ArmPushView(TaskView):
                 "eta_max": high}  # fmt: skip
 
     def _weight_values(self) -> dict[str, Any]:
-        values = {"cases": "single", "weights": tuple(self.values[name] for name in self.module.WEIGHT_NAMES)}
-        if APPROACH in self.values:
-            values[APPROACH] = self.values[APPROACH]
-        return values
+        return {"cases": "single", "weights": tuple(self.values[name] for name in self.module.WEIGHT_NAMES)}
 
     def _snapshot(self, rollouts: int) -> Snapshot:
         from tasks._view.world import arm_world_poses

@@ -14,7 +14,6 @@ from tasks import _bounds, arm_push
 from tasks._newton_arm import (
     ObjectHeight,
     TipAlignment,
-    TipApproachHeight,
     TipReach,
     arm_push_cost,
     final_cost,
@@ -113,55 +112,13 @@ def test_the_object_height_term_is_the_distance_off_the_rest_height_with_its_sig
         torch.testing.assert_close(obj.grad, torch.tensor([0.0, 0.0, slope]))
 
 
-def test_the_approach_height_is_the_tip_height_above_the_ceiling_in_full_at_contact_and_zero_far_away():
-    term, zero = TipApproachHeight(0.04, contact_radius=0.1, fade=0.05), torch.zeros(1, 1, 1, 7)
-    obj = [0.5, 0.0, 0.05]
-    # (tip x-y distance from the object, tip height, expected): within r_c in full, half-way through the fade,
-    # zero beyond it, and zero at or below the ceiling wherever the tip is
-    cases = ((0.06, 0.09, 0.05), (0.1, 0.07, 0.03), (0.125, 0.08, 0.02), (0.15, 0.1, 0.0), (0.3, 0.1, 0.0),
-             (0.07, 0.04, 0.0), (0.07, 0.01, 0.0))  # fmt: skip
-    for distance, height, expected in cases:
-        value = term(rollout_of([0.5 - distance, 0.0, height], DOWN, obj), zero)
-        assert float(value) == pytest.approx(expected, abs=1e-6), (distance, height)
-    with pytest.raises(ValueError, match="fade"):
-        TipApproachHeight(0.04, 0.1, 0.0)
-    with pytest.raises(ValueError, match="contact_radius"):
-        TipApproachHeight(0.04, -0.1, 0.05)
-
-
-def test_the_approach_height_gradient_lowers_the_tip_and_in_the_fade_band_moves_it_away_from_the_object():
-    term, zero = TipApproachHeight(0.04, contact_radius=0.1, fade=0.05), torch.zeros(1, 1, 1, 7)
-    # the tip 0.12 m from the object along (0.6, 0.8), 4 cm above the ceiling: nearness 1 - 0.02 / 0.05 = 0.6
-    tip = torch.tensor([0.5 + 0.072, 0.096, 0.08], dtype=torch.float64, requires_grad=True)
-    rollout = rollout_of([0.0, 0.0, 0.0], DOWN, [0.5, 0.0, 0.05])
-    rollout.states["ee_pos"] = tip.view(1, 1, 1, 3)
-    value = term(rollout, zero)
-    assert float(value.detach()) == pytest.approx(0.04 * 0.6, abs=1e-9)
-    value.sum().backward()
-    # d/dz = nearness; d/dx-y = -(z - h_c) / r_f along the unit vector from the object
-    torch.testing.assert_close(tip.grad, torch.tensor([-0.8 * 0.6, -0.8 * 0.8, 0.6], dtype=torch.float64))
-    assert torch.autograd.gradcheck(
-        lambda p: term(rollout_with_tip(rollout, p), zero).sum(), (tip.detach().clone().requires_grad_(),)
-    )
-
-
-def rollout_with_tip(rollout: Rollout, tip: torch.Tensor) -> Rollout:
-    states = rollout.states.clone()
-    states["ee_pos"] = tip.view(1, 1, 1, 3)
-    return Rollout(states, rollout.contact_forces)
-
-
 def test_the_task_cost_adds_reach_and_object_height_to_the_thesis_terms_only_when_asked():
     goal = torch.tensor([0.6, 0.0, 0.0])
     assert len(arm_push_cost(goal, 0.04).names) == len(arm_push.WEIGHT_NAMES)  # the thesis's six by default
-    cost = arm_push_cost(goal, 0.04, alignment_fade=(0.01, 0.02), reach=(8.0, 0.1), object_height=(50.0, 0.05),
-                         approach=(100.0, 0.05, 0.09, 0.1))  # fmt: skip
-    assert cost.names[-3:] == ["tip_reach", "object_height", "approach_height"]
+    cost = arm_push_cost(goal, 0.04, alignment_fade=(0.01, 0.02), reach=(8.0, 0.1), object_height=(50.0, 0.05))
+    assert cost.names[-2:] == ["tip_reach", "object_height"]
     weights = cost.weights
     assert float(weights["tip_reach"]) == pytest.approx(8.0) and float(weights["object_height"]) == pytest.approx(50.0)
-    assert float(weights["approach_height"]) == pytest.approx(100.0)
-    approach = cost.terms["approach_height"]
-    assert (approach.ceiling, approach.contact_radius, approach.fade) == (0.05, 0.09, 0.1)
     obj, _ = arm_push.OBJECTS["long_box"]
     assert arm_push.footprint_radius(obj) == pytest.approx(math.hypot(0.08, 0.04))
     assert arm_push.rest_height(obj) == pytest.approx(0.04)

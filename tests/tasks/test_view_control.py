@@ -276,22 +276,3 @@ def test_an_arm_push_weight_slider_sets_a_thesis_weight_and_keeps_the_task_terms
     assert float(weights["object_to_goal"].detach()) == pytest.approx(7.5)
     assert float(weights["tip_reach"].detach()) == pytest.approx(arm_push.Config.reach_weight)
     assert float(weights["object_height"].detach()) == pytest.approx(arm_push.Config.object_height_weight)
-    assert float(weights["approach_height"].detach()) == pytest.approx(arm_push.Config.approach_weight)
-
-
-def test_the_arm_push_approach_slider_sets_the_approach_height_weight_only():
-    from tasks import arm_push
-
-    view = adapters.for_task(arm_push, arm_push.Config(num_samples=8, horizon=2, rollout_threads=1))
-    assert "approach_weight" in view.values
-    before = {name: float(w.detach()) for name, w in view.controller.model.cost.weights.items()}
-    view.apply({"approach_weight": 40.0})
-    after = {name: float(w.detach()) for name, w in view.controller.model.cost.weights.items()}
-    assert after["approach_height"] == pytest.approx(40.0)
-    assert {n: w for n, w in after.items() if n != "approach_height"} == pytest.approx(
-        {n: w for n, w in before.items() if n != "approach_height"}
-    )
-    without = adapters.for_task(arm_push, arm_push.Config(num_samples=8, horizon=2, rollout_threads=1,
-                                                          approach_weight=0.0))  # fmt: skip
-    assert "approach_weight" not in without.values
-    assert "approach_height" not in without.controller.model.cost.names

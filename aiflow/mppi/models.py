@@ -67,7 +67,11 @@ class CallableModel(nn.Module):
         if self.terminal_cost is None:
             terminal = None
         else:
-            terminal = self.terminal_cost(x).reshape(batch, samples)
+            terminal = self.terminal_cost(x)
+            if not isinstance(terminal, torch.Tensor) or terminal.numel() != batch * samples:
+                got = getattr(terminal, "shape", terminal)
+                raise ValueError(f"terminal_cost: expected ({batch * samples},) costs of the final states, got {got}")
+            terminal = terminal.reshape(batch, samples)
         return step_costs, terminal
 
 

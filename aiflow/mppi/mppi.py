@@ -31,10 +31,23 @@ from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.stages import control_cost, discounted_costs, shift_plan
 from aiflow.mppi.temperature import all_finite, importance_weights
+from aiflow.mppi.validation import floating_dtype, real_tensor, representable_positive, seed_value, torch_device
 from aiflow.mppi.weighting import fused_update
 from physics.protocol import Simulator
 
 __all__ = ["MPPI", "control_cost", "discounted_costs", "shift_plan"]
+
+
+def _eta_bounds(eta_bounds) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(eta_min, eta_max)`` (floats or ``(B,)`` tensors) as float64 tensors with ``1 <= eta_min <= eta_max`` and
+    ``eta_min`` finite (``eta_max = inf``: no upper bound)."""
+    try:
+        eta_min, eta_max = (real_tensor(v, "eta_bounds", torch.float64, "cpu") for v in eta_bounds)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"eta_bounds: expected a pair (eta_min, eta_max) of numbers, got {eta_bounds!r}") from error
+    if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max) & torch.isfinite(eta_min))):
+        raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max with eta_min finite, got {eta_bounds}")
+    return eta_min, eta_max
 
 
 class MPPI(nn.Module):
@@ -112,21 +125,23 @@ class MPPI(nn.Module):
         seed: int | None = None,
     ):
         super().__init__()
-        special = int(zero_noise_sample) + int(previous_plan_sample) + int(null_sample)
-        if num_samples <= special:
-            raise ValueError(f"num_samples: expected more than the {special} special samples, got {num_samples}")
         for name, value in (("num_samples", num_samples), ("horizon", horizon), ("control_dim", control_dim),
                             ("batch", batch), ("max_adaptation_iterations", max_adaptation_iterations)):  # fmt: skip
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+        special = int(zero_noise_sample) + int(previous_plan_sample) + int(null_sample)
+        if num_samples <= special:
+            raise ValueError(f"num_samples: expected more than the {special} special samples, got {num_samples}")
+        dtype = floating_dtype(dtype)
+        torch_device(device)  # checked, kept as given
+        seed = seed_value(seed)
         if not (isinstance(gamma, int | float) and 0 < gamma <= 1):
             raise ValueError(f"gamma: expected 0 < gamma <= 1, got {gamma}")
-        if not (isinstance(beta, int | float) and beta > 0 and math.isfinite(beta)):
+        if not isinstance(beta, int | float):
             raise ValueError(f"beta: expected a finite temperature > 0, got {beta}")
+        beta = representable_positive(beta, "beta", dtype)  # stored as log beta, used as exp(log beta) in dtype
         if eta_bounds is not None:
-            eta_min, eta_max = (torch.as_tensor(v, dtype=torch.float64) for v in eta_bounds)
-            if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max))):
-                raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max, got {eta_bounds}")
+            eta_min, eta_max = _eta_bounds(eta_bounds)
         if adaptation not in ("multiplicative", "bisection"):
             raise ValueError(f"adaptation: expected 'multiplicative' or 'bisection', got {adaptation!r}")
         if not isinstance(fused, bool):
@@ -175,7 +190,11 @@ class MPPI(nn.Module):
         def bound(value, name):
             if value is None:
                 return None
-            tensor = torch.as_tensor(value, dtype=dtype, device=device).expand(control_dim).clone()
+            tensor = real_tensor(value, name, dtype, device)
+            if tensor.numel() not in (1, control_dim) or tensor.ndim > 1:
+                got = tuple(tensor.shape)
+                raise ValueError(f"{name}: expected a scalar or ({control_dim},) bounds, got shape {got}")
+            tensor = tensor.reshape(-1).expand(control_dim).clone()
             if not torch.all(torch.isfinite(tensor)):
                 raise ValueError(f"{name}: expected finite bounds")
             return tensor
@@ -185,7 +204,7 @@ class MPPI(nn.Module):
             raise ValueError("u_min must be <= u_max")
         if u_init is None:
             u_init = torch.zeros(control_dim)
-        u_init = torch.as_tensor(u_init, dtype=dtype, device=device)
+        u_init = real_tensor(u_init, "u_init", dtype, device)
         if u_init.shape not in ((), (control_dim,)) or not bool(torch.isfinite(u_init).all()):
             raise ValueError(f"u_init: expected finite values of shape ({control_dim},), got {tuple(u_init.shape)}")
         # the first plan and every fallback start from u_init, so it lies inside the bounds
@@ -210,16 +229,17 @@ class MPPI(nn.Module):
         """Per-problem exploration: noise ``E_b <- s_b E_b`` (``noise_scale`` ``(B,)`` or scalar, > 0) and eta
         bounds (floats or ``(B,)`` tensors), e.g. one setting per candidate of a tuner."""
         if noise_scale is not None:
-            scale = torch.as_tensor(noise_scale, dtype=self.dtype, device=self.device).expand(self.batch)
+            scale = real_tensor(noise_scale, "noise_scale", self.dtype, self.device)
+            if scale.ndim > 1 or scale.numel() not in (1, self.batch):
+                raise ValueError(f"noise_scale: expected a scalar or ({self.batch},), got shape {tuple(scale.shape)}")
+            scale = scale.reshape(-1).expand(self.batch)
             if not bool(torch.all(torch.isfinite(scale) & (scale > 0))):
                 raise ValueError("noise_scale: expected finite values > 0")
             self.noise_scale.copy_(scale)
             self._scaled_noise = not bool(torch.all(scale == 1))
         if eta_bounds is not None:
-            eta_min, eta_max = (torch.as_tensor(v, dtype=self.dtype, device=self.device) for v in eta_bounds)
-            if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max))):
-                raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max, got {eta_bounds}")
-            self.eta_bounds = (eta_min, eta_max)
+            eta_min, eta_max = _eta_bounds(eta_bounds)
+            self.eta_bounds = tuple(v.to(dtype=self.dtype, device=self.device) for v in (eta_min, eta_max))
 
     def _clip(self, controls: torch.Tensor) -> torch.Tensor:
         """``clip(controls, u_min, u_max)`` where bounds are set."""
@@ -361,11 +381,13 @@ class MPPI(nn.Module):
                 key = next(key for key, value in leaves if not bool(torch.isfinite(value).all()))
                 raise ValueError(f"state[{key!r}]: contains NaN or inf")
             return state
-        state = torch.as_tensor(state, dtype=self.dtype, device=self.device)
-        if state.ndim == 1:
+        state = real_tensor(state, "state", self.dtype, self.device)
+        shape = tuple(state.shape)
+        if state.ndim == 1 and self.batch == 1:
             state = state[None]
-        if state.ndim != 2 or state.shape[0] != self.batch:
-            raise ValueError(f"state: expected (n,) or ({self.batch}, n), got {tuple(state.shape)}")
+        if state.ndim != 2 or state.shape[0] != self.batch or state.shape[1] < 1:
+            expected = "(n,) or (1, n)" if self.batch == 1 else f"({self.batch}, n), one state per problem"
+            raise ValueError(f"state: expected {expected} with n >= 1, got {shape}")
         if not torch.all(torch.isfinite(state)):
             raise ValueError("state: contains NaN or inf")
         return state

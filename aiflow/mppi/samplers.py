@@ -11,10 +11,12 @@ import math
 import torch
 from torch import nn
 
+from aiflow.mppi.validation import real_tensor
+
 
 def _covariance_factor(noise_sigma: torch.Tensor | float, control_dim: int, dtype, device) -> torch.Tensor:
     """Cholesky factor L of Sigma (m, m); accepts a scalar std, an (m,) vector of stds or an (m, m) covariance."""
-    sigma = torch.as_tensor(noise_sigma, dtype=dtype, device=device)
+    sigma = real_tensor(noise_sigma, "noise_sigma", dtype, device)
     if sigma.ndim == 0:
         sigma = sigma.expand(control_dim)
     if sigma.ndim == 1:
@@ -25,6 +27,8 @@ def _covariance_factor(noise_sigma: torch.Tensor | float, control_dim: int, dtyp
         return torch.diag(sigma)
     if sigma.shape != (control_dim, control_dim):
         raise ValueError(f"noise_sigma: expected a ({control_dim}, {control_dim}) covariance, got {tuple(sigma.shape)}")
+    if not bool(torch.isfinite(sigma).all()):  # Cholesky factors an infinite variance into inf and NaN noise
+        raise ValueError("noise_sigma: covariance must be finite (no NaN or inf)")
     try:
         return torch.linalg.cholesky(sigma)
     except RuntimeError as error:

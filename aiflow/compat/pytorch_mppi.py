@@ -51,6 +51,7 @@ from aiflow.mppi import stages
 from aiflow.mppi.models import SimulatorModel
 from aiflow.mppi.samplers import GaussianSampler
 from aiflow.mppi.temperature import importance_weights
+from aiflow.mppi.validation import finite_tensor, real_tensor, representable_positive, torch_device
 from physics.protocol import Simulator
 
 __all__ = [
@@ -176,6 +177,9 @@ class StateSpaceRollout(nn.Module):
         terminal = None
         if self.terminal_state_cost is not None:
             terminal = torch.as_tensor(self.terminal_state_cost(self.states, self.actions), dtype=step_costs.dtype)
+            if terminal.numel() != rows:
+                raise ValueError(f"terminal_state_cost: expected ({rollouts}, {samples}) or ({samples},) costs, got "
+                                 f"{tuple(terminal.shape)}")  # fmt: skip
             terminal = terminal.reshape(rollouts, samples).mean(dim=0)[None]
         mean = step_costs.mean(dim=0)
         if rollouts > 1 and self.rollout_var_cost != 0:
@@ -193,7 +197,7 @@ class StateSpaceRollout(nn.Module):
 
 
 def _as_bound(value, name: str, nu: int, dtype: torch.dtype, device) -> torch.Tensor:
-    bound = torch.as_tensor(value).to(dtype=dtype, device=device)
+    bound = real_tensor(value, name, dtype, device)
     if bound.ndim > 1 or bound.numel() not in (1, nu) or torch.isnan(bound).any():
         raise ValueError(f"{name}: expected a scalar or ({nu},) bound without NaN, got shape {tuple(bound.shape)}")
     return bound
@@ -268,7 +272,8 @@ class MPPI:
             temperature = math.nan
         if not (math.isfinite(temperature) and temperature > 0):
             raise ValueError(f"lambda_: expected a finite temperature > 0, got {lambda_!r}")
-        noise_sigma = torch.as_tensor(noise_sigma)
+        torch_device(device)
+        noise_sigma = real_tensor(noise_sigma, "noise_sigma", None, None)
         if not torch.is_floating_point(noise_sigma):
             noise_sigma = noise_sigma.to(torch.get_default_dtype())
         nu = 1 if noise_sigma.ndim == 0 else noise_sigma.shape[0]
@@ -281,22 +286,31 @@ class MPPI:
             )
         self.d, self.dtype = device, noise_sigma.dtype
         self.K, self.T, self.nx, self.nu = num_samples, horizon, nx, nu
-        self.lambda_ = temperature
+        # a temperature that is 0 (1e-300) or inf (1e300) in the controller's dtype makes every weight NaN
+        self.lambda_ = representable_positive(temperature, "lambda_", self.dtype)
         # aiflow's sampler validates Sigma (symmetric positive definite) and draws L z from the global generator
         self.sampler = GaussianSampler(nu, noise_sigma.to(device), dtype=self.dtype, device=device)
         self.noise_sigma = noise_sigma
         if noise_mu is None:
             noise_mu = torch.zeros(nu, dtype=self.dtype)
-        self.noise_mu = torch.as_tensor(noise_mu).to(dtype=self.dtype, device=device).reshape(-1)
+        self.noise_mu = finite_tensor(noise_mu, "noise_mu", self.dtype, device).reshape(-1)
         if self.noise_mu.shape != (nu,):
             raise ValueError(f"noise_mu: expected ({nu},), got {tuple(self.noise_mu.shape)}")
         self.u_init = torch.zeros(nu, dtype=self.dtype, device=device) if u_init is None else u_init
-        self.u_init = torch.as_tensor(self.u_init).to(dtype=self.dtype, device=device).reshape(-1)
+        self.u_init = real_tensor(self.u_init, "u_init", self.dtype, device).reshape(-1)
         if self.u_init.shape != (nu,) or not bool(torch.isfinite(self.u_init).all()):
             raise ValueError(f"u_init: expected finite values of shape ({nu},), got {tuple(self.u_init.shape)}")
 
         self.u_min, self.u_max = _box(u_min, u_max, ("u_min", "u_max"), nu, self.dtype, device)
 
+        try:
+            scale = float(u_scale)
+        except (TypeError, ValueError, RuntimeError) as error:
+            raise TypeError(f"u_scale: expected a finite number != 0, got {u_scale!r}") from error
+        if isinstance(u_scale, bool) or not math.isfinite(scale) or scale == 0:  # 0: stored actions V / 0 are NaN
+            raise ValueError(f"u_scale: expected a finite number != 0, got {u_scale!r}")
+        rollout_var_cost = _number(rollout_var_cost, "rollout_var_cost", positive=False)
+        rollout_var_discount = _number(rollout_var_discount, "rollout_var_discount", positive=False)
         self.u_scale, self.u_per_command = u_scale, u_per_command
         self.step_dependency = step_dependent_dynamics
         self.M, self.rollout_var_cost = rollout_samples, rollout_var_cost
@@ -316,7 +330,7 @@ class MPPI:
         if U_init is None:
             self.U = self._sample_noise(horizon)
         else:
-            self.U = torch.as_tensor(U_init).to(dtype=self.dtype, device=device).clone()
+            self.U = finite_tensor(U_init, "U_init", self.dtype, device).clone()
             if self.U.shape != (horizon, nu):
                 raise ValueError(f"U_init: expected ({horizon}, {nu}), got {tuple(self.U.shape)}")
         self.state: torch.Tensor | TensorDict | None = None
@@ -425,7 +439,7 @@ class MPPI:
             if not isinstance(state, TensorDict):
                 raise ValueError(f"state: expected a TensorDict of the simulator's state, got {type(state).__name__}")
             return state
-        state = torch.as_tensor(state).to(dtype=self.dtype, device=self.d)
+        state = real_tensor(state, "state", self.dtype, self.d)
         if state.shape != (self.K, self.nx):
             if state.numel() != self.nx:
                 raise ValueError(f"state: expected (nx,) = ({self.nx},) or (K, nx) = ({self.K}, {self.nx}), "
@@ -495,7 +509,15 @@ class MPPI:
     def _rollout_costs(self, state, controls: torch.Tensor) -> torch.Tensor:
         """Stage 2: the summed step and terminal costs ``(1, K)`` of ``controls`` ``(1, K, T, nu)`` from ``state``;
         keeps the rollout's ``states`` and ``actions``."""
-        step_costs, terminal = self.model(state, controls)
+        try:
+            step_costs, terminal = self.model(state, controls)
+        except RuntimeError as error:
+            if "dtype" not in str(error) and "scalar type" not in str(error):
+                raise
+            raise TypeError(
+                f"dynamics / running_cost: failed on the controller's {self.dtype} states and inputs ({error}); the "
+                "controller computes in noise_sigma's dtype: give noise_sigma the dtype the model computes in"
+            ) from error
         if self.simulator is None:
             self.states = self.model.states
             self.actions = None if self.model.actions is None else self.model.actions / self.u_scale
@@ -518,14 +540,25 @@ class MPPI:
     def get_rollouts(self, state, num_rollouts: int = 1, U: torch.Tensor | None = None):
         """The states ``(num_rollouts, T, nx)`` visited under ``U`` (default the plan) from ``state`` (``(nx,)``
         or ``(num_rollouts, nx)``); for a simulator, its states TensorDict ``(num_rollouts, T)``."""
-        controls = self.get_action_sequence() if U is None else torch.as_tensor(U).to(dtype=self.dtype, device=self.d)
+        if isinstance(num_rollouts, bool) or not isinstance(num_rollouts, int) or num_rollouts < 1:
+            raise ValueError(f"num_rollouts: expected an int >= 1, got {num_rollouts!r}")
+        if U is None:
+            controls = self.get_action_sequence()
+        else:
+            controls = finite_tensor(U, "U", self.dtype, self.d)
+            if controls.ndim != 2 or controls.shape[1] != self.nu or controls.shape[0] < 1:
+                raise ValueError(f"U: expected input sequences (T, nu) = (T, {self.nu}), got {tuple(controls.shape)}")
         if self.simulator is not None:
             if num_rollouts > self.simulator.num_worlds:
                 raise ValueError(f"num_rollouts: at most the simulator's {self.simulator.num_worlds} worlds")
             self.simulator.reset(state)
             tiled = controls[None].expand(self.simulator.num_worlds, *controls.shape).contiguous()
             return self.simulator.rollout(tiled).states[:num_rollouts]
-        state = torch.as_tensor(state).to(dtype=self.dtype, device=self.d).reshape(-1, self.nx)
+        state = finite_tensor(state, "state", self.dtype, self.d)
+        if state.numel() % self.nx or state.numel() == 0:
+            raise ValueError(f"state: expected (nx,) or (num_rollouts, nx) = ({num_rollouts}, {self.nx}), "
+                             f"got {tuple(state.shape)}")  # fmt: skip
+        state = state.reshape(-1, self.nx)
         if state.shape[0] == 1:
             state = state.expand(num_rollouts, -1)
         if state.shape[0] != num_rollouts:

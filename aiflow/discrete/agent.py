@@ -31,8 +31,12 @@ class ActiveInferenceAgent(nn.Module):
 
     def __init__(self, model: CategoricalModel, batch_size: int = 1) -> None:
         super().__init__()
-        if batch_size < 1:
-            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+        from .model import CategoricalModel  # the model module imports this one
+
+        if not isinstance(model, CategoricalModel):
+            raise TypeError(f"model: expected a CategoricalModel, got {type(model).__name__}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size: expected an int >= 1, got {batch_size!r}")
         self.model = model
         self.batch_size = batch_size
         self.register_buffer("prior", model.initial_state.detach().expand(batch_size, -1, -1).clone())

@@ -3,6 +3,9 @@ every step and the novelty weights (the pure updates are :mod:`aiflow.discrete.d
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import torch
 
 from .dirichlet import (
@@ -66,6 +69,9 @@ class DirichletLearning:
         (:mod:`aiflow.discrete.dirichlet`). Shapes: observation ``(B, G, R)``, posteriors ``(B, F, M)``,
         action ``(B, F)``.
         """
+        number = not isinstance(learning_rate, bool) and isinstance(learning_rate, numbers.Real)
+        if not (number and math.isfinite(learning_rate) and learning_rate >= 0):  # negative counts: NaN tables
+            raise ValueError(f"learning_rate: expected a finite number >= 0, got {learning_rate!r}")
         observation = self.check_observation(observation)
         posterior = self.check_belief(posterior, "posterior", observation.shape[0])
         marginals = self._factor_marginals(posterior)

@@ -57,6 +57,9 @@ from .validation import (
     check_columns_stochastic,
     check_finite_nonnegative,
     check_shape,
+    floating_dtype,
+    positive_int,
+    precision,
 )
 
 PARAMETERS = ("A", "B", "C", "D", "E")
@@ -75,13 +78,15 @@ def _stochastic_along(tensor: torch.Tensor, axis: int) -> bool:
 def _dependency_lists(value, count: int, num_factors: int, name: str) -> list[list[int]] | None:
     if value is None:
         return None
-    if isinstance(value, torch.Tensor) or len(value) != count:
+    if isinstance(value, torch.Tensor | str) or len(value) != count:
         raise ValueError(f"{name}: expected {count} lists of factor indices, got {value!r}")
     lists = []
     for i, deps in enumerate(value):
         try:
+            if isinstance(deps, str):
+                raise TypeError(deps)
             deps = [int(d) for d in deps]
-        except TypeError as error:
+        except (TypeError, ValueError) as error:
             raise ValueError(f"{name}[{i}]: expected a list of factor indices, got {deps!r}") from error
         if not deps or len(set(deps)) != len(deps) or any(not 0 <= d < num_factors for d in deps):
             raise ValueError(f"{name}[{i}]: expected distinct factor indices in [0, {num_factors}), got {deps}")
@@ -153,10 +158,13 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
         novelty: bool = True,
     ) -> None:
         super().__init__()
-        if isinstance(transitions, torch.Tensor) or len(transitions) == 0:
+        if isinstance(transitions, torch.Tensor | str) or not hasattr(transitions, "__len__") or len(transitions) == 0:
             raise ValueError("transitions: expected a list with one tensor per state factor")
-        if isinstance(likelihoods, torch.Tensor) or len(likelihoods) == 0:
+        if isinstance(likelihoods, torch.Tensor | str) or not hasattr(likelihoods, "__len__") or len(likelihoods) == 0:
             raise ValueError("likelihoods: expected a list with one tensor per observation modality")
+        dtype = floating_dtype(dtype)
+        if learn is None or not all(isinstance(name, str) for name in learn):
+            raise ValueError(f"learn: expected a subset of {PARAMETERS}, got {learn!r}")
         unknown = set(learn) - set(PARAMETERS)
         if unknown:
             raise ValueError(f"learn: unknown parameter names {sorted(unknown)}; expected a subset of {PARAMETERS}")
@@ -194,6 +202,8 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
         self.state_sizes = [b.shape[1] for b in B]
         self.num_controls = [b.shape[0] for b in B]
         for f, b in enumerate(B):
+            if 0 in b.shape[1:]:
+                raise ValueError(f"transitions[{f}]: expected every state axis of size >= 1, got {tuple(b.shape)}")
             check_finite_nonnegative(b, f"transition B[factor={f}]")
             if transition_layout is None and not _stochastic_along(b, 1) and _stochastic_along(b, 0):
                 raise ValueError(
@@ -236,6 +246,9 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
                     f"got {tuple(b.shape)}"
                 )
         A = [as_tensor(a, f"likelihoods[{g}]", dtype) for g, a in enumerate(likelihoods)]
+        for g, a in enumerate(A):
+            if a.ndim >= 1 and a.shape[0] == 0:
+                raise ValueError(f"likelihoods[{g}]: expected at least one outcome (r >= 1), got {tuple(a.shape)}")
         for g, (a, deps) in enumerate(zip(A, A_deps, strict=True)):
             sizes = tuple(self.state_sizes[d] for d in deps)
             if a.ndim != 1 + len(deps) or tuple(a.shape[1:]) != sizes:
@@ -252,7 +265,7 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
         B = self._register_concentrations("B", transition_concentration, B, 1, dtype) or B
         self.novelty = bool(novelty) and "A" in self.concentration_names
         self.independent = all(len(d) == 1 for d in A_deps) and all(d == [f] for f, d in enumerate(B_deps))
-        self.joint_limit = int(joint_limit)
+        self.joint_limit = positive_int(joint_limit, "joint_limit")
         num_modalities = len(A)
 
         if initial_states is None:
@@ -280,7 +293,10 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
 
         if plans is None:
             plans = enumerate_plans(self.num_controls, policy_len)
-        plans = torch.as_tensor(plans, dtype=torch.long)
+        plans = as_tensor(plans, "plans", None)
+        if plans.is_floating_point() and not bool((plans == plans.round()).all()):  # a cast would truncate 0.5 to 0
+            raise ValueError("plans: expected integer control indices, got fractional values")
+        plans = plans.to(torch.long)
         if plans.ndim != 3 or plans.shape[2] != num_factors or plans.shape[0] < 1 or plans.shape[1] < 1:
             raise ValueError(f"plans: expected shape (P, L, {num_factors}) with P, L >= 1, got {tuple(plans.shape)}")
         for f in range(num_factors):
@@ -294,10 +310,8 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
             E = as_tensor(habits, "habits", dtype)
             check_shape(E, (num_plans,), "habits")
             check_columns_stochastic(E.unsqueeze(-1), "habit E", axis=0)
-        for name, value in (("policy_precision", policy_precision), ("action_precision", action_precision)):
-            number = not isinstance(value, bool) and isinstance(value, int | float)
-            if not (number and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+        policy_precision = precision(policy_precision, "policy_precision")
+        action_precision = precision(action_precision, "action_precision")
 
         M, R, N = max(self.state_sizes), max(self.outcome_sizes), max(self.num_controls)
         state_mask = torch.zeros(num_factors, M, dtype=torch.bool)
@@ -423,9 +437,10 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
         if observation.ndim == 2:
             observation = observation.unsqueeze(0)
         expected = (self.num_modalities, self.outcome_mask.shape[1])
-        if observation.ndim != 3 or tuple(observation.shape[1:]) != expected:
+        if observation.ndim != 3 or tuple(observation.shape[1:]) != expected or observation.shape[0] == 0:
             raise ValueError(
-                f"observation: expected shape (B, {expected[0]}, {expected[1]}), got {tuple(observation.shape)}"
+                f"observation: expected shape (B, {expected[0]}, {expected[1]}) with B >= 1, got "
+                f"{tuple(observation.shape)}"
             )
         if not bool(torch.isfinite(observation).all()):
             batch, g = (int(i) for i in torch.nonzero(~torch.isfinite(observation))[0][:2])

@@ -174,7 +174,11 @@ class PlanEvaluation:
         return q_pi, G
 
     def _check_plan_mask(self, plan_mask: torch.Tensor, batch: int) -> torch.Tensor:
-        plan_mask = torch.as_tensor(plan_mask, dtype=torch.bool).expand(batch, self.num_plans)
+        plan_mask = torch.as_tensor(plan_mask, dtype=torch.bool)
+        if plan_mask.shape not in ((self.num_plans,), (1, self.num_plans), (batch, self.num_plans)):
+            raise ValueError(f"plan_mask: expected ({self.num_plans},) or ({batch}, {self.num_plans}) bools, got "
+                             f"{tuple(plan_mask.shape)}")  # fmt: skip
+        plan_mask = plan_mask.expand(batch, self.num_plans)
         if not plan_mask.any(-1).all():
             raise ValueError("plan_mask: every agent needs at least one allowed plan")
         return plan_mask

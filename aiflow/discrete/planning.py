@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -25,8 +26,15 @@ def enumerate_plans(num_controls: Sequence[int], policy_len: int) -> torch.Tenso
     ``(P, L, F)`` long, ``P = (prod_f n_f)^L`` (e.g. 5 binary-control factors, L = 2 -> 1024 plans). Raises
     ``ValueError`` with the size and how to reduce it when ``P`` exceeds :data:`MAX_PLANS`.
     """
-    if policy_len < 1:
-        raise ValueError(f"policy_len: expected >= 1, got {policy_len}")
+    if isinstance(policy_len, bool) or not isinstance(policy_len, int) or policy_len < 1:
+        raise ValueError(f"policy_len: expected an int >= 1, got {policy_len!r}")
+    if (
+        isinstance(num_controls, str | torch.Tensor)
+        or not hasattr(num_controls, "__len__")
+        or len(num_controls) == 0
+        or any(isinstance(n, bool) or not isinstance(n, numbers.Integral) for n in num_controls)
+    ):
+        raise ValueError(f"num_controls: expected a list of ints, one per factor, got {num_controls!r}")
     if any(n < 1 for n in num_controls):
         raise ValueError(f"num_controls: expected every factor to have >= 1 control, got {list(num_controls)}")
     count = math.prod(num_controls) ** policy_len
@@ -220,6 +228,12 @@ def select_action(
     """
     if mode not in ACTION_MODES:
         raise ValueError(f"mode: expected one of {ACTION_MODES}, got {mode!r}")
+    if mode in ("sample", "sample_marginal"):  # multinomial fails on NaN weights with a message naming neither
+        if not bool(torch.isfinite(plan_probabilities).all()):
+            raise ValueError("plan_probabilities: expected finite probabilities, got NaN or inf")
+        alpha = torch.as_tensor(action_precision)
+        if not bool(torch.all(torch.isfinite(alpha) & (alpha > 0))):
+            raise ValueError(f"action_precision: expected a finite number > 0, got {action_precision!r}")
     if mode == "max_plan":
         return plans[plan_probabilities.argmax(dim=-1), 0, :]
     if mode == "sample":

@@ -37,6 +37,8 @@ def _arrays(value, name: str, allow_none: bool = False) -> list:
         if item is None and allow_none:
             out.append(None)
             continue
+        if item.is_complex() if isinstance(item, torch.Tensor) else np.iscomplexobj(item):
+            raise ValueError(f"{name}[{i}]: expected real numbers, got complex values")  # a cast drops the imaginary
         try:
             array = np.asarray(item, dtype=np.float64)
         except (TypeError, ValueError) as error:
@@ -85,7 +87,7 @@ def from_pymdp(
             A_dependencies = [list(range(a.ndim - 1)) for a in likelihoods]
     preferences = None if C is None else _arrays(C, "C", allow_none=True)
     initial = None if D is None else _arrays(D, "D")
-    plans = None if policies is None else torch.tensor(np.array(policies), dtype=torch.long)  # a copy: may be read-only
+    plans = None if policies is None else torch.tensor(np.array(policies))  # a copy (may be read-only), ints checked
     habits = None if E is None else torch.as_tensor(np.asarray(E, dtype=np.float64))
     return CategoricalModel(
         likelihoods,

@@ -238,6 +238,8 @@ class TabulatedStep:
         if not (type(observation) is torch.Tensor and observation.dtype == self._dtype and observation.ndim == 3):
             observation = self.check_observation(observation)
         batch = observation.shape[0]
+        if batch == 0:
+            self.check_observation(observation)  # raises, naming the empty batch
         if prior is not None and not (
             type(prior) is torch.Tensor and prior.dtype == self._dtype and prior.ndim == 3 and prior.shape[0] == batch
         ):

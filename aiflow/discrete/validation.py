@@ -2,18 +2,61 @@
 
 from __future__ import annotations
 
+import math
+import numbers
+
+import numpy as np
 import torch
 
 STOCHASTIC_TOLERANCE = 1e-4
 
+#: the largest policy or action precision: in float32 ``gamma G`` overflows to inf (and the plan posterior to NaN)
+#: once ``gamma |G|`` passes 3.4e38, while at 1e10 a free-energy difference of 1e-8 already weighs ``exp(-100)``,
+#: a hard choice of the best plan
+PRECISION_LIMIT = 1e10
+
 
 def as_tensor(value, name: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Convert ``value`` to a floating tensor, rejecting non-numeric input with the argument's name."""
+    """Convert ``value`` to a floating tensor, rejecting non-numeric and complex input (whose imaginary part a cast
+    would drop) with the argument's name."""
+    if isinstance(value, torch.Tensor):
+        complex_values = value.is_complex()
+    else:
+        try:
+            complex_values = isinstance(value, complex | np.ndarray | list | tuple) and np.iscomplexobj(value)
+        except (TypeError, ValueError, RuntimeError):  # e.g. a list of tensors that need a gradient: torch decides
+            complex_values = False
+    if complex_values:
+        raise ValueError(f"{name}: expected real numbers, got complex values")
     try:
         tensor = torch.as_tensor(value, dtype=dtype)
     except (TypeError, ValueError, RuntimeError) as error:
         raise ValueError(f"{name}: expected a numeric array, got {type(value).__name__}") from error
     return tensor
+
+
+def floating_dtype(dtype, name: str = "dtype") -> torch.dtype:
+    """``dtype`` if it is a real floating ``torch.dtype``; a ``TypeError`` naming ``name`` otherwise."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"{name}: expected a floating torch.dtype (e.g. torch.float32), got {dtype!r}")
+    return dtype
+
+
+def positive_int(value, name: str) -> int:
+    """``value`` as an int >= 1 (bools are not counts); a ``ValueError`` naming ``name`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+    return int(value)
+
+
+def precision(value, name: str) -> float:
+    """A precision (inverse temperature) as a float in ``(0, PRECISION_LIMIT]`` (a Python or numpy number)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < value <= PRECISION_LIMIT:
+        detail = " (and <= 1e10: larger ones overflow gamma G in float32)" if isinstance(value, numbers.Real) else ""
+        raise ValueError(f"{name}: expected a finite number > 0{detail}, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+    return float(value)
 
 
 def check_finite_nonnegative(tensor: torch.Tensor, name: str) -> None:

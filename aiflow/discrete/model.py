@@ -52,6 +52,7 @@ from .planning import (
 from .policies import expectation
 from .tabulated import TabulatedStep
 from .validation import (
+    LOG_PREFERENCE_LIMIT,
     STOCHASTIC_TOLERANCE,
     as_tensor,
     check_columns_stochastic,
@@ -514,6 +515,10 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
             )
         if not torch.isfinite(preferences).all():
             raise ValueError(f"{name}: expected finite values")
+        if self.preference_mode == "log" and bool((preferences.abs() > LOG_PREFERENCE_LIMIT).any()):
+            largest = float(preferences.abs().max())
+            raise ValueError(f"{name}: expected log-preferences within +-{LOG_PREFERENCE_LIMIT:g} nats (larger ones "
+                             f"overflow the expected free energy), got {largest:.3g}")  # fmt: skip
         if self.preference_mode == "probability":
             if (preferences < 0).any():
                 g = int(torch.nonzero(preferences < 0)[0][-2])

@@ -43,7 +43,7 @@ def _arrays(value, name: str, allow_none: bool = False) -> list:
             array = np.asarray(item, dtype=np.float64)
         except (TypeError, ValueError) as error:
             raise ValueError(f"{name}[{i}]: expected a numeric array, got {type(item).__name__}") from error
-        out.append(torch.as_tensor(array))
+        out.append(torch.tensor(array))  # a copy: jax arrays and broadcasts are read-only
     return out
 
 
@@ -84,11 +84,20 @@ def from_pymdp(
         if len(likelihoods) == num_factors and all(a.ndim == 2 for a in likelihoods):
             A_dependencies = [[g] for g in range(num_factors)]
         else:
+            for g, a in enumerate(likelihoods):
+                if a.ndim - 1 > num_factors:
+                    raise ValueError(
+                        f"A[{g}]: shape {tuple(a.shape)} has {a.ndim - 1} state axes for {num_factors} factors; "
+                        "expected (r, *m_deps) without a batch axis (drop pymdp v1's leading batch dimension) or "
+                        "give A_dependencies"
+                    )
             A_dependencies = [list(range(a.ndim - 1)) for a in likelihoods]
     preferences = None if C is None else _arrays(C, "C", allow_none=True)
     initial = None if D is None else _arrays(D, "D")
     plans = None if policies is None else torch.tensor(np.array(policies))  # a copy (may be read-only), ints checked
-    habits = None if E is None else torch.as_tensor(np.asarray(E, dtype=np.float64))
+    if E is not None and (E.is_complex() if isinstance(E, torch.Tensor) else np.iscomplexobj(E)):
+        raise ValueError("E: expected real numbers, got complex values")
+    habits = None if E is None else torch.tensor(np.asarray(E, dtype=np.float64))  # a copy, as for A-D
     return CategoricalModel(
         likelihoods,
         transitions,

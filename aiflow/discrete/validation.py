@@ -15,6 +15,11 @@ STOCHASTIC_TOLERANCE = 1e-4
 #: a hard choice of the best plan
 PRECISION_LIMIT = 1e10
 
+#: the largest log-preference magnitude (nats; pymdp's C): at +-3e38 (finite in float32) ``log_softmax(C)`` is -inf
+#: and the plan posterior NaN; 1e6 nats is a preference ratio far beyond any float, and keeps ``gamma G`` finite
+#: for every precision up to :data:`PRECISION_LIMIT`
+LOG_PREFERENCE_LIMIT = 1e6
+
 
 def as_tensor(value, name: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """Convert ``value`` to a floating tensor, rejecting non-numeric and complex input (whose imaginary part a cast
@@ -35,6 +40,17 @@ def as_tensor(value, name: str, dtype: torch.dtype = torch.float32) -> torch.Ten
     return tensor
 
 
+def _is_complex(value) -> bool:
+    """Whether an array-like ``value`` (numpy, jax or torch) holds complex numbers."""
+    dtype = getattr(value, "dtype", None)
+    if isinstance(dtype, torch.dtype):
+        return dtype.is_complex
+    try:
+        return np.dtype(dtype).kind == "c"
+    except TypeError:
+        return False
+
+
 def floating_dtype(dtype, name: str = "dtype") -> torch.dtype:
     """``dtype`` if it is a real floating ``torch.dtype``; a ``TypeError`` naming ``name`` otherwise."""
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -50,7 +66,14 @@ def positive_int(value, name: str) -> int:
 
 
 def precision(value, name: str) -> float:
-    """A precision (inverse temperature) as a float in ``(0, PRECISION_LIMIT]`` (a Python or numpy number)."""
+    """A precision (inverse temperature) as a float in ``(0, PRECISION_LIMIT]`` (a Python or numpy number, or a
+    zero-dimensional numpy / jax / torch array)."""
+    array_number = getattr(value, "ndim", None) == 0 and "bool" not in str(getattr(value, "dtype", "bool"))
+    if not isinstance(value, numbers.Real) and array_number and not _is_complex(value):
+        try:
+            value = float(value)
+        except (TypeError, ValueError, RuntimeError):
+            pass
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < value <= PRECISION_LIMIT:
         detail = " (and <= 1e10: larger ones overflow gamma G in float32)" if isinstance(value, numbers.Real) else ""
         raise ValueError(f"{name}: expected a finite number > 0{detail}, got {value!r}")

@@ -117,3 +117,30 @@ def test_sampled_action_modes_name_bad_probabilities_and_precisions(probabilitie
 def test_enumerate_plans_names_non_integer_sizes(num_controls, policy_len):
     with pytest.raises(ValueError, match="num_controls|policy_len"):
         enumerate_plans(num_controls, policy_len)
+
+
+def test_log_preferences_beyond_a_million_nats_are_refused():
+    # +-3e38 is finite in float32, but log_softmax(C) was -inf and the plan posterior NaN
+    with pytest.raises(ValueError, match=r"preferences: expected log-preferences within \+-1e\+06 nats"):
+        _model(C=[np.array([3e38, -3e38])])
+
+
+def test_at_the_precision_and_preference_limits_the_step_stays_finite():
+    model = _model(C=[np.array([1e6, -1e6])], gamma=1e10, alpha=1e10, policy_len=3)
+    for observation in ([1.0, 0.0], [0.0, 1.0], [0.0, 0.0]):
+        out = model(torch.tensor([[observation]]), action_mode="sample_marginal")
+        with torch.enable_grad():
+            reference = model.differentiable_forward(torch.tensor([[observation]]))
+        for value in (out["plan_posterior"], out["expected_free_energy"], reference["plan_posterior"]):
+            assert bool(torch.isfinite(value).all())
+
+
+@pytest.mark.parametrize("value", [np.array(16.0), torch.tensor(16.0), np.float32(16.0)])
+def test_zero_dimensional_array_precisions_are_numbers(value):
+    assert _model(gamma=value).log_policy_precision.exp().item() == pytest.approx(16.0)
+
+
+def test_a_likelihood_with_pymdp_v1s_batch_axis_is_named():
+    batched = [np.broadcast_to(A[0], (4, 2, 2))]
+    with pytest.raises(ValueError, match=r"A\[0\]: shape \(4, 2, 2\) has 2 state axes for 1 factors; .* batch"):
+        _model(A=batched)

@@ -54,6 +54,7 @@ from aiflow.mppi.costs import CostStack
 from aiflow.mppi.models import SimulatorModel
 from aiflow.mppi.mppi import MPPI
 from aiflow.mppi.temperature import importance_weights
+from aiflow.mppi.validation import eta_bounds_pair
 from aiflow.mppi.weighting import fused_update
 from physics.protocol import Simulator
 
@@ -131,12 +132,16 @@ class M3P2I(MPPI):
         **kwargs,
     ):
         modes = self._check_modes(modes)
-        if not 0.0 < alpha_u <= 1.0:
-            raise ValueError(f"alpha_u: expected 0 < alpha_u <= 1, got {alpha_u}")
-        if episodes < 1:
-            raise ValueError(f"episodes: expected >= 1, got {episodes}")
-        if global_eta_factor is not None and not global_eta_factor > 0:
-            raise ValueError(f"global_eta_factor: expected > 0 or None, got {global_eta_factor}")
+        if not (isinstance(alpha_u, int | float) and not isinstance(alpha_u, bool) and 0.0 < alpha_u <= 1.0):
+            raise ValueError(f"alpha_u: expected 0 < alpha_u <= 1, got {alpha_u!r}")
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"episodes: expected an int >= 1, got {episodes!r}")
+        if global_eta_factor is not None and not (
+            isinstance(global_eta_factor, int | float) and 0 < global_eta_factor < math.inf
+        ):
+            raise ValueError(f"global_eta_factor: expected a finite number > 0 or None, got {global_eta_factor!r}")
+        if global_eta_bounds is not None:
+            eta_bounds_pair(global_eta_bounds, "global_eta_bounds")
         if "batch" in kwargs or "cost" in kwargs:
             raise ValueError("M3P2I sets batch (modes x episodes) and the costs (modes) itself")
         self.episodes, self.alpha_u = episodes, alpha_u
@@ -166,11 +171,16 @@ class M3P2I(MPPI):
     # ------------------------------------------------------------------ modes
     @staticmethod
     def _check_modes(modes: Sequence[Mode]) -> list[Mode]:
+        if modes is None or isinstance(modes, str | Mode):
+            raise ValueError(f"modes: expected a list of Mode instances, got {modes!r}")
         modes = list(modes)
         if not modes:
             raise ValueError("modes: expected at least one Mode")
         if not all(isinstance(mode, Mode) for mode in modes):
             raise ValueError("modes: expected Mode instances")
+        for i, mode in enumerate(modes):
+            if not callable(mode.cost):
+                raise ValueError(f"modes[{i}].cost: expected a callable cost (or an nn.Module), got {mode.cost!r}")
         names = [mode.name for mode in modes]
         if len(set(names)) != len(names):
             raise ValueError(f"modes: names must be unique, got {names}")

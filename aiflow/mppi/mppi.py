@@ -31,23 +31,18 @@ from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.stages import control_cost, discounted_costs, shift_plan
 from aiflow.mppi.temperature import all_finite, importance_weights
-from aiflow.mppi.validation import floating_dtype, real_tensor, representable_positive, seed_value, torch_device
+from aiflow.mppi.validation import (
+    eta_bounds_pair,
+    floating_dtype,
+    real_tensor,
+    representable_positive,
+    seed_value,
+    torch_device,
+)
 from aiflow.mppi.weighting import fused_update
 from physics.protocol import Simulator
 
 __all__ = ["MPPI", "control_cost", "discounted_costs", "shift_plan"]
-
-
-def _eta_bounds(eta_bounds) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(eta_min, eta_max)`` (floats or ``(B,)`` tensors) as float64 tensors with ``1 <= eta_min <= eta_max`` and
-    ``eta_min`` finite (``eta_max = inf``: no upper bound)."""
-    try:
-        eta_min, eta_max = (real_tensor(v, "eta_bounds", torch.float64, "cpu") for v in eta_bounds)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"eta_bounds: expected a pair (eta_min, eta_max) of numbers, got {eta_bounds!r}") from error
-    if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max) & torch.isfinite(eta_min))):
-        raise ValueError(f"eta_bounds: expected 1 <= eta_min <= eta_max with eta_min finite, got {eta_bounds}")
-    return eta_min, eta_max
 
 
 class MPPI(nn.Module):
@@ -141,7 +136,7 @@ class MPPI(nn.Module):
             raise ValueError(f"beta: expected a finite temperature > 0, got {beta}")
         beta = representable_positive(beta, "beta", dtype)  # stored as log beta, used as exp(log beta) in dtype
         if eta_bounds is not None:
-            eta_min, eta_max = _eta_bounds(eta_bounds)
+            eta_min, eta_max = eta_bounds_pair(eta_bounds)
         if adaptation not in ("multiplicative", "bisection"):
             raise ValueError(f"adaptation: expected 'multiplicative' or 'bisection', got {adaptation!r}")
         if not isinstance(fused, bool):
@@ -238,7 +233,7 @@ class MPPI(nn.Module):
             self.noise_scale.copy_(scale)
             self._scaled_noise = not bool(torch.all(scale == 1))
         if eta_bounds is not None:
-            eta_min, eta_max = _eta_bounds(eta_bounds)
+            eta_min, eta_max = eta_bounds_pair(eta_bounds)
             self.eta_bounds = tuple(v.to(dtype=self.dtype, device=self.device) for v in (eta_min, eta_max))
 
     def _clip(self, controls: torch.Tensor) -> torch.Tensor:

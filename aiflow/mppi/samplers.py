@@ -11,7 +11,14 @@ import math
 import torch
 from torch import nn
 
-from aiflow.mppi.validation import real_tensor
+from aiflow.mppi.validation import floating_dtype, real_tensor, seed_value, torch_device
+
+
+def _count(value, name: str) -> int:
+    """``value`` if it is an int >= 1 (bools are not counts)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+    return value
 
 
 def _covariance_factor(noise_sigma: torch.Tensor | float, control_dim: int, dtype, device) -> torch.Tensor:
@@ -41,6 +48,8 @@ class NoiseSampler(nn.Module):
     a matrix product when drawing)."""
 
     def _init_noise(self, noise_sigma: torch.Tensor | float, control_dim: int, dtype, device) -> None:
+        floating_dtype(dtype)
+        torch_device(device)
         self.register_buffer("scale_tril", _covariance_factor(noise_sigma, control_dim, dtype, device))
         self.register_buffer("_stds", torch.diagonal(self.scale_tril).clone())
         self._diagonal = bool(torch.equal(self.scale_tril, torch.diag(self._stds)))
@@ -72,9 +81,7 @@ class GaussianSampler(NoiseSampler):
 
     def __init__(self, control_dim: int, noise_sigma: torch.Tensor | float, dtype=torch.float32, device="cpu"):
         super().__init__()
-        if control_dim < 1:
-            raise ValueError(f"control_dim: expected >= 1, got {control_dim}")
-        self.control_dim = control_dim
+        self.control_dim = _count(control_dim, "control_dim")
         self._init_noise(noise_sigma, control_dim, dtype, device)
 
     def forward(self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -157,9 +164,11 @@ def halton(indices: torch.Tensor, dims: int) -> torch.Tensor:
     -------
     Tensor ``(N, dims)`` in [0, 1), float64.
     """
-    if dims > len(_PRIMES):
-        raise ValueError(f"dims: at most {len(_PRIMES)} Halton dimensions are supported, got {dims}")
+    if isinstance(dims, bool) or not isinstance(dims, int) or not 1 <= dims <= len(_PRIMES):
+        raise ValueError(f"dims: expected an int in [1, {len(_PRIMES)}] (Halton dimensions supported), got {dims!r}")
     i = indices.to(torch.int64)
+    if i.ndim != 1 or (i.numel() and int(i.min()) < 0):
+        raise ValueError(f"indices: expected (N,) non-negative integers, got shape {tuple(i.shape)}")
     out = torch.zeros(i.shape[0], dims, dtype=torch.float64, device=i.device)
     max_index = int(i.max().item()) if i.numel() else 0
     for d in range(dims):  # loop over dimensions and digits, never over points
@@ -181,6 +190,8 @@ def natural_cubic_spline_basis(knot_times: torch.Tensor, eval_times: torch.Tenso
     6 ((y_{j+1} - y_j) / h_j - (y_j - y_{j-1}) / h_{j-1})`` with ``M_0 = M_{n-1} = 0``.
     """
     x = knot_times.to(torch.float64)
+    if x.ndim != 1 or x.shape[0] < 1 or not bool(torch.isfinite(x).all()) or bool((x[1:] <= x[:-1]).any()):
+        raise ValueError(f"knot_times: expected (n,) finite, strictly increasing times, got {x.tolist()}")
     n = x.shape[0]
     eye = torch.eye(n, dtype=torch.float64)
     if n == 1:
@@ -256,8 +267,10 @@ class HaltonSplineSampler(NoiseSampler):
         bank: int = 16,
     ):
         super().__init__()
-        if isinstance(bank, bool) or not isinstance(bank, int) or bank < 1:
-            raise ValueError(f"bank: expected an int >= 1, got {bank!r}")
+        for name, value in (("control_dim", control_dim), ("horizon", horizon), ("num_knots", num_knots),
+                            ("table_size", table_size), ("bank", bank)):  # fmt: skip
+            _count(value, name)
+        seed_value(seed)
         if not 1 <= num_knots <= horizon:
             raise ValueError(f"num_knots: expected 1 <= num_knots <= horizon={horizon}, got {num_knots}")
         if num_knots * control_dim > len(_PRIMES):

@@ -79,3 +79,15 @@ def finite_tensor(value, name: str, dtype: torch.dtype, device) -> torch.Tensor:
     if not bool(torch.isfinite(tensor).all()):
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
     return tensor
+
+
+def eta_bounds_pair(eta_bounds, name: str = "eta_bounds") -> tuple[torch.Tensor, torch.Tensor]:
+    """``(eta_min, eta_max)`` (floats or ``(B,)`` tensors) as float64 tensors with ``1 <= eta_min <= eta_max`` and
+    ``eta_min`` finite (``eta_max = inf``: no upper bound)."""
+    try:
+        eta_min, eta_max = (real_tensor(v, name, torch.float64, "cpu") for v in eta_bounds)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: expected a pair (eta_min, eta_max) of numbers, got {eta_bounds!r}") from error
+    if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max) & torch.isfinite(eta_min))):
+        raise ValueError(f"{name}: expected 1 <= eta_min <= eta_max with eta_min finite, got {eta_bounds}")
+    return eta_min, eta_max

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from aiflow.mppi import MPPI, GaussianSampler
+from aiflow.mppi import M3P2I, MPPI, GaussianSampler, HaltonSplineSampler, Mode, halton, natural_cubic_spline_basis
 
 
 def _dynamics(x, u):
@@ -96,3 +96,47 @@ def test_the_sampler_refuses_an_infinite_covariance_when_it_is_replaced():
     sampler = GaussianSampler(2, torch.eye(2))
     with pytest.raises(ValueError, match="noise_sigma: covariance must be finite"):
         sampler.set_noise_sigma(torch.tensor([[math.inf, 0.0], [0.0, 1.0]]))
+
+
+def _mode_cost(x, u):
+    return (x**2).sum(-1)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"eta_bounds": (2.0, 5.0), "global_eta_bounds": (math.nan, 2.0)}, "global_eta_bounds: expected 1 <="),
+        ({"eta_bounds": (2.0, 5.0), "global_eta_bounds": (3.0, 2.0)}, "global_eta_bounds: expected 1 <="),  # was kept
+        ({"alpha_u": None}, "alpha_u: expected 0 < alpha_u <= 1"),
+        ({"episodes": 1.5}, "episodes: expected an int >= 1"),  # was "batch: ... got 3.0"
+        ({"episodes": True}, "episodes: expected an int >= 1"),
+        ({"global_eta_factor": "x"}, "global_eta_factor: expected a finite number > 0"),
+        ({"modes": None}, "modes: expected a list of Mode instances"),
+        ({"modes": [Mode("a", None)]}, r"modes\[0\].cost: expected a callable"),
+    ],
+)
+def test_m3p2i_checks_its_own_settings(kwargs, match):
+    settings = {"modes": [Mode("a", _mode_cost), Mode("b", _mode_cost)], "control_dim": 1, "num_samples": 8,
+                "horizon": 4, **kwargs}  # fmt: skip
+    with pytest.raises(ValueError, match=match):
+        M3P2I(_dynamics, **settings)
+
+
+@pytest.mark.parametrize(
+    ("build", "error", "match"),
+    [
+        (lambda: HaltonSplineSampler(1, 1.0, 4, 2, table_size=0), ValueError, "table_size: expected an int >= 1"),
+        (lambda: HaltonSplineSampler(0, 1.0, 4), ValueError, "control_dim: expected an int >= 1"),  # was accepted
+        (lambda: HaltonSplineSampler(1, 1.0, 4, dtype=torch.int64), TypeError, "dtype: expected a floating"),
+        (lambda: GaussianSampler(1.5, 1.0), ValueError, "control_dim: expected an int >= 1"),
+        (lambda: GaussianSampler(1, 1.0, dtype=torch.int64), TypeError, "dtype: expected a floating"),
+        (lambda: halton(torch.tensor([-1]), 2), ValueError, "indices: expected .* non-negative"),
+        (lambda: halton(torch.arange(3), 0), ValueError, r"dims: expected an int in \[1, 46\]"),
+        # repeated or NaN knots gave a NaN basis (0 / 0 in the segment widths)
+        (lambda: natural_cubic_spline_basis(torch.tensor([0.0, 0.0, 1.0]), torch.arange(4.0)), ValueError, "knot"),
+        (lambda: natural_cubic_spline_basis(torch.tensor([0.0, math.nan]), torch.arange(4.0)), ValueError, "knot"),
+    ],
+)
+def test_samplers_check_their_settings(build, error, match):
+    with pytest.raises(error, match=match):
+        build()

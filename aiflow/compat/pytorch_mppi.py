@@ -494,8 +494,14 @@ class MPPI:
             self.shift_nominal_trajectory()
         self.state = state = self._observe(state)
         self._iterate(state)
-        action = self.get_action_sequence()[: self.u_per_command].clone()
+        action = self._bounded(self.get_action_sequence()[: self.u_per_command])
         return action[0] if self.u_per_command == 1 else action
+
+    def _bounded(self, inputs: torch.Tensor) -> torch.Tensor:
+        """``inputs`` ``(..., nu)`` clipped to ``[u_min, u_max]`` (a copy): the plan is a convex combination of
+        clipped samples only where some sample was feasible; the first plan (a noise draw), a plan kept when none
+        was, and a kernel interpolation (KMPPI) may lie outside the bounds."""
+        return inputs.clamp(self.u_min, self.u_max)
 
     def _iterate(self, state) -> None:
         """One iteration on the plan ``U``: sample, evaluate, weigh, ``U <- sum_k omega_k V_k``."""
@@ -642,6 +648,10 @@ class SMPPI(MPPI):
     def get_action_sequence(self) -> torch.Tensor:
         """The action sequence ``A`` ``(T, nu)`` (the integral of the plan ``U``), the object itself."""
         return self.action_sequence
+
+    def _bounded(self, inputs: torch.Tensor) -> torch.Tensor:
+        """The commanded inputs are the action sequence's: clipped to ``[action_min, action_max]`` (a copy)."""
+        return inputs.clamp(self.action_min, self.action_max)
 
     def shift_nominal_trajectory(self) -> None:
         """``U <- [U_1, .., U_{T-1}, u_init]`` and ``A <- [A_1, .., A_{T-1}, A_{T-1}]``."""
@@ -920,7 +930,7 @@ class MPPI_Batched(MPPI):  # noqa: N801 (pytorch_mppi's name)
         weights, feasible = self._weigh(costs)
         self.U = stages.weighted_plan(controls, weights, feasible, self.U)
         self.perturbed_action, self.noise = controls, eps
-        action = self.U[:, : self.u_per_command].clone()
+        action = self._bounded(self.U[:, : self.u_per_command])
         return action[:, 0] if self.u_per_command == 1 else action
 
     def get_rollouts(self, state, num_rollouts: int = 1, U: torch.Tensor | None = None):

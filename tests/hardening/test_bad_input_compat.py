@@ -84,3 +84,40 @@ def test_get_rollouts_checks_its_state_plan_and_count(kwargs, match):
 def test_smallest_float64_temperature_still_gives_a_finite_command():
     controller = _controller(noise_sigma=torch.eye(1, dtype=torch.double), lambda_=1e-300)
     assert bool(torch.isfinite(controller.command(torch.ones(1))).all())
+
+
+def _no_finite_cost(x, u):
+    return torch.full((x.shape[0],), math.nan, dtype=x.dtype)
+
+
+VARIANTS = {
+    "MPPI": lambda cost, sigma: mppi.MPPI(_dynamics, cost, 1, sigma, 16, 5, u_min=-0.7, u_max=0.7),
+    "SMPPI": lambda cost, sigma: mppi.SMPPI(_dynamics, cost, 1, sigma, 16, 5, action_min=-0.7, action_max=0.7),
+    "KMPPI": lambda cost, sigma: mppi.KMPPI(_dynamics, cost, 1, sigma, 16, 5, u_min=-0.7, u_max=0.7),
+    "MPPI_Batched": lambda cost, sigma: mppi.MPPI_Batched(_dynamics, cost, 1, sigma, 2, 16, 5, u_min=-0.7, u_max=0.7),
+}
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("cost", [_no_finite_cost, _cost], ids=["no_finite_cost", "quadratic"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_every_variants_command_is_finite_and_within_its_bounds(variant, cost, dtype):
+    """Without a finite sample cost the plan is kept: MPPI's and MPPI_Batched's first plan is a draw of the noise
+    (Sigma = 4 here), so its first input was returned outside the bounds (|u| = 4.36 for bounds of 0.7 with this
+    seed before the clip)."""
+    torch.manual_seed(0)
+    controller = VARIANTS[variant](cost, 4 * torch.eye(1, dtype=dtype))
+    state = torch.ones(2, 1) if variant == "MPPI_Batched" else torch.ones(1)
+    for _ in range(4):
+        command = controller.command(state)
+        assert command.dtype == dtype and bool(torch.isfinite(command).all())
+        assert bool((command.abs() <= 0.7).all()), command
+
+
+def test_kmppi_clips_the_shifted_interpolant_of_in_bound_support_points():
+    controller = mppi.KMPPI(_dynamics, _no_finite_cost, 1, torch.eye(1), 16, 5, u_min=-0.7, u_max=0.7,
+                            num_support_pts=3)  # fmt: skip
+    controller.theta = torch.tensor([[0.7], [0.7], [-0.7]])
+    controller.U = controller._weights @ controller.theta
+    command = controller.command(torch.ones(1))  # the shift's interpolant at t = 1 is 0.797 (commanded before)
+    assert float(controller.theta[0, 0]) > 0.79 and command.tolist() == pytest.approx([0.7])

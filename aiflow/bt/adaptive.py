@@ -38,8 +38,11 @@ class AdaptiveActionSelector:
     """
 
     def __init__(self, symbolic: SymbolicModel, require_evidence: bool = True, confidence: float = 0.9) -> None:
-        if not 0.5 <= confidence < 1.0:
-            raise ValueError(f"confidence: expected a probability in [0.5, 1), got {confidence}")
+        if not isinstance(symbolic, SymbolicModel):
+            raise TypeError(f"symbolic: expected a SymbolicModel, got {type(symbolic).__name__}")
+        number = isinstance(confidence, int | float) and not isinstance(confidence, bool)
+        if not (number and 0.5 <= confidence < 1.0):
+            raise ValueError(f"confidence: expected a probability in [0.5, 1), got {confidence!r}")
         self.symbolic = symbolic
         self.require_evidence = require_evidence
         self.confidence = confidence

@@ -8,6 +8,7 @@ import py_trees
 
 from .adaptive import AdaptiveActionSelector, Selection
 from .skills import Skill, SkillRunner, SkillSource, skill_factory
+from .templates import logical_conditions
 
 Status = py_trees.common.Status
 
@@ -39,6 +40,9 @@ class PriorNode(py_trees.behaviour.Behaviour):
         skills: SkillSource | None = None,
     ) -> None:
         super().__init__(name)
+        if not isinstance(selector, AdaptiveActionSelector):
+            raise TypeError(f"selector: expected an AdaptiveActionSelector, got {type(selector).__name__}")
+        goal = logical_conditions(goal, "goal")
         unknown = set(goal) - set(selector.symbolic.factor_index)
         if unknown:
             raise ValueError(f"goal: unknown factors {sorted(unknown)}; known: {selector.symbolic.factors}")
@@ -73,6 +77,8 @@ class SkillNode(py_trees.behaviour.Behaviour):
     """Leaf running one :class:`~aiflow.bt.skills.Skill`: ``start`` on entry, ``update`` per tick, ``stop`` on exit."""
 
     def __init__(self, skill: Skill) -> None:
+        if not all(callable(getattr(skill, method, None)) for method in ("start", "update", "stop")):
+            raise TypeError(f"skill: expected a Skill (name, start, update, stop), got {type(skill).__name__}")
         super().__init__(skill.name)
         self.runner = SkillRunner(lambda _: skill)
         self.skill = skill
@@ -88,6 +94,8 @@ class Condition(py_trees.behaviour.Behaviour):
     """Leaf returning SUCCESS when ``predicate()`` is true, else FAILURE."""
 
     def __init__(self, name: str, predicate: Callable[[], bool]) -> None:
+        if not callable(predicate):
+            raise TypeError(f"predicate: expected a callable () -> bool, got {predicate!r}")
         super().__init__(name)
         self.predicate = predicate
 
@@ -99,6 +107,8 @@ class Action(py_trees.behaviour.Behaviour):
     """Leaf that runs ``command()`` each tick and returns the status it reports (RUNNING while in progress)."""
 
     def __init__(self, name: str, command: Callable[[], Status]) -> None:
+        if not callable(command):
+            raise TypeError(f"command: expected a callable () -> Status, got {command!r}")
         super().__init__(name)
         self.command = command
 

@@ -40,6 +40,8 @@ class CallableSkill:
     """
 
     def __init__(self, name: str, execute: Callable[[str], object]) -> None:
+        if not callable(execute):
+            raise TypeError(f"execute: expected a callable execute(action_name), got {execute!r}")
         self.name = name
         self.execute = execute
 
@@ -64,6 +66,8 @@ def skill_factory(
     if (skills is None) == (execute is None):
         raise ValueError("skills, execute: expected exactly one (a name -> Skill mapping or factory, or a callable)")
     if execute is not None:
+        if not callable(execute):
+            raise TypeError(f"execute: expected a callable execute(action_name), got {execute!r}")
         return lambda name: CallableSkill(name, execute)
     if isinstance(skills, Mapping):
         table = dict(skills)

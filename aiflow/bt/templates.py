@@ -19,14 +19,38 @@ TRUE, FALSE = 0, 1
 IDLE = "idle"
 
 
+def _probability(value, name: str, low: float, high: float, high_open: bool) -> float:
+    """``value`` as a float in ``[low, high)`` (``high_open``) or ``(low, high]``; a ``ValueError`` naming it."""
+    number = isinstance(value, int | float | np.floating) and not isinstance(value, bool)
+    inside = number and ((low <= value < high) if high_open else (low < value <= high))
+    if not inside:
+        interval = f"[{low:g}, {high:g})" if high_open else f"({low:g}, {high:g}]"
+        raise ValueError(f"{name}: expected a probability in {interval}, got {value!r}")
+    return float(value)
+
+
+def logical_conditions(value, name: str) -> dict[str, bool]:
+    """``{factor name: True / False}``; a string value such as ``"no"`` (truthy) would be misread as True."""
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{name}: expected a mapping {{factor name: True / False}}, got {value!r}")
+    for factor, wanted in value.items():
+        if not isinstance(factor, str) or not isinstance(wanted, bool | np.bool_):
+            raise ValueError(f"{name}[{factor!r}]: expected a factor name mapped to True or False, got {wanted!r}")
+    return {factor: bool(wanted) for factor, wanted in value.items()}
+
+
 def set_state_transition(value: bool, success: float = 0.9, keep: float = 0.95) -> torch.Tensor:
     """``B`` of an action whose postcondition sets a binary factor to ``value``.
 
     Columns are the current state ``[true, false]``. For ``value = True`` this is the research's
     ``[[keep, success], [1 - keep, 1 - success]]``, e.g. moveTo ``[[.95, .9], [.05, .1]]``; mirrored for False.
     """
-    if not (0.0 < success <= 1.0 and 0.0 < keep <= 1.0):
-        raise ValueError(f"success, keep: expected probabilities in (0, 1], got {success}, {keep}")
+    if not isinstance(value, bool | np.bool_):
+        raise ValueError(f"value: expected True or False, got {value!r}")
+    for probability in (success, keep):
+        number = isinstance(probability, int | float | np.floating) and not isinstance(probability, bool)
+        if not (number and 0.0 < probability <= 1.0):
+            raise ValueError(f"success, keep: expected probabilities in (0, 1], got {success!r}, {keep!r}")
     to_true = torch.tensor([[keep, success], [1.0 - keep, 1.0 - success]])
     return to_true if value else to_true.flip(0).flip(1)
 
@@ -74,12 +98,21 @@ class SymbolicModel:
         idle_drift: float = 0.0,
         initial_states: Mapping[str, Sequence[float]] | None = None,
     ) -> None:
+        if isinstance(factors, str) or not isinstance(factors, Sequence) or not factors:
+            raise ValueError(f"factors: expected a non-empty list of factor names, got {factors!r}")
+        if not all(isinstance(name, str) for name in factors):
+            raise ValueError(f"factors: expected names (str), got {list(factors)}")
         if len(set(factors)) != len(factors):
             raise ValueError(f"factors: names must be unique, got {list(factors)}")
-        if not 0.0 <= observation_error < 0.5:
-            raise ValueError(f"observation_error: expected a probability in [0, 0.5), got {observation_error}")
-        if not 0.0 <= idle_drift < 0.5:
-            raise ValueError(f"idle_drift: expected a probability in [0, 0.5), got {idle_drift}")
+        observation_error = _probability(observation_error, "observation_error", 0.0, 0.5, high_open=True)
+        idle_drift = _probability(idle_drift, "idle_drift", 0.0, 0.5, high_open=True)
+        if isinstance(actions, str) or not isinstance(actions, Sequence):
+            raise ValueError(f"actions: expected a list of ActionTemplate, got {actions!r}")
+        for action in actions:
+            if not isinstance(action, ActionTemplate) or not isinstance(action.name, str):
+                raise ValueError(f"actions: expected ActionTemplate instances with str names, got {action!r}")
+            logical_conditions(action.preconditions, f"action {action.name!r}: preconditions")
+            logical_conditions(action.postconditions, f"action {action.name!r}: postconditions")
         names = [a.name for a in actions]
         if IDLE in names or len(set(names)) != len(names):
             raise ValueError(f"actions: names must be unique and not {IDLE!r}, got {names}")
@@ -110,6 +143,8 @@ class SymbolicModel:
         likelihood = torch.tensor([[1.0 - error, error], [error, 1.0 - error]])
         initial = [torch.tensor([0.5, 0.5]) for _ in self.factors]
         for name, value in (initial_states or {}).items():
+            if name not in self.factor_index:
+                raise ValueError(f"initial_states: unknown factor {name!r}; known: {self.factors}")
             initial[self.factor_index[name]] = torch.as_tensor(value, dtype=torch.float32)
         likelihoods = [likelihood] * len(self.factors)
         self.model = CategoricalModel(likelihoods, transitions, initial_states=initial, plans=plans)
@@ -124,9 +159,11 @@ class SymbolicModel:
 
     def observation(self, observed: Mapping[str, bool | None]) -> torch.Tensor:
         """One-hot observation ``(1, F, 2)`` from ``{factor: True / False / None (missing)}``; unlisted = missing."""
+        if not isinstance(observed, Mapping):
+            raise ValueError(f"observed: expected a mapping {{factor name: True / False / None}}, got {observed!r}")
         unknown = set(observed) - set(self.factor_index)
         if unknown:
-            raise ValueError(f"observed: unknown factors {sorted(unknown)}")
+            raise ValueError(f"observed: unknown factors {sorted(unknown, key=repr)}")
         indices = torch.full((1, len(self.factors)), -1, dtype=torch.long)
         for name, value in observed.items():
             if value is not None and not isinstance(value, bool | np.bool_):

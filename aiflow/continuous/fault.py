@@ -26,6 +26,7 @@ All sensors lost
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Mapping, Sequence
 
@@ -49,8 +50,9 @@ def mahalanobis(residual: torch.Tensor, mean: torch.Tensor, inverse_covariance: 
 
 def chebyshev_threshold(dimension: int, alpha: float) -> float:
     """Alarm threshold ``n / alpha`` on ``d_M`` (the multivariate Chebyshev bound ``Pr[d_M >= n/alpha] <= alpha``)."""
-    if not 0 < alpha < 1:
-        raise ValueError(f"alpha: expected a false-alarm probability in (0, 1), got {alpha}")
+    dimension = positive_int(dimension, "dimension")
+    if isinstance(alpha, bool) or not isinstance(alpha, numbers.Real) or not 0 < alpha < 1:
+        raise ValueError(f"alpha: expected a false-alarm probability in (0, 1), got {alpha!r}")
     return dimension / alpha
 
 
@@ -63,9 +65,15 @@ class ResidualDetector(nn.Module):
 
     def __init__(self, sensors: Sequence[tuple[str, int]], alpha: float = 0.05, ridge: float = 1e-9) -> None:
         super().__init__()
-        if not sensors:
-            raise ValueError("sensors: expected at least one (name, width) pair")
+        if isinstance(sensors, str) or not sensors:
+            raise ValueError(f"sensors: expected at least one (name, width) pair, got {sensors!r}")
+        for pair in sensors:
+            if not (isinstance(pair, tuple | list) and len(pair) == 2 and isinstance(pair[0], str)):
+                raise ValueError(f"sensors: expected (name, width) pairs, got {pair!r}")
+            positive_int(pair[1], f"sensors[{pair[0]!r}] width")
         chebyshev_threshold(1, alpha)
+        if isinstance(ridge, bool) or not isinstance(ridge, numbers.Real) or not 0 <= ridge < math.inf:
+            raise ValueError(f"ridge: expected a finite number >= 0, got {ridge!r}")
         self.sensors = tuple(sensors)
         self.alpha, self.ridge = float(alpha), float(ridge)
         widths = [w for _, w in self.sensors]
@@ -93,6 +101,11 @@ class ResidualDetector(nn.Module):
         covariance = (
             covariance + self.ridge * torch.eye(self.dimension, dtype=samples.dtype) * covariance.diagonal().mean()
         )
+        if bool((covariance.diagonal() <= 0).any()):  # the ridge scales with the mean variance: no help at 0
+            component = int(torch.nonzero(covariance.diagonal() <= 0)[0])
+            raise ValueError(f"samples: residual component {component} does not vary over the {samples.shape[0]} "
+                             "samples (and the ridge cannot regularise it); calibrate on a run with sensor "
+                             "noise")  # fmt: skip
         self.register_buffer("mean", mean)
         self.register_buffer("covariance", covariance)
         # inverse of the marginal covariance with each single sensor left out (index S = none left out)

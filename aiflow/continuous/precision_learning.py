@@ -11,6 +11,7 @@ back into the controller's log-precision parameters, so it acts online on percep
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -19,6 +20,8 @@ from torch import nn
 
 def variance_update(variance: torch.Tensor, error: torch.Tensor, rate: float) -> torch.Tensor:
     """One step of ``s <- s + rate (mean_b eps^2 - s)``: variance ``(m,)``, error ``(B, m)``; returns ``(m,)``."""
+    if isinstance(rate, bool) or not isinstance(rate, numbers.Real) or not 0 < rate <= 1:
+        raise ValueError(f"rate: expected a value in (0, 1], got {rate!r}")
     return variance + rate * (error.square().mean(0) - variance)
 
 
@@ -43,8 +46,12 @@ class OnlineVarianceLearner:
         rate: float | None = None,
         minimum_variance: float = 1e-12,
     ) -> None:
-        if rate is not None and not 0 < rate <= 1:
-            raise ValueError(f"rate: expected None or a value in (0, 1], got {rate}")
+        if rate is not None and (isinstance(rate, bool) or not isinstance(rate, numbers.Real) or not 0 < rate <= 1):
+            raise ValueError(f"rate: expected None or a value in (0, 1], got {rate!r}")
+        if not isinstance(getattr(controller, "sensor_names", None), Sequence):
+            raise TypeError(f"controller: expected an AIC, UAIC or StateEstimator, got {type(controller).__name__}")
+        if isinstance(sensors, str) or not sensors or not all(isinstance(s, str) for s in sensors):
+            raise ValueError(f"sensors: expected a non-empty list of sensor names, got {sensors!r}")
         if not minimum_variance > 0:
             raise ValueError(f"minimum_variance: expected > 0, got {minimum_variance}")
         names = controller.sensor_names

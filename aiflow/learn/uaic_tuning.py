@@ -189,8 +189,9 @@ def _safe_sqrt(value: torch.Tensor) -> torch.Tensor:
 def uniform_box(count: int, low: Sequence[float], high: Sequence[float], generator: torch.Generator) -> torch.Tensor:
     """``count`` points ``(count, n)`` uniform in the box ``[low, high]`` (float64)."""
     low_t, high_t = torch.as_tensor(low, dtype=torch.float64), torch.as_tensor(high, dtype=torch.float64)
-    if low_t.shape != high_t.shape or low_t.ndim != 1 or (high_t < low_t).any():
-        raise ValueError(f"low/high: expected two (n,) bounds with low <= high, got {list(low)}/{list(high)}")
+    finite = bool(torch.isfinite(low_t).all() and torch.isfinite(high_t).all())
+    if low_t.shape != high_t.shape or low_t.ndim != 1 or not finite or (high_t < low_t).any():
+        raise ValueError(f"low/high: expected two finite (n,) bounds with low <= high, got {list(low)}/{list(high)}")
     return low_t + (high_t - low_t) * torch.rand(count, low_t.shape[0], dtype=torch.float64, generator=generator)
 
 

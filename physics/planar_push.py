@@ -82,7 +82,7 @@ from physics.contact import (
 )
 from physics.point_robot import obstacle_arrays
 from physics.protocol import ControlSpec, Randomisation
-from physics.simulator import WarpSimulator
+from physics.simulator import WarpSimulator, check_positive
 
 ROBOT_MASS = wp.constant(0)
 ROBOT_RADIUS = wp.constant(1)
@@ -567,10 +567,9 @@ class PlanarPush(WarpSimulator):
                         object_size_x=size[0], object_size_y=size[1], max_speed=max_speed,
                         max_yaw_rate=max_yaw_rate, max_accel=max_accel, max_yaw_accel=max_yaw_accel,
                         time_constant=time_constant, lateral_time_constant=lateral_time_constant,
-                        stiffness=stiffness)  # fmt: skip
+                        stiffness=stiffness, dt=dt)  # fmt: skip
         for name, value in positive.items():
-            if not value > 0.0:
-                raise ValueError(f"{name} must be positive, got {value!r}")
+            check_positive(name, value)
         for name, value in (
             ("time_constant", time_constant),
             ("lateral_time_constant", lateral_time_constant),

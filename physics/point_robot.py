@@ -30,7 +30,7 @@ import warp as wp
 
 from physics.contact import box_table, circle_may_touch, clip_norm, disc_vs_box, disc_vs_circle, may_touch
 from physics.protocol import ControlSpec, Randomisation
-from physics.simulator import WarpSimulator
+from physics.simulator import WarpSimulator, check_positive
 
 MASS = wp.constant(0)
 RADIUS = wp.constant(1)
@@ -262,9 +262,9 @@ class PointRobot(WarpSimulator):
             ("max_accel", max_accel),
             ("time_constant", time_constant),
             ("stiffness", stiffness),
+            ("dt", dt),
         ):
-            if not value > 0.0:
-                raise ValueError(f"{name} must be positive, got {value!r}")
+            check_positive(name, value)
         if (
             isinstance(substeps, int) and substeps >= 1 and time_constant < dt / substeps
         ):  # explicit velocity tracking overshoots (and can diverge) below h

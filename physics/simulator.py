@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
+import numbers
 import weakref
 from collections.abc import Mapping
 from typing import ClassVar
@@ -54,6 +56,15 @@ def torch_stream(device: torch.device):
     if device.type != "cuda":
         return contextlib.nullcontext()
     return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device)))
+
+
+def check_positive(name: str, value) -> float:
+    """``value`` as a float if it is a finite real number > 0 (a ``ValueError`` naming ``name`` otherwise): a
+    setting of inf or NaN would reach the kernels as a non-finite step, radius or gain."""
+    number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not (number and 0.0 < value < math.inf):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return float(value)
 
 
 class WarpSimulator(Simulator):
@@ -91,11 +102,10 @@ class WarpSimulator(Simulator):
         device: str,
         seed: int,
     ) -> None:
-        if not isinstance(num_worlds, int) or num_worlds < 1:
+        if isinstance(num_worlds, bool) or not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds must be a positive int, got {num_worlds!r}")
-        if not dt > 0.0:
-            raise ValueError(f"dt must be positive, got {dt!r}")
-        if not isinstance(substeps, int) or substeps < 1:
+        check_positive("dt", dt)
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps must be a positive int, got {substeps!r}")
         missing = set(self.param_names) - set(nominal)
         if missing:

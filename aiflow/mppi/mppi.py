@@ -376,6 +376,10 @@ class MPPI(nn.Module):
                 key = next(key for key, value in leaves if not bool(torch.isfinite(value).all()))
                 raise ValueError(f"state[{key!r}]: contains NaN or inf")
             return state
+        if isinstance(self.model, SimulatorModel):
+            raise TypeError(f"state: expected a TensorDict of the simulator's state entries "
+                            f"{[name for name, _ in getattr(self.model.simulator, 'state_layout', ())]}, got "
+                            f"{type(state).__name__}")  # fmt: skip
         state = real_tensor(state, "state", self.dtype, self.device)
         shape = tuple(state.shape)
         if state.ndim == 1 and self.batch == 1:

@@ -140,3 +140,16 @@ def test_m3p2i_checks_its_own_settings(kwargs, match):
 def test_samplers_check_their_settings(build, error, match):
     with pytest.raises(error, match=match):
         build()
+
+
+@pytest.mark.parametrize("state", [torch.zeros(4), {"robot_pos": torch.zeros(2), "robot_vel": torch.zeros(2)}])
+def test_a_simulator_controller_names_the_tensordict_it_expects(state):
+    pytest.importorskip("warp")
+    from physics import PointRobot
+
+    def cost(rollout, controls):
+        return rollout.states["robot_pos"].square().sum(-1)
+
+    controller = MPPI(PointRobot(8), cost, 2, 8, 3, seed=0)  # a plain tensor raised an AttributeError in the model
+    with pytest.raises(TypeError, match=r"state: expected a TensorDict of the simulator's state entries \['robot_pos'"):
+        controller.command(state)

@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDict
 
 from aiflow.bt import AdaptiveActionSelector
+from aiflow.bt.templates import logical_conditions
 from aiflow.mppi.m3p2i import M3P2I
 from aiflow.tamp.skills import SkillRegistry
 
@@ -31,6 +32,9 @@ class AlternativesNode(py_trees.behaviour.Behaviour):
 
     def __init__(self, name: str, selector: AdaptiveActionSelector, goal: Mapping[str, bool]):
         super().__init__(name)
+        if not isinstance(selector, AdaptiveActionSelector):
+            raise TypeError(f"selector: expected an AdaptiveActionSelector, got {type(selector).__name__}")
+        goal = logical_conditions(goal, "goal")
         unknown = set(goal) - set(selector.symbolic.factor_index)
         if unknown:
             raise ValueError(f"goal: unknown factors {sorted(unknown)}; known: {selector.symbolic.factors}")
@@ -71,8 +75,12 @@ class PlannerControllerLoop:
         observation_error: float = 0.0,
         idle_drift: float = 0.0,
     ):
-        if planner_period < 1:
-            raise ValueError(f"planner_period: expected >= 1, got {planner_period}")
+        if isinstance(planner_period, bool) or not isinstance(planner_period, int) or planner_period < 1:
+            raise ValueError(f"planner_period: expected an int >= 1, got {planner_period!r}")
+        if not isinstance(registry, SkillRegistry):
+            raise TypeError(f"registry: expected a SkillRegistry, got {type(registry).__name__}")
+        if not isinstance(controller, M3P2I):
+            raise TypeError(f"controller: expected an M3P2I, got {type(controller).__name__}")
         self.registry, self.controller, self.goal = registry, controller, dict(goal)
         self.planner_period, self.episodes = planner_period, controller.episodes
         self.selectors = [

@@ -42,9 +42,16 @@ class SkillRegistry:
     """Action name -> :class:`Skill`; builds the symbolic model, the observations and the M3P2I modes."""
 
     def __init__(self, skills: Sequence[Skill]):
+        if skills is None or isinstance(skills, str | Skill):
+            raise ValueError(f"skills: expected a list of Skill, got {skills!r}")
         skills = list(skills)
         if not skills:
             raise ValueError("skills: expected at least one Skill")
+        for i, skill in enumerate(skills):
+            if not isinstance(skill, Skill) or not isinstance(skill.template, ActionTemplate):
+                raise ValueError(f"skills[{i}]: expected a Skill of an ActionTemplate, got {skill!r}")
+            if not callable(skill.cost) or not callable(skill.observer):
+                raise ValueError(f"skills[{i}] ({skill.name!r}): cost and observer must be callables")
         names = [skill.name for skill in skills]
         if len(set(names)) != len(names):
             raise ValueError(f"skills: action names must be unique, got {names}")

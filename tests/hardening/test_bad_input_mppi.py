@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from aiflow.mppi import M3P2I, MPPI, GaussianSampler, HaltonSplineSampler, Mode, halton, natural_cubic_spline_basis
+from aiflow.mppi.costs import CircleClearance, PositionToGoal, wrap_angle
 
 
 def _dynamics(x, u):
@@ -153,3 +154,19 @@ def test_a_simulator_controller_names_the_tensordict_it_expects(state):
     controller = MPPI(PointRobot(8), cost, 2, 8, 3, seed=0)  # a plain tensor raised an AttributeError in the model
     with pytest.raises(TypeError, match=r"state: expected a TensorDict of the simulator's state entries \['robot_pos'"):
         controller.command(state)
+
+
+@pytest.mark.parametrize(
+    ("build", "error", "match"),
+    [
+        (lambda: wrap_angle(torch.ones(3), 0), ValueError, "symmetry: expected an int >= 1"),  # ZeroDivisionError
+        (lambda: PositionToGoal("robot_pos", torch.tensor([1 + 1j, 0])), TypeError, "goal: expected real numbers"),
+        (lambda: CircleClearance(torch.tensor([[math.nan, 0.0, 1.0]]), 0.2), ValueError, "circles: expected finite"),
+        (lambda: CircleClearance(torch.tensor([[0.0, 0.0]]), 0.2), ValueError, r"circles: expected \(J, 3\)"),
+        (lambda: CircleClearance(torch.tensor([[0.0, 0.0, 1.0]]), math.nan), ValueError, "robot_radius finite"),
+        (lambda: CircleClearance(torch.tensor([[0.0, 0.0, 1.0]]), 0.2, math.nan), ValueError, "margin must be"),
+    ],
+)
+def test_cost_terms_check_their_settings(build, error, match):
+    with pytest.raises(error, match=match):
+        build()

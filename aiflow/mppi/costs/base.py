@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from aiflow.mppi.validation import real_tensor
 from physics.protocol import Rollout
 
 
@@ -42,7 +43,7 @@ class GoalTerm(CostTerm):
         self.register_buffer("_goal", self._validated(goal, torch.device("cpu")))
 
     def _validated(self, goal, device: torch.device) -> torch.Tensor:
-        value = torch.as_tensor(goal, dtype=torch.float32).to(device)
+        value = real_tensor(goal, "goal", torch.float32, device)
         shape, n = tuple(value.shape), len(self.goal_shape)
         if shape != self.goal_shape and not (len(shape) == n + 1 and shape[1:] == self.goal_shape and shape[0] >= 1):
             raise ValueError(f"goal: expected shape {self.goal_shape} or (B, *{self.goal_shape}), got {shape}")

@@ -5,10 +5,12 @@ contact forces and effort. Each maps a rollout ``(B, K, T)`` and the inputs ``(B
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 
 from aiflow.mppi.costs.base import CostTerm, GoalTerm
+from aiflow.mppi.validation import real_tensor
 from physics.protocol import Rollout
 
 
@@ -31,6 +33,8 @@ def euclidean_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def wrap_angle(angle: torch.Tensor, symmetry: int = 1) -> torch.Tensor:
     """``angle`` wrapped to ``[-pi/n, pi/n)`` for an object with n-fold rotational symmetry (n = 1: none):
     ``wrap_n(a) = ((a + pi/n) mod 2pi/n) - pi/n``."""
+    if isinstance(symmetry, bool) or not isinstance(symmetry, numbers.Integral) or symmetry < 1:
+        raise ValueError(f"symmetry: expected an int >= 1, got {symmetry!r}")
     period = 2 * math.pi / symmetry
     return torch.remainder(angle + period / 2, period) - period / 2
 
@@ -40,7 +44,7 @@ class PositionToGoal(GoalTerm):
     pushing); goal ``(d,)`` or ``(B, d)``."""
 
     def __init__(self, key: str, goal):
-        goal = torch.as_tensor(goal, dtype=torch.float32)
+        goal = real_tensor(goal, "goal", torch.float32, "cpu")
         super().__init__(goal, tuple(goal.shape[-1:]))
         self.key = key
 
@@ -106,9 +110,16 @@ class CircleClearance(CostTerm):
 
     def __init__(self, circles: torch.Tensor, robot_radius: float, margin: float = 0.1, key: str = "robot_pos"):
         super().__init__()
-        if margin <= 0 or robot_radius < 0:
-            raise ValueError("margin must be > 0 and robot_radius >= 0")
-        self.register_buffer("circles", torch.as_tensor(circles, dtype=torch.float32).reshape(-1, 3))
+        if not (0 < margin < math.inf and 0 <= robot_radius < math.inf):  # NaN fails both
+            raise ValueError(f"margin must be finite and > 0 and robot_radius finite and >= 0, got {margin!r} and "
+                             f"{robot_radius!r}")  # fmt: skip
+        circles = real_tensor(circles, "circles", torch.float32, "cpu")
+        if circles.numel() % 3 or (circles.ndim == 2 and circles.shape[1] != 3) or circles.ndim > 2:
+            raise ValueError(f"circles: expected (J, 3) rows [x, y, r], got shape {tuple(circles.shape)}")
+        circles = circles.reshape(-1, 3)
+        if not bool(torch.isfinite(circles).all()) or bool((circles[:, 2] < 0).any()):
+            raise ValueError("circles: expected finite rows [x, y, r] with r >= 0")
+        self.register_buffer("circles", circles)
         self.robot_radius, self.margin, self.key = robot_radius, margin, key
 
     def clearance(self, position: torch.Tensor) -> torch.Tensor:

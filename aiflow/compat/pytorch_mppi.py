@@ -488,7 +488,13 @@ class MPPI:
     def command(self, state, shift_nominal_trajectory: bool = True, info: Any = None) -> torch.Tensor:
         """Shift the plan (unless ``shift_nominal_trajectory`` is False: refine it in place), run one iteration
         from ``state`` (``(nx,)``, or ``(K, nx)`` start states, one per sample; a TensorDict for a simulator) and
-        return the first input ``(nu,)`` (``(u_per_command, nu)`` if ``u_per_command > 1``)."""
+        return the first input ``(nu,)`` (``(u_per_command, nu)`` if ``u_per_command > 1``). Runs without
+        autograd: dynamics with learnable parameters (a network being trained) would otherwise chain every
+        iteration's rollout into the plan's graph (8.8k nodes after 60 commands of K = 100, T = 15, growing)."""
+        with torch.no_grad():
+            return self._command(state, shift_nominal_trajectory, info)
+
+    def _command(self, state, shift_nominal_trajectory: bool, info: Any) -> torch.Tensor:
         self.info = info
         if shift_nominal_trajectory:
             self.shift_nominal_trajectory()
@@ -910,7 +916,11 @@ class MPPI_Batched(MPPI):  # noqa: N801 (pytorch_mppi's name)
 
     def command(self, states, shift_nominal_trajectory: bool = True, info: Any = None) -> torch.Tensor:
         """One iteration for every problem from ``states`` ``(N, nx)``; the first inputs ``(N, nu)``
-        (``(N, u_per_command, nu)``)."""
+        (``(N, u_per_command, nu)``); without autograd, as :meth:`MPPI.command`."""
+        with torch.no_grad():
+            return self._command(states, shift_nominal_trajectory, info)
+
+    def _command(self, states, shift_nominal_trajectory: bool, info: Any) -> torch.Tensor:
         self.info = info
         states = torch.as_tensor(states).to(dtype=self.dtype, device=self.d)
         if states.shape != (self.N, self.nx):

@@ -121,3 +121,20 @@ def test_kmppi_clips_the_shifted_interpolant_of_in_bound_support_points():
     controller.U = controller._weights @ controller.theta
     command = controller.command(torch.ones(1))  # the shift's interpolant at t = 1 is 0.797 (commanded before)
     assert float(controller.theta[0, 0]) > 0.79 and command.tolist() == pytest.approx([0.7])
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_learnable_dynamics_do_not_chain_the_commands_into_one_autograd_graph(variant):
+    """A network being trained as the dynamics (pytorch_mppi's pendulum_approximate) used to put every
+    iteration's rollout into the plan's graph: 8.8k graph nodes after 60 commands (K = 100, T = 15)."""
+    weight = torch.ones(1, requires_grad=True)
+
+    def dynamics(x, u):
+        return x + weight * u
+
+    controller = VARIANTS[variant](_cost, torch.eye(1))
+    controller.model.dynamics = dynamics
+    state = torch.ones(2, 1) if variant == "MPPI_Batched" else torch.ones(1)
+    for _ in range(3):
+        command = controller.command(state)
+    assert not command.requires_grad and not controller.U.requires_grad

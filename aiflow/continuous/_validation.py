@@ -69,6 +69,8 @@ def _as_float_tensor(value, name: str, like: torch.Tensor | None) -> torch.Tenso
             raise ValueError(f"{name}: expected a tensor of numbers, got {type(value).__name__}") from error
     if value.dtype == torch.bool or value.is_complex():
         raise ValueError(f"{name}: expected real numbers, got dtype {value.dtype}")
+    if value.is_meta:
+        raise ValueError(f"{name}: a tensor on the meta device holds no values; expected one on a real device")
     if like is not None:
         return value.to(dtype=like.dtype, device=like.device)
     return value if value.is_floating_point() else value.to(torch.float64)

@@ -100,8 +100,9 @@ def clean_readings(
                 raise ValueError(f"readings[{name!r}]: expected a ({batch}, {width}) tensor of numbers") from error
         if tuple(value.shape) != (batch, width):
             raise ValueError(f"readings[{name!r}]: expected shape ({batch}, {width}), got {tuple(value.shape)}")
-        if value.dtype == torch.bool or value.is_complex():
-            raise ValueError(f"readings[{name!r}]: expected real numbers, got dtype {value.dtype}")
+        if value.dtype == torch.bool or value.is_complex() or value.is_meta:
+            got = "a meta tensor (no values)" if value.is_meta else f"dtype {value.dtype}"
+            raise ValueError(f"readings[{name!r}]: expected real numbers, got {got}")
         if value.dtype != like.dtype or value.device != like.device:
             value = value.to(dtype=like.dtype, device=like.device)
         if not bounded(value, limit):

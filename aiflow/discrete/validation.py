@@ -25,6 +25,8 @@ def as_tensor(value, name: str, dtype: torch.dtype = torch.float32) -> torch.Ten
     """Convert ``value`` to a floating tensor, rejecting non-numeric and complex input (whose imaginary part a cast
     would drop) with the argument's name."""
     if isinstance(value, torch.Tensor):
+        if value.is_meta:
+            raise ValueError(f"{name}: a tensor on the meta device holds no values; expected one on a real device")
         complex_values = value.is_complex()
     else:
         try:

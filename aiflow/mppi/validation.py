@@ -70,6 +70,8 @@ def real_tensor(value, name: str, dtype: torch.dtype, device) -> torch.Tensor:
         raise TypeError(f"{name}: expected real numbers (a number, list or tensor), got {kind}") from error
     if tensor.is_complex():
         raise TypeError(f"{name}: expected real numbers, got dtype {tensor.dtype}")
+    if tensor.is_meta:
+        raise ValueError(f"{name}: a tensor on the meta device holds no values; expected one on a real device")
     return tensor.to(dtype=dtype, device=device)
 
 

@@ -78,7 +78,7 @@ class ActiveInferenceAgent(nn.Module):
             model.log_action_precision.exp(),
             model.first_controls,
         )
-        self.prior = model.predict_next(self.posterior, action).detach()
+        self.prior = model._predict_next(self.posterior, action).detach()  # select_action's: valid
         return action
 
     def step(self, observation: torch.Tensor, **kwargs) -> TensorDict:

@@ -298,7 +298,7 @@ class LeanSteps:
             total, torch.zeros_like(total), torch.log_softmax(self.log_habits, -1), self.log_policy_precision.exp()
         )
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
-        return action, self.predict_next(posterior, action), posterior, q_pi
+        return action, self._predict_next(posterior, action), posterior, q_pi
 
     def _joint_transition(self) -> torch.Tensor:
         """``T[c] = B_1[c_1] ⊗ .. ⊗ B_F[c_F]`` ``(N, S, S)`` over the joint controls ``c`` and states (C order;
@@ -464,7 +464,7 @@ class LeanSteps:
             self.log_policy_precision.exp(),
         )
         action = self.plans[q_pi.argmax(dim=-1), 0, :]
-        return action, self.predict_next(out["posterior"], action), out["posterior"], q_pi, None
+        return action, self._predict_next(out["posterior"], action), out["posterior"], q_pi, None
 
     def lean_step(self, compile: bool = True, ahead_of_time: bool = False, cache_dir: str | None = None):
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.

@@ -88,7 +88,7 @@ class DirichletLearning:
             previous = self._factor_marginals(
                 self.check_belief(previous_posterior, "previous_posterior", observation.shape[0])
             )
-            action = torch.as_tensor(action, dtype=torch.long)
+            action = self.check_action(action, observation.shape[0])
             for f, name in enumerate(self.concentration_names["B"]):
                 deps = self.transition_dependencies[f]
                 value = update_transition_concentration(

@@ -698,7 +698,7 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
                 "plan_posterior": q_pi,
                 "average_states": average,
                 "action": action,
-                "prior_next": self.predict_next(out["posterior"], action),
+                "prior_next": self._predict_next(out["posterior"], action),
             },
             batch_size=[batch],
         )

@@ -13,6 +13,7 @@ from .planning import (
     plan_posterior,
 )
 from .policies import expectation, infer_policies, predict_plan_states
+from .validation import as_tensor
 
 
 class PlanEvaluation:
@@ -20,7 +21,13 @@ class PlanEvaluation:
     :class:`~aiflow.discrete.model.CategoricalModel` (a mixin: it reads the model's parameters)."""
 
     def predict_next(self, belief: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``q(s_{t+1}) = B_{a} q(s_t)`` per factor (marginals of the dependencies): ``(B, F, M)``, ``(B, F)``."""
+        """``q(s_{t+1}) = B_{a} q(s_t)`` per factor (marginals of the dependencies): ``(B, F, M)``, ``(B, F)``; the
+        action is checked (:meth:`check_action`)."""
+        return self._predict_next(belief, self.check_action(action, belief.shape[0]))
+
+    def _predict_next(self, belief: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """:meth:`predict_next` of an action known to be valid (the steps' own; no data-dependent check, so
+        ``torch.compile(fullgraph=True)`` and ``torch.export`` trace it)."""
         if self.independent:
             factor = torch.arange(self.num_factors, device=action.device)
             return torch.einsum("bfij,bfj->bfi", self.transition[factor, action], belief)
@@ -30,6 +37,25 @@ class PlanEvaluation:
             for f, deps in enumerate(self.transition_dependencies)
         ]
         return self._pad_marginals(nxt)
+
+    def check_action(self, action, batch: int) -> torch.Tensor:
+        """``action`` as ``(B, F)`` long control indices ``0 <= a_f < n_f`` (``(F,)`` is one agent); raises
+        ``ValueError`` naming what was expected (an index out of range or a fraction failed inside torch)."""
+        if not (isinstance(action, torch.Tensor) and action.dtype == torch.long):
+            action = as_tensor(action, "action", None)
+            fractional = action.is_floating_point() and not bool((action == action.round()).all())
+            if action.dtype == torch.bool or fractional:
+                raise ValueError(f"action: expected integer control indices, got {action.dtype} {action.tolist()}")
+            action = action.to(torch.long)
+        if action.ndim == 1:
+            action = action[None]
+        controls = torch.tensor(self.num_controls, device=action.device)
+        if action.shape not in ((batch, self.num_factors), (1, self.num_factors)) or bool(
+            ((action < 0) | (action >= controls)).any()
+        ):
+            raise ValueError(f"action: expected ({batch}, {self.num_factors}) control indices in [0, n_f) for "
+                             f"n = {self.num_controls}, got {action.tolist()}")  # fmt: skip
+        return action.expand(batch, self.num_factors)
 
     def _prefix_levels(self, posterior: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Beliefs at every distinct sequence prefix (:func:`~aiflow.discrete.planning.sequence_prefixes`): per

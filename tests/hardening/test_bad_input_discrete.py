@@ -144,3 +144,25 @@ def test_a_likelihood_with_pymdp_v1s_batch_axis_is_named():
     batched = [np.broadcast_to(A[0], (4, 2, 2))]
     with pytest.raises(ValueError, match=r"A\[0\]: shape \(4, 2, 2\) has 2 state axes for 1 factors; .* batch"):
         _model(A=batched)
+
+
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        (torch.tensor([[5]]), r"action: expected \(1, 1\) control indices in \[0, n_f\) for n = \[2\]"),  # IndexError
+        (torch.tensor([[-1]]), r"action: expected \(1, 1\) control indices"),  # silently the last control
+        (torch.tensor([[0.5]]), "action: expected integer control indices"),
+        (torch.tensor([[True]]), "action: expected integer control indices"),
+    ],
+)
+def test_predict_next_and_dirichlet_learning_check_the_action(action, match):
+    model = CategoricalModel(
+        [torch.eye(2)], [torch.stack([torch.eye(2), torch.eye(2).flip(0)])], transition_layout="control_first",
+        transition_concentration=[torch.ones(2, 2, 2)],
+    )  # fmt: skip
+    posterior = model(OBSERVATION)["posterior"]
+    with pytest.raises(ValueError, match=match):
+        model.predict_next(posterior, action)
+    with pytest.raises(ValueError, match=match):
+        model.update_dirichlet(OBSERVATION, posterior, previous_posterior=posterior, action=action)
+    assert model.predict_next(posterior, [[1]]).tolist() == model.predict_next(posterior, torch.tensor([1])).tolist()

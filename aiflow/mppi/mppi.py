@@ -39,7 +39,7 @@ from aiflow.mppi.validation import (
     seed_value,
     torch_device,
 )
-from aiflow.mppi.weighting import fused_update
+from aiflow.mppi.weighting import BoundFusedUpdate
 from physics.protocol import Simulator
 
 __all__ = ["MPPI", "control_cost", "discounted_costs", "shift_plan"]
@@ -213,8 +213,22 @@ class MPPI(nn.Module):
         if seed is not None:
             self.generator.manual_seed(seed)
         self.info: dict[str, torch.Tensor] = {}
+        self._step_bounds = None  # ((u_min, u_max), their versions, both tiled over the horizon): step_bounds()
+        self._bound_update: BoundFusedUpdate | None = None  # fused_step's launch, bound to plan, beta, best
         self._recorded: dict[int, RecordedEvaluation] = {}  # by simulator (M3P2I keeps one per mode count)
         self.history: list[dict[str, torch.Tensor]] = []
+
+    #: attributes holding recorded Warp launches (ctypes pointers): dropped from copies, rebuilt on their next call
+    _launch_caches: tuple[str, ...] = ("_bound_update",)
+
+    def __getstate__(self) -> dict:
+        """The state that ``copy.deepcopy`` and pickling take: everything but the recorded launches
+        (``_launch_caches``), which cannot be copied and are rebound by the copy's next call."""
+        state = super().__getstate__()  # a copy of the instance dict (nn.Module's)
+        for name in self._launch_caches:
+            if name in state:
+                state[name] = None
+        return state
 
     def set_exploration(
         self,
@@ -236,6 +250,19 @@ class MPPI(nn.Module):
             eta_min, eta_max = eta_bounds_pair(eta_bounds)
             self.eta_bounds = tuple(v.to(dtype=self.dtype, device=self.device) for v in (eta_min, eta_max))
 
+    def step_bounds(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """``(u_min, u_max)`` tiled over the horizon, ``(T, m)`` each (None where unbounded): the bounds of the
+        sampling stage (the same clip as the ``(m,)`` bounds, on a faster path of
+        :func:`aiflow.mppi.stages.sample_controls`); rebuilt when a bound is replaced or edited in place."""
+        bounds = (self.u_min, self.u_max)
+        versions = (self.horizon, *(None if u is None else u._version for u in bounds))
+        cached = self._step_bounds
+        if cached is None or cached[0][0] is not bounds[0] or cached[0][1] is not bounds[1] or cached[1] != versions:
+            tiled = tuple(None if u is None else u.expand(self.horizon, self.control_dim).contiguous()
+                          for u in (self.u_min, self.u_max))  # fmt: skip
+            cached = self._step_bounds = (bounds, versions, tiled)  # holds the bounds: no identity reused
+        return cached[2]
+
     def _clip(self, controls: torch.Tensor) -> torch.Tensor:
         """``clip(controls, u_min, u_max)`` where bounds are set."""
         if self.u_min is None and self.u_max is None:
@@ -256,6 +283,7 @@ class MPPI(nn.Module):
     def sample_controls(self) -> torch.Tensor:
         """Stage 1: draw ``V`` ``(B, K, T, m)``: special samples first, then ``clip(U + s_b E)``
         (:func:`aiflow.mppi.stages.sample_controls`)."""
+        step_bounds = self.step_bounds()
         return stages.sample_controls(
             self.sampler,
             self.plan,
@@ -265,8 +293,8 @@ class MPPI(nn.Module):
             best=self.best_sample if self.previous_plan_sample else None,
             zero_noise_sample=self.zero_noise_sample,
             null_sample=self.null_sample,
-            u_min=self.u_min,
-            u_max=self.u_max,
+            u_min=step_bounds[0],
+            u_max=step_bounds[1],
         )
 
     def evaluate(self, state: torch.Tensor | TensorDict, controls: torch.Tensor) -> torch.Tensor:
@@ -358,9 +386,13 @@ class MPPI(nn.Module):
         stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)``
         (the previous plan where no sample is feasible). Float32 ``controls`` ``(B, K, T, m)`` and ``costs``
         ``(B, K)``, no gradient."""
-        optimal, weights, eta, rho, feasible = fused_update(
-            costs, controls, self.log_beta, self.best_sample, self.plan, self.eta_bounds
-        )
+        bound = self._bound_update
+        if bound is None or not bound.matches(costs.shape[1], self.log_beta, self.best_sample, self.plan,
+                                              self.eta_bounds):  # fmt: skip
+            bound = self._bound_update = BoundFusedUpdate(
+                costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
+            )
+        optimal, weights, eta, rho, feasible = bound(costs, controls)
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal
 
@@ -435,7 +467,7 @@ class MPPI(nn.Module):
             raise
         controls, costs = recorded.evaluate(
             self.sampler, self.generator, self.plan, self.best_sample if self.previous_plan_sample else None,
-            self.noise_scale if self._scaled_noise else None, self.u_min, self.u_max, self.zero_noise_sample,
+            self.noise_scale if self._scaled_noise else None, *self.step_bounds(), self.zero_noise_sample,
             self.null_sample, self.model.cost,
         )  # fmt: skip
         self.model.last_rollout = recorded.rollout

@@ -41,6 +41,7 @@ import torch
 import warp as wp
 from torch import nn
 
+from aiflow.mppi.costs.base import BoundCost
 from aiflow.mppi.costs.push_kernel import float_array
 from physics.protocol import Rollout
 from physics.replay import RecordedLaunch, cached_descriptor
@@ -86,6 +87,14 @@ class CostToGo:
 
         C_T = w_time (tau + tau_turn) + w_reach f sum_i max(|p_c,i| - b, 0)
 
+    or, with ``concurrent_turn``, ``w_time (tau_a + sqrt(tau_c^2 + tau_turn^2)) + ...`` (``tau_a`` the approach,
+    ``tau_c = ||p_G - p_O|| / v_s`` the carry): the turn is made while the object is carried (an off-centre push
+    turns it as it moves it), so far from the goal, where the carry takes longer than the turn, a yaw error costs
+    little time (``d/d tau_turn = tau_turn / sqrt(...)``) and near it the turn dominates. Counted in series, a push
+    that turned the object further (a diagonal push turns a square towards 45 deg) cost more turn time than the
+    carry it saved: the robot stopped behind the object's corner 0.84 m from the goal for the rest of the episode
+    (push-only, middle-corner, seed 1).
+
     where ``b`` bounds the robot centre's free space ``[-b, b]^2`` (a contact point outside it, e.g. behind a box in
     a corner, cannot be reached) and ``p_c`` is the contact point of the side ``reach_side`` (default: the skill's
     own ``s``; a pull that hands the object over to a placing push counts the push's contact point,
@@ -114,6 +123,7 @@ class CostToGo:
     turn_distance: float = math.inf
     wall_bound: float = math.inf
     reach_side: float = math.nan
+    concurrent_turn: bool = False
 
     def __post_init__(self) -> None:
         if self.turn_rate < 0 or not math.isfinite(self.turn_rate):
@@ -145,7 +155,8 @@ class CostToGo:
 
 
 _TO_GO_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
-                 "reach_weight", "bound", "turn_rate", "turn_distance", "wall_bound", "reach_side")  # fmt: skip
+                 "reach_weight", "bound", "turn_rate", "turn_distance", "wall_bound", "reach_side",
+                 "concurrent_turn")  # fmt: skip
 
 
 @functools.lru_cache(maxsize=64)
@@ -153,8 +164,8 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
     """Per-row ``(N rows, 1)`` parameters of the members' cost-to-go (row block n from ``to_go[n]``; a fade of 0
     becomes a factor of 1 through ``fade_on``; the reach weight is 0 without a finite bound; the turn rate becomes
     ``turn_time`` ``1 / omega_s`` (0: no turn term) and an infinite turn distance a factor of 1 through
-    ``turn_near_on``), or None when no member has a terminal cost. Cached (read-only tensors): ``CostToGo`` is
-    frozen, so equal members give equal tables."""
+    ``turn_near_on``; ``concurrent_turn`` is 0 without a turn term), or None when no member has a terminal cost.
+    Cached (read-only tensors): ``CostToGo`` is frozen, so equal members give equal tables."""
     if all(c.time_weight <= 0 and c.reach_weight <= 0 for c in to_go):
         return None
     table = {}
@@ -167,6 +178,8 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
         if name == "fade":
             table["fade_on"] = torch.tensor([float(v > 0) for v in values]).repeat_interleave(rows)[:, None]
             values = [v if v > 0 else 1.0 for v in values]
+        if name == "concurrent_turn":  # without a turn term the serial sum is the exact carry
+            values = [float(v > 0 and c.turn_rate > 0) for v, c in zip(values, to_go, strict=True)]
         if name == "turn_rate":
             name, values = "turn_time", [1.0 / v if v > 0 else 0.0 for v in values]
         if name == "turn_distance":  # the ramp's span D - d_tol (1 where the turn counts everywhere)
@@ -179,10 +192,10 @@ def _cost_to_go_rows(to_go: tuple[CostToGo, ...], rows: int, device: torch.devic
     return table
 
 
-#: the columns of the per-row parameters ``(R, 15)`` that :func:`cost_to_go_kernel` reads
+#: the columns of the per-row parameters ``(R, 16)`` that :func:`cost_to_go_kernel` reads
 _KERNEL_FIELDS = ("side", "time_weight", "robot_speed", "transport_speed", "contact", "tolerance", "fade",
                   "fade_on", "reach_weight", "bound", "turn_time", "turn_distance", "turn_near_on", "wall_bound",
-                  "reach_side")  # fmt: skip
+                  "reach_side", "concurrent_turn")  # fmt: skip
 
 
 @wp.func
@@ -258,13 +271,16 @@ def cost_to_go_kernel(
     fade_on = table[r, 7] > 0.0
     if fade_on:
         approach = approach * fade
-    tau = approach + distance / table[r, 3]
+    carry = distance / table[r, 3]
     yaw = _remainder(object_yaw[b, k, t, 0] - goal[2] + wp.pi / 4.0, wp.pi / 2.0) - wp.pi / 4.0
     turn_distance = table[r, 11]
     near = float(1.0)  # noqa: UP018 (a Warp dynamic variable)
     if table[r, 12] > 0.0:
         near = wp.min(wp.max(turn_distance - distance, 0.0) / (turn_distance - tolerance), 1.0)
-    tau = tau + near * wp.abs(yaw) * table[r, 10]
+    turn = near * wp.abs(yaw) * table[r, 10]
+    tau = approach + carry + turn
+    if table[r, 15] > 0.0:
+        tau = approach + wp.sqrt(carry * carry + turn * turn + 1.0e-12)
     cost = table[r, 1] * tau
     reach_weight = table[r, 8]
     if reach_weight > 0.0:
@@ -332,12 +348,14 @@ def _stacked_cost_to_go_reference(table: dict[str, torch.Tensor], rollout: Rollo
     approach = ((rho - contact).abs() + contact * phi) / table["robot_speed"]
     fade = ((distance - table["tolerance"]).clamp_min(0) / table["fade"]).clamp(max=1.0)
     approach = torch.where(table["fade_on"] > 0, approach * fade, approach)
-    tau = approach + distance / table["transport_speed"]
+    carry = distance / table["transport_speed"]
     yaw = states["object_yaw"][:, :, -1, 0] - goal[2]
     yaw = torch.remainder(yaw + math.pi / 4, math.pi / 2) - math.pi / 4
     near = (table["turn_distance"] - distance).clamp_min(0) / (table["turn_distance"] - table["tolerance"])
     near = torch.where(table["turn_near_on"] > 0, near.clamp(max=1.0), torch.ones_like(near))
-    tau = tau + near * yaw.abs() * table["turn_time"]
+    turn = near * yaw.abs() * table["turn_time"]
+    concurrent = (carry.square() + turn.square() + 1e-12).sqrt()
+    tau = torch.where(table["concurrent_turn"] > 0, approach + concurrent, approach + carry + turn)
     cost = table["time_weight"] * tau
     point = obj + (contact * table["reach_side"])[..., None] * to_goal / (distance[..., None] + _EPS)
     reach = (point.abs() - table["bound"][..., None]).clamp_min(0).sum(-1)
@@ -492,6 +510,76 @@ def _fused(
     return out
 
 
+class _BoundLaunches:
+    """The step-cost and cost-to-go launches bound to one float32 rollout ``(B, K, T)`` whose buffers persist between
+    calls (the recorded evaluation's): the rollout's four arrays are bound once, a call sets the controls, the
+    persistent parameter tables (cached descriptors), the scalars and a fresh output. The same kernels and
+    arguments as :func:`_fused` and :func:`_fused_cost_to_go`, hence the same values."""
+
+    def __init__(self, rollout: Rollout) -> None:
+        wp.init()
+        states = rollout.states
+        self.arrays = (states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+        self.shape = tuple(self.arrays[0].shape[:3])
+        self.torch_device = self.arrays[0].device
+        self.device = str(wp.device_from_torch(self.torch_device))
+        self._step: RecordedLaunch | None = None
+        self._to_go: RecordedLaunch | None = None
+
+    def step_costs(self, controls: torch.Tensor, *parameters) -> torch.Tensor:
+        """:func:`_fused` of the bound rollout: step costs ``(B, K, T)``; ``parameters`` the cost's
+        ``_kernel_arguments`` (weights, goal, obstacle, speed limits, dt, margin, gate)."""
+        out = torch.empty(self.shape, dtype=torch.float32, device=self.torch_device)
+        *tables, dt, margin, gate = parameters
+        launch = self._step
+        if launch is None:
+            inputs = [wp.from_torch(x.detach()) for x in (*self.arrays, controls, *tables)]
+            launch = self._step = RecordedLaunch(push_pull_kernel, self.shape[:2], [*inputs, dt, margin, gate],
+                                                 [wp.from_torch(out)], self.device)  # fmt: skip
+            launch.set_arrays(0, [float_array(value) for value in self.arrays])
+        launch.set_arrays(4, [float_array(controls), *(cached_descriptor(value) for value in tables)])
+        launch.set_scalars(9, (float(dt), float(margin), float(gate)))
+        launch.set_arrays(12, (float_array(out),))
+        launch.run(self.torch_device)
+        return out
+
+    def cost_to_go(self, packed: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """:func:`_fused_cost_to_go` of the bound rollout: ``C_T`` ``(B, K)``."""
+        out = torch.empty(self.shape[:2], dtype=torch.float32, device=self.torch_device)
+        launch = self._to_go
+        if launch is None:
+            inputs = [wp.from_torch(x.detach()) for x in (*self.arrays[:3], packed, goal)]
+            launch = self._to_go = RecordedLaunch(cost_to_go_kernel, self.shape[:2], inputs, [wp.from_torch(out)],
+                                                  self.device)  # fmt: skip
+            launch.set_arrays(0, [float_array(value) for value in self.arrays[:3]])
+        launch.set_arrays(3, (cached_descriptor(packed), cached_descriptor(goal), float_array(out)))
+        launch.run(self.torch_device)
+        return out
+
+
+def _bind(cost: nn.Module, rollout: Rollout, to_go: tuple[CostToGo, ...], rows: int) -> BoundCost | None:
+    """``cost.bind(rollout)`` of the push-pull costs: their step costs (``cost._kernel_arguments``) and cost-to-go
+    (members ``to_go``, ``rows`` rows each) through :class:`_BoundLaunches`; the cost's ``forward`` where a
+    gradient must flow; the terminal cost None where no member has one (its zeros add nothing)."""
+    states = rollout.states
+    leaves = (states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+    if any(x.dtype != torch.float32 for x in leaves) or _needs_grad(rollout, leaves[0]):
+        return None
+    launches = _BoundLaunches(rollout)
+    shape = launches.shape
+
+    def step_costs(controls: torch.Tensor) -> torch.Tensor:
+        if controls.dtype != torch.float32 or controls.shape[:3] != shape or _needs_grad(rollout, controls):
+            return cost(rollout, controls)
+        return launches.step_costs(controls, *cost._kernel_arguments(controls.device))
+
+    def terminal() -> torch.Tensor | None:
+        table = _cost_to_go_rows(to_go, rows, launches.torch_device)
+        return None if table is None else launches.cost_to_go(table["packed"], cost._goal)
+
+    return BoundCost(step_costs, terminal)
+
+
 def _needs_grad(rollout: Rollout, controls: torch.Tensor) -> bool:
     return torch.is_grad_enabled() and (
         controls.requires_grad
@@ -576,9 +664,24 @@ class PushPullCost(nn.Module):
         """Step costs ``(B, K, T)``: the fused Warp kernel, or the torch terms below where a gradient must flow."""
         if _needs_grad(rollout, controls):
             return self.reference(rollout, controls)
-        speed_limit = _speed_limit_rows((self.cost_to_go,), 1, controls.device)
-        return _fused(rollout, controls, self.weight_row, self.goal, self.obstacle_rows(), speed_limit, self.dt,
-                      self.margin, self.actuation_distance)  # fmt: skip
+        return _fused(rollout, controls, *self._kernel_arguments(controls.device))
+
+    def _kernel_arguments(self, device: torch.device) -> tuple:
+        """The kernel's parameters after the rollout and the controls: weights, goal, obstacle, speed limits, dt,
+        margin, gate."""
+        speed_limit = _speed_limit_rows((self.cost_to_go,), 1, device)
+        return (self.weight_row, self.goal, self.obstacle_rows(), speed_limit, self.dt, self.margin,
+                self.actuation_distance)  # fmt: skip
+
+    @property
+    def _goal(self) -> torch.Tensor:
+        return self.goal
+
+    def bind(self, rollout: Rollout) -> BoundCost | None:
+        """This cost bound to ``rollout`` ``(B, K, T)``, whose buffers persist between calls (the recorded
+        evaluation's): the same step costs and terminal cost-to-go (None where there is none) from launches bound
+        once to the rollout (:class:`aiflow.mppi.costs.base.BoundCost`); None for a rollout that is not float32."""
+        return _bind(self, rollout, (self.cost_to_go,), 1)
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal cost-to-go ``(B, K)`` (``CostToGo``)."""
@@ -651,7 +754,6 @@ class StackedPushPullCost(nn.Module):
         return self.weight_rows
 
     def forward(self, rollout: Rollout, controls: torch.Tensor) -> torch.Tensor:
-        first = self.members[0]
         if _needs_grad(rollout, controls):
             n = self.rows
             return torch.cat([
@@ -659,14 +761,27 @@ class StackedPushPullCost(nn.Module):
                                controls[i * n:(i + 1) * n])
                 for i, cost in enumerate(self.members)
             ])  # fmt: skip
+        return _fused(rollout, controls, *self._kernel_arguments(controls.device))
+
+    def _kernel_arguments(self, device: torch.device) -> tuple:
+        """The kernel's parameters after the rollout and the controls: per-row weights, goal, per-row obstacles and
+        speed limits, dt, margin, gate."""
+        first = self.members[0]
         versions = tuple(c.obstacle_version for c in self.members)
         if versions != self._versions:  # the members' obstacles changed: rebuild the per-row table
             self._obstacle = torch.cat([c.obstacle_rows().expand(self.rows, 4) for c in self.members]).contiguous()
             self._versions = versions
-        obstacle = self._obstacle
-        speed_limit = _speed_limit_rows(tuple(c.cost_to_go for c in self.members), self.rows, controls.device)
-        return _fused(rollout, controls, self.weights, first.goal, obstacle, speed_limit, first.dt, first.margin,
-                      first.actuation_distance)  # fmt: skip
+        speed_limit = _speed_limit_rows(tuple(c.cost_to_go for c in self.members), self.rows, device)
+        return (self.weights, first.goal, self._obstacle, speed_limit, first.dt, first.margin,
+                first.actuation_distance)  # fmt: skip
+
+    @property
+    def _goal(self) -> torch.Tensor:
+        return self.members[0].goal
+
+    def bind(self, rollout: Rollout) -> BoundCost | None:
+        """As :meth:`PushPullCost.bind`, for the stacked rows (per-row weights, obstacles and cost-to-go)."""
+        return _bind(self, rollout, tuple(cost.cost_to_go for cost in self.members), self.rows)
 
     def terminal(self, rollout: Rollout) -> torch.Tensor:
         """Terminal costs ``(N rows, K)``: rows of member n from its ``CostToGo`` (``CostToGo.terminal``'s

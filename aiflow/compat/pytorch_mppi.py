@@ -51,7 +51,7 @@ from aiflow.mppi import stages
 from aiflow.mppi.models import SimulatorModel
 from aiflow.mppi.samplers import GaussianSampler
 from aiflow.mppi.temperature import importance_weights
-from aiflow.mppi.validation import finite_tensor, real_tensor, representable_positive, torch_device
+from aiflow.mppi.validation import finite_tensor, real_tensor, representable_positive, roll_out, torch_device
 from physics.protocol import Simulator
 
 __all__ = [
@@ -521,15 +521,10 @@ class MPPI:
     def _rollout_costs(self, state, controls: torch.Tensor) -> torch.Tensor:
         """Stage 2: the summed step and terminal costs ``(1, K)`` of ``controls`` ``(1, K, T, nu)`` from ``state``;
         keeps the rollout's ``states`` and ``actions``."""
-        try:
-            step_costs, terminal = self.model(state, controls)
-        except RuntimeError as error:
-            if "dtype" not in str(error) and "scalar type" not in str(error):
-                raise
-            raise TypeError(
-                f"dynamics / running_cost: failed on the controller's {self.dtype} states and inputs ({error}); the "
-                "controller computes in noise_sigma's dtype: give noise_sigma the dtype the model computes in"
-            ) from error
+        step_costs, terminal = roll_out(
+            self.model, state, controls, self.dtype, "dynamics / running_cost",
+            "the controller computes in noise_sigma's dtype: give noise_sigma the dtype the model computes in",
+        )  # fmt: skip
         if self.simulator is None:
             self.states = self.model.states
             self.actions = None if self.model.actions is None else self.model.actions / self.u_scale

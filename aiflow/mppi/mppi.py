@@ -36,6 +36,7 @@ from aiflow.mppi.validation import (
     floating_dtype,
     real_tensor,
     representable_positive,
+    roll_out,
     seed_value,
     torch_device,
 )
@@ -301,16 +302,11 @@ class MPPI(nn.Module):
         """Stage 2: roll out ``controls`` ``(B, K, T, m)`` from ``state`` and return the discounted trajectory
         costs ``S`` ``(B, K)`` (with the control-cost term if ``use_control_cost``). Gradients flow from ``S``
         to the cost's parameters (e.g. the log-weights of a :class:`~aiflow.mppi.costs.WeightedCost`)."""
-        try:
-            step_costs, terminal = self.model(state, controls)
-        except RuntimeError as error:
-            if "dtype" not in str(error) and "scalar type" not in str(error):
-                raise
-            raise TypeError(
-                f"dynamics / cost: failed on the controller's {self.dtype} states and inputs ({error}); MPPI "
-                f"computes in dtype={self.dtype}: pass the dtype the model computes in, e.g. "
-                "MPPI(..., dtype=torch.float64) for float64 dynamics"
-            ) from error
+        step_costs, terminal = roll_out(
+            self.model, state, controls, self.dtype, "dynamics / cost",
+            f"MPPI computes in dtype={self.dtype}: pass the dtype the model computes in, e.g. "
+            "MPPI(..., dtype=torch.float64) for float64 dynamics",
+        )  # fmt: skip
         if self.use_control_cost:
             precision = torch.cholesky_inverse(self.sampler.scale_tril) / self.noise_scale[:, None, None] ** 2
             step_costs = step_costs + control_cost(self.plan, controls - self.plan[:, None], precision, self.beta)

@@ -93,3 +93,15 @@ def eta_bounds_pair(eta_bounds, name: str = "eta_bounds") -> tuple[torch.Tensor,
     if not bool(torch.all((1 <= eta_min) & (eta_min <= eta_max) & torch.isfinite(eta_min))):
         raise ValueError(f"{name}: expected 1 <= eta_min <= eta_max with eta_min finite, got {eta_bounds}")
     return eta_min, eta_max
+
+
+def roll_out(model, state, controls: torch.Tensor, dtype: torch.dtype, what: str, fix: str):
+    """``model(state, controls)`` (a rollout's step and terminal costs), where a model failing on the controller's
+    dtype (float64 dynamics fed float32 inputs, or the reverse) raises a ``TypeError`` naming ``what`` failed and
+    how to fix it (``fix``), instead of torch's message from inside the user's code."""
+    try:
+        return model(state, controls)
+    except RuntimeError as error:
+        if "dtype" not in str(error) and "scalar type" not in str(error):
+            raise
+        raise TypeError(f"{what}: failed on the controller's {dtype} states and inputs ({error}); {fix}") from error

@@ -222,6 +222,25 @@ def _check(name: str, value: torch.Tensor, shape: tuple[int, ...], device: torch
         raise ValueError(f"{name}: expected shape {shape}, got {tuple(value.shape)}")
 
 
+def _check_rollout(robot_pos, object_pos, object_yaw, contact_forces, device=None):
+    """The rollout views of :func:`push_terms` checked (float32 on ``device``, default ``robot_pos``'s, shapes
+    ``(B, K, T, .)``); returns ``(B, K, T)``, the groups ``C`` and ``object_yaw`` as ``(B, K, T, 1)``."""
+    if not isinstance(robot_pos, torch.Tensor) or robot_pos.ndim != 4:
+        raise ValueError(f"robot_pos: expected a (B, K, T, 2) tensor, got {getattr(robot_pos, 'shape', robot_pos)}")
+    batch, samples, horizon, _ = robot_pos.shape
+    device = robot_pos.device if device is None else device
+    if isinstance(object_yaw, torch.Tensor) and object_yaw.ndim == 3:
+        object_yaw = object_yaw[..., None]
+    _check("robot_pos", robot_pos, (batch, samples, horizon, 2), device)
+    _check("object_pos", object_pos, (batch, samples, horizon, 2), device)
+    _check("object_yaw", object_yaw, (batch, samples, horizon, 1), device)
+    if not isinstance(contact_forces, torch.Tensor) or contact_forces.ndim != 4:
+        raise ValueError("contact_forces: expected a (B, K, T, C) tensor")
+    groups = contact_forces.shape[-1]
+    _check("contact_forces", contact_forces, (batch, samples, horizon, groups), device)
+    return (batch, samples, horizon), groups, object_yaw
+
+
 def push_terms(
     model: PushTermsModel,
     robot_pos: torch.Tensor,
@@ -241,19 +260,10 @@ def push_terms(
     contact_forces : ``(B, K, T, C)`` with every counted group ``< C``.
     weights : ``(5,)``, ``(1, 5)`` or ``(B, 5)`` float32 weights w, or None for the terms.
     """
-    if not isinstance(robot_pos, torch.Tensor) or robot_pos.ndim != 4:
-        raise ValueError(f"robot_pos: expected a (B, K, T, 2) tensor, got {getattr(robot_pos, 'shape', robot_pos)}")
-    batch, samples, horizon, _ = robot_pos.shape
     device = model.torch_device
-    if object_yaw.ndim == 3:
-        object_yaw = object_yaw[..., None]
-    _check("robot_pos", robot_pos, (batch, samples, horizon, 2), device)
-    _check("object_pos", object_pos, (batch, samples, horizon, 2), device)
-    _check("object_yaw", object_yaw, (batch, samples, horizon, 1), device)
-    if not isinstance(contact_forces, torch.Tensor) or contact_forces.ndim != 4:
-        raise ValueError("contact_forces: expected a (B, K, T, C) tensor")
-    groups = contact_forces.shape[-1]
-    _check("contact_forces", contact_forces, (batch, samples, horizon, groups), device)
+    (batch, samples, horizon), groups, object_yaw = _check_rollout(
+        robot_pos, object_pos, object_yaw, contact_forces, device
+    )
     if model.contact_groups and max(model.contact_groups) >= groups:
         raise ValueError(f"contact_forces: has {groups} groups, the model counts groups {model.contact_groups}")
     if model.num_problems not in (1, batch):
@@ -308,20 +318,8 @@ class BoundPushCost:
         object_yaw: torch.Tensor,
         contact_forces: torch.Tensor,
     ) -> None:
-        if not isinstance(robot_pos, torch.Tensor) or robot_pos.ndim != 4:
-            raise ValueError(f"robot_pos: expected a (B, K, T, 2) tensor, got {getattr(robot_pos, 'shape', robot_pos)}")
-        batch, samples, horizon, _ = robot_pos.shape
-        device = robot_pos.device
-        if object_yaw.ndim == 3:
-            object_yaw = object_yaw[..., None]
-        _check("robot_pos", robot_pos, (batch, samples, horizon, 2), device)
-        _check("object_pos", object_pos, (batch, samples, horizon, 2), device)
-        _check("object_yaw", object_yaw, (batch, samples, horizon, 1), device)
-        if not isinstance(contact_forces, torch.Tensor) or contact_forces.ndim != 4:
-            raise ValueError("contact_forces: expected a (B, K, T, C) tensor")
-        _check("contact_forces", contact_forces, (batch, samples, horizon, contact_forces.shape[-1]), device)
-        self.shape, self.torch_device = (batch, samples, horizon), device
-        self.groups = contact_forces.shape[-1]
+        self.shape, self.groups, object_yaw = _check_rollout(robot_pos, object_pos, object_yaw, contact_forces)
+        self.torch_device = robot_pos.device
         self._arrays = (robot_pos, object_pos, object_yaw, contact_forces)  # kept alive with the launch
         self._launch: RecordedLaunch | None = None
         self._model: PushTermsModel | None = None

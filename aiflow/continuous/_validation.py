@@ -15,17 +15,12 @@ from collections.abc import Sequence
 
 import torch
 
+from aiflow._validation import positive_int  # noqa: F401 (the controllers import it from here)
+
 #: default largest magnitude accepted for a goal or a reading (rad, rad/s, m or px): 1e5 is beyond any joint angle,
 #: joint speed or camera coordinate, and far below float64 overflow in the controllers' products (gains ~1e3,
 #: precisions ~1e7)
 VALUE_LIMIT = 1e5
-
-
-def positive_int(value, name: str, minimum: int = 1) -> int:
-    """``value`` as an int ``>= minimum``; raises ValueError otherwise (bools are not ints here)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def positive_float(value, name: str) -> float:

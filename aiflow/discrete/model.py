@@ -36,6 +36,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from aiflow._validation import floating_dtype, positive_int
+
 from .inference import log_likelihood
 from .lean import LeanSteps
 from .learning import DirichletLearning
@@ -58,8 +60,6 @@ from .validation import (
     check_columns_stochastic,
     check_finite_nonnegative,
     check_shape,
-    floating_dtype,
-    positive_int,
     precision,
 )
 

@@ -53,20 +53,6 @@ def _is_complex(value) -> bool:
         return False
 
 
-def floating_dtype(dtype, name: str = "dtype") -> torch.dtype:
-    """``dtype`` if it is a real floating ``torch.dtype``; a ``TypeError`` naming ``name`` otherwise."""
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise TypeError(f"{name}: expected a floating torch.dtype (e.g. torch.float32), got {dtype!r}")
-    return dtype
-
-
-def positive_int(value, name: str) -> int:
-    """``value`` as an int >= 1 (bools are not counts); a ``ValueError`` naming ``name`` otherwise."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-        raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
-    return int(value)
-
-
 def precision(value, name: str) -> float:
     """A precision (inverse temperature) as a float in ``(0, PRECISION_LIMIT]`` (a Python or numpy number, or a
     zero-dimensional numpy / jax / torch array)."""

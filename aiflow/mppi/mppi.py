@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from aiflow._validation import floating_dtype
 from aiflow.mppi import stages
 from aiflow.mppi.models import CallableModel, SimulatorModel
 from aiflow.mppi.recorded_evaluation import RecordedEvaluation
@@ -33,7 +34,6 @@ from aiflow.mppi.stages import control_cost, discounted_costs, shift_plan
 from aiflow.mppi.temperature import all_finite, importance_weights
 from aiflow.mppi.validation import (
     eta_bounds_pair,
-    floating_dtype,
     real_tensor,
     representable_positive,
     roll_out,

@@ -11,7 +11,8 @@ import math
 import torch
 from torch import nn
 
-from aiflow.mppi.validation import floating_dtype, real_tensor, seed_value, torch_device
+from aiflow._validation import floating_dtype
+from aiflow.mppi.validation import real_tensor, seed_value, torch_device
 
 
 def _count(value, name: str) -> int:

@@ -10,13 +10,6 @@ import numbers
 import torch
 
 
-def floating_dtype(dtype, name: str = "dtype") -> torch.dtype:
-    """``dtype`` if it is a real floating ``torch.dtype`` (float16 / bfloat16 / float32 / float64)."""
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise TypeError(f"{name}: expected a floating torch.dtype (e.g. torch.float32), got {dtype!r}")
-    return dtype
-
-
 def torch_device(device, name: str = "device") -> torch.device:
     """``device`` as a ``torch.device`` that this machine has (``"cpu"``, ``"cuda:0"`` where CUDA is available)."""
     if isinstance(device, bool) or not isinstance(device, str | torch.device | int):

@@ -356,12 +356,9 @@ class M3P2I(MPPI):
             global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
             global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
             if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
-                bound = self._bound_blend
-                if bound is None or not bound.matches(modes * samples, self.log_global_beta, None, self.blend,
-                                                      self.global_eta_bounds):  # fmt: skip
-                    bound = self._bound_blend = BoundFusedUpdate(
-                        modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds
-                    )
+                bound = self._bound_blend = BoundFusedUpdate.reuse(
+                    self._bound_blend, modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds
+                )
                 blended, weights, eta, _, feasible = bound(global_costs, global_controls)
                 global_beta = self.log_global_beta.exp()
             else:

@@ -382,12 +382,9 @@ class MPPI(nn.Module):
         stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)``
         (the previous plan where no sample is feasible). Float32 ``controls`` ``(B, K, T, m)`` and ``costs``
         ``(B, K)``, no gradient."""
-        bound = self._bound_update
-        if bound is None or not bound.matches(costs.shape[1], self.log_beta, self.best_sample, self.plan,
-                                              self.eta_bounds):  # fmt: skip
-            bound = self._bound_update = BoundFusedUpdate(
-                costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
-            )
+        bound = self._bound_update = BoundFusedUpdate.reuse(
+            self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
+        )
         optimal, weights, eta, rho, feasible = bound(costs, controls)
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal

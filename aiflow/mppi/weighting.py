@@ -167,6 +167,20 @@ def _bound(value, batch: int, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(value, dtype=torch.float32, device=device).expand(batch).contiguous()
 
 
+def _search_scalars(adapt: bool, points, iterations, bracket, beta_min, beta_max, m: int) -> tuple:
+    """The kernel's scalar arguments of the temperature search (checked) and the control width ``m``."""
+    if points < 2 or iterations < 1:
+        raise ValueError(f"points and iterations: expected >= 2 and >= 1, got {points} and {iterations}")
+    return (int(adapt), int(points), int(iterations), float(bracket), _log(beta_min), _log(beta_max), m)
+
+
+def _split(out: torch.Tensor, samples: int, horizon: int, m: int):
+    """The kernel's output rows ``(B, K + T m + 3)`` as ``(U* (B, T, m), weights, eta, rho, feasible)`` views."""
+    weights, optimal, stats = out.split((samples, horizon * m, 3), dim=1)  # one op for the views
+    eta, rho, feasible = stats.unbind(1)
+    return optimal.view(out.shape[0], horizon, m), weights, eta, rho, feasible > 0.5
+
+
 def fused_update(
     costs: torch.Tensor,
     controls: torch.Tensor,
@@ -204,9 +218,9 @@ def fused_update(
     """
     if costs.ndim != 2 or controls.ndim != 4 or controls.shape[:2] != costs.shape:
         raise ValueError(f"costs (B, K) and controls (B, K, T, m): got {tuple(costs.shape)}, {tuple(controls.shape)}")
-    if points < 2 or iterations < 1:
-        raise ValueError(f"points and iterations: expected >= 2 and >= 1, got {points} and {iterations}")
     batch, samples, horizon, m = controls.shape
+    adapt = eta_bounds is not None
+    scalars = _search_scalars(adapt, points, iterations, bracket, beta_min, beta_max, m)
     width = horizon * m
     device = costs.device
     if best is None:  # written by the kernel, read by nobody
@@ -225,13 +239,11 @@ def fused_update(
                                  f"{tuple(value.shape)}")  # fmt: skip
     if not (best.is_contiguous() and log_beta.is_contiguous()):
         raise ValueError("best and log_beta: expected contiguous tensors (they are updated in place)")
-    adapt = eta_bounds is not None
     eta_min, eta_max = (_bound(v, batch, device) for v in (eta_bounds if adapt else (1.0, 1.0)))
     out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=device)
     # descriptors hold no autograd state: the tensors need no detach (no gradient flows out of this launch)
     arrays = (costs, controls.reshape(batch, samples, width), fallback.reshape(batch, width), best.view(batch, width),
               log_beta, eta_min, eta_max)  # fmt: skip
-    scalars = (int(adapt), int(points), int(iterations), float(bracket), _log(beta_min), _log(beta_max), m)
     launch = _RECORDED.get(device)
     if launch is None:
         wp.init()  # no-op once Warp is initialised
@@ -243,9 +255,7 @@ def fused_update(
     launch.set_scalars(len(arrays), scalars)
     launch.set_arrays(len(arrays) + len(scalars), [array_descriptor(out)])
     launch.run(device)
-    weights, optimal, stats = out.split((samples, width, 3), dim=1)  # one op for the views (control-rate path)
-    eta, rho, feasible = stats.unbind(1)
-    return optimal.view(batch, horizon, m), weights, eta, rho, feasible > 0.5
+    return _split(out, samples, horizon, m)
 
 
 class BoundFusedUpdate:
@@ -292,12 +302,11 @@ class BoundFusedUpdate:
             ):
                 raise ValueError(f"{name}: expected a contiguous float32 tensor {tuple(shape)} on {device}, got "
                                  f"{value.dtype} {tuple(value.shape)} on {value.device}")  # fmt: skip
-        if points < 2 or iterations < 1:
-            raise ValueError(f"points and iterations: expected >= 2 and >= 1, got {points} and {iterations}")
+        adapt = eta_bounds is not None
+        scalars = _search_scalars(adapt, points, iterations, bracket, beta_min, beta_max, m)
         self.shape, self.device = (batch, samples, horizon, m), device
         self.bound = (log_beta, best, fallback, eta_bounds)
         self._width = horizon * m
-        adapt = eta_bounds is not None
         self._tensor_bounds = adapt and not all(isinstance(v, int | float) for v in eta_bounds)
         if self._tensor_bounds:  # copied in every call, so that in-place edits of the caller's bounds count
             self._eta = torch.empty(2, batch, dtype=torch.float32, device=device)
@@ -307,15 +316,21 @@ class BoundFusedUpdate:
         costs = torch.zeros(batch, samples, dtype=torch.float32, device=device)
         controls = torch.zeros(batch, samples, self._width, dtype=torch.float32, device=device)
         out = torch.empty(batch, samples + self._width + 3, dtype=torch.float32, device=device)
-        scalars = [int(adapt), int(points), int(iterations), float(bracket), math.log(beta_min), math.log(beta_max), m]
         bound = (fallback.view(batch, self._width), best.view(batch, self._width), log_beta, self._eta[0],
                  self._eta[1])  # fmt: skip
         wp.init()
-        inputs = [wp.from_torch(x) for x in (costs, controls, *bound)] + scalars
+        inputs = [wp.from_torch(x) for x in (costs, controls, *bound)] + list(scalars)
         self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out)],
                                       str(wp.device_from_torch(device)))  # fmt: skip
         self._keep = bound  # the bound views stay alive with the launch
         self._outputs = 7 + len(scalars)
+
+    @classmethod
+    def reuse(cls, bound: BoundFusedUpdate | None, samples: int, log_beta, best, fallback, eta_bounds):
+        """``bound`` where it serves these tensors (:meth:`matches`), else a new launch bound to them."""
+        if bound is not None and bound.matches(samples, log_beta, best, fallback, eta_bounds):
+            return bound
+        return cls(samples, log_beta, best, fallback, eta_bounds)
 
     def matches(self, samples: int, log_beta, best, fallback, eta_bounds) -> bool:
         """Whether this launch serves these tensors (the same objects, unmoved) and eta bounds."""
@@ -350,6 +365,4 @@ class BoundFusedUpdate:
         launch.set_arrays(0, (array_descriptor(costs), array_descriptor(controls.reshape(batch, samples, width))))
         launch.set_arrays(self._outputs, (array_descriptor(out),))
         launch.run(self.device)
-        stats = out[:, samples + width :]
-        return (out[:, samples : samples + width].view(batch, horizon, m), out[:, :samples], stats[:, 0],
-                stats[:, 1], stats[:, 2] > 0.5)  # fmt: skip
+        return _split(out, samples, horizon, m)

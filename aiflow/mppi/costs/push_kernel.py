@@ -241,6 +241,23 @@ def _check_rollout(robot_pos, object_pos, object_yaw, contact_forces, device=Non
     return (batch, samples, horizon), groups, object_yaw
 
 
+def _check_model(model: PushTermsModel, groups: int, batch: int) -> None:
+    """``model``'s goals and contact groups fit a rollout of ``batch`` problems with ``groups`` contact groups."""
+    if model.contact_groups and max(model.contact_groups) >= groups:
+        raise ValueError(f"contact_forces: has {groups} groups, the model counts groups {model.contact_groups}")
+    if model.num_problems not in (1, batch):
+        raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
+
+
+def _launch_inputs(arrays: tuple, model: PushTermsModel, weights: torch.Tensor | None) -> list:
+    """The push kernels' inputs for recording a launch: the rollout's arrays, ``model``'s goals, groups and
+    period, and (the weighted kernel) the weights."""
+    inputs = [wp.from_torch(x.detach()) for x in arrays]
+    inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
+    inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
+    return inputs + ([] if weights is None else [wp.from_torch(weights)])
+
+
 def push_terms(
     model: PushTermsModel,
     robot_pos: torch.Tensor,
@@ -264,10 +281,7 @@ def push_terms(
     (batch, samples, horizon), groups, object_yaw = _check_rollout(
         robot_pos, object_pos, object_yaw, contact_forces, device
     )
-    if model.contact_groups and max(model.contact_groups) >= groups:
-        raise ValueError(f"contact_forces: has {groups} groups, the model counts groups {model.contact_groups}")
-    if model.num_problems not in (1, batch):
-        raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
+    _check_model(model, groups, batch)
     if weights is not None:
         weights = weights.reshape(-1, NUM_PUSH_TERMS) if weights.ndim == 1 else weights
         _check("weights", weights, (weights.shape[0], NUM_PUSH_TERMS), device)
@@ -280,16 +294,12 @@ def push_terms(
     if batch * samples == 0:
         return out
     arrays = (robot_pos, object_pos, object_yaw, contact_forces)
-    goals = (model.goal_pos, model.alignment_goal, model.goal_yaw)
     weighted = weights is not None
     launch = model._recorded_launches.get(weighted)
     if launch is None:
         kernel = push_cost_kernel if weighted else push_terms_kernel
-        inputs = [wp.from_torch(x.detach()) for x in arrays] + [wp.from_torch(x) for x in goals]
-        inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
-        inputs += [wp.from_torch(weights)] if weighted else []
         launch = model._recorded_launches[weighted] = RecordedLaunch(
-            kernel, (batch, samples), inputs, [wp.from_torch(out)], model.device
+            kernel, (batch, samples), _launch_inputs(arrays, model, weights), [wp.from_torch(out)], model.device
         )
     launch.set_dim((batch, samples))
     launch.set_arrays(0, [*(array_descriptor(x) for x in arrays), *model._goal_ctypes, model._groups_ctype])
@@ -333,17 +343,11 @@ class BoundPushCost:
         if model is not self._model:
             if model.torch_device != device:
                 raise ValueError(f"model: expected the rollout's device {device}, got {model.torch_device}")
-            if model.contact_groups and max(model.contact_groups) >= self.groups:
-                raise ValueError(f"contact_forces: has {self.groups} groups, the model counts {model.contact_groups}")
-            if model.num_problems not in (1, batch):
-                raise ValueError(f"goals have {model.num_problems} rows, expected 1 or B={batch}")
+            _check_model(model, self.groups, batch)
             self._model, self._goals = model, None
             if self._launch is None:
                 out = torch.empty(batch, samples, horizon, device=device)
-                inputs = [wp.from_torch(x.detach()) for x in self._arrays]
-                inputs += [wp.from_torch(x) for x in (model.goal_pos, model.alignment_goal, model.goal_yaw)]
-                inputs += [wp.from_torch(model._groups, dtype=wp.int32), model.period]
-                inputs += [wp.from_torch(torch.zeros(1, NUM_PUSH_TERMS, device=device))]
+                inputs = _launch_inputs(self._arrays, model, torch.zeros(1, NUM_PUSH_TERMS, device=device))
                 self._launch = RecordedLaunch(push_cost_kernel, (batch, samples), inputs, [wp.from_torch(out)],
                                               model.device)  # fmt: skip
                 self._launch.set_arrays(0, [array_descriptor(x) for x in self._arrays])

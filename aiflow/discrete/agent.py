@@ -26,7 +26,8 @@ class ActiveInferenceAgent(nn.Module):
 
     :meth:`step` does all three at once through :meth:`~aiflow.discrete.model.CategoricalModel.forward` (one batched
     call): when no gradient is needed that is the model's tabulated step (:mod:`aiflow.discrete.tabulated`; the
-    inputs checked, then a few products with tables computed ahead, no compile), otherwise the differentiable one.
+    inputs checked, then a few products with tables computed ahead; for a few agents of a small joint model two Warp
+    CPU kernels compiled once for every shape), otherwise the differentiable one.
     """
 
     def __init__(self, model: CategoricalModel, batch_size: int = 1) -> None:

@@ -21,11 +21,13 @@ energy linear in the state), the block-diagonal likelihood of state inference an
   prediction weighted by the probability of the plans through it) and ``F`` (``-ln p(o)`` of the posterior; with
   independent factors plus the constant of the missing future observations, as ``forward``).
 
-The arrays are small, so the step runs in NumPy on the tensors' memory (a NumPy call costs a fraction of a
-microsecond where a torch call costs microseconds); the outputs are torch tensors on that memory. It applies to
-models on the CPU whose transitions depend on their own factor only, over a small joint state
-(``_setup_tabulated``), when no gradient is needed; the tables are recomputed when a parameter,
-a Dirichlet concentration or a precision is replaced, moved or changed in place (its version counter).
+For up to :data:`~aiflow.discrete.flat_kernel.KERNEL_BATCH_LIMIT` float32 agents the flat step runs as two Warp
+CPU kernels around one product (:mod:`aiflow.discrete.flat_kernel`: its Python calls are most of the NumPy step's
+cost at one agent). Otherwise the arrays are small, so the step runs in NumPy on the tensors' memory (a NumPy call
+costs a fraction of a microsecond where a torch call costs microseconds); the outputs are torch tensors on that
+memory. It applies to models on the CPU whose transitions depend on their own factor only, over a small joint state
+(``_setup_tabulated``), when no gradient is needed; the tables are recomputed when a parameter, a Dirichlet
+concentration or a precision is replaced, moved or changed in place (its version counter).
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ import math
 import numpy as np
 import torch
 
+from .flat_kernel import KERNEL_BATCH_LIMIT, FlatStepKernel
+from .flat_kernel import outputs as flat_kernel_outputs
 from .lean import DENSE_EXPANSION_LIMIT, DENSE_TABLE_LIMIT, _block_likelihood
 from .maths import LOG_EPSILON, MASKED, log_stable
 from .planning import joint_controls, select_action
@@ -90,6 +94,7 @@ class TabulatedStep:
         numbered parent-major (child ``w N + c`` of prefix w under control c): per depth the kept children (None when
         all are kept in order) and every plan's prefix."""
         self._tabulated = False  # or the kind: "factors", "flat" or "tree"
+        self._flat_kernel = True  # the flat step of a few float32 agents as one Warp launch (flat_kernel)
         self._tabulated_cache = None
         self._observation_shape = (self.num_modalities, self.outcome_mask.shape[1])
         self._belief_shape = (self.num_factors, self.state_mask.shape[1])
@@ -143,12 +148,13 @@ class TabulatedStep:
         sources = self._table_sources()
         if torch.is_grad_enabled() and any(t.requires_grad for t in sources):
             return None
+        # which tensors (the cache holds them, so no other tensor takes their id), their versions and their memory
         try:
-            key = [(t._version, t.data_ptr()) for t in sources]
+            key = [(id(t), t._version, t.data_ptr()) for t in sources]
         except RuntimeError:  # an inference tensor keeps no version counter (and cannot change outside inference mode)
-            key = [(_version(t), t.data_ptr()) for t in sources]
+            key = [(id(t), _version(t), t.data_ptr()) for t in sources]
         cache = self._tabulated_cache
-        if cache is not None and cache[0] == key and all(a is b for a, b in zip(cache[2], sources, strict=True)):
+        if cache is not None and cache[0] == key:
             return cache[1]
         if self.plans.device.type != "cpu" or sources[0].device.type != "cpu":
             return None
@@ -226,15 +232,18 @@ class TabulatedStep:
         arrays["missing"] = missing
         arrays["num_controls"], arrays["num_outcomes"] = N, A.shape[0]
         arrays["num_plans"], arrays["plan_length"] = P, self.plans.shape[1]
+        if self._tabulated == "flat" and self._flat_kernel and dtype == torch.float32:
+            arrays["kernel"] = FlatStepKernel(arrays, self.novelty)
         if self._tabulated == "tree":
             arrays["select"] = [None if t is None else t.numpy() for t in self._tabulated_select]
             arrays["prefixes"] = [None if p is None else p.numpy() for p in self._tabulated_prefixes]
         return arrays
 
-    def _tabulated_inputs(self, tables: dict, observation, prior) -> tuple[np.ndarray, np.ndarray] | None:
-        """The observation ``(B, G R)`` and prior ``(B, F M)`` as arrays on the tensors' memory, checked (both at
-        once: one minimum and one maximum; the full checks, with their messages, where that fails or the input is
-        not a plain tensor of the model's dtype); None if either requires a gradient (the differentiable path)."""
+    def _tabulated_inputs(self, tables: dict, observation, prior) -> tuple | None:
+        """The observation ``(B, G R)`` and prior ``(B, F M)`` as arrays on the tensors' memory, with the checked
+        tensors (the full checks, with their messages, where the input is not a plain tensor of the model's dtype
+        and shapes; the values are checked by the step, in one reduction, and by :meth:`_check_values` where that
+        fails); None if either requires a gradient or is not on the CPU (the differentiable path)."""
         if not (type(observation) is torch.Tensor and observation.dtype == self._dtype and observation.ndim == 3):
             observation = self.check_observation(observation)
         batch = observation.shape[0]
@@ -255,12 +264,13 @@ class TabulatedStep:
             return None
         o = observation.numpy().reshape(batch, -1)
         q = np.broadcast_to(tables["initial"], (batch, *self._belief_shape)) if prior is None else prior.numpy()
-        stacked = np.concatenate([o, q.reshape(batch, -1)], axis=1)
-        if batch == 0 or not (stacked.min() >= 0.0 and stacked.max() < math.inf):  # False for NaN
-            self.check_observation(observation)
-            if prior is not None:
-                self.check_belief(prior, "prior", batch)
-        return stacked
+        return o, q.reshape(batch, -1), observation, prior
+
+    def _check_values(self, observation: torch.Tensor, prior) -> None:
+        """The full checks of the inputs, with their messages (run where the one-reduction check failed)."""
+        self.check_observation(observation)
+        if prior is not None:
+            self.check_belief(prior, "prior", observation.shape[0])
 
     def _tabulated_forward(
         self,
@@ -272,10 +282,19 @@ class TabulatedStep:
         generator: torch.Generator | None,
     ) -> dict[str, torch.Tensor] | None:
         """The outputs of ``forward`` (see the module docstring); None where the differentiable path must run."""
-        stacked = self._tabulated_inputs(tables, observation, prior)
-        if stacked is None:
+        inputs = self._tabulated_inputs(tables, observation, prior)
+        if inputs is None:
             return None
-        batch, (F, M) = stacked.shape[0], self._belief_shape
+        o, q, observation, prior = inputs
+        batch, (F, M) = o.shape[0], self._belief_shape
+        kernel = tables.get("kernel")
+        if kernel is not None and plan_mask is None and action_mode == "max_plan" and batch <= KERNEL_BATCH_LIMIT:
+            result = kernel(o, q)
+            if result is not None:
+                return flat_kernel_outputs(tables, *result, self._belief_shape)
+        stacked = np.concatenate([o, q], axis=1)
+        if not (stacked.min() >= 0.0 and stacked.max() < math.inf):  # False for NaN
+            self._check_values(observation, prior)
         if self._tabulated == "factors":
             return self._factor_forward(tables, stacked, plan_mask, action_mode, generator)
         if self.independent and self.num_factors > 1 and batch * self._tabulated_work > JOINT_WORK_LIMIT:

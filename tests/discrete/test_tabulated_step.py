@@ -2,11 +2,15 @@
 the differentiable step on random models and on the benchmark's three models, in each of its three kinds; the
 agent takes it exactly when no gradient is needed; bad inputs still fail naming the argument."""
 
+import copy
+import pickle
+
 import pytest
 import torch
 from test_dense_lean_step import _random_joint_model, _random_observation, _random_prior, _random_single_factor_model
 
 from aiflow.discrete import ActiveInferenceAgent, CategoricalModel, from_pymdp
+from aiflow.discrete.flat_kernel import KERNEL_BATCH_LIMIT
 from benchmarks.discrete_vs_pymdp import factors_problem, grid_problem, tmaze_problem
 
 KEYS = ("posterior", "free_energy", "expected_free_energy", "plan_posterior", "average_states", "prior_next")
@@ -53,9 +57,12 @@ def _assert_tabulated_equals_differentiable(model, observation, prior, **kwargs)
 
 
 def _kinds(model):
-    """The model in each kind of tabulated step it can take (the flat one also rolled out as a tree)."""
+    """The model in each kind of tabulated step it can take (the flat one as its Warp kernel, in NumPy and rolled out
+    as a tree)."""
     yield model
     if model._tabulated == "flat":
+        model._flat_kernel, model._tabulated_cache = False, None
+        yield model
         model._tabulated, model._tabulated_cache = "tree", None
         yield model
 
@@ -69,7 +76,7 @@ def test_the_tabulated_step_equals_the_differentiable_one_on_random_models(seed)
             for batch in (1, 4):
                 observation = _random_observation(model, batch, seed)
                 _assert_tabulated_equals_differentiable(model, observation, _random_prior(model, batch, seed))
-        assert kinds in (["flat", "tree"], ["factors"])
+        assert kinds in (["flat", "flat", "tree"], ["factors"])
 
 
 def test_the_tabulated_step_equals_the_differentiable_one_with_novelty_and_partial_plans():
@@ -191,3 +198,64 @@ def test_bad_inputs_of_the_tabulated_step_fail_naming_the_argument(problem):
         model(good, action_mode="best")
     with pytest.raises(ValueError, match="plan_mask: every agent"):
         model(good, plan_mask=torch.zeros(model.num_plans, dtype=torch.bool))
+
+
+def _kernel_batches(model) -> set[int]:
+    """The batch sizes the model's flat kernel has run (bound buffers for)."""
+    tables = model._tabulated_cache[1]
+    return set(tables["kernel"]._runs) if "kernel" in tables else set()
+
+
+FLAT_MODELS = [
+    lambda: _random_joint_model(3),
+    lambda: _random_joint_model(8, novelty=True),
+    lambda: _random_single_factor_model(4),
+    lambda: _benchmark_model(tmaze_problem),
+]
+
+
+@pytest.mark.parametrize("build", FLAT_MODELS)
+def test_the_flat_kernel_of_a_few_agents_gives_the_numbers_of_the_numpy_step(build):
+    fast, slow = build(), build()
+    slow._flat_kernel = False
+    assert fast._tabulated == slow._tabulated == "flat"
+    for batch in (1, 3, KERNEL_BATCH_LIMIT, KERNEL_BATCH_LIMIT + 1):
+        observation, prior = _random_observation(fast, batch, batch), _random_prior(fast, batch, batch + 1)
+        for _ in range(3):  # carried beliefs
+            with torch.no_grad():
+                out, reference = fast(observation, prior), slow(observation, prior)
+            for key in KEYS:
+                torch.testing.assert_close(out[key], reference[key], atol=1e-6, rtol=1e-5, msg=key)
+            q = reference["plan_posterior"]
+            if int((q >= q.max(-1, keepdim=True).values - 2e-6).sum(-1).max()) == 1:  # no plans tied to rounding
+                assert torch.equal(out["action"], reference["action"])
+            prior = reference["prior_next"]
+        assert ("kernel" in slow._tabulated_cache[1]) is False
+        assert _kernel_batches(fast) == {b for b in (1, 3, KERNEL_BATCH_LIMIT) if b <= batch}  # not above the limit
+
+
+def test_the_flat_kernel_is_dropped_by_copies_and_pickles_and_rebuilt_on_use():
+    model = _benchmark_model(tmaze_problem)
+    agent = ActiveInferenceAgent(model)
+    observation = model.observation_from_indices(torch.tensor([tmaze_problem().observation]))
+    first = agent.step(observation)
+    assert _kernel_batches(model) == {1}
+    for twin in (copy.deepcopy(agent), pickle.loads(pickle.dumps(agent))):
+        assert _kernel_batches(twin.model) == set()
+        twin.reset()
+        again = twin.step(observation)
+        assert _kernel_batches(twin.model) == {1}
+        for key in KEYS:
+            assert torch.equal(again[key], first[key]), key
+    second = agent.step(observation)  # the original's buffers are its own: its results are not overwritten
+    assert not torch.equal(second["posterior"], first["posterior"])
+    assert torch.equal(first["posterior"], copy.deepcopy(agent).model(observation)["posterior"])
+
+
+def test_a_float64_model_takes_the_numpy_flat_step():
+    p = tmaze_problem()
+    model = from_pymdp(p.A, p.B, p.C, p.D, A_dependencies=p.A_dependencies, B_dependencies=p.B_dependencies,
+                       policy_len=p.policy_len, dtype=torch.float64)  # fmt: skip
+    observation = model.observation_from_indices(torch.tensor([p.observation]))
+    out = _assert_tabulated_equals_differentiable(model, observation, None)
+    assert out["posterior"].dtype == torch.float64 and "kernel" not in model._tabulated_cache[1]

@@ -25,6 +25,8 @@ Warp has CPU capture. The buffers of each batch size are kept with the tables; f
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import torch
 import warp as wp
@@ -236,9 +238,13 @@ class FlatStepKernel:
         self._tables, self._novelty = tables, novelty
         self._arrays: dict | None = None
         self._runs: dict[int, _Run] = {}
+        self._lock = threading.Lock()  # one step at a time on the shared buffers (a launch releases the GIL)
 
     def __getstate__(self) -> dict:
-        return {"_tables": self._tables, "_novelty": self._novelty, "_arrays": None, "_runs": {}}
+        return {"_tables": self._tables, "_novelty": self._novelty}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["_tables"], state["_novelty"])
 
     def __deepcopy__(self, memo: dict) -> FlatStepKernel:
         import copy
@@ -280,17 +286,18 @@ class FlatStepKernel:
         observation ``(B, G R)`` and the prior ``(B, F M)`` (float32); None when an input entry is negative,
         infinite or NaN."""
         batch = observation.shape[0]
-        run = self._runs.get(batch) or self._bind(batch)
-        split = observation.shape[1]
-        run.stacked_np[:, :split] = observation
-        run.stacked_np[:, split:] = prior
-        run.invalid_np[0] = 0
-        run.posterior()
-        if run.invalid_np[0]:
-            return None
-        np.matmul(run.X_np, self._arrays["head"], out=run.Y_np)  # y = X_0 Phi: one BLAS product
-        run.plans()
-        return run.out_np.copy(), run.action_np.copy()
+        with self._lock:
+            run = self._runs.get(batch) or self._bind(batch)
+            split = observation.shape[1]
+            run.stacked_np[:, :split] = observation
+            run.stacked_np[:, split:] = prior
+            run.invalid_np[0] = 0
+            run.posterior()
+            if run.invalid_np[0]:
+                return None
+            np.matmul(run.X_np, self._arrays["head"], out=run.Y_np)  # y = X_0 Phi: one BLAS product
+            run.plans()
+            return run.out_np.copy(), run.action_np.copy()
 
 
 def outputs(tables: dict, row: np.ndarray, action: np.ndarray, shape: tuple[int, int]) -> dict[str, torch.Tensor]:

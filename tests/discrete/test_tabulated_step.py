@@ -259,3 +259,22 @@ def test_a_float64_model_takes_the_numpy_flat_step():
     observation = model.observation_from_indices(torch.tensor([p.observation]))
     out = _assert_tabulated_equals_differentiable(model, observation, None)
     assert out["posterior"].dtype == torch.float64 and "kernel" not in model._tabulated_cache[1]
+
+
+def test_threads_sharing_a_model_each_get_the_flat_kernel_step_of_their_own_inputs():
+    from concurrent.futures import ThreadPoolExecutor
+
+    model, reference = _random_joint_model(9), _random_joint_model(9)
+    reference._flat_kernel = False
+    inputs = [(_random_observation(model, 2, seed), _random_prior(model, 2, seed + 50)) for seed in range(8)]
+    with torch.no_grad():
+        expected = [reference(o, q)["posterior"] for o, q in inputs]
+
+    def run(index: int) -> bool:
+        o, q = inputs[index % len(inputs)]
+        with torch.no_grad():
+            return torch.allclose(model(o, q)["posterior"], expected[index % len(inputs)], atol=1e-6, rtol=1e-5)
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(run, range(400)))
+    assert _kernel_batches(model) == {2}

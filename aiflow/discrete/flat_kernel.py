@@ -201,7 +201,7 @@ class _Run:
         device = "cpu"
         D, S = arrays["evidence"].shape[0], arrays["gather"].shape[1]
         self.stacked = wp.zeros((batch, D), dtype=wp.float32, device=device)
-        joint = wp.zeros((batch, S), dtype=wp.float32, device=device)
+        self.joint = wp.zeros((batch, S), dtype=wp.float32, device=device)  # scratch
         self.X = wp.zeros((batch, S), dtype=wp.float32, device=device)
         self.Y = wp.zeros((batch, arrays["head"].shape[1]), dtype=wp.float32, device=device)
         self.out = wp.zeros((batch, arrays["width"]), dtype=wp.float32, device=device)
@@ -211,7 +211,7 @@ class _Run:
         self.posterior = wp.launch(
             flat_posterior_kernel,
             dim=batch,
-            inputs=[self.stacked, *state, arrays["missing"], joint, self.X, self.out, self.invalid],
+            inputs=[self.stacked, *state, arrays["missing"], self.joint, self.X, self.out, self.invalid],
             device=device,
             record_cmd=True,
         )
@@ -223,6 +223,8 @@ class _Run:
             device=device,
             record_cmd=True,
         )
+        # the launches (and with them every array they write) live as long as their replays
+        self.launches = (self.posterior, self.plans)
         self.posterior, self.plans = _replay(self.posterior), _replay(self.plans)
         self.stacked_np, self.X_np, self.Y_np = self.stacked.numpy(), self.X.numpy(), self.Y.numpy()
         self.out_np, self.action_np, self.invalid_np = self.out.numpy(), self.action.numpy(), self.invalid.numpy()

@@ -62,6 +62,13 @@ FLAT_TABLE_LIMIT = 2**15
 NUMPY_PRODUCT_LIMIT = 2**13
 
 
+#: the factor-by-factor step sums the plans' terms per factor sequence (and spreads them back) by products with the
+#: 0/1 incidence ``(F U, P)``: U multiply-adds per plan and factor, where indexing by each plan's sequence costs one
+#: element each but several nanoseconds a piece (5 binary factors, 1024 plans, U = 4 at one agent: 3.6 us against
+#: 18 us for the gather and 47 us for the bincount); the indexing takes over above this many sequences per factor
+INDEX_SEQUENCE_LIMIT = 16
+
+
 def _product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a @ b`` for ``(n, k) @ (k, m)``: small in NumPy, large through torch."""
     if a.shape[0] * a.shape[1] * b.shape[1] <= NUMPY_PRODUCT_LIMIT:
@@ -498,8 +505,8 @@ class TabulatedStep:
             count *= 2
         G_sequence = (o * surprise).reshape(F, batch, U, -1).sum(-1) + Y[..., count : count + U]  # (F, B, U)
         G_sequence = np.ascontiguousarray(G_sequence.transpose(1, 0, 2)).reshape(batch, F * U)
-        small = batch * F * tables["num_plans"] <= NUMPY_PRODUCT_LIMIT  # gather per plan, else products with incidence
-        if small:  # G(pi) = sum_f G_f(u_f(pi))
+        by_index = U > INDEX_SEQUENCE_LIMIT  # gather per plan, else products with the incidence
+        if by_index:  # G(pi) = sum_f G_f(u_f(pi))
             G = G_sequence[:, tables["plan_sequence"]].reshape(batch, F, -1).sum(1)
         else:
             G = _product(G_sequence, tables["incidence"])
@@ -519,7 +526,7 @@ class TabulatedStep:
         predictions = Y[..., start : start + U * (L + 1) * M].reshape(F, batch, U, -1)  # (F, B, U, (L + 1) M)
         children = Y[..., start + U * (L + 1) * M :].reshape(F, batch, -1, M)  # (F, B, N, M)
         prior_next = children[np.arange(F)[None, :], np.arange(batch)[:, None], action.numpy()]  # (B, F, M)
-        if small:  # q_f(u) = sum_{pi: u_f(pi) = u} q(pi)
+        if by_index:  # q_f(u) = sum_{pi: u_f(pi) = u} q(pi)
             index = (tables["plan_sequence"][None, :] + (np.arange(batch) * (F * U))[:, None]).ravel()
             sequence = np.bincount(index, np.tile(q_pi, (1, F)).ravel(), minlength=batch * F * U).astype(q_pi.dtype)
         else:

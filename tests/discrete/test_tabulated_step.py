@@ -278,3 +278,16 @@ def test_threads_sharing_a_model_each_get_the_flat_kernel_step_of_their_own_inpu
     with ThreadPoolExecutor(4) as pool:
         assert all(pool.map(run, range(400)))
     assert _kernel_batches(model) == {2}
+
+
+@pytest.mark.parametrize("limit", [0, 10**9])
+def test_the_factor_step_sums_over_plans_by_index_and_by_incidence_alike(monkeypatch, limit):
+    import aiflow.discrete.tabulated as tabulated
+
+    monkeypatch.setattr(tabulated, "INDEX_SEQUENCE_LIMIT", limit)  # 0: by each plan's sequence; else products
+    for model in (_random_independent_model(10), _benchmark_model(factors_problem)):
+        assert model._tabulated == "factors"
+        for batch in (1, 3):
+            _assert_tabulated_equals_differentiable(
+                model, _random_observation(model, batch, 11), _random_prior(model, batch, 12)
+            )

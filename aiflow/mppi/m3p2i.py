@@ -375,7 +375,7 @@ class M3P2I(MPPI):
             share = weights.view(episodes, modes, samples).sum(-1)
         self.info.update(global_beta=global_beta, global_eta=eta, global_feasible=feasible, mode_share=share)
         if self.record:
-            self.history[-1].update(mode_share=share, global_eta=eta, global_beta=global_beta)
+            self.history[-1].update(mode_share=share, global_eta=eta.clone(), global_beta=global_beta)
         action = blended[:, 0]
         return action[0] if episodes == 1 else action
 

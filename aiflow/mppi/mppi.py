@@ -350,8 +350,8 @@ class MPPI(nn.Module):
         """``info`` of the last iteration (all ``(B,)`` but costs and weights ``(B, K)``), and its history."""
         self.info = {"eta": eta.detach(), "beta": beta.detach(), "feasible": feasible, "min_cost": min_cost,
                      "costs": costs.detach(), "weights": weights.detach()}  # fmt: skip
-        if self.record:
-            self.history.append({key: self.info[key] for key in ("eta", "beta", "min_cost", "feasible")})
+        if self.record:  # copies: the fused update's outputs are views that its next call overwrites
+            self.history.append({key: self.info[key].clone() for key in ("eta", "beta", "min_cost", "feasible")})
 
     def optimise(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """One MPPI iteration from ``state`` (sample, evaluate, weigh, update); returns ``U*`` ``(B, T, m)``
@@ -379,9 +379,10 @@ class MPPI(nn.Module):
 
     def fused_step(self, controls: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
         """Stages 3 and 4 in one launch (:func:`aiflow.mppi.weighting.fused_update`): adapts and stores beta,
-        stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)``
-        (the previous plan where no sample is feasible). Float32 ``controls`` ``(B, K, T, m)`` and ``costs``
-        ``(B, K)``, no gradient."""
+        stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)`` (the
+        previous plan where no sample is feasible). ``U*`` and ``info``'s weights, eta and min_cost are views of
+        the bound launch's output, which the next call overwrites. Float32 ``controls`` ``(B, K, T, m)`` and
+        ``costs`` ``(B, K)``, no gradient."""
         bound = self._bound_update = BoundFusedUpdate.reuse(
             self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
         )

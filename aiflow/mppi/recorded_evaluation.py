@@ -9,7 +9,8 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
 1. starts from the worlds' reset state (the caller resets them to the observed state,
    :meth:`physics.simulator.WarpSimulator.reset`, which also tests it for finiteness);
 2. samples ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first
-   (:func:`aiflow.mppi.stages.sample_controls`, the same noise stream);
+   (:func:`aiflow.mppi.stages.sample_controls`, the same noise stream) into a persistent controls buffer (so the
+   rollout's and the fused update's launches find it where they read it last time);
 3. rolls ``V`` out into persistent state rows ``(B K, T, D)`` and contact forces ``(B K, T, C)``
    (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its outputs bound
    once);
@@ -28,9 +29,9 @@ operations: written as Warp CPU kernels (one thread per sample, tried while buil
 and 0.19 ms at K = 500, T = 8, against about 0.05 ms each for the torch operations: a Warp CPU thread walks
 its elements one by one, while torch's element-wise operations and sums are vectorised.
 
-The state buffers are overwritten by the next call: ``rollout`` is valid until then (the controls and costs are
-fresh tensors every call, as on the general path). The general path remains the reference and the differentiable
-path.
+The controls and state buffers are overwritten by the next call: ``controls`` and ``rollout`` are valid until
+then (the costs are fresh tensors every call, as on the general path). The general path remains the reference
+and the differentiable path.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ class RecordedEvaluation:
         self.shape = (batch, samples, horizon, control_dim)
         device = self.device = simulator.torch_device
         worlds, state_dim, groups = batch * samples, simulator.state_dim, simulator.num_contact_groups
+        self.controls = torch.empty(batch, samples, horizon, control_dim, dtype=torch.float32, device=device)
         self.states = torch.empty(worlds, horizon, state_dim, dtype=torch.float32, device=device)
         self.contacts = torch.empty(worlds, horizon, groups, dtype=torch.float32, device=device)
         rows = self.states.view(batch, samples, horizon, state_dim)
@@ -111,6 +113,7 @@ class RecordedEvaluation:
         controls = stages.sample_controls(
             sampler, plan, samples, generator, noise_scale=noise_scale, best=best,
             zero_noise_sample=zero_noise_sample, null_sample=null_sample, u_min=u_min, u_max=u_max,
+            out=self.controls,
         )  # fmt: skip
         if controls.dtype != torch.float32 or not controls.is_contiguous():
             controls = controls.float().contiguous()

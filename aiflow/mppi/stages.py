@@ -49,6 +49,7 @@ def sample_controls(
     null_sample: bool = False,
     u_min: torch.Tensor | None = None,
     u_max: torch.Tensor | None = None,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``V = clip(U + s_b E, u_min, u_max)`` ``(B, K, T, m)`` around ``plan`` U ``(B, T, m)``.
 
@@ -56,13 +57,18 @@ def sample_controls(
     per problem (None: 1). The special samples come first, in this order: the zero-noise sample ``V = U``
     (``zero_noise_sample``), the previous plan's best sample ``best`` ``(B, T, m)`` (if given), the null input
     ``V = 0`` (``null_sample``). ``u_min``, ``u_max``: bounds that broadcast against ``(B, K, T, m)``, e.g. ``(m,)``
-    or per step ``(T, m)`` (:meth:`aiflow.mppi.MPPI.step_bounds`: the faster clip on this path).
+    or per step ``(T, m)`` (:meth:`aiflow.mppi.MPPI.step_bounds`: the faster clip on this path). ``out``: a
+    ``(B, K, T, m)`` tensor that receives ``V`` (a caller's persistent buffer; None, or noise of another shape:
+    the noise tensor is reused).
     """
     batch, horizon, _ = plan.shape
     controls = sampler(batch, num_samples, horizon, generator=generator)
     if noise_scale is not None:
         controls.mul_(noise_scale[:, None, None, None])
-    controls.add_(plan[:, None])
+    if out is None or out.shape != controls.shape:
+        controls.add_(plan[:, None])
+    else:
+        controls = torch.add(controls, plan[:, None], out=out)
     index = 0
     if zero_noise_sample:
         controls[:, index] = plan

@@ -260,9 +260,11 @@ def fused_update(
 
 class BoundFusedUpdate:
     """:func:`fused_update` bound to one controller's persistent tensors, for the control-rate loop: the launch is
-    recorded once with ``log_beta``, ``best``, ``fallback`` and the eta bounds bound, so that a call sets only the
-    costs, the controls and a fresh output (no argument checks beyond one shape and dtype comparison, no
-    descriptor look-ups). The same kernel and arguments as :func:`fused_update`, hence the same results.
+    recorded once with ``log_beta``, ``best``, ``fallback``, the eta bounds and its output bound, so that a call
+    sets only the costs and the controls, and only where their tensors moved (a persistent controls buffer, as the
+    recorded evaluation's, is set once; no argument checks beyond one shape and dtype comparison). The outputs are
+    views of one buffer made with the launch, overwritten by the next call (a caller that keeps them clones them).
+    The same kernel and arguments as :func:`fused_update`, hence the same results.
 
     Parameters
     ----------
@@ -323,7 +325,8 @@ class BoundFusedUpdate:
         self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out)],
                                       str(wp.device_from_torch(device)))  # fmt: skip
         self._keep = bound  # the bound views stay alive with the launch
-        self._outputs = 7 + len(scalars)
+        self._out, self._views = out, _split(out, samples, horizon, m)
+        self._set = (None, None)  # (address, strides) of the costs and the controls the launch reads
 
     @classmethod
     def reuse(cls, bound: BoundFusedUpdate | None, samples: int, log_beta, best, fallback, eta_bounds):
@@ -349,7 +352,7 @@ class BoundFusedUpdate:
     def __call__(self, costs: torch.Tensor, controls: torch.Tensor):
         """:func:`fused_update` of float32 ``costs`` ``(B, K)`` and ``controls`` ``(B, K, T, m)`` (any strides)
         with the bound tensors: ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,), feasible (B,) bool)``, views
-        of a fresh buffer."""
+        of the bound output (the next call overwrites them); ``feasible`` is a fresh tensor."""
         batch, samples, horizon, m = self.shape
         if not (costs.shape == (batch, samples) and controls.shape == self.shape
                 and costs.dtype == controls.dtype == torch.float32):  # fmt: skip
@@ -359,10 +362,15 @@ class BoundFusedUpdate:
         if self._tensor_bounds:
             for row, value in zip(self._eta, self.bound[3], strict=True):
                 row.copy_(torch.as_tensor(value, dtype=torch.float32, device=self.device).expand(batch))
-        width = self._width
-        out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=self.device)
         launch = self._launch
-        launch.set_arrays(0, (array_descriptor(costs), array_descriptor(controls.reshape(batch, samples, width))))
-        launch.set_arrays(self._outputs, (array_descriptor(out),))
+        rows = controls.reshape(batch, samples, self._width)  # a copy where the strides do not allow a view
+        set_to = []
+        for index, (value, shaped) in enumerate(((costs, costs), (controls, rows))):
+            where = (value.data_ptr(), value.stride()) if shaped.data_ptr() == value.data_ptr() else None
+            if where is None or where != self._set[index]:  # only an argument whose tensor moved
+                launch.set_arrays(index, (array_descriptor(shaped),))
+            set_to.append(where)
+        self._set = tuple(set_to)
         launch.run(self.device)
-        return _split(out, samples, horizon, m)
+        optimal, weights, eta, rho, _ = self._views
+        return optimal, weights, eta, rho, self._out[:, -1] > 0.5

@@ -87,3 +87,14 @@ def test_the_controllers_step_bounds_follow_edited_and_replaced_bounds():
     assert torch.equal(ctrl.step_bounds()[1], torch.tensor([[2.0, 3.0]] * 4))
     ctrl.u_min = None
     assert ctrl.step_bounds()[0] is None
+
+
+def test_sampled_controls_written_into_a_buffer_are_the_sampled_controls():
+    sampler = GaussianSampler(2, torch.tensor([0.5, 1.5]))
+    plan, best, scale = torch.randn(3, 5, 2), torch.randn(3, 5, 2), torch.tensor([0.5, 1.0, 2.0])
+    options = dict(noise_scale=scale, best=best, null_sample=True, u_min=torch.full((5, 2), -1.0),
+                   u_max=torch.full((5, 2), 0.8))  # fmt: skip
+    expected = sample_controls(sampler, plan, 40, torch.Generator().manual_seed(4), **options)
+    buffer = torch.empty(3, 40, 5, 2)
+    got = sample_controls(sampler, plan, 40, torch.Generator().manual_seed(4), out=buffer, **options)
+    assert got is buffer and torch.equal(got, expected)

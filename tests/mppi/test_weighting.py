@@ -183,6 +183,39 @@ def test_the_bound_fused_update_is_the_fused_update(bounds):
         bound(torch.zeros(B, K + 1), torch.zeros(B, K + 1, T, M))
 
 
+def test_the_bound_fused_update_reads_a_persistent_controls_buffer_anew_and_a_copy_of_strided_controls():
+    from aiflow.mppi.weighting import BoundFusedUpdate
+
+    generator = torch.Generator().manual_seed(11)
+    log_beta, best, plan = torch.randn(B, generator=generator), torch.randn(B, T, M), torch.randn(B, T, M)
+    reference_log_beta, reference_best = log_beta.clone(), best.clone()
+    bound = BoundFusedUpdate(K, log_beta, best, plan, (10.0, 20.0))
+    persistent = torch.empty(B, K, T, M)
+    for call in range(4):  # the same buffer refilled (its descriptor set once), then strided controls (a copy)
+        costs = degenerate_costs("plain", generator)
+        if call < 3:
+            controls = persistent.copy_(torch.randn(B, K, T, M, generator=generator))
+        else:
+            controls = torch.randn(B, K, M, T, generator=generator).transpose(-1, -2)
+        expected = fused_update(costs, controls, reference_log_beta, reference_best, plan, (10.0, 20.0))
+        expected = [value.clone() for value in expected]  # the bound launch overwrites its own output only
+        got = bound(costs, controls)
+        for value, reference in zip(got, expected, strict=True):
+            assert torch.equal(value, reference), call
+
+
+def test_a_fused_controllers_history_keeps_every_iteration_not_views_of_the_last():
+    ctrl = MPPI(double_integrator, to_target(1.0), fused=True, **COMMON)
+    x = torch.tensor([0.0, 0.0])
+    for _ in range(3):
+        ctrl.command(x)
+        x = x + 0.3
+    assert len(ctrl.history) == 3
+    etas = [entry["eta"] for entry in ctrl.history]
+    assert len({entry.data_ptr() for entry in etas}) == 3  # copies, not one overwritten buffer
+    assert torch.equal(ctrl.history[-1]["eta"], ctrl.info["eta"])
+
+
 def test_a_fused_controller_with_bound_launches_can_still_be_deep_copied():
     import copy
 

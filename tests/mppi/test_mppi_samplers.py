@@ -104,3 +104,21 @@ def test_set_noise_sigma_draws_as_a_sampler_built_with_it(kind):
     torch.testing.assert_close(a, b)
     with pytest.raises(ValueError, match="noise_sigma"):
         changed.set_noise_sigma(torch.tensor([1.0, -1.0]))
+
+
+@pytest.mark.parametrize("sigma", [torch.tensor([0.4, 0.4, 0.8]), torch.tensor([[0.5, 0.2, 0.0], [0.2, 0.3, 0.1],
+                                                                                [0.0, 0.1, 0.4]])])  # fmt: skip
+def test_halton_noise_is_the_coloured_spline_of_the_normal_quantiles_of_the_shifted_points(sigma):
+    """The bank's one product (spline, sqrt(2) and L folded together) against the definition, in float64."""
+    sampler = HaltonSplineSampler(3, sigma, horizon=8, num_knots=4, bank=3)
+    noise = sampler(2, 50, 8, generator=torch.Generator().manual_seed(5))  # the first call of a bank of 3
+    shift = torch.rand(12, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    points = halton(torch.arange(1, 101), 12)  # the first call's 2 x 50 table points (index 0 skipped)
+    u = (points.float() + shift.float()).double().remainder(1.0).clamp(1e-7, 1 - 1e-7)
+    z = math.sqrt(2.0) * torch.erfinv(2 * u - 1)  # (100, 12): knot i of input d at d * 4 + i
+    basis = natural_cubic_spline_basis(torch.linspace(0, 7, 4, dtype=torch.float64), torch.arange(8.0))
+    basis = basis / basis.norm(dim=1, keepdim=True)
+    smooth = torch.einsum("ti,ndi->ntd", basis, z.view(100, 3, 4))  # (100, T, m)
+    factor = torch.diag(sigma.double()) if sigma.ndim == 1 else torch.linalg.cholesky(sigma.double())  # stds or Sigma
+    expected = smooth @ factor.T
+    torch.testing.assert_close(noise.reshape(100, 8, 3).double(), expected, atol=2e-6, rtol=1e-5)

@@ -21,13 +21,17 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
    (:class:`aiflow.mppi.costs.base.BoundCost`: the same values, a terminal cost of None where it would be zero);
 5. ``S_k = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` (:func:`aiflow.mppi.stages.discounted_costs`), with
    ``S_k = +inf`` for a world whose rollout has a NaN or infinite state entry or contact force anywhere (tested
-   by one sum over each buffer; the worlds are found only when a sum is not finite), and the float64 sum where
-   finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.mppi.MPPI.evaluate` does.
+   by one sum over the buffer that holds both; the worlds are found only when the sum is not finite), and the
+   float64 sum where finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.mppi.MPPI.evaluate` does.
 
 The results are those of the general path (the same operations on the same values). Stages 2 and 5 stay torch
 operations: written as Warp CPU kernels (one thread per sample, tried while building this) they took 0.06 ms
 and 0.19 ms at K = 500, T = 8, against about 0.05 ms each for the torch operations: a Warp CPU thread walks
-its elements one by one, while torch's element-wise operations and sums are vectorised.
+its elements one by one, while torch's element-wise operations and sums are vectorised. So did the whole draw
+(Halton points, normal quantiles, spline, colouring, special samples, clip) as one kernel, one thread per sample
+(equal to the torch sampler to 4e-7): 0.35-0.6 ms per call against 0.15 ms for the torch sampler with its banks
+(the quantile alone, 6000 per call, took 144 us with Warp's ``erfinv`` and 58 us with a polynomial one, against
+16 us for torch's).
 
 The controls and state buffers are overwritten by the next call: ``controls`` and ``rollout`` are valid until
 then (the costs are fresh tensors every call, as on the general path). The general path remains the reference
@@ -67,8 +71,10 @@ class RecordedEvaluation:
         device = self.device = simulator.torch_device
         worlds, state_dim, groups = batch * samples, simulator.state_dim, simulator.num_contact_groups
         self.controls = torch.empty(batch, samples, horizon, control_dim, dtype=torch.float32, device=device)
-        self.states = torch.empty(worlds, horizon, state_dim, dtype=torch.float32, device=device)
-        self.contacts = torch.empty(worlds, horizon, groups, dtype=torch.float32, device=device)
+        # the state rows and the contact forces are two contiguous parts of one buffer: one finiteness sum
+        self._outputs = torch.empty(worlds * horizon * (state_dim + groups), dtype=torch.float32, device=device)
+        self.states = self._outputs[: worlds * horizon * state_dim].view(worlds, horizon, state_dim)
+        self.contacts = self._outputs[worlds * horizon * state_dim :].view(worlds, horizon, groups)
         rows = self.states.view(batch, samples, horizon, state_dim)
         self._bound, self._bound_for = None, None  # the cost module bound to the rollout (cost.bind)
         self.rollout = Rollout(
@@ -86,9 +92,9 @@ class RecordedEvaluation:
         )
 
     def non_finite_worlds(self) -> torch.Tensor | None:
-        """None if the last rollout's state rows and contact forces are all finite (one sum over each buffer),
+        """None if the last rollout's state rows and contact forces are all finite (one sum over their buffer),
         else the worlds ``(B K,)`` (bool) with a NaN or infinite entry anywhere in their rollout."""
-        if all_finite(self.states) and all_finite(self.contacts):
+        if all_finite(self._outputs):
             return None
         return ~(torch.isfinite(self.states).flatten(1).all(1) & torch.isfinite(self.contacts).flatten(1).all(1))
 

@@ -16,6 +16,8 @@ Per row, medians over all steps of all rounds of:
   controllers' recorded evaluation (:mod:`aiflow.mppi.recorded_evaluation`);
 * ``rollout() alone``: the public ``planner.rollout`` of the same inputs from the same reset state, called on its
   own right after ``command`` (CPU time, one thread): the same denominator for every row;
+* the mean iteration over the mean ``rollout() alone`` as well (the medians hide the iterations that draw a
+  bank of noise, every 16th with Halton splines; the control rate is set by the mean);
 * iteration and rollout in CPU time of the calling thread (``time.thread_time``: robust to other processes; with 2
   threads it misses the worker's share, so only the one-thread rows use it) and in wall-clock time.
 
@@ -296,9 +298,9 @@ def main() -> None:
                 row.round(threads, args.steps)
     print(f"\n{args.rounds} rounds x {args.steps} steps per row and thread count, T={HORIZON}; medians in ms")
     print("| controller | iteration CPU (1 thread) | rollout CPU (1 thread) | iteration / rollout | rollout() alone "
-          "CPU | iteration / rollout() alone | iteration wall 1 / 2 threads | speed-up | rollout wall 1 / 2 threads "
-          "| rollout speed-up |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "CPU | iteration / rollout() alone | mean iteration / mean rollout() alone | iteration wall 1 / 2 threads | "
+          "speed-up | rollout wall 1 / 2 threads | rollout speed-up |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     cpu = {}
     for row in rows:
         iteration, rollout = median_ms(row.cpu[1]), median_ms(row.rollout_cpu[1])
@@ -306,8 +308,10 @@ def main() -> None:
         cpu[row.name] = iteration
         walls = [median_ms(row.wall[n]) for n in (1, 2)]
         rollout_walls = [median_ms(row.rollout_wall[n]) for n in (1, 2)]
+        means = statistics.mean(row.cpu[1]) / statistics.mean(row.alone_cpu[1])
         print(f"| {row.name} | {iteration:.3f} | {rollout:.3f} | {iteration / rollout:.2f}x | {alone:.3f} | "
-              f"{iteration / alone:.2f}x | {walls[0]:.3f} / {walls[1]:.3f} | {walls[0] / walls[1]:.2f}x | "
+              f"{iteration / alone:.2f}x | {means:.2f}x | {walls[0]:.3f} / {walls[1]:.3f} | "
+              f"{walls[0] / walls[1]:.2f}x | "
               f"{rollout_walls[0]:.3f} / {rollout_walls[1]:.3f} | "
               f"{rollout_walls[0] / rollout_walls[1]:.2f}x |")  # fmt: skip
     for suffix in ("", " fused"):

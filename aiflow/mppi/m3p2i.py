@@ -348,17 +348,21 @@ class M3P2I(MPPI):
             if not self._all_active():
                 costs = costs.masked_fill(~self.active.reshape(-1, 1), math.inf)
             fused = self._fusable(costs, controls)
-            means = self.fused_step(controls, costs) if fused else self.update(controls, costs, *self.weigh(costs))
-            self.plan.copy_(stages.shift_plan(means))
+            if fused:  # the launch also warm-starts the per-mode plans
+                self.fused_step(controls, costs, warm_start=True)
+            else:
+                self.plan.copy_(stages.shift_plan(self.update(controls, costs, *self.weigh(costs))))
 
             # global blend over all N K samples of each episode
             horizon, m = controls.shape[2:]
             global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
             global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
             if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
+                warm = self.alpha_u >= 1.0  # no smoothing after the blend: the launch warm-starts it
                 bound = self._bound_blend = BoundFusedUpdate.reuse(
-                    self._bound_blend, modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds
-                )
+                    self._bound_blend, modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds,
+                    self.blend if warm else None,
+                )  # fmt: skip
                 blended, weights, eta, _, feasible = bound(global_costs, global_controls)
                 global_beta = self.log_global_beta.exp()
             else:
@@ -369,9 +373,11 @@ class M3P2I(MPPI):
                 weights, eta, feasible = importance_weights(global_costs, global_beta)
                 blended = stages.weighted_plan(global_controls, weights, feasible, self.blend)
                 self.log_global_beta.copy_(global_beta.log())
+                warm = False
             if self.alpha_u < 1.0:
                 blended = torch.lerp(self.blend, blended, self.alpha_u)
-            self.blend.copy_(stages.shift_plan(blended))
+            if not warm:
+                self.blend.copy_(stages.shift_plan(blended))
             share = weights.view(episodes, modes, samples).sum(-1)
         self.info.update(global_beta=global_beta, global_eta=eta, global_feasible=feasible, mode_share=share)
         if self.record:

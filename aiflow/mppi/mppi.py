@@ -377,15 +377,17 @@ class MPPI(nn.Module):
             and not (torch.is_grad_enabled() and (costs.requires_grad or controls.requires_grad))
         )
 
-    def fused_step(self, controls: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+    def fused_step(self, controls: torch.Tensor, costs: torch.Tensor, warm_start: bool = False) -> torch.Tensor:
         """Stages 3 and 4 in one launch (:func:`aiflow.mppi.weighting.fused_update`): adapts and stores beta,
         stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)`` (the
-        previous plan where no sample is feasible). ``U*`` and ``info``'s weights, eta and min_cost are views of
-        the bound launch's output, which the next call overwrites. Float32 ``controls`` ``(B, K, T, m)`` and
-        ``costs`` ``(B, K)``, no gradient."""
+        previous plan where no sample is feasible); with ``warm_start`` the launch also sets ``plan`` to
+        ``shift_plan(U*)``, as :meth:`command` does after it. ``U*`` and ``info``'s weights, eta and min_cost are
+        views of the bound launch's output, which the next call overwrites. Float32 ``controls`` ``(B, K, T, m)``
+        and ``costs`` ``(B, K)``, no gradient."""
         bound = self._bound_update = BoundFusedUpdate.reuse(
-            self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
-        )
+            self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds,
+            self.plan if warm_start else None,
+        )  # fmt: skip
         optimal, weights, eta, rho, feasible = bound(costs, controls)
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal
@@ -477,13 +479,14 @@ class MPPI(nn.Module):
         with torch.no_grad():
             if recorded is None:
                 optimal = self.optimise(state)
+                self.plan.copy_(shift_plan(optimal))
             else:
                 controls, costs = self._evaluate_recorded(recorded, state)
-                if self._fusable(costs, controls):
-                    optimal = self.fused_step(controls, costs)
+                if self._fusable(costs, controls):  # the launch also warm-starts the plan
+                    optimal = self.fused_step(controls, costs, warm_start=True)
                 else:  # float64 costs (an overflowing float32 sum): the torch stages
                     optimal = self.update(controls, costs, *self.weigh(costs))
-            self.plan.copy_(shift_plan(optimal))
+                    self.plan.copy_(shift_plan(optimal))
         # a convex combination of clipped samples (or the previous plan): inside the bounds up to rounding
         action = self._clip(optimal[:, 0])
         return action[0] if self.batch == 1 else action

@@ -46,6 +46,21 @@ def _eta(shifted: wp.array2d(dtype=wp.float32), b: int, samples: int, inverse_be
     return total
 
 
+@wp.func
+def _shift_into(
+    out: wp.array2d(dtype=wp.float32),
+    b: int,
+    plan_at: int,
+    width_tm: int,
+    control_dim: int,
+    shifted_plan: wp.array2d(dtype=wp.float32),
+):
+    """Row b of ``shifted_plan`` ``(B, T m)``: ``U*`` of ``out`` shifted by one step, the last step repeated."""
+    last = width_tm - control_dim
+    for d in range(width_tm):
+        shifted_plan[b, d] = out[b, plan_at + wp.min(d + control_dim, last + d % control_dim)]
+
+
 @wp.kernel
 def weighting_kernel(
     costs: wp.array2d(dtype=wp.float32),
@@ -62,12 +77,16 @@ def weighting_kernel(
     log_beta_min: float,
     log_beta_max: float,
     control_dim: int,
+    shift: int,
     out: wp.array2d(dtype=wp.float32),
+    shifted_plan: wp.array2d(dtype=wp.float32),
 ):
     """One thread per problem b: costs ``(B, K)``, controls ``(B, K, T m)``, fallback ``(B, T m)``, eta bounds
     ``(B,)``. Updates ``best`` ``(B, T m)`` (the shifted best sample) and ``log_beta`` ``(B,)`` in place where the
     problem is feasible, and writes row b of ``out`` ``(B, K + T m + 3)``: the weights ``[0, K)``, ``U*``
-    ``[K, K + T m)``, then eta, rho and feasibility (1 / 0) (module docstring)."""
+    ``[K, K + T m)``, then eta, rho and feasibility (1 / 0) (module docstring); with ``shift`` also the warm start
+    ``[U*_1, ..., U*_{T-1}, U*_{T-1}]`` into ``shifted_plan`` ``(B, T m)`` (which may be ``fallback``: it is read
+    before)."""
     b = wp.tid()
     samples = costs.shape[1]
     width_tm = controls.shape[2]
@@ -89,6 +108,8 @@ def weighting_kernel(
         out[b, stats_at] = 0.0
         out[b, stats_at + 1] = rho
         out[b, stats_at + 2] = 0.0
+        if shift != 0:
+            _shift_into(out, b, plan_at, width_tm, control_dim, shifted_plan)
         return
     # the shifted costs rho - S_k (-inf where not finite) as scratch in the weights' slots
     for k in range(samples):
@@ -144,6 +165,8 @@ def weighting_kernel(
     out[b, stats_at] = eta
     out[b, stats_at + 1] = rho
     out[b, stats_at + 2] = 1.0
+    if shift != 0:
+        _shift_into(out, b, plan_at, width_tm, control_dim, shifted_plan)
 
 
 #: one recorded launch per torch device, replayed with every argument set per call
@@ -248,12 +271,13 @@ def fused_update(
     if launch is None:
         wp.init()  # no-op once Warp is initialised
         wp_device = str(wp.device_from_torch(device))
-        inputs = [wp.from_torch(x.detach()) for x in arrays] + list(scalars)
-        launch = _RECORDED[device] = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out)], wp_device)
+        inputs = [wp.from_torch(x.detach()) for x in arrays] + [*scalars, 0]
+        outputs = [wp.from_torch(out), wp.from_torch(arrays[2])]  # no shift: the plan argument is never written
+        launch = _RECORDED[device] = RecordedLaunch(weighting_kernel, batch, inputs, outputs, wp_device)
     launch.set_dim(batch)
     launch.set_arrays(0, [cached_descriptor(value) for value in arrays])
     launch.set_scalars(len(arrays), scalars)
-    launch.set_arrays(len(arrays) + len(scalars), [array_descriptor(out)])
+    launch.set_arrays(len(arrays) + len(scalars) + 1, [array_descriptor(out), cached_descriptor(arrays[2])])
     launch.run(device)
     return _split(out, samples, horizon, m)
 
@@ -273,6 +297,9 @@ class BoundFusedUpdate:
     best : ``(B, T, m)`` float32 contiguous, updated in place, or None (no best sample kept).
     fallback : ``(B, T, m)`` float32 contiguous, read by every call (e.g. the controller's plan).
     eta_bounds : as for :func:`fused_update`; tensor bounds are read again by every call (in-place edits count).
+    shift_into : ``(B, T, m)`` float32 contiguous that every call sets to the warm start
+        ``[U*_1, ..., U*_{T-1}, U*_{T-1}]`` (:func:`aiflow.mppi.stages.shift_plan` of ``U*``; it may be
+        ``fallback``, e.g. the controller's plan, which the launch reads first), or None.
     points, iterations, bracket, beta_min, beta_max : the search of :func:`fused_update`.
     """
 
@@ -284,6 +311,7 @@ class BoundFusedUpdate:
         fallback: torch.Tensor,
         eta_bounds: tuple[float | torch.Tensor, float | torch.Tensor] | None,
         *,
+        shift_into: torch.Tensor | None = None,
         points: int = 16,
         iterations: int = 3,
         bracket: float = 8.0,
@@ -295,7 +323,9 @@ class BoundFusedUpdate:
         if best is None:
             best = torch.empty(batch, horizon, m, dtype=torch.float32, device=device)
         for name, value, shape in (("log_beta", log_beta, (batch,)), ("best", best, fallback.shape),
-                                   ("fallback", fallback, fallback.shape)):  # fmt: skip
+                                   ("fallback", fallback, fallback.shape),
+                                   ("shift_into", fallback if shift_into is None else shift_into,
+                                    fallback.shape)):  # fmt: skip
             if (
                 value.dtype != torch.float32
                 or value.device != device
@@ -308,6 +338,7 @@ class BoundFusedUpdate:
         scalars = _search_scalars(adapt, points, iterations, bracket, beta_min, beta_max, m)
         self.shape, self.device = (batch, samples, horizon, m), device
         self.bound = (log_beta, best, fallback, eta_bounds)
+        self.shift_into = shift_into
         self._width = horizon * m
         self._tensor_bounds = adapt and not all(isinstance(v, int | float) for v in eta_bounds)
         if self._tensor_bounds:  # copied in every call, so that in-place edits of the caller's bounds count
@@ -321,21 +352,23 @@ class BoundFusedUpdate:
         bound = (fallback.view(batch, self._width), best.view(batch, self._width), log_beta, self._eta[0],
                  self._eta[1])  # fmt: skip
         wp.init()
-        inputs = [wp.from_torch(x) for x in (costs, controls, *bound)] + list(scalars)
-        self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out)],
+        shifted = bound[0] if shift_into is None else shift_into.view(batch, self._width)
+        inputs = [wp.from_torch(x) for x in (costs, controls, *bound)] + [*scalars, int(shift_into is not None)]
+        self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out), wp.from_torch(shifted)],
                                       str(wp.device_from_torch(device)))  # fmt: skip
-        self._keep = bound  # the bound views stay alive with the launch
+        self._keep = (*bound, shifted)  # the bound views stay alive with the launch
         self._out, self._views = out, _split(out, samples, horizon, m)
         self._set = (None, None)  # (address, strides) of the costs and the controls the launch reads
 
     @classmethod
-    def reuse(cls, bound: BoundFusedUpdate | None, samples: int, log_beta, best, fallback, eta_bounds):
+    def reuse(cls, bound: BoundFusedUpdate | None, samples: int, log_beta, best, fallback, eta_bounds,
+              shift_into: torch.Tensor | None = None) -> BoundFusedUpdate:  # fmt: skip
         """``bound`` where it serves these tensors (:meth:`matches`), else a new launch bound to them."""
-        if bound is not None and bound.matches(samples, log_beta, best, fallback, eta_bounds):
+        if bound is not None and bound.matches(samples, log_beta, best, fallback, eta_bounds, shift_into):
             return bound
-        return cls(samples, log_beta, best, fallback, eta_bounds)
+        return cls(samples, log_beta, best, fallback, eta_bounds, shift_into=shift_into)
 
-    def matches(self, samples: int, log_beta, best, fallback, eta_bounds) -> bool:
+    def matches(self, samples: int, log_beta, best, fallback, eta_bounds, shift_into=None) -> bool:
         """Whether this launch serves these tensors (the same objects, unmoved) and eta bounds."""
         bound_log_beta, bound_best, bound_fallback, bound_eta = self.bound
         return (
@@ -344,9 +377,11 @@ class BoundFusedUpdate:
             and fallback is bound_fallback
             and (best is None or best is bound_best)
             and eta_bounds is bound_eta
+            and shift_into is self.shift_into
             and log_beta.data_ptr() == self._keep[2].data_ptr()
             and fallback.data_ptr() == self._keep[0].data_ptr()
             and bound_best.data_ptr() == self._keep[1].data_ptr()
+            and (shift_into is None or shift_into.data_ptr() == self._keep[5].data_ptr())
         )
 
     def __call__(self, costs: torch.Tensor, controls: torch.Tensor):

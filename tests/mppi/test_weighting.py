@@ -204,6 +204,24 @@ def test_the_bound_fused_update_reads_a_persistent_controls_buffer_anew_and_a_co
             assert torch.equal(value, reference), call
 
 
+def test_the_bound_fused_update_warm_starts_the_plan_it_falls_back_to():
+    from aiflow.mppi.weighting import BoundFusedUpdate
+
+    generator = torch.Generator().manual_seed(13)
+    log_beta, best, plan = torch.randn(B, generator=generator), torch.randn(B, T, M), torch.randn(B, T, M)
+    bound = BoundFusedUpdate(K, log_beta, best, plan, (10.0, 20.0), shift_into=plan)
+    for case in ("plain", "infeasible", "inf_nan"):  # infeasible rows: U* is the previous plan, shifted in place
+        costs, controls = degenerate_costs(case, generator), torch.randn(B, K, T, M, generator=generator)
+        previous = plan.clone()
+        expected = fused_update(costs, controls, log_beta.clone(), best.clone(), previous, (10.0, 20.0))[0].clone()
+        optimal = bound(costs, controls)[0]
+        assert torch.equal(optimal, expected)
+        assert torch.equal(plan, stages.shift_plan(expected))
+    eta_bounds = bound.bound[3]
+    assert not bound.matches(K, log_beta, best, plan, eta_bounds)  # bound with a shift: no shift is another launch
+    assert bound.matches(K, log_beta, best, plan, eta_bounds, plan)
+
+
 def test_a_fused_controllers_history_keeps_every_iteration_not_views_of_the_last():
     ctrl = MPPI(double_integrator, to_target(1.0), fused=True, **COMMON)
     x = torch.tensor([0.0, 0.0])

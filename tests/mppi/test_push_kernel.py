@@ -132,6 +132,27 @@ def test_a_cost_bound_to_its_rollout_is_its_forward_and_follows_new_goals_weight
     assert cost.log_weights.grad is not None
 
 
+def test_a_bound_cost_follows_log_weights_edited_in_place_and_weights_refilled_in_their_tensor():
+    from aiflow.mppi.costs.push_kernel import BoundPushCost
+
+    rollout = _rollout(2)
+    cost = push_cost([1.0, 0.0], 0.3, 1.0, 2.0, 0.5, 0.3, 0.1, symmetry=4)
+    bound = cost.bind(rollout)
+    with torch.no_grad():
+        first = bound.step_costs(None)
+        cost.log_weights.add_(0.5)  # an optimiser's in-place step: exp(log_w) is taken again
+        assert torch.equal(bound.step_costs(None), cost(rollout, None))
+        assert not torch.equal(bound.step_costs(None), first)
+    states = rollout.states
+    launch = BoundPushCost(states["robot_pos"], states["object_pos"], states["object_yaw"], rollout.contact_forces)
+    model = PushTermsModel(torch.tensor([1.0, 0.0]), 0.3, symmetry=4)
+    weights = torch.ones(5)
+    ones = launch(model, weights)
+    weights.fill_(2.0)  # the same tensor (its descriptor is not set again) read anew
+    assert torch.equal(launch(model, weights), launch(model, torch.full((5,), 2.0)))
+    assert torch.allclose(launch(model, weights), 2 * ones)
+
+
 def test_a_bound_cost_rejects_weights_of_the_wrong_shape():
     from aiflow.mppi.costs.push_kernel import BoundPushCost
 

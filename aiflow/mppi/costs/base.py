@@ -187,12 +187,16 @@ class WeightedCost(nn.Module):
         if _rollout_requires_grad(rollout, None):
             return None
         launch = fused.bind(rollout)
+        weights = [None, None, None]  # (log-weights, their version and address, their exp): exp after a change
 
         def step_costs(controls: torch.Tensor) -> torch.Tensor:
             log_weights = self.log_weights
             if self.fused is not fused or (torch.is_grad_enabled() and log_weights.requires_grad):
                 return self(rollout, controls)
-            return launch(log_weights.detach().exp())
+            version = (log_weights._version, log_weights.data_ptr())  # in-place edits, a new .data
+            if weights[0] is not log_weights or weights[1] != version:
+                weights[:] = (log_weights, version, log_weights.detach().exp())
+            return launch(weights[2])
 
         def terminal() -> torch.Tensor | None:
             return None if self.terminal_weight == 0 else self.terminal(rollout)

@@ -334,6 +334,7 @@ class BoundPushCost:
         self._launch: RecordedLaunch | None = None
         self._model: PushTermsModel | None = None
         self._goals = None
+        self._weights = None  # (address, shape, strides) of the weights the launch reads
 
     def __call__(self, model: PushTermsModel, weights: torch.Tensor) -> torch.Tensor:
         """The step costs ``c = sum_i w_i phi_i`` ``(B, K, T)`` of the bound rollout for the goals of ``model``
@@ -365,6 +366,10 @@ class BoundPushCost:
             raise ValueError(f"weights: expected float32 (5,), (1, 5) or (B={batch}, 5) on {device}, got "
                              f"{weights.dtype} {tuple(weights.shape)}")  # fmt: skip
         out = torch.empty(batch, samples, horizon, device=device)
-        self._launch.set_arrays(9, (array_descriptor(weights), array_descriptor(out)))
+        where = (weights.data_ptr(), weights.shape, weights.stride())
+        if where != self._weights:  # the weights' descriptor only where their tensor moved (the caller keeps it)
+            self._launch.set_arrays(9, (array_descriptor(weights),))
+            self._weights = where
+        self._launch.set_arrays(10, (array_descriptor(out),))
         self._launch.run(device)
         return out

@@ -466,7 +466,8 @@ class MPPI(nn.Module):
             self.noise_scale if self._scaled_noise else None, *self.step_bounds(), self.zero_noise_sample,
             self.null_sample, self.model.cost,
         )  # fmt: skip
-        self.model.last_rollout = recorded.rollout
+        if self.model.last_rollout is not recorded.rollout:  # the same object every call (nn.Module sets are slow)
+            self.model.last_rollout = recorded.rollout
         return controls, costs
 
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:

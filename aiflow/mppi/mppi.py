@@ -74,8 +74,9 @@ class MPPI(nn.Module):
         rounding) whenever no gradient flows into the costs and they are float32; needs ``adaptation="bisection"``
         (or no ``eta_bounds``). Over a Warp simulator and a TensorDict state, :meth:`command` then also runs stages
         1 and 2 on persistent buffers (:meth:`recorded_evaluation`: the same results without per-call TensorDicts;
-        ``model.last_rollout`` is then a view of buffers that the next call overwrites). False: the torch stages,
-        the reference.
+        ``model.last_rollout`` is then a view of buffers that the next call overwrites). ``info``'s weights, eta
+        and min_cost are views of the launch's output, overwritten by the next call (``history`` keeps copies).
+        False: the torch stages, the reference.
     use_control_cost : add the control-cost term of the theory.
     u_min, u_max : input bounds ``(m,)`` or scalars. Either may be given alone: a one-sided bound (``u_min=0``
         alone keeps the inputs non-negative and leaves them unbounded above). pytorch_mppi mirrors a lone bound

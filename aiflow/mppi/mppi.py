@@ -74,8 +74,9 @@ class MPPI(nn.Module):
         rounding) whenever no gradient flows into the costs and they are float32; needs ``adaptation="bisection"``
         (or no ``eta_bounds``). Over a Warp simulator and a TensorDict state, :meth:`command` then also runs stages
         1 and 2 on persistent buffers (:meth:`recorded_evaluation`: the same results without per-call TensorDicts;
-        ``model.last_rollout`` is then a view of buffers that the next call overwrites). False: the torch stages,
-        the reference.
+        ``model.last_rollout`` is then a view of buffers that the next call overwrites). ``info``'s weights, eta
+        and min_cost are views of the launch's output, overwritten by the next call (``history`` keeps copies).
+        False: the torch stages, the reference.
     use_control_cost : add the control-cost term of the theory.
     u_min, u_max : input bounds ``(m,)`` or scalars. Either may be given alone: a one-sided bound (``u_min=0``
         alone keeps the inputs non-negative and leaves them unbounded above). pytorch_mppi mirrors a lone bound
@@ -350,8 +351,8 @@ class MPPI(nn.Module):
         """``info`` of the last iteration (all ``(B,)`` but costs and weights ``(B, K)``), and its history."""
         self.info = {"eta": eta.detach(), "beta": beta.detach(), "feasible": feasible, "min_cost": min_cost,
                      "costs": costs.detach(), "weights": weights.detach()}  # fmt: skip
-        if self.record:
-            self.history.append({key: self.info[key] for key in ("eta", "beta", "min_cost", "feasible")})
+        if self.record:  # copies: the fused update's outputs are views that its next call overwrites
+            self.history.append({key: self.info[key].clone() for key in ("eta", "beta", "min_cost", "feasible")})
 
     def optimise(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """One MPPI iteration from ``state`` (sample, evaluate, weigh, update); returns ``U*`` ``(B, T, m)``
@@ -377,14 +378,17 @@ class MPPI(nn.Module):
             and not (torch.is_grad_enabled() and (costs.requires_grad or controls.requires_grad))
         )
 
-    def fused_step(self, controls: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+    def fused_step(self, controls: torch.Tensor, costs: torch.Tensor, warm_start: bool = False) -> torch.Tensor:
         """Stages 3 and 4 in one launch (:func:`aiflow.mppi.weighting.fused_update`): adapts and stores beta,
-        stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)``
-        (the previous plan where no sample is feasible). Float32 ``controls`` ``(B, K, T, m)`` and ``costs``
-        ``(B, K)``, no gradient."""
+        stores the shifted best sample and ``info`` as :meth:`update` does, and returns ``U*`` ``(B, T, m)`` (the
+        previous plan where no sample is feasible); with ``warm_start`` the launch also sets ``plan`` to
+        ``shift_plan(U*)``, as :meth:`command` does after it. ``U*`` and ``info``'s weights, eta and min_cost are
+        views of the bound launch's output, which the next call overwrites. Float32 ``controls`` ``(B, K, T, m)``
+        and ``costs`` ``(B, K)``, no gradient."""
         bound = self._bound_update = BoundFusedUpdate.reuse(
-            self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds
-        )
+            self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds,
+            self.plan if warm_start else None,
+        )  # fmt: skip
         optimal, weights, eta, rho, feasible = bound(costs, controls)
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal
@@ -463,7 +467,8 @@ class MPPI(nn.Module):
             self.noise_scale if self._scaled_noise else None, *self.step_bounds(), self.zero_noise_sample,
             self.null_sample, self.model.cost,
         )  # fmt: skip
-        self.model.last_rollout = recorded.rollout
+        if self.model.last_rollout is not recorded.rollout:  # the same object every call (nn.Module sets are slow)
+            self.model.last_rollout = recorded.rollout
         return controls, costs
 
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
@@ -476,13 +481,14 @@ class MPPI(nn.Module):
         with torch.no_grad():
             if recorded is None:
                 optimal = self.optimise(state)
+                self.plan.copy_(shift_plan(optimal))
             else:
                 controls, costs = self._evaluate_recorded(recorded, state)
-                if self._fusable(costs, controls):
-                    optimal = self.fused_step(controls, costs)
+                if self._fusable(costs, controls):  # the launch also warm-starts the plan
+                    optimal = self.fused_step(controls, costs, warm_start=True)
                 else:  # float64 costs (an overflowing float32 sum): the torch stages
                     optimal = self.update(controls, costs, *self.weigh(costs))
-            self.plan.copy_(shift_plan(optimal))
+                    self.plan.copy_(shift_plan(optimal))
         # a convex combination of clipped samples (or the previous plan): inside the bounds up to rounding
         action = self._clip(optimal[:, 0])
         return action[0] if self.batch == 1 else action

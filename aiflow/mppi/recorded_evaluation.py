@@ -9,7 +9,8 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
 1. starts from the worlds' reset state (the caller resets them to the observed state,
    :meth:`physics.simulator.WarpSimulator.reset`, which also tests it for finiteness);
 2. samples ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first
-   (:func:`aiflow.mppi.stages.sample_controls`, the same noise stream);
+   (:func:`aiflow.mppi.stages.sample_controls`, the same noise stream) into a persistent controls buffer (so the
+   rollout's and the fused update's launches find it where they read it last time);
 3. rolls ``V`` out into persistent state rows ``(B K, T, D)`` and contact forces ``(B K, T, C)``
    (:meth:`physics.simulator.WarpSimulator.rollout_into`: the simulator's recorded launch, its outputs bound
    once);
@@ -20,17 +21,21 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
    (:class:`aiflow.mppi.costs.base.BoundCost`: the same values, a terminal cost of None where it would be zero);
 5. ``S_k = sum_t gamma^t c_t + gamma^T c_T`` ``(B, K)`` (:func:`aiflow.mppi.stages.discounted_costs`), with
    ``S_k = +inf`` for a world whose rollout has a NaN or infinite state entry or contact force anywhere (tested
-   by one sum over each buffer; the worlds are found only when a sum is not finite), and the float64 sum where
-   finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.mppi.MPPI.evaluate` does.
+   by one sum over the buffer that holds both; the worlds are found only when the sum is not finite), and the
+   float64 sum where finite step costs overflow their float32 sum, as :meth:`aiflow.mppi.mppi.MPPI.evaluate` does.
 
 The results are those of the general path (the same operations on the same values). Stages 2 and 5 stay torch
 operations: written as Warp CPU kernels (one thread per sample, tried while building this) they took 0.06 ms
 and 0.19 ms at K = 500, T = 8, against about 0.05 ms each for the torch operations: a Warp CPU thread walks
-its elements one by one, while torch's element-wise operations and sums are vectorised.
+its elements one by one, while torch's element-wise operations and sums are vectorised. So did the whole draw
+(Halton points, normal quantiles, spline, colouring, special samples, clip) as one kernel, one thread per sample
+(equal to the torch sampler to 4e-7): 0.35-0.6 ms per call against 0.15 ms for the torch sampler with its banks
+(the quantile alone, 6000 per call, took 144 us with Warp's ``erfinv`` and 58 us with a polynomial one, against
+16 us for torch's).
 
-The state buffers are overwritten by the next call: ``rollout`` is valid until then (the controls and costs are
-fresh tensors every call, as on the general path). The general path remains the reference and the differentiable
-path.
+The controls and state buffers are overwritten by the next call: ``controls`` and ``rollout`` are valid until
+then (the costs are fresh tensors every call, as on the general path). The general path remains the reference
+and the differentiable path.
 """
 
 from __future__ import annotations
@@ -65,8 +70,11 @@ class RecordedEvaluation:
         self.shape = (batch, samples, horizon, control_dim)
         device = self.device = simulator.torch_device
         worlds, state_dim, groups = batch * samples, simulator.state_dim, simulator.num_contact_groups
-        self.states = torch.empty(worlds, horizon, state_dim, dtype=torch.float32, device=device)
-        self.contacts = torch.empty(worlds, horizon, groups, dtype=torch.float32, device=device)
+        self.controls = torch.empty(batch, samples, horizon, control_dim, dtype=torch.float32, device=device)
+        # the state rows and the contact forces are two contiguous parts of one buffer: one finiteness sum
+        self._outputs = torch.empty(worlds * horizon * (state_dim + groups), dtype=torch.float32, device=device)
+        self.states = self._outputs[: worlds * horizon * state_dim].view(worlds, horizon, state_dim)
+        self.contacts = self._outputs[worlds * horizon * state_dim :].view(worlds, horizon, groups)
         rows = self.states.view(batch, samples, horizon, state_dim)
         self._bound, self._bound_for = None, None  # the cost module bound to the rollout (cost.bind)
         self.rollout = Rollout(
@@ -84,9 +92,9 @@ class RecordedEvaluation:
         )
 
     def non_finite_worlds(self) -> torch.Tensor | None:
-        """None if the last rollout's state rows and contact forces are all finite (one sum over each buffer),
+        """None if the last rollout's state rows and contact forces are all finite (one sum over their buffer),
         else the worlds ``(B K,)`` (bool) with a NaN or infinite entry anywhere in their rollout."""
-        if all_finite(self.states) and all_finite(self.contacts):
+        if all_finite(self._outputs):
             return None
         return ~(torch.isfinite(self.states).flatten(1).all(1) & torch.isfinite(self.contacts).flatten(1).all(1))
 
@@ -111,6 +119,7 @@ class RecordedEvaluation:
         controls = stages.sample_controls(
             sampler, plan, samples, generator, noise_scale=noise_scale, best=best,
             zero_noise_sample=zero_noise_sample, null_sample=null_sample, u_min=u_min, u_max=u_max,
+            out=self.controls,
         )  # fmt: skip
         if controls.dtype != torch.float32 or not controls.is_contiguous():
             controls = controls.float().contiguous()

@@ -42,6 +42,7 @@ from aiflow.mppi import MPPI
 from physics.newton import Box, FreeObject, NewtonWorlds, Scene
 from physics.protocol import Randomisation
 from tasks import _bounds
+from tasks._approach import Approach
 from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks._newton_arm import THESIS_PUSH_WEIGHTS, arm_push_cost, effective_sample_bounds, final_cost, quaternion_yaw
 
@@ -117,6 +118,15 @@ class Config:
     reach_margin: float = bounded(0.02, ge=0, le=1)
     #: weight of the object's height off its resting height (tipping over, lifted, off the table; 0: off)
     object_height_weight: float = bounded(50.0, ge=0, le=MAX_WEIGHT)
+    #: the single push starts with the approach skill (tasks._approach): the tip brought behind the object at the
+    #: push height, clear of it, before MPPI takes over (False: MPPI from the start pose, the previous behaviour)
+    approach: bool = True
+    #: the same for the five objects
+    objects_approach: bool = False
+    #: the approach pose's standoff beyond the object's contact radius (footprint plus stick) [m]
+    approach_margin: float = bounded(0.02, gt=0, le=1)
+    #: the tip's speed along the approach path [m/s]
+    approach_speed: float = bounded(0.25, gt=0, le=10)
     #: the cost weights in the order of WEIGHT_NAMES (e.g. saved by ``aiflow view arm-push``); empty: the thesis's
     weights: tuple[float, ...] = bounded((), length=(0, len(THESIS_PUSH_WEIGHTS)), ge=0, le=MAX_WEIGHT)
     rollout_threads: int = bounded(2, ge=1, le=1024)
@@ -156,11 +166,13 @@ class Pushes:
     time (:func:`run_pushes` and the live view step it); per-episode results ``(B,)`` by :meth:`result`."""
 
     def __init__(self, obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances,
-                 max_time_s: float, seed: int, push_height: float | None = None):  # fmt: skip
+                 max_time_s: float, seed: int, push_height: float | None = None,
+                 approach: bool | None = None):  # fmt: skip
         from physics.newton.kinematics import ArmKinematics
 
         batch, samples = goals.shape[0], config.num_samples
         push_height = config.push_height if push_height is None else push_height
+        approach = config.approach if approach is None else approach
         scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
         planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
                                         threads=config.rollout_threads)  # fmt: skip
@@ -199,6 +211,14 @@ class Pushes:
         self.kinematics = ArmKinematics(scene.robot)
         q_start = self.kinematics.solve(torch.tensor([TIP_START]))[0]
         self.real.reset(start_state(obj, batch, q_start))
+        self.approach = None
+        if approach:
+            state = self.real.state
+            self.approach = Approach(
+                self.kinematics, state["q"], state["ee_pos"], state["object_pos"], goals,
+                footprint_radius(obj) + STICK_RADIUS + config.approach_margin, push_height, config.approach_speed,
+                config.dt, config.max_joint_speed,
+            )  # fmt: skip
         self.obj, self.symmetry, self.goals, self.dt = obj, symmetry, goals, config.dt
         self.position_tolerance, self.orientation_tolerance = tolerances
         self.rest_height, self.settle_tolerance = rest_height(obj), config.settle_tolerance
@@ -222,9 +242,12 @@ class Pushes:
         if self.finished:
             return False
         batch, goals, symmetry = self.goals.shape[0], self.goals, self.symmetry
-        start = time.perf_counter()
-        action = self.controller.command(self.state).reshape(batch, 7)
-        self.solver_ms.append(1e3 * (time.perf_counter() - start))
+        action = None if self.approach is None else self.approach.command(self.state["q"])
+        if action is None:
+            self.approach = None
+            start = time.perf_counter()
+            action = self.controller.command(self.state).reshape(batch, 7)
+            self.solver_ms.append(1e3 * (time.perf_counter() - start))
         state, _ = self.real.step(action)
         self.state = state = state.reshape(batch)
         self.steps += 1
@@ -384,7 +407,7 @@ def run(config: Config) -> dict:
             tolerances = (config.objects_position_tolerance, config.objects_orientation_tolerance)
             result = run_pushes(
                 obj, symmetry, goals, config, tolerances, config.objects_max_time_s, config.seed,
-                config.objects_push_height,
+                config.objects_push_height, config.objects_approach,
             )  # fmt: skip
             metrics[f"object_{name}"] = {**_summary(result), "thesis_success_rate": THESIS["objects_success"][name]}
             if out:

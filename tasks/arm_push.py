@@ -213,7 +213,7 @@ class Pushes:
         self.real.reset(start_state(obj, batch, q_start))
         self.approach = None
         if approach:
-            state = self.real.state
+            state = self.real.state.reshape(batch)
             self.approach = Approach(
                 self.kinematics, state["q"], state["ee_pos"], state["object_pos"], goals,
                 footprint_radius(obj) + STICK_RADIUS + config.approach_margin, push_height, config.approach_speed,
@@ -288,7 +288,7 @@ class Pushes:
             "final_ori_error": self.errors[:, 1],
             "trajectory": self.trajectory,
             "kinematics": self.kinematics,
-            "solver_ms": float(np.median(self.solver_ms)),
+            "solver_ms": float(np.median(self.solver_ms)) if self.solver_ms else math.nan,  # none: all in approach
             "half_extents": _half_extents(self.obj),
         }
 

@@ -161,7 +161,7 @@ def test_arm_push_runs_end_to_end_and_writes_metrics_figures_and_a_gif(tmp_path)
         "cases=single",
         "num_samples=8",
         "horizon=3",
-        "max_time_s=0.2",
+        "max_time_s=0.8",  # the approach (0.6 s), then MPPI
     ]
     assert main(args) == 0
     record = json.loads((tmp_path / "metrics.json").read_text())

@@ -11,7 +11,10 @@ from a step trace (docs/experiments/arm-push.md): the alignment term fades out i
 came from); the tip's distance beyond a few centimetres off the object's footprint is a cost (``reach_weight``;
 a tip that had lost the box stood off it for seconds); and the object's height off its resting height is a cost
 (``object_height_weight``: cylinders and long boxes tipped over, one cylinder was thrown off the table). The
-five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre.
+five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre. The single push starts
+with an approach skill (:mod:`tasks._approach`, config ``approach``): the tip is brought down and round to a pose
+behind the box at the push height before MPPI takes over (MPPI from the start pose met a box above its centre and
+tipped it); its time counts in the episode's.
 
 MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
 a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count

@@ -305,10 +305,11 @@ def run_pushes(
     max_time_s: float,
     seed: int,
     push_height: float | None = None,
+    approach: bool | None = None,
 ) -> dict:
     """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems (:class:`Pushes`); per-episode
     results ``(B,)`` and the trajectory of episode 0."""
-    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed, push_height)
+    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed, push_height, approach)
     while pushes.step():
         pass
     return pushes.result()

@@ -172,3 +172,17 @@ def test_arm_push_runs_end_to_end_and_writes_metrics_figures_and_a_gif(tmp_path)
         assert metrics[case]["thesis_final_cost"] in (0.029, 0.03)
     assert (tmp_path / "trajectory_single_rot0.png").stat().st_size > 0
     assert (tmp_path / "run_single_rot0.gif").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_the_five_objects_case_runs_with_and_without_the_approach(tmp_path):
+    from tasks.cli import main
+
+    small = ["cases=objects", "objects=cube", "num_samples=8", "horizon=3", "rollout_threads=1"]
+    for approach, seconds in (("False", "0.12"), ("True", "1.0")):
+        out = tmp_path / approach
+        args = ["run", "arm-push", "--out", str(out), "--trials", "1", *small]
+        assert main([*args, f"objects_approach={approach}", f"objects_max_time_s={seconds}"]) == 0
+        metrics = json.loads((out / "metrics.json").read_text())["metrics"]["object_cube"]
+        assert metrics["episodes"] == 3 and math.isfinite(metrics["final_cost"])
+        assert math.isfinite(metrics["solver_ms_median"])  # MPPI ran after the approach

@@ -4,13 +4,13 @@ At one agent the NumPy step costs its count of array calls (about sixty, a micro
 arithmetic (a few thousand multiply-adds). Here the same arithmetic, from the same tables, is two launches, one
 thread per agent, around one NumPy product:
 
-1. :func:`flat_posterior_kernel`: ``l_j = ln((x A_blk)_j + e^-16)`` of the stacked observation and prior ``x``
+1. ``flat_posterior_kernel``: ``l_j = ln((x A_blk)_j + e^-16)`` of the stacked observation and prior ``x``
    ``(B, D)`` with the block likelihood, summed into every joint state by the 0/1 matrix ``Gamma``, ``z = l Gamma``
    ``(B, S)``; ``q(s) = softmax(z)``; ``ln p(o) = max z + ln sum exp(z - max z)``; the factor marginals ``q(s) Mu``
    (the posterior) and ``X_0 = q_1 ⊗ .. ⊗ q_F``;
 2. ``y = X_0 Phi`` over the flat table's columns before the children's (one BLAS product: a Warp loop costs about
    2 ns a multiply-add on the CPU, the product a fraction of that);
-3. :func:`flat_plans_kernel`: ``G(pi) = sum_{tau, o} y_o (ln(y_o + e^-16) [- y_w]) + y_h(pi)``,
+3. ``flat_plans_kernel``: ``G(pi) = sum_{tau, o} y_o (ln(y_o + e^-16) [- y_w]) + y_h(pi)``,
    ``q(pi) = softmax(ln E - gamma G)``, the plan of the largest ``q(pi)`` (the first of ties) and its first
    controls, the model average ``sum_pi q(pi) y_{pi, tau}`` (depth 0 is the posterior itself), the next prior (the
    marginals of ``T_c X_0`` for the chosen first control ``c``) and ``F = missing - ln p(o)`` per plan.

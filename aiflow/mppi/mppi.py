@@ -27,6 +27,7 @@ from torch import nn
 
 from aiflow._validation import floating_dtype
 from aiflow.mppi import stages
+from aiflow.mppi.captured_iteration import CapturedIteration
 from aiflow.mppi.models import CallableModel, SimulatorModel
 from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
@@ -77,6 +78,10 @@ class MPPI(nn.Module):
         ``model.last_rollout`` is then a view of buffers that the next call overwrites). ``info``'s weights, eta
         and min_cost are views of the launch's output, overwritten by the next call (``history`` keeps copies).
         False: the torch stages, the reference.
+    capture : with ``fused`` and the recorded evaluation, run :meth:`command`'s whole iteration as two captured
+        Warp CPU graphs where they apply (:mod:`aiflow.mppi.captured_iteration`: the weighted push cost over a CPU
+        Warp simulator, Halton or Gaussian noise, no discount; the same commands to the bit); ``info``'s costs are
+        then a view that the next call overwrites as well. False: the recorded launches one by one.
     use_control_cost : add the control-cost term of the theory.
     u_min, u_max : input bounds ``(m,)`` or scalars. Either may be given alone: a one-sided bound (``u_min=0``
         alone keeps the inputs non-negative and leaves them unbounded above). pytorch_mppi mirrors a lone bound
@@ -116,6 +121,7 @@ class MPPI(nn.Module):
         terminal_cost: Callable | None = None,
         max_adaptation_iterations: int = 20,
         fused: bool = False,
+        capture: bool = True,
         record: bool = True,
         device: str = "cpu",
         dtype: torch.dtype = torch.float32,
@@ -143,6 +149,8 @@ class MPPI(nn.Module):
             raise ValueError(f"adaptation: expected 'multiplicative' or 'bisection', got {adaptation!r}")
         if not isinstance(fused, bool):
             raise ValueError(f"fused: expected a bool, got {fused!r}")
+        if not isinstance(capture, bool):
+            raise ValueError(f"capture: expected a bool, got {capture!r}")
         if fused and eta_bounds is not None and adaptation != "bisection":
             raise ValueError("fused: the fused update searches the temperature by bisection; "
                              f"expected adaptation='bisection' (or eta_bounds=None), got {adaptation!r}")  # fmt: skip
@@ -218,10 +226,12 @@ class MPPI(nn.Module):
         self._step_bounds = None  # ((u_min, u_max), their versions, both tiled over the horizon): step_bounds()
         self._bound_update: BoundFusedUpdate | None = None  # fused_step's launch, bound to plan, beta, best
         self._recorded: dict[int, RecordedEvaluation] = {}  # by simulator (M3P2I keeps one per mode count)
+        self.capture = capture
+        self._captured: CapturedIteration | None = None  # command's captured graphs (recorded path, no gradient)
         self.history: list[dict[str, torch.Tensor]] = []
 
     #: attributes holding recorded Warp launches (ctypes pointers): dropped from copies, rebuilt on their next call
-    _launch_caches: tuple[str, ...] = ("_bound_update",)
+    _launch_caches: tuple[str, ...] = ("_bound_update", "_captured")
 
     def __getstate__(self) -> dict:
         """The state that ``copy.deepcopy`` and pickling take: everything but the recorded launches
@@ -349,8 +359,10 @@ class MPPI(nn.Module):
 
     def _record_info(self, eta, beta, feasible, min_cost, costs, weights) -> None:
         """``info`` of the last iteration (all ``(B,)`` but costs and weights ``(B, K)``), and its history."""
-        self.info = {"eta": eta.detach(), "beta": beta.detach(), "feasible": feasible, "min_cost": min_cost,
-                     "costs": costs.detach(), "weights": weights.detach()}  # fmt: skip
+        # a plain dict attribute, set past nn.Module's __setattr__ (about 10 us of type checks per call)
+        info = {"eta": eta.detach(), "beta": beta.detach(), "feasible": feasible, "min_cost": min_cost,
+                "costs": costs.detach(), "weights": weights.detach()}  # fmt: skip
+        self.__dict__["info"] = info
         if self.record:  # copies: the fused update's outputs are views that its next call overwrites
             self.history.append({key: self.info[key].clone() for key in ("eta", "beta", "min_cost", "feasible")})
 
@@ -448,9 +460,8 @@ class MPPI(nn.Module):
             recorded = self._recorded[id(simulator)] = RecordedEvaluation(simulator, *shape, self.gamma)
         return recorded
 
-    def _evaluate_recorded(self, recorded: RecordedEvaluation, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reset to ``state``, then stages 1 and 2 by ``recorded``: ``(controls (B, K, T, m), costs (B, K))``;
-        ``model.last_rollout`` is its rollout of views of persistent buffers (valid until the next call)."""
+    def _reset_recorded(self, recorded: RecordedEvaluation, state: TensorDict) -> None:
+        """Reset ``recorded``'s simulator to ``state`` (tested for finiteness there; the entry is named)."""
         simulator = recorded.simulator
         try:
             if state.batch_size:  # one state per problem, for its K samples
@@ -462,6 +473,11 @@ class MPPI(nn.Module):
         except ValueError:
             self._check_state(state)  # names the entry that is not finite
             raise
+
+    def _evaluate_recorded(self, recorded: RecordedEvaluation, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reset to ``state``, then stages 1 and 2 by ``recorded``: ``(controls (B, K, T, m), costs (B, K))``;
+        ``model.last_rollout`` is its rollout of views of persistent buffers (valid until the next call)."""
+        self._reset_recorded(recorded, state)
         controls, costs = recorded.evaluate(
             self.sampler, self.generator, self.plan, self.best_sample if self.previous_plan_sample else None,
             self.noise_scale if self._scaled_noise else None, *self.step_bounds(), self.zero_noise_sample,
@@ -470,6 +486,36 @@ class MPPI(nn.Module):
         if self.model.last_rollout is not recorded.rollout:  # the same object every call (nn.Module sets are slow)
             self.model.last_rollout = recorded.rollout
         return controls, costs
+
+    def _captured_iteration(self, recorded: RecordedEvaluation) -> CapturedIteration | None:
+        """The captured graphs of the iteration over ``recorded`` (:mod:`aiflow.mppi.captured_iteration`), or None
+        where they do not apply (``capture`` off, or a setting the graphs do not cover)."""
+        if not self.capture:
+            return None
+        captured = self._captured
+        if captured is None or captured.recorded is not recorded:
+            if not CapturedIteration.applies(self, recorded):
+                return None
+            captured = self._captured = CapturedIteration(recorded)
+        elif not CapturedIteration.applies(self, recorded):
+            return None
+        return captured
+
+    def _captured_step(self, captured: CapturedIteration, recorded: RecordedEvaluation, state: TensorDict):
+        """Reset to ``state`` and run the captured iteration; returns ``U*`` ``(B, T, m)`` with the plan
+        warm-started (the torch stages from float64 costs where the float32 sum overflowed)."""
+        self._reset_recorded(recorded, state)
+        outputs = captured.run(self)
+        if self.model.last_rollout is not recorded.rollout:
+            self.model.last_rollout = recorded.rollout
+        if outputs is None:
+            controls, costs = recorded.controls, captured.float64_costs()
+            optimal = self.update(controls, costs, *self.weigh(costs))
+            self.plan.copy_(shift_plan(optimal))
+            return optimal
+        optimal, weights, eta, rho, feasible = outputs
+        self._record_info(eta, self.log_beta.exp(), feasible, rho, captured.costs, weights)
+        return optimal
 
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """Optimise from the observed ``state`` and return the first input ``u*_0``: ``(m,)`` if B = 1 else
@@ -482,6 +528,8 @@ class MPPI(nn.Module):
             if recorded is None:
                 optimal = self.optimise(state)
                 self.plan.copy_(shift_plan(optimal))
+            elif (captured := self._captured_iteration(recorded)) is not None:
+                optimal = self._captured_step(captured, recorded, state)
             else:
                 controls, costs = self._evaluate_recorded(recorded, state)
                 if self._fusable(costs, controls):  # the launch also warm-starts the plan

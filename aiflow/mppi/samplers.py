@@ -312,6 +312,14 @@ class HaltonSplineSampler(NoiseSampler):
     def forward(self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw ``E`` ``(batch, samples, horizon, m)``; ``horizon`` must equal the T given at construction. The result
         is a slice of the current bank: the caller may change it in place, no later call returns it again."""
+        bank, index = self.next_in_bank(batch, samples, horizon, generator)
+        return bank[index]
+
+    def next_in_bank(
+        self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, int]:
+        """The bank ``(n, batch, samples, horizon, m)`` and the index of the call's noise in it, drawing a new bank
+        where the current one is used up or of another shape (class docstring); advances to the next call."""
         if horizon != self.horizon:
             raise ValueError(f"horizon: this sampler was built for T={self.horizon}, got {horizon}")
         drawn = self._drawn
@@ -320,9 +328,18 @@ class HaltonSplineSampler(NoiseSampler):
             calls = max(1, min(self.bank, (1 << 22) // max(1, batch * samples * horizon * self.control_dim)))
             self._drawn = self._draw(calls, batch, samples, generator)
             self._drawn_shape, self._drawn_next = (batch, samples), 0
-        out = self._drawn[self._drawn_next]
-        self._drawn_next += 1
-        return out
+        index = self._drawn_next
+        self.__dict__["_drawn_next"] = index + 1  # a plain int: nn.Module's attribute set costs ~10 us per call
+        return self._drawn, index
+
+    def keep_bank_in(self, buffer: torch.Tensor) -> None:
+        """Copy the current bank into ``buffer`` (a tensor of its shape, e.g. a caller's persistent buffer that a
+        captured launch reads) and draw from ``buffer`` from now on (the same values, the same position)."""
+        if self._drawn is None or buffer.shape != self._drawn.shape or buffer.dtype != self._drawn.dtype:
+            raise ValueError(f"buffer: expected the bank's shape {getattr(self._drawn, 'shape', None)}")
+        if buffer is not self._drawn:
+            buffer.copy_(self._drawn)
+            self._drawn = buffer
 
     def _draw(self, calls: int, batch: int, samples: int, generator: torch.Generator | None) -> torch.Tensor:
         """The noise of ``calls`` successive calls ``(calls, B, K, T, m)``: consecutive table points, one random

@@ -357,6 +357,7 @@ class BoundFusedUpdate:
         self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out), wp.from_torch(shifted)],
                                       str(wp.device_from_torch(device)))  # fmt: skip
         self._keep = (*bound, shifted)  # the bound views stay alive with the launch
+        self._scalars = (*scalars, int(shift_into is not None))
         self._out, self._views = out, _split(out, samples, horizon, m)
         self._set = (None, None)  # (address, strides) of the costs and the controls the launch reads
 
@@ -384,6 +385,34 @@ class BoundFusedUpdate:
             and (shift_into is None or shift_into.data_ptr() == self._keep[5].data_ptr())
         )
 
+    def launch_into_capture(self, costs: torch.Tensor, controls: torch.Tensor) -> None:
+        """Issue this launch with persistent contiguous float32 ``costs`` ``(B, K)`` and ``controls``
+        ``(B, K, T, m)`` as a plain ``wp.launch`` (inside a CPU graph capture: recorded, replayed by the graph with
+        the bound tensors, which the caller keeps alive). The outputs are this object's views (:meth:`outputs`)."""
+        batch, samples, _, _ = self.shape
+        if not (costs.is_contiguous() and controls.is_contiguous() and costs.shape == (batch, samples)
+                and controls.shape == self.shape):  # fmt: skip
+            raise ValueError(f"costs and controls: expected contiguous {(batch, samples)} and {self.shape}")
+        fallback, best, log_beta, eta_min, eta_max, shifted = self._keep
+        arrays = (costs, controls.view(batch, samples, self._width), fallback, best, log_beta, eta_min, eta_max)
+        wp.launch(weighting_kernel, dim=batch, inputs=[wp.from_torch(x) for x in arrays] + list(self._scalars),
+                  outputs=[wp.from_torch(self._out), wp.from_torch(shifted)], device=str(wp.device_from_torch(
+                      self.device)))  # fmt: skip
+
+    def copy_bounds(self) -> None:
+        """Copy tensor eta bounds into the launch's bound rows (in-place edits of the caller's bounds count); a
+        no-op for float bounds."""
+        if self._tensor_bounds:
+            batch = self.shape[0]
+            for row, value in zip(self._eta, self.bound[3], strict=True):
+                row.copy_(torch.as_tensor(value, dtype=torch.float32, device=self.device).expand(batch))
+
+    def outputs(self):
+        """The views of the last launch's output: ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,), feasible (B,)
+        bool)`` (``feasible`` a fresh tensor)."""
+        optimal, weights, eta, rho, _ = self._views
+        return optimal, weights, eta, rho, self._out[:, -1] > 0.5
+
     def __call__(self, costs: torch.Tensor, controls: torch.Tensor):
         """:func:`fused_update` of float32 ``costs`` ``(B, K)`` and ``controls`` ``(B, K, T, m)`` (any strides)
         with the bound tensors: ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,), feasible (B,) bool)``, views
@@ -394,9 +423,7 @@ class BoundFusedUpdate:
             raise ValueError(f"costs and controls: expected float32 {(batch, samples)} and {self.shape}, got "
                              f"{costs.dtype} {tuple(costs.shape)} and {controls.dtype} "
                              f"{tuple(controls.shape)}")  # fmt: skip
-        if self._tensor_bounds:
-            for row, value in zip(self._eta, self.bound[3], strict=True):
-                row.copy_(torch.as_tensor(value, dtype=torch.float32, device=self.device).expand(batch))
+        self.copy_bounds()
         launch = self._launch
         rows = controls.reshape(batch, samples, self._width)  # a copy where the strides do not allow a view
         set_to = []

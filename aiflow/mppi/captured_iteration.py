@@ -1,0 +1,313 @@
+"""The no-gradient MPPI iteration over a Warp simulator as two captured Warp CPU graphs, with the input checks, the
+noise bank's refill, the finiteness test and the sum over the horizon (torch) and the reading of the command left to
+Python.
+
+For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` worlds, one call of
+:meth:`CapturedIteration.run` (after the caller reset the worlds to the observed state):
+
+1. graph 1, three launches: ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples
+   first (the zero-noise sample ``U``, the previous best sample, the null input; :func:`sample_kernel`, ``E`` the
+   call's slice of a persistent noise bank, its index read from a one-entry device array); the rollout of ``V``
+   into the recorded evaluation's buffers (the simulator's fused kernel, as
+   :meth:`physics.simulator.WarpSimulator.rollout_into` launches it); the weighted push step costs
+   ``c = sum_i w_i phi_i`` ``(B, K, T)`` (:func:`aiflow.mppi.costs.push_kernel.push_cost_kernel`);
+2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
+   with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
+   c_t`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the torch stages
+   (:meth:`run` returns None);
+3. graph 2: the fused update (:class:`aiflow.mppi.weighting.BoundFusedUpdate`: temperature, weights, ``U*``,
+   best sample and the warm-started plan).
+
+The sampling kernel computes what :func:`aiflow.mppi.stages.sample_controls` computes (the same additions,
+products and clips per element) and the other launches are the recorded evaluation's, in the same order, so the
+commands equal those of the recorded launches run one by one to the bit (tested). The sum over the horizon stays
+torch: a Warp kernel adds the steps in order, torch's sum in another order for most T (T = 6: they differ in the
+last bit), and the finiteness test is cheaper as torch's vectorised sum (a Warp kernel over the rollout's 56 000
+entries at K = 500, T = 8 took about 0.1 ms). A graph replays its launches in C++ (about 1 us plus 0.3 us per
+launch), against 5-7 us per recorded launch (which rebuilds its argument struct at every call) and the Python of
+the cost module and the fused update around them.
+
+The noise slice index: on the CPU a device array is host memory, so Python writes the index through a NumPy view
+(one store, about 0.1 us) instead of a counter that the graph advances; the sampler's own position stays the one
+source of truth, and a refill (every 16 calls with Halton splines, torch, outside the graph) is copied into the
+persistent bank the graph reads (:meth:`aiflow.mppi.samplers.HaltonSplineSampler.keep_bank_in`). Gaussian noise is
+drawn by torch into that bank every call (the generator stream of :class:`aiflow.mppi.samplers.GaussianSampler`).
+
+What the graphs bind is compared every call (:meth:`CapturedIteration.key`): the recorded evaluation, the plan,
+best-sample and noise-scale buffers, the tiled bounds, the special samples, the sampler and its bank's shape, the
+cost module, its push model and goal rows, the weights' shape and the fused update; a change recaptures (a goal
+set, new bounds, another K or T). Weights edited in place or replaced are copied into the bound weights.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from aiflow.mppi import stages
+from aiflow.mppi.costs.base import WeightedCost
+from aiflow.mppi.costs.push import FusedPushTerms
+from aiflow.mppi.costs.push_kernel import _check_model, _check_rollout, _launch_inputs, push_cost_kernel
+from aiflow.mppi.recorded_evaluation import RecordedEvaluation
+from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
+from aiflow.mppi.temperature import all_finite
+from aiflow.mppi.weighting import BoundFusedUpdate
+from physics.simulator import WarpSimulator
+
+__all__ = ["CapturedIteration", "capture_available", "sample_kernel"]
+
+
+@wp.kernel(enable_backward=False)
+def sample_kernel(
+    noise: wp.array4d(dtype=wp.float32),
+    cursor: wp.array(dtype=wp.int32),
+    plan: wp.array2d(dtype=wp.float32),
+    best: wp.array2d(dtype=wp.float32),
+    noise_scale: wp.array(dtype=wp.float32),
+    u_min: wp.array(dtype=wp.float32),
+    u_max: wp.array(dtype=wp.float32),
+    zero_noise_sample: int,
+    best_sample: int,
+    null_sample: int,
+    scaled: int,
+    lower: int,
+    upper: int,
+    controls: wp.array3d(dtype=wp.float32),
+):
+    """Thread ``(b, k)``: row k of ``V`` ``(B, K, T m)`` from the noise ``noise[cursor[0], b, k]`` (a bank
+    ``(n, B, K, T m)``), the plan and best sample ``(B, T m)``, the scales ``(B,)`` and the bounds ``(T m,)``
+    (module docstring; the special samples in the order of :func:`aiflow.mppi.stages.sample_controls`)."""
+    b, k = wp.tid()
+    call = cursor[0]
+    special = int(-1)  # noqa: UP018 (Warp dynamic variables)
+    index = int(0)  # noqa: UP018
+    if zero_noise_sample != 0:
+        if k == index:
+            special = 0
+        index += 1
+    if best_sample != 0:
+        if k == index:
+            special = 1
+        index += 1
+    if null_sample != 0:
+        if k == index:
+            special = 2
+    for d in range(controls.shape[2]):
+        value = float(0.0)  # noqa: UP018
+        if special == 0:
+            value = plan[b, d]
+        elif special == 1:
+            value = best[b, d]
+        elif special == -1:
+            epsilon = noise[call, b, k, d]
+            if scaled != 0:
+                epsilon = epsilon * noise_scale[b]
+            value = epsilon + plan[b, d]
+        if lower != 0:
+            value = wp.max(value, u_min[d])
+        if upper != 0:
+            value = wp.min(value, u_max[d])
+        controls[b, k, d] = value
+
+
+_AVAILABLE: list[bool] = []
+
+
+def capture_available() -> bool:
+    """Whether this Warp captures CPU graphs (tested once by an empty capture)."""
+    if not _AVAILABLE:
+        try:
+            wp.init()
+            wp.capture_begin(device="cpu")
+            wp.capture_end(device="cpu")
+            _AVAILABLE.append(True)
+        except Exception:  # a Warp without CPU capture
+            _AVAILABLE.append(False)
+    return _AVAILABLE[0]
+
+
+def _same(a: tuple, b: tuple | None) -> bool:
+    """Whether two keys hold the same objects (``is``) and equal numbers."""
+    if b is None or len(a) != len(b):
+        return False
+    return all(x is y or (type(x) in (int, bool, tuple) and x == y) for x, y in zip(a, b, strict=True))
+
+
+class CapturedIteration:
+    """The graphs of one controller's no-gradient iteration (module docstring) over ``recorded``'s buffers.
+
+    Parameters
+    ----------
+    recorded : the controller's :class:`aiflow.mppi.recorded_evaluation.RecordedEvaluation` (its buffers are the
+        graphs' controls, state rows and contact forces).
+    """
+
+    def __init__(self, recorded: RecordedEvaluation):
+        self.recorded = recorded
+        batch, samples, horizon, m = recorded.shape
+        device = recorded.device
+        self.step_costs = torch.empty(batch, samples, horizon, dtype=torch.float32, device=device)
+        self.costs = torch.empty(batch, samples, dtype=torch.float32, device=device)
+        self._cursor = torch.zeros(1, dtype=torch.int32, device=device)
+        self._cursor_np = self._cursor.numpy()  # host memory: the index is one store
+        self._float64: torch.Tensor | None = None
+        self._zero_bound = torch.zeros(horizon * m, dtype=torch.float32, device=device)
+        self._bank: torch.Tensor | None = None
+        self._weights: torch.Tensor | None = None
+        self._weights_from = None  # (log-weights, version, address) copied into the bound weights
+        self._key: tuple | None = None
+        self._graphs = None  # (evaluation graph, update graph, the arrays they read)
+
+    @staticmethod
+    def applies(controller, recorded: RecordedEvaluation) -> bool:
+        """Whether the graphs can run ``controller``'s iteration over ``recorded``: a CPU Warp simulator with one
+        rollout thread and its own ``rollout_into``, the Halton or Gaussian sampler, the weighted push cost
+        (:func:`aiflow.mppi.costs.push_cost` with its fused terms, no terminal weight, no hooks), no discount, no
+        control-cost term, and CPU capture available."""
+        simulator, cost, sampler = recorded.simulator, controller.model.cost, controller.sampler
+        return (
+            recorded.device.type == "cpu"
+            and isinstance(simulator, WarpSimulator)
+            and simulator._team is None
+            and "rollout_into" not in simulator.__dict__
+            and type(sampler) in (HaltonSplineSampler, GaussianSampler)
+            and sampler.scale_tril.dtype == torch.float32
+            and type(cost) is WeightedCost
+            and type(cost.fused) is FusedPushTerms
+            and cost.terminal_weight == 0
+            and not (cost._forward_hooks or cost._forward_pre_hooks)
+            and not controller.use_control_cost
+            and capture_available()
+        )
+
+    def key(self, controller, bound_update: BoundFusedUpdate, push_model, bounds) -> tuple:
+        """What the graphs bind (module docstring), as objects and numbers compared by :func:`_same`."""
+        sampler, cost = controller.sampler, controller.model.cost
+        plan, best, scale = controller.plan, controller.best_sample, controller.noise_scale
+        return (
+            plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
+            bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
+            bool(controller._scaled_noise), sampler, tuple(self._bank.shape), cost, cost.fused, push_model,
+            push_model._goal_ctypes, tuple(cost.log_weights.shape), bound_update,
+        )  # fmt: skip
+
+    def _draw_noise(self, controller) -> None:
+        """The call's noise into the bank the graph reads, and its index into the cursor."""
+        batch, samples, horizon, m = self.recorded.shape
+        sampler = controller.sampler
+        if type(sampler) is HaltonSplineSampler:
+            bank, index = sampler.next_in_bank(batch, samples, horizon, controller.generator)
+            if bank is not self._bank:
+                if self._bank is None or self._bank.shape != bank.shape:
+                    self._bank = torch.empty_like(bank)
+                sampler.keep_bank_in(self._bank)
+            self._cursor_np[0] = index
+            return
+        if self._bank is None:
+            self._bank = torch.empty(1, batch, samples, horizon, m, dtype=torch.float32, device=self.recorded.device)
+        z = torch.randn(batch, samples, horizon, m, generator=controller.generator, dtype=sampler.scale_tril.dtype,
+                        device=sampler.scale_tril.device, out=self._bank[0])  # fmt: skip
+        if sampler._diagonal:
+            z.mul_(sampler._stds)
+        else:
+            z.copy_(z @ sampler.scale_tril.T)
+        self._cursor_np[0] = 0
+
+    def _capture(self, controller, bound_update: BoundFusedUpdate, push_model, bounds) -> None:
+        """Record both graphs from the bound arrays (a CPU capture records, it does not run)."""
+        recorded = self.recorded
+        batch, samples, horizon, m = recorded.shape
+        width = horizon * m
+        simulator = recorded.simulator
+        controls = recorded.controls
+        states = recorded.rollout.states
+        fused = controller.model.cost.fused
+        _, groups, object_yaw = _check_rollout(states[fused.robot_key], states[fused.object_key],
+                                               states[fused.yaw_key], recorded.rollout.contact_forces)  # fmt: skip
+        _check_model(push_model, groups, batch)
+        u_min, u_max = (self._zero_bound if u is None else u.reshape(width) for u in bounds)
+        best = controller.best_sample if controller.previous_plan_sample else controller.plan
+        sample_arrays = (self._bank.view(self._bank.shape[0], batch, samples, width), self._cursor,
+                         controller.plan.view(batch, width), best.view(batch, width), controller.noise_scale, u_min,
+                         u_max)  # fmt: skip
+        flags = (controller.zero_noise_sample, controller.previous_plan_sample, controller.null_sample,
+                 controller._scaled_noise, bounds[0] is not None, bounds[1] is not None)  # fmt: skip
+        controls_rows = controls.view(batch * samples, horizon, m)
+        rollout_kernel, rollout_inputs = simulator._rollout_inputs(
+            wp.from_torch(controls_rows), wp.from_torch(recorded.states), wp.from_torch(recorded.contacts), horizon
+        )
+        rollout_arrays = (states[fused.robot_key], states[fused.object_key], object_yaw,
+                          recorded.rollout.contact_forces)  # fmt: skip
+        cost_inputs = _launch_inputs(rollout_arrays, push_model, self._weights)
+        cost_outputs = [wp.from_torch(self.step_costs)]
+        device = simulator.device
+        wp.capture_begin(device="cpu")
+        try:
+            wp.launch(sample_kernel, dim=(batch, samples), inputs=[wp.from_torch(x) for x in sample_arrays]
+                      + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
+                      device=device)  # fmt: skip
+            wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
+            wp.launch(push_cost_kernel, dim=(batch, samples), inputs=cost_inputs, outputs=cost_outputs, device=device)
+        finally:
+            evaluation = wp.capture_end(device="cpu")
+        wp.capture_begin(device="cpu")
+        try:
+            bound_update.launch_into_capture(self.costs, controls)
+        finally:
+            update = wp.capture_end(device="cpu")
+        # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
+        keep = (sample_arrays, rollout_inputs, cost_inputs, cost_outputs, bounds, push_model, controls)
+        self._graphs = (evaluation, update, keep)
+
+    def run(self, controller) -> tuple[torch.Tensor, ...] | None:
+        """One iteration of ``controller`` from the worlds' reset state: the fused update's ``(U* (B, T, m),
+        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views, as :meth:`BoundFusedUpdate.__call__`'s), the
+        plan warm-started and beta and the best sample stored; None where a float32 sum overflowed although the
+        step costs are finite (the caller then updates from :attr:`costs` summed in float64, :meth:`float64_costs`)."""
+        recorded = self.recorded
+        batch, samples, _, _ = recorded.shape
+        bound_update = BoundFusedUpdate.reuse(
+            controller._bound_update, samples, controller.log_beta, controller.best_sample, controller.plan,
+            controller.eta_bounds, controller.plan,
+        )  # fmt: skip
+        if bound_update is not controller._bound_update:  # nn.Module attribute sets cost ~10 us: only on change
+            controller._bound_update = bound_update
+        cost = controller.model.cost
+        push_model = cost.fused._terms_model(recorded.contacts.shape[-1])
+        log_weights = cost.log_weights
+        weights_from = (log_weights, log_weights._version, log_weights.data_ptr())
+        if not _same(weights_from, self._weights_from):
+            weights = log_weights.detach().exp().reshape(-1, log_weights.shape[-1])
+            if self._weights is None or self._weights.shape != weights.shape:
+                self._weights, self._key = weights.contiguous(), None
+            else:
+                self._weights.copy_(weights)
+            self._weights_from = weights_from
+        self._draw_noise(controller)
+        bounds = controller.step_bounds()
+        key = self.key(controller, bound_update, push_model, bounds)
+        if not _same(key, self._key):
+            self._capture(controller, bound_update, push_model, bounds)
+            self._key = key
+        bound_update.copy_bounds()
+        evaluation, update, _ = self._graphs
+        wp.capture_launch(evaluation)
+        step_costs = self.step_costs
+        broken = recorded.non_finite_worlds()
+        if broken is not None:  # a world that blew up must not steer the plan (RecordedEvaluation.evaluate)
+            step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
+        if recorded.gamma == 1.0:
+            torch.sum(step_costs, dim=-1, out=self.costs)
+        else:
+            self.costs.copy_(stages.discounted_costs(step_costs, None, recorded.gamma))
+        if not all_finite(self.costs) and all_finite(step_costs):  # a float32 sum overflowed: float64
+            self._float64 = stages.discounted_costs(step_costs.double(), None, recorded.gamma)
+            return None
+        wp.capture_launch(update)
+        return bound_update.outputs()
+
+    def float64_costs(self) -> torch.Tensor:
+        """``S`` ``(B, K)`` of the last evaluation summed in float64 (where :meth:`run` returned None)."""
+        return self._float64

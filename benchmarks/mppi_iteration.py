@@ -33,6 +33,11 @@ updates (M3P2I: per mode and the global blend), each as the median CPU time per 
 minus their sum (the sums over time, the plan shift, TensorDicts, bookkeeping, Python). The load average
 (``os.getloadavg``) at the start and at the end is printed.
 
+Where a fused MPPI runs its iteration as captured Warp CPU graphs (:mod:`aiflow.mppi.captured_iteration`: one
+rollout thread, ``capture``), the rollout inside the graphs is not timed apart: its ``rollout`` column is the
+``rollout() alone`` of the same inputs, and its stages are the state check, the reset and the captured run (the
+sampling, rollout, costs, finiteness test, sums and fused update together).
+
 With ``--general-fused`` every fused controller also runs as a row of its own with stages 1 and 2 on the general
 path (its recorded evaluation switched off): the in-run reference of the recorded evaluation, at the same load.
 
@@ -51,6 +56,8 @@ import types
 from pathlib import Path
 
 import torch
+
+from aiflow.mppi import MPPI
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -89,8 +96,24 @@ class Row:
 
         # the general stages call rollout, the fused controllers' recorded evaluation rollout_into
         self.planner.rollout = timed(self.planner.rollout)
-        if hasattr(self.planner, "rollout_into"):
-            self.planner.rollout_into = timed(self.planner.rollout_into)
+        self._rollout_into = timed(self.planner.rollout_into) if hasattr(self.planner, "rollout_into") else None
+
+    def _tap_rollout_into(self, threads: int) -> bool:
+        """Time ``rollout_into`` from inside ``command``, except where the iteration runs as captured graphs (a
+        tapped ``rollout_into`` would switch them off); returns whether it taps."""
+        if self._rollout_into is None:
+            return False
+        self.planner.__dict__.pop("rollout_into", None)
+        captures = False
+        if threads == 1 and type(self.controller).command is MPPI.command and getattr(self.controller, "capture", 0):
+            from aiflow.mppi.captured_iteration import CapturedIteration
+
+            self.real.reset(self.start)  # a state with every entry, as the loop observes it
+            recorded = self.controller.recorded_evaluation(self.real.state)
+            captures = recorded is not None and CapturedIteration.applies(self.controller, recorded)
+        if not captures:
+            self.planner.rollout_into = self._rollout_into
+        return not captures
 
     def round(self, threads: int, steps: int) -> None:
         """One closed loop of ``steps`` timed steps (after 10 untimed) with ``threads`` rollout threads."""
@@ -100,6 +123,7 @@ class Row:
         self.real.reset(self.start)
         for key in (self.cpu, self.wall, self.rollout_cpu, self.rollout_wall, self.alone_cpu):
             key.setdefault(threads, [])
+        self._tap_rollout_into(threads)
         for step in range(steps + 10):
             state = self.real.state
             self._inside.clear()
@@ -107,16 +131,21 @@ class Row:
             wall, cpu = time.perf_counter(), time.thread_time()
             action = self.controller.command(state)
             cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
+            captured = not self._inside  # the captured graphs ran the rollout: its inputs are the recorded buffer
+            if captured:
+                recorded = self.controller._captured.recorded
+                self._controls.append(recorded.controls.view(-1, *recorded.controls.shape[2:]).clone())
             # the public rollout of the same inputs on its own, from the same reset state (the same for every row)
-            alone = time.thread_time()
+            alone, alone_wall = time.thread_time(), time.perf_counter()
             self._rollout(self._controls[0])
-            alone = time.thread_time() - alone
+            alone, alone_wall = time.thread_time() - alone, time.perf_counter() - alone_wall
             self.real.step(action)
             if step >= 10:
                 self.cpu[threads].append(cpu)
                 self.wall[threads].append(wall)
-                self.rollout_cpu[threads].append(self._inside[0][0])
-                self.rollout_wall[threads].append(self._inside[0][1])
+                # inside the graphs the rollout is not timed apart: its time on its own stands in for it
+                self.rollout_cpu[threads].append(alone if captured else self._inside[0][0])
+                self.rollout_wall[threads].append(alone_wall if captured else self._inside[0][1])
                 self.alone_cpu[threads].append(alone)
 
 
@@ -133,7 +162,17 @@ def _cpu_timed(owner, name: str, times: list[float]) -> None:
     setattr(owner, name, timed)
 
 
-PHASES = ("state check", "sample", "reset", "rollout", "step costs", "terminal costs", "finiteness", "fused update")
+PHASES = (
+    "state check",
+    "sample",
+    "reset",
+    "rollout",
+    "step costs",
+    "terminal costs",
+    "finiteness",
+    "fused update",
+    "captured run",
+)
 
 
 def phases_table(rows: list[Row], steps: int) -> None:
@@ -169,6 +208,14 @@ def phases_table(rows: list[Row], steps: int) -> None:
             timed.append((BoundFusedUpdate, "__call__", "fused update"))
         except ImportError:  # the code before the bound launches (a before / after comparison)
             pass
+        if planner.threads != 1:
+            planner.set_threads(1)
+        if row._tap_rollout_into(1) is False and row._rollout_into is not None:  # the captured graphs run
+            from aiflow.mppi.captured_iteration import CapturedIteration
+
+            # the sampling, rollout, costs, finiteness, sums and fused update all run inside CapturedIteration.run
+            timed = [(controller, "_check_state", "state check"), (planner, "reset", "reset"),
+                     (CapturedIteration, "run", "captured run")]  # fmt: skip
         recorded = list(getattr(controller, "_recorded", {}).values())
         bound_costs = [(r, r._bound) for r in recorded if getattr(r, "_bound", None) is not None]
         for r, _ in bound_costs:  # a NamedTuple of two callables: timed through a holder object

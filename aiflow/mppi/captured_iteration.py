@@ -22,8 +22,9 @@ The sampling kernel computes what :func:`aiflow.mppi.stages.sample_controls` com
 products and clips per element) and the other launches are the recorded evaluation's, in the same order, so the
 commands equal those of the recorded launches run one by one to the bit (tested). The sum over the horizon stays
 torch: a Warp kernel adds the steps in order, torch's sum in another order for most T (T = 6: they differ in the
-last bit), and the finiteness test is cheaper as torch's vectorised sum (a Warp kernel over the rollout's 56 000
-entries at K = 500, T = 8 took about 0.1 ms). A graph replays its launches in C++ (about 1 us plus 0.3 us per
+last bit), and the finiteness test is cheaper as torch's vectorised sum (a Warp kernel for both, one thread per
+sample over its 112 state and contact entries and 8 step costs, took about 0.2 ms at K = 500, T = 8, against about
+0.03 ms for the torch operations). A graph replays its launches in C++ (about 1 us plus 0.3 us per
 launch), against 5-7 us per recorded launch (which rebuilds its argument struct at every call) and the Python of
 the cost module and the fused update around them.
 

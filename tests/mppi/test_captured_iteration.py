@@ -103,12 +103,12 @@ def test_a_world_whose_state_turns_nan_gets_an_infinite_cost_and_the_command_sta
     _step_both(pair, 4, check)
 
 
-def _gaussian(capture: bool):
+def _gaussian(capture: bool, gamma: float = 1.0):
     planner = PlanarPush(SAMPLES, randomisation=DEFAULT_RANDOMISATION, seed=0)
     cost = push_cost(torch.tensor([0.3, 0.1]), 0.0, 1.0, 5.0, 0.5, 1.0, 0.1, symmetry=4)
     controller = MPPI(planner, cost, control_dim=3, num_samples=SAMPLES, horizon=HORIZON, sampler="gaussian",
                       noise_sigma=torch.tensor([0.3, 0.3, 0.6]), eta_bounds=(2.0, 8.0), adaptation="bisection",
-                      u_min=-0.5, u_max=0.5, fused=True, capture=capture, seed=0)  # fmt: skip
+                      u_min=-0.5, u_max=0.5, gamma=gamma, fused=True, capture=capture, seed=0)  # fmt: skip
     real = planner.clone()
     real.reset(TensorDict({"robot_pos": torch.tensor([-0.5, 0.0]), "robot_yaw": torch.zeros(1),
                            "object_pos": torch.zeros(2), "object_yaw": torch.zeros(1)}, batch_size=()))  # fmt: skip
@@ -116,8 +116,9 @@ def _gaussian(capture: bool):
     return controller, real
 
 
-def test_gaussian_noise_drawn_into_the_graphs_bank_gives_the_same_commands():
-    _step_both((_gaussian(True), _gaussian(False)), 6)
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_gaussian_noise_drawn_into_the_graphs_bank_gives_the_same_commands(gamma):
+    _step_both((_gaussian(True, gamma), _gaussian(False, gamma)), 6)
 
 
 def test_without_cpu_capture_the_recorded_launches_run(monkeypatch):

@@ -6,15 +6,15 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
 :meth:`CapturedIteration.run` (after the caller reset the worlds to the observed state):
 
 1. graph 1, three launches: ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples
-   first (the zero-noise sample ``U``, the previous best sample, the null input; :func:`sample_kernel`, ``E`` the
+   first (the zero-noise sample ``U``, the previous best sample, the null input; ``sample_kernel``, ``E`` the
    call's slice of a persistent noise bank, its index read from a one-entry device array); the rollout of ``V``
    into the recorded evaluation's buffers (the simulator's fused kernel, as
    :meth:`physics.simulator.WarpSimulator.rollout_into` launches it); the weighted push step costs
-   ``c = sum_i w_i phi_i`` ``(B, K, T)`` (:func:`aiflow.mppi.costs.push_kernel.push_cost_kernel`);
+   ``c = sum_i w_i phi_i`` ``(B, K, T)`` (``aiflow.mppi.costs.push_kernel.push_cost_kernel``);
 2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
    with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
    c_t`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the torch stages
-   (:meth:`run` returns None);
+   (:meth:`CapturedIteration.run` returns None);
 3. graph 2: the fused update (:class:`aiflow.mppi.weighting.BoundFusedUpdate`: temperature, weights, ``U*``,
    best sample and the warm-started plan).
 
@@ -165,8 +165,8 @@ class CapturedIteration:
     def applies(controller, recorded: RecordedEvaluation) -> bool:
         """Whether the graphs can run ``controller``'s iteration over ``recorded``: a CPU Warp simulator with one
         rollout thread and its own ``rollout_into``, the Halton or Gaussian sampler, the weighted push cost
-        (:func:`aiflow.mppi.costs.push_cost` with its fused terms, no terminal weight, no hooks), no discount, no
-        control-cost term, and CPU capture available."""
+        (:func:`aiflow.mppi.costs.push.push_cost` with its fused terms, no terminal weight, no hooks), no
+        control-cost term, and CPU capture available (any discount)."""
         simulator, cost, sampler = recorded.simulator, controller.model.cost, controller.sampler
         return (
             recorded.device.type == "cpu"
@@ -184,7 +184,7 @@ class CapturedIteration:
         )
 
     def key(self, controller, bound_update: BoundFusedUpdate, push_model, bounds) -> tuple:
-        """What the graphs bind (module docstring), as objects and numbers compared by :func:`_same`."""
+        """What the graphs bind (module docstring), as objects and numbers compared by identity (numbers by value)."""
         sampler, cost = controller.sampler, controller.model.cost
         plan, best, scale = controller.plan, controller.best_sample, controller.noise_scale
         return (
@@ -264,9 +264,9 @@ class CapturedIteration:
 
     def run(self, controller) -> tuple[torch.Tensor, ...] | None:
         """One iteration of ``controller`` from the worlds' reset state: the fused update's ``(U* (B, T, m),
-        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views, as :meth:`BoundFusedUpdate.__call__`'s), the
+        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns them), the
         plan warm-started and beta and the best sample stored; None where a float32 sum overflowed although the
-        step costs are finite (the caller then updates from :attr:`costs` summed in float64, :meth:`float64_costs`)."""
+        step costs are finite (the caller then updates from the costs summed in float64, :meth:`float64_costs`)."""
         recorded = self.recorded
         batch, samples, _, _ = recorded.shape
         bound_update = BoundFusedUpdate.reuse(

@@ -264,9 +264,10 @@ class CapturedIteration:
 
     def run(self, controller) -> tuple[torch.Tensor, ...] | None:
         """One iteration of ``controller`` from the worlds' reset state: the fused update's ``(U* (B, T, m),
-        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns them), the
-        plan warm-started and beta and the best sample stored; None where a float32 sum overflowed although the
-        step costs are finite (the caller then updates from the costs summed in float64, :meth:`float64_costs`)."""
+        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns
+        them), the plan warm-started and beta and the best sample stored; None where a float32 sum overflowed
+        although the step costs are finite (the caller then updates from the costs summed in float64,
+        :meth:`float64_costs`)."""
         recorded = self.recorded
         batch, samples, _, _ = recorded.shape
         bound_update = BoundFusedUpdate.reuse(

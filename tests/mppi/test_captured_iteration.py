@@ -103,9 +103,9 @@ def test_a_world_whose_state_turns_nan_gets_an_infinite_cost_and_the_command_sta
     _step_both(pair, 4, check)
 
 
-def _gaussian(capture: bool, gamma: float = 1.0):
+def _gaussian(capture: bool, gamma: float = 1.0, weights=(1.0, 5.0, 0.5, 1.0, 0.1)):
     planner = PlanarPush(SAMPLES, randomisation=DEFAULT_RANDOMISATION, seed=0)
-    cost = push_cost(torch.tensor([0.3, 0.1]), 0.0, 1.0, 5.0, 0.5, 1.0, 0.1, symmetry=4)
+    cost = push_cost(torch.tensor([0.3, 0.1]), 0.0, *weights, symmetry=4)
     controller = MPPI(planner, cost, control_dim=3, num_samples=SAMPLES, horizon=HORIZON, sampler="gaussian",
                       noise_sigma=torch.tensor([0.3, 0.3, 0.6]), eta_bounds=(2.0, 8.0), adaptation="bisection",
                       u_min=-0.5, u_max=0.5, gamma=gamma, fused=True, capture=capture, seed=0)  # fmt: skip
@@ -119,6 +119,20 @@ def _gaussian(capture: bool, gamma: float = 1.0):
 @pytest.mark.parametrize("gamma", [1.0, 0.9])
 def test_gaussian_noise_drawn_into_the_graphs_bank_gives_the_same_commands(gamma):
     _step_both((_gaussian(True, gamma), _gaussian(False, gamma)), 6)
+
+
+def test_step_costs_whose_float32_sum_overflows_take_the_float64_sum_and_the_torch_stages():
+    huge = (0.0, 2e38, 0.0, 0.0, 0.0)  # about 6e37 per step: finite; their sum over 6 steps overflows float32
+    pair = (_gaussian(True, weights=huge), _gaussian(False, weights=huge))
+    (captured, real_a), (plain, real_b) = pair
+    for _ in range(3):
+        command_a, command_b = captured.command(real_a.state), plain.command(real_b.state)
+        assert captured._captured is not None
+        assert captured.info["costs"].dtype == torch.float64 and bool(torch.isfinite(captured.info["costs"]).all())
+        assert torch.equal(command_a, command_b) and torch.equal(captured.plan, plain.plan)
+        assert bool((command_a.abs() <= 0.5).all())
+        real_a.step(command_a)
+        real_b.step(command_b)
 
 
 def test_without_cpu_capture_the_recorded_launches_run(monkeypatch):

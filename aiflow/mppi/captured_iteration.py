@@ -36,8 +36,10 @@ drawn by torch into that bank every call (the generator stream of :class:`aiflow
 
 What the graphs bind is compared every call (:meth:`CapturedIteration.key`): the recorded evaluation, the plan,
 best-sample and noise-scale buffers, the tiled bounds, the special samples, the sampler and its bank's shape, the
-cost module, its push model and goal rows, the weights' shape and the fused update; a change recaptures (a goal
-set, new bounds, another K or T). Weights edited in place or replaced are copied into the bound weights.
+cost module, its push model, the shapes of its goal rows and of the weights, and the fused update; a change
+recaptures (new bounds, another K or T). New goals (``set_goal``) and weights edited in place or replaced are copied
+into the bound goal rows and weights: a recapture costs about 1.7 ms (K = 500, T = 8), a controller whose goal moves
+every call would pay it every call.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ import warp as wp
 from aiflow.mppi import stages
 from aiflow.mppi.costs.base import WeightedCost
 from aiflow.mppi.costs.push import FusedPushTerms
-from aiflow.mppi.costs.push_kernel import _check_model, _check_rollout, _launch_inputs, push_cost_kernel
+from aiflow.mppi.costs.push_kernel import _check_model, _check_rollout, push_cost_kernel
 from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import all_finite
@@ -158,6 +160,8 @@ class CapturedIteration:
         self._bank: torch.Tensor | None = None
         self._weights: torch.Tensor | None = None
         self._weights_from = None  # (log-weights, version, address) copied into the bound weights
+        self._goals: tuple[torch.Tensor, ...] | None = None  # the bound goal rows and the model's rows they copy
+        self._goals_from = None
         self._key: tuple | None = None
         self._graphs = None  # (evaluation graph, update graph, the arrays they read)
 
@@ -191,8 +195,22 @@ class CapturedIteration:
             plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
             bool(controller._scaled_noise), sampler, tuple(self._bank.shape), cost, cost.fused, push_model,
-            push_model._goal_ctypes, tuple(cost.log_weights.shape), bound_update,
+            *self._goals, tuple(cost.log_weights.shape), bound_update,
         )  # fmt: skip
+
+    def _copy_goals(self, push_model) -> None:
+        """The push model's goal rows (goal, alignment goal, goal yaw) copied into the bound goal buffers after
+        ``set_goal`` replaced them: a new goal needs no recapture unless the rows' shapes changed (new buffers, hence
+        a new key)."""
+        if push_model._goal_ctypes is self._goals_from:
+            return
+        goals = (push_model.goal_pos, push_model.alignment_goal, push_model.goal_yaw)
+        if self._goals is None or any(a.shape != b.shape for a, b in zip(self._goals, goals, strict=True)):
+            self._goals = tuple(goal.clone() for goal in goals)
+        else:
+            for bound, goal in zip(self._goals, goals, strict=True):
+                bound.copy_(goal)
+        self._goals_from = push_model._goal_ctypes
 
     def _draw_noise(self, controller) -> None:
         """The call's noise into the bank the graph reads, and its index into the cursor."""
@@ -241,7 +259,9 @@ class CapturedIteration:
         )
         rollout_arrays = (states[fused.robot_key], states[fused.object_key], object_yaw,
                           recorded.rollout.contact_forces)  # fmt: skip
-        cost_inputs = _launch_inputs(rollout_arrays, push_model, self._weights)
+        cost_inputs = [wp.from_torch(x.detach()) for x in rollout_arrays] + [wp.from_torch(x) for x in self._goals]
+        cost_inputs += [wp.from_torch(push_model._groups, dtype=wp.int32), push_model.period]
+        cost_inputs += [wp.from_torch(self._weights)]  # the arguments of push_kernel._launch_inputs, in its order
         cost_outputs = [wp.from_torch(self.step_costs)]
         device = simulator.device
         wp.capture_begin(device="cpu")
@@ -287,6 +307,7 @@ class CapturedIteration:
             else:
                 self._weights.copy_(weights)
             self._weights_from = weights_from
+        self._copy_goals(push_model)
         self._draw_noise(controller)
         bounds = controller.step_bounds()
         key = self.key(controller, bound_update, push_model, bounds)

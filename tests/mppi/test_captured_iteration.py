@@ -71,7 +71,7 @@ def test_a_new_goal_new_weights_and_new_bounds_are_seen_by_the_captured_iteratio
         terms["object_to_goal"].set_goal(torch.tensor([0.4, -0.2]))
         terms["push_alignment"].set_goal(torch.tensor([0.4, -0.2]))
     _step_both(pair, 3)
-    assert pair[0][0]._captured._graphs is not graphs  # recaptured for the new goal rows
+    assert pair[0][0]._captured._graphs is graphs  # the new goal rows were copied into the bound ones
     for controller, _ in pair:
         with torch.no_grad():
             controller.model.cost.log_weights.add_(0.3)  # edited in place

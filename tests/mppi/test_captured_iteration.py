@@ -17,24 +17,26 @@ from physics.planar_push import DEFAULT_RANDOMISATION, PlanarPush
 SAMPLES, HORIZON = 48, 6
 
 
-def _omni_push(capture: bool):
-    """A fused omni-push MPPI (box A) with its nominal real world, stepped once (every state entry observed)."""
+def _omni_push(capture: bool, episodes: int = 1):
+    """A fused omni-push MPPI (box A) over ``episodes`` problems with their nominal real worlds, stepped once (every
+    state entry observed)."""
     from tasks import omni_push
     from tasks._push import initial_state, make_controller
 
     config = omni_push.Config(trials=1, num_samples=SAMPLES, horizon=HORIZON)
     case = omni_push.cases()["box_A"]
-    planner, real = omni_push.simulators(case, 1, config)
-    controller = make_controller(case, planner, 1, SAMPLES, HORIZON, config.noise_sigma,
+    planner, real = omni_push.simulators(case, episodes, config)
+    controller = make_controller(case, planner, episodes, SAMPLES, HORIZON, config.noise_sigma,
                                  (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu", fused=True)  # fmt: skip
     controller.capture = capture
-    real.reset(initial_state(case, 1, 0.0, torch.Generator().manual_seed(0))[0])
-    real.step(torch.zeros(3))
+    start = initial_state(case, episodes, 0.0, torch.Generator().manual_seed(0))
+    real.reset(start[0] if episodes == 1 else start)
+    real.step(torch.zeros(3) if episodes == 1 else torch.zeros(episodes, 3))
     return controller, real
 
 
-def _pair():
-    return _omni_push(True), _omni_push(False)
+def _pair(episodes: int = 1):
+    return _omni_push(True, episodes), _omni_push(False, episodes)
 
 
 def _step_both(pair, steps: int, check=None):
@@ -60,6 +62,15 @@ def test_the_captured_iteration_gives_the_recorded_launches_commands_to_the_bit_
     sampler = pair[0][0].sampler
     _step_both(pair, 20)  # banks of 16 calls: one refill inside
     assert sampler._drawn is pair[0][0]._captured._bank  # the refilled bank is the buffer the graph reads
+
+
+def test_several_episodes_with_per_problem_weights_give_the_same_commands():
+    pair = _pair(episodes=3)
+    _step_both(pair, 4)
+    for controller, _ in pair:  # one weight row per problem (a tuner's candidates)
+        controller.model.cost.set_weights(torch.log(torch.tensor([[1.0, 5.0, 0.5, 1.0, 0.1]])).expand(3, 5) + 0.1
+                                          * torch.arange(3.0)[:, None])  # fmt: skip
+    _step_both(pair, 4)
 
 
 def test_a_new_goal_new_weights_and_new_bounds_are_seen_by_the_captured_iteration():

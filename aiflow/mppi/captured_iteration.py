@@ -159,7 +159,7 @@ class CapturedIteration:
         self._zero_bound = torch.zeros(horizon * m, dtype=torch.float32, device=device)
         self._bank: torch.Tensor | None = None
         self._weights: torch.Tensor | None = None
-        self._weights_from = None  # (log-weights, version, address) copied into the bound weights
+        self._weights_from = None  # the cost's detached weights last copied into the bound weights
         self._goals: tuple[torch.Tensor, ...] | None = None  # the bound goal rows and the model's rows they copy
         self._goals_from = None
         self._key: tuple | None = None
@@ -226,12 +226,7 @@ class CapturedIteration:
             return
         if self._bank is None:
             self._bank = torch.empty(1, batch, samples, horizon, m, dtype=torch.float32, device=self.recorded.device)
-        z = torch.randn(batch, samples, horizon, m, generator=controller.generator, dtype=sampler.scale_tril.dtype,
-                        device=sampler.scale_tril.device, out=self._bank[0])  # fmt: skip
-        if sampler._diagonal:
-            z.mul_(sampler._stds)
-        else:
-            z.copy_(z @ sampler.scale_tril.T)
+        sampler(batch, samples, horizon, controller.generator, out=self._bank[0])
         self._cursor_np[0] = 0
 
     def _capture(self, controller, bound_update: BoundFusedUpdate, push_model, bounds) -> None:
@@ -298,15 +293,14 @@ class CapturedIteration:
             controller._bound_update = bound_update
         cost = controller.model.cost
         push_model = cost.fused._terms_model(recorded.contacts.shape[-1])
-        log_weights = cost.log_weights
-        weights_from = (log_weights, log_weights._version, log_weights.data_ptr())
-        if not _same(weights_from, self._weights_from):
-            weights = log_weights.detach().exp().reshape(-1, log_weights.shape[-1])
+        weights = cost.detached_weights()
+        if weights is not self._weights_from:  # taken again: the log-weights changed
+            self._weights_from = weights
+            weights = weights.reshape(-1, weights.shape[-1])
             if self._weights is None or self._weights.shape != weights.shape:
-                self._weights, self._key = weights.contiguous(), None
+                self._weights, self._key = weights.clone(), None  # the graph's own buffer
             else:
                 self._weights.copy_(weights)
-            self._weights_from = weights_from
         self._copy_goals(push_model)
         self._draw_noise(controller)
         bounds = controller.step_bounds()

@@ -85,8 +85,16 @@ class GaussianSampler(NoiseSampler):
         self.control_dim = _count(control_dim, "control_dim")
         self._init_noise(noise_sigma, control_dim, dtype, device)
 
-    def forward(self, batch: int, samples: int, horizon: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Draw ``E`` ``(batch, samples, horizon, m)``."""
+    def forward(
+        self,
+        batch: int,
+        samples: int,
+        horizon: int,
+        generator: torch.Generator | None = None,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Draw ``E`` ``(batch, samples, horizon, m)``; into ``out`` (a tensor of that shape, the noise's dtype and
+        device, e.g. a persistent buffer a captured launch reads) where given, with the same values."""
         z = torch.randn(
             batch,
             samples,
@@ -95,10 +103,12 @@ class GaussianSampler(NoiseSampler):
             generator=generator,
             dtype=self.scale_tril.dtype,
             device=self.scale_tril.device,
+            out=out,
         )
         if self._diagonal:  # independent inputs: a scale instead of a matrix product
             return z.mul_(self._stds)
-        return z @ self.scale_tril.T
+        coloured = z @ self.scale_tril.T
+        return coloured if out is None else out.copy_(coloured)
 
 
 _PRIMES = (

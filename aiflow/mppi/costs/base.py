@@ -132,6 +132,18 @@ class WeightedCost(nn.Module):
         w = self.log_weights.exp()
         return {name: w[..., i] for i, name in enumerate(self.names)}
 
+    def detached_weights(self) -> torch.Tensor:
+        """``exp(log_w)`` without a gradient, ``(I,)`` or ``(B, I)``, for the launches that read the weights: taken
+        again only after the log-weights were replaced or changed in place (their identity, version and address),
+        else the same tensor as the last call's."""
+        log_weights = self.log_weights
+        version = (log_weights._version, log_weights.data_ptr())  # in-place edits, a new .data
+        cached = self.__dict__.get("_detached")
+        if cached is None or cached[0] is not log_weights or cached[1] != version:
+            # a plain attribute, set past nn.Module's __setattr__ (about 10 us of type checks per call)
+            cached = self.__dict__["_detached"] = (log_weights, version, log_weights.detach().exp())
+        return cached[2]
+
     def set_weights(self, log_weights: torch.Tensor) -> None:
         """Replace the log-weights by ``(I,)`` or ``(B, I)`` values (e.g. B candidates of a tuner)."""
         log_weights = torch.as_tensor(log_weights, dtype=self.log_weights.dtype)
@@ -187,16 +199,11 @@ class WeightedCost(nn.Module):
         if _rollout_requires_grad(rollout, None):
             return None
         launch = fused.bind(rollout)
-        weights = [None, None, None]  # (log-weights, their version and address, their exp): exp after a change
 
         def step_costs(controls: torch.Tensor) -> torch.Tensor:
-            log_weights = self.log_weights
-            if self.fused is not fused or (torch.is_grad_enabled() and log_weights.requires_grad):
+            if self.fused is not fused or (torch.is_grad_enabled() and self.log_weights.requires_grad):
                 return self(rollout, controls)
-            version = (log_weights._version, log_weights.data_ptr())  # in-place edits, a new .data
-            if weights[0] is not log_weights or weights[1] != version:
-                weights[:] = (log_weights, version, log_weights.detach().exp())
-            return launch(weights[2])
+            return launch(self.detached_weights())
 
         def terminal() -> torch.Tensor | None:
             return None if self.terminal_weight == 0 else self.terminal(rollout)

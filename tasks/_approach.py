@@ -33,6 +33,8 @@ import math
 
 import torch
 
+from aiflow.mppi.costs import wrap_angle
+
 
 def approach_pose(
     object_pos: torch.Tensor, goal: torch.Tensor, standoff: float, height: float, tip: torch.Tensor | None = None
@@ -70,7 +72,7 @@ def approach_path(tip: torch.Tensor, object_pos: torch.Tensor, target: torch.Ten
     start, end = tip[:, :2] - object_pos[:, :2], target[:, :2] - object_pos[:, :2]
     radius0, radius1 = start.norm(dim=-1, keepdim=True), end.norm(dim=-1, keepdim=True)
     angle0 = torch.atan2(start[:, 1:2], start[:, 0:1])
-    turn = torch.remainder(torch.atan2(end[:, 1:2], end[:, 0:1]) - angle0 + math.pi, 2 * math.pi) - math.pi
+    turn = wrap_angle(torch.atan2(end[:, 1:2], end[:, 0:1]) - angle0)  # the short way round
     radius, angle = radius0 + fractions * (radius1 - radius0), angle0 + fractions * turn
     xy = object_pos[:, None, :2] + radius[..., None] * torch.stack([angle.cos(), angle.sin()], dim=-1)
     travel = torch.cat([xy, target[:, None, 2:3].expand(-1, points, 1)], dim=-1)

@@ -101,7 +101,7 @@ class TabulatedStep:
         numbered parent-major (child ``w N + c`` of prefix w under control c): per depth the kept children (None when
         all are kept in order) and every plan's prefix."""
         self._tabulated = False  # or the kind: "factors", "flat" or "tree"
-        self._flat_kernel = True  # the flat step of a few float32 agents as one Warp launch (flat_kernel)
+        self._flat_kernel = True  # the flat step of a few float32 agents as Warp kernels (flat_kernel)
         self._tabulated_cache = None
         self._observation_shape = (self.num_modalities, self.outcome_mask.shape[1])
         self._belief_shape = (self.num_factors, self.state_mask.shape[1])

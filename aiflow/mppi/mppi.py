@@ -490,16 +490,11 @@ class MPPI(nn.Module):
     def _captured_iteration(self, recorded: RecordedEvaluation) -> CapturedIteration | None:
         """The captured graphs of the iteration over ``recorded`` (:mod:`aiflow.mppi.captured_iteration`), or None
         where they do not apply (``capture`` off, or a setting the graphs do not cover)."""
-        if not self.capture:
+        if not (self.capture and CapturedIteration.applies(self, recorded)):
             return None
-        captured = self._captured
-        if captured is None or captured.recorded is not recorded:
-            if not CapturedIteration.applies(self, recorded):
-                return None
-            captured = self._captured = CapturedIteration(recorded)
-        elif not CapturedIteration.applies(self, recorded):
-            return None
-        return captured
+        if self._captured is None or self._captured.recorded is not recorded:
+            self._captured = CapturedIteration(recorded)
+        return self._captured
 
     def _captured_step(self, captured: CapturedIteration, recorded: RecordedEvaluation, state: TensorDict):
         """Reset to ``state`` and run the captured iteration; returns ``U*`` ``(B, T, m)`` with the plan

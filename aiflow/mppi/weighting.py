@@ -434,5 +434,4 @@ class BoundFusedUpdate:
             set_to.append(where)
         self._set = tuple(set_to)
         launch.run(self.device)
-        optimal, weights, eta, rho, _ = self._views
-        return optimal, weights, eta, rho, self._out[:, -1] > 0.5
+        return self.outputs()

@@ -10,13 +10,13 @@ aiflow through ``from_pymdp``, so both libraries run the same model on the same 
 - ``grid``: a 7 x 7 grid world (49 locations; stay/up/down/left/right), noisy location sensor, a goal corner,
   policy length 3 (125 plans).
 
-One step = state inference + expected free energy of every plan + plan posterior + action (+ the prior for the
-next step). aiflow is timed four ways: ``ActiveInferenceAgent.step`` as a user's loop calls it (the tabulated step,
+One step = state inference + expected free energy of every plan + plan posterior + action (+ the prior for the next
+step). aiflow is timed four ways: ``ActiveInferenceAgent.step`` as a user's loop calls it (the tabulated step,
 eager), the differentiable ``forward`` (:meth:`differentiable_forward`, what training runs), ``model.lean_step()``
-(torch.compile) and ``model.lean_step(ahead_of_time=True)`` (exported, compiled by AOTInductor, cached on disk);
-pymdp as one jitted function. The first step's plan posteriors of both libraries are compared (max |difference|),
-and the first step of a fresh Python process is timed at batch 1 for the agent and for both lean steps (compile,
-or the cache load, included; the benchmark's own run has filled both caches just before).
+(exported, compiled in memory by inductor) and ``model.lean_step(ahead_of_time=True)`` (exported, compiled by
+AOTInductor, cached on disk); pymdp as one jitted function. The first step's plan posteriors of both libraries are
+compared (max |difference|), and the first step of a fresh Python process is timed at batch 1 for the agent and for
+both lean steps (compile, or the cache load, included; the benchmark's own run has filled both caches just before).
 Targets: ``agent.step`` at batch 1 at or below pymdp's jitted step; a lean step >= 1.5x pymdp at batch 1 and
 >= 10x at batch 1000.
 Run: ``python benchmarks/discrete_vs_pymdp.py [--threads N] [--repeats N] [--models factors,tmaze,grid]
@@ -189,7 +189,7 @@ def aiflow_model(problem: Problem, policies=None):
 
 def aiflow_steps(problem: Problem, batch: int, repeats: int, policies) -> tuple[float, float, float, float, np.ndarray]:
     """Seconds per step of ``ActiveInferenceAgent.step`` (the documented loop, as a user writes it: no
-    ``inference_mode``), of the differentiable ``forward``, of ``lean_step`` (torch.compile) and of
+    ``inference_mode``), of the differentiable ``forward``, of ``lean_step`` (exported, inductor) and of
     ``lean_step(ahead_of_time=True)``, and the first step's plan posterior."""
     from aiflow.discrete import ActiveInferenceAgent
 

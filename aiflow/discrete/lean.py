@@ -1,6 +1,6 @@
 """The lean step of :class:`~aiflow.discrete.model.CategoricalModel`
 (:meth:`~aiflow.discrete.model.CategoricalModel.lean_step`): the same step as ``forward`` without input checks,
-compiled by ``torch.compile``.
+exported and compiled by inductor (:mod:`aiflow.discrete.ahead`).
 
 Three paths, chosen when the model is built: the independent-factor rollout over per-factor marginals
 (``_lean_forward``), the dense rollout over the joint state along the plans' prefix tree (``_lean_dense``, models
@@ -58,10 +58,6 @@ def _block_likelihood(A: torch.Tensor) -> torch.Tensor:
 
 
 _SUBNORMAL, _ONE = 5e-324, 1.0  # a subnormal double, 0 once multiplied where the CPU flushes subnormals
-
-#: compiled graphs of :meth:`~aiflow.discrete.model.CategoricalModel.lean_step` kept (over all models) before torch
-#: gives up
-LEAN_RECOMPILE_LIMIT = 64
 
 
 class LeanSteps:
@@ -470,36 +466,31 @@ class LeanSteps:
         """A fast perception-action step ``(observation, prior) -> (action, prior_next, posterior, plan_posterior)``.
 
         The same numbers as :meth:`~aiflow.discrete.model.CategoricalModel.forward` with ``action_mode="max_plan"`` and
-        no plan mask, without input checks or the TensorDict, and (``compile=True``) fused by ``torch.compile`` (with
-        inductor's C++ wrapper) into a few kernels: what one agent's step costs is then the work, not the count of small
-        tensor operations. One factor, or dependency lists whose transitions depend on their own factor only, over a
-        small joint state roll the plans out densely (all prefixes of one depth in one matrix product, ``_lean_dense``),
-        or, where the plans' predictions repeat (absorbing states, moves that forget where they came from), from one
-        product with tables of the distinct predictions computed ahead (``_setup_composed``, ``_lean_composed``; the
-        step compares the parameters with the ones the tables came from and recomputes them when they changed; with
-        gradients enabled the dense rollout runs instead, differentiable in the parameters); with independent factors it
-        leaves out the free energy of the window, the same for every plan. Shapes as in
+        no plan mask, without input checks or the TensorDict, and (``compile=True``) exported as a pure function of the
+        inputs and the model's tensors and fused by inductor (C++ wrapper) into a few kernels
+        (:class:`aiflow.discrete.ahead.CompiledStep`): what one agent's step costs is then the work, not the count of
+        small tensor operations. One factor, or dependency lists whose transitions depend on their own factor only, over
+        a small joint state roll the plans out densely (all prefixes of one depth in one matrix product,
+        ``_lean_dense``), or, where the plans' predictions repeat (absorbing states, moves that forget where they came
+        from), from one product with tables of the distinct predictions computed ahead (``_setup_composed``,
+        ``_lean_composed``; the step compares the parameters with the ones the tables came from and recomputes them when
+        they changed; with gradients enabled the dense rollout runs instead, differentiable in the parameters); with
+        independent factors it leaves out the free energy of the window, the same for every plan. Shapes as in
         :meth:`~aiflow.discrete.model.CategoricalModel.forward` (observation ``(B, G, R)``, prior ``(B, F, M)``, both
-        already valid). The first call per batch size compiles (seconds); call under ``torch.inference_mode()`` or
-        ``torch.no_grad()``.
-
-        torch.compile keeps one compiled graph per model, batch size and kind of input tensor (inference or not)
-        for the one code object of this method, and stops at ``torch._dynamo.config.recompile_limit`` (8) graphs
-        in all; a process with several models (e.g. a benchmark over models and batch sizes) passes it quickly.
-        The returned step raises that limit to :data:`LEAN_RECOMPILE_LIMIT` for its own calls only.
+        already valid). The first call per batch size exports and compiles (seconds); a call runs without gradient.
 
         Beliefs carried from step to step keep probabilities near ``e^-64`` whose products (e.g. of two factor
         marginals) are subnormal floats, which the CPU computes many times slower than normal ones. The compiled
-        step flushes subnormal values to zero during its own call (``torch.set_flush_denormal``, restored
+        steps flush subnormal values to zero during their own call (``torch.set_flush_denormal``, restored
         afterwards; values below ``1.2e-38`` in float32), which leaves every result unchanged at any tolerance the
         tests use.
 
         ``ahead_of_time=True`` compiles the same step ahead of time instead (:mod:`aiflow.discrete.ahead`): exported
         with ``torch.export`` as a pure function of the inputs and the model's tensors and compiled by AOTInductor
         into a library cached on disk under ``cache_dir`` (default :func:`aiflow.discrete.ahead.default_cache_dir`)
-        by a hash of the exported program; a call is one call into that library, several times cheaper than the
-        ``torch.compile`` step at small batches. The first call per batch size exports the step (seconds) and
-        compiles it (tens of seconds) or, in a later process, loads it.
+        by a hash of the exported program; a call is one call into that library, cheaper again than the in-memory
+        compiled step at small batches (no Python wrapper around the kernels). The first call per batch size
+        exports the step (under a second) and compiles it (tens of seconds) or, in a later process, loads it.
         """
         if ahead_of_time:
             from .ahead import AheadOfTimeStep
@@ -511,23 +502,6 @@ class LeanSteps:
                 return self._lean_checked(self._lean_forward, observation, prior)
 
             return eager
-        # the C++ wrapper calls the kernels without the Python wrapper's per-buffer overhead (what a small batch pays)
-        compiled = torch.compile(self._lean_forward, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+        from .ahead import CompiledStep
 
-        def step(observation: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, ...]:
-            flushing = _SUBNORMAL * _ONE == 0.0  # this thread already flushes subnormal numbers
-            if not flushing:
-                torch.set_flush_denormal(True)
-            config = torch._dynamo.config  # set and restored directly: config.patch costs ~0.1 ms a call
-            limit = config.recompile_limit
-            if limit < LEAN_RECOMPILE_LIMIT:
-                config.recompile_limit = LEAN_RECOMPILE_LIMIT
-            try:
-                return self._lean_checked(compiled, observation, prior)
-            finally:
-                if limit < LEAN_RECOMPILE_LIMIT:
-                    config.recompile_limit = limit
-                if not flushing:
-                    torch.set_flush_denormal(False)
-
-        return step
+        return CompiledStep(self)

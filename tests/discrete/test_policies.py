@@ -106,9 +106,9 @@ def test_compiled_lean_step_equals_forward():
 
 @pytest.mark.slow
 def test_compiled_lean_steps_of_several_models_pass_torch_recompile_limit(monkeypatch):
-    # torch.compile keeps one graph per input shape for the one code object of lean_step, over all models; with
-    # the global limit at 1 the second batch size would be a hard failure (fullgraph=True) unless lean_step raises
-    # the limit for its own calls
+    # torch.compile of the method would keep one graph per input shape for its one code object, over all models, and
+    # with the global limit at 1 fail at the second batch size; the exported step is compiled per model and batch
+    # size without TorchDynamo, so no such limit applies
     monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
     with torch.inference_mode():
         for batch in (1, 2, 3):

@@ -99,10 +99,10 @@ def _graph_inputs(program: torch.export.ExportedProgram, user: int) -> tuple[lis
     return positions, extra
 
 
-class _ExportedStep:
+class ExportedStep:
     """The lean step of a :class:`~aiflow.discrete.model.CategoricalModel` exported per batch size as a pure
     function of ``(observation, prior, *tensors)`` (the model's tensors, read at every call) and compiled by a
-    subclass's :meth:`_compile`: ``step(observation (B, G, R), prior (B, F, M)) -> (action (B, F), prior_next (B, F,
+    subclass's ``_compile``: ``step(observation (B, G, R), prior (B, F, M)) -> (action (B, F), prior_next (B, F,
     M), posterior (B, F, M), plan_posterior (B, P))``, the outputs of ``forward`` with ``action_mode="max_plan"``.
 
     No input checks (the inputs must be valid, as for every lean step) and no gradient (a call runs under
@@ -154,7 +154,7 @@ class _ExportedStep:
                 torch.set_flush_denormal(False)
 
 
-class CompiledStep(_ExportedStep):
+class CompiledStep(ExportedStep):
     """The lean step compiled in memory by inductor (``lean_step()``, the default): the exported graph compiled by
     ``torch._inductor.compile`` with the C++ wrapper, called directly. Unlike ``torch.compile`` of the method,
     no TorchDynamo frame evaluation, guard set or recompile limit lies between the caller and the kernels; what
@@ -188,7 +188,7 @@ class CompiledStep(_ExportedStep):
         return run
 
 
-class AheadOfTimeStep(_ExportedStep):
+class AheadOfTimeStep(ExportedStep):
     """The lean step compiled ahead of time by AOTInductor (module docstring; ``lean_step(ahead_of_time=True)``):
     the exported program's library is cached on disk under ``cache_dir`` by a hash of the program, so a later
     process loads it instead of compiling it. ``compiled`` and ``loaded`` count how often each happened."""

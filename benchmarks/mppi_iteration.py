@@ -33,10 +33,10 @@ updates (M3P2I: per mode and the global blend), each as the median CPU time per 
 minus their sum (the sums over time, the plan shift, TensorDicts, bookkeeping, Python). The load average
 (``os.getloadavg``) at the start and at the end is printed.
 
-Where a fused MPPI runs its iteration as captured Warp CPU graphs (:mod:`aiflow.mppi.captured_iteration`: one
-rollout thread, ``capture``), the rollout inside the graphs is not timed apart: its ``rollout`` column is the
-``rollout() alone`` of the same inputs, and its stages are the state check, the reset and the captured run (the
-sampling, rollout, costs, finiteness test, sums and fused update together).
+Where a fused MPPI or M3P2I runs its iteration as captured Warp CPU graphs (:mod:`aiflow.mppi.captured_iteration`:
+one rollout thread, ``capture``), the rollout inside the graphs is not timed apart: its ``rollout`` column is the
+``rollout() alone`` of the same inputs, and its stages are the state check, the reset, the captured evaluation (the
+sampling, rollout, costs, finiteness test and sums together) and the captured update (the fused updates).
 
 With ``--general-fused`` every fused controller also runs as a row of its own with stages 1 and 2 on the general
 path (its recorded evaluation switched off): the in-run reference of the recorded evaluation, at the same load.
@@ -56,8 +56,6 @@ import types
 from pathlib import Path
 
 import torch
-
-from aiflow.mppi import MPPI
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -105,12 +103,13 @@ class Row:
             return False
         self.planner.__dict__.pop("rollout_into", None)
         captures = False
-        if threads == 1 and type(self.controller).command is MPPI.command and getattr(self.controller, "capture", 0):
-            from aiflow.mppi.captured_iteration import CapturedIteration
-
+        if threads == 1 and getattr(self.controller, "capture", 0):
             self.real.reset(self.start)  # a state with every entry, as the loop observes it
-            recorded = self.controller.recorded_evaluation(self.real.state)
-            captures = recorded is not None and CapturedIteration.applies(self.controller, recorded)
+            state = self.real.state
+            if hasattr(self.controller, "_stack_state"):  # M3P2I: the observed state of every mode
+                state = self.controller._stack_state(state)
+            recorded = self.controller.recorded_evaluation(state)
+            captures = recorded is not None and self.controller._captured_iteration(recorded) is not None
         if not captures:
             self.planner.rollout_into = self._rollout_into
         return not captures
@@ -171,7 +170,8 @@ PHASES = (
     "terminal costs",
     "finiteness",
     "fused update",
-    "captured run",
+    "captured evaluation",
+    "captured update",
 )
 
 
@@ -213,9 +213,11 @@ def phases_table(rows: list[Row], steps: int) -> None:
         if row._tap_rollout_into(1) is False and row._rollout_into is not None:  # the captured graphs run
             from aiflow.mppi.captured_iteration import CapturedIteration
 
-            # the sampling, rollout, costs, finiteness, sums and fused update all run inside CapturedIteration.run
+            # the sampling, rollout, costs, finiteness and sums run inside CapturedIteration.evaluate, the fused
+            # updates (M3P2I: per mode and the global blend) inside CapturedIteration.update
             timed = [(controller, "_check_state", "state check"), (planner, "reset", "reset"),
-                     (CapturedIteration, "run", "captured run")]  # fmt: skip
+                     (CapturedIteration, "evaluate", "captured evaluation"),
+                     (CapturedIteration, "update", "captured update")]  # fmt: skip
         recorded = list(getattr(controller, "_recorded", {}).values())
         bound_costs = [(r, r._bound) for r in recorded if getattr(r, "_bound", None) is not None]
         for r, _ in bound_costs:  # a NamedTuple of two callables: timed through a holder object

@@ -1,22 +1,29 @@
-"""The no-gradient MPPI iteration over a Warp simulator as two captured Warp CPU graphs, with the input checks, the
-noise bank's refill, the finiteness test and the sum over the horizon (torch) and the reading of the command left to
-Python.
+"""The no-gradient MPPI and M3P2I iteration over a Warp simulator as two captured Warp CPU graphs, with the input
+checks, the noise bank's refill, the finiteness test and the sum over the horizon (torch) and the reading of the
+command left to Python.
 
-For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` worlds, one call of
-:meth:`CapturedIteration.run` (after the caller reset the worlds to the observed state):
+For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` worlds, one iteration (after the caller
+reset the worlds to the observed state; :meth:`CapturedIteration.run` for MPPI, :meth:`CapturedIteration.evaluate`
+then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
 
-1. graph 1, three launches: ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples
-   first (the zero-noise sample ``U``, the previous best sample, the null input; ``sample_kernel``, ``E`` the
-   call's slice of a persistent noise bank, its index read from a one-entry device array); the rollout of ``V``
-   into the recorded evaluation's buffers (the simulator's fused kernel, as
-   :meth:`physics.simulator.WarpSimulator.rollout_into` launches it); the weighted push step costs
-   ``c = sum_i w_i phi_i`` ``(B, K, T)`` (``aiflow.mppi.costs.push_kernel.push_cost_kernel``);
+1. the evaluation graph: ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first
+   (the zero-noise sample ``U``, the previous best sample, the null input; ``sample_kernel``, ``E`` the call's slice
+   of a persistent noise bank, its index read from a one-entry device array); the rollout of ``V`` into the recorded
+   evaluation's buffers (the simulator's fused kernel, as :meth:`physics.simulator.WarpSimulator.rollout_into`
+   launches it); the cost's launches: the weighted push step costs ``c = sum_i w_i phi_i`` ``(B, K, T)``
+   (``aiflow.mppi.costs.push_kernel.push_cost_kernel``), or the push-pull step costs and, where a mode has one, the
+   terminal cost-to-go ``(B, K)`` (``push_pull_kernel`` and ``cost_to_go_kernel`` of
+   :mod:`aiflow.mppi.costs.push_pull`, one row of weights, obstacle, speed limit and cost-to-go per problem: the
+   modes of M3P2I in one launch each);
 2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
    with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
-   c_t`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the torch stages
-   (:meth:`CapturedIteration.run` returns None);
-3. graph 2: the fused update (:class:`aiflow.mppi.weighting.BoundFusedUpdate`: temperature, weights, ``U*``,
-   best sample and the warm-started plan).
+   c_t (+ gamma^T c_T)`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the
+   torch stages (:meth:`CapturedIteration.evaluate` returns None); M3P2I then sets ``S = +inf`` for its inactive
+   modes (in place) and, with E > 1 episodes, copies the mode-major rows of the global blend into persistent
+   buffers (with E = 1 they are views);
+3. the update graph: the fused updates in order (:class:`aiflow.mppi.weighting.BoundFusedUpdate`: temperature,
+   weights, ``U*``, best sample and the warm-started plan): MPPI's, or M3P2I's per-mode update and its global blend
+   (``alpha_u`` smoothing, the blend's shift and the mode shares stay torch after it).
 
 The sampling kernel computes what :func:`aiflow.mppi.stages.sample_controls` computes (the same additions,
 products and clips per element) and the other launches are the recorded evaluation's, in the same order, so the
@@ -34,12 +41,15 @@ source of truth, and a refill (every 16 calls with Halton splines, torch, outsid
 persistent bank the graph reads (:meth:`aiflow.mppi.samplers.HaltonSplineSampler.keep_bank_in`). Gaussian noise is
 drawn by torch into that bank every call (the generator stream of :class:`aiflow.mppi.samplers.GaussianSampler`).
 
-What the graphs bind is compared every call (:meth:`CapturedIteration.key`): the recorded evaluation, the plan,
-best-sample and noise-scale buffers, the tiled bounds, the special samples, the sampler and its bank's shape, the
-cost module, its push model, the shapes of its goal rows and of the weights, and the fused update; a change
-recaptures (new bounds, another K or T). New goals (``set_goal``) and weights edited in place or replaced are copied
-into the bound goal rows and weights: a recapture costs about 1.7 ms (K = 500, T = 8), a controller whose goal moves
-every call would pay it every call.
+What the graphs bind is compared every call (:meth:`CapturedIteration.key`, and the updates and their inputs'
+addresses for the update graph): the recorded evaluation, the plan, best-sample and noise-scale buffers, the tiled
+bounds, the special samples, the sampler and its bank's shape, the cost module (for M3P2I its stack of modes), its
+push model or push-pull module and scalars, the bound parameter tables, and the fused updates; a change recaptures
+(new bounds, another K or T, new modes). New goals (``set_goal``), weights edited in place or replaced, and the
+push-pull costs' obstacle rows (set every step by the task) are copied into the bound tables instead: a recapture
+costs about 1.7 ms (K = 500, T = 8), a controller whose goal moves every call would pay it every call. M3P2I with a
+global temperature search that is not fused (``adaptation="multiplicative"`` with global eta bounds) runs the
+recorded launches.
 """
 
 from __future__ import annotations
@@ -50,9 +60,16 @@ import torch
 import warp as wp
 
 from aiflow.mppi import stages
-from aiflow.mppi.costs.base import WeightedCost
+from aiflow.mppi.costs.base import CostStack, WeightedCost
 from aiflow.mppi.costs.push import FusedPushTerms
 from aiflow.mppi.costs.push_kernel import _check_model, _check_rollout, push_cost_kernel
+from aiflow.mppi.costs.push_pull import (
+    PushPullCost,
+    StackedPushPullCost,
+    _cost_to_go_rows,
+    cost_to_go_kernel,
+    push_pull_kernel,
+)
 from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import all_finite
@@ -135,7 +152,171 @@ def _same(a: tuple, b: tuple | None) -> bool:
     """Whether two keys hold the same objects (``is``) and equal numbers."""
     if b is None or len(a) != len(b):
         return False
-    return all(x is y or (type(x) in (int, bool, tuple) and x == y) for x, y in zip(a, b, strict=True))
+    return all(x is y or (type(x) in (int, float, bool, tuple) and x == y) for x, y in zip(a, b, strict=True))
+
+
+def _hooked(module) -> bool:
+    return bool(module._forward_hooks or module._forward_pre_hooks)
+
+
+class _BoundTables:
+    """The graph's own copies of a cost's parameter tables: a table is copied into its bound buffer when the
+    cost hands over another tensor or edited it in place (its ``_version``); a new shape gets a new buffer (hence a
+    new key, a recapture)."""
+
+    def __init__(self):
+        self._entries: dict[int, tuple[torch.Tensor, torch.Tensor, int]] = {}
+
+    def sync(self, index: int, source: torch.Tensor) -> torch.Tensor:
+        """The bound buffer of table ``index`` holding ``source``'s values."""
+        entry = self._entries.get(index)
+        if entry is not None and entry[1] is source and entry[2] == source._version:
+            return entry[0]
+        if entry is None or entry[0].shape != source.shape:
+            bound = source.detach().to(torch.float32).clone().contiguous()
+        else:
+            bound = entry[0]
+            bound.copy_(source)
+        self._entries[index] = (bound, source, source._version)
+        return bound
+
+
+class _PushCostLaunch:
+    """The weighted push cost (:func:`aiflow.mppi.costs.push.push_cost` with its fused terms, no terminal weight):
+    one launch of ``push_cost_kernel``, no terminal cost."""
+
+    def __init__(self):
+        self._weights: torch.Tensor | None = None
+        self._weights_from = None  # the cost's detached weights last copied into the bound weights
+        self._goals: tuple[torch.Tensor, ...] | None = None  # the bound goal rows
+        self._goals_from = None  # the model's rows they copy
+        self._push_model = None
+
+    @staticmethod
+    def applies(cost) -> bool:
+        """Whether ``cost`` is the weighted push cost with its fused terms, no terminal weight and no hooks."""
+        return (type(cost) is WeightedCost and type(cost.fused) is FusedPushTerms and cost.terminal_weight == 0
+                and not _hooked(cost))  # fmt: skip
+
+    def _copy_goals(self, push_model) -> None:
+        """The push model's goal rows (goal, alignment goal, goal yaw) copied into the bound goal buffers after
+        ``set_goal`` replaced them: a new goal needs no recapture unless the rows' shapes changed (new buffers, hence
+        a new key)."""
+        if push_model._goal_ctypes is self._goals_from:
+            return
+        goals = (push_model.goal_pos, push_model.alignment_goal, push_model.goal_yaw)
+        if self._goals is None or any(a.shape != b.shape for a, b in zip(self._goals, goals, strict=True)):
+            self._goals = tuple(goal.clone() for goal in goals)
+        else:
+            for bound, goal in zip(self._goals, goals, strict=True):
+                bound.copy_(goal)
+        self._goals_from = push_model._goal_ctypes
+
+    def prepare(self, cost, recorded: RecordedEvaluation) -> tuple:
+        """Copy new weights and goals into the bound buffers; returns what the launch binds (for the key)."""
+        push_model = self._push_model = cost.fused._terms_model(recorded.contacts.shape[-1])
+        weights = cost.detached_weights()
+        if weights is not self._weights_from:  # taken again: the log-weights changed
+            self._weights_from = weights
+            weights = weights.reshape(-1, weights.shape[-1])
+            if self._weights is None or self._weights.shape != weights.shape:
+                self._weights = weights.clone()  # the graph's own buffer (a new one: a new key)
+            else:
+                self._weights.copy_(weights)
+        self._copy_goals(push_model)
+        return (cost, cost.fused, push_model, *self._goals, self._weights)
+
+    def launch(self, cost, recorded: RecordedEvaluation, step_costs: torch.Tensor, terminal: torch.Tensor) -> tuple:
+        """Issue the launch inside a capture (the arguments of ``push_kernel._launch_inputs``, in its order);
+        returns what the graph reads, to keep alive."""
+        batch = recorded.shape[0]
+        states, fused, push_model = recorded.rollout.states, cost.fused, self._push_model
+        _, groups, object_yaw = _check_rollout(states[fused.robot_key], states[fused.object_key],
+                                               states[fused.yaw_key], recorded.rollout.contact_forces)  # fmt: skip
+        _check_model(push_model, groups, batch)
+        rollout_arrays = (states[fused.robot_key], states[fused.object_key], object_yaw,
+                          recorded.rollout.contact_forces)  # fmt: skip
+        inputs = [wp.from_torch(x.detach()) for x in rollout_arrays] + [wp.from_torch(x) for x in self._goals]
+        inputs += [wp.from_torch(push_model._groups, dtype=wp.int32), push_model.period, wp.from_torch(self._weights)]
+        outputs = [wp.from_torch(step_costs)]
+        wp.launch(push_cost_kernel, dim=recorded.shape[:2], inputs=inputs, outputs=outputs,
+                  device=recorded.simulator.device)  # fmt: skip
+        return inputs, outputs, push_model
+
+    def has_terminal(self) -> bool:
+        return False
+
+
+class _PushPullLaunches:
+    """The push-pull costs (:class:`aiflow.mppi.costs.push_pull.PushPullCost`, its stacked rows
+    :class:`~aiflow.mppi.costs.push_pull.StackedPushPullCost`, alone or as the one module of a
+    :class:`~aiflow.mppi.costs.base.CostStack`, M3P2I's): the step-cost launch (``push_pull_kernel``) and, where a
+    member has a cost-to-go, the terminal launch (``cost_to_go_kernel``), with the arguments of the cost's bound
+    launches (``push_pull._bind``): its ``_kernel_arguments`` and cost-to-go table, copied into bound tables."""
+
+    def __init__(self):
+        self._tables = _BoundTables()
+        self._bound: tuple = ()
+        self._scalars: tuple = ()
+
+    @staticmethod
+    def module(cost):
+        """The push-pull module that scores every row of ``cost`` (None where there is none or a hook runs)."""
+        if type(cost) is CostStack:
+            if len(cost._runs) != 1 or _hooked(cost):
+                return None
+            module = cost._runs[0][1]
+        else:
+            module = cost
+        if type(module) not in (PushPullCost, StackedPushPullCost) or _hooked(module):
+            return None
+        return module
+
+    @classmethod
+    def applies(cls, cost) -> bool:
+        """Whether ``cost`` is a push-pull cost (:meth:`module`)."""
+        return cls.module(cost) is not None
+
+    def prepare(self, cost, recorded: RecordedEvaluation) -> tuple:
+        """Read the cost's parameters (the members' weights, goal, obstacles, speed limits and cost-to-go) into the
+        bound tables; returns what the launches bind (for the key)."""
+        module = self.module(cost)
+        device = recorded.device
+        weights, goal, obstacle, speed_limit, dt, margin, gate = module._kernel_arguments(device)
+        if type(module) is PushPullCost:
+            to_go, rows = (module.cost_to_go,), 1
+        else:
+            to_go, rows = tuple(member.cost_to_go for member in module.members), module.rows
+        table = _cost_to_go_rows(to_go, rows, device)
+        sources = (weights, goal, obstacle, speed_limit) + (() if table is None else (table["packed"],))
+        self._bound = tuple(self._tables.sync(i, source) for i, source in enumerate(sources))
+        self._scalars = (float(dt), float(margin), float(gate))
+        runs = cost._runs if type(cost) is CostStack else None
+        return (cost, runs, module, *self._bound, *self._scalars)
+
+    def launch(self, cost, recorded: RecordedEvaluation, step_costs: torch.Tensor, terminal: torch.Tensor) -> tuple:
+        """Issue the launches inside a capture; returns what the graph reads, to keep alive."""
+        states = recorded.rollout.states
+        rollout = [wp.from_torch(x.detach()) for x in (states["robot_pos"], states["object_pos"], states["object_yaw"],
+                                                        recorded.rollout.contact_forces)]  # fmt: skip
+        controls = wp.from_torch(recorded.controls)
+        tables = [wp.from_torch(x) for x in self._bound]
+        device = recorded.simulator.device
+        outputs = [wp.from_torch(step_costs)]
+        wp.launch(push_pull_kernel, dim=recorded.shape[:2], inputs=[*rollout, controls, *tables[:4], *self._scalars],
+                  outputs=outputs, device=device)  # fmt: skip
+        if self.has_terminal():
+            outputs.append(wp.from_torch(terminal))
+            wp.launch(cost_to_go_kernel, dim=recorded.shape[:2], inputs=[*rollout[:3], tables[4], tables[1]],
+                      outputs=outputs[1:], device=device)  # fmt: skip
+        return rollout, controls, tables, outputs
+
+    def has_terminal(self) -> bool:
+        """Whether a member has a terminal cost-to-go (then ``prepare`` bound its table)."""
+        return len(self._bound) == 5
+
+
+_COSTS = (_PushCostLaunch, _PushPullLaunches)
 
 
 class CapturedIteration:
@@ -152,25 +333,26 @@ class CapturedIteration:
         batch, samples, horizon, m = recorded.shape
         device = recorded.device
         self.step_costs = torch.empty(batch, samples, horizon, dtype=torch.float32, device=device)
+        self.terminal = torch.empty(batch, samples, dtype=torch.float32, device=device)
         self.costs = torch.empty(batch, samples, dtype=torch.float32, device=device)
         self._cursor = torch.zeros(1, dtype=torch.int32, device=device)
         self._cursor_np = self._cursor.numpy()  # host memory: the index is one store
         self._float64: torch.Tensor | None = None
         self._zero_bound = torch.zeros(horizon * m, dtype=torch.float32, device=device)
         self._bank: torch.Tensor | None = None
-        self._weights: torch.Tensor | None = None
-        self._weights_from = None  # the cost's detached weights last copied into the bound weights
-        self._goals: tuple[torch.Tensor, ...] | None = None  # the bound goal rows and the model's rows they copy
-        self._goals_from = None
+        self._launches = None  # the cost's launches (_PushCostLaunch or _PushPullLaunches)
         self._key: tuple | None = None
-        self._graphs = None  # (evaluation graph, update graph, the arrays they read)
+        self._graph = None  # (evaluation graph, the arrays it reads)
+        self._update_key: tuple | None = None
+        self._update = None  # (update graph, the arrays it reads)
 
     @staticmethod
     def applies(controller, recorded: RecordedEvaluation) -> bool:
         """Whether the graphs can run ``controller``'s iteration over ``recorded``: a CPU Warp simulator with one
         rollout thread and its own ``rollout_into``, the Halton or Gaussian sampler, the weighted push cost
-        (:func:`aiflow.mppi.costs.push.push_cost` with its fused terms, no terminal weight, no hooks), no
-        control-cost term, and CPU capture available (any discount)."""
+        (:func:`aiflow.mppi.costs.push.push_cost` with its fused terms, no terminal weight, no hooks) or a push-pull
+        cost (``PushPullCost``, ``StackedPushPullCost``, or one of them as the one module of a ``CostStack``: M3P2I's;
+        no hooks), no control-cost term, and CPU capture available (any discount)."""
         simulator, cost, sampler = recorded.simulator, controller.model.cost, controller.sampler
         return (
             recorded.device.type == "cpu"
@@ -179,38 +361,21 @@ class CapturedIteration:
             and "rollout_into" not in simulator.__dict__
             and type(sampler) in (HaltonSplineSampler, GaussianSampler)
             and sampler.scale_tril.dtype == torch.float32
-            and type(cost) is WeightedCost
-            and type(cost.fused) is FusedPushTerms
-            and cost.terminal_weight == 0
-            and not (cost._forward_hooks or cost._forward_pre_hooks)
+            and any(launches.applies(cost) for launches in _COSTS)
             and not controller.use_control_cost
             and capture_available()
         )
 
-    def key(self, controller, bound_update: BoundFusedUpdate, push_model, bounds) -> tuple:
-        """What the graphs bind (module docstring), as objects and numbers compared by identity (numbers by value)."""
-        sampler, cost = controller.sampler, controller.model.cost
+    def key(self, controller, cost_key: tuple, bounds) -> tuple:
+        """What the evaluation graph binds (module docstring), as objects and numbers compared by identity (numbers
+        by value)."""
+        sampler = controller.sampler
         plan, best, scale = controller.plan, controller.best_sample, controller.noise_scale
         return (
             plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
-            bool(controller._scaled_noise), sampler, tuple(self._bank.shape), cost, cost.fused, push_model,
-            *self._goals, tuple(cost.log_weights.shape), bound_update,
+            bool(controller._scaled_noise), sampler, tuple(self._bank.shape), type(self._launches), *cost_key,
         )  # fmt: skip
-
-    def _copy_goals(self, push_model) -> None:
-        """The push model's goal rows (goal, alignment goal, goal yaw) copied into the bound goal buffers after
-        ``set_goal`` replaced them: a new goal needs no recapture unless the rows' shapes changed (new buffers, hence
-        a new key)."""
-        if push_model._goal_ctypes is self._goals_from:
-            return
-        goals = (push_model.goal_pos, push_model.alignment_goal, push_model.goal_yaw)
-        if self._goals is None or any(a.shape != b.shape for a, b in zip(self._goals, goals, strict=True)):
-            self._goals = tuple(goal.clone() for goal in goals)
-        else:
-            for bound, goal in zip(self._goals, goals, strict=True):
-                bound.copy_(goal)
-        self._goals_from = push_model._goal_ctypes
 
     def _draw_noise(self, controller) -> None:
         """The call's noise into the bank the graph reads, and its index into the cursor."""
@@ -229,18 +394,13 @@ class CapturedIteration:
         sampler(batch, samples, horizon, controller.generator, out=self._bank[0])
         self._cursor_np[0] = 0
 
-    def _capture(self, controller, bound_update: BoundFusedUpdate, push_model, bounds) -> None:
-        """Record both graphs from the bound arrays (a CPU capture records, it does not run)."""
+    def _capture(self, controller, bounds) -> None:
+        """Record the evaluation graph from the bound arrays (a CPU capture records, it does not run)."""
         recorded = self.recorded
         batch, samples, horizon, m = recorded.shape
         width = horizon * m
         simulator = recorded.simulator
         controls = recorded.controls
-        states = recorded.rollout.states
-        fused = controller.model.cost.fused
-        _, groups, object_yaw = _check_rollout(states[fused.robot_key], states[fused.object_key],
-                                               states[fused.yaw_key], recorded.rollout.contact_forces)  # fmt: skip
-        _check_model(push_model, groups, batch)
         u_min, u_max = (self._zero_bound if u is None else u.reshape(width) for u in bounds)
         best = controller.best_sample if controller.previous_plan_sample else controller.plan
         sample_arrays = (self._bank.view(self._bank.shape[0], batch, samples, width), self._cursor,
@@ -252,12 +412,6 @@ class CapturedIteration:
         rollout_kernel, rollout_inputs = simulator._rollout_inputs(
             wp.from_torch(controls_rows), wp.from_torch(recorded.states), wp.from_torch(recorded.contacts), horizon
         )
-        rollout_arrays = (states[fused.robot_key], states[fused.object_key], object_yaw,
-                          recorded.rollout.contact_forces)  # fmt: skip
-        cost_inputs = [wp.from_torch(x.detach()) for x in rollout_arrays] + [wp.from_torch(x) for x in self._goals]
-        cost_inputs += [wp.from_torch(push_model._groups, dtype=wp.int32), push_model.period]
-        cost_inputs += [wp.from_torch(self._weights)]  # the arguments of push_kernel._launch_inputs, in its order
-        cost_outputs = [wp.from_torch(self.step_costs)]
         device = simulator.device
         wp.capture_begin(device="cpu")
         try:
@@ -265,66 +419,85 @@ class CapturedIteration:
                       + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
                       device=device)  # fmt: skip
             wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
-            wp.launch(push_cost_kernel, dim=(batch, samples), inputs=cost_inputs, outputs=cost_outputs, device=device)
+            cost_arrays = self._launches.launch(controller.model.cost, recorded, self.step_costs, self.terminal)
         finally:
             evaluation = wp.capture_end(device="cpu")
-        wp.capture_begin(device="cpu")
-        try:
-            bound_update.launch_into_capture(self.costs, controls)
-        finally:
-            update = wp.capture_end(device="cpu")
-        # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
-        keep = (sample_arrays, rollout_inputs, cost_inputs, cost_outputs, bounds, push_model, controls)
-        self._graphs = (evaluation, update, keep)
+        # the graph reads these arrays where they were at capture: keep them (and their Warp views) alive
+        self._graph = (evaluation, (sample_arrays, rollout_inputs, cost_arrays, bounds, controls))
 
-    def run(self, controller) -> tuple[torch.Tensor, ...] | None:
-        """One iteration of ``controller`` from the worlds' reset state: the fused update's ``(U* (B, T, m),
-        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns
-        them), the plan warm-started and beta and the best sample stored; None where a float32 sum overflowed
-        although the step costs are finite (the caller then updates from the costs summed in float64,
+    def evaluate(self, controller) -> torch.Tensor | None:
+        """Stages 1 and 2 of ``controller`` from the worlds' reset state (the evaluation graph, then the finiteness
+        test and the sum over the horizon): the costs ``S`` ``(B, K)`` (this object's buffer, overwritten by the
+        next call; the controls are ``recorded.controls``), or None where a float32 sum overflowed although the step
+        and terminal costs are finite (the caller then updates from the costs summed in float64,
         :meth:`float64_costs`)."""
         recorded = self.recorded
         batch, samples, _, _ = recorded.shape
+        cost = controller.model.cost
+        if self._launches is None or not self._launches.applies(cost):
+            self._launches = next(launches for launches in _COSTS if launches.applies(cost))()
+        cost_key = self._launches.prepare(cost, recorded)
+        self._draw_noise(controller)
+        bounds = controller.step_bounds()
+        key = self.key(controller, cost_key, bounds)
+        if not _same(key, self._key):
+            self._capture(controller, bounds)
+            self._key = key
+        wp.capture_launch(self._graph[0])
+        step_costs = self.step_costs
+        terminal = self.terminal if self._launches.has_terminal() else None
+        broken = recorded.non_finite_worlds()
+        if broken is not None:  # a world that blew up must not steer the plan (RecordedEvaluation.evaluate)
+            step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
+        if recorded.gamma == 1.0:
+            torch.sum(step_costs, dim=-1, out=self.costs)
+            if terminal is not None:
+                self.costs.add_(terminal)
+        else:
+            self.costs.copy_(stages.discounted_costs(step_costs, terminal, recorded.gamma))
+        if not all_finite(self.costs) and all_finite(step_costs) and (terminal is None or all_finite(terminal)):
+            # a float32 sum overflowed: float64
+            self._float64 = stages.discounted_costs(step_costs.double(), None if terminal is None else
+                                                    terminal.double(), recorded.gamma)  # fmt: skip
+            return None
+        return self.costs
+
+    def update(self, launches: tuple[tuple[BoundFusedUpdate, torch.Tensor, torch.Tensor], ...]) -> None:
+        """Run the update graph: the fused updates ``(bound update, costs (B', K'), controls (B', K', T, m))`` in
+        order, each as its ``__call__`` would (persistent contiguous inputs; captured again when an update or an
+        input moved). Their outputs are the updates' :meth:`~aiflow.mppi.weighting.BoundFusedUpdate.outputs`."""
+        key = tuple(item for bound, costs, controls in launches
+                    for item in (bound, costs.data_ptr(), tuple(costs.shape), controls.data_ptr(),
+                                 tuple(controls.shape)))  # fmt: skip
+        if not _same(key, self._update_key):
+            wp.capture_begin(device="cpu")
+            try:
+                for bound, costs, controls in launches:
+                    bound.launch_into_capture(costs, controls)
+            finally:
+                graph = wp.capture_end(device="cpu")
+            self._update, self._update_key = (graph, launches), key
+        for bound, _, _ in launches:
+            bound.copy_bounds()
+        wp.capture_launch(self._update[0])
+
+    def run(self, controller) -> tuple[torch.Tensor, ...] | None:
+        """One MPPI iteration of ``controller`` from the worlds' reset state: the fused update's ``(U* (B, T, m),
+        weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns
+        them), the plan warm-started and beta and the best sample stored; None where a float32 sum overflowed
+        although the step costs are finite (:meth:`evaluate`)."""
+        samples = self.recorded.shape[1]
         bound_update = BoundFusedUpdate.reuse(
             controller._bound_update, samples, controller.log_beta, controller.best_sample, controller.plan,
             controller.eta_bounds, controller.plan,
         )  # fmt: skip
         if bound_update is not controller._bound_update:  # nn.Module attribute sets cost ~10 us: only on change
             controller._bound_update = bound_update
-        cost = controller.model.cost
-        push_model = cost.fused._terms_model(recorded.contacts.shape[-1])
-        weights = cost.detached_weights()
-        if weights is not self._weights_from:  # taken again: the log-weights changed
-            self._weights_from = weights
-            weights = weights.reshape(-1, weights.shape[-1])
-            if self._weights is None or self._weights.shape != weights.shape:
-                self._weights, self._key = weights.clone(), None  # the graph's own buffer
-            else:
-                self._weights.copy_(weights)
-        self._copy_goals(push_model)
-        self._draw_noise(controller)
-        bounds = controller.step_bounds()
-        key = self.key(controller, bound_update, push_model, bounds)
-        if not _same(key, self._key):
-            self._capture(controller, bound_update, push_model, bounds)
-            self._key = key
-        bound_update.copy_bounds()
-        evaluation, update, _ = self._graphs
-        wp.capture_launch(evaluation)
-        step_costs = self.step_costs
-        broken = recorded.non_finite_worlds()
-        if broken is not None:  # a world that blew up must not steer the plan (RecordedEvaluation.evaluate)
-            step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
-        if recorded.gamma == 1.0:
-            torch.sum(step_costs, dim=-1, out=self.costs)
-        else:
-            self.costs.copy_(stages.discounted_costs(step_costs, None, recorded.gamma))
-        if not all_finite(self.costs) and all_finite(step_costs):  # a float32 sum overflowed: float64
-            self._float64 = stages.discounted_costs(step_costs.double(), None, recorded.gamma)
+        if self.evaluate(controller) is None:
             return None
-        wp.capture_launch(update)
+        self.update(((bound_update, self.costs, self.recorded.controls),))
         return bound_update.outputs()
 
     def float64_costs(self) -> torch.Tensor:
-        """``S`` ``(B, K)`` of the last evaluation summed in float64 (where :meth:`run` returned None)."""
+        """``S`` ``(B, K)`` of the last evaluation summed in float64 (where :meth:`evaluate` returned None)."""
         return self._float64

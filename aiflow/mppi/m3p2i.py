@@ -163,6 +163,7 @@ class M3P2I(MPPI):
         self.register_buffer("log_global_beta", torch.full((episodes,), self.initial_log_beta, dtype=self.dtype))
         self.register_buffer("blend", self.u_init.expand(episodes, horizon, control_dim).clone())
         self._bound_blend: BoundFusedUpdate | None = None  # the global blend's launch, bound to blend and beta
+        self._global_inputs: tuple[torch.Tensor, torch.Tensor] | None = None  # the blend's rows in the graph (E > 1)
         self._active_cache = None  # (active, its version, all active): _all_active()
         self.register_buffer("active", torch.ones(len(modes), episodes, dtype=torch.bool))
         self._simulators: dict[int, Simulator] = {}
@@ -199,7 +200,7 @@ class M3P2I(MPPI):
             return CostStack([stack(costs, episodes)] * (len(modes) * episodes))
         return CostStack([cost for cost in costs for _ in range(episodes)])
 
-    _launch_caches = (*MPPI._launch_caches, "_bound_blend")
+    _launch_caches = (*MPPI._launch_caches, "_bound_blend", "_global_inputs")
 
     def _global_bounds(self, num_modes: int):
         if self._global_bounds_given is not None:
@@ -340,40 +341,24 @@ class M3P2I(MPPI):
             state = self._check_state(state)
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         with torch.no_grad():
+            captured = None if recorded is None else self._captured_iteration(recorded)
             if recorded is None:
                 controls = self.sample_controls()  # (N E, K, T, m)
                 costs = self.evaluate(state, controls)  # (N E, K)
+            elif captured is not None:  # the same stages as the evaluation graph (a float32 overflow: float64 sums)
+                controls, costs = self._captured_evaluation(captured, recorded, state)
             else:  # the same stages as recorded launches (fused, one observed state)
                 controls, costs = self._evaluate_recorded(recorded, state)
-            if not self._all_active():
-                costs = costs.masked_fill(~self.active.reshape(-1, 1), math.inf)
+            if not self._all_active():  # in place on the graph's costs, which its update reads
+                inactive = ~self.active.reshape(-1, 1)
+                costs = costs.masked_fill_(inactive, math.inf) if captured is not None else costs.masked_fill(
+                    inactive, math.inf)  # fmt: skip
             fused = self._fusable(costs, controls)
-            if fused:  # the launch also warm-starts the per-mode plans
-                self.fused_step(controls, costs, warm_start=True)
+            if captured is not None and fused:  # both fused updates as one graph (the global search is fused)
+                blended, weights, eta, feasible = self._captured_updates(captured, costs, controls)
+                global_beta, warm = self.log_global_beta.exp(), self.alpha_u >= 1.0
             else:
-                self.plan.copy_(stages.shift_plan(self.update(controls, costs, *self.weigh(costs))))
-
-            # global blend over all N K samples of each episode
-            horizon, m = controls.shape[2:]
-            global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
-            global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
-            if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
-                warm = self.alpha_u >= 1.0  # no smoothing after the blend: the launch warm-starts it
-                bound = self._bound_blend = BoundFusedUpdate.reuse(
-                    self._bound_blend, modes * samples, self.log_global_beta, None, self.blend, self.global_eta_bounds,
-                    self.blend if warm else None,
-                )  # fmt: skip
-                blended, weights, eta, _, feasible = bound(global_costs, global_controls)
-                global_beta = self.log_global_beta.exp()
-            else:
-                global_beta = stages.adapt_temperature(
-                    global_costs, self.global_beta, self.global_eta_bounds, self.adaptation,
-                    self.max_adaptation_iterations,
-                )  # fmt: skip
-                weights, eta, feasible = importance_weights(global_costs, global_beta)
-                blended = stages.weighted_plan(global_controls, weights, feasible, self.blend)
-                self.log_global_beta.copy_(global_beta.log())
-                warm = False
+                blended, weights, eta, feasible, global_beta, warm = self._updates(controls, costs, fused)
             if self.alpha_u < 1.0:
                 blended = torch.lerp(self.blend, blended, self.alpha_u)
             if not warm:
@@ -384,6 +369,89 @@ class M3P2I(MPPI):
             self.history[-1].update(mode_share=share, global_eta=eta.clone(), global_beta=global_beta)
         action = blended[:, 0]
         return action[0] if episodes == 1 else action
+
+    def _updates(self, controls: torch.Tensor, costs: torch.Tensor, fused: bool) -> tuple:
+        """The per-mode updates (the plans warm-started) and the global blend over all N K samples of each episode,
+        by the fused launches where ``fused`` (the blend where its search is fused too), else by the torch stages:
+        ``(blended (E, T, m), global weights (E, N K), global eta (E,), global feasible (E,), global beta (E,), warm
+        (whether the blend is warm-started already))``."""
+        modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
+        horizon, m = controls.shape[2:]
+        if fused:  # the launch also warm-starts the per-mode plans
+            self.fused_step(controls, costs, warm_start=True)
+        else:
+            self.plan.copy_(stages.shift_plan(self.update(controls, costs, *self.weigh(costs))))
+        global_costs = mode_major(costs, modes, episodes).reshape(episodes, modes * samples)
+        global_controls = mode_major(controls, modes, episodes).reshape(episodes, modes * samples, horizon, m)
+        if fused and self._fused_search(self.global_eta_bounds):  # the same search and blend in one launch
+            warm = self.alpha_u >= 1.0  # no smoothing after the blend: the launch warm-starts it
+            blended, weights, eta, _, feasible = self._global_update()(global_costs, global_controls)
+            return blended, weights, eta, feasible, self.log_global_beta.exp(), warm
+        global_beta = stages.adapt_temperature(
+            global_costs, self.global_beta, self.global_eta_bounds, self.adaptation, self.max_adaptation_iterations
+        )
+        weights, eta, feasible = importance_weights(global_costs, global_beta)
+        blended = stages.weighted_plan(global_controls, weights, feasible, self.blend)
+        self.log_global_beta.copy_(global_beta.log())
+        return blended, weights, eta, feasible, global_beta, False
+
+    def _global_update(self) -> BoundFusedUpdate:
+        """The global blend's fused launch, bound to ``log_global_beta`` and ``blend`` (warm-started by the launch
+        where ``alpha_u = 1``)."""
+        warm = self.alpha_u >= 1.0
+        bound = self._bound_blend = BoundFusedUpdate.reuse(
+            self._bound_blend, self.num_modes * self.num_samples, self.log_global_beta, None, self.blend,
+            self.global_eta_bounds, self.blend if warm else None,
+        )  # fmt: skip
+        return bound
+
+    def _captured_iteration(self, recorded):
+        """:meth:`MPPI._captured_iteration` where the global blend's search is fused as well (the bisection search
+        or no global eta bounds), else None."""
+        if not self._fused_search(self.global_eta_bounds):
+            return None
+        return super()._captured_iteration(recorded)
+
+    def _captured_evaluation(self, captured, recorded, state) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reset to ``state`` and run the evaluation graph: ``(controls (N E, K, T, m), costs (N E, K))``, views of
+        the recorded evaluation's and the graph's buffers (float64 costs where a float32 sum overflowed: the torch
+        stages follow)."""
+        self._reset_recorded(recorded, state)
+        costs = captured.evaluate(self)
+        if self.model.last_rollout is not recorded.rollout:
+            self.model.last_rollout = recorded.rollout
+        return recorded.controls, captured.float64_costs() if costs is None else costs
+
+    def _captured_updates(self, captured, costs: torch.Tensor, controls: torch.Tensor):
+        """The per-mode fused update (warm-starting the per-mode plans) and the global blend's as one graph
+        (:meth:`aiflow.mppi.captured_iteration.CapturedIteration.update`) on the graph's ``costs`` ``(N E, K)`` and
+        the recorded ``controls`` ``(N E, K, T, m)``: ``(blended (E, T, m), global weights (E, N K), global eta
+        (E,), global feasible (E,))``, the per-mode ``info`` recorded as :meth:`fused_step` does. With E > 1 the
+        mode-major rows of the blend are copied into persistent buffers first (with E = 1 they are views)."""
+        modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
+        horizon, m = controls.shape[2:]
+        mode_update = self._bound_update = BoundFusedUpdate.reuse(
+            self._bound_update, samples, self.log_beta, self.best_sample, self.plan, self.eta_bounds, self.plan
+        )
+        if episodes == 1:
+            global_costs = costs.view(1, modes * samples)
+            global_controls = controls.view(1, modes * samples, horizon, m)
+        else:
+            buffers = self._global_inputs
+            if buffers is None or buffers[1].shape != (episodes, modes * samples, horizon, m):
+                buffers = self._global_inputs = (
+                    costs.new_empty(episodes, modes * samples),
+                    controls.new_empty(episodes, modes * samples, horizon, m),
+                )
+            global_costs, global_controls = buffers
+            global_costs.view(episodes, modes, samples).copy_(mode_major(costs, modes, episodes))
+            global_controls.view(episodes, modes, samples, horizon, m).copy_(mode_major(controls, modes, episodes))
+        blend_update = self._global_update()
+        captured.update(((mode_update, costs, controls), (blend_update, global_costs, global_controls)))
+        _, weights, eta, rho, feasible = mode_update.outputs()
+        self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
+        blended, global_weights, global_eta, _, global_feasible = blend_update.outputs()
+        return blended, global_weights, global_eta, global_feasible
 
     def _check_state(self, state):
         if isinstance(state, TensorDict):

@@ -44,7 +44,11 @@ def _step_both(pair, steps: int, check=None):
     (captured, real_a), (plain, real_b) = pair
     for _ in range(steps):
         command_a, command_b = captured.command(real_a.state), plain.command(real_b.state)
-        assert captured._captured is not None and captured._captured._graphs is not None  # the graphs ran
+        assert (
+            captured._captured is not None
+            and captured._captured._graph is not None
+            and captured._captured._update is not None
+        )  # the graphs ran
         assert plain._captured is None
         assert torch.equal(command_a, command_b), (command_a, command_b)
         for name in ("plan", "best_sample", "log_beta"):
@@ -76,13 +80,13 @@ def test_several_episodes_with_per_problem_weights_give_the_same_commands():
 def test_a_new_goal_new_weights_and_new_bounds_are_seen_by_the_captured_iteration():
     pair = _pair()
     _step_both(pair, 3)
-    graphs = pair[0][0]._captured._graphs
+    graphs = pair[0][0]._captured._graph
     for controller, _ in pair:
         terms = controller.model.cost.terms
         terms["object_to_goal"].set_goal(torch.tensor([0.4, -0.2]))
         terms["push_alignment"].set_goal(torch.tensor([0.4, -0.2]))
     _step_both(pair, 3)
-    assert pair[0][0]._captured._graphs is graphs  # the new goal rows were copied into the bound ones
+    assert pair[0][0]._captured._graph is graphs  # the new goal rows were copied into the bound ones
     for controller, _ in pair:
         with torch.no_grad():
             controller.model.cost.log_weights.add_(0.3)  # edited in place

@@ -1,0 +1,176 @@
+"""M3P2I on the push-pull costs (and push-pull MPPI) as captured Warp CPU graphs
+(:mod:`aiflow.mppi.captured_iteration`) gives the commands of the recorded launches run one by one
+(``capture=False``) to the bit, in closed loop: across a noise bank's refill, with several episodes and moving
+obstacles, after the modes, the active mask, the goal or the weights change, with a world whose state turns NaN; a
+setting the graphs do not cover runs the recorded launches."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from aiflow.mppi import MPPI
+from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
+from aiflow.mppi.m3p2i import M3P2I, Mode
+
+SAMPLES, HORIZON, DT = 40, 6, 0.04
+GOAL = (0.9, 0.9, 0.0)
+
+
+def _modes(to_go, names=("push", "pull")):
+    weights = {"push": PUSH_WEIGHTS, "pull": PULL_WEIGHTS}
+    return [Mode(name, PushPullCost(GOAL, weights[name], DT, cost_to_go=to_go[name]),
+                 behaviours={"suction": 1.0} if name == "pull" else {}) for name in names]  # fmt: skip
+
+
+def _common(capture: bool) -> dict:
+    limits = torch.tensor([0.5, 0.5, 1.0])
+    return dict(control_dim=3, horizon=HORIZON, noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler="halton",
+                num_knots=4, adaptation="bisection", u_min=-limits, u_max=limits, seed=0, record=False, fused=True,
+                capture=capture)  # fmt: skip
+
+
+def _m3p2i(capture: bool, episodes: int = 1, alpha_u: float = 0.98, **kwargs):
+    """Push-pull M3P2I (push and pull, the task's costs-to-go) over ``episodes`` middle-corner starts and their
+    nominal real worlds."""
+    from tasks import _push_pull, push_pull
+
+    to_go = _push_pull.configured_cost_to_go(push_pull.Config())
+    planner, real = _push_pull.simulators(episodes, 2, SAMPLES, DT, 0)
+    controller = M3P2I(planner, _modes(to_go), num_samples=SAMPLES, eta_bounds=(2.0, 4.0), alpha_u=alpha_u,
+                       episodes=episodes, **_common(capture), **kwargs)  # fmt: skip
+    configuration = _push_pull.CONFIGURATIONS["middle-corner"]
+    start = _push_pull.start_states(configuration, episodes, torch.Generator().manual_seed(0))
+    real.reset(start[0] if episodes == 1 else start)
+    controller.to_go = to_go
+    return controller, real
+
+
+def _push_pull_mppi(capture: bool):
+    from tasks import _push_pull, push_pull
+
+    to_go = _push_pull.configured_cost_to_go(push_pull.Config())
+    planner, real = _push_pull.simulators(1, 1, SAMPLES, DT, 0)
+    controller = MPPI(planner, PushPullCost(GOAL, PUSH_WEIGHTS, DT, cost_to_go=to_go["push"]), num_samples=SAMPLES,
+                      eta_bounds=(2.0, 4.0), **_common(capture))  # fmt: skip
+    configuration = _push_pull.CONFIGURATIONS["middle-corner"]
+    real.reset(_push_pull.start_states(configuration, 1, torch.Generator().manual_seed(0))[0])
+    return controller, real
+
+
+def _state(real, episodes: int):
+    """The real worlds' state: batch ``()`` for one world, ``(E,)`` for several."""
+    return real.state if episodes == 1 else real.state.reshape(episodes)
+
+
+def _bit_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Equal values, NaN where the other is NaN (a broken world's cost with a terminal cost-to-go is NaN on both
+    paths: the step costs' +inf plus the terminal cost of a NaN state)."""
+    return a.shape == b.shape and a.dtype == b.dtype and bool(((a == b) | (a.isnan() & b.isnan())).all())
+
+
+def _step_both(pair, steps: int, episodes: int = 1, captures: bool = True, before=None):
+    """Run both controllers in their closed loops for ``steps`` commands and assert bitwise-equal results."""
+    (captured, real_a), (plain, real_b) = pair
+    for step in range(steps):
+        if before is not None:
+            before(step)
+        command_a = captured.command(_state(real_a, episodes))
+        command_b = plain.command(_state(real_b, episodes))
+        if captures:
+            graphs = captured._captured  # the graphs of the current simulator ran
+            assert graphs is not None and graphs.recorded.simulator is captured.model.simulator
+            assert graphs._key is not None and graphs._update_key is not None
+        else:
+            assert captured._captured is None
+        assert plain._captured is None
+        assert torch.equal(command_a, command_b), (command_a, command_b)
+        names = ["plan", "best_sample", "log_beta"]
+        if isinstance(captured, M3P2I):
+            names += ["blend", "log_global_beta"]
+        for name in names:
+            assert torch.equal(getattr(captured, name), getattr(plain, name)), name
+        keys = ["costs", "weights", "eta", "min_cost", "feasible"]
+        if isinstance(captured, M3P2I):
+            keys += ["global_eta", "global_feasible", "mode_share"]
+        for key in keys:
+            assert _bit_equal(captured.info[key], plain.info[key]), key
+        real_a.step(command_a)
+        real_b.step(command_b)
+
+
+@pytest.mark.parametrize("alpha_u", [0.98, 1.0])
+def test_captured_m3p2i_gives_the_recorded_launches_commands_to_the_bit_across_a_bank_refill(alpha_u):
+    pair = (_m3p2i(True, alpha_u=alpha_u), _m3p2i(False, alpha_u=alpha_u))
+    _step_both(pair, 20)  # banks of 16 calls: one refill inside
+    assert pair[0][0].sampler._drawn is pair[0][0]._captured._bank
+
+
+def test_several_episodes_with_moving_obstacles_and_a_changing_active_mask_give_the_same_commands():
+    episodes = 3
+    pair = (_m3p2i(True, episodes), _m3p2i(False, episodes))
+    obstacle = torch.tensor([[0.3, 0.2], [-0.4, 0.5], [0.0, -0.6]])
+
+    def before(step):
+        for controller, _ in pair:  # new obstacle rows every step, as the task sets them
+            for mode in controller.modes:
+                mode.cost.set_obstacle(obstacle + 0.01 * step, torch.full((episodes, 2), 0.1))
+        if step == 3:
+            for controller, _ in pair:  # pull off in episode 1
+                controller.set_modes(controller.modes, torch.tensor([[True, True], [True, False], [True, True]]))
+        if step == 6:
+            for controller, _ in pair:
+                controller.active[0, 2] = False  # edited in place: push off in episode 2
+
+    _step_both(pair, 9, episodes, before=before)
+
+
+def test_new_modes_a_new_goal_and_new_weights_are_seen_by_the_captured_iteration():
+    pair = (_m3p2i(True), _m3p2i(False))
+    _step_both(pair, 3)
+    graph = pair[0][0]._captured._graph
+    for controller, _ in pair:
+        for mode in controller.modes:
+            mode.cost.set_goal((0.7, 0.8, 0.3))
+        controller.modes[1].cost.set_weights({**PULL_WEIGHTS, "orientation": 5.0})
+    _step_both(pair, 3)
+    assert pair[0][0]._captured._graph is graph  # the new goal and weights were copied into the bound tables
+    for controller, _ in pair:  # the pull mode dropped (one mode: another simulator), then back with a new name
+        controller.set_modes(_modes(controller.to_go, ("push",)))
+    _step_both(pair, 3)
+    for controller, _ in pair:
+        controller.set_modes(_modes(controller.to_go, ("push", "pull")) + [])
+    _step_both(pair, 3)
+
+
+def test_a_world_whose_state_turns_nan_gets_no_weight_and_the_command_stays_finite():
+    pair = (_m3p2i(True), _m3p2i(False))
+    for controller, _ in pair:
+        controller.model.simulator.world_params[5, 2] = math.nan  # world 5's object mass: its rollout turns NaN
+    _step_both(pair, 4)
+    controller = pair[0][0]
+    costs = controller.info["costs"]
+    assert not bool(torch.isfinite(costs[0, 5])) and bool(torch.isfinite(costs[0, 6:]).all())
+    assert controller.info["weights"][0, 5] == 0 and bool(torch.isfinite(controller.plan).all())
+
+
+def test_push_pull_mppi_gives_the_same_commands():
+    _step_both((_push_pull_mppi(True), _push_pull_mppi(False)), 18)
+
+
+def test_a_global_search_that_is_not_fused_runs_the_recorded_launches():
+    kwargs = dict(global_eta_bounds=(4.0, 8.0))
+    pair = (_m3p2i(True, **kwargs), _m3p2i(False, **kwargs))
+    for controller, _ in pair:
+        controller.adaptation = "multiplicative"  # the global search by the torch stages
+        controller.eta_bounds = None  # (the per-mode temperatures fixed, so the recorded evaluation applies)
+    _step_both(pair, 3, captures=False)
+
+
+def test_a_hooked_cost_runs_the_recorded_launches():
+    pair = (_m3p2i(True), _m3p2i(False))
+    for controller, _ in pair:
+        controller.model.cost.register_forward_hook(lambda module, args, out: None)
+    _step_both(pair, 3, captures=False)

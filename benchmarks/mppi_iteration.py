@@ -33,10 +33,11 @@ updates (M3P2I: per mode and the global blend), each as the median CPU time per 
 minus their sum (the sums over time, the plan shift, TensorDicts, bookkeeping, Python). The load average
 (``os.getloadavg``) at the start and at the end is printed.
 
-Where a fused MPPI or M3P2I runs its iteration as captured Warp CPU graphs (:mod:`aiflow.mppi.captured_iteration`:
-one rollout thread, ``capture``), the rollout inside the graphs is not timed apart: its ``rollout`` column is the
-``rollout() alone`` of the same inputs, and its stages are the state check, the reset, the captured evaluation (the
-sampling, rollout, costs, finiteness test and sums together) and the captured update (the fused updates).
+Where a fused MPPI or M3P2I runs its iteration as captured Warp CPU graphs (:mod:`aiflow.mppi.captured_iteration`,
+``capture``; on two threads the rollout runs between the sampling graph and the per-thread cost graphs), the rollout
+is not timed apart: its ``rollout`` column is the ``rollout() alone`` of the same inputs, and its stages are the
+state check, the reset, the captured evaluation (the sampling, rollout, costs, finiteness test and sums together) and
+the captured update (the fused updates).
 
 With ``--general-fused`` every fused controller also runs as a row of its own with stages 1 and 2 on the general
 path (its recorded evaluation switched off): the in-run reference of the recorded evaluation, at the same load.
@@ -103,7 +104,7 @@ class Row:
             return False
         self.planner.__dict__.pop("rollout_into", None)
         captures = False
-        if threads == 1 and getattr(self.controller, "capture", 0):
+        if getattr(self.controller, "capture", 0):
             self.real.reset(self.start)  # a state with every entry, as the loop observes it
             state = self.real.state
             if hasattr(self.controller, "_stack_state"):  # M3P2I: the observed state of every mode

@@ -14,7 +14,11 @@ then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
    (``aiflow.mppi.costs.push_kernel.push_cost_kernel``), or the push-pull step costs and, where a mode has one, the
    terminal cost-to-go ``(B, K)`` (``push_pull_kernel`` and ``cost_to_go_kernel`` of
    :mod:`aiflow.mppi.costs.push_pull`, one row of weights, obstacle, speed limit and cost-to-go per problem: the
-   modes of M3P2I in one launch each);
+   modes of M3P2I in one launch each). With n rollout threads (:meth:`physics.simulator.WarpSimulator.set_threads`)
+   the sampling is a graph of its own, then the simulator's own threaded rollout runs (``rollout_into``: its
+   balanced chunks of worlds, one recorded launch per thread, as on the recorded path), then n cost graphs, one per
+   thread of the simulator's team, each over its n-th of the K samples of every problem (the same kernels on views
+   of those samples); a new thread count recaptures;
 2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
    with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
    c_t (+ gamma^T c_T)`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the
@@ -54,6 +58,7 @@ recorded launches.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -226,9 +231,11 @@ class _PushCostLaunch:
         self._copy_goals(push_model)
         return (cost, cost.fused, push_model, *self._goals, self._weights)
 
-    def launch(self, cost, recorded: RecordedEvaluation, step_costs: torch.Tensor, terminal: torch.Tensor) -> tuple:
-        """Issue the launch inside a capture (the arguments of ``push_kernel._launch_inputs``, in its order);
-        returns what the graph reads, to keep alive."""
+    def launch(self, cost, recorded: RecordedEvaluation, step_costs: torch.Tensor, terminal: torch.Tensor,
+               samples: slice) -> tuple:  # fmt: skip
+        """Issue the launch over the samples ``samples`` inside a capture (the arguments of
+        ``push_kernel._launch_inputs``, in its order, as views of those samples); returns what the graph reads, to
+        keep alive."""
         batch = recorded.shape[0]
         states, fused, push_model = recorded.rollout.states, cost.fused, self._push_model
         _, groups, object_yaw = _check_rollout(states[fused.robot_key], states[fused.object_key],
@@ -236,10 +243,11 @@ class _PushCostLaunch:
         _check_model(push_model, groups, batch)
         rollout_arrays = (states[fused.robot_key], states[fused.object_key], object_yaw,
                           recorded.rollout.contact_forces)  # fmt: skip
-        inputs = [wp.from_torch(x.detach()) for x in rollout_arrays] + [wp.from_torch(x) for x in self._goals]
+        inputs = [wp.from_torch(x.detach()[:, samples]) for x in rollout_arrays]
+        inputs += [wp.from_torch(x) for x in self._goals]
         inputs += [wp.from_torch(push_model._groups, dtype=wp.int32), push_model.period, wp.from_torch(self._weights)]
-        outputs = [wp.from_torch(step_costs)]
-        wp.launch(push_cost_kernel, dim=recorded.shape[:2], inputs=inputs, outputs=outputs,
+        outputs = [wp.from_torch(step_costs[:, samples])]
+        wp.launch(push_cost_kernel, dim=(batch, samples.stop - samples.start), inputs=inputs, outputs=outputs,
                   device=recorded.simulator.device)  # fmt: skip
         return inputs, outputs, push_model
 
@@ -294,21 +302,25 @@ class _PushPullLaunches:
         runs = cost._runs if type(cost) is CostStack else None
         return (cost, runs, module, *self._bound, *self._scalars)
 
-    def launch(self, cost, recorded: RecordedEvaluation, step_costs: torch.Tensor, terminal: torch.Tensor) -> tuple:
-        """Issue the launches inside a capture; returns what the graph reads, to keep alive."""
+    def launch(self, cost, recorded: RecordedEvaluation, step_costs: torch.Tensor, terminal: torch.Tensor,
+               samples: slice) -> tuple:  # fmt: skip
+        """Issue the launches over the samples ``samples`` inside a capture (views of those samples); returns what
+        the graph reads, to keep alive."""
         states = recorded.rollout.states
-        rollout = [wp.from_torch(x.detach()) for x in (states["robot_pos"], states["object_pos"], states["object_yaw"],
-                                                        recorded.rollout.contact_forces)]  # fmt: skip
-        controls = wp.from_torch(recorded.controls)
+        rollout = [wp.from_torch(x.detach()[:, samples]) for x in (states["robot_pos"], states["object_pos"],
+                                                                    states["object_yaw"],
+                                                                    recorded.rollout.contact_forces)]  # fmt: skip
+        controls = wp.from_torch(recorded.controls[:, samples])
         tables = [wp.from_torch(x) for x in self._bound]
         device = recorded.simulator.device
-        outputs = [wp.from_torch(step_costs)]
-        wp.launch(push_pull_kernel, dim=recorded.shape[:2], inputs=[*rollout, controls, *tables[:4], *self._scalars],
-                  outputs=outputs, device=device)  # fmt: skip
+        dim = (recorded.shape[0], samples.stop - samples.start)
+        outputs = [wp.from_torch(step_costs[:, samples])]
+        wp.launch(push_pull_kernel, dim=dim, inputs=[*rollout, controls, *tables[:4], *self._scalars], outputs=outputs,
+                  device=device)  # fmt: skip
         if self.has_terminal():
-            outputs.append(wp.from_torch(terminal))
-            wp.launch(cost_to_go_kernel, dim=recorded.shape[:2], inputs=[*rollout[:3], tables[4], tables[1]],
-                      outputs=outputs[1:], device=device)  # fmt: skip
+            outputs.append(wp.from_torch(terminal[:, samples]))
+            wp.launch(cost_to_go_kernel, dim=dim, inputs=[*rollout[:3], tables[4], tables[1]], outputs=outputs[1:],
+                      device=device)  # fmt: skip
         return rollout, controls, tables, outputs
 
     def has_terminal(self) -> bool:
@@ -342,14 +354,15 @@ class CapturedIteration:
         self._bank: torch.Tensor | None = None
         self._launches = None  # the cost's launches (_PushCostLaunch or _PushPullLaunches)
         self._key: tuple | None = None
-        self._graph = None  # (evaluation graph, the arrays it reads)
+        self._graph = None  # (the evaluation graph, or the sampling and the per-thread cost graphs; what they read)
+        self._cost_tasks: list = []  # the per-thread cost graphs' replays (several rollout threads)
         self._update_key: tuple | None = None
         self._update = None  # (update graph, the arrays it reads)
 
     @staticmethod
     def applies(controller, recorded: RecordedEvaluation) -> bool:
-        """Whether the graphs can run ``controller``'s iteration over ``recorded``: a CPU Warp simulator with one
-        rollout thread and its own ``rollout_into``, the Halton or Gaussian sampler, the weighted push cost
+        """Whether the graphs can run ``controller``'s iteration over ``recorded``: a CPU Warp simulator with its
+        own ``rollout_into`` (any number of rollout threads), the Halton or Gaussian sampler, the weighted push cost
         (:func:`aiflow.mppi.costs.push.push_cost` with its fused terms, no terminal weight, no hooks) or a push-pull
         cost (``PushPullCost``, ``StackedPushPullCost``, or one of them as the one module of a ``CostStack``: M3P2I's;
         no hooks), no control-cost term, and CPU capture available (any discount)."""
@@ -357,7 +370,6 @@ class CapturedIteration:
         return (
             recorded.device.type == "cpu"
             and isinstance(simulator, WarpSimulator)
-            and simulator._team is None
             and "rollout_into" not in simulator.__dict__
             and type(sampler) in (HaltonSplineSampler, GaussianSampler)
             and sampler.scale_tril.dtype == torch.float32
@@ -374,7 +386,8 @@ class CapturedIteration:
         return (
             plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
-            bool(controller._scaled_noise), sampler, tuple(self._bank.shape), type(self._launches), *cost_key,
+            bool(controller._scaled_noise), sampler, tuple(self._bank.shape), self.recorded.simulator._team,
+            type(self._launches), *cost_key,
         )  # fmt: skip
 
     def _draw_noise(self, controller) -> None:
@@ -413,17 +426,31 @@ class CapturedIteration:
             wp.from_torch(controls_rows), wp.from_torch(recorded.states), wp.from_torch(recorded.contacts), horizon
         )
         device = simulator.device
+        cost = controller.model.cost
+        team = simulator._team
         wp.capture_begin(device="cpu")
         try:
             wp.launch(sample_kernel, dim=(batch, samples), inputs=[wp.from_torch(x) for x in sample_arrays]
                       + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
                       device=device)  # fmt: skip
-            wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
-            cost_arrays = self._launches.launch(controller.model.cost, recorded, self.step_costs, self.terminal)
+            if team is None:
+                wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
+                cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal, slice(0, samples))]
         finally:
-            evaluation = wp.capture_end(device="cpu")
-        # the graph reads these arrays where they were at capture: keep them (and their Warp views) alive
-        self._graph = (evaluation, (sample_arrays, rollout_inputs, cost_arrays, bounds, controls))
+            graphs = [wp.capture_end(device="cpu")]
+        if team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
+            bounds_k = [samples * i // team.threads for i in range(team.threads + 1)]
+            cost_arrays = []
+            for start, stop in zip(bounds_k[:-1], bounds_k[1:], strict=True):
+                wp.capture_begin(device="cpu")
+                try:
+                    cost_arrays.append(self._launches.launch(cost, recorded, self.step_costs, self.terminal,
+                                                             slice(start, stop)))  # fmt: skip
+                finally:
+                    graphs.append(wp.capture_end(device="cpu"))
+        # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
+        self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
+        self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
 
     def evaluate(self, controller) -> torch.Tensor | None:
         """Stages 1 and 2 of ``controller`` from the worlds' reset state (the evaluation graph, then the finiteness
@@ -443,7 +470,13 @@ class CapturedIteration:
         if not _same(key, self._key):
             self._capture(controller, bounds)
             self._key = key
-        wp.capture_launch(self._graph[0])
+        graphs, keep = self._graph
+        if len(graphs) == 1:
+            wp.capture_launch(graphs[0])
+        else:  # sample, the simulator's threaded rollout (its balanced chunks), the costs on the same threads
+            wp.capture_launch(graphs[0])
+            recorded.simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
+            recorded.simulator._team.run(self._cost_tasks)
         step_costs = self.step_costs
         terminal = self.terminal if self._launches.has_terminal() else None
         broken = recorded.non_finite_worlds()

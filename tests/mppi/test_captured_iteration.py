@@ -168,3 +168,11 @@ def test_capture_must_be_a_bool():
     with pytest.raises(ValueError, match="capture"):
         MPPI(planner, push_cost(torch.zeros(2), 0.0, 1, 1, 1, 1, 1), control_dim=3, num_samples=SAMPLES,
              horizon=HORIZON, fused=True, capture=1)  # fmt: skip
+
+
+def test_two_rollout_threads_give_the_same_commands():
+    pair = _pair()
+    for controller, _ in pair:
+        controller.model.simulator.set_threads(2)
+    _step_both(pair, 5)
+    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a cost graph per thread

@@ -174,3 +174,15 @@ def test_a_hooked_cost_runs_the_recorded_launches():
     for controller, _ in pair:
         controller.model.cost.register_forward_hook(lambda module, args, out: None)
     _step_both(pair, 3, captures=False)
+
+
+def test_two_rollout_threads_give_the_same_commands_and_a_new_thread_count_recaptures():
+    pair = (_m3p2i(True), _m3p2i(False))
+    for controller, _ in pair:
+        controller.model.simulator.set_threads(2)
+    _step_both(pair, 5)
+    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a cost graph per thread
+    for controller, _ in pair:
+        controller.model.simulator.set_threads(1)
+    _step_both(pair, 3)
+    assert len(pair[0][0]._captured._graph[0]) == 1

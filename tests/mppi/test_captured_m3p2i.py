@@ -25,14 +25,14 @@ def _modes(to_go, names=("push", "pull")):
                  behaviours={"suction": 1.0} if name == "pull" else {}) for name in names]  # fmt: skip
 
 
-def _common(capture: bool) -> dict:
+def _common(capture: bool, sampler: str = "halton") -> dict:
     limits = torch.tensor([0.5, 0.5, 1.0])
-    return dict(control_dim=3, horizon=HORIZON, noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler="halton",
+    return dict(control_dim=3, horizon=HORIZON, noise_sigma=torch.tensor([0.4, 0.4, 0.8]), sampler=sampler,
                 num_knots=4, adaptation="bisection", u_min=-limits, u_max=limits, seed=0, record=False, fused=True,
                 capture=capture)  # fmt: skip
 
 
-def _m3p2i(capture: bool, episodes: int = 1, alpha_u: float = 0.98, **kwargs):
+def _m3p2i(capture: bool, episodes: int = 1, alpha_u: float = 0.98, sampler_name: str = "halton", **kwargs):
     """Push-pull M3P2I (push and pull, the task's costs-to-go) over ``episodes`` middle-corner starts and their
     nominal real worlds."""
     from tasks import _push_pull, push_pull
@@ -40,7 +40,7 @@ def _m3p2i(capture: bool, episodes: int = 1, alpha_u: float = 0.98, **kwargs):
     to_go = _push_pull.configured_cost_to_go(push_pull.Config())
     planner, real = _push_pull.simulators(episodes, 2, SAMPLES, DT, 0)
     controller = M3P2I(planner, _modes(to_go), num_samples=SAMPLES, eta_bounds=(2.0, 4.0), alpha_u=alpha_u,
-                       episodes=episodes, **_common(capture), **kwargs)  # fmt: skip
+                       episodes=episodes, **_common(capture, sampler_name), **kwargs)  # fmt: skip
     configuration = _push_pull.CONFIGURATIONS["middle-corner"]
     start = _push_pull.start_states(configuration, episodes, torch.Generator().manual_seed(0))
     real.reset(start[0] if episodes == 1 else start)
@@ -186,3 +186,25 @@ def test_two_rollout_threads_give_the_same_commands_and_a_new_thread_count_recap
         controller.model.simulator.set_threads(1)
     _step_both(pair, 3)
     assert len(pair[0][0]._captured._graph[0]) == 1
+
+
+@pytest.mark.parametrize("sampler", ["halton", "gaussian"])
+def test_a_discount_with_the_terminal_cost_to_go_gives_the_same_commands(sampler):
+    pair = (_m3p2i(True, gamma=0.9, sampler_name=sampler), _m3p2i(False, gamma=0.9, sampler_name=sampler))
+    _step_both(pair, 6)
+
+
+def test_costs_whose_float32_sum_overflows_take_the_float64_sum_and_the_torch_stages():
+    pair = (_m3p2i(True), _m3p2i(False))
+    for controller, _ in pair:
+        for mode in controller.modes:  # about 1e38 per step: finite; the sum over the horizon overflows float32
+            mode.cost.set_weights({**PUSH_WEIGHTS, "object_to_goal": 1e38})
+    (captured, real_a), (plain, real_b) = pair
+    for _ in range(3):
+        command_a, command_b = captured.command(real_a.state), plain.command(real_b.state)
+        assert captured._captured is not None and captured.info["costs"].dtype == torch.float64
+        assert bool(torch.isfinite(captured.info["costs"]).all())
+        assert torch.equal(command_a, command_b) and torch.equal(captured.blend, plain.blend)
+        assert torch.equal(captured.plan, plain.plan) and torch.equal(captured.log_global_beta, plain.log_global_beta)
+        real_a.step(command_a)
+        real_b.step(command_b)

@@ -399,10 +399,12 @@ class M3P2I(MPPI):
         """The global blend's fused launch, bound to ``log_global_beta`` and ``blend`` (warm-started by the launch
         where ``alpha_u = 1``)."""
         warm = self.alpha_u >= 1.0
-        bound = self._bound_blend = BoundFusedUpdate.reuse(
+        bound = BoundFusedUpdate.reuse(
             self._bound_blend, self.num_modes * self.num_samples, self.log_global_beta, None, self.blend,
             self.global_eta_bounds, self.blend if warm else None,
         )  # fmt: skip
+        if bound is not self._bound_blend:  # nn.Module attribute sets cost ~10 us: only on change
+            self._bound_blend = bound
         return bound
 
     def _captured_iteration(self, recorded):
@@ -430,9 +432,11 @@ class M3P2I(MPPI):
         mode-major rows of the blend are copied into persistent buffers first (with E = 1 they are views)."""
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         horizon, m = controls.shape[2:]
-        mode_update = self._bound_update = BoundFusedUpdate.reuse(
+        mode_update = BoundFusedUpdate.reuse(
             self._bound_update, samples, self.log_beta, self.best_sample, self.plan, self.eta_bounds, self.plan
         )
+        if mode_update is not self._bound_update:  # nn.Module attribute sets cost ~10 us: only on change
+            self._bound_update = mode_update
         if episodes == 1:
             global_costs = costs.view(1, modes * samples)
             global_controls = controls.view(1, modes * samples, horizon, m)

@@ -78,9 +78,9 @@ class MPPI(nn.Module):
         ``model.last_rollout`` is then a view of buffers that the next call overwrites). ``info``'s weights, eta
         and min_cost are views of the launch's output, overwritten by the next call (``history`` keeps copies).
         False: the torch stages, the reference.
-    capture : with ``fused`` and the recorded evaluation, run :meth:`command`'s whole iteration as two captured
-        Warp CPU graphs where they apply (:mod:`aiflow.mppi.captured_iteration`: the weighted push cost or the
-        push-pull costs over a CPU Warp simulator on one rollout thread, Halton or Gaussian noise; M3P2I's per-mode
+    capture : with ``fused`` and the recorded evaluation, run :meth:`command`'s whole iteration as captured Warp
+        CPU graphs where they apply (:mod:`aiflow.mppi.captured_iteration`: the weighted push cost or the push-pull
+        costs over a CPU Warp simulator on any number of rollout threads, Halton or Gaussian noise; M3P2I's per-mode
         updates and blend too; the same commands to the bit); ``info``'s costs are then a view that the next call
         overwrites as well. False: the recorded launches one by one.
     use_control_cost : add the control-cost term of the theory.

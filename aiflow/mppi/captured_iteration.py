@@ -47,13 +47,13 @@ drawn by torch into that bank every call (the generator stream of :class:`aiflow
 
 What the graphs bind is compared every call (:meth:`CapturedIteration.key`, and the updates and their inputs'
 addresses for the update graph): the recorded evaluation, the plan, best-sample and noise-scale buffers, the tiled
-bounds, the special samples, the sampler and its bank's shape, the cost module (for M3P2I its stack of modes), its
-push model or push-pull module and scalars, the bound parameter tables, and the fused updates; a change recaptures
-(new bounds, another K or T, new modes). New goals (``set_goal``), weights edited in place or replaced, and the
-push-pull costs' obstacle rows (set every step by the task) are copied into the bound tables instead: a recapture
-costs about 1.7 ms (K = 500, T = 8), a controller whose goal moves every call would pay it every call. M3P2I with a
-global temperature search that is not fused (``adaptation="multiplicative"`` with global eta bounds) runs the
-recorded launches.
+bounds, the special samples, the sampler and its bank's shape, the rollout threads, the cost module (for M3P2I its
+stack of modes), its push model or push-pull module and scalars, the bound parameter tables, and the fused updates;
+a change recaptures (new bounds, another K or T, new modes, another thread count). New goals (``set_goal``), weights
+edited in place or replaced, and the push-pull costs' obstacle rows (set every step by the task) are copied into the
+bound tables instead: a recapture costs about 1.7 ms (K = 500, T = 8), a controller whose goal moves every call
+would pay it every call. M3P2I with a global temperature search that is not fused (``adaptation="multiplicative"``
+with global eta bounds) runs the recorded launches.
 """
 
 from __future__ import annotations

@@ -208,3 +208,15 @@ def test_costs_whose_float32_sum_overflows_take_the_float64_sum_and_the_torch_st
         assert torch.equal(captured.plan, plain.plan) and torch.equal(captured.log_global_beta, plain.log_global_beta)
         real_a.step(command_a)
         real_b.step(command_b)
+
+
+def test_modes_scored_by_different_cost_classes_run_the_recorded_launches():
+    from aiflow.mppi import push_cost
+
+    def mixed(capture):
+        controller, real = _m3p2i(capture)
+        weighted = push_cost(torch.tensor(GOAL[:2]), GOAL[2], 1.0, 5.0, 0.5, 1.0, 0.1, symmetry=4)
+        controller.set_modes([controller.modes[0], Mode("weighted", weighted)])  # two runs in the cost stack
+        return controller, real
+
+    _step_both((mixed(True), mixed(False)), 3, captures=False)

@@ -160,6 +160,10 @@ def _same(a: tuple, b: tuple | None) -> bool:
     return all(x is y or (type(x) in (int, float, bool, tuple) and x == y) for x, y in zip(a, b, strict=True))
 
 
+def _idle() -> None:
+    """A thread's task where it has no samples to score."""
+
+
 def _hooked(module) -> bool:
     return bool(module._forward_hooks or module._forward_pre_hooks)
 
@@ -439,7 +443,8 @@ class CapturedIteration:
         finally:
             graphs = [wp.capture_end(device="cpu")]
         if team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
-            bounds_k = [samples * i // team.threads for i in range(team.threads + 1)]
+            chunks = min(team.threads, samples)  # fewer samples than threads: the other threads idle
+            bounds_k = [samples * i // chunks for i in range(chunks + 1)]
             cost_arrays = []
             for start, stop in zip(bounds_k[:-1], bounds_k[1:], strict=True):
                 wp.capture_begin(device="cpu")
@@ -451,6 +456,8 @@ class CapturedIteration:
         # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
         self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
         self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
+        if team is not None:
+            self._cost_tasks += [_idle] * (team.threads - len(self._cost_tasks))
 
     def evaluate(self, controller) -> torch.Tensor | None:
         """Stages 1 and 2 of ``controller`` from the worlds' reset state (the evaluation graph, then the finiteness

@@ -220,3 +220,20 @@ def test_modes_scored_by_different_cost_classes_run_the_recorded_launches():
         return controller, real
 
     _step_both((mixed(True), mixed(False)), 3, captures=False)
+
+
+def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands():
+    from tasks import _push_pull, push_pull
+
+    def small(capture):
+        planner, real = _push_pull.simulators(1, 2, 3, DT, 0)
+        to_go = _push_pull.configured_cost_to_go(push_pull.Config())
+        controller = M3P2I(planner, _modes(to_go), num_samples=3, eta_bounds=(1.0, 2.0), **_common(capture))
+        planner.set_threads(4)  # 6 worlds, 3 samples per problem: the fourth thread has none to score
+        configuration = _push_pull.CONFIGURATIONS["middle-corner"]
+        real.reset(_push_pull.start_states(configuration, 1, torch.Generator().manual_seed(0))[0])
+        return controller, real
+
+    pair = (small(True), small(False))
+    _step_both(pair, 4)
+    assert len(pair[0][0]._captured._graph[0]) == 4  # the sampling and three cost graphs

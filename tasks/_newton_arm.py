@@ -117,18 +117,69 @@ class TipReach(CostTerm):
 
 
 class ObjectHeight(CostTerm):
-    """``|p_O,z - h_0|``: the object's height off its resting height ``h_0`` [m]. Zero while the object slides
-    on the table; it grows when the object tips over (its centre rises over an edge), is lifted on the stick or
-    falls off the table."""
+    """``max(0, |p_O,z - h_0| - m)``: the object's height off its resting height ``h_0`` [m] beyond a dead band
+    ``m`` (default 0). Zero while the object slides on the table; it grows when the object tips over (its centre
+    rises over an edge), is lifted on the stick or falls off the table. The band: XPBD's table contact lets a
+    resting 10 cm box sink 2.7 mm and a pushed one 4-7 mm, which without it cost a push 0.1-0.2 a state at weight
+    50, more than the last centimetre or tenth of a radian it would gain (docs/experiments/arm-push.md)."""
 
-    def __init__(self, rest_height: float):
+    def __init__(self, rest_height: float, margin: float = 0.0):
         super().__init__()
         if not math.isfinite(rest_height):
             raise ValueError(f"rest_height: expected a finite height [m], got {rest_height}")
-        self.rest_height = float(rest_height)
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin: expected a finite distance >= 0 [m], got {margin}")
+        self.rest_height, self.margin = float(rest_height), float(margin)
 
     def forward(self, rollout, controls):
-        return (rollout.states["object_pos"][..., 2] - self.rest_height).abs()
+        offset = (rollout.states["object_pos"][..., 2] - self.rest_height).abs()
+        return offset if self.margin == 0 else (offset - self.margin).clamp_min(0.0)
+
+
+class TipTurn(GoalTerm):
+    """``||p_R - p_T||`` in x-y, faded in near the goal: the tip's distance from the contact point that turns the
+    object toward its goal yaw, where the alignment term (:class:`TipAlignment`) has faded out.
+
+    At the goal position a push through the centre only moves the object; turning it needs a push off the centre
+    line of a face, on the side that gives the torque's sign. With the orientation error ``e = wrap(psi_O -
+    psi_G)``, the face of the object (a square prism of half-width ``half_width``) nearest the tip, its outward
+    normal ``m`` and ``t = e_z x m``, the contact point is ``p_T = p_O + (half_width + r_s) m - sign(e) b t``
+    (``r_s`` the stick's radius; a push on ``-m`` at ``+b t`` turns the object counter-clockwise). The term is
+    ``||p_R - p_T|| (1 - clamp((d - r_0) / (r_1 - r_0), 0, 1)) min(1, |e| / e_0)`` with ``d = ||p_G - p_O||``:
+    in full within ``r_0`` of the goal, zero beyond ``r_1`` and at the goal yaw. Without it the tip stood beside
+    a face with the box at rest at the goal, 0.17-0.63 rad off, for seconds (docs/experiments/arm-push.md): a
+    turning contact lies a few centimetres along a face, farther than a horizon's samples reach while no state
+    on the way costs less."""
+
+    def __init__(self, goal, contact: float, offset: float, fade: tuple[float, float], angle: float,
+                 symmetry: int = 1):  # fmt: skip
+        super().__init__(goal, (3,))
+        for name, value in (("contact", contact), ("offset", offset), ("angle", angle)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive distance or angle, got {value}")
+        if not (len(fade) == 2 and 0 <= fade[0] < fade[1] and math.isfinite(fade[1])):
+            raise ValueError(f"fade: expected (r_0, r_1) with 0 <= r_0 < r_1 finite, got {fade}")
+        self.contact, self.offset, self.angle = float(contact), float(offset), float(angle)
+        self.fade, self.symmetry = (float(fade[0]), float(fade[1])), symmetry
+
+    def forward(self, rollout, controls):
+        tip, obj, goal = rollout.states["ee_pos"], rollout.states["object_pos"], self.broadcast_goal()
+        yaw = quaternion_yaw(rollout.states["object_quat"])
+        error = wrap_angle(yaw - goal[..., 2], self.symmetry)
+        c, s = yaw.cos(), yaw.sin()
+        rx, ry = tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1]
+        local_x, local_y = c * rx + s * ry, -s * rx + c * ry  # the tip in the object's frame
+        along_x = local_x.abs() >= local_y.abs()  # the nearest face: normal +-x or +-y of the object
+        normal_x = torch.where(along_x, local_x.sign(), torch.zeros_like(local_x))
+        normal_y = torch.where(along_x, torch.zeros_like(local_y), local_y.sign())
+        side = -torch.sign(error) * self.offset  # along t = e_z x m = (-m_y, m_x)
+        target_x = self.contact * normal_x - side * normal_y
+        target_y = self.contact * normal_y + side * normal_x
+        distance = torch.hypot(local_x - target_x, local_y - target_y)
+        goal_distance = torch.hypot(goal[..., 0] - obj[..., 0], goal[..., 1] - obj[..., 1])
+        inner, outer = self.fade
+        near = 1 - ((goal_distance - inner) / (outer - inner)).clamp(0.0, 1.0)
+        return distance * near * (error.abs() / self.angle).clamp(max=1.0)
 
 
 class ToolTilt(CostTerm):
@@ -161,15 +212,17 @@ def arm_push_cost(
     symmetry: int = 1,
     alignment_fade: tuple[float, float] | None = None,
     reach: tuple[float, float] | None = None,
-    object_height: tuple[float, float] | None = None,
+    object_height: tuple[float, ...] | None = None,
+    turn: tuple[float, float, float, tuple[float, float], float] | None = None,
 ) -> WeightedCost:
     """The thesis arm-push cost as a :class:`~aiflow.mppi.costs.WeightedCost`; ``goal`` ``(3,)`` or ``(B, 3)``
     rows ``[x, y, yaw]``.
 
     Opt-in additions (none by default, so the cost is the thesis's): ``alignment_fade`` ``(r_0, r_1)`` fades the
     alignment term near the goal (:class:`TipAlignment`); ``reach`` ``(weight, radius)`` adds
-    :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height)`` adds :class:`ObjectHeight` as
-    ``object_height``."""
+    :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height[, margin])`` adds
+    :class:`ObjectHeight` as ``object_height``; ``turn`` ``(weight, contact, offset, fade, angle)`` adds
+    :class:`TipTurn` as ``tip_turn``."""
     w = {**THESIS_PUSH_WEIGHTS, **(weights or {})}
     terms = {
         "tip_to_object": TipToObject(),
@@ -191,7 +244,12 @@ def arm_push_cost(
     if reach is not None:
         terms["tip_reach"], term_weights["tip_reach"] = TipReach(reach[1]), float(reach[0])
     if object_height is not None:
-        terms["object_height"], term_weights["object_height"] = ObjectHeight(object_height[1]), float(object_height[0])
+        terms["object_height"] = ObjectHeight(*object_height[1:])
+        term_weights["object_height"] = float(object_height[0])
+    if turn is not None:
+        weight, contact, offset, fade, angle = turn
+        terms["tip_turn"] = TipTurn(goal, contact, offset, fade, angle, symmetry)
+        term_weights["tip_turn"] = float(weight)
     return WeightedCost(terms, term_weights)
 
 

@@ -48,6 +48,7 @@ from tasks import _bounds
 from tasks._approach import Approach
 from tasks._bounds import MAX_HORIZON, MAX_SAMPLES, MAX_TIME_S, MAX_WEIGHT, at_most, bounded
 from tasks._newton_arm import THESIS_PUSH_WEIGHTS, arm_push_cost, effective_sample_bounds, final_cost, quaternion_yaw
+from tasks._tip_plane import TipPlaneLaw
 
 NAME = "arm-push"
 DESCRIPTION = "Panda with a stick pushes objects to goal poses on a table (MPPI on batched Newton worlds)"
@@ -121,6 +122,13 @@ class Config:
     reach_margin: float = bounded(0.02, ge=0, le=1)
     #: weight of the object's height off its resting height (tipping over, lifted, off the table; 0: off)
     object_height_weight: float = bounded(50.0, ge=0, le=MAX_WEIGHT)
+    #: that term's dead band [m] in the single push (XPBD lets a pushed box sink 4-7 mm; the five objects keep 0)
+    object_height_margin: float = bounded(0.01, ge=0, le=1)
+    #: weight of the tip's distance from the contact point that turns the object, faded in where the alignment
+    #: term fades out (tasks._newton_arm.TipTurn; 0: off); the single push only
+    turn_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
+    #: that contact point's offset from the face's centre line, a fraction of the object's half-width
+    turn_offset: float = bounded(0.6, gt=0, le=1)
     #: the single push starts with the approach skill (tasks._approach): the tip brought behind the object at the
     #: push height, clear of it, before MPPI takes over (False: MPPI from the start pose, the previous behaviour)
     approach: bool = True
@@ -130,6 +138,12 @@ class Config:
     approach_margin: float = bounded(0.02, gt=0, le=1)
     #: the tip's speed along the approach path [m/s]
     approach_speed: float = bounded(0.25, gt=0, le=10)
+    #: the single push's commands pass through the tip-plane law (tasks._tip_plane) in the planning and the real
+    #: worlds: the tip held at the push height and the tool pointing down, as constraints of the action space
+    #: (False: the commands as sampled, the tip height and tilt left to the cost)
+    tip_plane: bool = True
+    #: the same for the five objects
+    objects_tip_plane: bool = False
     #: the cost weights in the order of WEIGHT_NAMES (e.g. saved by ``aiflow view arm-push``); empty: the thesis's
     weights: tuple[float, ...] = bounded((), length=(0, len(THESIS_PUSH_WEIGHTS)), ge=0, le=MAX_WEIGHT)
     rollout_threads: int = bounded(2, ge=1, le=1024)
@@ -170,18 +184,20 @@ class Pushes:
 
     def __init__(self, obj: FreeObject, symmetry: int, goals: torch.Tensor, config: Config, tolerances,
                  max_time_s: float, seed: int, push_height: float | None = None,
-                 approach: bool | None = None):  # fmt: skip
+                 approach: bool | None = None, tip_plane: bool | None = None, single: bool = False):  # fmt: skip
         from physics.newton.kinematics import ArmKinematics
 
         batch, samples = goals.shape[0], config.num_samples
         push_height = config.push_height if push_height is None else push_height
         approach = config.approach if approach is None else approach
+        tip_plane = config.tip_plane if tip_plane is None else tip_plane
         scene = replace(PLANNER_SCENE, obj=obj, dt=config.dt, substeps=config.substeps)
         planner = NewtonWorlds.threaded(batch * samples, scene, PLANNER_RANDOMISATION, seed=seed,
                                         threads=config.rollout_threads)  # fmt: skip
         self.real = NewtonWorlds(batch, scene, randomisation=PLANNER_RANDOMISATION, seed=seed + 7919)
         weights = dict(zip(WEIGHT_NAMES, config.weights, strict=True)) if config.weights else None
         tolerance, fade = tolerances[0], config.alignment_fade
+        height_margin = config.object_height_margin if single else 0.0
         cost = arm_push_cost(
             goals,
             push_height,
@@ -191,7 +207,18 @@ class Pushes:
             reach=(config.reach_weight, footprint_radius(obj) + STICK_RADIUS + config.reach_margin)
             if config.reach_weight > 0
             else None,
-            object_height=(config.object_height_weight, rest_height(obj)) if config.object_height_weight > 0 else None,
+            object_height=(config.object_height_weight, rest_height(obj), height_margin)
+            if config.object_height_weight > 0
+            else None,
+            turn=(
+                config.turn_weight,
+                obj.size[0] + STICK_RADIUS,
+                config.turn_offset * obj.size[0],
+                (min(fade, 0.5) * tolerance, tolerance),
+                0.5 * tolerances[1],
+            )
+            if single and config.turn_weight > 0
+            else None,
         )
         speed = config.max_joint_speed
         self.controller = MPPI(
@@ -212,6 +239,9 @@ class Pushes:
             record=False,
         )
         self.kinematics = ArmKinematics(scene.robot)
+        # the law is the real arm's from MPPI's first command (the approach tracks its own path), the planner's always
+        self.law = TipPlaneLaw(self.kinematics, push_height, config.dt, speed) if tip_plane else None
+        planner.set_control_law(self.law)
         q_start = self.kinematics.solve(torch.tensor([TIP_START]))[0]
         self.real.reset(start_state(obj, batch, q_start))
         self.approach = None
@@ -247,6 +277,8 @@ class Pushes:
         batch, goals, symmetry = self.goals.shape[0], self.goals, self.symmetry
         action = None if self.approach is None else self.approach.command(self.state["q"])
         if action is None:
+            if self.approach is not None or self.steps == 0:
+                self.real.set_control_law(self.law)
             self.approach = None
             start = time.perf_counter()
             action = self.controller.command(self.state).reshape(batch, 7)
@@ -254,6 +286,11 @@ class Pushes:
         state, _ = self.real.step(action)
         self.state = state = state.reshape(batch)
         self.steps += 1
+        if self.law is not None and self.approach is None:
+            # the plan the next samples are drawn around, as the law will track it from here: what the law drops
+            # would cost nothing and drift to the bounds, where the clipped samples lose their spread
+            plan = self.controller.plan
+            plan.copy_(self.law(state["q"], plan))
         yaw = quaternion_yaw(state["object_quat"])
         position_error = (state["object_pos"][:, :2] - goals[:, :2]).norm(dim=-1)
         if symmetry == 0:
@@ -306,10 +343,14 @@ def run_pushes(
     seed: int,
     push_height: float | None = None,
     approach: bool | None = None,
+    tip_plane: bool | None = None,
+    single: bool = False,
 ) -> dict:
     """All episodes (one per goal row ``(B, 3)``) as one batch of MPPI problems (:class:`Pushes`); per-episode
     results ``(B,)`` and the trajectory of episode 0."""
-    pushes = Pushes(obj, symmetry, goals, config, tolerances, max_time_s, seed, push_height, approach)
+    pushes = Pushes(
+        obj, symmetry, goals, config, tolerances, max_time_s, seed, push_height, approach, tip_plane, single
+    )
     while pushes.step():
         pass
     return pushes.result()
@@ -393,6 +434,7 @@ def run(config: Config) -> dict:
             (config.position_tolerance, config.orientation_tolerance),
             config.max_time_s,
             config.seed,
+            single=True,
         )
         for index, label in enumerate(("rot0", "rot90")):
             rows = slice(index * config.trials, (index + 1) * config.trials)
@@ -411,7 +453,7 @@ def run(config: Config) -> dict:
             tolerances = (config.objects_position_tolerance, config.objects_orientation_tolerance)
             result = run_pushes(
                 obj, symmetry, goals, config, tolerances, config.objects_max_time_s, config.seed,
-                config.objects_push_height, config.objects_approach,
+                config.objects_push_height, config.objects_approach, config.objects_tip_plane,
             )  # fmt: skip
             metrics[f"object_{name}"] = {**_summary(result), "thesis_success_rate": THESIS["objects_success"][name]}
             if out:

@@ -142,6 +142,12 @@ class SplitWorlds(Simulator):
                 None if radii is None else (radii[rows] if radii.ndim == 2 else radii),
             )
 
+    def set_control_law(self, law=None) -> None:
+        """:meth:`NewtonWorlds.set_control_law <physics.newton.worlds.NewtonWorlds.set_control_law>` of every
+        chunk (each maps its own rows, on its thread)."""
+        for part in self.parts:
+            part.set_control_law(law)
+
     @property
     def behaviours(self) -> tuple[str, ...]:
         """The per-world behaviours of the parts (e.g. ``("gripper",)``)."""

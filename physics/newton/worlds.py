@@ -139,6 +139,7 @@ class NewtonWorlds(Simulator):
         self._wp, self._newton = wp, newton
         self.num_worlds, self.scene, self.device, self.dt = num_worlds, scene, device, scene.dt
         self.randomisation, self.seed, self.capture = randomisation, seed, capture
+        self.control_law = None  # set_control_law
         k = num_worlds
 
         # kinematic model: the URDF's articulation, only for forward kinematics (no solver steps it)
@@ -622,11 +623,24 @@ class NewtonWorlds(Simulator):
             self._buffers[horizon] = (controls, record, forces, graph)
         return self._buffers[horizon]
 
+    def set_control_law(self, law=None) -> None:
+        """Pass every command through ``law`` ``(q (K, n), controls (K, T, n)) -> (K, T, n)`` before it is
+        tracked: a map of a whole rollout's joint velocities from the observed joints (the arm is kinematic, so its
+        joints over the rollout depend on the commands alone), e.g. :class:`tasks._tip_plane.TipPlaneLaw`, which
+        holds the stick's tip in a plane. The planning and the real worlds given the same law predict and do the
+        same. ``None``: the commands as given."""
+        if law is not None and not callable(law):
+            raise ValueError(f"law: expected a callable (q, controls) -> controls or None, got {law!r}")
+        self.control_law = law
+
     def _run(self, controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Simulate ``controls`` ``(K, T, m)`` from the observed state; the graph's record and force buffers as
-        torch views ``(K, T, D)``, ``(K, T, C)`` (overwritten by the next run)."""
+        """Simulate ``controls`` ``(K, T, m)`` (through the control law, if one is set) from the observed state;
+        the graph's record and force buffers as torch views ``(K, T, D)``, ``(K, T, C)`` (overwritten by the next
+        run)."""
         horizon = controls.shape[1]
         buffer, record, forces, graph = self._buffers_for(horizon)
+        if self.control_law is not None:
+            controls = self.control_law(self._q0, controls.detach())
         self._wp.to_torch(buffer).copy_(controls.detach())
         if graph is not None:
             self._wp.capture_launch(graph)

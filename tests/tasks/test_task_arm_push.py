@@ -15,6 +15,7 @@ from tasks._newton_arm import (
     ObjectHeight,
     TipAlignment,
     TipReach,
+    TipTurn,
     arm_push_cost,
     final_cost,
     quaternion_yaw,
@@ -110,6 +111,49 @@ def test_the_object_height_term_is_the_distance_off_the_rest_height_with_its_sig
         assert float(value.detach()) == pytest.approx(expected, abs=1e-6)
         value.sum().backward()
         torch.testing.assert_close(obj.grad, torch.tensor([0.0, 0.0, slope]))
+
+
+def test_the_object_height_dead_band_ignores_the_table_contacts_sink_and_counts_beyond_it():
+    term, zero = ObjectHeight(0.05, margin=0.01), torch.zeros(1, 1, 1, 7)
+    for z, expected in ((0.0445, 0.0), (0.0545, 0.0), (0.0707, 0.0107), (-0.3, 0.34)):  # sunk, lifted, tipped, off
+        assert float(term(rollout_of([0.4, 0.0, 0.04], DOWN, [0.5, 0.0, z]), zero)) == pytest.approx(expected, abs=1e-6)
+    with pytest.raises(ValueError, match="margin"):
+        ObjectHeight(0.05, margin=-0.01)
+
+
+def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+def test_the_turn_term_is_the_tips_distance_from_the_face_point_whose_push_turns_the_box_toward_its_goal_yaw():
+    goal = torch.tensor([0.6, 0.0, 0.0])
+    term, zero = TipTurn(goal, contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05), torch.zeros(1, 1, 1, 7)
+    # the box at the goal turned -0.3 rad: it must turn counter-clockwise, so the tip behind its -x face (in the
+    # box frame; normal m = -x, t = e_z x m = -y) pushes at +b t = -0.03 along y of the box frame
+    yaw = -0.3
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = torch.tensor([-0.065, -0.03])
+    target = [0.6 + c * local[0] - s * local[1], s * local[0] + c * local[1]]
+    at_target = rollout_of([float(target[0]), float(target[1]), 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))
+    assert float(term(at_target, zero)) == pytest.approx(0.0, abs=1e-6)
+    # (a push along +x of the box frame there has the torque (r x F)_z = -r_y = 0.03 - 0: counter-clockwise)
+    behind = rollout_of([0.6 - 0.08 * c, -0.08 * s, 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))  # centre line
+    assert float(term(behind, zero)) == pytest.approx(math.hypot(0.015, 0.03), abs=1e-5)
+    # the other sign of the error (the goal yaw beyond the box's): the mirror point, 6 cm from that target
+    clockwise = TipTurn(torch.tensor([0.6, 0.0, -0.6]), contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05)
+    assert float(clockwise(at_target, zero)) == pytest.approx(0.06, abs=1e-5)
+    # faded out beyond r_1 = 2 cm from the goal, half at 1.5 cm; scaled down below angle = 0.05 rad of error
+    far = rollout_of([0.5, 0.0, 0.04], DOWN, [0.575, 0.0, 0.05], yaw_quat(yaw))
+    assert float(term(far, zero)) == 0.0
+    half_way = rollout_of([0.5 - 0.015, 0.0, 0.04], DOWN, [0.6 - 0.015, 0.0, 0.05], yaw_quat(yaw))
+    whole = rollout_of([0.5, 0.0, 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))
+    assert float(term(half_way, zero)) == pytest.approx(0.5 * float(term(whole, zero)), rel=1e-4)
+    near_yaw = TipTurn(torch.tensor([0.6, 0.0, yaw + 0.02]), contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05)
+    assert float(near_yaw(whole, zero)) == pytest.approx(0.4 * float(term(whole, zero)), rel=1e-4)
+    with pytest.raises(ValueError, match="fade"):
+        TipTurn(goal, 0.065, 0.03, (0.02, 0.01), 0.05)
+    with pytest.raises(ValueError, match="offset"):
+        TipTurn(goal, 0.065, 0.0, (0.01, 0.02), 0.05)
 
 
 def test_the_task_cost_adds_reach_and_object_height_to_the_thesis_terms_only_when_asked():

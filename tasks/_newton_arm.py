@@ -142,17 +142,21 @@ class TipTurn(GoalTerm):
 
     At the goal position a push through the centre only moves the object; turning it needs a push off the centre
     line of a face, on the side that gives the torque's sign. With the orientation error ``e = wrap(psi_O -
-    psi_G)``, the face of the object (a square prism of half-width ``half_width``) nearest the tip, its outward
-    normal ``m`` and ``t = e_z x m``, the contact point is ``p_T = p_O + (half_width + r_s) m - sign(e) b t``
-    (``r_s`` the stick's radius; a push on ``-m`` at ``+b t`` turns the object counter-clockwise). The term is
-    ``||p_R - p_T|| (1 - clamp((d - r_0) / (r_1 - r_0), 0, 1)) min(1, |e| / e_0)`` with ``d = ||p_G - p_O||``:
-    in full within ``r_0`` of the goal, zero beyond ``r_1`` and at the goal yaw. Without it the tip stood beside
+    psi_G)``, a face of the object (a square prism of half-width ``half_width``) with outward normal ``m`` and ``t
+    = e_z x m``, the face's turning point is ``p_T(m) = p_O + (half_width + r_s) m - sign(e) b t`` (``r_s`` the
+    stick's radius; a push on ``-m`` at ``+b t`` turns the object counter-clockwise), and a face that pushes the
+    object away from the goal direction ``g`` costs a detour ``k (1 + m.g) min(1, d / r_0)`` (``g`` a unit
+    vector, ``k`` = ``detour``: zero for the face behind the object, ``2 k`` for the one ahead; weighted out
+    toward the goal, where the goal's direction is a millimetre residual's). The term is ``min_m [||p_R - p_T(m)|| +
+    detour(m)] (1 - clamp((d - r_0) / (r_1 - r_0), 0, 1)) min(1, |e| / e_0)`` with ``d = ||p_G - p_O||``: in
+    full within ``r_0`` of the goal, zero beyond ``r_1`` and at the goal yaw; a minimum over the faces, so it does
+    not jump where the best face changes. Without it the tip stood beside
     a face with the box at rest at the goal, 0.17-0.63 rad off, for seconds (docs/experiments/arm-push.md): a
     turning contact lies a few centimetres along a face, farther than a horizon's samples reach while no state
     on the way costs less."""
 
     def __init__(self, goal, contact: float, offset: float, fade: tuple[float, float], angle: float,
-                 symmetry: int = 1):  # fmt: skip
+                 symmetry: int = 1, detour: float = 0.1):  # fmt: skip
         super().__init__(goal, (3,))
         for name, value in (("contact", contact), ("offset", offset), ("angle", angle)):
             if not (math.isfinite(value) and value > 0):
@@ -160,7 +164,9 @@ class TipTurn(GoalTerm):
         if not (len(fade) == 2 and 0 <= fade[0] < fade[1] and math.isfinite(fade[1])):
             raise ValueError(f"fade: expected (r_0, r_1) with 0 <= r_0 < r_1 finite, got {fade}")
         self.contact, self.offset, self.angle = float(contact), float(offset), float(angle)
-        self.fade, self.symmetry = (float(fade[0]), float(fade[1])), symmetry
+        if not (math.isfinite(detour) and detour >= 0):
+            raise ValueError(f"detour: expected a finite distance >= 0 [m], got {detour}")
+        self.fade, self.symmetry, self.detour = (float(fade[0]), float(fade[1])), symmetry, float(detour)
 
     def forward(self, rollout, controls):
         tip, obj, goal = rollout.states["ee_pos"], rollout.states["object_pos"], self.broadcast_goal()
@@ -168,15 +174,20 @@ class TipTurn(GoalTerm):
         error = wrap_angle(yaw - goal[..., 2], self.symmetry)
         c, s = yaw.cos(), yaw.sin()
         rx, ry = tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1]
+        gx, gy = goal[..., 0] - obj[..., 0], goal[..., 1] - obj[..., 1]
+        goal_distance = torch.hypot(gx, gy)
         local_x, local_y = c * rx + s * ry, -s * rx + c * ry  # the tip in the object's frame
-        along_x = local_x.abs() >= local_y.abs()  # the nearest face: normal +-x or +-y of the object
-        normal_x = torch.where(along_x, local_x.sign(), torch.zeros_like(local_x))
-        normal_y = torch.where(along_x, torch.zeros_like(local_y), local_y.sign())
+        # the goal's direction in the object's frame, weighted in from 0 at the goal to 1 at r_0
+        reach = (goal_distance / self.fade[0]).clamp(max=1.0) if self.fade[0] > 0 else torch.ones_like(goal_distance)
+        weight = reach / (goal_distance + _EPS)
+        toward_x, toward_y = (c * gx + s * gy) * weight, (-s * gx + c * gy) * weight
         side = -torch.sign(error) * self.offset  # along t = e_z x m = (-m_y, m_x)
-        target_x = self.contact * normal_x - side * normal_y
-        target_y = self.contact * normal_y + side * normal_x
-        distance = torch.hypot(local_x - target_x, local_y - target_y)
-        goal_distance = torch.hypot(goal[..., 0] - obj[..., 0], goal[..., 1] - obj[..., 1])
+        distance = None
+        for normal_x, normal_y in ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)):
+            target_x, target_y = self.contact * normal_x - side * normal_y, self.contact * normal_y + side * normal_x
+            detour = self.detour * (reach + normal_x * toward_x + normal_y * toward_y)  # 0 behind, 2 k ahead
+            face = torch.hypot(local_x - target_x, local_y - target_y) + detour
+            distance = face if distance is None else torch.minimum(distance, face)
         inner, outer = self.fade
         near = 1 - ((goal_distance - inner) / (outer - inner)).clamp(0.0, 1.0)
         return distance * near * (error.abs() / self.angle).clamp(max=1.0)

@@ -137,36 +137,40 @@ class ObjectHeight(CostTerm):
 
 
 class TipTurn(GoalTerm):
-    """``||p_R - p_T||`` in x-y, faded in near the goal: the tip's distance from the contact point that turns the
-    object toward its goal yaw, where the alignment term (:class:`TipAlignment`) has faded out.
+    """``min_m [||p_R - p_T(m)|| + detour(m)] clamp((|e| - e_0) / (e_1 - e_0), 0, 1)`` in x-y: the tip's distance
+    from the contact point of a face whose push turns the object toward its goal yaw and moves it toward its goal
+    position.
 
-    At the goal position a push through the centre only moves the object; turning it needs a push off the centre
-    line of a face, on the side that gives the torque's sign. With the orientation error ``e = wrap(psi_O -
-    psi_G)``, a face of the object (a square prism of half-width ``half_width``) with outward normal ``m`` and ``t
-    = e_z x m``, the face's turning point is ``p_T(m) = p_O + (half_width + r_s) m - sign(e) b t`` (``r_s`` the
-    stick's radius; a push on ``-m`` at ``+b t`` turns the object counter-clockwise), and a face that pushes the
-    object away from the goal direction ``g`` costs a detour ``k (1 + m.g) min(1, d / r_0)`` (``g`` a unit
-    vector, ``k`` = ``detour``: zero for the face behind the object, ``2 k`` for the one ahead; weighted out
-    toward the goal, where the goal's direction is a millimetre residual's). The term is ``min_m [||p_R - p_T(m)|| +
-    detour(m)] (1 - clamp((d - r_0) / (r_1 - r_0), 0, 1)) min(1, |e| / e_0)`` with ``d = ||p_G - p_O||``: in
-    full within ``r_0`` of the goal, zero beyond ``r_1`` and at the goal yaw; a minimum over the faces, so it does
-    not jump where the best face changes. Without it the tip stood beside
-    a face with the box at rest at the goal, 0.17-0.63 rad off, for seconds (docs/experiments/arm-push.md): a
-    turning contact lies a few centimetres along a face, farther than a horizon's samples reach while no state
-    on the way costs less."""
+    At the goal position a push through a face's centre only moves the object; turning it needs a push off the
+    centre line, on the side that gives the torque's sign, a few centimetres along the face: farther than a
+    horizon's samples reach while no state on the way costs less, so the tip stood beside a face with the box at
+    rest at the goal, 0.17-0.63 rad off, for seconds (docs/experiments/arm-push.md). With the orientation error
+    ``e = wrap(psi_O - psi_G)``, a face of the object (a square prism of half-width ``half_width``) with outward
+    normal ``m`` and ``t = e_z x m``, the face's turning point is ``p_T(m) = p_O + (half_width + r_s) m - sign(e)
+    b t`` (``r_s`` the stick's radius; a push on ``-m`` at ``+b t`` turns the object counter-clockwise). A face
+    that pushes the object away from the goal direction ``g`` (a unit vector) costs a detour ``k (1 + m.g) min(1,
+    d / r_g)``, ``d = ||p_G - p_O||`` (``k`` = ``detour``: zero for the face behind the object, ``2 k`` for the one
+    ahead; weighted out within ``r_g`` of the goal, where its direction is a millimetre residual's). The minimum
+    over the four faces does not jump where the best face changes. The term fades out from an error of ``e_1`` to
+    ``e_0`` (``angles``), and is zero below: proportional to ``|e|`` down to zero, it made every small turn of a
+    push cost (a 0.01 rad turn 0.07 with the tip 3.5 cm from a turning point, at weight 10), and the box at its
+    goal yaw was not pushed at all. It does not fade in with the object's distance to the goal: a term that
+    grows as the object nears its goal is a barrier in front of it (one faded in from 2 cm stopped boxes 2.3-2.8
+    cm short, one from 4 cm at 3.6-4.1 cm)."""
 
-    def __init__(self, goal, contact: float, offset: float, fade: tuple[float, float], angle: float,
+    def __init__(self, goal, contact: float, offset: float, angles: tuple[float, float], goal_radius: float,
                  symmetry: int = 1, detour: float = 0.1):  # fmt: skip
         super().__init__(goal, (3,))
-        for name, value in (("contact", contact), ("offset", offset), ("angle", angle)):
+        if not (len(angles) == 2 and 0 <= angles[0] < angles[1] and math.isfinite(angles[1])):
+            raise ValueError(f"angles: expected (e_0, e_1) with 0 <= e_0 < e_1 finite, got {angles}")
+        for name, value in (("contact", contact), ("offset", offset), ("goal_radius", goal_radius)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive distance or angle, got {value}")
-        if not (len(fade) == 2 and 0 <= fade[0] < fade[1] and math.isfinite(fade[1])):
-            raise ValueError(f"fade: expected (r_0, r_1) with 0 <= r_0 < r_1 finite, got {fade}")
-        self.contact, self.offset, self.angle = float(contact), float(offset), float(angle)
         if not (math.isfinite(detour) and detour >= 0):
             raise ValueError(f"detour: expected a finite distance >= 0 [m], got {detour}")
-        self.fade, self.symmetry, self.detour = (float(fade[0]), float(fade[1])), symmetry, float(detour)
+        self.contact, self.offset, self.goal_radius = float(contact), float(offset), float(goal_radius)
+        self.angles = (float(angles[0]), float(angles[1]))
+        self.symmetry, self.detour = symmetry, float(detour)
 
     def forward(self, rollout, controls):
         tip, obj, goal = rollout.states["ee_pos"], rollout.states["object_pos"], self.broadcast_goal()
@@ -177,9 +181,8 @@ class TipTurn(GoalTerm):
         gx, gy = goal[..., 0] - obj[..., 0], goal[..., 1] - obj[..., 1]
         goal_distance = torch.hypot(gx, gy)
         local_x, local_y = c * rx + s * ry, -s * rx + c * ry  # the tip in the object's frame
-        # the goal's direction in the object's frame, weighted in from 0 at the goal to 1 at r_0
-        reach = (goal_distance / self.fade[0]).clamp(max=1.0) if self.fade[0] > 0 else torch.ones_like(goal_distance)
-        weight = reach / (goal_distance + _EPS)
+        reach = (goal_distance / self.goal_radius).clamp(max=1.0)
+        weight = reach / (goal_distance + _EPS)  # the goal's direction in the object's frame, times reach
         toward_x, toward_y = (c * gx + s * gy) * weight, (-s * gx + c * gy) * weight
         side = -torch.sign(error) * self.offset  # along t = e_z x m = (-m_y, m_x)
         distance = None
@@ -188,9 +191,8 @@ class TipTurn(GoalTerm):
             detour = self.detour * (reach + normal_x * toward_x + normal_y * toward_y)  # 0 behind, 2 k ahead
             face = torch.hypot(local_x - target_x, local_y - target_y) + detour
             distance = face if distance is None else torch.minimum(distance, face)
-        inner, outer = self.fade
-        near = 1 - ((goal_distance - inner) / (outer - inner)).clamp(0.0, 1.0)
-        return distance * near * (error.abs() / self.angle).clamp(max=1.0)
+        low, high = self.angles
+        return distance * ((error.abs() - low) / (high - low)).clamp(0.0, 1.0)
 
 
 class ToolTilt(CostTerm):
@@ -232,8 +234,8 @@ def arm_push_cost(
     Opt-in additions (none by default, so the cost is the thesis's): ``alignment_fade`` ``(r_0, r_1)`` fades the
     alignment term near the goal (:class:`TipAlignment`); ``reach`` ``(weight, radius)`` adds
     :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height[, margin])`` adds
-    :class:`ObjectHeight` as ``object_height``; ``turn`` ``(weight, contact, offset, fade, angle)`` adds
-    :class:`TipTurn` as ``tip_turn``."""
+    :class:`ObjectHeight` as ``object_height``; ``turn`` ``(weight, contact, offset, angles, goal radius)``
+    adds :class:`TipTurn` as ``tip_turn``."""
     w = {**THESIS_PUSH_WEIGHTS, **(weights or {})}
     terms = {
         "tip_to_object": TipToObject(),
@@ -258,8 +260,8 @@ def arm_push_cost(
         terms["object_height"] = ObjectHeight(*object_height[1:])
         term_weights["object_height"] = float(object_height[0])
     if turn is not None:
-        weight, contact, offset, fade, angle = turn
-        terms["tip_turn"] = TipTurn(goal, contact, offset, fade, angle, symmetry)
+        weight, contact, offset, angles, goal_radius = turn
+        terms["tip_turn"] = TipTurn(goal, contact, offset, angles, goal_radius, symmetry)
         term_weights["tip_turn"] = float(weight)
     return WeightedCost(terms, term_weights)
 

@@ -124,8 +124,8 @@ class Config:
     object_height_weight: float = bounded(50.0, ge=0, le=MAX_WEIGHT)
     #: that term's dead band [m] in the single push (XPBD lets a pushed box sink 4-7 mm; the five objects keep 0)
     object_height_margin: float = bounded(0.01, ge=0, le=1)
-    #: weight of the tip's distance from the contact point that turns the object, faded in where the alignment
-    #: term fades out (tasks._newton_arm.TipTurn; 0: off); the single push only
+    #: weight of the tip's distance from the contact point of a face whose push turns the object toward its goal
+    #: yaw (tasks._newton_arm.TipTurn; 0: off); the single push only
     turn_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
     #: that contact point's offset from the face's centre line, a fraction of the object's half-width
     turn_offset: float = bounded(0.6, gt=0, le=1)
@@ -214,8 +214,8 @@ class Pushes:
                 config.turn_weight,
                 obj.size[0] + STICK_RADIUS,
                 config.turn_offset * obj.size[0],
-                (min(fade, 0.5) * tolerance, tolerance),
-                0.5 * tolerances[1],
+                (0.5 * tolerances[1], tolerances[1]),
+                tolerance,
             )
             if single and config.turn_weight > 0
             else None,

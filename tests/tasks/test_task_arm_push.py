@@ -125,45 +125,44 @@ def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
-def test_the_turn_term_is_the_tips_distance_from_the_nearest_face_point_whose_push_turns_the_box_to_its_goal_yaw():
+def test_the_turn_term_is_the_tips_distance_from_the_face_point_whose_push_turns_the_box_to_its_goal_yaw():
     goal = torch.tensor([0.6, 0.0, 0.0])
-    term, zero = TipTurn(goal, contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05), torch.zeros(1, 1, 1, 7)
-    # the box at the goal turned -0.3 rad: it must turn counter-clockwise, so the tip behind its -x face (in the
-    # box frame; normal m = -x, t = e_z x m = -y) pushes at +b t = -0.03 along y of the box frame
+
+    def turn(goal, **kwargs):
+        return TipTurn(goal, contact=0.065, offset=0.03, angles=(0.05, 0.1), goal_radius=0.01, **kwargs)
+
+    term, zero = turn(goal), torch.zeros(1, 1, 1, 7)
+    # the box at the goal turned -0.3 rad: it must turn counter-clockwise, so behind its -x face (in the box
+    # frame; normal m = -x, t = e_z x m = -y) the push goes in at +b t = -0.03 along y of the box frame (a push
+    # along +x there has the torque (r x F)_z = -r_y = +0.03: counter-clockwise)
     yaw = -0.3
     c, s = math.cos(yaw), math.sin(yaw)
     local = torch.tensor([-0.065, -0.03])
     target = [0.6 + c * local[0] - s * local[1], s * local[0] + c * local[1]]
     at_target = rollout_of([float(target[0]), float(target[1]), 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))
     assert float(term(at_target, zero)) == pytest.approx(0.0, abs=1e-6)
-    # (a push along +x of the box frame there has the torque (r x F)_z = -r_y = 0.03 - 0: counter-clockwise)
     behind = rollout_of([0.6 - 0.08 * c, -0.08 * s, 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))  # centre line
     assert float(term(behind, zero)) == pytest.approx(math.hypot(0.015, 0.03), abs=1e-5)
     # the other sign of the error (the goal yaw beyond the box's): the mirror points; the nearest is the -y face's
     # at (-0.03, -0.065) in the box frame (the -x face's is 6 cm away)
-    clockwise = TipTurn(torch.tensor([0.6, 0.0, -0.6]), contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05)
+    clockwise = turn(torch.tensor([0.6, 0.0, -0.6]))
     assert float(clockwise(at_target, zero)) == pytest.approx(math.hypot(0.035, 0.035), abs=1e-5)
-    # faded out beyond r_1 = 2 cm from the goal, half at 1.5 cm; scaled down below angle = 0.05 rad of error
-    far = rollout_of([0.5, 0.0, 0.04], DOWN, [0.575, 0.0, 0.05], yaw_quat(yaw))
-    assert float(term(far, zero)) == 0.0
-    half_way = rollout_of([0.5 - 0.015, 0.0, 0.04], DOWN, [0.6 - 0.015, 0.0, 0.05], yaw_quat(yaw))
-    whole = rollout_of([0.5, 0.0, 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))
-    plain = TipTurn(goal, contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05, detour=0.0)
-    assert float(plain(half_way, zero)) == pytest.approx(0.5 * float(plain(whole, zero)), rel=1e-4)
-    # 1 cm short of the goal along +y (d = r_0): the face behind it (normal -y) costs no detour, the -x face's
-    # turning point k = 0.1 (its push is across the goal direction), the nearer of those counts
-    ccw = TipTurn(torch.tensor([0.6, 0.0, 0.3]), contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05)
+    # faded out from 0.1 rad of error to 0.05 (half at 0.075), zero below
+    near_yaw = turn(torch.tensor([0.6, 0.0, yaw + 0.075]))
+    assert float(near_yaw(behind, zero)) == pytest.approx(0.5 * float(term(behind, zero)), rel=1e-3)
+    assert float(turn(torch.tensor([0.6, 0.0, yaw + 0.04]))(behind, zero)) == 0.0
+    # 1 cm short of the goal along +y (d = r_g): the face behind it (normal -y) costs no detour, the -x face's
+    # point k = 0.1 (its push is across the goal direction), the nearer of those counts
+    ccw = turn(torch.tensor([0.6, 0.0, 0.3]))
     short = (0.6, -0.01, 0.05)
     assert float(ccw(rollout_of([0.63, -0.01 - 0.065, 0.04], DOWN, short), zero)) == pytest.approx(0.0, abs=1e-6)
     assert float(ccw(rollout_of([0.6 - 0.065, -0.01 - 0.03, 0.04], DOWN, short), zero)) == pytest.approx(0.1, abs=1e-5)
-    near_yaw = TipTurn(torch.tensor([0.6, 0.0, yaw + 0.02]), contact=0.065, offset=0.03, fade=(0.01, 0.02), angle=0.05)
-    assert float(near_yaw(whole, zero)) == pytest.approx(0.4 * float(term(whole, zero)), rel=1e-4)
-    with pytest.raises(ValueError, match="fade"):
-        TipTurn(goal, 0.065, 0.03, (0.02, 0.01), 0.05)
     with pytest.raises(ValueError, match="offset"):
-        TipTurn(goal, 0.065, 0.0, (0.01, 0.02), 0.05)
+        TipTurn(goal, 0.065, 0.0, (0.05, 0.1), 0.01)
+    with pytest.raises(ValueError, match="angles"):
+        TipTurn(goal, 0.065, 0.03, (0.1, 0.05), 0.01)
     with pytest.raises(ValueError, match="detour"):
-        TipTurn(goal, 0.065, 0.03, (0.01, 0.02), 0.05, detour=-1.0)
+        TipTurn(goal, 0.065, 0.03, (0.05, 0.1), 0.01, detour=-1.0)
 
 
 def test_the_task_cost_adds_reach_and_object_height_to_the_thesis_terms_only_when_asked():

@@ -14,7 +14,13 @@ a tip that had lost the box stood off it for seconds); and the object's height o
 five objects are pushed at 2 cm (``objects_push_height``), below the long box's centre. The single push starts
 with an approach skill (:mod:`tasks._approach`, config ``approach``): the tip is brought down and round to a pose
 behind the box at the push height before MPPI takes over (MPPI from the start pose met a box above its centre and
-tipped it); its time counts in the episode's.
+tipped it); its time counts in the episode's. From MPPI's first command the single push's commands pass through
+the tip-plane law (:mod:`tasks._tip_plane`, config ``tip_plane``) in the planning and the real worlds alike: the
+tip held at the push height and the tool pointing down as constraints of the action space (MPPI raised the tip
+while it pushed and tipped the box, a stronger tip-height cost pushed worse); the plan is passed through it too.
+Its cost adds a turn term (:class:`tasks._newton_arm.TipTurn`, ``turn_weight``: the box at rest at the goal,
+its yaw 0.17-0.63 rad off, with the tip beside a face) and a 1 cm dead band on the object height
+(``object_height_margin``: the table contact's 3-7 mm sink made every push cost more than it gained).
 
 MPPI: K = 500 samples (the thesis's budget; 2 rollout threads), T = 8, joint-velocity noise sigma 0.25 rad/s and
 a temperature searched so that the weights have an effective sample count ``eta`` of 5 to 10 samples, a count
@@ -126,7 +132,7 @@ class Config:
     object_height_margin: float = bounded(0.01, ge=0, le=1)
     #: weight of the tip's distance from the contact point of a face whose push turns the object toward its goal
     #: yaw (tasks._newton_arm.TipTurn; 0: off); the single push only
-    turn_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
+    turn_weight: float = bounded(5.0, ge=0, le=MAX_WEIGHT)
     #: that contact point's offset from the face's centre line, a fraction of the object's half-width
     turn_offset: float = bounded(0.6, gt=0, le=1)
     #: the single push starts with the approach skill (tasks._approach): the tip brought behind the object at the

@@ -626,8 +626,8 @@ class NewtonWorlds(Simulator):
     def set_control_law(self, law=None) -> None:
         """Pass every command through ``law`` ``(q (K, n), controls (K, T, n)) -> (K, T, n)`` before it is
         tracked: a map of a whole rollout's joint velocities from the observed joints (the arm is kinematic, so its
-        joints over the rollout depend on the commands alone), e.g. :class:`tasks._tip_plane.TipPlaneLaw`, which
-        holds the stick's tip in a plane. The planning and the real worlds given the same law predict and do the
+        joints over the rollout depend on the commands alone), e.g. the arm-push task's tip-plane law, which holds
+        the stick's tip in a plane. The planning and the real worlds given the same law predict and do the
         same. ``None``: the commands as given."""
         if law is not None and not callable(law):
             raise ValueError(f"law: expected a callable (q, controls) -> controls or None, got {law!r}")

@@ -132,7 +132,7 @@ class Config:
     object_height_margin: float = bounded(0.01, ge=0, le=1)
     #: weight of the tip's distance from the contact point of a face whose push turns the object toward its goal
     #: yaw (tasks._newton_arm.TipTurn; 0: off); the single push only
-    turn_weight: float = bounded(5.0, ge=0, le=MAX_WEIGHT)
+    turn_weight: float = bounded(10.0, ge=0, le=MAX_WEIGHT)
     #: that contact point's offset from the face's centre line, a fraction of the object's half-width
     turn_offset: float = bounded(0.6, gt=0, le=1)
     #: the single push starts with the approach skill (tasks._approach): the tip brought behind the object at the

@@ -109,11 +109,12 @@ class TipPlaneLaw:
 
     @property
     def dof(self) -> int:
+        """The arm's joint count ``n``."""
         return len(self.axes)
 
     def frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The tip's point ``(N, 3)`` (world), the tool axis ``(N, 3)``, the joints' axes ``(N, 3, n)`` and
-        origins ``(N, 3, n)`` (the chain's frame, before the base offset) at joints ``q`` ``(N, n)``, float32."""
+        """The tip's point ``(N, 3)``, the tool axis ``(N, 3)``, the joints' axes ``(N, 3, n)`` and origins
+        ``(N, 3, n)``, all in the world frame, at joints ``q`` ``(N, n)``, float32."""
         q = q.float()
         n = q.shape[0]
         columns = [self.root[0][:, j].expand(n, 3) for j in range(3)]

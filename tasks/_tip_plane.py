@@ -19,11 +19,12 @@ The minimum-norm solution also drops the arm's self-motion, which moves the tip 
 effect is its tip's planar twist, so no part of an MPPI plan is free of cost and left to drift (the plan is passed
 through the law as well, :class:`tasks.arm_push.Pushes`).
 
-The arm is kinematic (the command is tracked exactly, :func:`physics.newton.kernels.integrate_joints`), so its
-joints over a rollout depend on the commands alone, not on the object: a whole rollout's commands ``(N, T, n)``
-are mapped from the start joints at once, ``q_{t+1} = clip(q_t + dt u''_t, q_min, q_max)``, batched over the
-``N`` worlds with a loop over the ``T`` steps only. The same law runs in the planning worlds and the real ones
-(:meth:`physics.newton.worlds.NewtonWorlds.set_control_law`), so the planner predicts what the arm does.
+The arm is kinematic (the command is tracked exactly, the Warp kernel ``physics.newton.kernels.integrate_joints``),
+so its joints over a rollout depend on the commands alone, not on the object: a whole rollout's commands
+``(N, T, n)`` are mapped from the start joints at once, ``q_{t+1} = clip(q_t + dt u''_t, q_min, q_max)``,
+batched over the ``N`` worlds with a loop over the ``T`` steps only. The same law runs in the planning worlds
+and the real ones (:meth:`physics.newton.worlds.NewtonWorlds.set_control_law`), so the planner predicts what the
+arm does.
 
 Forward kinematics here is the serial chain of :class:`physics.newton.kinematics.ArmKinematics` written out in
 float32 torch (a Rodrigues rotation per revolute joint, the constant 3 x 3 products as their few non-zero terms),

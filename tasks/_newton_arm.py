@@ -117,18 +117,82 @@ class TipReach(CostTerm):
 
 
 class ObjectHeight(CostTerm):
-    """``|p_O,z - h_0|``: the object's height off its resting height ``h_0`` [m]. Zero while the object slides
-    on the table; it grows when the object tips over (its centre rises over an edge), is lifted on the stick or
-    falls off the table."""
+    """``max(0, |p_O,z - h_0| - m)``: the object's height off its resting height ``h_0`` [m] beyond a dead band
+    ``m`` (default 0). Zero while the object slides on the table; it grows when the object tips over (its centre
+    rises over an edge), is lifted on the stick or falls off the table. The band: XPBD's table contact lets a
+    resting 10 cm box sink 2.7 mm and a pushed one 4-7 mm, which without it cost a push 0.1-0.2 a state at weight
+    50, more than the last centimetre or tenth of a radian it would gain (docs/experiments/arm-push.md)."""
 
-    def __init__(self, rest_height: float):
+    def __init__(self, rest_height: float, margin: float = 0.0):
         super().__init__()
         if not math.isfinite(rest_height):
             raise ValueError(f"rest_height: expected a finite height [m], got {rest_height}")
-        self.rest_height = float(rest_height)
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin: expected a finite distance >= 0 [m], got {margin}")
+        self.rest_height, self.margin = float(rest_height), float(margin)
 
     def forward(self, rollout, controls):
-        return (rollout.states["object_pos"][..., 2] - self.rest_height).abs()
+        offset = (rollout.states["object_pos"][..., 2] - self.rest_height).abs()
+        return offset if self.margin == 0 else (offset - self.margin).clamp_min(0.0)
+
+
+class TipTurn(GoalTerm):
+    """``min_m [||p_R - p_T(m)|| + detour(m)] clamp((|e| - e_0) / (e_1 - e_0), 0, 1)`` in x-y: the tip's distance
+    from the contact point of a face whose push turns the object toward its goal yaw and moves it toward its goal
+    position.
+
+    At the goal position a push through a face's centre only moves the object; turning it needs a push off the
+    centre line, on the side that gives the torque's sign, a few centimetres along the face: farther than a
+    horizon's samples reach while no state on the way costs less, so the tip stood beside a face with the box at
+    rest at the goal, 0.17-0.63 rad off, for seconds (docs/experiments/arm-push.md). With the orientation error
+    ``e = wrap(psi_O - psi_G)``, a face of the object (a square prism of half-width ``half_width``) with outward
+    normal ``m`` and ``t = e_z x m``, the face's turning point is ``p_T(m) = p_O + (half_width + r_s) m - sign(e)
+    b t`` (``r_s`` the stick's radius; a push on ``-m`` at ``+b t`` turns the object counter-clockwise). A face
+    that pushes the object away from the goal direction ``g`` (a unit vector) costs a detour ``k (1 + m.g) min(1,
+    d / r_g)``, ``d = ||p_G - p_O||`` (``k`` = ``detour``: zero for the face behind the object, ``2 k`` for the one
+    ahead; weighted out within ``r_g`` of the goal, where its direction is a millimetre residual's). The minimum
+    over the four faces does not jump where the best face changes. The term fades out from an error of ``e_1`` to
+    ``e_0`` (``angles``), and is zero below: proportional to ``|e|`` down to zero, it made every small turn of a
+    push cost (a 0.01 rad turn 0.07 with the tip 3.5 cm from a turning point, at weight 10), and the box at its
+    goal yaw was not pushed at all. It does not fade in with the object's distance to the goal: a term that
+    grows as the object nears its goal is a barrier in front of it (one faded in from 2 cm stopped boxes 2.3-2.8
+    cm short, one from 4 cm at 3.6-4.1 cm)."""
+
+    def __init__(self, goal, contact: float, offset: float, angles: tuple[float, float], goal_radius: float,
+                 symmetry: int = 1, detour: float = 0.1):  # fmt: skip
+        super().__init__(goal, (3,))
+        if not (len(angles) == 2 and 0 <= angles[0] < angles[1] and math.isfinite(angles[1])):
+            raise ValueError(f"angles: expected (e_0, e_1) with 0 <= e_0 < e_1 finite, got {angles}")
+        for name, value in (("contact", contact), ("offset", offset), ("goal_radius", goal_radius)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive distance or angle, got {value}")
+        if not (math.isfinite(detour) and detour >= 0):
+            raise ValueError(f"detour: expected a finite distance >= 0 [m], got {detour}")
+        self.contact, self.offset, self.goal_radius = float(contact), float(offset), float(goal_radius)
+        self.angles = (float(angles[0]), float(angles[1]))
+        self.symmetry, self.detour = symmetry, float(detour)
+
+    def forward(self, rollout, controls):
+        tip, obj, goal = rollout.states["ee_pos"], rollout.states["object_pos"], self.broadcast_goal()
+        yaw = quaternion_yaw(rollout.states["object_quat"])
+        error = wrap_angle(yaw - goal[..., 2], self.symmetry)
+        c, s = yaw.cos(), yaw.sin()
+        rx, ry = tip[..., 0] - obj[..., 0], tip[..., 1] - obj[..., 1]
+        gx, gy = goal[..., 0] - obj[..., 0], goal[..., 1] - obj[..., 1]
+        goal_distance = torch.hypot(gx, gy)
+        local_x, local_y = c * rx + s * ry, -s * rx + c * ry  # the tip in the object's frame
+        reach = (goal_distance / self.goal_radius).clamp(max=1.0)
+        weight = reach / (goal_distance + _EPS)  # the goal's direction in the object's frame, times reach
+        toward_x, toward_y = (c * gx + s * gy) * weight, (-s * gx + c * gy) * weight
+        side = -torch.sign(error) * self.offset  # along t = e_z x m = (-m_y, m_x)
+        distance = None
+        for normal_x, normal_y in ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)):
+            target_x, target_y = self.contact * normal_x - side * normal_y, self.contact * normal_y + side * normal_x
+            detour = self.detour * (reach + normal_x * toward_x + normal_y * toward_y)  # 0 behind, 2 k ahead
+            face = torch.hypot(local_x - target_x, local_y - target_y) + detour
+            distance = face if distance is None else torch.minimum(distance, face)
+        low, high = self.angles
+        return distance * ((error.abs() - low) / (high - low)).clamp(0.0, 1.0)
 
 
 class ToolTilt(CostTerm):
@@ -161,15 +225,17 @@ def arm_push_cost(
     symmetry: int = 1,
     alignment_fade: tuple[float, float] | None = None,
     reach: tuple[float, float] | None = None,
-    object_height: tuple[float, float] | None = None,
+    object_height: tuple[float, ...] | None = None,
+    turn: tuple[float, float, float, tuple[float, float], float] | None = None,
 ) -> WeightedCost:
     """The thesis arm-push cost as a :class:`~aiflow.mppi.costs.WeightedCost`; ``goal`` ``(3,)`` or ``(B, 3)``
     rows ``[x, y, yaw]``.
 
     Opt-in additions (none by default, so the cost is the thesis's): ``alignment_fade`` ``(r_0, r_1)`` fades the
     alignment term near the goal (:class:`TipAlignment`); ``reach`` ``(weight, radius)`` adds
-    :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height)`` adds :class:`ObjectHeight` as
-    ``object_height``."""
+    :class:`TipReach` as ``tip_reach``; ``object_height`` ``(weight, rest height[, margin])`` adds
+    :class:`ObjectHeight` as ``object_height``; ``turn`` ``(weight, contact, offset, angles, goal radius)``
+    adds :class:`TipTurn` as ``tip_turn``."""
     w = {**THESIS_PUSH_WEIGHTS, **(weights or {})}
     terms = {
         "tip_to_object": TipToObject(),
@@ -191,7 +257,12 @@ def arm_push_cost(
     if reach is not None:
         terms["tip_reach"], term_weights["tip_reach"] = TipReach(reach[1]), float(reach[0])
     if object_height is not None:
-        terms["object_height"], term_weights["object_height"] = ObjectHeight(object_height[1]), float(object_height[0])
+        terms["object_height"] = ObjectHeight(*object_height[1:])
+        term_weights["object_height"] = float(object_height[0])
+    if turn is not None:
+        weight, contact, offset, angles, goal_radius = turn
+        terms["tip_turn"] = TipTurn(goal, contact, offset, angles, goal_radius, symmetry)
+        term_weights["tip_turn"] = float(weight)
     return WeightedCost(terms, term_weights)
 
 

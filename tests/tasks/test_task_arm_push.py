@@ -15,6 +15,7 @@ from tasks._newton_arm import (
     ObjectHeight,
     TipAlignment,
     TipReach,
+    TipTurn,
     arm_push_cost,
     final_cost,
     quaternion_yaw,
@@ -110,6 +111,58 @@ def test_the_object_height_term_is_the_distance_off_the_rest_height_with_its_sig
         assert float(value.detach()) == pytest.approx(expected, abs=1e-6)
         value.sum().backward()
         torch.testing.assert_close(obj.grad, torch.tensor([0.0, 0.0, slope]))
+
+
+def test_the_object_height_dead_band_ignores_the_table_contacts_sink_and_counts_beyond_it():
+    term, zero = ObjectHeight(0.05, margin=0.01), torch.zeros(1, 1, 1, 7)
+    for z, expected in ((0.0445, 0.0), (0.0545, 0.0), (0.0707, 0.0107), (-0.3, 0.34)):  # sunk, lifted, tipped, off
+        assert float(term(rollout_of([0.4, 0.0, 0.04], DOWN, [0.5, 0.0, z]), zero)) == pytest.approx(expected, abs=1e-6)
+    with pytest.raises(ValueError, match="margin"):
+        ObjectHeight(0.05, margin=-0.01)
+
+
+def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+def test_the_turn_term_is_the_tips_distance_from_the_face_point_whose_push_turns_the_box_to_its_goal_yaw():
+    goal = torch.tensor([0.6, 0.0, 0.0])
+
+    def turn(goal, **kwargs):
+        return TipTurn(goal, contact=0.065, offset=0.03, angles=(0.05, 0.1), goal_radius=0.01, **kwargs)
+
+    term, zero = turn(goal), torch.zeros(1, 1, 1, 7)
+    # the box at the goal turned -0.3 rad: it must turn counter-clockwise, so behind its -x face (in the box
+    # frame; normal m = -x, t = e_z x m = -y) the push goes in at +b t = -0.03 along y of the box frame (a push
+    # along +x there has the torque (r x F)_z = -r_y = +0.03: counter-clockwise)
+    yaw = -0.3
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = torch.tensor([-0.065, -0.03])
+    target = [0.6 + c * local[0] - s * local[1], s * local[0] + c * local[1]]
+    at_target = rollout_of([float(target[0]), float(target[1]), 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))
+    assert float(term(at_target, zero)) == pytest.approx(0.0, abs=1e-6)
+    behind = rollout_of([0.6 - 0.08 * c, -0.08 * s, 0.04], DOWN, [0.6, 0.0, 0.05], yaw_quat(yaw))  # centre line
+    assert float(term(behind, zero)) == pytest.approx(math.hypot(0.015, 0.03), abs=1e-5)
+    # the other sign of the error (the goal yaw beyond the box's): the mirror points; the nearest is the -y face's
+    # at (-0.03, -0.065) in the box frame (the -x face's is 6 cm away)
+    clockwise = turn(torch.tensor([0.6, 0.0, -0.6]))
+    assert float(clockwise(at_target, zero)) == pytest.approx(math.hypot(0.035, 0.035), abs=1e-5)
+    # faded out from 0.1 rad of error to 0.05 (half at 0.075), zero below
+    near_yaw = turn(torch.tensor([0.6, 0.0, yaw + 0.075]))
+    assert float(near_yaw(behind, zero)) == pytest.approx(0.5 * float(term(behind, zero)), rel=1e-3)
+    assert float(turn(torch.tensor([0.6, 0.0, yaw + 0.04]))(behind, zero)) == 0.0
+    # 1 cm short of the goal along +y (d = r_g): the face behind it (normal -y) costs no detour, the -x face's
+    # point k = 0.1 (its push is across the goal direction), the nearer of those counts
+    ccw = turn(torch.tensor([0.6, 0.0, 0.3]))
+    short = (0.6, -0.01, 0.05)
+    assert float(ccw(rollout_of([0.63, -0.01 - 0.065, 0.04], DOWN, short), zero)) == pytest.approx(0.0, abs=1e-6)
+    assert float(ccw(rollout_of([0.6 - 0.065, -0.01 - 0.03, 0.04], DOWN, short), zero)) == pytest.approx(0.1, abs=1e-5)
+    with pytest.raises(ValueError, match="offset"):
+        TipTurn(goal, 0.065, 0.0, (0.05, 0.1), 0.01)
+    with pytest.raises(ValueError, match="angles"):
+        TipTurn(goal, 0.065, 0.03, (0.1, 0.05), 0.01)
+    with pytest.raises(ValueError, match="detour"):
+        TipTurn(goal, 0.065, 0.03, (0.05, 0.1), 0.01, detour=-1.0)
 
 
 def test_the_task_cost_adds_reach_and_object_height_to_the_thesis_terms_only_when_asked():

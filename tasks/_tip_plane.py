@@ -71,10 +71,11 @@ class TipPlaneLaw:
     """The law of the module docstring for the arm of ``kinematics`` (an
     :class:`physics.newton.kinematics.ArmKinematics`): the plane at ``height`` [m], the control period ``dt``
     [s], the joint speed limit ``max_joint_speed`` [rad/s], the feedback gain ``gain`` [1/s] (default half the
-    error per control period) and the damping ``damping`` of the projection."""
+    error per control period) and the damping ``damping`` of the projection; its tensors live on ``device`` (the
+    worlds' joints and commands must be there too)."""
 
     def __init__(self, kinematics, height: float, dt: float, max_joint_speed: float, gain: float | None = None,
-                 damping: float = 1e-3):  # fmt: skip
+                 damping: float = 1e-3, device: str | torch.device = "cpu"):  # fmt: skip
         for name, value in (("height", height), ("dt", dt), ("max_joint_speed", max_joint_speed)):
             if not math.isfinite(value):
                 raise ValueError(f"{name}: expected a finite number, got {value}")
@@ -103,8 +104,14 @@ class TipPlaneLaw:
         self._axes = [_sparse(axis[:, None].expand(3, 3))[0] for axis in self.axes]
         self._skews = [_sparse(_skew(axis)) for axis in self.axes]
         self._tip = _sparse(kinematics.offset.float()[:, None].expand(3, 3))[0]
-        self.base, self.offset = kinematics.base.float(), kinematics.offset.float()
-        self.lower, self.upper = kinematics.lower.float(), kinematics.upper.float()
+        self.device = torch.device(device)
+        moved = lambda pair: tuple(t.to(self.device) for t in pair)  # noqa: E731
+        self.root = moved(self.root)
+        self.joint_offsets = [moved(pair) for pair in self.joint_offsets]
+        self.link_offsets = [moved(pair) for pair in self.link_offsets]
+        self.axes = [axis.to(self.device) for axis in self.axes]
+        self.base, self.offset = kinematics.base.float().to(self.device), kinematics.offset.float().to(self.device)
+        self.lower, self.upper = kinematics.lower.float().to(self.device), kinematics.upper.float().to(self.device)
         self.height, self.dt, self.max_joint_speed = float(height), float(dt), float(max_joint_speed)
         self.gain, self.damping = float(gain), float(damping)
 
@@ -162,7 +169,7 @@ class TipPlaneLaw:
         # a x (-e_z) = (-a_y, a_x, 0)
         plane = self.gain * torch.stack([self.height - tip[:, 2], -axis[:, 1], axis[:, 0]], dim=-1)
         wanted = torch.cat([twist[:, :2], plane, twist[:, 5:]], dim=-1)
-        gram = jacobian @ jacobian.transpose(1, 2) + self.damping**2 * torch.eye(6)
+        gram = jacobian @ jacobian.transpose(1, 2) + self.damping**2 * torch.eye(6, device=jacobian.device)
         projected = (jacobian.transpose(1, 2) @ torch.linalg.solve(gram, wanted[..., None]))[..., 0]
         peak = projected.abs().amax(-1, keepdim=True)
         return projected * (self.max_joint_speed / peak.clamp_min(self.max_joint_speed))
@@ -175,7 +182,7 @@ class TipPlaneLaw:
             raise ValueError(f"q, controls: expected (N, {self.dof}) and (N, T, {self.dof}), "
                              f"got {tuple(q.shape)} and {tuple(controls.shape)}")  # fmt: skip
         q = q.float()
-        out = torch.empty(controls.shape, dtype=torch.float32)
+        out = torch.empty(controls.shape, dtype=torch.float32, device=controls.device)
         for t in range(controls.shape[1]):
             out[:, t] = command = self.project(q, controls[:, t])
             q = torch.minimum(torch.maximum(q + self.dt * command, self.lower), self.upper)

@@ -5,24 +5,11 @@ step compiled by inductor and called without TorchDynamo. It gives the eager lea
 graph's lifted constants."""
 
 import torch
-from tmaze import CENTRE, CUE, NULL, tmaze
+from test_ahead_of_time_step import _same, _tmaze_model
+from tmaze import CENTRE, CUE, NULL
 
-from aiflow.discrete import ahead, from_pymdp
+from aiflow.discrete import ahead
 from aiflow.discrete.ahead import CompiledStep
-
-
-def _tmaze_model():
-    A, B, C, D, A_deps, B_deps = tmaze()
-    return from_pymdp(A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=2)
-
-
-def _same(compiled, eager, observation, prior):
-    ours, theirs = compiled(observation, prior), eager(observation, prior)
-    assert len(ours) == 4
-    assert torch.equal(ours[0], theirs[0])  # the action
-    for a, b in zip(ours[1:], theirs[1:], strict=True):  # next prior, posterior, plan posterior
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-    return ours
 
 
 def test_compiled_step_equals_the_eager_lean_step_once_compiled_per_batch_and_follows_changes():

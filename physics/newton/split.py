@@ -125,10 +125,12 @@ class SplitWorlds(Simulator):
 
     def clone(self, num_worlds: int = 1, randomisation: Randomisation | None = None, seed: int = 0) -> SplitWorlds:
         """A new split world set of the same scene on as many threads as it has worlds, up to this one's
-        (nominal parameters unless ``randomisation``)."""
+        (nominal parameters unless ``randomisation``), with the same control law."""
         head = self.parts[0]
-        return split(type(head), num_worlds, head.scene, randomisation, seed, head.device, head.capture,
-                     min(self.threads, num_worlds))  # fmt: skip
+        worlds = split(type(head), num_worlds, head.scene, randomisation, seed, head.device, head.capture,
+                       min(self.threads, num_worlds))  # fmt: skip
+        worlds.set_control_law(head.control_law)
+        return worlds
 
     # ------------------------------------------------------------------ per-world inputs, sliced by chunk
     def place_obstacles(self, positions: torch.Tensor, radii: torch.Tensor | None = None) -> None:

@@ -673,8 +673,11 @@ class NewtonWorlds(Simulator):
         return Step(state, forces)
 
     def clone(self, num_worlds: int = 1, randomisation: Randomisation | None = None, seed: int = 0) -> NewtonWorlds:
-        """A new set of worlds of the same scene (nominal parameters unless ``randomisation``)."""
-        return NewtonWorlds(num_worlds, self.scene, randomisation, seed, self.device, self.capture)
+        """A new set of worlds of the same scene (nominal parameters unless ``randomisation``) and the same control
+        law (:meth:`set_control_law`), so that a clone made as the real world does what the planner predicts."""
+        worlds = NewtonWorlds(num_worlds, self.scene, randomisation, seed, self.device, self.capture)
+        worlds.set_control_law(self.control_law)
+        return worlds
 
 
 def _rotate(quat: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:

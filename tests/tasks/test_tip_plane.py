@@ -108,6 +108,7 @@ def test_newton_worlds_under_the_law_hold_the_tip_and_a_rollout_is_what_the_step
     for t in range(20):
         state = worlds.step(controls[:, t]).state
     torch.testing.assert_close(state["q"], rollout.states["q"][:, -1], atol=1e-5, rtol=0)
+    assert worlds.clone(2).control_law is law  # a clone (e.g. the real world) keeps the law
     worlds.set_control_law(None)  # off: the commands as given, the tip leaves the plane
     free = worlds.rollout(controls).states["ee_pos"]
     assert float((free[..., 2] - HEIGHT).abs().max()) > 5e-3
@@ -122,6 +123,7 @@ def test_an_episode_under_the_law_keeps_the_tip_at_push_height_from_mppis_first_
     goals = torch.tensor(arm_push.SINGLE_GOALS).float()
     pushes = arm_push.Pushes(obj, 1, goals, config, (0.02, 0.1), 15.0, config.seed)
     assert all(part.control_law is pushes.law for part in pushes.controller.model.simulator.parts)
+    assert all(part.control_law is pushes.law for part in pushes.controller.model.simulator.clone(2).parts)
     assert pushes.real.control_law is None  # the approach tracks its own path
     while pushes.approach is not None:
         pushes.step()

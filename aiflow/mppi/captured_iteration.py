@@ -489,6 +489,8 @@ class CapturedIteration:
         broken = recorded.non_finite_worlds()
         if broken is not None:  # a world that blew up must not steer the plan (RecordedEvaluation.evaluate)
             step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
+            if terminal is not None:  # +inf, not inf + NaN
+                terminal = terminal.masked_fill(broken.view(batch, samples), math.inf)
         if recorded.gamma == 1.0:
             torch.sum(step_costs, dim=-1, out=self.costs)
             if terminal is not None:

@@ -123,6 +123,8 @@ class SimulatorModel(nn.Module):
         broken = non_finite_worlds(result)
         if broken is not None:  # a world that blew up must not steer the plan, whatever the cost reads of it
             step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
+            if terminal is not None:  # +inf, not inf + NaN: its cost-to-go read the same broken state
+                terminal = terminal.masked_fill(broken.view(batch, samples), math.inf)
         return step_costs, terminal
 
 

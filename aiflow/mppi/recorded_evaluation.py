@@ -148,6 +148,8 @@ class RecordedEvaluation:
         broken = self.non_finite_worlds()
         if broken is not None:  # a world that blew up must not steer the plan, whatever the cost reads of it
             step_costs = step_costs.masked_fill(broken.view(batch, samples, 1), math.inf)
+            if terminal is not None:  # +inf, not inf + NaN: its cost-to-go read the same broken state
+                terminal = terminal.masked_fill(broken.view(batch, samples), math.inf)
         costs = stages.discounted_costs(step_costs, terminal, self.gamma)
         if not all_finite(costs) and all_finite(step_costs) and (terminal is None or all_finite(terminal)):
             # finite step costs whose float32 sum overflowed: summed in float64 (MPPI.evaluate)

@@ -66,8 +66,8 @@ def _state(real, episodes: int):
 
 
 def _bit_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
-    """Equal values, NaN where the other is NaN (a broken world's cost with a terminal cost-to-go is NaN on both
-    paths: the step costs' +inf plus the terminal cost of a NaN state)."""
+    """Equal values, NaN where the other is NaN (no cost is NaN since a broken world's terminal cost-to-go is set
+    to +inf with its step costs, but the comparison stays safe for the plans and weights as well)."""
     return a.shape == b.shape and a.dtype == b.dtype and bool(((a == b) | (a.isnan() & b.isnan())).all())
 
 
@@ -152,7 +152,7 @@ def test_a_world_whose_state_turns_nan_gets_no_weight_and_the_command_stays_fini
     _step_both(pair, 4)
     controller = pair[0][0]
     costs = controller.info["costs"]
-    assert not bool(torch.isfinite(costs[0, 5])) and bool(torch.isfinite(costs[0, 6:]).all())
+    assert float(costs[0, 5]) == math.inf and bool(torch.isfinite(costs[0, 6:]).all())  # +inf, not NaN
     assert controller.info["weights"][0, 5] == 0 and bool(torch.isfinite(controller.plan).all())
 
 

@@ -91,3 +91,37 @@ def test_every_sample_non_finite_keeps_the_previous_plan():
     command = controller.command(state)
     assert bool(torch.isfinite(command).all()) and float(command.abs().max()) <= 1.0
     assert not bool(controller.info["feasible"].any())
+
+
+class _WithCostToGo(torch.nn.Module):
+    """The arm-push cost plus a terminal cost-to-go that reads the last state (NaN where the world broke)."""
+
+    def __init__(self):
+        super().__init__()
+        self.inner = arm_push_cost(torch.tensor([0.6, 0.1, 0.0]), 0.04)
+
+    def forward(self, rollout, controls):
+        return self.inner(rollout, controls)
+
+    def terminal(self, rollout):
+        return rollout.states["object_pos"][..., -1, :].norm(dim=-1)
+
+
+def test_a_broken_worlds_cost_with_a_terminal_cost_to_go_is_plus_infinity_not_nan():
+    planner, state = _planner_and_state()
+    controller = MPPI(
+        planner, _WithCostToGo(), control_dim=7, num_samples=SAMPLES, horizon=HORIZON,
+        noise_sigma=torch.full((7,), 0.5), u_min=-1.0, u_max=1.0, seed=0, record=False,
+    )  # fmt: skip
+    clean_rollout = planner.rollout
+
+    def rollout(controls):
+        out = clean_rollout(controls)
+        out.states["object_pos"][1, -1] = math.nan  # world 1 blew up at the last step: its cost-to-go reads NaN
+        return out
+
+    planner.rollout = rollout
+    command = controller.command(state)
+    costs = controller.info["costs"]
+    assert float(costs[..., 1].max()) == math.inf and float(costs[..., 1].min()) == math.inf  # not NaN
+    assert bool(torch.isfinite(costs[..., [0, 2, 3]]).all()) and bool(torch.isfinite(command).all())

@@ -168,24 +168,22 @@ class CompiledStep(ExportedStep):
 
     def _compile(self, program: torch.export.ExportedProgram, inputs: list[torch.Tensor]):
         positions, extra = _graph_inputs(program, len(inputs))
-        flat: list = [None] * (len(positions) + len(extra))
+        lifted: list = [None] * (len(positions) + len(extra))
         for index, tensor in extra:
-            flat[index] = tensor
-        example = list(flat)
-        for index, tensor in zip(positions, inputs, strict=True):
-            example[index] = tensor
-        function = torch._inductor.compile(program.graph_module, example, options={"cpp_wrapper": True})
-        self.compiled += 1
-        if not extra:
-            return lambda values: function(*values)
+            lifted[index] = tensor
 
-        def run(values: list[torch.Tensor]) -> list:
-            arguments = list(flat)
+        def arguments(values: list[torch.Tensor]) -> list:
+            """The graph's flat inputs: ``values`` at the user inputs' positions, the lifted tensors elsewhere."""
+            flat = list(lifted)
             for index, tensor in zip(positions, values, strict=True):
-                arguments[index] = tensor
-            return function(*arguments)
+                flat[index] = tensor
+            return flat
 
-        return run
+        function = torch._inductor.compile(program.graph_module, arguments(inputs), options={"cpp_wrapper": True})
+        self.compiled += 1
+        if not extra:  # the user inputs are the graph's inputs, in order
+            return lambda values: function(*values)
+        return lambda values: function(*arguments(values))
 
 
 class AheadOfTimeStep(ExportedStep):

@@ -8,6 +8,15 @@ mobile base and links 3-7 with the hand carrying collision shapes (the fingers c
 a static table; ``K`` planning worlds with the cube's mass and friction randomised +-30 %, one nominal real world.
 MPPI plans the 10 base and arm velocities; the fingers follow the grasp rule.
 
+Settings from the research's code (tud-amr/mppi-isaac, examples/omni_panda_pick, the RA-L paper's repository, and
+the MPPI it imports, tud-airlab/mppi_torch): the velocity commands bounded to +-0.4 m/s (base x, y), +-0.4 rad/s
+(yaw) and +-0.5 rad/s (arm joints) (:func:`command_bounds`; the URDF's limits stay the robot's physical ones),
+noise standard deviations sqrt(0.5) (base) and sqrt(0.8) (arm) (the research's ``noise_sigma`` is a covariance),
+K 500, the temperature adapted to keep 5 to 10 effective samples, T 6, dt 0.04 with 2 sub-steps; the scene of
+:data:`TABLE`, :data:`CUBE` and :data:`GOAL` (robot 2 m from the table's centre, a 4 cm 0.1 kg cube, the goal 1 m
+from it). Ours: the attachment rule below, the 5 cm delivery tolerance (the research's example stops at 0.2 m),
+the start pose, the thesis cost terms and weights.
+
 Grasp (attachment rule; XPBD is not asked to hold a cube squeezed between two kinematic fingers): the cube is
 attached when the grasp point (the fingertip centre, 0.1034 m below the flange) is within ``capture_radius`` of
 the cube's centre with the tool axis within ``capture_tilt`` of straight down. From then on the fingers close to
@@ -55,10 +64,15 @@ ROBOT = Robot(
     end_effector="panda_link7",
     end_effector_offset=(0.0, 0.0, 0.107 + 0.1034),
 )
-TABLE = Box((1.3, 0.4, 0.2), (0.3, 0.3, 0.2), friction=0.5)
-CUBE = FreeObject("box", (0.025, 0.025, 0.025), mass=0.2, friction=0.6)
-CUBE_START = (1.2, 0.4, 0.425)
-GOAL = (0.3, -0.9, 0.6)
+# the research's scene (tud-amr/mppi-isaac, examples/omni_panda_pick) moved so that the robot starts at the origin
+# and raised by 0.1 m, the height by which our arm's mount (0.35 m) is above theirs (0.25 m): a 1.0 x 0.5 x 0.4 m
+# table centred 2 m from the robot (top 0.02 m above the arm's mount: 0.37 m), a 4 cm, 0.1 kg cube (friction 1)
+# at the table's centre, the goal 1 m from the cube towards the robot, 0.25 m above the mount (0.5 m in theirs)
+RAISE = 0.1
+TABLE = Box((0.0, -2.0, 0.07 + RAISE), (0.5, 0.25, 0.2), friction=0.2)
+CUBE = FreeObject("box", (0.02, 0.02, 0.02), mass=0.1, friction=1.0)
+CUBE_START = (0.0, -2.0, 0.29 + RAISE)
+GOAL = (0.0, -1.0, 0.5 + RAISE)
 PARKED = (0.0, 0.0, -20.0)
 PLANNER_RANDOMISATION = Randomisation({"object_mass": 0.3, "object_friction": 0.3})
 FINGER_OPEN, FINGER_SPEED = 0.04, 0.05
@@ -70,11 +84,19 @@ class Config:
     seed: int = 0
     trials: int = 5
     out: str | None = None
-    num_samples: int = bounded(256, ge=4, le=MAX_SAMPLES)
+    num_samples: int = bounded(500, ge=4, le=MAX_SAMPLES)
     horizon: int = bounded(6, ge=1, le=MAX_HORIZON)
     dt: float = bounded(0.04, gt=0, le=1)
     substeps: int = bounded(2, ge=1, le=100)
-    noise_sigma: float = bounded(0.6, gt=0, le=100)
+    noise_sigma_base: float = bounded(math.sqrt(0.5), gt=0, le=100)
+    noise_sigma_arm: float = bounded(math.sqrt(0.8), gt=0, le=100)
+    # the temperature is searched each step to keep between eta_min and eta_max effective samples (at most K)
+    eta_min: float = bounded(5.0, ge=1, le=MAX_SAMPLES)
+    eta_max: float = bounded(10.0, ge=1, le=MAX_SAMPLES)
+    # the MPPI's command bounds (command_bounds), each at most the URDF's velocity limit
+    max_base_speed: float = bounded(0.4, gt=0, le=1.0)
+    max_yaw_rate: float = bounded(0.4, gt=0, le=1.5)
+    max_arm_speed: float = bounded(0.5, gt=0, le=2.175)
     max_time_s: float = bounded(20.0, gt=0, le=MAX_TIME_S)
     goal_tolerance: float = bounded(0.05, gt=0, le=1)
     capture_radius: float = bounded(0.02, gt=0, le=1)
@@ -85,7 +107,7 @@ class Config:
     w_c: float = bounded(0.1, ge=0, le=MAX_WEIGHT)
     rollout_threads: int = bounded(2, ge=1, le=1024)
 
-    rules = (at_most("dt", "max_time_s"), at_most("rollout_threads", "num_samples"))
+    rules = (at_most("dt", "max_time_s"), at_most("rollout_threads", "num_samples"), at_most("eta_min", "eta_max"))
 
 
 def _rotate(quat: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
@@ -181,6 +203,26 @@ def pick_cost(goal, grasp: Grasp, robot_group: int, config: Config) -> WeightedC
     return WeightedCost(terms, weights)
 
 
+def command_bounds(config: Config) -> tuple[torch.Tensor, torch.Tensor]:
+    """The MPPI's input bounds ``(u_min, u_max)``, ``(12,)`` each: base x, y within ``+-max_base_speed`` [m/s],
+    yaw within ``+-max_yaw_rate`` [rad/s], the seven arm joints within ``+-max_arm_speed`` [rad/s] (the research's
+    command bounds by default; the Config bounds each by the URDF's velocity limit, the robot's physical limit),
+    the fingers at their URDF limit (they follow the grasp rule)."""
+    upper = torch.full((12,), FINGER_SPEED)
+    upper[:2], upper[2], upper[3:10] = config.max_base_speed, config.max_yaw_rate, config.max_arm_speed
+    return -upper, upper
+
+
+def noise_sigma(config: Config) -> torch.Tensor:
+    """The sampling noise's standard deviations ``(12,)``: ``noise_sigma_base`` for base x, y and yaw,
+    ``noise_sigma_arm`` for the seven arm joints (by default the square roots of the research's variances 0.5 and
+    0.8: its ``noise_sigma`` is a covariance matrix), 1e-3 for the fingers (they follow the grasp rule, not the
+    plan)."""
+    sigma = torch.full((12,), config.noise_sigma_arm)
+    sigma[:3], sigma[10:] = config.noise_sigma_base, 1e-3
+    return sigma
+
+
 def start_state() -> TensorDict:
     q = torch.zeros(12)
     q[3:10] = torch.tensor(READY)
@@ -206,19 +248,17 @@ class Pick:
         self.planner, self.real, self.config = planner, real, config
         self.goal, self.grasp = torch.tensor(GOAL), Grasp()
         (self.robot_group,) = planner.contact_group_indices(["robot"])
-        sigma = torch.full((12,), config.noise_sigma)
-        sigma[10:] = 1e-3  # the fingers follow the grasp rule, not the plan
-        lower, upper = torch.tensor(real.control_spec.lower), torch.tensor(real.control_spec.upper)
+        lower, upper = command_bounds(config)
         self.controller = MPPI(
             planner,
             pick_cost(self.goal, self.grasp, self.robot_group, config),
             control_dim=12,
             num_samples=config.num_samples,
             horizon=config.horizon,
-            noise_sigma=sigma,
+            noise_sigma=noise_sigma(config),
             sampler="halton",
             num_knots=min(3, config.horizon),
-            eta_bounds=(max(1.0, 0.05 * config.num_samples), max(1.0, 0.1 * config.num_samples)),
+            eta_bounds=(min(config.eta_min, config.num_samples), min(config.eta_max, config.num_samples)),
             adaptation="bisection",
             u_min=lower,
             u_max=upper,
@@ -368,7 +408,7 @@ def figures(out: Path, record: dict) -> None:
         poses,
         CUBE.size,
         None,
-        ((-0.3, 1.6), (-1.2, 0.8), (0.0, 1.4)),
+        ((-1.1, 0.8), (-2.4, 0.3), (0.0, 1.4)),
         goal_point=GOAL,
         title="whole-body pick, run 1",
     )

@@ -894,7 +894,7 @@ class WholeBodyPickView(TaskView):
         radius = float(config.goal_tolerance)
         goal = Shape("sphere", (radius, radius, radius), -1, tuple(float(v) for v in whole_body_pick.GOAL),
                      colour=(40, 190, 70), opacity=0.4)  # fmt: skip
-        self.scene = WorldScene(tuple(shapes), bodies, look_at=(1.0, -0.2, 0.3), camera=(0.2, -3.0, 1.9),
+        self.scene = WorldScene(tuple(shapes), bodies, look_at=(0.0, -1.1, 0.3), camera=(2.6, -0.6, 1.9),
                                 markers=(goal,), path="hand")  # fmt: skip
 
     @property
@@ -915,12 +915,14 @@ class WholeBodyPickView(TaskView):
             weights = torch.tensor([self.values[name] for name in self.WEIGHTS])
             self.controller.model.cost.set_weights(weights.clamp_min(1e-6).log())
         if "noise_scale" in names:
-            sigma = torch.full((12,), float(self.config.noise_sigma) * self.values["noise_scale"])
-            sigma[10:] = 1e-3  # as the task: the fingers are not planned
+            sigma = self.module.noise_sigma(self.config)
+            sigma[:10] *= self.values["noise_scale"]  # as the task: the fingers are not planned
             self.controller.sampler.set_noise_sigma(sigma)
 
     def _exploration_values(self) -> dict[str, Any]:
-        return {"noise_sigma": float(self.config.noise_sigma) * self.values["noise_scale"]}
+        scale, config = self.values["noise_scale"], self.config
+        return {"noise_sigma_base": float(config.noise_sigma_base) * scale,
+                "noise_sigma_arm": float(config.noise_sigma_arm) * scale}  # fmt: skip
 
     def _weight_values(self) -> dict[str, Any]:
         return {name: self.values[name] for name in self.WEIGHTS}

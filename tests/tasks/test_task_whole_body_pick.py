@@ -97,3 +97,35 @@ def test_the_cube_attaches_only_inside_the_capture_sphere_with_the_tool_down_and
     position, quat = grasp.carried_pose(moved)
     torch.testing.assert_close(position, torch.tensor([0.5, 0.5, 0.69]), atol=1e-6, rtol=0)
     torch.testing.assert_close(quat.abs(), yawed.abs(), atol=1e-6, rtol=0)
+
+
+def _small_pick(**overrides) -> task.Pick:
+    from physics.newton import NewtonWorlds
+
+    config = task.Config(num_samples=8, horizon=3, max_time_s=0.2, rollout_threads=1, **overrides)
+    planner = NewtonWorlds(config.num_samples, task.scene(config), task.PLANNER_RANDOMISATION, seed=0)
+    return task.Pick(planner, NewtonWorlds(1, task.scene(config)), config, seed=0)
+
+
+def test_the_research_command_bounds_reach_the_controller_and_keep_its_commands_in_bounds():
+    pick = _small_pick()
+    upper = torch.tensor([0.4, 0.4, 0.4, *(0.5,) * 7, 0.05, 0.05])
+    torch.testing.assert_close(pick.controller.u_max, upper)
+    torch.testing.assert_close(pick.controller.u_min, -upper)
+    command = pick.controller.command(pick.state.clone())
+    assert bool((command.abs() <= upper + 1e-6).all())
+    slower = _small_pick(max_base_speed=0.2, max_yaw_rate=0.3, max_arm_speed=0.25)
+    torch.testing.assert_close(slower.controller.u_max[:10], torch.tensor([0.2, 0.2, 0.3, *(0.25,) * 7]))
+
+
+def test_a_command_bound_above_the_robots_velocity_limit_is_refused():
+    from tasks import _bounds
+
+    with pytest.raises(ValueError, match="max_base_speed"):
+        _bounds.check(task.Config(max_base_speed=1.5))  # the URDF's base limit is 1 m/s
+
+
+def test_the_base_and_arm_noise_reach_the_sampler_and_the_fingers_are_not_planned():
+    pick = _small_pick(noise_sigma_base=0.3, noise_sigma_arm=0.6)
+    sigma = pick.controller.sampler.scale_tril.diagonal()
+    torch.testing.assert_close(sigma, torch.tensor([0.3] * 3 + [0.6] * 7 + [1e-3] * 2))

@@ -53,7 +53,9 @@ def test_the_pick_sliders_set_the_thesis_weights_and_the_noise_and_are_saved(pic
     torch.testing.assert_close(after[10:], before[10:])  # the fingers are not planned
     path = write_config_file(tmp_path / "view.conf", "whole-body-pick", pick_view.config_values())
     config = cli.build_config(whole_body_pick, None, None, tmp_path, cli.read_config_file(path))
-    assert config.w_Op == 5.0 and config.noise_sigma == pytest.approx(0.3) and config.num_samples == 8
+    assert config.w_Op == 5.0 and config.num_samples == 8
+    assert config.noise_sigma_base == pytest.approx(0.5 * whole_body_pick.Config().noise_sigma_base)
+    assert config.noise_sigma_arm == pytest.approx(0.5 * whole_body_pick.Config().noise_sigma_arm)
 
 
 def test_the_standup_view_draws_the_quadruped_and_its_ground_and_steps():

@@ -13,7 +13,7 @@ the MPPI it imports, tud-airlab/mppi_torch): the velocity commands bounded to +-
 (yaw) and +-0.5 rad/s (arm joints) (:func:`command_bounds`; the URDF's limits stay the robot's physical ones),
 noise standard deviations sqrt(0.5) (base) and sqrt(0.8) (arm) (the research's ``noise_sigma`` is a covariance),
 K 500, the temperature adapted to keep 5 to 10 effective samples, T 6, dt 0.04 with 2 sub-steps; the scene of
-:data:`TABLE`, :data:`CUBE` and :data:`GOAL` (robot 2 m from the table's centre, a 4 cm 0.1 kg cube, the goal 1 m
+``TABLE``, ``CUBE`` and ``GOAL`` (robot 2 m from the table's centre, a 4 cm 0.1 kg cube, the goal 1 m
 from it). Ours: the attachment rule below, the 5 cm delivery tolerance (the research's example stops at 0.2 m),
 the start pose, the thesis cost terms and weights.
 

@@ -62,6 +62,8 @@ Quick start::
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import warp as wp
 
@@ -360,6 +362,63 @@ def load_state(rows: wp.array2d(dtype=float), w: int):
     )
 
 
+@wp.func
+def control_step(
+    rq: wp.vec3,
+    rqd: wp.vec3,
+    oq: wp.vec3,
+    oqd: wp.vec3,
+    u: wp.vec3,
+    b: Body,
+    c: PushConstants,
+    suction: float,
+    circles: wp.array(dtype=wp.vec3),
+    boxes: wp.array2d(dtype=float),
+):
+    """One control step of ``c.substeps`` sub-steps with the input ``u`` (:func:`read_control`): ``(rq, rqd, oq,
+    oqd, contact)``, the state after it and its contact forces ``(2,)`` (obstacle force on the robot, on the object,
+    averaged over the sub-steps)."""
+    n_obstacles = circles.shape[0] + boxes.shape[0]
+    force_on_robot = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    force_on_object = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    for _s in range(c.substeps):
+        orot = wp.vec2(wp.cos(oq[2]), wp.sin(oq[2]))
+        wrench_r, wrench_o = robot_object_contact(rq, rqd, oq, orot, oqd, b, c, suction)
+        for i in range(n_obstacles):
+            wr, mr = robot_obstacle_contact(i, rq, rqd, b, circles, boxes, c)
+            wo, mo = object_obstacle_contact(i, oq, orot, oqd, b, circles, boxes, c)
+            wrench_r += wr
+            wrench_o += wo
+            force_on_robot += mr
+            force_on_object += mo
+        accel = robot_acceleration(u, rq, rqd, c)
+        rq, rqd, oq, oqd = integrate(rq, rqd, oq, oqd, accel, wrench_r, wrench_o, b, c)
+    contact = wp.vec2(force_on_robot / float(c.substeps), force_on_object / float(c.substeps))
+    return rq, rqd, oq, oqd, contact
+
+
+@wp.func
+def store_step(
+    states: wp.array3d(dtype=float),
+    contacts: wp.array3d(dtype=float),
+    w: int,
+    t: int,
+    rq: wp.vec3,
+    rqd: wp.vec3,
+    oq: wp.vec3,
+    oqd: wp.vec3,
+    contact: wp.vec2,
+):
+    """Row ``(w, t)`` of the rollout's states (laid out as ``PlanarPush.state_layout``) and contact forces."""
+    for d in range(3):
+        states[w, t, d] = rq[d]
+        states[w, t, 3 + d] = rqd[d]
+        states[w, t, 6 + d] = oq[d]
+        states[w, t, 9 + d] = oqd[d]
+    contacts[w, t, 0] = contact[0]
+    contacts[w, t, 1] = contact[1]
+
+
 @wp.kernel(enable_backward=False)
 def planar_push_rollout_kernel(
     controls: wp.array3d(dtype=float),
@@ -377,31 +436,54 @@ def planar_push_rollout_kernel(
     w = wp.tid()
     b = body_constants(params, w, c)
     suction_w = suction[w]
-    n_obstacles = circles.shape[0] + boxes.shape[0]
     rq, rqd, oq, oqd = load_state(initial, w)
     for t in range(horizon):
         u = read_control(controls, w, t, c)
-        force_on_robot = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
-        force_on_object = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
-        for _s in range(c.substeps):
-            orot = wp.vec2(wp.cos(oq[2]), wp.sin(oq[2]))
-            wrench_r, wrench_o = robot_object_contact(rq, rqd, oq, orot, oqd, b, c, suction_w)
-            for i in range(n_obstacles):
-                wr, mr = robot_obstacle_contact(i, rq, rqd, b, circles, boxes, c)
-                wo, mo = object_obstacle_contact(i, oq, orot, oqd, b, circles, boxes, c)
-                wrench_r += wr
-                wrench_o += wo
-                force_on_robot += mr
-                force_on_object += mo
-            accel = robot_acceleration(u, rq, rqd, c)
-            rq, rqd, oq, oqd = integrate(rq, rqd, oq, oqd, accel, wrench_r, wrench_o, b, c)
-        for d in range(3):
-            states[w, t, d] = rq[d]
-            states[w, t, 3 + d] = rqd[d]
-            states[w, t, 6 + d] = oq[d]
-            states[w, t, 9 + d] = oqd[d]
-        contacts[w, t, 0] = force_on_robot / float(c.substeps)
-        contacts[w, t, 1] = force_on_object / float(c.substeps)
+        rq, rqd, oq, oqd, contact = control_step(rq, rqd, oq, oqd, u, b, c, suction_w, circles, boxes)
+        store_step(states, contacts, w, t, rq, rqd, oq, oqd, contact)
+
+
+@functools.cache
+def costed_rollout_kernel(step_cost: wp.Function, parameters: type) -> wp.Kernel:
+    """The fused rollout kernel that also writes each control step's cost: after step t of world w (its states and
+    contact forces stored as :func:`planar_push_rollout_kernel` stores them),
+
+        costs[w, t] = step_cost(p, first_world + w, t, q_R, qd_R, q_O, qd_O, F, u)
+
+    with ``p`` the cost's parameters (a value of the Warp struct ``parameters``), the world's index among all
+    worlds (``first_world``: the first world of the launch's chunk of rows), the robot and object poses ``(x, y,
+    yaw)`` and velocities ``(v_x, v_y, omega)`` after the step, its contact forces ``F`` ``(2,)`` and the step's
+    input ``u = (v_1, v_2, omega)`` (:func:`read_control`). ``step_cost`` is a ``wp.func`` of that signature
+    returning a float (the cost's own code: physics knows only the signature). One kernel per pair, in a Warp
+    module of its own."""
+
+    def costed_rollout(
+        controls: wp.array3d(dtype=float),
+        params: wp.array2d(dtype=float),
+        initial: wp.array2d(dtype=float),
+        circles: wp.array(dtype=wp.vec3),
+        boxes: wp.array2d(dtype=float),
+        c: PushConstants,
+        suction: wp.array(dtype=float),
+        horizon: int,
+        first_world: int,
+        cost_parameters: None,  # the struct type, set below (an annotation alone makes no closure variable)
+        states: wp.array3d(dtype=float),
+        contacts: wp.array3d(dtype=float),
+        costs: wp.array2d(dtype=float),
+    ):
+        w = wp.tid()
+        b = body_constants(params, w, c)
+        suction_w = suction[w]
+        rq, rqd, oq, oqd = load_state(initial, w)
+        for t in range(horizon):
+            u = read_control(controls, w, t, c)
+            rq, rqd, oq, oqd, contact = control_step(rq, rqd, oq, oqd, u, b, c, suction_w, circles, boxes)
+            store_step(states, contacts, w, t, rq, rqd, oq, oqd, contact)
+            costs[w, t] = step_cost(cost_parameters, first_world + w, t, rq, rqd, oq, oqd, contact, u)
+
+    costed_rollout.__annotations__["cost_parameters"] = parameters
+    return wp.kernel(costed_rollout, enable_backward=False, module="unique")
 
 
 @wp.kernel
@@ -660,6 +742,20 @@ class PlanarPush(WarpSimulator):
         inputs = [controls, self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
                   self.constants, self._suction_wp, horizon, states, contacts]  # fmt: skip
         return planar_push_rollout_kernel, inputs
+
+    def costed_rollout_launch(self, step_cost, parameters, controls, states, contacts, costs, worlds=None):
+        """:meth:`physics.simulator.WarpSimulator.costed_rollout_launch` with :func:`costed_rollout_kernel`'s
+        signature for ``step_cost``."""
+        worlds = slice(0, self.num_worlds) if worlds is None else worlds
+        struct = getattr(type(parameters), "_cls", None)  # the wp.struct of a struct value
+        if struct is None:
+            raise ValueError(f"parameters: expected a value of a Warp struct, got {type(parameters).__name__}")
+        kernel = costed_rollout_kernel(step_cost, struct)
+        inputs = [wp.from_torch(controls[worlds]), self._params_wp[worlds], self._initial_wp[worlds], self._circles_wp,
+                  self._boxes_wp, self.constants, self._suction_wp[worlds], controls.shape[1], worlds.start,
+                  parameters, wp.from_torch(states[worlds]), wp.from_torch(contacts[worlds]),
+                  wp.from_torch(costs[worlds])]  # fmt: skip
+        return kernel, worlds.stop - worlds.start, inputs
 
     def _record_substep(self, j, controls, params, substates, subcontacts) -> None:
         if j == 0:

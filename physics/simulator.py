@@ -243,16 +243,44 @@ class WarpSimulator(Simulator):
         ``states`` ``(K, T, D)`` (laid out by ``state_layout``; :meth:`state_entries` names them) and ``contacts``
         ``(K, T, C)``, all float32, contiguous, on the simulator's device (a control loop that keeps its buffers
         between calls). The controls are not tested for finiteness: non-finite inputs give non-finite rows."""
+        horizon = self._check_buffers(controls, states, contacts)
+        with torch_stream(self.torch_device):
+            self._launch_fused(controls, states, contacts, horizon)
+
+    def _check_buffers(self, controls: torch.Tensor, *outputs: torch.Tensor) -> int:
+        """``controls`` ``(K, T, m)`` and the outputs (states ``(K, T, D)``, contacts ``(K, T, C)``, then the step
+        costs ``(K, T)`` where given) as :meth:`rollout_into` takes them; returns T."""
         k, horizon = self.num_worlds, controls.shape[1] if controls.dim() == 3 else 0
-        expected = ((k, horizon, self.control_dim), (k, horizon, self.state_dim), (k, horizon, self.num_contact_groups))
-        for name, value, shape in zip(("controls", "states", "contacts"), (controls, states, contacts), expected,
-                                      strict=True):  # fmt: skip
+        expected = ((k, horizon, self.control_dim), (k, horizon, self.state_dim), (k, horizon, self.num_contact_groups),
+                    (k, horizon))  # fmt: skip
+        names = ("controls", "states", "contacts", "costs")
+        for name, value, shape in zip(names, (controls, *outputs), expected, strict=False):
             if (tuple(value.shape) != shape or value.dtype != torch.float32 or not value.is_contiguous()
                     or value.device != self.torch_device or horizon < 1):  # fmt: skip
                 raise ValueError(f"{name}: expected a contiguous float32 tensor {shape} on {self.torch_device} "
                                  f"(T >= 1), got {value.dtype} {tuple(value.shape)} on {value.device}")  # fmt: skip
+        return horizon
+
+    def costed_rollout_launch(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
+                              contacts: torch.Tensor, costs: torch.Tensor, worlds: slice | None = None):  # fmt: skip
+        """``(kernel, dim, inputs)`` of the fused rollout that also writes each control step's cost ``costs``
+        ``(K, T)`` (``step_cost``, a ``wp.func`` of the signature that the subclass documents, with ``parameters``, a
+        value of a Warp struct) over the worlds ``worlds`` (default all; the arguments are views of their rows), for
+        ``wp.launch`` (e.g. inside a graph capture); buffers as :meth:`rollout_into`'s. None where the simulator
+        offers no such kernel (this default)."""
+        return None
+
+    def rollout_costed_into(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
+                            contacts: torch.Tensor, costs: torch.Tensor) -> None:  # fmt: skip
+        """:meth:`rollout_into` that also writes the step costs ``costs`` ``(K, T)`` (:meth:`costed_rollout_launch`),
+        in one launch on this thread; ValueError where the simulator offers no such kernel."""
+        self._check_buffers(controls, states, contacts, costs)
+        launch = self.costed_rollout_launch(step_cost, parameters, controls, states, contacts, costs)
+        if launch is None:
+            raise ValueError(f"step_cost: {type(self).__name__} offers no rollout with step costs")
+        kernel, dim, inputs = launch
         with torch_stream(self.torch_device):
-            self._launch_fused(controls, states, contacts, horizon)
+            wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
 
     def step(self, control: torch.Tensor) -> Step:
         """Advance the worlds by one control step with ``control`` ``(m,)`` (one world) or ``(K, m)``, keep

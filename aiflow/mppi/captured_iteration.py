@@ -59,6 +59,7 @@ with global eta bounds) runs the recorded launches.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
 import torch
@@ -67,7 +68,13 @@ import warp as wp
 from aiflow.mppi import stages
 from aiflow.mppi.costs.base import CostStack, WeightedCost
 from aiflow.mppi.costs.push import FusedPushTerms
-from aiflow.mppi.costs.push_kernel import _check_model, _check_rollout, push_cost_kernel
+from aiflow.mppi.costs.push_kernel import (
+    PushStepCostParameters,
+    _check_model,
+    _check_rollout,
+    push_cost_kernel,
+    push_rollout_step_cost,
+)
 from aiflow.mppi.costs.push_pull import (
     PushPullCost,
     StackedPushPullCost,
@@ -79,6 +86,7 @@ from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import all_finite
 from aiflow.mppi.weighting import BoundFusedUpdate
+from physics.planar_push import PlanarPush
 from physics.simulator import WarpSimulator
 
 __all__ = ["CapturedIteration", "capture_available", "sample_kernel"]
@@ -255,6 +263,26 @@ class _PushCostLaunch:
                   device=recorded.simulator.device)  # fmt: skip
         return inputs, outputs, push_model
 
+    def fusable(self, cost, recorded: RecordedEvaluation) -> bool:
+        """Whether the rollout can score its own steps (:meth:`rollout_step_cost`): a planar-push simulator, whose
+        state rows hold the positions and yaw that the fused terms read."""
+        fused = cost.fused
+        return isinstance(recorded.simulator, PlanarPush) and (fused.robot_key, fused.object_key, fused.yaw_key) == (
+            "robot_pos", "object_pos", "object_yaw")  # fmt: skip
+
+    def rollout_step_cost(self, cost, recorded: RecordedEvaluation) -> tuple:
+        """``(step cost wp.func, its parameters)`` for the simulator's costed rollout: the bound goals, weights and
+        groups that :meth:`launch` binds (the same values, hence the same step costs), after :meth:`prepare`."""
+        push_model = self._push_model
+        _check_model(push_model, recorded.contacts.shape[-1], recorded.shape[0])
+        parameters = PushStepCostParameters()
+        parameters.goal_pos, parameters.alignment_goal, parameters.goal_yaw = (wp.from_torch(x) for x in self._goals)
+        parameters.groups = wp.from_torch(push_model._groups, dtype=wp.int32)
+        parameters.period = push_model.period
+        parameters.weights = wp.from_torch(self._weights)
+        parameters.samples = recorded.shape[1]
+        return push_rollout_step_cost, parameters
+
     def has_terminal(self) -> bool:
         return False
 
@@ -327,6 +355,10 @@ class _PushPullLaunches:
                       device=device)  # fmt: skip
         return rollout, controls, tables, outputs
 
+    def fusable(self, cost, recorded: RecordedEvaluation) -> bool:
+        """Whether the rollout can score its own steps (not yet for the push-pull costs)."""
+        return False
+
     def has_terminal(self) -> bool:
         """Whether a member has a terminal cost-to-go (then ``prepare`` bound its table)."""
         return len(self._bound) == 5
@@ -338,11 +370,18 @@ _COSTS = (_PushCostLaunch, _PushPullLaunches)
 class CapturedIteration:
     """The graphs of one controller's no-gradient iteration (module docstring) over ``recorded``'s buffers.
 
+    Attributes
+    ----------
+    fuse_step_costs : score the steps inside the rollout where the simulator and the cost offer it (default True;
+        False: the rollout, then the cost's launch, as before; the same costs either way).
+
     Parameters
     ----------
     recorded : the controller's :class:`aiflow.mppi.recorded_evaluation.RecordedEvaluation` (its buffers are the
         graphs' controls, state rows and contact forces).
     """
+
+    fuse_step_costs: bool = True
 
     def __init__(self, recorded: RecordedEvaluation):
         self.recorded = recorded
@@ -360,6 +399,8 @@ class CapturedIteration:
         self._key: tuple | None = None
         self._graph = None  # (the evaluation graph, or the sampling and the per-thread cost graphs; what they read)
         self._cost_tasks: list = []  # the per-thread cost graphs' replays (several rollout threads)
+        self._rollout_tasks: list = []  # the per-thread graphs of the rollout with its step costs (fused)
+        self._fused = False  # whether the graphs roll out with the step costs inside the rollout
         self._update_key: tuple | None = None
         self._update = None  # (update graph, the arrays it reads)
 
@@ -391,7 +432,8 @@ class CapturedIteration:
             plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
             bool(controller._scaled_noise), sampler, tuple(self._bank.shape), self.recorded.simulator._team,
-            type(self._launches), *cost_key,
+            type(self._launches), *cost_key, self._fused,
+            tuple(self.recorded.simulator.chunk_sizes) if self._fused else None,
         )  # fmt: skip
 
     def _draw_noise(self, controller) -> None:
@@ -432,17 +474,39 @@ class CapturedIteration:
         device = simulator.device
         cost = controller.model.cost
         team = simulator._team
+        step_cost = self._launches.rollout_step_cost(cost, recorded) if self._fused else None
+        cost_rows = self.step_costs.view(batch * samples, horizon)
+
+        def costed_rollout(worlds: slice) -> list:
+            kernel, dim, inputs = simulator.costed_rollout_launch(*step_cost, controls_rows, recorded.states,
+                                                                  recorded.contacts, cost_rows, worlds)  # fmt: skip
+            wp.launch(kernel, dim=dim, inputs=inputs, device=device)
+            return inputs
+
         wp.capture_begin(device="cpu")
         try:
             wp.launch(sample_kernel, dim=(batch, samples), inputs=[wp.from_torch(x) for x in sample_arrays]
                       + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
                       device=device)  # fmt: skip
-            if team is None:
+            if team is None and step_cost is not None:  # the rollout scores its own steps
+                cost_arrays = [costed_rollout(slice(0, simulator.num_worlds)), step_cost]
+            elif team is None:
                 wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
                 cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal, slice(0, samples))]
         finally:
             graphs = [wp.capture_end(device="cpu")]
-        if team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
+        self._rollout_tasks = []
+        if team is not None and step_cost is not None:  # one graph per rollout thread: its chunk of worlds, scored
+            cost_arrays = [step_cost]
+            starts = list(itertools.accumulate(simulator.chunk_sizes, initial=0))
+            for start, stop in zip(starts[:-1], starts[1:], strict=True):
+                wp.capture_begin(device="cpu")
+                try:
+                    cost_arrays.append(costed_rollout(slice(start, stop)))
+                finally:
+                    graphs.append(wp.capture_end(device="cpu"))
+            self._rollout_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
+        elif team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
             chunks = min(team.threads, samples)  # fewer samples than threads: the other threads idle
             bounds_k = [samples * i // chunks for i in range(chunks + 1)]
             cost_arrays = []
@@ -455,8 +519,8 @@ class CapturedIteration:
                     graphs.append(wp.capture_end(device="cpu"))
         # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
         self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
-        self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
-        if team is not None:
+        self._cost_tasks = [] if self._rollout_tasks else [functools.partial(wp.capture_launch, g) for g in graphs[1:]]
+        if team is not None and not self._rollout_tasks:
             self._cost_tasks += [_idle] * (team.threads - len(self._cost_tasks))
 
     def evaluate(self, controller) -> torch.Tensor | None:
@@ -471,6 +535,7 @@ class CapturedIteration:
         if self._launches is None or not self._launches.applies(cost):
             self._launches = next(launches for launches in _COSTS if launches.applies(cost))()
         cost_key = self._launches.prepare(cost, recorded)
+        self._fused = self.fuse_step_costs and self._launches.fusable(cost, recorded)
         self._draw_noise(controller)
         bounds = controller.step_bounds()
         key = self.key(controller, cost_key, bounds)
@@ -478,12 +543,18 @@ class CapturedIteration:
             self._capture(controller, bounds)
             self._key = key
         graphs, keep = self._graph
-        if len(graphs) == 1:
-            wp.capture_launch(graphs[0])
-        else:  # sample, the simulator's threaded rollout (its balanced chunks), the costs on the same threads
-            wp.capture_launch(graphs[0])
-            recorded.simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
-            recorded.simulator._team.run(self._cost_tasks)
+        wp.capture_launch(graphs[0])
+        simulator = recorded.simulator
+        if self._rollout_tasks:  # the scored rollout's chunks on the simulator's threads, balanced as its own
+            sizes = simulator.chunk_sizes
+            starts, ends = simulator._team.run(self._rollout_tasks)
+            simulator._balance.observe(sizes, starts, ends)
+            proposal = simulator._balance.propose(sizes)
+            if proposal is not None:  # new chunks: the next call recaptures (its key holds the chunk sizes)
+                simulator._sizes, simulator._launches = proposal, None
+        elif len(graphs) > 1:  # the simulator's threaded rollout (its balanced chunks), the costs on the same threads
+            simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
+            simulator._team.run(self._cost_tasks)
         step_costs = self.step_costs
         terminal = self.terminal if self._launches.has_terminal() else None
         broken = recorded.non_finite_worlds()

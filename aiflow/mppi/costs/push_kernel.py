@@ -44,6 +44,45 @@ def wrap_symmetric(angle: float, period: float) -> float:
 
 
 @wp.func
+def push_terms_of(
+    robot_x: float,
+    robot_y: float,
+    object_x: float,
+    object_y: float,
+    object_yaw: float,
+    force: float,
+    goal: wp.vec2,
+    alignment: wp.vec2,
+    psi_goal: float,
+    period: float,
+):
+    """The five terms (module docstring) of one step from its positions, object yaw and the summed counted contact
+    force ``phi_4``."""
+    rx = robot_x - object_x
+    ry = robot_y - object_y
+    to_robot = wp.sqrt(rx * rx + ry * ry)
+    dx = goal[0] - object_x
+    dy = goal[1] - object_y
+    to_goal = wp.sqrt(dx * dx + dy * dy)
+    orientation = wp.abs(wrap_symmetric(object_yaw - psi_goal, period))
+    ux = alignment[0] - object_x
+    uy = alignment[1] - object_y
+    cosine = (rx * ux + ry * uy) / (to_robot * wp.sqrt(ux * ux + uy * uy) + ALIGNMENT_EPS)
+    return to_robot, to_goal, orientation, cosine + 1.0, force
+
+
+@wp.func
+def weighted_push_terms(
+    weights: wp.array2d(dtype=float), r: int, phi_0: float, phi_1: float, phi_2: float, phi_3: float, phi_4: float
+) -> float:
+    """``c = sum_i w_i phi_i`` with the weights of row r."""
+    return (
+        weights[r, 0] * phi_0 + weights[r, 1] * phi_1 + weights[r, 2] * phi_2 + weights[r, 3] * phi_3
+        + weights[r, 4] * phi_4
+    )  # fmt: skip
+
+
+@wp.func
 def _push_terms_at(
     robot_pos: wp.array4d(dtype=float),
     object_pos: wp.array4d(dtype=float),
@@ -59,22 +98,13 @@ def _push_terms_at(
     period: float,
 ):
     """The five terms (module docstring) of step t of sample k of problem b."""
-    ox = object_pos[b, k, t, 0]
-    oy = object_pos[b, k, t, 1]
-    rx = robot_pos[b, k, t, 0] - ox
-    ry = robot_pos[b, k, t, 1] - oy
-    to_robot = wp.sqrt(rx * rx + ry * ry)
-    dx = goal[0] - ox
-    dy = goal[1] - oy
-    to_goal = wp.sqrt(dx * dx + dy * dy)
-    orientation = wp.abs(wrap_symmetric(object_yaw[b, k, t, 0] - psi_goal, period))
-    ux = alignment[0] - ox
-    uy = alignment[1] - oy
-    cosine = (rx * ux + ry * uy) / (to_robot * wp.sqrt(ux * ux + uy * uy) + ALIGNMENT_EPS)
     force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
     for i in range(groups.shape[0]):
         force += wp.abs(contact_forces[b, k, t, groups[i]])
-    return to_robot, to_goal, orientation, cosine + 1.0, force
+    return push_terms_of(
+        robot_pos[b, k, t, 0], robot_pos[b, k, t, 1], object_pos[b, k, t, 0], object_pos[b, k, t, 1],
+        object_yaw[b, k, t, 0], force, goal, alignment, psi_goal, period,
+    )  # fmt: skip
 
 
 @wp.kernel(enable_backward=False)
@@ -135,10 +165,53 @@ def push_cost_kernel(
         phi_0, phi_1, phi_2, phi_3, phi_4 = _push_terms_at(
             robot_pos, object_pos, object_yaw, contact_forces, groups, b, k, t, goal, alignment, psi_goal, period
         )
-        costs[b, k, t] = (
-            weights[r, 0] * phi_0 + weights[r, 1] * phi_1 + weights[r, 2] * phi_2 + weights[r, 3] * phi_3
-            + weights[r, 4] * phi_4
-        )  # fmt: skip
+        costs[b, k, t] = weighted_push_terms(weights, r, phi_0, phi_1, phi_2, phi_3, phi_4)
+
+
+@wp.struct
+class PushStepCostParameters:
+    """What :func:`push_rollout_step_cost` reads: the goal rows, the counted contact groups, the symmetry period and
+    the weight rows of :func:`push_cost_kernel` (1 row shared or one per problem), and K, the samples per problem
+    (world w of a rollout of ``B K`` worlds is sample ``w mod K`` of problem ``w // K``)."""
+
+    goal_pos: wp.array2d(dtype=float)
+    alignment_goal: wp.array2d(dtype=float)
+    goal_yaw: wp.array(dtype=float)
+    groups: wp.array(dtype=int)
+    period: float
+    weights: wp.array2d(dtype=float)
+    samples: int
+
+
+@wp.func
+def push_rollout_step_cost(
+    p: PushStepCostParameters,
+    world: int,
+    t: int,
+    robot: wp.vec3,
+    robot_vel: wp.vec3,
+    obj: wp.vec3,
+    object_vel: wp.vec3,
+    contact: wp.vec2,
+    control: wp.vec3,
+) -> float:
+    """The step cost ``c = sum_i w_i phi_i`` of :func:`push_cost_kernel` inside a planar-push rollout
+    (:func:`physics.planar_push.costed_rollout_kernel`'s signature: poses ``(x, y, yaw)`` after step t of world
+    ``world``, its contact forces ``(2,)``): the same terms and the same arithmetic, hence the same value."""
+    b = world // p.samples
+    g = wp.min(b, p.goal_pos.shape[0] - 1)
+    a = wp.min(b, p.alignment_goal.shape[0] - 1)
+    r = wp.min(b, p.weights.shape[0] - 1)
+    goal = wp.vec2(p.goal_pos[g, 0], p.goal_pos[g, 1])
+    alignment = wp.vec2(p.alignment_goal[a, 0], p.alignment_goal[a, 1])
+    psi_goal = p.goal_yaw[wp.min(b, p.goal_yaw.shape[0] - 1)]
+    force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    for i in range(p.groups.shape[0]):
+        force += wp.abs(contact[p.groups[i]])
+    phi_0, phi_1, phi_2, phi_3, phi_4 = push_terms_of(
+        robot[0], robot[1], obj[0], obj[1], obj[2], force, goal, alignment, psi_goal, p.period
+    )
+    return weighted_push_terms(p.weights, r, phi_0, phi_1, phi_2, phi_3, phi_4)
 
 
 def _goal_rows(value, width: int, name: str, device: torch.device) -> torch.Tensor:

@@ -1,0 +1,118 @@
+"""The captured MPPI iteration with the step costs scored inside the rollout
+(``CapturedIteration.fuse_step_costs``, :func:`physics.planar_push.costed_rollout_kernel`) gives the step costs,
+costs and commands of the rollout followed by the cost's launch to the bit: in closed loop with one and three
+episodes, after new goals and weights, with a world whose state turns NaN and with two rollout threads."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from aiflow.mppi import captured_iteration as captured_module
+from aiflow.mppi.costs.push_kernel import push_terms
+
+SAMPLES, HORIZON = 48, 6
+
+
+def _omni_push(episodes: int = 1):
+    """A captured, fused omni-push MPPI (box A) over ``episodes`` problems with their nominal real worlds."""
+    from tasks import omni_push
+    from tasks._push import initial_state, make_controller
+
+    config = omni_push.Config(trials=1, num_samples=SAMPLES, horizon=HORIZON)
+    case = omni_push.cases()["box_A"]
+    planner, real = omni_push.simulators(case, episodes, config)
+    controller = make_controller(case, planner, episodes, SAMPLES, HORIZON, config.noise_sigma,
+                                 (config.eta_min_fraction, config.eta_max_fraction), 0, "cpu", fused=True)  # fmt: skip
+    controller.capture = True
+    start = initial_state(case, episodes, 0.0, torch.Generator().manual_seed(0))
+    real.reset(start[0] if episodes == 1 else start)
+    real.step(torch.zeros(3) if episodes == 1 else torch.zeros(episodes, 3))
+    return controller, real
+
+
+def _command(controller, real, fuse: bool, monkeypatch) -> torch.Tensor:
+    with monkeypatch.context() as patch:
+        patch.setattr(captured_module.CapturedIteration, "fuse_step_costs", fuse)
+        command = controller.command(real.state)
+    assert controller._captured._fused is fuse  # the path asked for ran
+    return command
+
+
+def _step_both(pair, steps: int, monkeypatch, check=None):
+    """Both controllers (scored inside the rollout, then after it) in their closed loops for ``steps`` commands:
+    bitwise-equal step costs, costs, plans and commands."""
+    (fused, real_a), (unfused, real_b) = pair
+    for _ in range(steps):
+        command_a = _command(fused, real_a, True, monkeypatch)
+        command_b = _command(unfused, real_b, False, monkeypatch)
+        torch.testing.assert_close(fused._captured.step_costs, unfused._captured.step_costs, rtol=0, atol=0,
+                                   equal_nan=True)  # fmt: skip
+        assert torch.equal(command_a, command_b), (command_a, command_b)
+        for name in ("plan", "best_sample", "log_beta"):
+            assert torch.equal(getattr(fused, name), getattr(unfused, name)), name
+        for key in ("costs", "weights", "eta"):
+            assert torch.equal(fused.info[key], unfused.info[key]), key
+        if check is not None:
+            check(fused)
+        real_a.step(command_a)
+        real_b.step(command_b)
+
+
+def test_the_rollouts_own_step_costs_are_the_push_kernels_on_its_states():
+    controller, real = _omni_push()
+    controller.command(real.state)
+    captured = controller._captured
+    assert captured._fused and len(captured._graph[0]) == 1  # one graph: sampling, then the scored rollout
+    rollout, cost = captured.recorded.rollout, controller.model.cost
+    push_model = cost.fused._terms_model(rollout.contact_forces.shape[-1])
+    states = rollout.states
+    expected = push_terms(push_model, states["robot_pos"], states["object_pos"], states["object_yaw"],
+                          rollout.contact_forces, cost.detached_weights())  # fmt: skip
+    assert torch.equal(captured.step_costs, expected)
+
+
+def test_scored_inside_the_rollout_the_closed_loop_is_the_same_to_the_bit(monkeypatch):
+    _step_both((_omni_push(), _omni_push()), 18, monkeypatch)  # a noise bank's refill inside
+
+
+def test_three_episodes_new_goals_and_new_weights_give_the_same_closed_loop(monkeypatch):
+    pair = (_omni_push(3), _omni_push(3))
+    _step_both(pair, 3, monkeypatch)
+    graphs = pair[0][0]._captured._graph
+    for controller, _ in pair:
+        terms = controller.model.cost.terms
+        terms["object_to_goal"].set_goal(torch.tensor([[0.4, -0.2], [0.1, 0.3], [-0.2, 0.0]]))
+        terms["push_alignment"].set_goal(torch.tensor([[0.4, -0.2], [0.1, 0.3], [-0.2, 0.0]]))
+        controller.model.cost.set_weights(torch.log(torch.tensor([[1.0, 5.0, 0.5, 1.0, 0.1]])).expand(3, 5) + 0.1
+                                          * torch.arange(3.0)[:, None])  # fmt: skip
+    _step_both(pair, 3, monkeypatch)
+    for controller, _ in pair:
+        with torch.no_grad():
+            controller.model.cost.log_weights.add_(0.3)  # edited in place
+    _step_both(pair, 3, monkeypatch)
+    assert pair[0][0]._captured._graph is not graphs  # the weight rows' new shape: recaptured
+
+
+def test_a_world_whose_state_turns_nan_still_gets_an_infinite_cost(monkeypatch):
+    pair = (_omni_push(), _omni_push())
+    for controller, _ in pair:
+        controller.model.simulator.world_params[5, 2] = math.nan  # world 5's object mass: its rollout turns NaN
+
+    def check(controller):
+        assert bool(torch.isnan(controller._captured.step_costs[0, 5]).any())  # the rollout's own cost of NaN rows
+        costs = controller.info["costs"][0]
+        assert costs[5] == math.inf and bool(torch.isfinite(costs[6:]).all())
+
+    _step_both(pair, 3, monkeypatch, check)
+
+
+def test_two_rollout_threads_score_their_chunks_and_give_the_same_closed_loop(monkeypatch):
+    pair = (_omni_push(), _omni_push())
+    for controller, _ in pair:
+        controller.model.simulator.set_threads(2)
+    _step_both(pair, 20, monkeypatch)  # past a balance period (16 calls): the chunks may move
+    captured = pair[0][0]._captured
+    assert len(captured._graph[0]) == 3 and len(captured._rollout_tasks) == 2  # sampling, a scored chunk per thread
+    assert not pair[1][0]._captured._rollout_tasks  # the other: the simulator's threaded rollout, then the costs

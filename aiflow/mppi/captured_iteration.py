@@ -77,10 +77,12 @@ from aiflow.mppi.costs.push_kernel import (
 )
 from aiflow.mppi.costs.push_pull import (
     PushPullCost,
+    PushPullStepCostParameters,
     StackedPushPullCost,
     _cost_to_go_rows,
     cost_to_go_kernel,
     push_pull_kernel,
+    push_pull_rollout_step_cost,
 )
 from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
@@ -270,7 +272,7 @@ class _PushCostLaunch:
         return isinstance(recorded.simulator, PlanarPush) and (fused.robot_key, fused.object_key, fused.yaw_key) == (
             "robot_pos", "object_pos", "object_yaw")  # fmt: skip
 
-    def rollout_step_cost(self, cost, recorded: RecordedEvaluation) -> tuple:
+    def rollout_step_cost(self, cost, recorded: RecordedEvaluation, terminal: torch.Tensor) -> tuple:
         """``(step cost wp.func, its parameters)`` for the simulator's costed rollout: the bound goals, weights and
         groups that :meth:`launch` binds (the same values, hence the same step costs), after :meth:`prepare`."""
         push_model = self._push_model
@@ -356,8 +358,27 @@ class _PushPullLaunches:
         return rollout, controls, tables, outputs
 
     def fusable(self, cost, recorded: RecordedEvaluation) -> bool:
-        """Whether the rollout can score its own steps (not yet for the push-pull costs)."""
-        return False
+        """Whether the rollout can score its own steps (:meth:`rollout_step_cost`): a planar-push simulator with
+        the omnidirectional input, whose ``(v_1, v_2)`` are the controls the step cost reads."""
+        return isinstance(recorded.simulator, PlanarPush) and recorded.simulator.control_dim == 3
+
+    def rollout_step_cost(self, cost, recorded: RecordedEvaluation, terminal: torch.Tensor) -> tuple:
+        """``(step cost wp.func, its parameters)`` for the simulator's costed rollout: the bound tables and scalars
+        that :meth:`launch` binds (the same values, hence the same step costs), and the cost-to-go into ``terminal``
+        ``(B, K)`` after the last step where a member has one; after :meth:`prepare`."""
+        parameters = PushPullStepCostParameters()
+        parameters.weights, parameters.goal, parameters.obstacle, parameters.speed_limit = (
+            wp.from_torch(x) for x in self._bound[:4]
+        )
+        parameters.dt, parameters.margin, parameters.actuation_distance = self._scalars
+        if self.has_terminal():
+            parameters.table, parameters.terminal = wp.from_torch(self._bound[4]), 1
+        else:  # read by no thread
+            parameters.table, parameters.terminal = wp.from_torch(terminal[:1, :1]), 0
+        parameters.cost_to_go = wp.from_torch(terminal)
+        parameters.last_step = recorded.shape[2] - 1
+        parameters.samples = recorded.shape[1]
+        return push_pull_rollout_step_cost, parameters
 
     def has_terminal(self) -> bool:
         """Whether a member has a terminal cost-to-go (then ``prepare`` bound its table)."""
@@ -474,7 +495,7 @@ class CapturedIteration:
         device = simulator.device
         cost = controller.model.cost
         team = simulator._team
-        step_cost = self._launches.rollout_step_cost(cost, recorded) if self._fused else None
+        step_cost = self._launches.rollout_step_cost(cost, recorded, self.terminal) if self._fused else None
         cost_rows = self.step_costs.view(batch * samples, horizon)
 
         def costed_rollout(worlds: slice) -> list:

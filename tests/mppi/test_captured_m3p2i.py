@@ -181,7 +181,7 @@ def test_two_rollout_threads_give_the_same_commands_and_a_new_thread_count_recap
     for controller, _ in pair:
         controller.model.simulator.set_threads(2)
     _step_both(pair, 5)
-    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a cost graph per thread
+    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a scored rollout chunk per thread
     for controller, _ in pair:
         controller.model.simulator.set_threads(1)
     _step_both(pair, 3)
@@ -222,8 +222,12 @@ def test_modes_scored_by_different_cost_classes_run_the_recorded_launches():
     _step_both((mixed(True), mixed(False)), 3, captures=False)
 
 
-def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands():
+@pytest.mark.parametrize("fuse", [True, False])
+def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands(fuse, monkeypatch):
+    from aiflow.mppi.captured_iteration import CapturedIteration
     from tasks import _push_pull, push_pull
+
+    monkeypatch.setattr(CapturedIteration, "fuse_step_costs", fuse)
 
     def small(capture):
         planner, real = _push_pull.simulators(1, 2, 3, DT, 0)
@@ -236,4 +240,5 @@ def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands():
 
     pair = (small(True), small(False))
     _step_both(pair, 4)
-    assert len(pair[0][0]._captured._graph[0]) == 4  # the sampling and three cost graphs
+    # the sampling, then a scored rollout chunk per thread (6 worlds), or three cost graphs (3 samples per problem)
+    assert len(pair[0][0]._captured._graph[0]) == (5 if fuse else 4)

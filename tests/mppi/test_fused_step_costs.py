@@ -1,12 +1,14 @@
-"""The captured MPPI iteration with the step costs scored inside the rollout
+"""The captured MPPI and M3P2I iteration with the step costs scored inside the rollout
 (``CapturedIteration.fuse_step_costs``, :func:`physics.planar_push.costed_rollout_kernel`) gives the step costs,
-costs and commands of the rollout followed by the cost's launch to the bit: in closed loop with one and three
-episodes, after new goals and weights, with a world whose state turns NaN and with two rollout threads."""
+cost-to-go, costs and commands of the rollout followed by the cost's launches to the bit: omni-push MPPI in closed
+loop with one and three episodes, after new goals and weights, with a world whose state turns NaN and with two
+rollout threads; push-pull M3P2I with its costs-to-go, moving obstacles, a NaN world, one and two threads."""
 
 from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from aiflow.mppi import captured_iteration as captured_module
@@ -32,10 +34,10 @@ def _omni_push(episodes: int = 1):
     return controller, real
 
 
-def _command(controller, real, fuse: bool, monkeypatch) -> torch.Tensor:
+def _command(controller, state, fuse: bool, monkeypatch) -> torch.Tensor:
     with monkeypatch.context() as patch:
         patch.setattr(captured_module.CapturedIteration, "fuse_step_costs", fuse)
-        command = controller.command(real.state)
+        command = controller.command(state)
     assert controller._captured._fused is fuse  # the path asked for ran
     return command
 
@@ -45,8 +47,8 @@ def _step_both(pair, steps: int, monkeypatch, check=None):
     bitwise-equal step costs, costs, plans and commands."""
     (fused, real_a), (unfused, real_b) = pair
     for _ in range(steps):
-        command_a = _command(fused, real_a, True, monkeypatch)
-        command_b = _command(unfused, real_b, False, monkeypatch)
+        command_a = _command(fused, real_a.state, True, monkeypatch)
+        command_b = _command(unfused, real_b.state, False, monkeypatch)
         torch.testing.assert_close(fused._captured.step_costs, unfused._captured.step_costs, rtol=0, atol=0,
                                    equal_nan=True)  # fmt: skip
         assert torch.equal(command_a, command_b), (command_a, command_b)
@@ -116,3 +118,51 @@ def test_two_rollout_threads_score_their_chunks_and_give_the_same_closed_loop(mo
     captured = pair[0][0]._captured
     assert len(captured._graph[0]) == 3 and len(captured._rollout_tasks) == 2  # sampling, a scored chunk per thread
     assert not pair[1][0]._captured._rollout_tasks  # the other: the simulator's threaded rollout, then the costs
+
+
+def _m3p2i(episodes: int = 1):
+    """A captured, fused push-pull M3P2I (push and pull with the task's costs-to-go) over ``episodes``
+    middle-corner starts and their nominal real worlds."""
+    from aiflow.mppi.costs.push_pull import PULL_WEIGHTS, PUSH_WEIGHTS, PushPullCost
+    from aiflow.mppi.m3p2i import M3P2I, Mode
+    from tasks import _push_pull, push_pull
+
+    samples, dt, goal = 40, 0.04, (0.9, 0.9, 0.0)
+    to_go = _push_pull.configured_cost_to_go(push_pull.Config())
+    modes = [Mode("push", PushPullCost(goal, PUSH_WEIGHTS, dt, cost_to_go=to_go["push"])),
+             Mode("pull", PushPullCost(goal, PULL_WEIGHTS, dt, cost_to_go=to_go["pull"]),
+                  behaviours={"suction": 1.0})]  # fmt: skip
+    planner, real = _push_pull.simulators(episodes, 2, samples, dt, 0)
+    limits = torch.tensor([0.5, 0.5, 1.0])
+    controller = M3P2I(planner, modes, num_samples=samples, eta_bounds=(2.0, 4.0), episodes=episodes, control_dim=3,
+                       horizon=HORIZON, noise_sigma=torch.tensor([0.4, 0.4, 0.8]), num_knots=4,
+                       adaptation="bisection", u_min=-limits, u_max=limits, seed=0, record=False, fused=True,
+                       capture=True)  # fmt: skip
+    start = _push_pull.start_states(_push_pull.CONFIGURATIONS["middle-corner"], episodes,
+                                    torch.Generator().manual_seed(0))  # fmt: skip
+    real.reset(start[0] if episodes == 1 else start)
+    return controller, real
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_push_pull_step_costs_and_cost_to_go_in_the_rollout_give_m3p2i_to_the_bit(threads, monkeypatch):
+    episodes = 2
+    pair = (_m3p2i(episodes), _m3p2i(episodes))
+    for controller, _ in pair:
+        controller.model.simulator.set_threads(threads)
+        controller.model.simulator.world_params[7, 2] = math.nan  # world 7's object mass: its rollout turns NaN
+    obstacle = torch.tensor([[0.3, 0.2], [-0.4, 0.5]])
+    for step in range(8):
+        commands = []
+        for (controller, real), fuse in zip(pair, (True, False), strict=True):
+            for mode in controller.modes:  # new obstacle rows every step, as the task sets them
+                mode.cost.set_obstacle(obstacle + 0.01 * step, torch.full((episodes, 2), 0.1))
+            commands.append(_command(controller, real.state.reshape(episodes), fuse, monkeypatch))
+            real.step(commands[-1])
+        fused, unfused = (controller._captured for controller, _ in pair)
+        assert fused._launches.has_terminal()
+        for name in ("step_costs", "terminal"):
+            torch.testing.assert_close(getattr(fused, name), getattr(unfused, name), rtol=0, atol=0, equal_nan=True)
+        assert bool(torch.isnan(fused.terminal[0, 7]))  # the NaN world's own cost-to-go; its cost is +inf
+        assert float(pair[0][0].info["costs"][0, 7]) == math.inf
+        assert torch.equal(commands[0], commands[1]) and torch.equal(pair[0][0].plan, pair[1][0].plan)

@@ -224,32 +224,29 @@ def _arc_blocked_at(start: float, span: float, ox: float, oy: float, radius: flo
     return blocked
 
 
-@wp.kernel(enable_backward=False)
-def cost_to_go_kernel(
-    robot_pos: wp.array4d(dtype=float),
-    object_pos: wp.array4d(dtype=float),
-    object_yaw: wp.array4d(dtype=float),
+@wp.func
+def cost_to_go_of(
+    robot_x: float,
+    robot_y: float,
+    ox: float,
+    oy: float,
+    object_yaw: float,
     table: wp.array2d(dtype=float),
+    r: int,
     goal: wp.array(dtype=float),
-    out: wp.array2d(dtype=float),
-):
-    """Thread ``(b, k)``: ``C_T`` of :class:`CostToGo` (the equations of ``_stacked_cost_to_go``) from the final
-    step of sample k of problem b, with the parameters of row ``min(b, rows - 1)`` of ``table`` (``_KERNEL_FIELDS``)."""
-    b, k = wp.tid()
-    r = wp.min(b, table.shape[0] - 1)
-    t = robot_pos.shape[2] - 1
+) -> float:
+    """``C_T`` of :class:`CostToGo` (the equations of ``_stacked_cost_to_go``) from the final robot and object
+    positions and object yaw, with the parameters of row r of ``table`` (``_KERNEL_FIELDS``)."""
     side = table[r, 0]
     contact = table[r, 4]
     tolerance = table[r, 5]
-    ox = object_pos[b, k, t, 0]
-    oy = object_pos[b, k, t, 1]
     gx = goal[0] - ox
     gy = goal[1] - oy
     distance = wp.sqrt(gx * gx + gy * gy)
     dx = side * gx / (distance + 1.0e-9)
     dy = side * gy / (distance + 1.0e-9)
-    rx = robot_pos[b, k, t, 0] - ox
-    ry = robot_pos[b, k, t, 1] - oy
+    rx = robot_x - ox
+    ry = robot_y - oy
     rho = wp.sqrt(rx * rx + ry * ry)
     phi = wp.acos(wp.clamp((rx * dx + ry * dy) / (rho + 1.0e-9), -1.0, 1.0))
     # drive round by the longer arc where only the shorter one passes a wall (_round_the_walls)
@@ -272,7 +269,7 @@ def cost_to_go_kernel(
     if fade_on:
         approach = approach * fade
     carry = distance / table[r, 3]
-    yaw = _remainder(object_yaw[b, k, t, 0] - goal[2] + wp.pi / 4.0, wp.pi / 2.0) - wp.pi / 4.0
+    yaw = _remainder(object_yaw - goal[2] + wp.pi / 4.0, wp.pi / 2.0) - wp.pi / 4.0
     turn_distance = table[r, 11]
     near = float(1.0)  # noqa: UP018 (a Warp dynamic variable)
     if table[r, 12] > 0.0:
@@ -290,7 +287,25 @@ def cost_to_go_kernel(
         if fade_on:
             reach = reach * fade
         cost = cost + reach_weight * reach
-    out[b, k] = cost
+    return cost
+
+
+@wp.kernel(enable_backward=False)
+def cost_to_go_kernel(
+    robot_pos: wp.array4d(dtype=float),
+    object_pos: wp.array4d(dtype=float),
+    object_yaw: wp.array4d(dtype=float),
+    table: wp.array2d(dtype=float),
+    goal: wp.array(dtype=float),
+    out: wp.array2d(dtype=float),
+):
+    """Thread ``(b, k)``: ``C_T`` (:func:`cost_to_go_of`) from the final step of sample k of problem b, with the
+    parameters of row ``min(b, rows - 1)`` of ``table``."""
+    b, k = wp.tid()
+    t = robot_pos.shape[2] - 1
+    out[b, k] = cost_to_go_of(robot_pos[b, k, t, 0], robot_pos[b, k, t, 1], object_pos[b, k, t, 0],
+                              object_pos[b, k, t, 1], object_yaw[b, k, t, 0], table, wp.min(b, table.shape[0] - 1),
+                              goal)  # fmt: skip
 
 
 #: one recorded launch of :func:`cost_to_go_kernel` per Warp device
@@ -400,6 +415,63 @@ def _round_the_walls(
     return torch.where(short_blocked & ~long_blocked, 2 * math.pi - phi, phi)
 
 
+@wp.func
+def push_pull_step_cost_of(
+    rx: float,
+    ry: float,
+    ox: float,
+    oy: float,
+    object_yaw: float,
+    force: float,
+    ux: float,
+    uy: float,
+    t: int,
+    weights: wp.array2d(dtype=float),
+    r: int,
+    goal: wp.array(dtype=float),
+    obstacle: wp.array2d(dtype=float),
+    o: int,
+    speed_limit: wp.array2d(dtype=float),
+    s: int,
+    dt: float,
+    margin: float,
+    actuation_distance: float,
+) -> float:
+    """The step cost of the module docstring of step t from the robot and object positions, the object yaw, the
+    summed contact force and the commanded velocity ``(u_x, u_y)``, with row r of the weights, row o of the
+    obstacles and row s of the speed limits (:func:`push_pull_kernel`)."""
+    dx = rx - ox
+    dy = ry - oy
+    robot_object = wp.sqrt(dx * dx + dy * dy)
+    gox = goal[0] - ox
+    goy = goal[1] - oy
+    object_goal = wp.sqrt(gox * gox + goy * goy)
+    d = object_yaw - goal[2]
+    orientation = 2.0 - 2.0 * wp.max(wp.abs(wp.cos(d)), wp.abs(wp.sin(d)))
+    cos_theta = (dx * gox + dy * goy) / (robot_object * object_goal + 1.0e-9)
+    towards = -(dx * ux + dy * uy) / (robot_object * wp.sqrt(ux * ux + uy * uy) + 1.0e-9)
+    actuation = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    if robot_object < actuation_distance:
+        actuation = wp.max(towards, 0.0)
+    time = float(t + 1) * dt
+    px = obstacle[o, 0] + obstacle[o, 2] * time - rx
+    py = obstacle[o, 1] + obstacle[o, 3] * time - ry
+    cost = (
+        weights[r, 0] * robot_object
+        + weights[r, 1] * object_goal
+        + weights[r, 2] * orientation
+        + weights[r, 3] * wp.max(cos_theta + margin, 0.0)
+        + weights[r, 4] * wp.max(margin - cos_theta, 0.0)
+        + weights[r, 5] * actuation
+        + weights[r, 6] * wp.exp(-wp.sqrt(px * px + py * py))
+        + weights[r, 7] * force
+    )
+    speed_weight = speed_limit[s, 0]
+    if speed_weight > 0.0 and robot_object < speed_limit[s, 2]:
+        cost += speed_weight * wp.max(wp.sqrt(ux * ux + uy * uy) - speed_limit[s, 1], 0.0)
+    return cost
+
+
 @wp.kernel(enable_backward=False)
 def push_pull_kernel(
     robot_pos: wp.array4d(dtype=float),
@@ -416,55 +488,73 @@ def push_pull_kernel(
     actuation_distance: float,
     out: wp.array3d(dtype=float),
 ):
-    """Thread ``(b, k)``: the step cost of the module docstring for every step t, weights of row
-    ``min(b, rows - 1)`` (one row shared or one per problem), obstacle ``[x, y, v_x, v_y]`` likewise, plus the soft
-    speed limit of :meth:`CostToGo.running` with the row ``[w_speed, v_max, d_speed]`` of ``speed_limit`` (likewise;
-    ``w_speed = 0``: none)."""
+    """Thread ``(b, k)``: the step cost of the module docstring (:func:`push_pull_step_cost_of`) for every step t,
+    weights of row ``min(b, rows - 1)`` (one row shared or one per problem), obstacle ``[x, y, v_x, v_y]`` likewise,
+    plus the soft speed limit of :meth:`CostToGo.running` with the row ``[w_speed, v_max, d_speed]`` of
+    ``speed_limit`` (likewise; ``w_speed = 0``: none)."""
     b, k = wp.tid()
     r = wp.min(b, weights.shape[0] - 1)
     o = wp.min(b, obstacle.shape[0] - 1)
     s = wp.min(b, speed_limit.shape[0] - 1)
-    gx = goal[0]
-    gy = goal[1]
     for t in range(robot_pos.shape[2]):
-        rx = robot_pos[b, k, t, 0]
-        ry = robot_pos[b, k, t, 1]
-        ox = object_pos[b, k, t, 0]
-        oy = object_pos[b, k, t, 1]
-        dx = rx - ox
-        dy = ry - oy
-        robot_object = wp.sqrt(dx * dx + dy * dy)
-        gox = gx - ox
-        goy = gy - oy
-        object_goal = wp.sqrt(gox * gox + goy * goy)
-        d = object_yaw[b, k, t, 0] - goal[2]
-        orientation = 2.0 - 2.0 * wp.max(wp.abs(wp.cos(d)), wp.abs(wp.sin(d)))
-        cos_theta = (dx * gox + dy * goy) / (robot_object * object_goal + 1.0e-9)
-        ux = controls[b, k, t, 0]
-        uy = controls[b, k, t, 1]
-        towards = -(dx * ux + dy * uy) / (robot_object * wp.sqrt(ux * ux + uy * uy) + 1.0e-9)
-        actuation = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
-        if robot_object < actuation_distance:
-            actuation = wp.max(towards, 0.0)
-        time = float(t + 1) * dt
-        px = obstacle[o, 0] + obstacle[o, 2] * time - rx
-        py = obstacle[o, 1] + obstacle[o, 3] * time - ry
         force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
         for c in range(contact_forces.shape[3]):
             force += contact_forces[b, k, t, c]
-        out[b, k, t] = (
-            weights[r, 0] * robot_object
-            + weights[r, 1] * object_goal
-            + weights[r, 2] * orientation
-            + weights[r, 3] * wp.max(cos_theta + margin, 0.0)
-            + weights[r, 4] * wp.max(margin - cos_theta, 0.0)
-            + weights[r, 5] * actuation
-            + weights[r, 6] * wp.exp(-wp.sqrt(px * px + py * py))
-            + weights[r, 7] * force
-        )
-        speed_weight = speed_limit[s, 0]
-        if speed_weight > 0.0 and robot_object < speed_limit[s, 2]:
-            out[b, k, t] += speed_weight * wp.max(wp.sqrt(ux * ux + uy * uy) - speed_limit[s, 1], 0.0)
+        out[b, k, t] = push_pull_step_cost_of(
+            robot_pos[b, k, t, 0], robot_pos[b, k, t, 1], object_pos[b, k, t, 0], object_pos[b, k, t, 1],
+            object_yaw[b, k, t, 0], force, controls[b, k, t, 0], controls[b, k, t, 1], t, weights, r, goal, obstacle,
+            o, speed_limit, s, dt, margin, actuation_distance,
+        )  # fmt: skip
+
+
+@wp.struct
+class PushPullStepCostParameters:
+    """What :func:`push_pull_rollout_step_cost` reads: the tables and scalars of :func:`push_pull_kernel`, the
+    cost-to-go table (``_KERNEL_FIELDS`` rows) and its output ``(B, K)`` where ``terminal`` is 1, the last step
+    ``T - 1`` and K, the samples per problem (world w is sample ``w mod K`` of problem ``w // K``)."""
+
+    weights: wp.array2d(dtype=float)
+    goal: wp.array(dtype=float)
+    obstacle: wp.array2d(dtype=float)
+    speed_limit: wp.array2d(dtype=float)
+    dt: float
+    margin: float
+    actuation_distance: float
+    table: wp.array2d(dtype=float)
+    cost_to_go: wp.array2d(dtype=float)
+    terminal: int
+    last_step: int
+    samples: int
+
+
+@wp.func
+def push_pull_rollout_step_cost(
+    p: PushPullStepCostParameters,
+    world: int,
+    t: int,
+    robot: wp.vec3,
+    robot_vel: wp.vec3,
+    obj: wp.vec3,
+    object_vel: wp.vec3,
+    contact: wp.vec2,
+    control: wp.vec3,
+) -> float:
+    """The step cost of :func:`push_pull_kernel` inside a planar-push rollout
+    (:func:`physics.planar_push.costed_rollout_kernel`'s signature; an omnidirectional base, whose input is the
+    kernel's ``(u_x, u_y)``), and after the last step the cost-to-go of :func:`cost_to_go_kernel` into
+    ``p.cost_to_go`` (a function of the final state only): the same terms and arithmetic, hence the same values."""
+    b = world // p.samples
+    force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)
+    for c in range(2):
+        force += contact[c]
+    if p.terminal != 0 and t == p.last_step:
+        p.cost_to_go[b, world - b * p.samples] = cost_to_go_of(robot[0], robot[1], obj[0], obj[1], obj[2], p.table,
+                                                               wp.min(b, p.table.shape[0] - 1), p.goal)  # fmt: skip
+    return push_pull_step_cost_of(
+        robot[0], robot[1], obj[0], obj[1], obj[2], force, control[0], control[1], t, p.weights,
+        wp.min(b, p.weights.shape[0] - 1), p.goal, p.obstacle, wp.min(b, p.obstacle.shape[0] - 1), p.speed_limit,
+        wp.min(b, p.speed_limit.shape[0] - 1), p.dt, p.margin, p.actuation_distance,
+    )  # fmt: skip
 
 
 #: one recorded launch of :func:`push_pull_kernel` per Warp device, replayed with every argument set per call

@@ -34,7 +34,7 @@ minus their sum (the sums over time, the plan shift, TensorDicts, bookkeeping, P
 (``os.getloadavg``) at the start and at the end is printed.
 
 Where a fused MPPI or M3P2I runs its iteration as captured Warp CPU graphs (:mod:`aiflow.mppi.captured_iteration`,
-``capture``; on two threads the rollout runs between the sampling graph and the per-thread cost graphs), the rollout
+``capture``; the planar-push rollout scores its own steps, on two threads in one graph per thread), the rollout
 is not timed apart: its ``rollout`` column is the ``rollout() alone`` of the same inputs, and its stages are the
 state check, the reset, the captured evaluation (the sampling, rollout, costs, finiteness test and sums together) and
 the captured update (the fused updates).

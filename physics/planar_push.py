@@ -49,6 +49,11 @@ Per-world parameters: ``robot_mass``, ``robot_radius``, ``object_mass``, ``objec
 ``obstacle_friction``; :data:`DEFAULT_RANDOMISATION` is the default (+-30 % object mass and frictions, 2 mm
 Gaussian noise on the object size).
 
+A rollout can also score its own steps: :func:`costed_rollout_kernel` builds, from a step cost's ``wp.func``
+and its parameter struct, the fused kernel that writes each step's cost ``(K, T)`` beside the states and contact
+forces (:meth:`PlanarPush.costed_rollout_launch`, :meth:`~physics.simulator.WarpSimulator.rollout_costed_into`);
+the cost's code lives with the cost, physics fixes only the signature.
+
 Quick start::
 
     walls = [[0.0, 1.0, 0.0, 2.0, 0.05], [0.0, -1.0, 0.0, 2.0, 0.05]]

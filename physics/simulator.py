@@ -19,7 +19,8 @@ re-drawn by :meth:`WarpSimulator.resample`. A "real world" is the same class bui
 
 Subclasses provide the kernels: ``_rollout_inputs`` (the fused kernel: the whole time loop in one launch, one
 thread per world, forward only) and ``_record_substep`` (one sub-step as differentiable launches, recorded on
-a tape by :meth:`WarpSimulator.rollout_differentiable`).
+a tape by :meth:`WarpSimulator.rollout_differentiable`); optionally ``costed_rollout_launch`` (the fused kernel that
+also writes each step's cost from a caller's ``wp.func``, :meth:`WarpSimulator.rollout_costed_into`).
 """
 
 from __future__ import annotations
@@ -390,11 +391,18 @@ class WarpSimulator(Simulator):
         if self._team is None:
             self._launches[0][0][0].run(self.torch_device)
         else:
-            starts, ends = self._team.run([launch.run for (launch, _, _), _ in self._launches])
-            self._balance.observe(sizes, starts, ends)
-            proposal = self._balance.propose(sizes)
-            if proposal is not None:
-                self._sizes, self._launches = proposal, None
+            self.run_chunks([launch.run for (launch, _, _), _ in self._launches])
+
+    def run_chunks(self, tasks) -> None:
+        """Run ``tasks[i]``, the work over the worlds of chunk i (:attr:`chunk_sizes`), on rollout thread i
+        (:meth:`set_threads`), and balance the chunks from their measured times as the fused rollout does: the chunk
+        sizes may change after the call (a caller that recorded launches over the chunks records them again)."""
+        sizes = self.chunk_sizes
+        starts, ends = self._team.run(tasks)
+        self._balance.observe(sizes, starts, ends)
+        proposal = self._balance.propose(sizes)
+        if proposal is not None:
+            self._sizes, self._launches = proposal, None
 
     # ------------------------------------------------------------ subclasses
     def _per_world_inputs(self) -> tuple:

@@ -18,7 +18,17 @@ then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
    the sampling is a graph of its own, then the simulator's own threaded rollout runs (``rollout_into``: its
    balanced chunks of worlds, one recorded launch per thread, as on the recorded path), then n cost graphs, one per
    thread of the simulator's team, each over its n-th of the K samples of every problem (the same kernels on views
-   of those samples); a new thread count recaptures;
+   of those samples); a new thread count recaptures. Where the simulator offers a rollout that scores its own steps
+   (:meth:`physics.simulator.WarpSimulator.costed_rollout_launch`: the planar push) and the cost a step cost of that
+   signature (the weighted push cost's ``push_rollout_step_cost``, the push-pull costs'
+   ``push_pull_rollout_step_cost`` with the cost-to-go after the last step), the rollout and the cost's launches are
+   one launch (``fuse_step_costs``, default on): each world's thread writes ``c[b, k, t]`` after its step t from the
+   same ``wp.func`` terms and bound tables, so the step costs are those of the separate launches to the bit; with n
+   threads, one graph per thread over its chunk of worlds (the simulator's balanced chunk sizes, which the graphs'
+   key holds: a new balance recaptures), run on the simulator's team in one round. Measured at K = 500, T = 8 on
+   this CPU, the graph with the scored rollout takes what the rollout followed by the cost's launch takes (within
+   about 1 %: the costs' arithmetic stays, only their pass over the cached rollout goes); with two threads it saves
+   the second round of the team (5-10 % of the evaluation);
 2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
    with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
    c_t (+ gamma^T c_T)`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the
@@ -567,12 +577,7 @@ class CapturedIteration:
         wp.capture_launch(graphs[0])
         simulator = recorded.simulator
         if self._rollout_tasks:  # the scored rollout's chunks on the simulator's threads, balanced as its own
-            sizes = simulator.chunk_sizes
-            starts, ends = simulator._team.run(self._rollout_tasks)
-            simulator._balance.observe(sizes, starts, ends)
-            proposal = simulator._balance.propose(sizes)
-            if proposal is not None:  # new chunks: the next call recaptures (its key holds the chunk sizes)
-                simulator._sizes, simulator._launches = proposal, None
+            simulator.run_chunks(self._rollout_tasks)  # new chunk sizes: the next call recaptures (the key holds them)
         elif len(graphs) > 1:  # the simulator's threaded rollout (its balanced chunks), the costs on the same threads
             simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
             simulator._team.run(self._cost_tasks)

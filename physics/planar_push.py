@@ -450,17 +450,18 @@ def planar_push_rollout_kernel(
 
 @functools.cache
 def costed_rollout_kernel(step_cost: wp.Function, parameters: type) -> wp.Kernel:
-    """The fused rollout kernel that also writes each control step's cost: after step t of world w (its states and
-    contact forces stored as :func:`planar_push_rollout_kernel` stores them),
+    """The fused rollout kernel that also writes each control step's cost: thread i rolls out world ``w =
+    first_world + i`` (a launch of n threads covers the worlds ``first_world .. first_world + n - 1`` of the whole
+    arrays: a chunk moves with two scalars) and after its step t (the states and contact forces stored as
+    :func:`planar_push_rollout_kernel` stores them) writes
 
-        costs[w, t] = step_cost(p, first_world + w, t, q_R, qd_R, q_O, qd_O, F, u)
+        costs[w, t] = step_cost(p, w, t, q_R, qd_R, q_O, qd_O, F, u)
 
-    with ``p`` the cost's parameters (a value of the Warp struct ``parameters``), the world's index among all
-    worlds (``first_world``: the first world of the launch's chunk of rows), the robot and object poses ``(x, y,
-    yaw)`` and velocities ``(v_x, v_y, omega)`` after the step, its contact forces ``F`` ``(2,)`` and the step's
-    input ``u = (v_1, v_2, omega)`` (:func:`read_control`). ``step_cost`` is a ``wp.func`` of that signature
-    returning a float (the cost's own code: physics knows only the signature). One kernel per pair, in a Warp
-    module of its own."""
+    with ``p`` the cost's parameters (a value of the Warp struct ``parameters``), the robot and object poses ``(x,
+    y, yaw)`` and velocities ``(v_x, v_y, omega)`` after the step, its contact forces ``F`` ``(2,)`` and the
+    step's input ``u = (v_1, v_2, omega)`` (:func:`read_control`). ``step_cost`` is a ``wp.func`` of that
+    signature returning a float (the cost's own code: physics knows only the signature). One kernel per pair, in
+    a Warp module of its own."""
 
     def costed_rollout(
         controls: wp.array3d(dtype=float),
@@ -477,7 +478,7 @@ def costed_rollout_kernel(step_cost: wp.Function, parameters: type) -> wp.Kernel
         contacts: wp.array3d(dtype=float),
         costs: wp.array2d(dtype=float),
     ):
-        w = wp.tid()
+        w = first_world + wp.tid()
         b = body_constants(params, w, c)
         suction_w = suction[w]
         rq, rqd, oq, oqd = load_state(initial, w)
@@ -485,7 +486,7 @@ def costed_rollout_kernel(step_cost: wp.Function, parameters: type) -> wp.Kernel
             u = read_control(controls, w, t, c)
             rq, rqd, oq, oqd, contact = control_step(rq, rqd, oq, oqd, u, b, c, suction_w, circles, boxes)
             store_step(states, contacts, w, t, rq, rqd, oq, oqd, contact)
-            costs[w, t] = step_cost(cost_parameters, first_world + w, t, rq, rqd, oq, oqd, contact, u)
+            costs[w, t] = step_cost(cost_parameters, w, t, rq, rqd, oq, oqd, contact, u)
 
     costed_rollout.__annotations__["cost_parameters"] = parameters
     return wp.kernel(costed_rollout, enable_backward=False, module="unique")
@@ -756,10 +757,9 @@ class PlanarPush(WarpSimulator):
         if struct is None:
             raise ValueError(f"parameters: expected a value of a Warp struct, got {type(parameters).__name__}")
         kernel = costed_rollout_kernel(step_cost, struct)
-        inputs = [wp.from_torch(controls[worlds]), self._params_wp[worlds], self._initial_wp[worlds], self._circles_wp,
-                  self._boxes_wp, self.constants, self._suction_wp[worlds], controls.shape[1], worlds.start,
-                  parameters, wp.from_torch(states[worlds]), wp.from_torch(contacts[worlds]),
-                  wp.from_torch(costs[worlds])]  # fmt: skip
+        inputs = [wp.from_torch(controls), self._params_wp, self._initial_wp, self._circles_wp, self._boxes_wp,
+                  self.constants, self._suction_wp, controls.shape[1], worlds.start, parameters, wp.from_torch(states),
+                  wp.from_torch(contacts), wp.from_torch(costs)]  # fmt: skip
         return kernel, worlds.stop - worlds.start, inputs
 
     def _record_substep(self, j, controls, params, substates, subcontacts) -> None:

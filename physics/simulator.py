@@ -266,10 +266,36 @@ class WarpSimulator(Simulator):
                               contacts: torch.Tensor, costs: torch.Tensor, worlds: slice | None = None):  # fmt: skip
         """``(kernel, dim, inputs)`` of the fused rollout that also writes each control step's cost ``costs``
         ``(K, T)`` (``step_cost``, a ``wp.func`` of the signature that the subclass documents, with ``parameters``, a
-        value of a Warp struct) over the worlds ``worlds`` (default all; the arguments are views of their rows), for
-        ``wp.launch`` (e.g. inside a graph capture); buffers as :meth:`rollout_into`'s. None where the simulator
-        offers no such kernel (this default)."""
+        value of a Warp struct) over the worlds ``worlds`` (default all), for ``wp.launch`` (e.g. inside a graph
+        capture); buffers as :meth:`rollout_into`'s. ``inputs`` end with ``(first_world, parameters, states,
+        contacts, costs)``: the arrays are whole, the launch's ``dim`` threads score the worlds from ``first_world``
+        on (``worlds.start``). None where the simulator offers no such kernel (this default)."""
         return None
+
+    def scored_rollout_round(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
+                             contacts: torch.Tensor, costs: torch.Tensor):  # fmt: skip
+        """With :meth:`set_threads`: the scored rollout (:meth:`costed_rollout_launch`) recorded once per rollout
+        thread over these buffers; returns ``(run, launches)``: ``run()`` replays thread i's launch over chunk i of
+        the current :attr:`chunk_sizes` (its dimension and first world set, no re-recording) in one balanced round
+        (:meth:`run_chunks`); the caller keeps ``launches`` alive with the buffers. None where the simulator offers
+        no scored rollout."""
+        launch = self.costed_rollout_launch(step_cost, parameters, controls, states, contacts, costs)
+        if launch is None or self._team is None:
+            return None
+        kernel, dim, inputs = launch
+        first_world = len(inputs) - 5
+        launches = [RecordedLaunch(kernel, dim, inputs, device=self.device) for _ in range(self.threads)]
+        runs = [launch.run for launch in launches]
+
+        def run() -> None:
+            start = 0
+            for recorded, size in zip(launches, self.chunk_sizes, strict=True):
+                recorded.set_dim(size)
+                recorded.set_scalars(first_world, (start,))
+                start += size
+            self.run_chunks(runs)
+
+        return run, (launches, inputs)
 
     def rollout_costed_into(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
                             contacts: torch.Tensor, costs: torch.Tensor) -> None:  # fmt: skip

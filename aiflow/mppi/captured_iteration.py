@@ -24,8 +24,9 @@ then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
    ``push_pull_rollout_step_cost`` with the cost-to-go after the last step), the rollout and the cost's launches are
    one launch (``fuse_step_costs``, default on): each world's thread writes ``c[b, k, t]`` after its step t from the
    same ``wp.func`` terms and bound tables, so the step costs are those of the separate launches to the bit; with n
-   threads, one graph per thread over its chunk of worlds (the simulator's balanced chunk sizes, which the graphs'
-   key holds: a new balance recaptures), run on the simulator's team in one round. Measured at K = 500, T = 8 on
+   threads, the sampling graph, then one recorded launch per thread over its chunk of worlds
+   (:meth:`physics.simulator.WarpSimulator.scored_rollout_round`: the simulator's balanced chunks, which move
+   without a recapture) in one round of the team. Measured at K = 500, T = 8 on
    this CPU, the graph with the scored rollout takes what the rollout followed by the cost's launch takes (within
    about 1 %: the costs' arithmetic stays, only their pass over the cached rollout goes); with two threads it saves
    the second round of the team (5-10 % of the evaluation);
@@ -69,7 +70,6 @@ with global eta bounds) runs the recorded launches.
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 
 import torch
@@ -430,7 +430,7 @@ class CapturedIteration:
         self._key: tuple | None = None
         self._graph = None  # (the evaluation graph, or the sampling and the per-thread cost graphs; what they read)
         self._cost_tasks: list = []  # the per-thread cost graphs' replays (several rollout threads)
-        self._rollout_tasks: list = []  # the per-thread graphs of the rollout with its step costs (fused)
+        self._scored_round = None  # several threads, fused: one round of the scored rollout's per-thread launches
         self._fused = False  # whether the graphs roll out with the step costs inside the rollout
         self._update_key: tuple | None = None
         self._update = None  # (update graph, the arrays it reads)
@@ -464,7 +464,6 @@ class CapturedIteration:
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
             bool(controller._scaled_noise), sampler, tuple(self._bank.shape), self.recorded.simulator._team,
             type(self._launches), *cost_key, self._fused,
-            tuple(self.recorded.simulator.chunk_sizes) if self._fused else None,
         )  # fmt: skip
 
     def _draw_noise(self, controller) -> None:
@@ -526,17 +525,11 @@ class CapturedIteration:
                 cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal, slice(0, samples))]
         finally:
             graphs = [wp.capture_end(device="cpu")]
-        self._rollout_tasks = []
-        if team is not None and step_cost is not None:  # one graph per rollout thread: its chunk of worlds, scored
-            cost_arrays = [step_cost]
-            starts = list(itertools.accumulate(simulator.chunk_sizes, initial=0))
-            for start, stop in zip(starts[:-1], starts[1:], strict=True):
-                wp.capture_begin(device="cpu")
-                try:
-                    cost_arrays.append(costed_rollout(slice(start, stop)))
-                finally:
-                    graphs.append(wp.capture_end(device="cpu"))
-            self._rollout_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
+        self._scored_round = None
+        if team is not None and step_cost is not None:  # a recorded launch per rollout thread, over its chunk
+            self._scored_round, launches = simulator.scored_rollout_round(*step_cost, controls_rows, recorded.states,
+                                                                          recorded.contacts, cost_rows)  # fmt: skip
+            cost_arrays = [step_cost, launches]
         elif team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
             chunks = min(team.threads, samples)  # fewer samples than threads: the other threads idle
             bounds_k = [samples * i // chunks for i in range(chunks + 1)]
@@ -550,8 +543,8 @@ class CapturedIteration:
                     graphs.append(wp.capture_end(device="cpu"))
         # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
         self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
-        self._cost_tasks = [] if self._rollout_tasks else [functools.partial(wp.capture_launch, g) for g in graphs[1:]]
-        if team is not None and not self._rollout_tasks:
+        self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
+        if team is not None and self._scored_round is None:
             self._cost_tasks += [_idle] * (team.threads - len(self._cost_tasks))
 
     def evaluate(self, controller) -> torch.Tensor | None:
@@ -576,8 +569,8 @@ class CapturedIteration:
         graphs, keep = self._graph
         wp.capture_launch(graphs[0])
         simulator = recorded.simulator
-        if self._rollout_tasks:  # the scored rollout's chunks on the simulator's threads, balanced as its own
-            simulator.run_chunks(self._rollout_tasks)  # new chunk sizes: the next call recaptures (the key holds them)
+        if self._scored_round is not None:  # the scored rollout's chunks on the simulator's threads, balanced
+            self._scored_round()
         elif len(graphs) > 1:  # the simulator's threaded rollout (its balanced chunks), the costs on the same threads
             simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
             simulator._team.run(self._cost_tasks)

@@ -175,4 +175,5 @@ def test_two_rollout_threads_give_the_same_commands():
     for controller, _ in pair:
         controller.model.simulator.set_threads(2)
     _step_both(pair, 5)
-    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a scored rollout chunk per thread
+    captured = pair[0][0]._captured  # the sampling graph, then the scored rollout's launch per thread
+    assert len(captured._graph[0]) == 1 and captured._scored_round is not None

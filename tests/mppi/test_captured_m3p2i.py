@@ -181,11 +181,13 @@ def test_two_rollout_threads_give_the_same_commands_and_a_new_thread_count_recap
     for controller, _ in pair:
         controller.model.simulator.set_threads(2)
     _step_both(pair, 5)
-    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a scored rollout chunk per thread
+    captured = pair[0][0]._captured  # the sampling graph, then the scored rollout's launch per thread
+    assert len(captured._graph[0]) == 1 and captured._scored_round is not None
+    graph = captured._graph
     for controller, _ in pair:
         controller.model.simulator.set_threads(1)
     _step_both(pair, 3)
-    assert len(pair[0][0]._captured._graph[0]) == 1
+    assert captured._graph is not graph and captured._scored_round is None  # one graph: sampling, scored rollout
 
 
 @pytest.mark.parametrize("sampler", ["halton", "gaussian"])
@@ -240,5 +242,6 @@ def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands(fu
 
     pair = (small(True), small(False))
     _step_both(pair, 4)
-    # the sampling, then a scored rollout chunk per thread (6 worlds), or three cost graphs (3 samples per problem)
-    assert len(pair[0][0]._captured._graph[0]) == (5 if fuse else 4)
+    # the sampling graph (the scored rollout's launch per thread after it), or with three cost graphs (3 samples per
+    # problem: the fourth thread has none)
+    assert len(pair[0][0]._captured._graph[0]) == (1 if fuse else 4)

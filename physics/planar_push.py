@@ -380,7 +380,7 @@ def control_step(
     circles: wp.array(dtype=wp.vec3),
     boxes: wp.array2d(dtype=float),
 ):
-    """One control step of ``c.substeps`` sub-steps with the input ``u`` (:func:`read_control`): ``(rq, rqd, oq,
+    """One control step of ``c.substeps`` sub-steps with the input ``u`` (``read_control``): ``(rq, rqd, oq,
     oqd, contact)``, the state after it and its contact forces ``(2,)`` (obstacle force on the robot, on the object,
     averaged over the sub-steps)."""
     n_obstacles = circles.shape[0] + boxes.shape[0]
@@ -453,13 +453,13 @@ def costed_rollout_kernel(step_cost: wp.Function, parameters: type) -> wp.Kernel
     """The fused rollout kernel that also writes each control step's cost: thread i rolls out world ``w =
     first_world + i`` (a launch of n threads covers the worlds ``first_world .. first_world + n - 1`` of the whole
     arrays: a chunk moves with two scalars) and after its step t (the states and contact forces stored as
-    :func:`planar_push_rollout_kernel` stores them) writes
+    ``planar_push_rollout_kernel`` stores them) writes
 
         costs[w, t] = step_cost(p, w, t, q_R, qd_R, q_O, qd_O, F, u)
 
     with ``p`` the cost's parameters (a value of the Warp struct ``parameters``), the robot and object poses ``(x,
     y, yaw)`` and velocities ``(v_x, v_y, omega)`` after the step, its contact forces ``F`` ``(2,)`` and the
-    step's input ``u = (v_1, v_2, omega)`` (:func:`read_control`). ``step_cost`` is a ``wp.func`` of that
+    step's input ``u = (v_1, v_2, omega)`` (``read_control``). ``step_cost`` is a ``wp.func`` of that
     signature returning a float (the cost's own code: physics knows only the signature). One kernel per pair, in
     a Warp module of its own."""
 

@@ -170,8 +170,8 @@ def push_cost_kernel(
 
 @wp.struct
 class PushStepCostParameters:
-    """What :func:`push_rollout_step_cost` reads: the goal rows, the counted contact groups, the symmetry period and
-    the weight rows of :func:`push_cost_kernel` (1 row shared or one per problem), and K, the samples per problem
+    """What ``push_rollout_step_cost`` reads: the goal rows, the counted contact groups, the symmetry period and
+    the weight rows of ``push_cost_kernel`` (1 row shared or one per problem), and K, the samples per problem
     (world w of a rollout of ``B K`` worlds is sample ``w mod K`` of problem ``w // K``)."""
 
     goal_pos: wp.array2d(dtype=float)
@@ -195,7 +195,7 @@ def push_rollout_step_cost(
     contact: wp.vec2,
     control: wp.vec3,
 ) -> float:
-    """The step cost ``c = sum_i w_i phi_i`` of :func:`push_cost_kernel` inside a planar-push rollout
+    """The step cost ``c = sum_i w_i phi_i`` of ``push_cost_kernel`` inside a planar-push rollout
     (:func:`physics.planar_push.costed_rollout_kernel`'s signature: poses ``(x, y, yaw)`` after step t of world
     ``world``, its contact forces ``(2,)``): the same terms and the same arithmetic, hence the same value."""
     b = world // p.samples

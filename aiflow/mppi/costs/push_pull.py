@@ -299,7 +299,7 @@ def cost_to_go_kernel(
     goal: wp.array(dtype=float),
     out: wp.array2d(dtype=float),
 ):
-    """Thread ``(b, k)``: ``C_T`` (:func:`cost_to_go_of`) from the final step of sample k of problem b, with the
+    """Thread ``(b, k)``: ``C_T`` (``cost_to_go_of``) from the final step of sample k of problem b, with the
     parameters of row ``min(b, rows - 1)`` of ``table``."""
     b, k = wp.tid()
     t = robot_pos.shape[2] - 1
@@ -439,7 +439,7 @@ def push_pull_step_cost_of(
 ) -> float:
     """The step cost of the module docstring of step t from the robot and object positions, the object yaw, the
     summed contact force and the commanded velocity ``(u_x, u_y)``, with row r of the weights, row o of the
-    obstacles and row s of the speed limits (:func:`push_pull_kernel`)."""
+    obstacles and row s of the speed limits (``push_pull_kernel``)."""
     dx = rx - ox
     dy = ry - oy
     robot_object = wp.sqrt(dx * dx + dy * dy)
@@ -488,7 +488,7 @@ def push_pull_kernel(
     actuation_distance: float,
     out: wp.array3d(dtype=float),
 ):
-    """Thread ``(b, k)``: the step cost of the module docstring (:func:`push_pull_step_cost_of`) for every step t,
+    """Thread ``(b, k)``: the step cost of the module docstring (``push_pull_step_cost_of``) for every step t,
     weights of row ``min(b, rows - 1)`` (one row shared or one per problem), obstacle ``[x, y, v_x, v_y]`` likewise,
     plus the soft speed limit of :meth:`CostToGo.running` with the row ``[w_speed, v_max, d_speed]`` of
     ``speed_limit`` (likewise; ``w_speed = 0``: none)."""
@@ -509,7 +509,7 @@ def push_pull_kernel(
 
 @wp.struct
 class PushPullStepCostParameters:
-    """What :func:`push_pull_rollout_step_cost` reads: the tables and scalars of :func:`push_pull_kernel`, the
+    """What ``push_pull_rollout_step_cost`` reads: the tables and scalars of ``push_pull_kernel``, the
     cost-to-go table (``_KERNEL_FIELDS`` rows) and its output ``(B, K)`` where ``terminal`` is 1, the last step
     ``T - 1`` and K, the samples per problem (world w is sample ``w mod K`` of problem ``w // K``)."""
 
@@ -539,9 +539,9 @@ def push_pull_rollout_step_cost(
     contact: wp.vec2,
     control: wp.vec3,
 ) -> float:
-    """The step cost of :func:`push_pull_kernel` inside a planar-push rollout
+    """The step cost of ``push_pull_kernel`` inside a planar-push rollout
     (:func:`physics.planar_push.costed_rollout_kernel`'s signature; an omnidirectional base, whose input is the
-    kernel's ``(u_x, u_y)``), and after the last step the cost-to-go of :func:`cost_to_go_kernel` into
+    kernel's ``(u_x, u_y)``), and after the last step the cost-to-go of ``cost_to_go_kernel`` into
     ``p.cost_to_go`` (a function of the final state only): the same terms and arithmetic, hence the same values."""
     b = world // p.samples
     force = float(0.0)  # noqa: UP018 (a Warp dynamic variable)

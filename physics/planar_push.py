@@ -749,7 +749,10 @@ class PlanarPush(WarpSimulator):
                   self.constants, self._suction_wp, horizon, states, contacts]  # fmt: skip
         return planar_push_rollout_kernel, inputs
 
-    def costed_rollout_launch(self, step_cost, parameters, controls, states, contacts, costs, worlds=None):
+    def costed_rollout_launch(
+        self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor,
+        costs: torch.Tensor, worlds: slice | None = None,
+    ) -> tuple[wp.Kernel, int, list]:  # fmt: skip
         """:meth:`physics.simulator.WarpSimulator.costed_rollout_launch` with :func:`costed_rollout_kernel`'s
         signature for ``step_cost``."""
         worlds = slice(0, self.num_worlds) if worlds is None else worlds

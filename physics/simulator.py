@@ -30,7 +30,7 @@ import itertools
 import math
 import numbers
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import ClassVar
 
 import torch
@@ -262,8 +262,9 @@ class WarpSimulator(Simulator):
                                  f"(T >= 1), got {value.dtype} {tuple(value.shape)} on {value.device}")  # fmt: skip
         return horizon
 
-    def costed_rollout_launch(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
-                              contacts: torch.Tensor, costs: torch.Tensor, worlds: slice | None = None):  # fmt: skip
+    def costed_rollout_launch(self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor,
+                              contacts: torch.Tensor, costs: torch.Tensor,
+                              worlds: slice | None = None) -> tuple[wp.Kernel, int, list] | None:  # fmt: skip
         """``(kernel, dim, inputs)`` of the fused rollout that also writes each control step's cost ``costs``
         ``(K, T)`` (``step_cost``, a ``wp.func`` of the signature that the subclass documents, with ``parameters``, a
         value of a Warp struct) over the worlds ``worlds`` (default all), for ``wp.launch`` (e.g. inside a graph
@@ -272,13 +273,15 @@ class WarpSimulator(Simulator):
         on (``worlds.start``). None where the simulator offers no such kernel (this default)."""
         return None
 
-    def scored_rollout_round(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
-                             contacts: torch.Tensor, costs: torch.Tensor):  # fmt: skip
+    def scored_rollout_round(
+        self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor,
+        costs: torch.Tensor,
+    ) -> tuple[Callable[[], None], tuple] | None:  # fmt: skip
         """With :meth:`set_threads`: the scored rollout (:meth:`costed_rollout_launch`) recorded once per rollout
         thread over these buffers; returns ``(run, launches)``: ``run()`` replays thread i's launch over chunk i of
         the current :attr:`chunk_sizes` (its dimension and first world set, no re-recording) in one balanced round
-        (:meth:`run_chunks`); the caller keeps ``launches`` alive with the buffers. None where the simulator offers
-        no scored rollout."""
+        (:meth:`run_chunks`); the caller keeps ``launches`` alive with the buffers. None without rollout threads or
+        where the simulator offers no scored rollout."""
         launch = self.costed_rollout_launch(step_cost, parameters, controls, states, contacts, costs)
         if launch is None or self._team is None:
             return None
@@ -297,7 +300,7 @@ class WarpSimulator(Simulator):
 
         return run, (launches, inputs)
 
-    def rollout_costed_into(self, step_cost, parameters, controls: torch.Tensor, states: torch.Tensor,
+    def rollout_costed_into(self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor,
                             contacts: torch.Tensor, costs: torch.Tensor) -> None:  # fmt: skip
         """:meth:`rollout_into` that also writes the step costs ``costs`` ``(K, T)`` (:meth:`costed_rollout_launch`),
         in one launch on this thread; ValueError where the simulator offers no such kernel."""
@@ -419,7 +422,7 @@ class WarpSimulator(Simulator):
         else:
             self.run_chunks([launch.run for (launch, _, _), _ in self._launches])
 
-    def run_chunks(self, tasks) -> None:
+    def run_chunks(self, tasks: Sequence[Callable[[], None]]) -> None:
         """Run ``tasks[i]``, the work over the worlds of chunk i (:attr:`chunk_sizes`), on rollout thread i
         (:meth:`set_threads`), and balance the chunks from their measured times as the fused rollout does: the chunk
         sizes may change after the call (a caller that recorded launches over the chunks records them again)."""

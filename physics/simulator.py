@@ -19,7 +19,8 @@ re-drawn by :meth:`WarpSimulator.resample`. A "real world" is the same class bui
 
 Subclasses provide the kernels: ``_rollout_inputs`` (the fused kernel: the whole time loop in one launch, one
 thread per world, forward only) and ``_record_substep`` (one sub-step as differentiable launches, recorded on
-a tape by :meth:`WarpSimulator.rollout_differentiable`).
+a tape by :meth:`WarpSimulator.rollout_differentiable`); optionally ``costed_rollout_launch`` (the fused kernel that
+also writes each step's cost from a caller's ``wp.func``, :meth:`WarpSimulator.rollout_costed_into`).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import itertools
 import math
 import numbers
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import ClassVar
 
 import torch
@@ -243,16 +244,73 @@ class WarpSimulator(Simulator):
         ``states`` ``(K, T, D)`` (laid out by ``state_layout``; :meth:`state_entries` names them) and ``contacts``
         ``(K, T, C)``, all float32, contiguous, on the simulator's device (a control loop that keeps its buffers
         between calls). The controls are not tested for finiteness: non-finite inputs give non-finite rows."""
+        horizon = self._check_buffers(controls, states, contacts)
+        with torch_stream(self.torch_device):
+            self._launch_fused(controls, states, contacts, horizon)
+
+    def _check_buffers(self, controls: torch.Tensor, *outputs: torch.Tensor) -> int:
+        """``controls`` ``(K, T, m)`` and the outputs (states ``(K, T, D)``, contacts ``(K, T, C)``, then the step
+        costs ``(K, T)`` where given) as :meth:`rollout_into` takes them; returns T."""
         k, horizon = self.num_worlds, controls.shape[1] if controls.dim() == 3 else 0
-        expected = ((k, horizon, self.control_dim), (k, horizon, self.state_dim), (k, horizon, self.num_contact_groups))
-        for name, value, shape in zip(("controls", "states", "contacts"), (controls, states, contacts), expected,
-                                      strict=True):  # fmt: skip
+        expected = ((k, horizon, self.control_dim), (k, horizon, self.state_dim), (k, horizon, self.num_contact_groups),
+                    (k, horizon))  # fmt: skip
+        names = ("controls", "states", "contacts", "costs")
+        for name, value, shape in zip(names, (controls, *outputs), expected, strict=False):
             if (tuple(value.shape) != shape or value.dtype != torch.float32 or not value.is_contiguous()
                     or value.device != self.torch_device or horizon < 1):  # fmt: skip
                 raise ValueError(f"{name}: expected a contiguous float32 tensor {shape} on {self.torch_device} "
                                  f"(T >= 1), got {value.dtype} {tuple(value.shape)} on {value.device}")  # fmt: skip
+        return horizon
+
+    def costed_rollout_launch(self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor,
+                              contacts: torch.Tensor, costs: torch.Tensor,
+                              worlds: slice | None = None) -> tuple[wp.Kernel, int, list] | None:  # fmt: skip
+        """``(kernel, dim, inputs)`` of the fused rollout that also writes each control step's cost ``costs``
+        ``(K, T)`` (``step_cost``, a ``wp.func`` of the signature that the subclass documents, with ``parameters``, a
+        value of a Warp struct) over the worlds ``worlds`` (default all), for ``wp.launch`` (e.g. inside a graph
+        capture); buffers as :meth:`rollout_into`'s. ``inputs`` end with ``(first_world, parameters, states,
+        contacts, costs)``: the arrays are whole, the launch's ``dim`` threads score the worlds from ``first_world``
+        on (``worlds.start``). None where the simulator offers no such kernel (this default)."""
+        return None
+
+    def scored_rollout_round(
+        self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor,
+        costs: torch.Tensor,
+    ) -> tuple[Callable[[], None], tuple] | None:  # fmt: skip
+        """With :meth:`set_threads`: the scored rollout (:meth:`costed_rollout_launch`) recorded once per rollout
+        thread over these buffers; returns ``(run, launches)``: ``run()`` replays thread i's launch over chunk i of
+        the current :attr:`chunk_sizes` (its dimension and first world set, no re-recording) in one balanced round
+        (:meth:`run_chunks`); the caller keeps ``launches`` alive with the buffers. None without rollout threads or
+        where the simulator offers no scored rollout."""
+        launch = self.costed_rollout_launch(step_cost, parameters, controls, states, contacts, costs)
+        if launch is None or self._team is None:
+            return None
+        kernel, dim, inputs = launch
+        first_world = len(inputs) - 5
+        launches = [RecordedLaunch(kernel, dim, inputs, device=self.device) for _ in range(self.threads)]
+        runs = [launch.run for launch in launches]
+
+        def run() -> None:
+            start = 0
+            for recorded, size in zip(launches, self.chunk_sizes, strict=True):
+                recorded.set_dim(size)
+                recorded.set_scalars(first_world, (start,))
+                start += size
+            self.run_chunks(runs)
+
+        return run, (launches, inputs)
+
+    def rollout_costed_into(self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor,
+                            contacts: torch.Tensor, costs: torch.Tensor) -> None:  # fmt: skip
+        """:meth:`rollout_into` that also writes the step costs ``costs`` ``(K, T)`` (:meth:`costed_rollout_launch`),
+        in one launch on this thread; ValueError where the simulator offers no such kernel."""
+        self._check_buffers(controls, states, contacts, costs)
+        launch = self.costed_rollout_launch(step_cost, parameters, controls, states, contacts, costs)
+        if launch is None:
+            raise ValueError(f"step_cost: {type(self).__name__} offers no rollout with step costs")
+        kernel, dim, inputs = launch
         with torch_stream(self.torch_device):
-            self._launch_fused(controls, states, contacts, horizon)
+            wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
 
     def step(self, control: torch.Tensor) -> Step:
         """Advance the worlds by one control step with ``control`` ``(m,)`` (one world) or ``(K, m)``, keep
@@ -362,11 +420,18 @@ class WarpSimulator(Simulator):
         if self._team is None:
             self._launches[0][0][0].run(self.torch_device)
         else:
-            starts, ends = self._team.run([launch.run for (launch, _, _), _ in self._launches])
-            self._balance.observe(sizes, starts, ends)
-            proposal = self._balance.propose(sizes)
-            if proposal is not None:
-                self._sizes, self._launches = proposal, None
+            self.run_chunks([launch.run for (launch, _, _), _ in self._launches])
+
+    def run_chunks(self, tasks: Sequence[Callable[[], None]]) -> None:
+        """Run ``tasks[i]``, the work over the worlds of chunk i (:attr:`chunk_sizes`), on rollout thread i
+        (:meth:`set_threads`), and balance the chunks from their measured times as the fused rollout does: the chunk
+        sizes may change after the call (a caller that recorded launches over the chunks records them again)."""
+        sizes = self.chunk_sizes
+        starts, ends = self._team.run(tasks)
+        self._balance.observe(sizes, starts, ends)
+        proposal = self._balance.propose(sizes)
+        if proposal is not None:
+            self._sizes, self._launches = proposal, None
 
     # ------------------------------------------------------------ subclasses
     def _per_world_inputs(self) -> tuple:

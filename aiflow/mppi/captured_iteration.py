@@ -18,7 +18,18 @@ then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
    the sampling is a graph of its own, then the simulator's own threaded rollout runs (``rollout_into``: its
    balanced chunks of worlds, one recorded launch per thread, as on the recorded path), then n cost graphs, one per
    thread of the simulator's team, each over its n-th of the K samples of every problem (the same kernels on views
-   of those samples); a new thread count recaptures;
+   of those samples); a new thread count recaptures. Where the simulator offers a rollout that scores its own steps
+   (:meth:`physics.simulator.WarpSimulator.costed_rollout_launch`: the planar push) and the cost a step cost of that
+   signature (the weighted push cost's ``push_rollout_step_cost``, the push-pull costs'
+   ``push_pull_rollout_step_cost`` with the cost-to-go after the last step), the rollout and the cost's launches are
+   one launch (``fuse_step_costs``, default on): each world's thread writes ``c[b, k, t]`` after its step t from the
+   same ``wp.func`` terms and bound tables, so the step costs are those of the separate launches to the bit; with n
+   threads, the sampling graph, then one recorded launch per thread over its chunk of worlds
+   (:meth:`physics.simulator.WarpSimulator.scored_rollout_round`: the simulator's balanced chunks, which move
+   without a recapture) in one round of the team. Measured at K = 500, T = 8 on
+   this CPU, the graph with the scored rollout takes what the rollout followed by the cost's launch takes (within
+   about 1 %: the costs' arithmetic stays, only their pass over the cached rollout goes); with two threads it saves
+   the second round of the team (5-10 % of the evaluation);
 2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
    with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
    c_t (+ gamma^T c_T)`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the
@@ -67,18 +78,27 @@ import warp as wp
 from aiflow.mppi import stages
 from aiflow.mppi.costs.base import CostStack, WeightedCost
 from aiflow.mppi.costs.push import FusedPushTerms
-from aiflow.mppi.costs.push_kernel import _check_model, _check_rollout, push_cost_kernel
+from aiflow.mppi.costs.push_kernel import (
+    PushStepCostParameters,
+    _check_model,
+    _check_rollout,
+    push_cost_kernel,
+    push_rollout_step_cost,
+)
 from aiflow.mppi.costs.push_pull import (
     PushPullCost,
+    PushPullStepCostParameters,
     StackedPushPullCost,
     _cost_to_go_rows,
     cost_to_go_kernel,
     push_pull_kernel,
+    push_pull_rollout_step_cost,
 )
 from aiflow.mppi.recorded_evaluation import RecordedEvaluation
 from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import all_finite
 from aiflow.mppi.weighting import BoundFusedUpdate
+from physics.planar_push import PlanarPush
 from physics.simulator import WarpSimulator
 
 __all__ = ["CapturedIteration", "capture_available", "sample_kernel"]
@@ -255,6 +275,26 @@ class _PushCostLaunch:
                   device=recorded.simulator.device)  # fmt: skip
         return inputs, outputs, push_model
 
+    def fusable(self, cost, recorded: RecordedEvaluation) -> bool:
+        """Whether the rollout can score its own steps (:meth:`rollout_step_cost`): a planar-push simulator, whose
+        state rows hold the positions and yaw that the fused terms read."""
+        fused = cost.fused
+        return isinstance(recorded.simulator, PlanarPush) and (fused.robot_key, fused.object_key, fused.yaw_key) == (
+            "robot_pos", "object_pos", "object_yaw")  # fmt: skip
+
+    def rollout_step_cost(self, cost, recorded: RecordedEvaluation, terminal: torch.Tensor) -> tuple:
+        """``(step cost wp.func, its parameters)`` for the simulator's costed rollout: the bound goals, weights and
+        groups that :meth:`launch` binds (the same values, hence the same step costs), after :meth:`prepare`."""
+        push_model = self._push_model
+        _check_model(push_model, recorded.contacts.shape[-1], recorded.shape[0])
+        parameters = PushStepCostParameters()
+        parameters.goal_pos, parameters.alignment_goal, parameters.goal_yaw = (wp.from_torch(x) for x in self._goals)
+        parameters.groups = wp.from_torch(push_model._groups, dtype=wp.int32)
+        parameters.period = push_model.period
+        parameters.weights = wp.from_torch(self._weights)
+        parameters.samples = recorded.shape[1]
+        return push_rollout_step_cost, parameters
+
     def has_terminal(self) -> bool:
         return False
 
@@ -327,6 +367,29 @@ class _PushPullLaunches:
                       device=device)  # fmt: skip
         return rollout, controls, tables, outputs
 
+    def fusable(self, cost, recorded: RecordedEvaluation) -> bool:
+        """Whether the rollout can score its own steps (:meth:`rollout_step_cost`): a planar-push simulator with
+        the omnidirectional input, whose ``(v_1, v_2)`` are the controls the step cost reads."""
+        return isinstance(recorded.simulator, PlanarPush) and recorded.simulator.control_dim == 3
+
+    def rollout_step_cost(self, cost, recorded: RecordedEvaluation, terminal: torch.Tensor) -> tuple:
+        """``(step cost wp.func, its parameters)`` for the simulator's costed rollout: the bound tables and scalars
+        that :meth:`launch` binds (the same values, hence the same step costs), and the cost-to-go into ``terminal``
+        ``(B, K)`` after the last step where a member has one; after :meth:`prepare`."""
+        parameters = PushPullStepCostParameters()
+        parameters.weights, parameters.goal, parameters.obstacle, parameters.speed_limit = (
+            wp.from_torch(x) for x in self._bound[:4]
+        )
+        parameters.dt, parameters.margin, parameters.actuation_distance = self._scalars
+        if self.has_terminal():
+            parameters.table, parameters.terminal = wp.from_torch(self._bound[4]), 1
+        else:  # read by no thread
+            parameters.table, parameters.terminal = wp.from_torch(terminal[:1, :1]), 0
+        parameters.cost_to_go = wp.from_torch(terminal)
+        parameters.last_step = recorded.shape[2] - 1
+        parameters.samples = recorded.shape[1]
+        return push_pull_rollout_step_cost, parameters
+
     def has_terminal(self) -> bool:
         """Whether a member has a terminal cost-to-go (then ``prepare`` bound its table)."""
         return len(self._bound) == 5
@@ -338,11 +401,18 @@ _COSTS = (_PushCostLaunch, _PushPullLaunches)
 class CapturedIteration:
     """The graphs of one controller's no-gradient iteration (module docstring) over ``recorded``'s buffers.
 
+    Attributes
+    ----------
+    fuse_step_costs : score the steps inside the rollout where the simulator and the cost offer it (default True;
+        False: the rollout, then the cost's launch, as before; the same costs either way).
+
     Parameters
     ----------
     recorded : the controller's :class:`aiflow.mppi.recorded_evaluation.RecordedEvaluation` (its buffers are the
         graphs' controls, state rows and contact forces).
     """
+
+    fuse_step_costs: bool = True
 
     def __init__(self, recorded: RecordedEvaluation):
         self.recorded = recorded
@@ -360,6 +430,8 @@ class CapturedIteration:
         self._key: tuple | None = None
         self._graph = None  # (the evaluation graph, or the sampling and the per-thread cost graphs; what they read)
         self._cost_tasks: list = []  # the per-thread cost graphs' replays (several rollout threads)
+        self._scored_round = None  # several threads, fused: one round of the scored rollout's per-thread launches
+        self._fused = False  # whether the graphs roll out with the step costs inside the rollout
         self._update_key: tuple | None = None
         self._update = None  # (update graph, the arrays it reads)
 
@@ -391,7 +463,7 @@ class CapturedIteration:
             plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
             bool(controller._scaled_noise), sampler, tuple(self._bank.shape), self.recorded.simulator._team,
-            type(self._launches), *cost_key,
+            type(self._launches), *cost_key, self._fused,
         )  # fmt: skip
 
     def _draw_noise(self, controller) -> None:
@@ -432,17 +504,33 @@ class CapturedIteration:
         device = simulator.device
         cost = controller.model.cost
         team = simulator._team
+        step_cost = self._launches.rollout_step_cost(cost, recorded, self.terminal) if self._fused else None
+        cost_rows = self.step_costs.view(batch * samples, horizon)
+
+        def costed_rollout(worlds: slice) -> list:
+            kernel, dim, inputs = simulator.costed_rollout_launch(*step_cost, controls_rows, recorded.states,
+                                                                  recorded.contacts, cost_rows, worlds)  # fmt: skip
+            wp.launch(kernel, dim=dim, inputs=inputs, device=device)
+            return inputs
+
         wp.capture_begin(device="cpu")
         try:
             wp.launch(sample_kernel, dim=(batch, samples), inputs=[wp.from_torch(x) for x in sample_arrays]
                       + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
                       device=device)  # fmt: skip
-            if team is None:
+            if team is None and step_cost is not None:  # the rollout scores its own steps
+                cost_arrays = [costed_rollout(slice(0, simulator.num_worlds)), step_cost]
+            elif team is None:
                 wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
                 cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal, slice(0, samples))]
         finally:
             graphs = [wp.capture_end(device="cpu")]
-        if team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
+        self._scored_round = None
+        if team is not None and step_cost is not None:  # a recorded launch per rollout thread, over its chunk
+            self._scored_round, launches = simulator.scored_rollout_round(*step_cost, controls_rows, recorded.states,
+                                                                          recorded.contacts, cost_rows)  # fmt: skip
+            cost_arrays = [step_cost, launches]
+        elif team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
             chunks = min(team.threads, samples)  # fewer samples than threads: the other threads idle
             bounds_k = [samples * i // chunks for i in range(chunks + 1)]
             cost_arrays = []
@@ -456,7 +544,7 @@ class CapturedIteration:
         # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
         self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
         self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
-        if team is not None:
+        if team is not None and self._scored_round is None:
             self._cost_tasks += [_idle] * (team.threads - len(self._cost_tasks))
 
     def evaluate(self, controller) -> torch.Tensor | None:
@@ -471,6 +559,7 @@ class CapturedIteration:
         if self._launches is None or not self._launches.applies(cost):
             self._launches = next(launches for launches in _COSTS if launches.applies(cost))()
         cost_key = self._launches.prepare(cost, recorded)
+        self._fused = self.fuse_step_costs and self._launches.fusable(cost, recorded)
         self._draw_noise(controller)
         bounds = controller.step_bounds()
         key = self.key(controller, cost_key, bounds)
@@ -478,12 +567,13 @@ class CapturedIteration:
             self._capture(controller, bounds)
             self._key = key
         graphs, keep = self._graph
-        if len(graphs) == 1:
-            wp.capture_launch(graphs[0])
-        else:  # sample, the simulator's threaded rollout (its balanced chunks), the costs on the same threads
-            wp.capture_launch(graphs[0])
-            recorded.simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
-            recorded.simulator._team.run(self._cost_tasks)
+        wp.capture_launch(graphs[0])
+        simulator = recorded.simulator
+        if self._scored_round is not None:  # the scored rollout's chunks on the simulator's threads, balanced
+            self._scored_round()
+        elif len(graphs) > 1:  # the simulator's threaded rollout (its balanced chunks), the costs on the same threads
+            simulator.rollout_into(keep[-1], recorded.states, recorded.contacts)
+            simulator._team.run(self._cost_tasks)
         step_costs = self.step_costs
         terminal = self.terminal if self._launches.has_terminal() else None
         broken = recorded.non_finite_worlds()

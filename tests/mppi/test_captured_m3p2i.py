@@ -181,11 +181,13 @@ def test_two_rollout_threads_give_the_same_commands_and_a_new_thread_count_recap
     for controller, _ in pair:
         controller.model.simulator.set_threads(2)
     _step_both(pair, 5)
-    assert len(pair[0][0]._captured._graph[0]) == 3  # the sampling, then a cost graph per thread
+    captured = pair[0][0]._captured  # the sampling graph, then the scored rollout's launch per thread
+    assert len(captured._graph[0]) == 1 and captured._scored_round is not None
+    graph = captured._graph
     for controller, _ in pair:
         controller.model.simulator.set_threads(1)
     _step_both(pair, 3)
-    assert len(pair[0][0]._captured._graph[0]) == 1
+    assert captured._graph is not graph and captured._scored_round is None  # one graph: sampling, scored rollout
 
 
 @pytest.mark.parametrize("sampler", ["halton", "gaussian"])
@@ -222,8 +224,12 @@ def test_modes_scored_by_different_cost_classes_run_the_recorded_launches():
     _step_both((mixed(True), mixed(False)), 3, captures=False)
 
 
-def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands():
+@pytest.mark.parametrize("fuse", [True, False])
+def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands(fuse, monkeypatch):
+    from aiflow.mppi.captured_iteration import CapturedIteration
     from tasks import _push_pull, push_pull
+
+    monkeypatch.setattr(CapturedIteration, "fuse_step_costs", fuse)
 
     def small(capture):
         planner, real = _push_pull.simulators(1, 2, 3, DT, 0)
@@ -236,4 +242,6 @@ def test_more_rollout_threads_than_samples_per_problem_give_the_same_commands():
 
     pair = (small(True), small(False))
     _step_both(pair, 4)
-    assert len(pair[0][0]._captured._graph[0]) == 4  # the sampling and three cost graphs
+    # the sampling graph (the scored rollout's launch per thread after it), or with three cost graphs (3 samples per
+    # problem: the fourth thread has none)
+    assert len(pair[0][0]._captured._graph[0]) == (1 if fuse else 4)

@@ -17,12 +17,21 @@ The caller keeps the tensors alive while the launch runs (descriptors hold no re
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import torch
 import warp as wp
 
-__all__ = ["RecordedLaunch", "array_descriptor", "cached_descriptor"]
+__all__ = ["CPU_CAPTURE_LOCK", "RecordedLaunch", "array_descriptor", "cached_descriptor"]
+
+#: Warp's CPU graph capture is one process-wide state: while a thread captures (``wp.capture_begin(device="cpu")``
+#: .. ``capture_end``), a CPU launch or graph replay from another thread fails ("cannot replay a CPU graph while a
+#: CPU graph capture is recording"), lands in the graph being recorded, or crashes the process. Every capture in
+#: aiflow holds this lock, and so does every call of the discrete flat-kernel step (its replays are microseconds);
+#: the MPPI graphs replayed on rollout threads do not (they run in parallel by design, between the controller's
+#: captures on its own thread). Re-entrant: a capture may start inside a locked call.
+CPU_CAPTURE_LOCK = threading.RLock()
 
 _ARRAY_DESCRIPTOR = None
 

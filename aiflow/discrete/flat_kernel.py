@@ -25,11 +25,11 @@ Warp has CPU capture. The buffers of each batch size are kept with the tables; f
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import torch
 import warp as wp
+
+from physics.replay import CPU_CAPTURE_LOCK
 
 from .maths import LOG_EPSILON
 
@@ -183,14 +183,15 @@ def _replay(launch: wp.Launch):
     """A zero-argument call that replays ``launch``: its CPU graph where this Warp captures on the CPU (about a
     microsecond per replay; a recorded launch rebuilds its argument struct at every call, about half a microsecond
     per argument), else the recorded launch itself."""
-    try:
-        wp.capture_begin(device="cpu")
-    except Exception:  # a Warp without CPU capture, or a capture already running
-        return launch.launch
-    try:
-        launch.launch()
-    finally:
-        graph = wp.capture_end(device="cpu")
+    with CPU_CAPTURE_LOCK:  # Warp's CPU capture is process-wide (physics.replay.CPU_CAPTURE_LOCK)
+        try:
+            wp.capture_begin(device="cpu")
+        except Exception:  # a Warp without CPU capture, or a capture already running
+            return launch.launch
+        try:
+            launch.launch()
+        finally:
+            graph = wp.capture_end(device="cpu")
     return lambda: wp.capture_launch(graph)
 
 
@@ -240,7 +241,9 @@ class FlatStepKernel:
         self._tables, self._novelty = tables, novelty
         self._arrays: dict | None = None
         self._runs: dict[int, _Run] = {}
-        self._lock = threading.Lock()  # one step at a time on the shared buffers (a launch releases the GIL)
+        # one step at a time on the shared buffers (a launch releases the GIL), and none while another thread
+        # captures a Warp CPU graph (process-wide; physics.replay.CPU_CAPTURE_LOCK): the process-wide lock
+        self._lock = CPU_CAPTURE_LOCK
 
     def __getstate__(self) -> dict:
         return {"_tables": self._tables, "_novelty": self._novelty}

@@ -99,6 +99,7 @@ from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import all_finite
 from aiflow.mppi.weighting import BoundFusedUpdate
 from physics.planar_push import PlanarPush
+from physics.replay import CPU_CAPTURE_LOCK
 from physics.simulator import WarpSimulator
 
 __all__ = ["CapturedIteration", "capture_available", "sample_kernel"]
@@ -165,8 +166,9 @@ def capture_available() -> bool:
     if not _AVAILABLE:
         try:
             wp.init()
-            wp.capture_begin(device="cpu")
-            wp.capture_end(device="cpu")
+            with CPU_CAPTURE_LOCK:
+                wp.capture_begin(device="cpu")
+                wp.capture_end(device="cpu")
             _AVAILABLE.append(True)
         except Exception:  # a Warp without CPU capture
             _AVAILABLE.append(False)
@@ -564,7 +566,8 @@ class CapturedIteration:
         bounds = controller.step_bounds()
         key = self.key(controller, cost_key, bounds)
         if not _same(key, self._key):
-            self._capture(controller, bounds)
+            with CPU_CAPTURE_LOCK:  # Warp's CPU capture is process-wide
+                self._capture(controller, bounds)
             self._key = key
         graphs, keep = self._graph
         wp.capture_launch(graphs[0])
@@ -602,12 +605,13 @@ class CapturedIteration:
                     for item in (bound, costs.data_ptr(), tuple(costs.shape), controls.data_ptr(),
                                  tuple(controls.shape)))  # fmt: skip
         if not _same(key, self._update_key):
-            wp.capture_begin(device="cpu")
-            try:
-                for bound, costs, controls in launches:
-                    bound.launch_into_capture(costs, controls)
-            finally:
-                graph = wp.capture_end(device="cpu")
+            with CPU_CAPTURE_LOCK:  # Warp's CPU capture is process-wide
+                wp.capture_begin(device="cpu")
+                try:
+                    for bound, costs, controls in launches:
+                        bound.launch_into_capture(costs, controls)
+                finally:
+                    graph = wp.capture_end(device="cpu")
             self._update, self._update_key = (graph, launches), key
         for bound, _, _ in launches:
             bound.copy_bounds()

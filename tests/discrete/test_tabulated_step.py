@@ -280,6 +280,33 @@ def test_threads_sharing_a_model_each_get_the_flat_kernel_step_of_their_own_inpu
     assert _kernel_batches(model) == {2}
 
 
+def test_threads_binding_new_batch_sizes_of_their_own_models_while_others_replay():
+    """Warp's CPU graph capture is process-wide: a thread that binds (captures) a new batch size of its model
+    while other threads replay theirs must not break them (physics.replay.CPU_CAPTURE_LOCK); failed or crashed
+    (segmentation fault, "cannot replay a CPU graph while a CPU graph capture is recording") without it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    models = [_random_joint_model(20 + i) for i in range(4)]
+    references = [_random_joint_model(20 + i) for i in range(4)]
+    cases = [(i, batch) for batch in (1, 2, 3, 4) for i in range(4)]
+    inputs = {case: (_random_observation(models[case[0]], case[1], 7 * case[0] + case[1]),
+                     _random_prior(models[case[0]], case[1], 9 * case[0] + case[1])) for case in cases}  # fmt: skip
+    with torch.no_grad():
+        for reference in references:
+            reference._flat_kernel = False
+        expected = {case: references[case[0]](*inputs[case])["posterior"] for case in cases}
+
+    def run(index: int) -> bool:
+        case = cases[index % len(cases)]
+        with torch.no_grad():
+            got = models[case[0]](*inputs[case])["posterior"]
+        return torch.allclose(got, expected[case], atol=1e-6, rtol=1e-5)
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(run, range(320)))
+    assert all(_kernel_batches(model) == {1, 2, 3, 4} for model in models)
+
+
 @pytest.mark.parametrize("limit", [0, 10**9])
 def test_the_factor_step_sums_over_plans_by_index_and_by_incidence_alike(monkeypatch, limit):
     import aiflow.discrete.tabulated as tabulated

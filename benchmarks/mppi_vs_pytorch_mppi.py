@@ -25,7 +25,8 @@ cost ``lambda u^T Sigma^-1 eps``, aiflow (``use_control_cost=False``) does not. 
 (``torch.set_num_threads(1)``; Warp CPU kernels are single-threaded).
 
 Usage: ``PYTHONPATH=. python benchmarks/mppi_vs_pytorch_mppi.py [--quick] [--samples 500,5000] [--episodes N]
-[--lambdas aiflow,0.05] [--no-compile] [--json FILE]``.
+[--lambdas aiflow,0.05] [--no-compile] [--fused] [--json FILE]``; ``--fused`` times aiflow's no-gradient fast
+path (``MPPI(fused=True)``: the captured iteration) instead of its torch stages.
 """
 
 from __future__ import annotations
@@ -79,12 +80,13 @@ class TorchController:
         return torch.maximum(torch.minimum(action, self.limits), -self.limits)
 
 
-def build(samples: int, config, case, seed: int):
-    """aiflow's controller and planner, and the scene's torch dynamics and cost."""
+def build(samples: int, config, case, seed: int, fused: bool = False):
+    """aiflow's controller (``fused``: its no-gradient fast path, ``MPPI(fused=True)``) and planner, and the scene's
+    torch dynamics and cost."""
     planner, real = omni_push.simulators(case, 1, config)
     aiflow = make_controller(
         case, planner, 1, samples, config.horizon, tuple(config.noise_sigma),
-        (config.eta_min_fraction, config.eta_max_fraction), seed, "cpu", max_speed=config.max_speed,
+        (config.eta_min_fraction, config.eta_max_fraction), seed, "cpu", max_speed=config.max_speed, fused=fused,
     )  # fmt: skip
     dynamics = TorchPlanarPush.from_simulator(planner)
     cost = push_cost_on_vector(case.goal[:2], case.goal[2], case.weights, case.symmetry, case.contact_groups)
@@ -175,6 +177,7 @@ def main() -> None:
         help="pytorch_mppi temperatures for the closed loop ('aiflow': aiflow's median adapted one)",
     )
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile row")
+    parser.add_argument("--fused", action="store_true", help="aiflow's no-gradient fast path (MPPI(fused=True))")
     parser.add_argument("--json", type=str, default=None)
     args = parser.parse_args()
     if args.quick:
@@ -187,12 +190,13 @@ def main() -> None:
         max_time = args.max_time or config.max_time_s
         limits = torch.tensor([config.max_speed, config.max_speed, 1.0])
         starts = initial_state(case, args.episodes, config.jitter, torch.Generator().manual_seed(0))
-        aiflow, planner, real, dynamics, cost = build(samples, config, case, 0)
+        aiflow, planner, real, dynamics, cost = build(samples, config, case, 0, args.fused)
 
         def make_aiflow(i, planner=planner, config=config, samples=samples):
             return make_controller(
                 case, planner, 1, samples, config.horizon, tuple(config.noise_sigma),
                 (config.eta_min_fraction, config.eta_max_fraction), i, "cpu", max_speed=config.max_speed,
+                fused=args.fused,
             )  # fmt: skip
 
         ours = episodes(make_aiflow, case, real, starts, max_time)

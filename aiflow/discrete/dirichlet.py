@@ -8,6 +8,9 @@ state-spaces: a synthesis", J. Math. Psychol. 99, appendix). The table used for 
 ``E[A] = a / sum_o a``. The expected information gain about the parameters (novelty) enters the expected free
 energy as ``-o_tau^T W q(s_tau)`` with ``W = (1/a - 1/a_0) / 2`` elementwise, ``a_0`` the column sums.
 
+Counts land only where the prior concentration is positive: a zero of ``a`` is a structurally impossible entry
+and stays zero (SPM's ``da .* (a > 0)``, also pymdp's), whatever the posterior puts on it.
+
 All functions are pure and batched over agents; with several dependencies the outer product runs over the
 product of the factor marginals.
 """
@@ -38,7 +41,7 @@ def update_likelihood_concentration(
     marginals: Sequence[torch.Tensor],
     learning_rate: float = 1.0,
 ) -> torch.Tensor:
-    """``a <- a + eta sum_b o_b ⊗ q_b(s_deps)``.
+    """``a <- a + eta (a > 0) ⊙ sum_b o_b ⊗ q_b(s_deps)``.
 
     Parameters
     ----------
@@ -50,7 +53,7 @@ def update_likelihood_concentration(
     -------
     ``(r, *m_deps)``.
     """
-    return concentration + learning_rate * _outer(observation, marginals)
+    return concentration + learning_rate * _outer(observation, marginals) * (concentration > 0)
 
 
 def update_transition_concentration(
@@ -60,7 +63,7 @@ def update_transition_concentration(
     previous_marginals: Sequence[torch.Tensor],
     learning_rate: float = 1.0,
 ) -> torch.Tensor:
-    """``b[u] <- b[u] + eta sum_{b: u_b = u} q_b(s_{t+1}) ⊗ q_b(s_t,deps)``.
+    """``b[u] <- b[u] + eta (b[u] > 0) ⊙ sum_{b: u_b = u} q_b(s_{t+1}) ⊗ q_b(s_t,deps)``.
 
     Parameters
     ----------
@@ -78,14 +81,14 @@ def update_transition_concentration(
     for j, marginal in enumerate(previous_marginals):
         operands += [marginal, [0, 3 + j]]
     counts = torch.einsum(*operands, list(range(1, 3 + len(previous_marginals))))
-    return concentration + learning_rate * counts
+    return concentration + learning_rate * counts * (concentration > 0)
 
 
 def update_initial_concentration(
     concentration: torch.Tensor, marginal: torch.Tensor, learning_rate: float = 1.0
 ) -> torch.Tensor:
-    """``d <- d + eta sum_b q_b(s_1)``: ``(m,)``, ``(B, m)`` -> ``(m,)``."""
-    return concentration + learning_rate * marginal.sum(0)
+    """``d <- d + eta (d > 0) ⊙ sum_b q_b(s_1)``: ``(m,)``, ``(B, m)`` -> ``(m,)``."""
+    return concentration + learning_rate * marginal.sum(0) * (concentration > 0)
 
 
 def novelty_weights(concentration: torch.Tensor, axis: int = 0) -> torch.Tensor:

@@ -1,0 +1,469 @@
+"""pymdp's own test cases run through aiflow's public API, side by side with pymdp 1.0.5.
+
+Each test builds the inputs of a case of pymdp's test suite (``test/test_fpi.py``, ``test_inference*.py``,
+``test_control*.py``, ``test_learning*.py``, ``test_agent*.py``), runs pymdp's pure functions on them and aiflow's
+public API on the same numbers, and asserts they agree. pymdp runs in float32 (JAX's default), aiflow in float64;
+the tolerances below are float32's. Where the two libraries differ by a documented convention (the log-preference
+shift of G, the exact posterior of several factors, the novelty weights) the test makes the documented equivalent
+call and checks the stated relation (docs/migration/from-pymdp.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from aiflow.discrete import (
+    ActiveInferenceAgent,
+    CategoricalModel,
+    ambiguity,
+    from_pymdp,
+    novelty_weights,
+    predict_plan_states,
+    predicted_observations,
+    risk,
+    select_action,
+    update_initial_concentration,
+    update_likelihood_concentration,
+    update_transition_concentration,
+)
+
+pymdp = pytest.importorskip("pymdp")  # one import for the module: JAX starts once
+jnp = pytest.importorskip("jax.numpy")
+from pymdp import algos, control, learning  # noqa: E402
+from pymdp import maths as pymdp_maths  # noqa: E402
+
+ATOL = 2e-5  # float32 (pymdp) against float64 (aiflow)
+DTYPE = torch.float64
+
+
+# ----------------------------------------------------------------------------------------------- random models
+def random_categorical(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Columns (axis 0) drawn from a flat Dirichlet."""
+    x = rng.gamma(1.0, size=shape)
+    return x / x.sum(axis=0, keepdims=True)
+
+
+def random_model(rng, num_obs, num_states, num_controls, A_deps=None, B_deps=None):
+    """pymdp-layout A ``(r, *m_deps)``, B ``(m, *m_deps, n)``, C (log-preferences), D."""
+    A_deps = A_deps or [list(range(len(num_states))) for _ in num_obs]
+    B_deps = B_deps or [[f] for f in range(len(num_states))]
+    A = [random_categorical(rng, (r, *[num_states[d] for d in deps])) for r, deps in zip(num_obs, A_deps, strict=True)]
+    B = [
+        random_categorical(rng, (num_states[f], *[num_states[d] for d in deps], num_controls[f]))
+        for f, deps in enumerate(B_deps)
+    ]
+    C = [rng.normal(size=r) for r in num_obs]
+    D = [random_categorical(rng, (m,)) for m in num_states]
+    return A, B, C, D, A_deps, B_deps
+
+
+def jax_list(arrays):
+    return [jnp.asarray(np.asarray(a, dtype=np.float32)) for a in arrays]
+
+
+def one_hot(index: int, size: int) -> np.ndarray:
+    return np.eye(size)[index]
+
+
+def aiflow_belief(qs) -> list[torch.Tensor]:
+    return [torch.tensor(np.asarray(q), dtype=DTYPE) for q in qs]
+
+
+def marginals_of(model: CategoricalModel, belief: torch.Tensor) -> list[np.ndarray]:
+    """The unpadded factor marginals of agent 0 of a ``(B, F, M)`` belief."""
+    return [belief[0, f, :m].numpy() for f, m in enumerate(model.state_sizes)]
+
+
+# ------------------------------------------------------------------------------ state inference (test_fpi.py)
+@pytest.mark.parametrize("num_obs", [[5], [3, 4, 2]], ids=["one_modality", "multi_modality"])
+def test_fpi_one_factor_is_exact_bayes(num_obs):
+    """pymdp's single-factor FPI is one exact Bayes step; aiflow's infer_states gives the same posterior."""
+    rng = np.random.default_rng(0)
+    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, [4], [2])
+    obs = [one_hot(rng.integers(r), r) for r in num_obs]
+    expected = algos.run_factorized_fpi(jax_list(A), jax_list(obs), jax_list(D), A_deps, num_iter=16)
+    model = from_pymdp(A, B, C, D, dtype=DTYPE)
+    observation = torch.tensor(np.stack([np.pad(o, (0, max(num_obs) - len(o))) for o in obs]))[None]
+    agent = ActiveInferenceAgent(model)
+    posterior = agent.infer_states(observation)
+    np.testing.assert_allclose(marginals_of(model, posterior)[0], np.asarray(expected[0]), atol=ATOL)
+
+
+@pytest.mark.parametrize(
+    ("num_obs", "A_deps"),
+    [
+        ([6], [[0, 1]]),  # test_factorized_fpi_multi_factor_one_modality
+        ([3, 4], [[0, 1], [0, 1]]),  # multi_factor_multi_modality
+        ([3, 4], [[0], [0, 1]]),  # multi_factor_multi_modality_with_condind
+        ([4, 3, 2], [[0], [1], [0, 1]]),  # conditional independence, three modalities
+    ],
+    ids=["one_modality", "multi_modality", "condind", "condind_three"],
+)
+def test_fpi_several_factors_mean_field(num_obs, A_deps):
+    """Several factors: pymdp's mean-field fixed point is aiflow's (``joint_limit=1``) once both have converged.
+
+    aiflow's default is the exact joint posterior (documented); ``joint_limit=1`` asks for the mean-field fixed
+    point pymdp iterates. pymdp sweeps in parallel from uniform beliefs for ``num_iter`` iterations, aiflow in turn
+    from the prior for 16 sweeps: the fixed points agree, the 16-iteration states need not.
+    """
+    rng = np.random.default_rng(1)
+    num_states = [3, 2]
+    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, [2, 1], A_deps=A_deps)
+    obs = [one_hot(rng.integers(r), r) for r in num_obs]
+    expected = algos.run_factorized_fpi(jax_list(A), jax_list(obs), jax_list(D), A_deps, num_iter=200)
+    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, dtype=DTYPE, joint_limit=1)
+    observation = model.observation_from_indices(torch.tensor([[int(o.argmax()) for o in obs]]))
+    posterior = marginals_of(model, model.infer_states(observation, model.initial_state[None]))
+    for f in range(2):
+        np.testing.assert_allclose(posterior[f], np.asarray(expected[f]), atol=1e-4)
+
+
+def test_fpi_several_factors_exact_default_is_the_joint_posterior():
+    """aiflow's default for several factors (the exact marginals of the joint posterior) against brute-force Bayes;
+    pymdp's mean-field is the approximation of it that ``joint_limit=1`` reproduces (test above)."""
+    rng = np.random.default_rng(2)
+    A, B, C, D, A_deps, _ = random_model(rng, [3, 4], [3, 2], [2, 1])
+    obs_index = [2, 1]
+    joint = D[0][:, None] * D[1][None, :]
+    for a, o in zip(A, obs_index, strict=True):
+        joint = joint * a[o]
+    joint /= joint.sum()
+    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, dtype=DTYPE)
+    posterior = marginals_of(
+        model, model.infer_states(model.observation_from_indices(torch.tensor([obs_index])), model.initial_state[None])
+    )
+    # 1e-6: aiflow's ln(x + e^-16) moves a likelihood of 0.1 by 1e-6 of its log
+    np.testing.assert_allclose(posterior[0], joint.sum(1), atol=1e-6)
+    np.testing.assert_allclose(posterior[1], joint.sum(0), atol=1e-6)
+
+
+def test_fpi_missing_observation_carries_no_evidence():
+    """A missing modality: pymdp's all-zero categorical observation adds no log-likelihood; aiflow's index -1 (an
+    all-zero vector) neither."""
+    rng = np.random.default_rng(3)
+    num_obs = [3, 4]
+    A, B, C, D, A_deps, _ = random_model(rng, num_obs, [4], [2], A_deps=[[0], [0]])
+    obs = [one_hot(1, 3), np.zeros(4)]
+    expected = algos.run_factorized_fpi(jax_list(A), jax_list(obs), jax_list(D), A_deps, num_iter=1)
+    model = from_pymdp(A, B, C, D, dtype=DTYPE)
+    observation = model.observation_from_indices(torch.tensor([[1, -1]]))
+    posterior = marginals_of(model, model.infer_states(observation, model.initial_state[None]))
+    np.testing.assert_allclose(posterior[0], np.asarray(expected[0]), atol=ATOL)
+
+
+# -------------------------------------------------------------------- control: expected states, obs and G
+@pytest.mark.parametrize("policy_len", [1, 3])
+def test_expected_states_and_obs_along_a_policy(policy_len):
+    """test_get_expected_states / test_get_expected_obs_factorized: predicted marginals and outcomes of a plan,
+    with a transition that depends on two factors (test_get_expected_states_interactions_multi_factor)."""
+    rng = np.random.default_rng(4)
+    num_states, num_controls = [3, 2], [2, 3]
+    A_deps, B_deps = [[0], [0, 1]], [[0, 1], [1]]
+    A, B, C, D, A_deps, B_deps = random_model(rng, [4, 3], num_states, num_controls, A_deps, B_deps)
+    qs = [random_categorical(rng, (m,)) for m in num_states]
+    policy = rng.integers(0, num_controls, size=(policy_len, 2))
+    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, dtype=DTYPE)
+    transitions = [model.factor_transition(f) for f in range(2)]
+    states = predict_plan_states(aiflow_belief([q[None] for q in qs]), transitions, torch.tensor(policy)[None], B_deps)
+    q = jax_list(qs)
+    for t in range(policy_len):
+        q = control.compute_expected_state(q, jax_list(B), policy[t], B_deps)
+        qo = control.compute_expected_obs(q, jax_list(A), A_deps)
+        for f in range(2):
+            np.testing.assert_allclose(states[f][0, 0, t].numpy(), np.asarray(q[f]), atol=ATOL)
+        o_first = predicted_observations(model.factor_likelihood(0), states[0][0, 0, t])
+        np.testing.assert_allclose(o_first.numpy(), np.asarray(qo[0]), atol=ATOL)
+
+
+def test_info_gain_and_utility_are_minus_risk_and_ambiguity():
+    """test_state_info_gain / test_expected_utility: pymdp's info gain ``H[o] - E_s H[A]`` is minus aiflow's
+    (risk under a flat C + ambiguity); its utility ``o^T C`` is aiflow's risk under a flat C minus the risk under
+    ``ln C``."""
+    rng = np.random.default_rng(5)
+    A, B, C, D, A_deps, _ = random_model(rng, [5], [4], [2], A_deps=[[0]])
+    qs = [random_categorical(rng, (4,))]
+    qo = control.compute_expected_obs(jax_list(qs), jax_list(A), A_deps)
+    info_gain = float(control.compute_info_gain(jax_list(qs), qo, jax_list(A), A_deps))
+    utility = float(control.compute_expected_utility(qo, jax_list(C)))
+    likelihood, state = torch.tensor(A[0]), torch.tensor(qs[0])
+    o = predicted_observations(likelihood, state)
+    flat = torch.zeros(5, dtype=DTYPE)
+    assert -(risk(o, flat) + ambiguity(likelihood, state)).item() == pytest.approx(info_gain, abs=ATOL)
+    assert (risk(o, flat) - risk(o, torch.tensor(C[0]))).item() == pytest.approx(utility, abs=ATOL)
+
+
+POLICY_CASES = {
+    # name: num_obs, num_states, num_controls, A_deps, B_deps, policy_len
+    "one_factor": ([3], [3], [3], [[0]], [[0]], 1),
+    "one_factor_len3": ([3], [3], [3], [[0]], [[0]], 3),
+    "multi_factor_multi_modality": ([3, 4], [3, 2], [2, 2], None, None, 2),
+    "factorized_A": ([3, 4, 2], [3, 2], [3, 2], [[0], [1], [0, 1]], None, 2),
+    "interactions_in_B": ([3, 2], [3, 2], [2, 2], [[0], [1]], [[0, 1], [1]], 2),
+}
+
+
+@pytest.mark.parametrize("case", sorted(POLICY_CASES))
+def test_update_posterior_policies(case):
+    """test_update_posterior_policies_* (utility + state info gain, E habits, gamma): pymdp's q(pi) equals aiflow's;
+    pymdp's -G (its neg_efe) plus aiflow's G is the log-normaliser of C per modality and step (the documented shift
+    of ln C), the same for every plan."""
+    num_obs, num_states, num_controls, A_deps, B_deps, policy_len = POLICY_CASES[case]
+    rng = np.random.default_rng(6)
+    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, num_controls, A_deps, B_deps)
+    model = from_pymdp(
+        A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=policy_len, gamma=2.5, dtype=DTYPE
+    )
+    num_plans = model.num_plans
+    E = random_categorical(rng, (num_plans,))
+    model = from_pymdp(
+        A, B, C, D, E, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=policy_len, gamma=2.5, dtype=DTYPE
+    )
+    qs = [random_categorical(rng, (m,)) for m in num_states]
+    q_pi, neg_efe = control.update_posterior_policies(
+        jnp.asarray(model.plans.numpy()),
+        jax_list(qs),
+        jax_list(A),
+        jax_list(B),
+        jax_list(C),
+        jnp.asarray(E, dtype=jnp.float32),
+        None,
+        None,
+        A_deps,
+        B_deps,
+        gamma=2.5,
+    )
+    aiflow_q_pi, G = model.infer_policies(aiflow_belief(qs))
+    np.testing.assert_allclose(aiflow_q_pi[0].numpy(), np.asarray(q_pi), atol=ATOL)
+    shift = policy_len * sum(float(np.log(np.exp(c).sum())) for c in C)
+    np.testing.assert_allclose(G[0].numpy() + np.asarray(neg_efe), shift, atol=1e-4)
+
+
+def test_update_posterior_policies_agent_loop():
+    """test_agent_infer_states / test_actinfloop_factorized: a few steps of infer_states, infer_policies and a
+    deterministic action (pymdp's marginal argmax), the prior carried as ``B_a q(s)``, equal step by step."""
+    rng = np.random.default_rng(7)
+    num_obs, num_states, num_controls = [3, 4], [3, 2], [2, 2]
+    A_deps = [[0], [1]]
+    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, num_controls, A_deps)
+    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, policy_len=2, gamma=4.0, dtype=DTYPE)
+    agent = ActiveInferenceAgent(model)
+    policies = jnp.asarray(model.plans.numpy())
+    E = jnp.full(model.num_plans, 1.0 / model.num_plans)
+    prior = jax_list(D)
+    for step in range(4):
+        obs_index = [int(rng.integers(r)) for r in num_obs]
+        qs = algos.run_factorized_fpi(
+            jax_list(A),
+            jax_list([one_hot(o, r) for o, r in zip(obs_index, num_obs, strict=True)]),
+            prior,
+            A_deps,
+            num_iter=16,
+        )
+        q_pi, _ = control.update_posterior_policies(
+            policies, qs, jax_list(A), jax_list(B), jax_list(C), E, None, None, A_deps, B_deps, gamma=4.0
+        )
+        action = control.sample_action(policies, num_controls, q_pi, action_selection="deterministic")
+        prior = control.compute_expected_state(qs, jax_list(B), action, B_deps)
+
+        posterior = agent.infer_states(model.observation_from_indices(torch.tensor([obs_index])))
+        aiflow_q_pi, _ = agent.infer_policies()
+        aiflow_action = agent.sample_action("marginal")
+        for f in range(2):
+            np.testing.assert_allclose(marginals_of(model, posterior)[f], np.asarray(qs[f]), atol=1e-4)
+        np.testing.assert_allclose(aiflow_q_pi[0].numpy(), np.asarray(q_pi), atol=1e-4)
+        assert aiflow_action[0].tolist() == np.asarray(action).tolist(), f"step {step}"
+
+
+# ------------------------------------------------------------------------------------------ action selection
+def test_deterministic_action_is_the_marginal_argmax_with_first_index_ties():
+    """test_sample_action / test_deterministic_action_sampling_equal_value: "deterministic" is aiflow's
+    ``"marginal"``; equal marginals go to the lowest control in both."""
+    rng = np.random.default_rng(8)
+    plans = torch.tensor([[[a, b]] for a in range(3) for b in range(2)])  # (6, 1, 2)
+    for q in [random_categorical(rng, (6,)), np.full(6, 1 / 6)]:
+        expected = control.sample_action(jnp.asarray(plans.numpy()), [3, 2], jnp.asarray(q, dtype=jnp.float32))
+        action = select_action(torch.tensor(q)[None], plans, "marginal")
+        assert action[0].tolist() == np.asarray(expected).tolist()
+        best_plan = control.sample_policy(jnp.asarray(plans.numpy()), jnp.asarray(q, dtype=jnp.float32))
+        assert select_action(torch.tensor(q)[None], plans, "max_plan")[0].tolist() == np.asarray(best_plan).tolist()
+
+
+def test_stochastic_action_frequencies():
+    """test_stochastic_action_unidimensional_control / test_agent_with_input_alpha: "stochastic" draws each factor's
+    control from ``softmax(alpha ln q_f(u))`` (pymdp's get_marginals); aiflow's ``"sample_marginal"`` draws from the
+    same distribution (20 000 draws, 4 standard errors)."""
+    rng = np.random.default_rng(9)
+    plans = torch.tensor([[[a]] for a in range(4)])
+    q = random_categorical(rng, (4,))
+    alpha = 2.0
+    marginal = np.asarray(control.get_marginals(jnp.asarray(q, dtype=jnp.float32), jnp.asarray(plans.numpy()), [4])[0])
+    target = np.exp(alpha * np.log(marginal)) / np.exp(alpha * np.log(marginal)).sum()
+    draws = 20_000
+    generator = torch.Generator().manual_seed(0)
+    action = select_action(torch.tensor(q).expand(draws, -1), plans, "sample_marginal", generator, alpha)
+    frequency = np.bincount(action[:, 0].numpy(), minlength=4) / draws
+    np.testing.assert_allclose(frequency, target, atol=4 * np.sqrt(0.25 / draws))
+
+
+# ------------------------------------------------------------------------------------ Dirichlet learning
+@pytest.mark.parametrize(
+    ("num_states", "A_deps"), [([3], [[0], [0]]), ([3, 2], [[0, 1], [1]])], ids=["one_factor", "multi_factor"]
+)
+@pytest.mark.parametrize("lr", [1.0, 0.3])
+def test_update_pA(num_states, A_deps, lr):
+    """test_update_pA_* / test_update_observation_likelihood_*: ``pA + lr * o ⊗ q(s_deps)`` summed over a sequence
+    (pymdp's time axis is aiflow's batch of agents), the expected A refreshed from it."""
+    rng = np.random.default_rng(10)
+    num_obs, steps = [4, 3], 5
+    A, B, C, D, A_deps, _ = random_model(rng, num_obs, num_states, [1] * len(num_states), A_deps)
+    pA = [rng.gamma(2.0, size=a.shape) + 0.1 for a in A]
+    obs_index = np.stack([rng.integers(r, size=steps) for r in num_obs], axis=1)  # (T, G)
+    qs = [random_categorical(rng, (m, steps)).T for m in num_states]  # (T, m)
+    obs = [np.eye(r)[obs_index[:, g]] for g, r in enumerate(num_obs)]
+    qA, E_qA = learning.update_obs_likelihood_dirichlet(
+        jax_list(pA),
+        jax_list(A),
+        jax_list(obs),
+        jax_list(qs),
+        A_dependencies=A_deps,
+        categorical_obs=True,
+        num_obs=num_obs,
+        lr=lr,
+    )
+    for g in range(2):  # the pure update
+        value = update_likelihood_concentration(
+            torch.tensor(pA[g]), torch.tensor(obs[g]), [torch.tensor(qs[d]) for d in A_deps[g]], lr
+        )
+        np.testing.assert_allclose(value.numpy(), np.asarray(qA[g]), rtol=1e-5, atol=1e-5)
+    # the model's update, with the posterior handed in (a batch of T agents)
+    model = from_pymdp(
+        E_qA_before := [p / p.sum(0, keepdims=True) for p in pA],
+        B,
+        C,
+        D,
+        A_dependencies=A_deps,
+        dtype=DTYPE,
+        likelihood_concentration=[torch.tensor(p) for p in pA],
+    )
+    assert all(np.allclose(model.factor_likelihood(g).detach().numpy(), E_qA_before[g]) for g in range(2))
+    posterior = model._pad_marginals([torch.tensor(q) for q in qs])
+    model.update_dirichlet(model.observation_from_indices(torch.tensor(obs_index)), posterior, learning_rate=lr)
+    for g in range(2):
+        np.testing.assert_allclose(model.concentration("A")[g].numpy(), np.asarray(qA[g]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(model.factor_likelihood(g).detach().numpy(), np.asarray(E_qA[g]), atol=ATOL)
+
+
+def test_update_pA_keeps_structural_zeros():
+    """pymdp (and SPM) add counts only where the prior concentration is positive: a zero of ``pA`` is an impossible
+    outcome and stays one (test_update_pA_* with zeros; pymdp.learning._mask_counts_to_support)."""
+    pA = np.array([[1.0, 0.0], [1.0, 2.0], [0.0, 1.0]])
+    obs = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # (T, r): outcomes 0 and 2
+    qs = np.array([[0.3, 0.7], [0.6, 0.4]])  # (T, m)
+    qA, _ = learning.update_obs_likelihood_dirichlet(
+        jax_list([pA]),
+        jax_list([pA / pA.sum(0)]),
+        jax_list([obs]),
+        jax_list([qs]),
+        A_dependencies=[[0]],
+        categorical_obs=True,
+        num_obs=[3],
+        lr=1.0,
+    )
+    value = update_likelihood_concentration(torch.tensor(pA), torch.tensor(obs), [torch.tensor(qs)])
+    np.testing.assert_allclose(value.numpy(), np.asarray(qA[0]), atol=1e-6)
+    assert value[0, 1] == 0 and value[2, 0] == 0
+    # the same for transitions (pymdp's update_state_transition_dirichlet) and the initial state (legacy pD)
+    pB = torch.tensor([[[1.0, 0.0], [1.0, 1.0]]])  # (n, m', m): s'=0 impossible from s=1
+    counts = update_transition_concentration(
+        pB, torch.tensor([0]), torch.tensor([[0.5, 0.5]]), [torch.tensor([[0.2, 0.8]])]
+    )
+    assert counts[0, 0, 1] == 0 and counts[0, 1, 1] > 1
+    assert update_initial_concentration(torch.tensor([0.0, 1.0]), torch.tensor([[0.4, 0.6]]))[0] == 0
+
+
+@pytest.mark.parametrize(
+    ("num_controls", "B_deps"),
+    [([3], [[0]]), ([2, 3], [[0], [1]]), ([2, 1], [[0], [1]]), ([2, 2], [[0, 1], [1]])],
+    ids=["one_factor", "multi_factor", "some_controllable", "interactions"],
+)
+@pytest.mark.parametrize("lr", [1.0, 0.5])
+def test_update_pB(num_controls, B_deps, lr):
+    """test_update_pB_* / test_update_state_likelihood_*: ``pB[..., u] + lr * q(s_t) ⊗ q(s_deps, t-1)`` for the
+    control taken, over a sequence; aiflow's concentration is control first (pymdp's control axis moved)."""
+    rng = np.random.default_rng(11)
+    num_states = [3, 2][: len(num_controls)]
+    steps = 6
+    A, B, C, D, _, B_deps = random_model(rng, [2], num_states, num_controls, B_deps=B_deps)
+    pB = [rng.gamma(2.0, size=b.shape) + 0.1 for b in B]
+    qs = [random_categorical(rng, (m, steps)).T for m in num_states]  # (T, m)
+    actions = np.stack([rng.integers(n, size=steps - 1) for n in num_controls], axis=1)  # (T-1, F)
+    joint = [
+        [jnp.asarray(qs[f][1:], dtype=jnp.float32)] + [jnp.asarray(qs[d][:-1], dtype=jnp.float32) for d in B_deps[f]]
+        for f in range(len(B))
+    ]
+    qB, E_qB = learning.update_state_transition_dirichlet(
+        jax_list(pB), jax_list(B), joint, jnp.asarray(actions), num_controls=num_controls, lr=lr
+    )
+    for f in range(len(B)):
+        value = update_transition_concentration(
+            torch.tensor(np.moveaxis(pB[f], -1, 0)),
+            torch.tensor(actions[:, f]),
+            torch.tensor(qs[f][1:]),
+            [torch.tensor(qs[d][:-1]) for d in B_deps[f]],
+            lr,
+        )
+        np.testing.assert_allclose(np.moveaxis(value.numpy(), 0, -1), np.asarray(qB[f]), rtol=1e-5, atol=1e-5)
+    # the model's update: the T - 1 transitions as a batch of agents
+    model = CategoricalModel(
+        [random_categorical(rng, (2, *num_states))],
+        [np.moveaxis(p / p.sum(0, keepdims=True), -1, 0) for p in pB],
+        likelihood_dependencies=[list(range(len(num_states)))],
+        transition_dependencies=B_deps,
+        dtype=DTYPE,
+        transition_concentration=[torch.tensor(np.moveaxis(p, -1, 0)) for p in pB],
+    )
+    model.update_dirichlet(
+        torch.zeros(steps - 1, 1, 2, dtype=DTYPE),  # missing observations: no A counts (none are learned here)
+        model._pad_marginals([torch.tensor(q[1:]) for q in qs]),
+        model._pad_marginals([torch.tensor(q[:-1]) for q in qs]),
+        torch.tensor(actions),
+        learning_rate=lr,
+    )
+    for f in range(len(B)):
+        np.testing.assert_allclose(
+            np.moveaxis(model.concentration("B")[f].numpy(), 0, -1), np.asarray(qB[f]), rtol=1e-5, atol=1e-5
+        )
+        np.testing.assert_allclose(
+            np.moveaxis(model.factor_transition(f).detach().numpy(), 0, -1), np.asarray(E_qB[f]), atol=ATOL
+        )
+
+
+def test_update_pD():
+    """test_update_pD (pymdp.legacy.learning.update_state_prior_dirichlet): ``pD + lr * q(s_1)``."""
+    from pymdp.legacy import learning as legacy_learning
+
+    rng = np.random.default_rng(12)
+    pD = [rng.gamma(2.0, size=m) + 0.1 for m in (3, 4)]
+    qs = [random_categorical(rng, (m,)) for m in (3, 4)]
+    pD_obj, qs_obj = np.empty(2, dtype=object), np.empty(2, dtype=object)
+    pD_obj[:], qs_obj[:] = pD, qs
+    expected = legacy_learning.update_state_prior_dirichlet(pD_obj, qs_obj, lr=0.7)
+    for f in range(2):
+        value = update_initial_concentration(torch.tensor(pD[f]), torch.tensor(qs[f])[None], 0.7)
+        np.testing.assert_allclose(value.numpy(), expected[f], atol=1e-12)
+
+
+# -------------------------------------------------------------------------- parameter information gain
+def test_novelty_weights_are_the_asymptotic_form_of_pymdps_exact_weights():
+    """pymdp 1.0.5's pA information gain weights ``W`` (``-spm_wnorm``, exact: digamma, Da Costa et al. 2020 D.15)
+    against aiflow's ``(1/a - 1/a_0) / 2`` (D.17, its leading term): half pymdp's legacy heuristic exactly, within
+    ``1 / (6 a^2)`` of the exact weights."""
+    rng = np.random.default_rng(13)
+    pA = rng.gamma(2.0, size=(4, 3)) * 20 + 1.0
+    weights = novelty_weights(torch.tensor(pA)).numpy()
+    legacy = -np.asarray(pymdp_maths.spm_wnorm(jnp.asarray(pA), exact_param_info_gain=False))
+    exact = -np.asarray(pymdp_maths.spm_wnorm(jnp.asarray(pA, dtype=jnp.float32)))
+    np.testing.assert_allclose(weights, legacy / 2, rtol=1e-5)
+    assert np.all(np.abs(weights - exact) <= 1 / (6 * pA**2) + 1e-5)

@@ -10,6 +10,8 @@ call and checks the stated relation (docs/migration/from-pymdp.md).
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -19,6 +21,9 @@ from aiflow.discrete import (
     CategoricalModel,
     ambiguity,
     from_pymdp,
+    infer_states,
+    log_likelihood,
+    log_stable,
     novelty_weights,
     predict_plan_states,
     predicted_observations,
@@ -31,7 +36,7 @@ from aiflow.discrete import (
 
 pymdp = pytest.importorskip("pymdp")  # one import for the module: JAX starts once
 jnp = pytest.importorskip("jax.numpy")
-from pymdp import algos, control, learning  # noqa: E402
+from pymdp import algos, control, learning, utils  # noqa: E402
 from pymdp import maths as pymdp_maths  # noqa: E402
 
 ATOL = 2e-5  # float32 (pymdp) against float64 (aiflow)
@@ -467,3 +472,97 @@ def test_novelty_weights_are_the_asymptotic_form_of_pymdps_exact_weights():
     exact = -np.asarray(pymdp_maths.spm_wnorm(jnp.asarray(pA, dtype=jnp.float32)))
     np.testing.assert_allclose(weights, legacy / 2, rtol=1e-5)
     assert np.all(np.abs(weights - exact) <= 1 / (6 * pA**2) + 1e-5)
+
+
+@pytest.mark.parametrize("independent", [True, False], ids=["independent", "dependency_lists"])
+def test_update_posterior_policies_with_pA_info_gain(independent):
+    """test_update_posterior_policies_pA_infogain / test_param_info_gain_jax: the novelty term aiflow adds to G with
+    ``likelihood_concentration`` is pymdp's pA information gain (``use_param_info_gain=True``) up to the difference
+    of their weights (the test above): within ``sum_tau sum_g max 1 / (6 a^2)`` of it, for every plan."""
+    rng = np.random.default_rng(14)
+    num_obs, num_states, num_controls = [3, 4], [3, 2], [2, 2]
+    A_deps = [[0], [1]] if independent else [[0], [0, 1]]
+    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, num_controls, A_deps)
+    pA = [rng.gamma(2.0, size=a.shape) * 10 + 10.0 for a in A]
+    A = [p / p.sum(0, keepdims=True) for p in pA]
+    qs = [random_categorical(rng, (m,)) for m in num_states]
+    policy_len = 2
+    kwargs = dict(A_dependencies=A_deps, policy_len=policy_len, dtype=DTYPE)
+    plain = from_pymdp(A, B, C, D, **kwargs)
+    novel = from_pymdp(A, B, C, D, likelihood_concentration=[torch.tensor(p) for p in pA], **kwargs)
+    policies = jnp.asarray(plain.plans.numpy())
+    E = jnp.full(plain.num_plans, 1.0 / plain.num_plans)
+    args = (policies, jax_list(qs), jax_list(A), jax_list(B), jax_list(C), E, jax_list(pA), None, A_deps, B_deps)
+    _, neg_efe = control.update_posterior_policies(*args)
+    _, neg_efe_novel = control.update_posterior_policies(*args, use_param_info_gain=True)
+    pymdp_gain = np.asarray(neg_efe_novel) - np.asarray(neg_efe)
+    aiflow_gain = (plain.infer_policies(aiflow_belief(qs))[1] - novel.infer_policies(aiflow_belief(qs))[1])[0].numpy()
+    assert np.all(pymdp_gain > 0) and np.all(aiflow_gain > 0)
+    bound = policy_len * sum(float((1 / (6 * p**2)).max()) for p in pA) + 1e-5
+    np.testing.assert_allclose(aiflow_gain, pymdp_gain, atol=bound)
+
+
+@pytest.mark.slow  # pymdp compiles its associative scans: 5 s of JAX
+def test_exact_smoothing_over_a_window():
+    """test_hmm_associative_scan (hmm_smoother_scan_colstoch, pymdp's exact single-factor smoother): aiflow's
+    ``infer_states`` over a window with a control per step (time-varying B) gives the same smoothed marginals,
+    with a missing observation (no evidence: aiflow's constant -16) in the middle."""
+    rng = np.random.default_rng(15)
+    steps, m, r, n = 6, 4, 3, 2
+    A = random_categorical(rng, (r, m))
+    B = random_categorical(rng, (m, m, n))
+    D = random_categorical(rng, (m,))
+    actions = rng.integers(n, size=steps - 1)
+    obs = rng.integers(r, size=steps)
+    observation = torch.tensor(np.eye(r)[obs])
+    observation[2] = 0.0
+    log_l = log_likelihood(torch.tensor(A), observation)  # (T, m)
+    transitions = torch.tensor(np.moveaxis(B[:, :, actions], -1, 0))  # (T-1, m, m), B[s', s]
+    smoothed = infer_states(log_stable(torch.tensor(D)), log_l, transitions)
+    expected = algos.hmm_smoother_scan_colstoch(
+        jnp.asarray(D, dtype=jnp.float32),
+        jnp.asarray(transitions.numpy(), dtype=jnp.float32),
+        jnp.asarray(log_l.numpy(), dtype=jnp.float32),
+    )[3]
+    np.testing.assert_allclose(smoothed.numpy(), np.asarray(expected), atol=1e-4)
+
+
+def test_distributional_observation_conventions():
+    """test_agent_distributional_obs: a one-hot observation gives the same log-likelihood in both; a distribution
+    over outcomes does not. pymdp (``categorical_obs=True``) uses the expected log-likelihood ``o^T ln A``, aiflow
+    the log of the expected likelihood ``ln(A^T o)`` (SPM's soft evidence), documented in the migration page."""
+    rng = np.random.default_rng(16)
+    A = random_categorical(rng, (3, 4))
+    soft = np.array([0.2, 0.5, 0.3])
+    ours = log_likelihood(torch.tensor(A), torch.tensor(soft)).numpy()
+    theirs = np.asarray(pymdp_maths.compute_log_likelihood_single_modality(jnp.asarray(soft), jnp.asarray(A)))
+    np.testing.assert_allclose(ours, np.log(A.T @ soft + np.exp(-16)), atol=1e-12)
+    np.testing.assert_allclose(theirs, soft @ np.log(A), atol=1e-5)
+    hard = np.eye(3)[1]
+    ours = log_likelihood(torch.tensor(A), torch.tensor(hard)).numpy()
+    theirs = np.asarray(pymdp_maths.compute_log_likelihood_single_modality(jnp.asarray(hard), jnp.asarray(A)))
+    np.testing.assert_allclose(ours, theirs, atol=2e-5)  # ln(A + e^-16) against ln A: 1e-5 at A = 0.01
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+BAD_INPUTS = {
+    # name: (the table pymdp's validate_normalization sees, how it is corrupted, the name aiflow's error gives)
+    "A_not_normalised": ("A", lambda A, B: ([A[0] * 2], B), "likelihood A[modality=0]"),
+    "A_zero_column": ("A", lambda A, B: ([A[0] * np.array([1.0, 0.0])], B), "likelihood A[modality=0]"),
+    "B_not_normalised": ("B", lambda A, B: (A, [B[0] * 0.5]), "transition B[factor=0, control=0]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_tables_fail_loudly_in_both(case):
+    """test_agent_validate_normalization_raises_on_bad_A / _B and test_utils_jax's zero-filled and unnormalised
+    cases: what pymdp's validate_normalization rejects, from_pymdp rejects with the table's name."""
+    which, corrupt, name = BAD_INPUTS[case]
+    A = [np.array([[0.9, 0.2], [0.1, 0.8]])]
+    B = [np.stack([np.eye(2), np.array([[0.3, 0.6], [0.7, 0.4]])], axis=-1)]
+    A, B = corrupt(A, B)
+    table = A[0] if which == "A" else B[0]
+    with pytest.raises(ValueError):
+        utils.validate_normalization(jnp.asarray(table), axis=0, tensor_name=which)
+    with pytest.raises(ValueError, match=re.escape(name)):
+        from_pymdp(A, B, [np.zeros(2)], [np.array([0.5, 0.5])])

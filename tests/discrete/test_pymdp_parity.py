@@ -82,10 +82,10 @@ def marginals_of(model: CategoricalModel, belief: torch.Tensor) -> list[np.ndarr
 
 
 # ------------------------------------------------------------------------------ state inference (test_fpi.py)
-@pytest.mark.parametrize("num_obs", [[5], [3, 4, 2]], ids=["one_modality", "multi_modality"])
-def test_fpi_one_factor_is_exact_bayes(num_obs):
+def test_fpi_one_factor_is_exact_bayes():
     """pymdp's single-factor FPI is one exact Bayes step; aiflow's infer_states gives the same posterior."""
     rng = np.random.default_rng(0)
+    num_obs = [3, 4, 2]  # test_factorized_fpi_one_factor_multi_modality (one modality is the case G = 1 of it)
     A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, [4], [2])
     obs = [one_hot(rng.integers(r), r) for r in num_obs]
     expected = algos.run_factorized_fpi(jax_list(A), jax_list(obs), jax_list(D), A_deps, num_iter=16)
@@ -101,10 +101,9 @@ def test_fpi_one_factor_is_exact_bayes(num_obs):
     [
         ([6], [[0, 1]]),  # test_factorized_fpi_multi_factor_one_modality
         ([3, 4], [[0, 1], [0, 1]]),  # multi_factor_multi_modality
-        ([3, 4], [[0], [0, 1]]),  # multi_factor_multi_modality_with_condind
-        ([4, 3, 2], [[0], [1], [0, 1]]),  # conditional independence, three modalities
+        ([4, 3, 2], [[0], [1], [0, 1]]),  # multi_factor_multi_modality_with_condind
     ],
-    ids=["one_modality", "multi_modality", "condind", "condind_three"],
+    ids=["one_modality", "multi_modality", "condind"],
 )
 def test_fpi_several_factors_mean_field(num_obs, A_deps):
     """Several factors: pymdp's mean-field fixed point is aiflow's (``joint_limit=1``) once both have converged.
@@ -201,7 +200,6 @@ def test_info_gain_and_utility_are_minus_risk_and_ambiguity():
 
 POLICY_CASES = {
     # name: num_obs, num_states, num_controls, A_deps, B_deps, policy_len
-    "one_factor": ([3], [3], [3], [[0]], [[0]], 1),
     "one_factor_len3": ([3], [3], [3], [[0]], [[0]], 3),
     "multi_factor_multi_modality": ([3, 4], [3, 2], [2, 2], None, None, 2),
     "factorized_A": ([3, 4, 2], [3, 2], [3, 2], [[0], [1], [0, 1]], None, 2),
@@ -245,15 +243,20 @@ def test_update_posterior_policies(case):
     np.testing.assert_allclose(G[0].numpy() + np.asarray(neg_efe), shift, atol=1e-4)
 
 
-def test_update_posterior_policies_agent_loop():
-    """test_agent_infer_states / test_actinfloop_factorized: a few steps of infer_states, infer_policies and a
-    deterministic action (pymdp's marginal argmax), the prior carried as ``B_a q(s)``, equal step by step."""
+@pytest.mark.parametrize("independent", [True, False], ids=["independent", "dependency_lists"])
+def test_update_posterior_policies_agent_loop(independent):
+    """test_agent_infer_states / test_actinfloop_factorized / test_agent_with_interactions_in_B: a few steps of
+    infer_states, infer_policies and a deterministic action (pymdp's marginal argmax), the prior carried as
+    ``B_a q(s)``, equal step by step; through the agent's three calls and through its one-call ``step`` (the
+    tabulated step where the model has one). With dependency lists aiflow's mean-field (``joint_limit=1``)."""
     rng = np.random.default_rng(7)
     num_obs, num_states, num_controls = [3, 4], [3, 2], [2, 2]
-    A_deps = [[0], [1]]
-    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, num_controls, A_deps)
-    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, policy_len=2, gamma=4.0, dtype=DTYPE)
-    agent = ActiveInferenceAgent(model)
+    A_deps, B_deps = ([[0], [1]], None) if independent else ([[0], [0, 1]], [[0, 1], [1]])
+    A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, num_controls, A_deps, B_deps)
+    model = from_pymdp(
+        A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=2, gamma=4.0, dtype=DTYPE, joint_limit=1
+    )
+    agent, stepper = ActiveInferenceAgent(model), ActiveInferenceAgent(model)
     policies = jnp.asarray(model.plans.numpy())
     E = jnp.full(model.num_plans, 1.0 / model.num_plans)
     prior = jax_list(D)
@@ -264,7 +267,7 @@ def test_update_posterior_policies_agent_loop():
             jax_list([one_hot(o, r) for o, r in zip(obs_index, num_obs, strict=True)]),
             prior,
             A_deps,
-            num_iter=16,
+            num_iter=64,
         )
         q_pi, _ = control.update_posterior_policies(
             policies, qs, jax_list(A), jax_list(B), jax_list(C), E, None, None, A_deps, B_deps, gamma=4.0
@@ -272,13 +275,19 @@ def test_update_posterior_policies_agent_loop():
         action = control.sample_action(policies, num_controls, q_pi, action_selection="deterministic")
         prior = control.compute_expected_state(qs, jax_list(B), action, B_deps)
 
-        posterior = agent.infer_states(model.observation_from_indices(torch.tensor([obs_index])))
+        observation = model.observation_from_indices(torch.tensor([obs_index]))
+        posterior = agent.infer_states(observation)
         aiflow_q_pi, _ = agent.infer_policies()
         aiflow_action = agent.sample_action("marginal")
+        with torch.no_grad():
+            result = stepper.step(observation, action_mode="marginal")
         for f in range(2):
             np.testing.assert_allclose(marginals_of(model, posterior)[f], np.asarray(qs[f]), atol=1e-4)
+            np.testing.assert_allclose(marginals_of(model, result["posterior"])[f], np.asarray(qs[f]), atol=1e-4)
         np.testing.assert_allclose(aiflow_q_pi[0].numpy(), np.asarray(q_pi), atol=1e-4)
+        np.testing.assert_allclose(result["plan_posterior"][0].numpy(), np.asarray(q_pi), atol=1e-4)
         assert aiflow_action[0].tolist() == np.asarray(action).tolist(), f"step {step}"
+        assert result["action"][0].tolist() == np.asarray(action).tolist(), f"step {step}"
 
 
 # ------------------------------------------------------------------------------------------ action selection

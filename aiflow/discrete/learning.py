@@ -27,14 +27,25 @@ class DirichletLearning:
     update (a mixin: it reads and writes the model's buffers and tables)."""
 
     def _register_concentrations(self, key: str, values, tables: list, axis: int, dtype) -> list | None:
-        """Store Dirichlet parameters shaped like ``tables`` as buffers; return their expected values."""
+        """Store Dirichlet parameters shaped like ``tables`` as buffers; return their expected values.
+
+        A ``None`` entry leaves that modality's / factor's table fixed (pymdp's ``pA = [None, pA_1]``)."""
         if values is None:
             return None
         name = {"A": "likelihood_concentration", "B": "transition_concentration", "D": "initial_concentration"}[key]
         if isinstance(values, torch.Tensor) or len(values) != len(tables):
-            raise ValueError(f"{name}: expected a list of {len(tables)} tensors shaped like the tables they govern")
+            raise ValueError(
+                f"{name}: expected a list of {len(tables)} tensors shaped like the tables they govern "
+                "(None = not learned)"
+            )
+        if all(value is None for value in values):
+            return None
         expected, names = [], []
         for i, (value, table) in enumerate(zip(values, tables, strict=True)):
+            if value is None:
+                names.append(None)
+                expected.append(table)
+                continue
             value = as_tensor(value, f"{name}[{i}]", dtype)
             check_shape(value, tuple(table.shape), f"{name}[{i}]")
             check_finite_nonnegative(value, f"{name}[{i}]")
@@ -46,11 +57,12 @@ class DirichletLearning:
         self.concentration_names[key] = names
         return expected
 
-    def concentration(self, key: str) -> list[torch.Tensor]:
-        """The Dirichlet parameters of ``"A"``, ``"B"`` or ``"D"`` (a list, one per modality / factor)."""
+    def concentration(self, key: str) -> list[torch.Tensor | None]:
+        """The Dirichlet parameters of ``"A"``, ``"B"`` or ``"D"`` (a list, one per modality / factor; ``None`` where
+        that table is not learned)."""
         if key not in self.concentration_names:
             raise ValueError(f"concentration: no Dirichlet parameters for {key!r}; give them to the constructor")
-        return [getattr(self, name) for name in self.concentration_names[key]]
+        return [None if name is None else getattr(self, name) for name in self.concentration_names[key]]
 
     @torch.no_grad()
     def update_dirichlet(
@@ -77,6 +89,8 @@ class DirichletLearning:
         marginals = self._factor_marginals(posterior)
         if "A" in self.concentration_names:
             for g, name in enumerate(self.concentration_names["A"]):
+                if name is None:
+                    continue
                 deps = self.likelihood_dependencies[g]
                 o = observation[:, g, : self.outcome_sizes[g]]
                 value = update_likelihood_concentration(
@@ -90,6 +104,8 @@ class DirichletLearning:
             )
             action = self.check_action(action, observation.shape[0])
             for f, name in enumerate(self.concentration_names["B"]):
+                if name is None:
+                    continue
                 deps = self.transition_dependencies[f]
                 value = update_transition_concentration(
                     getattr(self, name), action[:, f], marginals[f], [previous[d] for d in deps], learning_rate
@@ -98,6 +114,8 @@ class DirichletLearning:
                 self._write_table("B", f, value / value.sum(1, keepdim=True))
         if "D" in self.concentration_names and initial:
             for f, name in enumerate(self.concentration_names["D"]):
+                if name is None:
+                    continue
                 value = update_initial_concentration(getattr(self, name), marginals[f], learning_rate)
                 setattr(self, name, value)
                 self._write_table("D", f, value / value.sum())
@@ -116,7 +134,10 @@ class DirichletLearning:
             self.transition_logits_list[index].data.copy_(logits)
 
     def likelihood_novelty(self) -> list[torch.Tensor] | None:
-        """``W_g = (1/a_g - 1/a_g,0) / 2`` per modality (``None`` without novelty)."""
+        """``W_g = (1/a_g - 1/a_g,0) / 2`` per modality (``None`` without novelty; zeros for a modality not learned)."""
         if not self.novelty:
             return None
-        return [novelty_weights(a, axis=0) for a in self.concentration("A")]
+        return [
+            torch.zeros_like(self.factor_likelihood(g).detach()) if a is None else novelty_weights(a, axis=0)
+            for g, a in enumerate(self.concentration("A"))
+        ]

@@ -124,9 +124,10 @@ class CategoricalModel(TabulatedStep, LeanSteps, PlanEvaluation, DirichletLearni
         tensor that is categorical in both layouts raises a ``ValueError`` unless the layout is given.
     joint_limit : the largest joint state space ``prod_f m_f`` enumerated exactly for state inference.
     likelihood_concentration, transition_concentration, initial_concentration : Dirichlet parameters ``a_g``,
-        ``b_f`` (control first, like ``transitions``), ``d_f`` (pymdp's ``pA``, ``pB``, ``pD``), shaped like the
-        tables they govern; the tables used are then their expected values, and :meth:`update_dirichlet` learns
-        them (:mod:`aiflow.discrete.dirichlet`).
+        ``b_f``, ``d_f`` (pymdp's ``pA``, ``pB``, ``pD``), shaped like the tables they govern, ``b_f`` control first
+        whatever ``transition_layout`` (:func:`~aiflow.discrete.from_pymdp` moves pymdp's ``pB``); a ``None`` entry
+        leaves that table fixed. The tables used are then their expected values, and :meth:`update_dirichlet`
+        learns them (:mod:`aiflow.discrete.dirichlet`).
     novelty : with ``likelihood_concentration``, add the novelty term ``-o^T W q(s)`` (parameter information
         gain) to the expected free energy.
     learn : which of ``"A", "B", "C", "D", "E"`` get ``requires_grad`` (all are stored as unconstrained logits, so any

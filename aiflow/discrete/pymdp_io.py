@@ -10,6 +10,8 @@ JOSS 7(73)), and what the converter does with them:
   ``(n_f, m_f, *m_deps(f))``.
 - ``C[g]`` holds log-preferences (any real numbers, ``0`` = indifferent): read with ``preference_mode="log"``.
 - ``A_dependencies`` / ``B_dependencies`` are pymdp v1's dependency lists; ``policies`` its ``(P, L, F)`` array.
+- ``pA``, ``pB``, ``pD`` are its Dirichlet parameters, ``pB[f]`` in ``B``'s layout (control last, moved like ``B``);
+  a ``None`` entry leaves that table fixed.
 """
 
 from __future__ import annotations
@@ -60,6 +62,9 @@ def from_pymdp(
     gamma: float = 1.0,
     alpha: float = 1.0,
     dtype: torch.dtype = torch.float32,
+    pA=None,
+    pB=None,
+    pD=None,
     **kwargs,
 ) -> CategoricalModel:
     """A :class:`CategoricalModel` from pymdp-style ``A, B, C, D, E``.
@@ -75,6 +80,9 @@ def from_pymdp(
         (as pymdp), or on all factors otherwise; each factor on itself.
     policy_len, policies : the plans (pymdp's ``(P, L, F)`` array, or all of length ``policy_len``).
     gamma, alpha : policy and action precision.
+    pA, pB, pD : pymdp's Dirichlet parameters, shaped like ``A``, ``B`` (pymdp's layout, control last) and ``D``;
+        ``None`` entries are tables not learned (aiflow's ``likelihood_concentration``, ``transition_concentration``
+        control first, ``initial_concentration``).
     kwargs : passed on to :class:`CategoricalModel` (e.g. ``joint_limit``, ``learn``).
     """
     likelihoods = _arrays(A, "A")
@@ -98,6 +106,19 @@ def from_pymdp(
     if E is not None and (E.is_complex() if isinstance(E, torch.Tensor) else np.iscomplexobj(E)):
         raise ValueError("E: expected real numbers, got complex values")
     habits = None if E is None else torch.tensor(np.asarray(E, dtype=np.float64))  # a copy, as for A-D
+    for pymdp_name, name, value in (
+        ("pA", "likelihood_concentration", pA),
+        ("pB", "transition_concentration", pB),
+        ("pD", "initial_concentration", pD),
+    ):
+        if value is None:
+            continue
+        if name in kwargs:
+            raise ValueError(f"{pymdp_name}, {name}: give one of them, not both")
+        value = _arrays(value, pymdp_name, allow_none=True)
+        if pymdp_name == "pB":  # pymdp's (m, *m_deps, n) -> aiflow's (n, m, *m_deps), as for B
+            value = [None if b is None else (b.unsqueeze(-1) if b.ndim == 2 else b).movedim(-1, 0) for b in value]
+        kwargs[name] = value
     return CategoricalModel(
         likelihoods,
         transitions,

@@ -105,7 +105,7 @@ class TabulatedStep:
         self._tabulated_cache = None
         self._observation_shape = (self.num_modalities, self.outcome_mask.shape[1])
         self._belief_shape = (self.num_factors, self.state_mask.shape[1])
-        names = [name for names in self.concentration_names.values() for name in names]
+        names = [name for names in self.concentration_names.values() for name in names if name is not None]
         self._tabulated_buffers = [*names, "log_policy_precision", "log_action_precision"]
         plans, steps = self.num_plans, self.plans.shape[1]
         novelty = 2 if self.novelty else 1

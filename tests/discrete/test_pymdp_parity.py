@@ -326,18 +326,21 @@ def test_stochastic_action_frequencies():
     ("num_states", "A_deps"), [([3], [[0], [0]]), ([3, 2], [[0, 1], [1]])], ids=["one_factor", "multi_factor"]
 )
 @pytest.mark.parametrize("lr", [1.0, 0.3])
-def test_update_pA(num_states, A_deps, lr):
+@pytest.mark.parametrize("learned", [(0, 1), (1,)], ids=["all_modalities", "some_modalities"])
+def test_update_pA(num_states, A_deps, lr, learned):
     """test_update_pA_* / test_update_observation_likelihood_*: ``pA + lr * o ⊗ q(s_deps)`` summed over a sequence
-    (pymdp's time axis is aiflow's batch of agents), the expected A refreshed from it."""
+    (pymdp's time axis is aiflow's batch of agents), the expected A refreshed from it; ``pA = [None, pA_1]``
+    learns modality 1 only (test_update_pA_*_some_modalities)."""
     rng = np.random.default_rng(10)
     num_obs, steps = [4, 3], 5
     A, B, C, D, A_deps, _ = random_model(rng, num_obs, num_states, [1] * len(num_states), A_deps)
-    pA = [rng.gamma(2.0, size=a.shape) + 0.1 for a in A]
+    pA = [rng.gamma(2.0, size=a.shape) + 0.1 if g in learned else None for g, a in enumerate(A)]
+    A = [a if p is None else p / p.sum(0, keepdims=True) for a, p in zip(A, pA, strict=True)]  # aiflow: A = E[pA]
     obs_index = np.stack([rng.integers(r, size=steps) for r in num_obs], axis=1)  # (T, G)
     qs = [random_categorical(rng, (m, steps)).T for m in num_states]  # (T, m)
     obs = [np.eye(r)[obs_index[:, g]] for g, r in enumerate(num_obs)]
     qA, E_qA = learning.update_obs_likelihood_dirichlet(
-        jax_list(pA),
+        [None if p is None else jnp.asarray(p, dtype=jnp.float32) for p in pA],
         jax_list(A),
         jax_list(obs),
         jax_list(qs),
@@ -346,26 +349,20 @@ def test_update_pA(num_states, A_deps, lr):
         num_obs=num_obs,
         lr=lr,
     )
-    for g in range(2):  # the pure update
+    for g in learned:  # the pure update
         value = update_likelihood_concentration(
             torch.tensor(pA[g]), torch.tensor(obs[g]), [torch.tensor(qs[d]) for d in A_deps[g]], lr
         )
         np.testing.assert_allclose(value.numpy(), np.asarray(qA[g]), rtol=1e-5, atol=1e-5)
-    # the model's update, with the posterior handed in (a batch of T agents)
-    model = from_pymdp(
-        E_qA_before := [p / p.sum(0, keepdims=True) for p in pA],
-        B,
-        C,
-        D,
-        A_dependencies=A_deps,
-        dtype=DTYPE,
-        likelihood_concentration=[torch.tensor(p) for p in pA],
-    )
-    assert all(np.allclose(model.factor_likelihood(g).detach().numpy(), E_qA_before[g]) for g in range(2))
-    posterior = model._pad_marginals([torch.tensor(q) for q in qs])
-    model.update_dirichlet(model.observation_from_indices(torch.tensor(obs_index)), posterior, learning_rate=lr)
+    # the model's update, the posterior of the T steps handed in as a batch of T agents
+    model = from_pymdp(A, B, C, D, A_dependencies=A_deps, dtype=DTYPE, pA=pA)
+    observation = model.observation_from_indices(torch.tensor(obs_index))
+    model.update_dirichlet(observation, [torch.tensor(q) for q in qs], learning_rate=lr)
     for g in range(2):
-        np.testing.assert_allclose(model.concentration("A")[g].numpy(), np.asarray(qA[g]), rtol=1e-5, atol=1e-5)
+        if g in learned:
+            np.testing.assert_allclose(model.concentration("A")[g].numpy(), np.asarray(qA[g]), rtol=1e-5, atol=1e-5)
+        else:
+            assert model.concentration("A")[g] is None
         np.testing.assert_allclose(model.factor_likelihood(g).detach().numpy(), np.asarray(E_qA[g]), atol=ATOL)
 
 
@@ -429,19 +426,20 @@ def test_update_pB(num_controls, B_deps, lr):
             lr,
         )
         np.testing.assert_allclose(np.moveaxis(value.numpy(), 0, -1), np.asarray(qB[f]), rtol=1e-5, atol=1e-5)
-    # the model's update: the T - 1 transitions as a batch of agents
-    model = CategoricalModel(
+    # the model's update through from_pymdp's pB (pymdp's layout; (3, 3, 3) in the one-factor case, where a
+    # control-first reading would pass every shape check), the T - 1 transitions as a batch of agents
+    model = from_pymdp(
         [random_categorical(rng, (2, *num_states))],
-        [np.moveaxis(p / p.sum(0, keepdims=True), -1, 0) for p in pB],
-        likelihood_dependencies=[list(range(len(num_states)))],
-        transition_dependencies=B_deps,
+        [p / p.sum(0, keepdims=True) for p in pB],
+        A_dependencies=[list(range(len(num_states)))],
+        B_dependencies=B_deps,
         dtype=DTYPE,
-        transition_concentration=[torch.tensor(np.moveaxis(p, -1, 0)) for p in pB],
+        pB=pB,
     )
     model.update_dirichlet(
         torch.zeros(steps - 1, 1, 2, dtype=DTYPE),  # missing observations: no A counts (none are learned here)
-        model._pad_marginals([torch.tensor(q[1:]) for q in qs]),
-        model._pad_marginals([torch.tensor(q[:-1]) for q in qs]),
+        [torch.tensor(q[1:]) for q in qs],
+        [torch.tensor(q[:-1]) for q in qs],
         torch.tensor(actions),
         learning_rate=lr,
     )

@@ -333,7 +333,7 @@ def test_update_pA(num_states, A_deps, lr, learned):
     learns modality 1 only (test_update_pA_*_some_modalities)."""
     rng = np.random.default_rng(10)
     num_obs, steps = [4, 3], 5
-    A, B, C, D, A_deps, _ = random_model(rng, num_obs, num_states, [1] * len(num_states), A_deps)
+    A, B, C, D, A_deps, _ = random_model(rng, num_obs, num_states, [2] * len(num_states), A_deps)
     pA = [rng.gamma(2.0, size=a.shape) + 0.1 if g in learned else None for g, a in enumerate(A)]
     A = [a if p is None else p / p.sum(0, keepdims=True) for a, p in zip(A, pA, strict=True)]  # aiflow: A = E[pA]
     obs_index = np.stack([rng.integers(r, size=steps) for r in num_obs], axis=1)  # (T, G)
@@ -364,6 +364,12 @@ def test_update_pA(num_states, A_deps, lr, learned):
         else:
             assert model.concentration("A")[g] is None
         np.testing.assert_allclose(model.factor_likelihood(g).detach().numpy(), np.asarray(E_qA[g]), atol=ATOL)
+    # the learned model plans alike through its one-call step and infer_policies (novelty of the learned only)
+    with torch.no_grad():
+        result = model(observation[:1])
+    q_pi, _ = model.infer_policies(result["posterior"])
+    assert q_pi.shape[-1] > 1
+    np.testing.assert_allclose(result["plan_posterior"].numpy(), q_pi.numpy(), atol=1e-10)
 
 
 def test_update_pA_keeps_structural_zeros():

@@ -209,23 +209,22 @@ POLICY_CASES = {
 
 @pytest.mark.parametrize("case", sorted(POLICY_CASES))
 def test_update_posterior_policies(case):
-    """test_update_posterior_policies_* (utility + state info gain, E habits, gamma): pymdp's q(pi) equals aiflow's;
+    """test_update_posterior_policies_* (utility + state info gain, E habits, gamma, a given policy set, every other
+    one of pymdp's construct_policies): pymdp's q(pi) equals aiflow's;
     pymdp's -G (its neg_efe) plus aiflow's G is the log-normaliser of C per modality and step (the documented shift
     of ln C), the same for every plan."""
     num_obs, num_states, num_controls, A_deps, B_deps, policy_len = POLICY_CASES[case]
     rng = np.random.default_rng(6)
     A, B, C, D, A_deps, B_deps = random_model(rng, num_obs, num_states, num_controls, A_deps, B_deps)
+    policies = control.construct_policies([b.shape[-1] for b in B], policy_len=policy_len)  # pymdp's own policies
+    policies = np.asarray(policies)[::2]  # a given subset (pymdp's policies argument)
+    E = random_categorical(rng, (len(policies),))
     model = from_pymdp(
-        A, B, C, D, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=policy_len, gamma=2.5, dtype=DTYPE
-    )
-    num_plans = model.num_plans
-    E = random_categorical(rng, (num_plans,))
-    model = from_pymdp(
-        A, B, C, D, E, A_dependencies=A_deps, B_dependencies=B_deps, policy_len=policy_len, gamma=2.5, dtype=DTYPE
+        A, B, C, D, E, A_dependencies=A_deps, B_dependencies=B_deps, policies=policies, gamma=2.5, dtype=DTYPE
     )
     qs = [random_categorical(rng, (m,)) for m in num_states]
     q_pi, neg_efe = control.update_posterior_policies(
-        jnp.asarray(model.plans.numpy()),
+        jnp.asarray(policies),
         jax_list(qs),
         jax_list(A),
         jax_list(B),
@@ -241,6 +240,32 @@ def test_update_posterior_policies(case):
     np.testing.assert_allclose(aiflow_q_pi[0].numpy(), np.asarray(q_pi), atol=ATOL)
     shift = policy_len * sum(float(np.log(np.exp(c).sum())) for c in C)
     np.testing.assert_allclose(G[0].numpy() + np.asarray(neg_efe), shift, atol=1e-4)
+
+
+def test_update_posterior_policies_without_utility_is_no_preference():
+    """test_update_posterior_policies_states_infogain (``use_utility=False``): aiflow without preferences (``C=None``)
+    keeps the state information gain only, so its G is exactly pymdp's -neg_efe and the plan posteriors agree."""
+    rng = np.random.default_rng(17)
+    A, B, C, D, A_deps, B_deps = random_model(rng, [3, 4], [3, 2], [2, 2], [[0], [0, 1]])
+    model = from_pymdp(A, B, None, D, A_dependencies=A_deps, policy_len=2, gamma=3.0, dtype=DTYPE)
+    qs = [random_categorical(rng, (m,)) for m in (3, 2)]
+    q_pi, neg_efe = control.update_posterior_policies(
+        jnp.asarray(model.plans.numpy()),
+        jax_list(qs),
+        jax_list(A),
+        jax_list(B),
+        jax_list(C),
+        jnp.full(model.num_plans, 1.0 / model.num_plans),
+        None,
+        None,
+        A_deps,
+        B_deps,
+        gamma=3.0,
+        use_utility=False,
+    )
+    aiflow_q_pi, G = model.infer_policies(aiflow_belief(qs))
+    np.testing.assert_allclose(aiflow_q_pi[0].numpy(), np.asarray(q_pi), atol=ATOL)
+    np.testing.assert_allclose(G[0].numpy(), -np.asarray(neg_efe), atol=ATOL)
 
 
 @pytest.mark.parametrize("independent", [True, False], ids=["independent", "dependency_lists"])
@@ -318,6 +343,12 @@ def test_stochastic_action_frequencies():
     generator = torch.Generator().manual_seed(0)
     action = select_action(torch.tensor(q).expand(draws, -1), plans, "sample_marginal", generator, alpha)
     frequency = np.bincount(action[:, 0].numpy(), minlength=4) / draws
+    np.testing.assert_allclose(frequency, target, atol=4 * np.sqrt(0.25 / draws))
+    # test_agent_with_sampling_mode (sampling_mode="full", "stochastic"): a policy drawn from softmax(alpha ln q(pi))
+    # is aiflow's "sample" (the plans here have distinct first controls, so the control's frequency is the plan's)
+    action = select_action(torch.tensor(q).expand(draws, -1), plans, "sample", generator, alpha)
+    frequency = np.bincount(action[:, 0].numpy(), minlength=4) / draws
+    target = np.exp(alpha * np.log(q)) / np.exp(alpha * np.log(q)).sum()
     np.testing.assert_allclose(frequency, target, atol=4 * np.sqrt(0.25 / draws))
 
 

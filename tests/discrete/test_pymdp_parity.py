@@ -22,6 +22,7 @@ from aiflow.discrete import (
     ambiguity,
     from_pymdp,
     infer_states,
+    infer_states_fixed_point,
     log_likelihood,
     log_stable,
     novelty_weights,
@@ -94,6 +95,12 @@ def test_fpi_one_factor_is_exact_bayes():
     agent = ActiveInferenceAgent(model)
     posterior = agent.infer_states(observation)
     np.testing.assert_allclose(marginals_of(model, posterior)[0], np.asarray(expected[0]), atol=ATOL)
+    # the fixed-point update over a window of one step, for any number of iterations (pymdp's num_iter)
+    log_l = sum(log_likelihood(torch.tensor(a), torch.tensor(o)) for a, o in zip(A, obs, strict=True))
+    for iterations in (1, 4):
+        window = infer_states_fixed_point(log_stable(torch.tensor(D[0])), log_l[None], torch.zeros(0, 4, 4), iterations)
+        pymdp_q = algos.run_vanilla_fpi(jax_list(A), jax_list(obs), jax_list(D), num_iter=iterations)
+        np.testing.assert_allclose(window[0].numpy(), np.asarray(pymdp_q[0]), atol=ATOL)
 
 
 @pytest.mark.parametrize(
@@ -502,6 +509,17 @@ def test_update_pD():
     for f in range(2):
         value = update_initial_concentration(torch.tensor(pD[f]), torch.tensor(qs[f])[None], 0.7)
         np.testing.assert_allclose(value.numpy(), expected[f], atol=1e-12)
+    # the model's update (initial=True), from from_pymdp's pD: D is then E[pD]
+    rng_model = random_model(rng, [2], [3, 4], [1, 1])
+    model = from_pymdp(rng_model[0], rng_model[1], pD=pD, dtype=DTYPE)
+    model.update_dirichlet(
+        torch.zeros(1, 1, 2, dtype=DTYPE), [torch.tensor(q)[None] for q in qs], learning_rate=0.7, initial=True
+    )
+    for f in range(2):
+        np.testing.assert_allclose(model.concentration("D")[f].numpy(), expected[f], atol=1e-12)
+        np.testing.assert_allclose(
+            model.initial_state[f, : len(qs[f])].numpy(), expected[f] / expected[f].sum(), atol=1e-12
+        )
 
 
 # -------------------------------------------------------------------------- parameter information gain

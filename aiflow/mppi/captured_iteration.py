@@ -622,13 +622,7 @@ class CapturedIteration:
         weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns
         them), the plan warm-started and beta and the best sample stored; None where a float32 sum overflowed
         although the step costs are finite (:meth:`evaluate`)."""
-        samples = self.recorded.shape[1]
-        bound_update = BoundFusedUpdate.reuse(
-            controller._bound_update, samples, controller.log_beta, controller.best_sample, controller.plan,
-            controller.eta_bounds, controller.plan,
-        )  # fmt: skip
-        if bound_update is not controller._bound_update:  # nn.Module attribute sets cost ~10 us: only on change
-            controller._bound_update = bound_update
+        bound_update = controller._plan_update(self.recorded.shape[1], warm_start=True)
         if self.evaluate(controller) is None:
             return None
         self.update(((bound_update, self.costs, self.recorded.controls),))

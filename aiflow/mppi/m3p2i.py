@@ -432,11 +432,7 @@ class M3P2I(MPPI):
         mode-major rows of the blend are copied into persistent buffers first (with E = 1 they are views)."""
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         horizon, m = controls.shape[2:]
-        mode_update = BoundFusedUpdate.reuse(
-            self._bound_update, samples, self.log_beta, self.best_sample, self.plan, self.eta_bounds, self.plan
-        )
-        if mode_update is not self._bound_update:  # nn.Module attribute sets cost ~10 us: only on change
-            self._bound_update = mode_update
+        mode_update = self._plan_update(samples, warm_start=True)
         if episodes == 1:
             global_costs = costs.view(1, modes * samples)
             global_controls = controls.view(1, modes * samples, horizon, m)

@@ -398,13 +398,20 @@ class MPPI(nn.Module):
         ``shift_plan(U*)``, as :meth:`command` does after it. ``U*`` and ``info``'s weights, eta and min_cost are
         views of the bound launch's output, which the next call overwrites. Float32 ``controls`` ``(B, K, T, m)``
         and ``costs`` ``(B, K)``, no gradient."""
-        bound = self._bound_update = BoundFusedUpdate.reuse(
-            self._bound_update, costs.shape[1], self.log_beta, self.best_sample, self.plan, self.eta_bounds,
-            self.plan if warm_start else None,
-        )  # fmt: skip
-        optimal, weights, eta, rho, feasible = bound(costs, controls)
+        optimal, weights, eta, rho, feasible = self._plan_update(costs.shape[1], warm_start)(costs, controls)
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         return optimal
+
+    def _plan_update(self, samples: int, warm_start: bool) -> BoundFusedUpdate:
+        """The fused update's launch over ``samples`` samples, bound to ``log_beta``, ``best_sample`` and ``plan``
+        (warm-started by the launch with ``warm_start``); the bound launch is kept while it still fits."""
+        bound = BoundFusedUpdate.reuse(
+            self._bound_update, samples, self.log_beta, self.best_sample, self.plan, self.eta_bounds,
+            self.plan if warm_start else None,
+        )  # fmt: skip
+        if bound is not self._bound_update:  # nn.Module attribute sets cost ~10 us: only on change
+            self._bound_update = bound
+        return bound
 
     def _check_state(self, state):
         if isinstance(state, TensorDict):

@@ -17,21 +17,33 @@ The caller keeps the tensors alive while the launch runs (descriptors hold no re
 
 from __future__ import annotations
 
+import contextlib
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 import warp as wp
 
-__all__ = ["CPU_CAPTURE_LOCK", "RecordedLaunch", "array_descriptor", "cached_descriptor"]
+__all__ = ["CPU_CAPTURE_LOCK", "RecordedLaunch", "array_descriptor", "cached_descriptor", "scoped_capture"]
 
 #: Warp's CPU graph capture is one process-wide state: while a thread captures (``wp.capture_begin(device="cpu")``
 #: .. ``capture_end``), a CPU launch or graph replay from another thread fails ("cannot replay a CPU graph while a
 #: CPU graph capture is recording"), lands in the graph being recorded, or crashes the process. Every capture in
-#: aiflow holds this lock, and so does every call of the discrete flat-kernel step (its replays are microseconds);
-#: the MPPI graphs replayed on rollout threads do not (they run in parallel by design, between the controller's
-#: captures on its own thread). Re-entrant: a capture may start inside a locked call.
+#: aiflow holds this lock (:func:`scoped_capture`), and so does every call of the discrete flat-kernel step (its
+#: replays are microseconds); the MPPI graphs replayed on rollout threads do not (they run in parallel by design,
+#: between the controller's captures on its own thread). Re-entrant: a capture may start inside a locked call.
 CPU_CAPTURE_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def scoped_capture(device="cpu") -> Iterator[wp.ScopedCapture]:
+    """``wp.ScopedCapture(device=device)`` holding :data:`CPU_CAPTURE_LOCK`: the launches inside are recorded into
+    a graph (the yielded capture's ``graph`` after the block), with no other thread's capture or locked call in
+    between. aiflow's captures go through it, but for the discrete flat kernel's, which holds the lock itself
+    around its fallback to a recorded launch where no CPU capture is possible."""
+    with CPU_CAPTURE_LOCK, wp.ScopedCapture(device=device) as capture:
+        yield capture
+
 
 _ARRAY_DESCRIPTOR = None
 

@@ -99,7 +99,7 @@ from aiflow.mppi.samplers import GaussianSampler, HaltonSplineSampler
 from aiflow.mppi.temperature import all_finite
 from aiflow.mppi.weighting import BoundFusedUpdate
 from physics.planar_push import PlanarPush
-from physics.replay import CPU_CAPTURE_LOCK
+from physics.replay import scoped_capture
 from physics.simulator import WarpSimulator
 
 __all__ = ["CapturedIteration", "capture_available", "sample_kernel"]
@@ -166,9 +166,8 @@ def capture_available() -> bool:
     if not _AVAILABLE:
         try:
             wp.init()
-            with CPU_CAPTURE_LOCK:
-                wp.capture_begin(device="cpu")
-                wp.capture_end(device="cpu")
+            with scoped_capture():
+                pass
             _AVAILABLE.append(True)
         except Exception:  # a Warp without CPU capture
             _AVAILABLE.append(False)
@@ -515,8 +514,7 @@ class CapturedIteration:
             wp.launch(kernel, dim=dim, inputs=inputs, device=device)
             return inputs
 
-        wp.capture_begin(device="cpu")
-        try:
+        with scoped_capture() as capture:
             wp.launch(sample_kernel, dim=(batch, samples), inputs=[wp.from_torch(x) for x in sample_arrays]
                       + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
                       device=device)  # fmt: skip
@@ -525,8 +523,7 @@ class CapturedIteration:
             elif team is None:
                 wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
                 cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal, slice(0, samples))]
-        finally:
-            graphs = [wp.capture_end(device="cpu")]
+        graphs = [capture.graph]
         self._scored_round = None
         if team is not None and step_cost is not None:  # a recorded launch per rollout thread, over its chunk
             self._scored_round, launches = simulator.scored_rollout_round(*step_cost, controls_rows, recorded.states,
@@ -537,12 +534,10 @@ class CapturedIteration:
             bounds_k = [samples * i // chunks for i in range(chunks + 1)]
             cost_arrays = []
             for start, stop in zip(bounds_k[:-1], bounds_k[1:], strict=True):
-                wp.capture_begin(device="cpu")
-                try:
+                with scoped_capture() as capture:
                     cost_arrays.append(self._launches.launch(cost, recorded, self.step_costs, self.terminal,
                                                              slice(start, stop)))  # fmt: skip
-                finally:
-                    graphs.append(wp.capture_end(device="cpu"))
+                graphs.append(capture.graph)
         # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
         self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
         self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
@@ -566,8 +561,7 @@ class CapturedIteration:
         bounds = controller.step_bounds()
         key = self.key(controller, cost_key, bounds)
         if not _same(key, self._key):
-            with CPU_CAPTURE_LOCK:  # Warp's CPU capture is process-wide
-                self._capture(controller, bounds)
+            self._capture(controller, bounds)
             self._key = key
         graphs, keep = self._graph
         wp.capture_launch(graphs[0])
@@ -605,14 +599,10 @@ class CapturedIteration:
                     for item in (bound, costs.data_ptr(), tuple(costs.shape), controls.data_ptr(),
                                  tuple(controls.shape)))  # fmt: skip
         if not _same(key, self._update_key):
-            with CPU_CAPTURE_LOCK:  # Warp's CPU capture is process-wide
-                wp.capture_begin(device="cpu")
-                try:
-                    for bound, costs, controls in launches:
-                        bound.launch_into_capture(costs, controls)
-                finally:
-                    graph = wp.capture_end(device="cpu")
-            self._update, self._update_key = (graph, launches), key
+            with scoped_capture() as capture:
+                for bound, costs, controls in launches:
+                    bound.launch_into_capture(costs, controls)
+            self._update, self._update_key = (capture.graph, launches), key
         for bound, _, _ in launches:
             bound.copy_bounds()
         wp.capture_launch(self._update[0])

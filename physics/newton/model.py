@@ -62,7 +62,7 @@ from tensordict import TensorDict
 
 from physics.newton.kernels import contact_separation
 from physics.protocol import ControlSpec, Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
-from physics.replay import CPU_CAPTURE_LOCK
+from physics.replay import scoped_capture
 
 __all__ = ["Actuator", "ModelWorlds", "RANDOMISED"]
 
@@ -679,7 +679,7 @@ class ModelWorlds(Simulator):
             graph = None
             if self.capture:
                 self._simulate(controls, record, forces, horizon)  # loads every module (none may compile in a capture)
-                with CPU_CAPTURE_LOCK, wp.ScopedCapture(device=self.device) as capture:  # process-wide on the CPU
+                with scoped_capture(self.device) as capture:
                     self._simulate(controls, record, forces, horizon)
                 graph = capture.graph
             self._buffers[horizon] = (controls, record, forces, graph)

@@ -77,7 +77,7 @@ from physics.newton.scene import (  # noqa: F401  (re-exported: the scene is des
     shape_pairs,
 )
 from physics.protocol import ControlSpec, Randomisation, Rollout, Simulator, StateSpec, Step, check_finite
-from physics.replay import CPU_CAPTURE_LOCK
+from physics.replay import scoped_capture
 
 
 def _yaw_quat(yaw: float):
@@ -618,7 +618,7 @@ class NewtonWorlds(Simulator):
             if self.capture:
                 # a first plain run loads every module (no compilation may happen inside a capture)
                 self._simulate(controls, record, forces, horizon)
-                with CPU_CAPTURE_LOCK, wp.ScopedCapture(device=self.device) as capture:  # process-wide on the CPU
+                with scoped_capture(self.device) as capture:
                     self._simulate(controls, record, forces, horizon)
                 graph = capture.graph
             self._buffers[horizon] = (controls, record, forces, graph)

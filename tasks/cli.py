@@ -529,9 +529,13 @@ def _view(args: argparse.Namespace, module: Any) -> int:
 
     torch.set_num_threads(args.threads)
     save = args.save or Path("runs") / args.task / "view.conf"
-    view = LiveView(adapter, host=args.host, port=args.port, speed=args.speed, paused=args.paused,
-                    rollouts=args.rollouts, update_hz=args.update_hz, save_path=save)  # fmt: skip
-    print(f"aiflow view {module.NAME}: open {view.url} (Ctrl-C to stop)")
+    try:  # Ctrl-C while the page is being built ends as cleanly as Ctrl-C later (LiveView stops its own server)
+        view = LiveView(adapter, host=args.host, port=args.port, speed=args.speed, paused=args.paused,
+                        rollouts=args.rollouts, update_hz=args.update_hz, save_path=save)  # fmt: skip
+    except KeyboardInterrupt:
+        print(f"aiflow view {module.NAME}: stopped before the page was ready")
+        return 0
+    print(f"aiflow view {module.NAME}: open {view.url} (Ctrl-C to stop)", flush=True)
     try:
         view.run()
     except KeyboardInterrupt:

@@ -186,9 +186,14 @@ class LiveView:
         self.frames_drawn = 0
         self.step_ms = math.nan
         self._draw_lock = threading.Lock()
-        self._build_scene()
-        self._build_gui(history)
-        self._offer(adapter.snapshot(rollouts))
+        try:  # the server already serves its page: a failure or a Ctrl-C while the scene is built must stop it
+            self._build_scene()
+            self._build_gui(history)
+            self._offer(adapter.snapshot(rollouts))
+        except BaseException:
+            self.control.stop()
+            self.server.stop()
+            raise
 
     # ------------------------------------------------------------------ page
     def _build_scene(self) -> None:

@@ -26,6 +26,7 @@ also writes each step's cost from a caller's ``wp.func``, :meth:`WarpSimulator.r
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import math
 import numbers
@@ -66,6 +67,12 @@ def check_positive(name: str, value) -> float:
     if not (number and 0.0 < value < math.inf):
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
     return float(value)
+
+
+def _in_turn(first: Callable[[], None], then: Callable[[], None]) -> None:
+    """``first()``, then ``then()`` (one rollout thread's task of two launches)."""
+    first()
+    then()
 
 
 class WarpSimulator(Simulator):
@@ -275,30 +282,41 @@ class WarpSimulator(Simulator):
 
     def scored_rollout_round(
         self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor, contacts: torch.Tensor,
-        costs: torch.Tensor,
+        costs: torch.Tensor, prologue: tuple[wp.Kernel, Sequence, int] | None = None,
     ) -> tuple[Callable[[], None], tuple] | None:  # fmt: skip
         """With :meth:`set_threads`: the scored rollout (:meth:`costed_rollout_launch`) recorded once per rollout
         thread over these buffers; returns ``(run, launches)``: ``run()`` replays thread i's launch over chunk i of
         the current :attr:`chunk_sizes` (its dimension and first world set, no re-recording) in one balanced round
-        (:meth:`run_chunks`); the caller keeps ``launches`` alive with the buffers. None without rollout threads or
-        where the simulator offers no scored rollout."""
+        (:meth:`run_chunks`); the caller keeps ``launches`` alive with the buffers. ``prologue`` ``(kernel, inputs,
+        index)``: a launch of one thread per world whose input ``index`` is the first world of the launch (e.g. the
+        sampling of the worlds' inputs), recorded per thread too and replayed over the same chunk on the same thread
+        right before its rollout. None without rollout threads or where the simulator offers no scored rollout."""
         launch = self.costed_rollout_launch(step_cost, parameters, controls, states, contacts, costs)
         if launch is None or self._team is None:
             return None
         kernel, dim, inputs = launch
         first_world = len(inputs) - 5
         launches = [RecordedLaunch(kernel, dim, inputs, device=self.device) for _ in range(self.threads)]
+        chunks = [(launch, first_world) for launch in launches]
         runs = [launch.run for launch in launches]
+        if prologue is not None:
+            pro_kernel, pro_inputs, pro_first = prologue
+            before = [RecordedLaunch(pro_kernel, dim, pro_inputs, device=self.device) for _ in range(self.threads)]
+            chunks += [(launch, pro_first) for launch in before]
+            runs = [functools.partial(_in_turn, first.run, then.run) for first, then in zip(before, launches,
+                                                                                           strict=True)]  # fmt: skip
+        threads = self.threads
 
         def run() -> None:
             start = 0
-            for recorded, size in zip(launches, self.chunk_sizes, strict=True):
-                recorded.set_dim(size)
-                recorded.set_scalars(first_world, (start,))
+            for i, size in enumerate(self.chunk_sizes):
+                for recorded, index in chunks[i::threads]:
+                    recorded.set_dim(size)
+                    recorded.set_scalars(index, (start,))
                 start += size
             self.run_chunks(runs)
 
-        return run, (launches, inputs)
+        return run, (chunks, inputs, prologue)
 
     def rollout_costed_into(self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor,
                             contacts: torch.Tensor, costs: torch.Tensor) -> None:  # fmt: skip

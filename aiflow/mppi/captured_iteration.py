@@ -24,9 +24,11 @@ then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
    ``push_pull_rollout_step_cost`` with the cost-to-go after the last step), the rollout and the cost's launches are
    one launch (``fuse_step_costs``, default on): each world's thread writes ``c[b, k, t]`` after its step t from the
    same ``wp.func`` terms and bound tables, so the step costs are those of the separate launches to the bit; with n
-   threads, the sampling graph, then one recorded launch per thread over its chunk of worlds
-   (:meth:`physics.simulator.WarpSimulator.scored_rollout_round`: the simulator's balanced chunks, which move
-   without a recapture) in one round of the team. Measured at K = 500, T = 8 on
+   threads, two recorded launches per thread over its chunk of worlds, in one round of the team: the sampling of
+   just those worlds' inputs (``sample_worlds_kernel``, the same ``sample_row`` as ``sample_kernel``), then their
+   scored rollout (:meth:`physics.simulator.WarpSimulator.scored_rollout_round` with the sampling as its
+   prologue: the simulator's balanced chunks, which move without a recapture), so no stage before the update
+   runs on one thread alone. Measured at K = 500, T = 8 on
    this CPU, the graph with the scored rollout takes what the rollout followed by the cost's launch takes (within
    about 1 %: the costs' arithmetic stays, only their pass over the cached rollout goes); with two threads it saves
    the second round of the team (5-10 % of the evaluation);
@@ -102,11 +104,13 @@ from physics.planar_push import PlanarPush
 from physics.replay import scoped_capture
 from physics.simulator import WarpSimulator
 
-__all__ = ["CapturedIteration", "capture_available", "sample_kernel"]
+__all__ = ["CapturedIteration", "capture_available", "sample_kernel", "sample_worlds_kernel"]
 
 
-@wp.kernel(enable_backward=False)
-def sample_kernel(
+@wp.func
+def sample_row(
+    b: int,
+    k: int,
     noise: wp.array4d(dtype=wp.float32),
     cursor: wp.array(dtype=wp.int32),
     plan: wp.array2d(dtype=wp.float32),
@@ -122,10 +126,10 @@ def sample_kernel(
     upper: int,
     controls: wp.array3d(dtype=wp.float32),
 ):
-    """Thread ``(b, k)``: row k of ``V`` ``(B, K, T m)`` from the noise ``noise[cursor[0], b, k]`` (a bank
-    ``(n, B, K, T m)``), the plan and best sample ``(B, T m)``, the scales ``(B,)`` and the bounds ``(T m,)``
-    (module docstring; the special samples in the order of :func:`aiflow.mppi.stages.sample_controls`)."""
-    b, k = wp.tid()
+    """Row k of problem b of ``V`` ``(B, K, T m)``: ``V[b, k] = clip(U_b + s_b E[cursor[0], b, k], u_min, u_max)``
+    from the noise bank ``(n, B, K, T m)``, the plan and best sample ``(B, T m)``, the scales ``(B,)`` and the bounds
+    ``(T m,)``, or the special sample of index k (the zero-noise sample ``U_b``, the best sample, the null input, in
+    the order of :func:`aiflow.mppi.stages.sample_controls`, each of them clipped too)."""
     call = cursor[0]
     special = int(-1)  # noqa: UP018 (Warp dynamic variables)
     index = int(0)  # noqa: UP018
@@ -156,6 +160,57 @@ def sample_kernel(
         if upper != 0:
             value = wp.min(value, u_max[d])
         controls[b, k, d] = value
+
+
+@wp.kernel(enable_backward=False)
+def sample_kernel(
+    noise: wp.array4d(dtype=wp.float32),
+    cursor: wp.array(dtype=wp.int32),
+    plan: wp.array2d(dtype=wp.float32),
+    best: wp.array2d(dtype=wp.float32),
+    noise_scale: wp.array(dtype=wp.float32),
+    u_min: wp.array(dtype=wp.float32),
+    u_max: wp.array(dtype=wp.float32),
+    zero_noise_sample: int,
+    best_sample: int,
+    null_sample: int,
+    scaled: int,
+    lower: int,
+    upper: int,
+    controls: wp.array3d(dtype=wp.float32),
+):
+    """Thread ``(b, k)``: row k of problem b of ``V`` ``(B, K, T m)`` (``sample_row``; module docstring)."""
+    b, k = wp.tid()
+    sample_row(b, k, noise, cursor, plan, best, noise_scale, u_min, u_max, zero_noise_sample, best_sample,
+               null_sample, scaled, lower, upper, controls)  # fmt: skip
+
+
+@wp.kernel(enable_backward=False)
+def sample_worlds_kernel(
+    noise: wp.array4d(dtype=wp.float32),
+    cursor: wp.array(dtype=wp.int32),
+    plan: wp.array2d(dtype=wp.float32),
+    best: wp.array2d(dtype=wp.float32),
+    noise_scale: wp.array(dtype=wp.float32),
+    u_min: wp.array(dtype=wp.float32),
+    u_max: wp.array(dtype=wp.float32),
+    zero_noise_sample: int,
+    best_sample: int,
+    null_sample: int,
+    scaled: int,
+    lower: int,
+    upper: int,
+    first_world: int,
+    controls: wp.array3d(dtype=wp.float32),
+):
+    """Thread i: the row of world ``w = first_world + i`` (sample ``w mod K`` of problem ``w // K``, ``K =
+    controls.shape[1]``) by ``sample_row``, so that a launch over a chunk of worlds samples just their inputs (one
+    launch per rollout thread, before that thread rolls its chunk out)."""
+    w = first_world + wp.tid()
+    samples = controls.shape[1]
+    b = w // samples
+    sample_row(b, w - b * samples, noise, cursor, plan, best, noise_scale, u_min, u_max, zero_noise_sample,
+               best_sample, null_sample, scaled, lower, upper, controls)  # fmt: skip
 
 
 _AVAILABLE: list[bool] = []
@@ -514,20 +569,27 @@ class CapturedIteration:
             wp.launch(kernel, dim=dim, inputs=inputs, device=device)
             return inputs
 
-        with scoped_capture() as capture:
-            wp.launch(sample_kernel, dim=(batch, samples), inputs=[wp.from_torch(x) for x in sample_arrays]
-                      + [int(flag) for flag in flags], outputs=[wp.from_torch(controls.view(batch, samples, width))],
-                      device=device)  # fmt: skip
-            if team is None and step_cost is not None:  # the rollout scores its own steps
-                cost_arrays = [costed_rollout(slice(0, simulator.num_worlds)), step_cost]
-            elif team is None:
-                wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
-                cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal, slice(0, samples))]
-        graphs = [capture.graph]
+        sample_inputs = [wp.from_torch(x) for x in sample_arrays] + [int(flag) for flag in flags]
+        sample_out = wp.from_torch(controls.view(batch, samples, width))
+        graphs = [None]
+        if team is None or step_cost is None:
+            with scoped_capture() as capture:
+                wp.launch(sample_kernel, dim=(batch, samples), inputs=sample_inputs, outputs=[sample_out],
+                          device=device)  # fmt: skip
+                if team is None and step_cost is not None:  # the rollout scores its own steps
+                    cost_arrays = [costed_rollout(slice(0, simulator.num_worlds)), step_cost]
+                elif team is None:
+                    wp.launch(rollout_kernel, dim=simulator.num_worlds, inputs=rollout_inputs, device=device)
+                    cost_arrays = [self._launches.launch(cost, recorded, self.step_costs, self.terminal,
+                                                         slice(0, samples))]  # fmt: skip
+            graphs = [capture.graph]
         self._scored_round = None
-        if team is not None and step_cost is not None:  # a recorded launch per rollout thread, over its chunk
+        if team is not None and step_cost is not None:
+            # one recorded launch per rollout thread over its chunk of worlds: their sampling, then their rollout
+            prologue = (sample_worlds_kernel, [*sample_inputs, 0, sample_out], len(sample_inputs))
             self._scored_round, launches = simulator.scored_rollout_round(*step_cost, controls_rows, recorded.states,
-                                                                          recorded.contacts, cost_rows)  # fmt: skip
+                                                                          recorded.contacts, cost_rows,
+                                                                          prologue=prologue)  # fmt: skip
             cost_arrays = [step_cost, launches]
         elif team is not None:  # the rollout on the simulator's threads, then one cost graph per thread (its samples)
             chunks = min(team.threads, samples)  # fewer samples than threads: the other threads idle
@@ -564,7 +626,8 @@ class CapturedIteration:
             self._capture(controller, bounds)
             self._key = key
         graphs, keep = self._graph
-        wp.capture_launch(graphs[0])
+        if graphs[0] is not None:  # None: the rollout threads sample their own worlds (_capture)
+            wp.capture_launch(graphs[0])
         simulator = recorded.simulator
         if self._scored_round is not None:  # the scored rollout's chunks on the simulator's threads, balanced
             self._scored_round()

@@ -116,7 +116,8 @@ def test_two_rollout_threads_score_their_chunks_and_give_the_same_closed_loop(mo
         controller.model.simulator.set_threads(2)
     _step_both(pair, 20, monkeypatch)  # past a balance period (16 calls): the chunks may move
     captured = pair[0][0]._captured
-    assert len(captured._graph[0]) == 1 and captured._scored_round is not None  # sampling; a scored chunk per thread
+    # no graph on the calling thread: each rollout thread samples its chunk's inputs, then rolls and scores them
+    assert captured._graph[0] == (None,) and captured._scored_round is not None
     other = pair[1][0]._captured  # the sampling, the simulator's threaded rollout, then a cost graph per thread
     assert other._scored_round is None and len(other._graph[0]) == 3
 

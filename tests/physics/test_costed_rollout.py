@@ -133,3 +133,36 @@ def test_bad_buffers_and_a_simulator_without_the_kernel_are_refused():
     with pytest.raises(ValueError, match="offers no rollout with step costs"):
         point.rollout_costed_into(_probe_cost, _probe(torch.ones(1), 0.0), torch.zeros(WORLDS, HORIZON,
                                   point.control_dim), point_states, point_contacts, costs)  # fmt: skip
+
+
+@wp.kernel(enable_backward=False)
+def _fill_inputs(source: wp.array3d(dtype=float), gain: float, first_world: int, controls: wp.array3d(dtype=float)):
+    """Thread i writes the inputs of world ``first_world + i`` (a prologue over one chunk of worlds)."""
+    w = first_world + wp.tid()
+    for t in range(controls.shape[1]):
+        for d in range(controls.shape[2]):
+            controls[w, t, d] = gain * source[w, t, d]
+
+
+def test_a_threaded_round_runs_its_prologue_over_each_threads_chunk_before_that_chunks_rollout():
+    sim = _simulator()
+    sim.set_threads(2)
+    try:
+        source = _controls()
+        controls = torch.full_like(source, float("nan"))  # what the prologue does not write stays NaN
+        states, contacts, costs = _buffers(sim)
+        probe = _probe(torch.tensor([1.0]), 0.0)
+        prologue = (_fill_inputs, [wp.from_torch(source), 0.5, 0, wp.from_torch(controls)], 2)
+        run, keep = sim.scored_rollout_round(_probe_cost, probe, controls, states, contacts, costs, prologue=prologue)
+        one = _simulator()
+        expected = _buffers(one)
+        one.rollout_costed_into(_probe_cost, probe, 0.5 * source, *expected)
+        for call in range(20):  # past a balance period (16 rounds): the chunks may move
+            controls.fill_(float("nan"))
+            states.zero_()
+            run()
+            assert torch.equal(controls, 0.5 * source), call
+            for got, want in zip((states, contacts, costs), expected, strict=True):
+                assert torch.equal(got, want), call
+    finally:
+        sim.set_threads(1)

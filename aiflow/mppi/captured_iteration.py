@@ -461,6 +461,9 @@ class CapturedIteration:
     ----------
     fuse_step_costs : score the steps inside the rollout where the simulator and the cost offer it (default True;
         False: the rollout, then the cost's launch, as before; the same costs either way).
+    sample_on_threads : with rollout threads and the scored rollout, each thread samples its own chunk's inputs
+        before rolling them out (default True; False: the sampling as a graph on the calling thread first, as
+        before; the same samples either way).
 
     Parameters
     ----------
@@ -469,6 +472,7 @@ class CapturedIteration:
     """
 
     fuse_step_costs: bool = True
+    sample_on_threads: bool = True
 
     def __init__(self, recorded: RecordedEvaluation):
         self.recorded = recorded
@@ -519,7 +523,7 @@ class CapturedIteration:
             plan, plan.data_ptr(), best, best.data_ptr(), scale, scale.data_ptr(), *bounds,
             bool(controller.zero_noise_sample), bool(controller.previous_plan_sample), bool(controller.null_sample),
             bool(controller._scaled_noise), sampler, tuple(self._bank.shape), self.recorded.simulator._team,
-            type(self._launches), *cost_key, self._fused,
+            type(self._launches), *cost_key, self._fused, self.sample_on_threads,
         )  # fmt: skip
 
     def _draw_noise(self, controller) -> None:
@@ -572,7 +576,8 @@ class CapturedIteration:
         sample_inputs = [wp.from_torch(x) for x in sample_arrays] + [int(flag) for flag in flags]
         sample_out = wp.from_torch(controls.view(batch, samples, width))
         graphs = [None]
-        if team is None or step_cost is None:
+        on_threads = team is not None and step_cost is not None and self.sample_on_threads
+        if not on_threads:
             with scoped_capture() as capture:
                 wp.launch(sample_kernel, dim=(batch, samples), inputs=sample_inputs, outputs=[sample_out],
                           device=device)  # fmt: skip
@@ -585,8 +590,10 @@ class CapturedIteration:
             graphs = [capture.graph]
         self._scored_round = None
         if team is not None and step_cost is not None:
-            # one recorded launch per rollout thread over its chunk of worlds: their sampling, then their rollout
-            prologue = (sample_worlds_kernel, [*sample_inputs, 0, sample_out], len(sample_inputs))
+            # one recorded launch per rollout thread over its chunk of worlds (their sampling first, on_threads)
+            prologue = None
+            if on_threads:
+                prologue = (sample_worlds_kernel, [*sample_inputs, 0, sample_out], len(sample_inputs))
             self._scored_round, launches = simulator.scored_rollout_round(*step_cost, controls_rows, recorded.states,
                                                                           recorded.contacts, cost_rows,
                                                                           prologue=prologue)  # fmt: skip

@@ -122,6 +122,23 @@ def test_two_rollout_threads_score_their_chunks_and_give_the_same_closed_loop(mo
     assert other._scored_round is None and len(other._graph[0]) == 3
 
 
+def test_rollout_threads_that_sample_their_own_chunks_give_the_samples_of_the_calling_threads_graph(monkeypatch):
+    pair = (_omni_push(3), _omni_push(3))
+    for controller, _ in pair:
+        controller.model.simulator.set_threads(2)
+    (own, real_a), (calling, real_b) = pair
+    for step in range(20):  # past a balance period (16 calls): the chunks move, the samples must not
+        command_a = own.command(real_a.state)
+        with monkeypatch.context() as patch:
+            patch.setattr(captured_module.CapturedIteration, "sample_on_threads", False)
+            command_b = calling.command(real_b.state)
+        assert torch.equal(own._captured.recorded.controls, calling._captured.recorded.controls), step
+        assert torch.equal(command_a, command_b) and torch.equal(own.plan, calling.plan), step
+        real_a.step(command_a)
+        real_b.step(command_b)
+    assert own._captured._graph[0] == (None,) and calling._captured._graph[0][0] is not None
+
+
 def _m3p2i(episodes: int = 1):
     """A captured, fused push-pull M3P2I (push and pull with the task's costs-to-go) over ``episodes``
     middle-corner starts and their nominal real worlds."""

@@ -39,11 +39,15 @@ is not timed apart: its ``rollout`` column is the ``rollout() alone`` of the sam
 state check, the reset, the captured evaluation (the sampling, rollout, costs, finiteness test and sums together) and
 the captured update (the fused updates).
 
+With ``--split`` a last round (one thread) splits every captured row's iteration into the replays of its graphs
+(``wp.capture_launch``, timed) and everything around them (the Python and torch of ``command``: the reset, the
+checks, the noise bank's cursor and refill, the sums, the bookkeeping), each against the row's ``rollout() alone``.
+
 With ``--general-fused`` every fused controller also runs as a row of its own with stages 1 and 2 on the general
 path (its recorded evaluation switched off): the in-run reference of the recorded evaluation, at the same load.
 
 Usage: ``PYTHONPATH=. python benchmarks/mppi_iteration.py [--steps 150] [--rounds 3] [--phases] [--general-fused]
-[--pytorch-mppi]``.
+[--split] [--pytorch-mppi]``.
 """
 
 from __future__ import annotations
@@ -325,6 +329,61 @@ def pytorch_mppi_table(iterations: int) -> None:
         print(f"| {name} | {statistics.median(samples['cpu']):.3f} | {statistics.median(ratios):.2f}x |")
 
 
+def split_table(rows: list[Row], steps: int) -> None:
+    """The captured rows' iteration split into the captured graphs' replays and everything around them (Python and
+    torch), against ``rollout() alone``, one thread, in a round of their own (CPU time, medians)."""
+    import warp as wp
+
+    import aiflow.mppi.captured_iteration as captured_module
+
+    replays: list[float] = []
+    replay = wp.capture_launch
+
+    def timed(graph, *args, **kwargs):
+        began = time.thread_time()
+        replay(graph, *args, **kwargs)
+        replays.append(time.thread_time() - began)
+
+    print(f"\ncaptured iteration: graphs and what runs around them, one thread, {steps} steps, median CPU ms")
+    print("| controller | iteration | graphs | around the graphs (Python, torch) | rollout() alone | iteration / alone "
+          "| graphs / alone |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    captured_module.wp.capture_launch = timed  # the module's wp is warp itself: every replay is timed
+    try:
+        for row in rows:
+            if not getattr(row.controller, "capture", 0) or not row.name.endswith("fused"):
+                continue
+            if row.planner.threads != 1:
+                row.planner.set_threads(1)
+            row.controller.reset()
+            row.real.reset(row.start)
+            total, graphs, alone = [], [], []
+            for step in range(steps + 10):
+                replays.clear()
+                began = time.thread_time()
+                action = row.controller.command(row.real.state)
+                elapsed = time.thread_time() - began
+                spent = sum(replays)
+                recorded = row.controller._captured.recorded
+                controls = recorded.controls.view(-1, *recorded.controls.shape[2:]).clone()
+                began = time.thread_time()
+                row._rollout(controls)
+                alone_s = time.thread_time() - began
+                row.real.step(action)
+                if step >= 10 and spent > 0:
+                    total.append(elapsed)
+                    graphs.append(spent)
+                    alone.append(alone_s)
+            if not total:
+                continue
+            around = [t - g for t, g in zip(total, graphs, strict=True)]
+            iteration, graph, rest, base = (median_ms(v) for v in (total, graphs, around, alone))
+            print(f"| {row.name} | {iteration:.3f} | {graph:.3f} | {rest:.3f} | {base:.3f} | {iteration / base:.2f}x | "
+                  f"{graph / base:.2f}x |")  # fmt: skip
+    finally:
+        captured_module.wp.capture_launch = replay
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=150)
@@ -333,6 +392,8 @@ def main() -> None:
     parser.add_argument("--phases", action="store_true", help="also the stages of the fused rows (one thread)")
     parser.add_argument("--general-fused", action="store_true",
                         help="also every fused controller with stages 1 and 2 on the general path")  # fmt: skip
+    parser.add_argument("--split", action="store_true",
+                        help="also the captured rows split into graph replays and the rest (one thread)")  # fmt: skip
     parser.add_argument("--iterations", type=int, default=40, help="commands of the pytorch_mppi comparison")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -369,6 +430,8 @@ def main() -> None:
         print(f"M3P2I 2x250 / MPPI K=500 (push-pull, CPU, one thread){suffix}: {ratio:.3f}")
     if args.phases:
         phases_table(rows, args.steps)
+    if args.split:
+        split_table(rows, args.steps)
     if args.pytorch_mppi:
         pytorch_mppi_table(args.iterations)
     load_end = os.getloadavg()

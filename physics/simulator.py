@@ -201,7 +201,10 @@ class WarpSimulator(Simulator):
         sets each world)."""
         if isinstance(state, TensorDict) and not state.batch_size:
             # the control-rate case, one observed state with every entry in place: one cat, one finiteness sum
-            values = [state.get(name, None) for name, _ in self.state_layout]
+            try:  # TensorDict.__getitem__ is a third of .get(name, default)'s cost; a missing entry: the general path
+                values = [state[name] for name, _ in self.state_layout]
+            except KeyError:
+                values = [None] * len(self.state_layout)
             if all(v is not None and v.dtype == torch.float32 and v.shape == (size,) and v.device == self.torch_device
                    for v, (_, size) in zip(values, self.state_layout, strict=True)):  # fmt: skip
                 rows = torch.cat(values)
@@ -334,7 +337,7 @@ class WarpSimulator(Simulator):
         """Advance the worlds by one control step with ``control`` ``(m,)`` (one world) or ``(K, m)``, keep
         the result as the new state and return it with the step's contact forces (:class:`Step`)."""
         result = self.rollout(self.check_control(control)[:, None, :])
-        rows = torch.cat([result.states.get(name)[:, 0] for name, _ in self.state_layout], dim=-1)
+        rows = torch.cat([result.states[name][:, 0] for name, _ in self.state_layout], dim=-1)
         self._initial.copy_(rows)
         forces = result.contact_forces[:, 0]
         return Step(self.state, forces[0] if self.num_worlds == 1 else forces)

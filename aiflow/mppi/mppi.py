@@ -47,6 +47,12 @@ from physics.protocol import Simulator
 __all__ = ["MPPI", "control_cost", "discounted_costs", "shift_plan"]
 
 
+def _detached(value: torch.Tensor) -> torch.Tensor:
+    """``value`` outside the autograd graph: itself where it needs no gradient (the no-gradient path's buffers;
+    ``detach`` would make a new view of it every call), else ``value.detach()``."""
+    return value.detach() if value.requires_grad else value
+
+
 class MPPI(nn.Module):
     """MPPI controller over a torch-callable model or a batched physics simulator.
 
@@ -361,8 +367,8 @@ class MPPI(nn.Module):
     def _record_info(self, eta, beta, feasible, min_cost, costs, weights) -> None:
         """``info`` of the last iteration (all ``(B,)`` but costs and weights ``(B, K)``), and its history."""
         # a plain dict attribute, set past nn.Module's __setattr__ (about 10 us of type checks per call)
-        info = {"eta": eta.detach(), "beta": beta.detach(), "feasible": feasible, "min_cost": min_cost,
-                "costs": costs.detach(), "weights": weights.detach()}  # fmt: skip
+        info = {"eta": _detached(eta), "beta": _detached(beta), "feasible": feasible, "min_cost": min_cost,
+                "costs": _detached(costs), "weights": _detached(weights)}  # fmt: skip
         self.__dict__["info"] = info
         if self.record:  # copies: the fused update's outputs are views that its next call overwrites
             self.history.append({key: self.info[key].clone() for key in ("eta", "beta", "min_cost", "feasible")})
@@ -473,7 +479,7 @@ class MPPI(nn.Module):
         simulator = recorded.simulator
         try:
             if state.batch_size:  # one state per problem, for its K samples
-                values = [state.get(name) for name, _ in simulator.state_layout]
+                values = [state[name] for name, _ in simulator.state_layout]
                 simulator.reset_rows(torch.cat([v.to(device=simulator.torch_device, dtype=torch.float32)
                                                 for v in values], dim=-1))  # fmt: skip
             else:

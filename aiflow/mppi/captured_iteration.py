@@ -104,113 +104,85 @@ from physics.planar_push import PlanarPush
 from physics.replay import scoped_capture
 from physics.simulator import WarpSimulator
 
-__all__ = ["CapturedIteration", "capture_available", "sample_kernel", "sample_worlds_kernel"]
+__all__ = ["CapturedIteration", "SampleInputs", "capture_available", "sample_kernel", "sample_worlds_kernel"]
+
+
+@wp.struct
+class SampleInputs:
+    """What the sampling kernels read and write: the noise bank ``(n, B, K, T m)`` and the index of the call's slice
+    in it (a one-entry array), the plan and best sample ``(B, T m)``, the noise scales ``(B,)``, the bounds ``(T m,)``,
+    the flags (0 / 1) of the special samples, of the scaled noise and of each bound, and the controls ``V`` ``(B, K,
+    T m)`` they write."""
+
+    noise: wp.array4d(dtype=wp.float32)
+    cursor: wp.array(dtype=wp.int32)
+    plan: wp.array2d(dtype=wp.float32)
+    best: wp.array2d(dtype=wp.float32)
+    noise_scale: wp.array(dtype=wp.float32)
+    u_min: wp.array(dtype=wp.float32)
+    u_max: wp.array(dtype=wp.float32)
+    zero_noise_sample: int
+    best_sample: int
+    null_sample: int
+    scaled: int
+    lower: int
+    upper: int
+    controls: wp.array3d(dtype=wp.float32)
 
 
 @wp.func
-def sample_row(
-    b: int,
-    k: int,
-    noise: wp.array4d(dtype=wp.float32),
-    cursor: wp.array(dtype=wp.int32),
-    plan: wp.array2d(dtype=wp.float32),
-    best: wp.array2d(dtype=wp.float32),
-    noise_scale: wp.array(dtype=wp.float32),
-    u_min: wp.array(dtype=wp.float32),
-    u_max: wp.array(dtype=wp.float32),
-    zero_noise_sample: int,
-    best_sample: int,
-    null_sample: int,
-    scaled: int,
-    lower: int,
-    upper: int,
-    controls: wp.array3d(dtype=wp.float32),
-):
-    """Row k of problem b of ``V`` ``(B, K, T m)``: ``V[b, k] = clip(U_b + s_b E[cursor[0], b, k], u_min, u_max)``
-    from the noise bank ``(n, B, K, T m)``, the plan and best sample ``(B, T m)``, the scales ``(B,)`` and the bounds
-    ``(T m,)``, or the special sample of index k (the zero-noise sample ``U_b``, the best sample, the null input, in
-    the order of :func:`aiflow.mppi.stages.sample_controls`, each of them clipped too)."""
-    call = cursor[0]
+def sample_row(s: SampleInputs, b: int, k: int):
+    """Row k of problem b of ``V``: ``V[b, k] = clip(U_b + s_b E[cursor[0], b, k], u_min, u_max)``, or the special
+    sample of index k (the zero-noise sample ``U_b``, the best sample, the null input, in the order of
+    :func:`aiflow.mppi.stages.sample_controls`, each of them clipped too)."""
+    call = s.cursor[0]
     special = int(-1)  # noqa: UP018 (Warp dynamic variables)
     index = int(0)  # noqa: UP018
-    if zero_noise_sample != 0:
+    if s.zero_noise_sample != 0:
         if k == index:
             special = 0
         index += 1
-    if best_sample != 0:
+    if s.best_sample != 0:
         if k == index:
             special = 1
         index += 1
-    if null_sample != 0:
+    if s.null_sample != 0:
         if k == index:
             special = 2
-    for d in range(controls.shape[2]):
+    for d in range(s.controls.shape[2]):
         value = float(0.0)  # noqa: UP018
         if special == 0:
-            value = plan[b, d]
+            value = s.plan[b, d]
         elif special == 1:
-            value = best[b, d]
+            value = s.best[b, d]
         elif special == -1:
-            epsilon = noise[call, b, k, d]
-            if scaled != 0:
-                epsilon = epsilon * noise_scale[b]
-            value = epsilon + plan[b, d]
-        if lower != 0:
-            value = wp.max(value, u_min[d])
-        if upper != 0:
-            value = wp.min(value, u_max[d])
-        controls[b, k, d] = value
+            epsilon = s.noise[call, b, k, d]
+            if s.scaled != 0:
+                epsilon = epsilon * s.noise_scale[b]
+            value = epsilon + s.plan[b, d]
+        if s.lower != 0:
+            value = wp.max(value, s.u_min[d])
+        if s.upper != 0:
+            value = wp.min(value, s.u_max[d])
+        s.controls[b, k, d] = value
 
 
 @wp.kernel(enable_backward=False)
-def sample_kernel(
-    noise: wp.array4d(dtype=wp.float32),
-    cursor: wp.array(dtype=wp.int32),
-    plan: wp.array2d(dtype=wp.float32),
-    best: wp.array2d(dtype=wp.float32),
-    noise_scale: wp.array(dtype=wp.float32),
-    u_min: wp.array(dtype=wp.float32),
-    u_max: wp.array(dtype=wp.float32),
-    zero_noise_sample: int,
-    best_sample: int,
-    null_sample: int,
-    scaled: int,
-    lower: int,
-    upper: int,
-    controls: wp.array3d(dtype=wp.float32),
-):
-    """Thread ``(b, k)``: row k of problem b of ``V`` ``(B, K, T m)`` (``sample_row``; module docstring)."""
+def sample_kernel(s: SampleInputs):
+    """Thread ``(b, k)``: row k of problem b of ``V`` (``sample_row``; module docstring)."""
     b, k = wp.tid()
-    sample_row(b, k, noise, cursor, plan, best, noise_scale, u_min, u_max, zero_noise_sample, best_sample,
-               null_sample, scaled, lower, upper, controls)  # fmt: skip
+    sample_row(s, b, k)
 
 
 @wp.kernel(enable_backward=False)
-def sample_worlds_kernel(
-    noise: wp.array4d(dtype=wp.float32),
-    cursor: wp.array(dtype=wp.int32),
-    plan: wp.array2d(dtype=wp.float32),
-    best: wp.array2d(dtype=wp.float32),
-    noise_scale: wp.array(dtype=wp.float32),
-    u_min: wp.array(dtype=wp.float32),
-    u_max: wp.array(dtype=wp.float32),
-    zero_noise_sample: int,
-    best_sample: int,
-    null_sample: int,
-    scaled: int,
-    lower: int,
-    upper: int,
-    first_world: int,
-    controls: wp.array3d(dtype=wp.float32),
-):
-    """Thread i: the row of world ``w = first_world + i`` (sample ``w mod K`` of problem ``w // K``, ``K =
-    controls.shape[1]``) by ``sample_row``, so that a launch over a chunk of worlds samples just their inputs (one
-    launch per rollout thread, before that thread rolls its chunk out)."""
+def sample_worlds_kernel(s: SampleInputs, first_world: int):
+    """Thread i: the row of world ``w = first_world + i`` (sample ``w mod K`` of problem ``w // K``), so that a launch
+    over a chunk of worlds samples just their inputs (one launch per rollout thread, before that thread rolls its
+    chunk out)."""
     w = first_world + wp.tid()
-    samples = controls.shape[1]
+    samples = s.controls.shape[1]
     b = w // samples
-    sample_row(b, w - b * samples, noise, cursor, plan, best, noise_scale, u_min, u_max, zero_noise_sample,
-               best_sample, null_sample, scaled, lower, upper, controls)  # fmt: skip
+    sample_row(s, b, w - b * samples)
 
 
 _AVAILABLE: list[bool] = []
@@ -573,14 +545,17 @@ class CapturedIteration:
             wp.launch(kernel, dim=dim, inputs=inputs, device=device)
             return inputs
 
-        sample_inputs = [wp.from_torch(x) for x in sample_arrays] + [int(flag) for flag in flags]
-        sample_out = wp.from_torch(controls.view(batch, samples, width))
+        sample_inputs = SampleInputs()
+        (sample_inputs.noise, sample_inputs.cursor, sample_inputs.plan, sample_inputs.best, sample_inputs.noise_scale,
+         sample_inputs.u_min, sample_inputs.u_max) = (wp.from_torch(x) for x in sample_arrays)  # fmt: skip
+        (sample_inputs.zero_noise_sample, sample_inputs.best_sample, sample_inputs.null_sample, sample_inputs.scaled,
+         sample_inputs.lower, sample_inputs.upper) = (int(flag) for flag in flags)  # fmt: skip
+        sample_inputs.controls = wp.from_torch(controls.view(batch, samples, width))
         graphs = [None]
         on_threads = team is not None and step_cost is not None and self.sample_on_threads
         if not on_threads:
             with scoped_capture() as capture:
-                wp.launch(sample_kernel, dim=(batch, samples), inputs=sample_inputs, outputs=[sample_out],
-                          device=device)  # fmt: skip
+                wp.launch(sample_kernel, dim=(batch, samples), inputs=[sample_inputs], device=device)
                 if team is None and step_cost is not None:  # the rollout scores its own steps
                     cost_arrays = [costed_rollout(slice(0, simulator.num_worlds)), step_cost]
                 elif team is None:
@@ -593,7 +568,7 @@ class CapturedIteration:
             # one recorded launch per rollout thread over its chunk of worlds (their sampling first, on_threads)
             prologue = None
             if on_threads:
-                prologue = (sample_worlds_kernel, [*sample_inputs, 0, sample_out], len(sample_inputs))
+                prologue = (sample_worlds_kernel, [sample_inputs, 0], 1)
             self._scored_round, launches = simulator.scored_rollout_round(*step_cost, controls_rows, recorded.states,
                                                                           recorded.contacts, cost_rows,
                                                                           prologue=prologue)  # fmt: skip
@@ -608,7 +583,8 @@ class CapturedIteration:
                                                              slice(start, stop)))  # fmt: skip
                 graphs.append(capture.graph)
         # the graphs read these arrays where they were at capture: keep them (and their Warp views) alive
-        self._graph = (tuple(graphs), (sample_arrays, rollout_inputs, cost_arrays, bounds, controls, controls_rows))
+        self._graph = (tuple(graphs), (sample_arrays, sample_inputs, rollout_inputs, cost_arrays, bounds, controls,
+                                       controls_rows))  # fmt: skip
         self._cost_tasks = [functools.partial(wp.capture_launch, graph) for graph in graphs[1:]]
         if team is not None and self._scored_round is None:
             self._cost_tasks += [_idle] * (team.threads - len(self._cost_tasks))

@@ -300,26 +300,26 @@ class WarpSimulator(Simulator):
         kernel, dim, inputs = launch
         first_world = len(inputs) - 5
         launches = [RecordedLaunch(kernel, dim, inputs, device=self.device) for _ in range(self.threads)]
-        chunks = [(launch, first_world) for launch in launches]
         runs = [launch.run for launch in launches]
+        per_thread = [[(launch, first_world)] for launch in launches]  # each thread's launches, first-world index
         if prologue is not None:
             pro_kernel, pro_inputs, pro_first = prologue
             before = [RecordedLaunch(pro_kernel, dim, pro_inputs, device=self.device) for _ in range(self.threads)]
-            chunks += [(launch, pro_first) for launch in before]
+            for own, launch in zip(per_thread, before, strict=True):
+                own.append((launch, pro_first))
             runs = [functools.partial(_in_turn, first.run, then.run) for first, then in zip(before, launches,
                                                                                            strict=True)]  # fmt: skip
-        threads = self.threads
 
         def run() -> None:
             start = 0
-            for i, size in enumerate(self.chunk_sizes):
-                for recorded, index in chunks[i::threads]:
+            for own, size in zip(per_thread, self.chunk_sizes, strict=True):
+                for recorded, index in own:
                     recorded.set_dim(size)
                     recorded.set_scalars(index, (start,))
                 start += size
             self.run_chunks(runs)
 
-        return run, (chunks, inputs, prologue)
+        return run, (per_thread, inputs, prologue)
 
     def rollout_costed_into(self, step_cost: wp.Function, parameters, controls: torch.Tensor, states: torch.Tensor,
                             contacts: torch.Tensor, costs: torch.Tensor) -> None:  # fmt: skip

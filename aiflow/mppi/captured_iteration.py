@@ -6,32 +6,30 @@ For B problems, K samples, horizon T, m inputs and a Warp simulator of ``B K`` w
 reset the worlds to the observed state; :meth:`CapturedIteration.run` for MPPI, :meth:`CapturedIteration.evaluate`
 then :meth:`CapturedIteration.update` for :class:`aiflow.mppi.m3p2i.M3P2I`):
 
-1. the evaluation graph: ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first
-   (the zero-noise sample ``U``, the previous best sample, the null input; ``sample_kernel``, ``E`` the call's slice
+1. the evaluation graph: ``V_k = clip(U + s_b E_k, u_min, u_max)`` ``(B, K, T, m)`` with the special samples first (the
+   zero-noise sample ``U``, the previous best sample, the null input; ``sample_worlds_kernel``, ``E`` the call's slice
    of a persistent noise bank, its index read from a one-entry device array); the rollout of ``V`` into the recorded
-   evaluation's buffers (the simulator's fused kernel, as :meth:`physics.simulator.WarpSimulator.rollout_into`
-   launches it); the cost's launches: the weighted push step costs ``c = sum_i w_i phi_i`` ``(B, K, T)``
+   evaluation's buffers (the simulator's fused kernel, as :meth:`physics.simulator.WarpSimulator.rollout_into` launches
+   it); the cost's launches: the weighted push step costs ``c = sum_i w_i phi_i`` ``(B, K, T)``
    (``aiflow.mppi.costs.push_kernel.push_cost_kernel``), or the push-pull step costs and, where a mode has one, the
-   terminal cost-to-go ``(B, K)`` (``push_pull_kernel`` and ``cost_to_go_kernel`` of
-   :mod:`aiflow.mppi.costs.push_pull`, one row of weights, obstacle, speed limit and cost-to-go per problem: the
-   modes of M3P2I in one launch each). With n rollout threads (:meth:`physics.simulator.WarpSimulator.set_threads`)
-   the sampling is a graph of its own, then the simulator's own threaded rollout runs (``rollout_into``: its
-   balanced chunks of worlds, one recorded launch per thread, as on the recorded path), then n cost graphs, one per
-   thread of the simulator's team, each over its n-th of the K samples of every problem (the same kernels on views
-   of those samples); a new thread count recaptures. Where the simulator offers a rollout that scores its own steps
-   (:meth:`physics.simulator.WarpSimulator.costed_rollout_launch`: the planar push) and the cost a step cost of that
-   signature (the weighted push cost's ``push_rollout_step_cost``, the push-pull costs'
-   ``push_pull_rollout_step_cost`` with the cost-to-go after the last step), the rollout and the cost's launches are
-   one launch (``fuse_step_costs``, default on): each world's thread writes ``c[b, k, t]`` after its step t from the
-   same ``wp.func`` terms and bound tables, so the step costs are those of the separate launches to the bit; with n
-   threads, two recorded launches per thread over its chunk of worlds, in one round of the team: the sampling of
-   just those worlds' inputs (``sample_worlds_kernel``, the same ``sample_row`` as ``sample_kernel``), then their
-   scored rollout (:meth:`physics.simulator.WarpSimulator.scored_rollout_round` with the sampling as its
-   prologue: the simulator's balanced chunks, which move without a recapture), so no stage before the update
-   runs on one thread alone. Measured at K = 500, T = 8 on
-   this CPU, the graph with the scored rollout takes what the rollout followed by the cost's launch takes (within
-   about 1 %: the costs' arithmetic stays, only their pass over the cached rollout goes); with two threads it saves
-   the second round of the team (5-10 % of the evaluation);
+   terminal cost-to-go ``(B, K)`` (``push_pull_kernel`` and ``cost_to_go_kernel`` of :mod:`aiflow.mppi.costs.push_pull`,
+   one row of weights, obstacle, speed limit and cost-to-go per problem: the modes of M3P2I in one launch each). With n
+   rollout threads (:meth:`physics.simulator.WarpSimulator.set_threads`) the sampling is a graph of its own, then the
+   simulator's own threaded rollout runs (``rollout_into``: its balanced chunks of worlds, one recorded launch per
+   thread, as on the recorded path), then n cost graphs, one per thread of the simulator's team, each over its n-th of
+   the K samples of every problem (the same kernels on views of those samples); a new thread count recaptures. Where the
+   simulator offers a rollout that scores its own steps (:meth:`physics.simulator.WarpSimulator.costed_rollout_launch`:
+   the planar push) and the cost a step cost of that signature (the weighted push cost's ``push_rollout_step_cost``, the
+   push-pull costs' ``push_pull_rollout_step_cost`` with the cost-to-go after the last step), the rollout and the cost's
+   launches are one launch (``fuse_step_costs``, default on): each world's thread writes ``c[b, k, t]`` after its step t
+   from the same ``wp.func`` terms and bound tables, so the step costs are those of the separate launches to the bit;
+   with n threads, two recorded launches per thread over its chunk of worlds, in one round of the team: the sampling of
+   just those worlds' inputs (``sample_worlds_kernel`` over the chunk), then their scored rollout
+   (:meth:`physics.simulator.WarpSimulator.scored_rollout_round` with the sampling as its prologue: the simulator's
+   balanced chunks, which move without a recapture), so no stage before the update runs on one thread alone. Measured at
+   K = 500, T = 8 on this CPU, the graph with the scored rollout takes what the rollout followed by the cost's launch
+   takes (within about 1 %: the costs' arithmetic stays, only their pass over the cached rollout goes); with two threads
+   it saves the second round of the team (5-10 % of the evaluation);
 2. torch, as :meth:`aiflow.mppi.recorded_evaluation.RecordedEvaluation.evaluate`: ``c = +inf`` in every world
    with a NaN or infinite state entry or contact force (one sum over the rollout's buffer), ``S = sum_t gamma^t
    c_t (+ gamma^T c_T)`` ``(B, K)``, and where finite step costs overflow their float32 sum, the float64 sum and the
@@ -104,7 +102,7 @@ from physics.planar_push import PlanarPush
 from physics.replay import scoped_capture
 from physics.simulator import WarpSimulator
 
-__all__ = ["CapturedIteration", "SampleInputs", "capture_available", "sample_kernel", "sample_worlds_kernel"]
+__all__ = ["CapturedIteration", "SampleInputs", "capture_available", "sample_worlds_kernel"]
 
 
 @wp.struct
@@ -168,17 +166,10 @@ def sample_row(s: SampleInputs, b: int, k: int):
 
 
 @wp.kernel(enable_backward=False)
-def sample_kernel(s: SampleInputs):
-    """Thread ``(b, k)``: row k of problem b of ``V`` (``sample_row``; module docstring)."""
-    b, k = wp.tid()
-    sample_row(s, b, k)
-
-
-@wp.kernel(enable_backward=False)
 def sample_worlds_kernel(s: SampleInputs, first_world: int):
-    """Thread i: the row of world ``w = first_world + i`` (sample ``w mod K`` of problem ``w // K``), so that a launch
-    over a chunk of worlds samples just their inputs (one launch per rollout thread, before that thread rolls its
-    chunk out)."""
+    """Thread i: the row of world ``w = first_world + i`` (sample ``w mod K`` of problem ``w // K``; module
+    docstring): a launch of ``B K`` threads from world 0 samples all of ``V``, one over a chunk of worlds just their
+    inputs (one launch per rollout thread, before that thread rolls its chunk out)."""
     w = first_world + wp.tid()
     samples = s.controls.shape[1]
     b = w // samples
@@ -555,7 +546,7 @@ class CapturedIteration:
         on_threads = team is not None and step_cost is not None and self.sample_on_threads
         if not on_threads:
             with scoped_capture() as capture:
-                wp.launch(sample_kernel, dim=(batch, samples), inputs=[sample_inputs], device=device)
+                wp.launch(sample_worlds_kernel, dim=batch * samples, inputs=[sample_inputs, 0], device=device)
                 if team is None and step_cost is not None:  # the rollout scores its own steps
                     cost_arrays = [costed_rollout(slice(0, simulator.num_worlds)), step_cost]
                 elif team is None:

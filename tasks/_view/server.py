@@ -191,8 +191,7 @@ class LiveView:
             self._build_gui(history)
             self._offer(adapter.snapshot(rollouts))
         except BaseException:
-            self.control.stop()
-            self.server.stop()
+            self.close()
             raise
 
     # ------------------------------------------------------------------ page

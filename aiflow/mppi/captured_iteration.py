@@ -451,6 +451,7 @@ class CapturedIteration:
         self._bank: torch.Tensor | None = None
         self._launches = None  # the cost's launches (_PushCostLaunch or _PushPullLaunches)
         self._key: tuple | None = None
+        self._quick: tuple | None = None  # (bounds, bank, team, flags, cost key) of the key: the trusted comparison
         self._graph = None  # (the evaluation graph, or the sampling and the per-thread cost graphs; what they read)
         self._cost_tasks: list = []  # the per-thread cost graphs' replays (several rollout threads)
         self._scored_round = None  # several threads, fused: one round of the scored rollout's per-thread launches
@@ -580,25 +581,35 @@ class CapturedIteration:
         if team is not None and self._scored_round is None:
             self._cost_tasks += [_idle] * (team.threads - len(self._cost_tasks))
 
-    def evaluate(self, controller) -> torch.Tensor | None:
+    def evaluate(self, controller, trusted: bool = False) -> torch.Tensor | None | bool:
         """Stages 1 and 2 of ``controller`` from the worlds' reset state (the evaluation graph, then the finiteness
         test and the sum over the horizon): the costs ``S`` ``(B, K)`` (this object's buffer, overwritten by the
         next call; the controls are ``recorded.controls``), or None where a float32 sum overflowed although the step
         and terminal costs are finite (the caller then updates from the costs summed in float64,
-        :meth:`float64_costs`)."""
+        :meth:`float64_costs`). ``trusted``: the controller's part of the key (its buffers, flags and sampler) is
+        known unchanged since the last call (:meth:`aiflow.mppi.mppi.MPPI._trusted_iteration`), so only the
+        cost's part, the bounds, the noise bank, the rollout threads and the fusion are compared; False (before
+        any side effect) where the cost no longer fits the graphs."""
         recorded = self.recorded
         batch, samples, _, _ = recorded.shape
         cost = controller.model.cost
         if self._launches is None or not self._launches.applies(cost):
+            if trusted:
+                return False
             self._launches = next(launches for launches in _COSTS if launches.applies(cost))()
         cost_key = self._launches.prepare(cost, recorded)
-        self._fused = self.fuse_step_costs and self._launches.fusable(cost, recorded)
+        fused = self._fused = self.fuse_step_costs and self._launches.fusable(cost, recorded)
         self._draw_noise(controller)
         bounds = controller.step_bounds()
-        key = self.key(controller, cost_key, bounds)
-        if not _same(key, self._key):
-            self._capture(controller, bounds)
-            self._key = key
+        quick = self._quick
+        team = recorded.simulator._team
+        if not (trusted and quick is not None and quick[0] is bounds and quick[1] is self._bank and quick[2] is team
+                and quick[3] == (fused, self.sample_on_threads) and _same(cost_key, quick[4])):  # fmt: skip
+            key = self.key(controller, cost_key, bounds)
+            if not _same(key, self._key):
+                self._capture(controller, bounds)
+                self._key = key
+            self._quick = (bounds, self._bank, team, (fused, self.sample_on_threads), cost_key)
         graphs, keep = self._graph
         if graphs[0] is not None:  # None: the rollout threads sample their own worlds (_capture)
             wp.capture_launch(graphs[0])
@@ -628,10 +639,20 @@ class CapturedIteration:
             return None
         return self.costs
 
-    def update(self, launches: tuple[tuple[BoundFusedUpdate, torch.Tensor, torch.Tensor], ...]) -> None:
+    def update(self, launches: tuple[tuple[BoundFusedUpdate, torch.Tensor, torch.Tensor], ...],
+               trusted: bool = False) -> None:  # fmt: skip
         """Run the update graph: the fused updates ``(bound update, costs (B', K'), controls (B', K', T, m))`` in
         order, each as its ``__call__`` would (persistent contiguous inputs; captured again when an update or an
-        input moved). Their outputs are the updates' :meth:`~aiflow.mppi.weighting.BoundFusedUpdate.outputs`."""
+        input moved). Their outputs are the updates' :meth:`~aiflow.mppi.weighting.BoundFusedUpdate.outputs`.
+        ``trusted``: the same updates of the same buffers as the last call (the control-rate path), not compared."""
+        if not (trusted and self._update is not None):
+            self._update_inputs(launches)
+        for bound, _, _ in launches:
+            bound.copy_bounds()
+        wp.capture_launch(self._update[0])
+
+    def _update_inputs(self, launches) -> None:
+        """Capture the update graph again where an update or an input moved (:meth:`update`)."""
         key = tuple(item for bound, costs, controls in launches
                     for item in (bound, costs.data_ptr(), tuple(costs.shape), controls.data_ptr(),
                                  tuple(controls.shape)))  # fmt: skip
@@ -640,19 +661,19 @@ class CapturedIteration:
                 for bound, costs, controls in launches:
                     bound.launch_into_capture(costs, controls)
             self._update, self._update_key = (capture.graph, launches), key
-        for bound, _, _ in launches:
-            bound.copy_bounds()
-        wp.capture_launch(self._update[0])
 
-    def run(self, controller) -> tuple[torch.Tensor, ...] | None:
+    def run(self, controller, trusted: bool = False) -> tuple[torch.Tensor, ...] | None | bool:
         """One MPPI iteration of ``controller`` from the worlds' reset state: the fused update's ``(U* (B, T, m),
         weights (B, K), eta (B,), rho (B,), feasible (B,))`` (views of the bound update's output, as its call returns
         them), the plan warm-started and beta and the best sample stored; None where a float32 sum overflowed
-        although the step costs are finite (:meth:`evaluate`)."""
-        bound_update = controller._plan_update(self.recorded.shape[1], warm_start=True)
-        if self.evaluate(controller) is None:
-            return None
-        self.update(((bound_update, self.costs, self.recorded.controls),))
+        although the step costs are finite, False where the cost no longer fits a ``trusted`` call
+        (:meth:`evaluate`). ``trusted``: the control-rate path; the controller's bound update is its last one."""
+        bound_update = controller._bound_update if trusted else controller._plan_update(self.recorded.shape[1],
+                                                                                         warm_start=True)  # fmt: skip
+        costs = self.evaluate(controller, trusted)
+        if costs is None or costs is False:
+            return costs
+        self.update(((bound_update, self.costs, self.recorded.controls),), trusted)
         return bound_update.outputs()
 
     def float64_costs(self) -> torch.Tensor:

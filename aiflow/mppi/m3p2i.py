@@ -201,6 +201,7 @@ class M3P2I(MPPI):
         return CostStack([cost for cost in costs for _ in range(episodes)])
 
     _launch_caches = (*MPPI._launch_caches, "_bound_blend", "_global_inputs")
+    _bound_buffers = (*MPPI._bound_buffers, "log_global_beta", "blend")
 
     def _global_bounds(self, num_modes: int):
         if self._global_bounds_given is not None:
@@ -336,17 +337,27 @@ class M3P2I(MPPI):
         blended plan are back-shifted; ``info`` holds per-mode ``eta``, ``beta`` ``(N E,)`` and the global
         ``global_beta``, ``global_eta``, ``mode_share`` ``(E, N)``."""
         state = self._stack_state(state)
-        recorded = self.recorded_evaluation(state)
-        if recorded is None:  # the recorded path tests the state in the simulator's reset
-            state = self._check_state(state)
+        trusted = self._trusted_iteration(state)  # the control-rate path (MPPI.command)
+        if trusted is None:
+            self.__dict__["_trusted"] = None
+            recorded = self.recorded_evaluation(state)
+            if recorded is None:  # the recorded path tests the state in the simulator's reset
+                state = self._check_state(state)
+        else:
+            recorded, captured = trusted
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         with torch.no_grad():
-            captured = None if recorded is None else self._captured_iteration(recorded)
+            if trusted is None:
+                captured = None if recorded is None else self._captured_iteration(recorded)
             if recorded is None:
                 controls = self.sample_controls()  # (N E, K, T, m)
                 costs = self.evaluate(state, controls)  # (N E, K)
             elif captured is not None:  # the same stages as the evaluation graph (a float32 overflow: float64 sums)
-                controls, costs = self._captured_evaluation(captured, recorded, state)
+                evaluated = self._captured_evaluation(captured, recorded, state, trusted is not None)
+                if evaluated is None:  # the cost no longer fits the graphs: every check again
+                    self.__dict__["_trusted"] = None
+                    return self.command(state)
+                controls, costs = evaluated
             else:  # the same stages as recorded launches (fused, one observed state)
                 controls, costs = self._evaluate_recorded(recorded, state)
             if not self._all_active():  # in place on the graph's costs, which its update reads
@@ -355,7 +366,7 @@ class M3P2I(MPPI):
                     inactive, math.inf)  # fmt: skip
             fused = self._fusable(costs, controls)
             if captured is not None and fused:  # both fused updates as one graph (the global search is fused)
-                blended, weights, eta, feasible = self._captured_updates(captured, costs, controls)
+                blended, weights, eta, feasible = self._captured_updates(captured, costs, controls, trusted is not None)
                 global_beta, warm = self.log_global_beta.exp(), self.alpha_u >= 1.0
             else:
                 blended, weights, eta, feasible, global_beta, warm = self._updates(controls, costs, fused)
@@ -367,6 +378,8 @@ class M3P2I(MPPI):
         self.info.update(global_beta=global_beta, global_eta=eta, global_feasible=feasible, mode_share=share)
         if self.record:
             self.history[-1].update(mode_share=share, global_eta=eta.clone(), global_beta=global_beta)
+        if captured is not None and trusted is None:
+            self._trust(recorded, captured, state)
         action = blended[:, 0]
         return action[0] if episodes == 1 else action
 
@@ -414,25 +427,28 @@ class M3P2I(MPPI):
             return None
         return super()._captured_iteration(recorded)
 
-    def _captured_evaluation(self, captured, recorded, state) -> tuple[torch.Tensor, torch.Tensor]:
+    def _captured_evaluation(self, captured, recorded, state, trusted: bool = False):
         """Reset to ``state`` and run the evaluation graph: ``(controls (N E, K, T, m), costs (N E, K))``, views of
         the recorded evaluation's and the graph's buffers (float64 costs where a float32 sum overflowed: the torch
-        stages follow)."""
+        stages follow); None where the cost no longer fits a ``trusted`` call (the control-rate path)."""
         self._reset_recorded(recorded, state)
-        costs = captured.evaluate(self)
+        costs = captured.evaluate(self, trusted)
+        if costs is False:
+            return None
         if self.model.last_rollout is not recorded.rollout:
             self.model.last_rollout = recorded.rollout
         return recorded.controls, captured.float64_costs() if costs is None else costs
 
-    def _captured_updates(self, captured, costs: torch.Tensor, controls: torch.Tensor):
+    def _captured_updates(self, captured, costs: torch.Tensor, controls: torch.Tensor, trusted: bool = False):
         """The per-mode fused update (warm-starting the per-mode plans) and the global blend's as one graph
         (:meth:`aiflow.mppi.captured_iteration.CapturedIteration.update`) on the graph's ``costs`` ``(N E, K)`` and
         the recorded ``controls`` ``(N E, K, T, m)``: ``(blended (E, T, m), global weights (E, N K), global eta
         (E,), global feasible (E,))``, the per-mode ``info`` recorded as :meth:`fused_step` does. With E > 1 the
-        mode-major rows of the blend are copied into persistent buffers first (with E = 1 they are views)."""
+        mode-major rows of the blend are copied into persistent buffers first (with E = 1 they are views).
+        ``trusted``: the control-rate path, the updates bound at the last call."""
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         horizon, m = controls.shape[2:]
-        mode_update = self._plan_update(samples, warm_start=True)
+        mode_update = self._bound_update if trusted else self._plan_update(samples, warm_start=True)
         if episodes == 1:
             global_costs = costs.view(1, modes * samples)
             global_controls = controls.view(1, modes * samples, horizon, m)
@@ -446,8 +462,8 @@ class M3P2I(MPPI):
             global_costs, global_controls = buffers
             global_costs.view(episodes, modes, samples).copy_(mode_major(costs, modes, episodes))
             global_controls.view(episodes, modes, samples, horizon, m).copy_(mode_major(controls, modes, episodes))
-        blend_update = self._global_update()
-        captured.update(((mode_update, costs, controls), (blend_update, global_costs, global_controls)))
+        blend_update = self._bound_blend if trusted else self._global_update()
+        captured.update(((mode_update, costs, controls), (blend_update, global_costs, global_controls)), trusted)
         _, weights, eta, rho, feasible = mode_update.outputs()
         self._record_info(eta, self.log_beta.exp(), feasible, rho, costs, weights)
         blended, global_weights, global_eta, _, global_feasible = blend_update.outputs()

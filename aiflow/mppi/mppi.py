@@ -238,7 +238,40 @@ class MPPI(nn.Module):
         self.history: list[dict[str, torch.Tensor]] = []
 
     #: attributes holding recorded Warp launches (ctypes pointers): dropped from copies, rebuilt on their next call
-    _launch_caches: tuple[str, ...] = ("_bound_update", "_captured")
+    _launch_caches: tuple[str, ...] = ("_bound_update", "_captured", "_trusted")
+    #: the buffers that the captured graphs bind, whose objects and addresses the control-rate path compares
+    _bound_buffers: tuple[str, ...] = ("plan", "best_sample", "noise_scale", "log_beta")
+
+    # ------------------------------------------------------------ the count of what was set (control-rate path)
+    def _revise(self) -> None:
+        self.__dict__["_revision"] = self.__dict__.get("_revision", 0) + 1
+
+    def __setattr__(self, name: str, value) -> None:
+        """nn.Module's attribute set, counted: :meth:`command`'s control-rate path trusts what its last full call
+        checked only while nothing was set, deleted, registered or converted (``.to``, ``.double``) since."""
+        super().__setattr__(name, value)
+        self._revise()
+
+    def __delattr__(self, name: str) -> None:
+        super().__delattr__(name)
+        self._revise()
+
+    def register_buffer(self, name: str, tensor: torch.Tensor | None, persistent: bool = True) -> None:
+        super().register_buffer(name, tensor, persistent)
+        self._revise()
+
+    def register_parameter(self, name: str, param: nn.Parameter | None) -> None:
+        super().register_parameter(name, param)
+        self._revise()
+
+    def add_module(self, name: str, module: nn.Module | None) -> None:
+        super().add_module(name, module)
+        self._revise()
+
+    def _apply(self, fn, recurse: bool = True):
+        result = super()._apply(fn, recurse)
+        self._revise()
+        return result
 
     def __getstate__(self) -> dict:
         """The state that ``copy.deepcopy`` and pickling take: everything but the recorded launches
@@ -510,11 +543,16 @@ class MPPI(nn.Module):
             self._captured = CapturedIteration(recorded)
         return self._captured
 
-    def _captured_step(self, captured: CapturedIteration, recorded: RecordedEvaluation, state: TensorDict):
+    def _captured_step(self, captured: CapturedIteration, recorded: RecordedEvaluation, state: TensorDict,
+                       trusted: bool = False):  # fmt: skip
         """Reset to ``state`` and run the captured iteration; returns ``U*`` ``(B, T, m)`` with the plan
-        warm-started (the torch stages from float64 costs where the float32 sum overflowed)."""
+        warm-started (the torch stages from float64 costs where the float32 sum overflowed). ``trusted``: the
+        control-rate path (:meth:`_trusted_iteration`); None where the cost no longer fits the graphs (before
+        anything but the reset ran: the caller takes the full path)."""
         self._reset_recorded(recorded, state)
-        outputs = captured.run(self)
+        outputs = captured.run(self, trusted)
+        if outputs is False:
+            return None
         if self.model.last_rollout is not recorded.rollout:
             self.model.last_rollout = recorded.rollout
         if outputs is None:
@@ -526,10 +564,64 @@ class MPPI(nn.Module):
         self._record_info(eta, self.log_beta.exp(), feasible, rho, captured.costs, weights)
         return optimal
 
+    def _trusted_iteration(self, state) -> tuple[RecordedEvaluation, CapturedIteration] | None:
+        """The recorded evaluation and captured graphs of the last full call of :meth:`command` where they still
+        serve ``state`` without checking the controller again (the control-rate path), else None: nothing was set
+        on the controller since (``_revision``), its model, cost, simulator, sampler and noise factor are the same
+        objects, its bound buffers the same objects at the same addresses, the simulator's rollout not replaced on
+        the instance, and ``state`` a TensorDict of batch ``()`` with as many entries as the simulator's state
+        layout. The cost's applicability and tables, the bounds, the noise bank and the rollout threads are still
+        compared every call (:meth:`aiflow.mppi.captured_iteration.CapturedIteration.evaluate` with ``trusted``),
+        and the simulator's reset tests every entry of the state."""
+        trusted = self.__dict__.get("_trusted")
+        if trusted is None or self.__dict__.get("_revision") != trusted[0] or type(state) is not TensorDict:
+            return None
+        _, model, cost, simulator, sampler, scale_tril, buffers, entries, recorded, captured = trusted
+        modules, own = self._modules, self._buffers
+        if (modules["model"] is not model or model._modules.get("cost") is not cost
+                or model.__dict__.get("simulator") is not simulator or "rollout_into" in simulator.__dict__
+                or modules["sampler"] is not sampler or sampler._buffers.get("scale_tril") is not scale_tril
+                or state.batch_size or len(state.keys()) != entries):  # fmt: skip
+            return None
+        for name, tensor, address in buffers:
+            current = own[name]
+            if current is not tensor or current.data_ptr() != address:
+                return None
+        return recorded, captured
+
+    def _trust(self, recorded: RecordedEvaluation, captured: CapturedIteration, state) -> None:
+        """Remember what the full call that just ran the captured graphs checked (:meth:`_trusted_iteration`)."""
+        model, sampler = self.model, self.sampler
+        simulator = model.__dict__.get("simulator")
+        if (type(state) is not TensorDict or state.batch_size or simulator is not recorded.simulator
+                or "scale_tril" not in sampler._buffers):  # fmt: skip
+            return
+        own = self._buffers
+        buffers = tuple((name, own[name], own[name].data_ptr()) for name in self._bound_buffers)
+        self.__dict__["_trusted"] = (self.__dict__.get("_revision"), model, model._modules.get("cost"), simulator,
+                                     sampler, sampler._buffers["scale_tril"], buffers, len(state.keys()), recorded,
+                                     captured)  # fmt: skip
+
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """Optimise from the observed ``state`` and return the first input ``u*_0``: ``(m,)`` if B = 1 else
         ``(B, m)``; the plan is warm-started by shifting. With ``fused`` stages 1 and 2 run on persistent buffers
-        where they can (:meth:`recorded_evaluation`), then stages 3 and 4 as one launch (:meth:`fused_step`)."""
+        where they can (:meth:`recorded_evaluation`), then stages 3 and 4 as one launch (:meth:`fused_step`).
+        Where the iteration ran as captured graphs and nothing changed since (:meth:`_trusted_iteration`), the
+        call replays them without checking the controller's settings again (the same commands)."""
+        trusted = self._trusted_iteration(state)
+        optimal = None
+        if trusted is not None:
+            with torch.no_grad():
+                optimal = self._captured_step(trusted[1], trusted[0], state, trusted=True)
+        if optimal is None:
+            optimal = self._full_command(state)
+        # a convex combination of clipped samples (or the previous plan): inside the bounds up to rounding
+        action = self._clip(optimal[:, 0])
+        return action[0] if self.batch == 1 else action
+
+    def _full_command(self, state) -> torch.Tensor:
+        """:meth:`command`'s iteration with every check: ``U*`` ``(B, T, m)``, the plan warm-started."""
+        self.__dict__["_trusted"] = None
         recorded = self.recorded_evaluation(state)
         if recorded is None:  # the recorded path tests the state in the simulator's reset
             state = self._check_state(state)
@@ -539,6 +631,7 @@ class MPPI(nn.Module):
                 self.plan.copy_(shift_plan(optimal))
             elif (captured := self._captured_iteration(recorded)) is not None:
                 optimal = self._captured_step(captured, recorded, state)
+                self._trust(recorded, captured, state)
             else:
                 controls, costs = self._evaluate_recorded(recorded, state)
                 if self._fusable(costs, controls):  # the launch also warm-starts the plan
@@ -546,6 +639,4 @@ class MPPI(nn.Module):
                 else:  # float64 costs (an overflowing float32 sum): the torch stages
                     optimal = self.update(controls, costs, *self.weigh(costs))
                     self.plan.copy_(shift_plan(optimal))
-        # a convex combination of clipped samples (or the previous plan): inside the bounds up to rounding
-        action = self._clip(optimal[:, 0])
-        return action[0] if self.batch == 1 else action
+        return optimal

@@ -200,7 +200,7 @@ class M3P2I(MPPI):
             return CostStack([stack(costs, episodes)] * (len(modes) * episodes))
         return CostStack([cost for cost in costs for _ in range(episodes)])
 
-    _launch_caches = (*MPPI._launch_caches, "_bound_blend", "_global_inputs")
+    _launch_caches = (*MPPI._launch_caches, "_bound_blend", "_global_inputs", "_global_views")
     _bound_buffers = (*MPPI._bound_buffers, "log_global_beta", "blend")
 
     def _global_bounds(self, num_modes: int):
@@ -380,8 +380,7 @@ class M3P2I(MPPI):
             self.history[-1].update(mode_share=share, global_eta=eta.clone(), global_beta=global_beta)
         if captured is not None and trusted is None:
             self._trust(recorded, captured, state)
-        action = blended[:, 0]
-        return action[0] if episodes == 1 else action
+        return blended[0, 0] if episodes == 1 else blended[:, 0]
 
     def _updates(self, controls: torch.Tensor, costs: torch.Tensor, fused: bool) -> tuple:
         """The per-mode updates (the plans warm-started) and the global blend over all N K samples of each episode,
@@ -449,9 +448,12 @@ class M3P2I(MPPI):
         modes, episodes, samples = self.num_modes, self.episodes, self.num_samples
         horizon, m = controls.shape[2:]
         mode_update = self._bound_update if trusted else self._plan_update(samples, warm_start=True)
-        if episodes == 1:
-            global_costs = costs.view(1, modes * samples)
-            global_controls = controls.view(1, modes * samples, horizon, m)
+        if episodes == 1:  # views of the graphs' persistent buffers, made once
+            views = self.__dict__.get("_global_views")
+            if views is None or views[0] is not costs or views[1] is not controls:
+                views = self.__dict__["_global_views"] = (costs, controls, costs.view(1, modes * samples),
+                                                          controls.view(1, modes * samples, horizon, m))  # fmt: skip
+            global_costs, global_controls = views[2], views[3]
         else:
             buffers = self._global_inputs
             if buffers is None or buffers[1].shape != (episodes, modes * samples, horizon, m):

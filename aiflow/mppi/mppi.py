@@ -616,8 +616,7 @@ class MPPI(nn.Module):
         if optimal is None:
             optimal = self._full_command(state)
         # a convex combination of clipped samples (or the previous plan): inside the bounds up to rounding
-        action = self._clip(optimal[:, 0])
-        return action[0] if self.batch == 1 else action
+        return self._clip(optimal[0, 0] if self.batch == 1 else optimal[:, 0])
 
     def _full_command(self, state) -> torch.Tensor:
         """:meth:`command`'s iteration with every check: ``U*`` ``(B, T, m)``, the plan warm-started."""

@@ -35,7 +35,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import warp as wp
@@ -135,6 +135,15 @@ class CostToGo:
             raise ValueError(f"wall_bound: expected > 0 (inf: no walls), got {self.wall_bound!r}")
         if not (math.isnan(self.reach_side) or self.reach_side in (-1.0, 1.0)):
             raise ValueError(f"reach_side: expected -1, +1 or nan (the skill's own side), got {self.reach_side!r}")
+
+    def __hash__(self) -> int:
+        """The hash of the fields, computed once (the instance is frozen): the kernels' tables are cached by these
+        objects and looked up at every control step."""
+        cached = self.__dict__.get("_hash")
+        if cached is None:
+            cached = hash(tuple(getattr(self, f.name) for f in fields(self)))
+            object.__setattr__(self, "_hash", cached)
+        return cached
 
     def terminal(self, rollout: Rollout, goal: torch.Tensor) -> torch.Tensor:
         """``C_T`` ``(B, K)`` of a rollout ``(B, K, T)`` (the per-row evaluation of a stack, with one row of

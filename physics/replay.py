@@ -49,23 +49,26 @@ _ARRAY_DESCRIPTOR = None
 
 
 def array_descriptor(tensor: torch.Tensor):
-    """Warp array descriptor (``array_t``) of a float32 tensor (any strides), without ``wp.from_torch``'s gradient
-    handling (replayed launches are forward only); it holds no reference to ``tensor``."""
+    """Warp array descriptor (``array_t``) of a tensor (any strides, byte strides from its element size), without
+    ``wp.from_torch``'s gradient handling (replayed launches are forward only); it holds no reference to
+    ``tensor``."""
     global _ARRAY_DESCRIPTOR
     if _ARRAY_DESCRIPTOR is None:  # the descriptor class of Warp's public return_ctype path
         _ARRAY_DESCRIPTOR = type(wp.from_torch(torch.zeros(1), return_ctype=True))
-    strides = [4 * s for s in tensor.stride()]
+    size = tensor.element_size()
+    strides = [size * s for s in tensor.stride()]
     return _ARRAY_DESCRIPTOR(tensor.data_ptr(), 0, tensor.dim(), tensor.shape, strides)
 
 
-#: descriptors by (address, shape, strides): a descriptor is fully defined by these, so a cached one is valid for
-#: any tensor that has them (persistent buffers, such as a controller's plan, hit every call)
+#: descriptors by (address, shape, strides, element size): a descriptor is fully defined by these, so a cached one
+#: is valid for any tensor that has them (persistent buffers, such as a controller's plan, hit every call)
 _DESCRIPTORS: dict[tuple, object] = {}
 
 
 def cached_descriptor(tensor: torch.Tensor):
-    """:func:`array_descriptor` of ``tensor``, cached by its address, shape and strides (at most 512 kept)."""
-    key = (tensor.data_ptr(), tensor.shape, tensor.stride())
+    """:func:`array_descriptor` of ``tensor``, cached by its address, shape, strides and element size (at most 512
+    kept)."""
+    key = (tensor.data_ptr(), tensor.shape, tensor.stride(), tensor.element_size())
     found = _DESCRIPTORS.get(key)
     if found is None:
         if len(_DESCRIPTORS) > 512:

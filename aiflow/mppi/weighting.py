@@ -80,13 +80,14 @@ def weighting_kernel(
     shift: int,
     out: wp.array2d(dtype=wp.float32),
     shifted_plan: wp.array2d(dtype=wp.float32),
+    feasible: wp.array(dtype=wp.bool),
 ):
     """One thread per problem b: costs ``(B, K)``, controls ``(B, K, T m)``, fallback ``(B, T m)``, eta bounds
     ``(B,)``. Updates ``best`` ``(B, T m)`` (the shifted best sample) and ``log_beta`` ``(B,)`` in place where the
     problem is feasible, and writes row b of ``out`` ``(B, K + T m + 3)``: the weights ``[0, K)``, ``U*``
-    ``[K, K + T m)``, then eta, rho and feasibility (1 / 0) (module docstring); with ``shift`` also the warm start
-    ``[U*_1, ..., U*_{T-1}, U*_{T-1}]`` into ``shifted_plan`` ``(B, T m)`` (which may be ``fallback``: it is read
-    before)."""
+    ``[K, K + T m)``, then eta, rho and feasibility (1 / 0) (module docstring), the feasibility also as the bool
+    ``feasible[b]``; with ``shift`` also the warm start ``[U*_1, ..., U*_{T-1}, U*_{T-1}]`` into ``shifted_plan``
+    ``(B, T m)`` (which may be ``fallback``: it is read before)."""
     b = wp.tid()
     samples = costs.shape[1]
     width_tm = controls.shape[2]
@@ -108,6 +109,7 @@ def weighting_kernel(
         out[b, stats_at] = 0.0
         out[b, stats_at + 1] = rho
         out[b, stats_at + 2] = 0.0
+        feasible[b] = False
         if shift != 0:
             _shift_into(out, b, plan_at, width_tm, control_dim, shifted_plan)
         return
@@ -165,6 +167,7 @@ def weighting_kernel(
     out[b, stats_at] = eta
     out[b, stats_at + 1] = rho
     out[b, stats_at + 2] = 1.0
+    feasible[b] = True
     if shift != 0:
         _shift_into(out, b, plan_at, width_tm, control_dim, shifted_plan)
 
@@ -197,11 +200,12 @@ def _search_scalars(adapt: bool, points, iterations, bracket, beta_min, beta_max
     return (int(adapt), int(points), int(iterations), float(bracket), _log(beta_min), _log(beta_max), m)
 
 
-def _split(out: torch.Tensor, samples: int, horizon: int, m: int):
-    """The kernel's output rows ``(B, K + T m + 3)`` as ``(U* (B, T, m), weights, eta, rho, feasible)`` views."""
+def _split(out: torch.Tensor, feasible: torch.Tensor, samples: int, horizon: int, m: int):
+    """The kernel's output rows ``(B, K + T m + 3)`` and its feasibility ``(B,)`` bool as ``(U* (B, T, m), weights,
+    eta, rho, feasible)``, views of them."""
     weights, optimal, stats = out.split((samples, horizon * m, 3), dim=1)  # one op for the views
-    eta, rho, feasible = stats.unbind(1)
-    return optimal.view(out.shape[0], horizon, m), weights, eta, rho, feasible > 0.5
+    eta, rho, _ = stats.unbind(1)
+    return optimal.view(out.shape[0], horizon, m), weights, eta, rho, feasible
 
 
 def fused_update(
@@ -236,8 +240,8 @@ def fused_update(
 
     Returns
     -------
-    ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,) (inf if infeasible), feasible (B,) bool)``, views of one
-    buffer; no gradient flows (use the torch stages for that).
+    ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,) (inf if infeasible), feasible (B,) bool)``, views of the
+    launch's two output buffers; no gradient flows (use the torch stages for that).
     """
     if costs.ndim != 2 or controls.ndim != 4 or controls.shape[:2] != costs.shape:
         raise ValueError(f"costs (B, K) and controls (B, K, T, m): got {tuple(costs.shape)}, {tuple(controls.shape)}")
@@ -264,6 +268,7 @@ def fused_update(
         raise ValueError("best and log_beta: expected contiguous tensors (they are updated in place)")
     eta_min, eta_max = (_bound(v, batch, device) for v in (eta_bounds if adapt else (1.0, 1.0)))
     out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=device)
+    feasible = torch.empty(batch, dtype=torch.bool, device=device)
     # descriptors hold no autograd state: the tensors need no detach (no gradient flows out of this launch)
     arrays = (costs, controls.reshape(batch, samples, width), fallback.reshape(batch, width), best.view(batch, width),
               log_beta, eta_min, eta_max)  # fmt: skip
@@ -272,14 +277,16 @@ def fused_update(
         wp.init()  # no-op once Warp is initialised
         wp_device = str(wp.device_from_torch(device))
         inputs = [wp.from_torch(x.detach()) for x in arrays] + [*scalars, 0]
-        outputs = [wp.from_torch(out), wp.from_torch(arrays[2])]  # no shift: the plan argument is never written
+        # no shift: the plan argument is never written
+        outputs = [wp.from_torch(out), wp.from_torch(arrays[2]), wp.from_torch(feasible)]
         launch = _RECORDED[device] = RecordedLaunch(weighting_kernel, batch, inputs, outputs, wp_device)
     launch.set_dim(batch)
     launch.set_arrays(0, [cached_descriptor(value) for value in arrays])
     launch.set_scalars(len(arrays), scalars)
-    launch.set_arrays(len(arrays) + len(scalars) + 1, [array_descriptor(out), cached_descriptor(arrays[2])])
+    launch.set_arrays(len(arrays) + len(scalars) + 1, [array_descriptor(out), cached_descriptor(arrays[2]),
+                                                       array_descriptor(feasible)])  # fmt: skip
     launch.run(device)
-    return _split(out, samples, horizon, m)
+    return _split(out, feasible, samples, horizon, m)
 
 
 class BoundFusedUpdate:
@@ -349,16 +356,18 @@ class BoundFusedUpdate:
         costs = torch.zeros(batch, samples, dtype=torch.float32, device=device)
         controls = torch.zeros(batch, samples, self._width, dtype=torch.float32, device=device)
         out = torch.empty(batch, samples + self._width + 3, dtype=torch.float32, device=device)
+        feasible = torch.empty(batch, dtype=torch.bool, device=device)
         bound = (fallback.view(batch, self._width), best.view(batch, self._width), log_beta, self._eta[0],
                  self._eta[1])  # fmt: skip
         wp.init()
         shifted = bound[0] if shift_into is None else shift_into.view(batch, self._width)
         inputs = [wp.from_torch(x) for x in (costs, controls, *bound)] + [*scalars, int(shift_into is not None)]
-        self._launch = RecordedLaunch(weighting_kernel, batch, inputs, [wp.from_torch(out), wp.from_torch(shifted)],
-                                      str(wp.device_from_torch(device)))  # fmt: skip
+        outputs = [wp.from_torch(out), wp.from_torch(shifted), wp.from_torch(feasible)]
+        self._launch = RecordedLaunch(weighting_kernel, batch, inputs, outputs, str(wp.device_from_torch(device)))
         self._keep = (*bound, shifted)  # the bound views stay alive with the launch
         self._scalars = (*scalars, int(shift_into is not None))
-        self._out, self._views = out, _split(out, samples, horizon, m)
+        self._out, self._feasible = out, feasible
+        self._views = _split(out, feasible, samples, horizon, m)
         self._set = (None, None)  # (address, strides) of the costs and the controls the launch reads
 
     @classmethod
@@ -396,8 +405,8 @@ class BoundFusedUpdate:
         fallback, best, log_beta, eta_min, eta_max, shifted = self._keep
         arrays = (costs, controls.view(batch, samples, self._width), fallback, best, log_beta, eta_min, eta_max)
         wp.launch(weighting_kernel, dim=batch, inputs=[wp.from_torch(x) for x in arrays] + list(self._scalars),
-                  outputs=[wp.from_torch(self._out), wp.from_torch(shifted)], device=str(wp.device_from_torch(
-                      self.device)))  # fmt: skip
+                  outputs=[wp.from_torch(self._out), wp.from_torch(shifted), wp.from_torch(self._feasible)],
+                  device=str(wp.device_from_torch(self.device)))  # fmt: skip
 
     def copy_bounds(self) -> None:
         """Copy tensor eta bounds into the launch's bound rows (in-place edits of the caller's bounds count); a
@@ -409,14 +418,13 @@ class BoundFusedUpdate:
 
     def outputs(self):
         """The views of the last launch's output: ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,), feasible (B,)
-        bool)`` (``feasible`` a fresh tensor)."""
-        optimal, weights, eta, rho, _ = self._views
-        return optimal, weights, eta, rho, self._out[:, -1] > 0.5
+        bool)``, all overwritten by the next call."""
+        return self._views
 
     def __call__(self, costs: torch.Tensor, controls: torch.Tensor):
         """:func:`fused_update` of float32 ``costs`` ``(B, K)`` and ``controls`` ``(B, K, T, m)`` (any strides)
         with the bound tensors: ``(U* (B, T, m), weights (B, K), eta (B,), rho (B,), feasible (B,) bool)``, views
-        of the bound output (the next call overwrites them); ``feasible`` is a fresh tensor."""
+        of the bound output (the next call overwrites them)."""
         batch, samples, horizon, m = self.shape
         if not (costs.shape == (batch, samples) and controls.shape == self.shape
                 and costs.dtype == controls.dtype == torch.float32):  # fmt: skip

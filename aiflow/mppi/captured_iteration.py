@@ -60,7 +60,11 @@ What the graphs bind is compared every call (:meth:`CapturedIteration.key`, and 
 addresses for the update graph): the recorded evaluation, the plan, best-sample and noise-scale buffers, the tiled
 bounds, the special samples, the sampler and its bank's shape, the rollout threads, the cost module (for M3P2I its
 stack of modes), its push model or push-pull module and scalars, the bound parameter tables, and the fused updates;
-a change recaptures (new bounds, another K or T, new modes, another thread count). New goals (``set_goal``), weights
+a change recaptures (new bounds, another K or T, new modes, another thread count). On the controller's
+control-rate path (``MPPI._trusted_iteration``: nothing set on the controller since its last
+full call, the same model, cost, simulator, sampler and bound buffers) the controller's part of the key is known
+unchanged: only the cost's part, the bounds, the bank, the rollout threads and the fusion flags are compared, and the
+update graph's inputs are not. New goals (``set_goal``), weights
 edited in place or replaced, and the push-pull costs' obstacle rows (set every step by the task) are copied into the
 bound tables instead: a recapture costs about 1.7 ms (K = 500, T = 8), a controller whose goal moves every call
 would pay it every call. M3P2I with a global temperature search that is not fused (``adaptation="multiplicative"``
@@ -587,7 +591,7 @@ class CapturedIteration:
         next call; the controls are ``recorded.controls``), or None where a float32 sum overflowed although the step
         and terminal costs are finite (the caller then updates from the costs summed in float64,
         :meth:`float64_costs`). ``trusted``: the controller's part of the key (its buffers, flags and sampler) is
-        known unchanged since the last call (:meth:`aiflow.mppi.mppi.MPPI._trusted_iteration`), so only the
+        known unchanged since the last call (``MPPI._trusted_iteration``), so only the
         cost's part, the bounds, the noise bank, the rollout threads and the fusion are compared; False (before
         any side effect) where the cost no longer fits the graphs."""
         recorded = self.recorded

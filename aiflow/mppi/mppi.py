@@ -547,7 +547,7 @@ class MPPI(nn.Module):
                        trusted: bool = False):  # fmt: skip
         """Reset to ``state`` and run the captured iteration; returns ``U*`` ``(B, T, m)`` with the plan
         warm-started (the torch stages from float64 costs where the float32 sum overflowed). ``trusted``: the
-        control-rate path (:meth:`_trusted_iteration`); None where the cost no longer fits the graphs (before
+        control-rate path (``_trusted_iteration``); None where the cost no longer fits the graphs (before
         anything but the reset ran: the caller takes the full path)."""
         self._reset_recorded(recorded, state)
         outputs = captured.run(self, trusted)
@@ -590,7 +590,7 @@ class MPPI(nn.Module):
         return recorded, captured
 
     def _trust(self, recorded: RecordedEvaluation, captured: CapturedIteration, state) -> None:
-        """Remember what the full call that just ran the captured graphs checked (:meth:`_trusted_iteration`)."""
+        """Remember what the full call that just ran the captured graphs checked (``_trusted_iteration``)."""
         model, sampler = self.model, self.sampler
         simulator = model.__dict__.get("simulator")
         if (type(state) is not TensorDict or state.batch_size or simulator is not recorded.simulator
@@ -606,7 +606,7 @@ class MPPI(nn.Module):
         """Optimise from the observed ``state`` and return the first input ``u*_0``: ``(m,)`` if B = 1 else
         ``(B, m)``; the plan is warm-started by shifting. With ``fused`` stages 1 and 2 run on persistent buffers
         where they can (:meth:`recorded_evaluation`), then stages 3 and 4 as one launch (:meth:`fused_step`).
-        Where the iteration ran as captured graphs and nothing changed since (:meth:`_trusted_iteration`), the
+        Where the iteration ran as captured graphs and nothing changed since (``_trusted_iteration``), the
         call replays them without checking the controller's settings again (the same commands)."""
         trusted = self._trusted_iteration(state)
         optimal = None

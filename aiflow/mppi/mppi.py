@@ -241,6 +241,9 @@ class MPPI(nn.Module):
     _launch_caches: tuple[str, ...] = ("_bound_update", "_captured", "_trusted")
     #: the buffers that the captured graphs bind, whose objects and addresses the control-rate path compares
     _bound_buffers: tuple[str, ...] = ("plan", "best_sample", "noise_scale", "log_beta")
+    #: :meth:`command` replays the captured graphs without the full checks while nothing changed (the control-rate
+    #: path, ``_trusted_iteration``); False: every call checks everything (the same commands; for timing and tests)
+    control_rate_path: bool = True
 
     # ------------------------------------------------------------ the count of what was set (control-rate path)
     def _revise(self) -> None:
@@ -574,7 +577,8 @@ class MPPI(nn.Module):
         compared every call (:meth:`aiflow.mppi.captured_iteration.CapturedIteration.evaluate` with ``trusted``),
         and the simulator's reset tests every entry of the state."""
         trusted = self.__dict__.get("_trusted")
-        if trusted is None or self.__dict__.get("_revision") != trusted[0] or type(state) is not TensorDict:
+        if (trusted is None or self.__dict__.get("_revision") != trusted[0] or type(state) is not TensorDict
+                or not self.control_rate_path):  # fmt: skip
             return None
         _, model, cost, simulator, sampler, scale_tril, buffers, entries, recorded, captured = trusted
         modules, own = self._modules, self._buffers

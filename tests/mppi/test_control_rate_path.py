@@ -20,8 +20,8 @@ from aiflow.mppi.m3p2i import M3P2I
 
 
 def _untrusted(controller):
-    """The twin's every call takes the full path (an instance attribute: set before its first call)."""
-    controller._trusted_iteration = lambda state: None
+    """The twin's every call takes the full path (``control_rate_path`` off)."""
+    controller.control_rate_path = False
     return controller
 
 
@@ -78,6 +78,19 @@ def test_the_control_rate_path_skips_the_full_checks_and_gives_the_same_commands
     fast = pair[0][0]
     assert fast._trusted_iteration(pair[0][1].state) is not None
     assert full_calls.count("MPPI") == 1 + 20  # the fast controller's first call, the twin's every call
+
+
+def test_the_control_rate_path_switched_off_checks_every_call(full_calls):
+    pair = _omni_pair()
+    _step_both(pair, 3)
+    fast = pair[0][0]
+    fast.control_rate_path = False
+    calls = full_calls.count("MPPI")
+    _step_both(pair, 2)
+    assert full_calls.count("MPPI") == calls + 4  # both controllers' every call
+    fast.control_rate_path = True
+    _step_both(pair, 3)
+    assert full_calls.count("MPPI") == calls + 4 + 1 + 3  # the fast one trusts again after one full call
 
 
 def test_m3p2i_on_the_control_rate_path_gives_the_same_commands(full_calls):

@@ -19,19 +19,15 @@ Usage: ``PYTHONPATH=. python benchmarks/control_rate_path.py [--steps 150] [--ro
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import torch
-import warp as wp
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mppi_iteration import omni_push_row, push_pull_rows  # noqa: E402
+from mppi_iteration import FUSED_ROWS, side_by_side_arguments  # noqa: E402
 
 
 def _command(row) -> float:
@@ -43,22 +39,12 @@ def _command(row) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--rounds", type=int, default=3)
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    print(f"torch {torch.__version__}, warp {wp.config.version}, load average at start {os.getloadavg()}")
-    builders = {
-        "omni-push MPPI K=500": lambda: omni_push_row(True),
-        "push-pull MPPI K=500": lambda: next(row for row in push_pull_rows(True) if "MPPI K=500" in row.name),
-        "push-pull M3P2I 2x250": lambda: next(row for row in push_pull_rows(True) if "M3P2I" in row.name),
-    }
+    args = side_by_side_arguments(__doc__.splitlines()[0])
     print(f"\n{args.rounds} rounds x {args.steps} steps, T=8, one rollout thread, CPU ms per command")
     print("| controller | control-rate path (median / mean) | full checks (median / mean) | full / control-rate "
           "(per step, median) |")  # fmt: skip
     print("|---|---|---|---|")
-    for name, build in builders.items():
+    for name, build in FUSED_ROWS.items():
         rows = [build(), build()]
         rows[1].controller.control_rate_path = False
         times: list[list[float]] = [[], []]

@@ -290,6 +290,28 @@ def push_pull_rows(fused: bool) -> list[Row]:
     return rows
 
 
+#: builders of the fused, captured rows by name (the controllers that the side-by-side scripts time call by call)
+FUSED_ROWS = {
+    "omni-push MPPI K=500": lambda: omni_push_row(True),
+    "push-pull MPPI K=500": lambda: next(row for row in push_pull_rows(True) if "MPPI K=500" in row.name),
+    "push-pull M3P2I 2x250": lambda: next(row for row in push_pull_rows(True) if "M3P2I" in row.name),
+}
+
+
+def side_by_side_arguments(description: str) -> argparse.Namespace:
+    """``--steps`` and ``--rounds`` of a script that times copies of a controller call by call, one torch thread;
+    prints the engine versions and the load average."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--rounds", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    import warp as wp
+
+    print(f"torch {torch.__version__}, warp {wp.config.version}, load average at start {os.getloadavg()}")
+    return args
+
+
 def general_stages(row: Row) -> Row:
     """``row`` with its controller's stages 1 and 2 on the general path (its recorded evaluation switched off)."""
     row.controller.recorded_evaluation = lambda state: None

@@ -18,18 +18,15 @@ Usage: ``PYTHONPATH=. python benchmarks/thread_sampling.py [--steps 150] [--roun
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mppi_iteration import omni_push_row, push_pull_rows  # noqa: E402
+from mppi_iteration import FUSED_ROWS, side_by_side_arguments  # noqa: E402
 
 from aiflow.mppi.captured_iteration import CapturedIteration  # noqa: E402
 
@@ -58,16 +55,8 @@ def _command(row, sample_on_threads: bool):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--rounds", type=int, default=3)
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    print(f"torch {torch.__version__}, load average at start {os.getloadavg()}")
-    builders = {
-        "omni-push MPPI K=500": lambda: omni_push_row(True),
-        "push-pull M3P2I 2x250": lambda: next(row for row in push_pull_rows(True) if "M3P2I" in row.name),
-    }
+    args = side_by_side_arguments(__doc__.splitlines()[0])
+    builders = {name: FUSED_ROWS[name] for name in ("omni-push MPPI K=500", "push-pull M3P2I 2x250")}
     print(f"\n{args.rounds} rounds x {args.steps} steps, T=8, wall-clock ms per command (median)")
     print(
         "| controller | 1 thread | 2 threads, own sampling | 2 threads, sampling on the caller | speed-up, own "

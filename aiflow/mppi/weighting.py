@@ -84,10 +84,10 @@ def weighting_kernel(
 ):
     """One thread per problem b: costs ``(B, K)``, controls ``(B, K, T m)``, fallback ``(B, T m)``, eta bounds
     ``(B,)``. Updates ``best`` ``(B, T m)`` (the shifted best sample) and ``log_beta`` ``(B,)`` in place where the
-    problem is feasible, and writes row b of ``out`` ``(B, K + T m + 3)``: the weights ``[0, K)``, ``U*``
-    ``[K, K + T m)``, then eta, rho and feasibility (1 / 0) (module docstring), the feasibility also as the bool
-    ``feasible[b]``; with ``shift`` also the warm start ``[U*_1, ..., U*_{T-1}, U*_{T-1}]`` into ``shifted_plan``
-    ``(B, T m)`` (which may be ``fallback``: it is read before)."""
+    problem is feasible, and writes row b of ``out`` ``(B, K + T m + 2)``: the weights ``[0, K)``, ``U*``
+    ``[K, K + T m)``, then eta and rho (module docstring), and the feasibility as the bool ``feasible[b]``; with
+    ``shift`` also the warm start ``[U*_1, ..., U*_{T-1}, U*_{T-1}]`` into ``shifted_plan`` ``(B, T m)`` (which may
+    be ``fallback``: it is read before)."""
     b = wp.tid()
     samples = costs.shape[1]
     width_tm = controls.shape[2]
@@ -108,7 +108,6 @@ def weighting_kernel(
             out[b, plan_at + d] = fallback[b, d]
         out[b, stats_at] = 0.0
         out[b, stats_at + 1] = rho
-        out[b, stats_at + 2] = 0.0
         feasible[b] = False
         if shift != 0:
             _shift_into(out, b, plan_at, width_tm, control_dim, shifted_plan)
@@ -166,7 +165,6 @@ def weighting_kernel(
     log_beta[b] = wp.log(beta)
     out[b, stats_at] = eta
     out[b, stats_at + 1] = rho
-    out[b, stats_at + 2] = 1.0
     feasible[b] = True
     if shift != 0:
         _shift_into(out, b, plan_at, width_tm, control_dim, shifted_plan)
@@ -201,10 +199,10 @@ def _search_scalars(adapt: bool, points, iterations, bracket, beta_min, beta_max
 
 
 def _split(out: torch.Tensor, feasible: torch.Tensor, samples: int, horizon: int, m: int):
-    """The kernel's output rows ``(B, K + T m + 3)`` and its feasibility ``(B,)`` bool as ``(U* (B, T, m), weights,
+    """The kernel's output rows ``(B, K + T m + 2)`` and its feasibility ``(B,)`` bool as ``(U* (B, T, m), weights,
     eta, rho, feasible)``, views of them."""
-    weights, optimal, stats = out.split((samples, horizon * m, 3), dim=1)  # one op for the views
-    eta, rho, _ = stats.unbind(1)
+    weights, optimal, stats = out.split((samples, horizon * m, 2), dim=1)  # one op for the views
+    eta, rho = stats.unbind(1)
     return optimal.view(out.shape[0], horizon, m), weights, eta, rho, feasible
 
 
@@ -267,7 +265,7 @@ def fused_update(
     if not (best.is_contiguous() and log_beta.is_contiguous()):
         raise ValueError("best and log_beta: expected contiguous tensors (they are updated in place)")
     eta_min, eta_max = (_bound(v, batch, device) for v in (eta_bounds if adapt else (1.0, 1.0)))
-    out = torch.empty(batch, samples + width + 3, dtype=torch.float32, device=device)
+    out = torch.empty(batch, samples + width + 2, dtype=torch.float32, device=device)
     feasible = torch.empty(batch, dtype=torch.bool, device=device)
     # descriptors hold no autograd state: the tensors need no detach (no gradient flows out of this launch)
     arrays = (costs, controls.reshape(batch, samples, width), fallback.reshape(batch, width), best.view(batch, width),
@@ -355,7 +353,7 @@ class BoundFusedUpdate:
             self._eta = torch.tensor([[float(v)] * batch for v in values], dtype=torch.float32, device=device)
         costs = torch.zeros(batch, samples, dtype=torch.float32, device=device)
         controls = torch.zeros(batch, samples, self._width, dtype=torch.float32, device=device)
-        out = torch.empty(batch, samples + self._width + 3, dtype=torch.float32, device=device)
+        out = torch.empty(batch, samples + self._width + 2, dtype=torch.float32, device=device)
         feasible = torch.empty(batch, dtype=torch.bool, device=device)
         bound = (fallback.view(batch, self._width), best.view(batch, self._width), log_beta, self._eta[0],
                  self._eta[1])  # fmt: skip

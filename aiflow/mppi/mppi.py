@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -51,6 +52,23 @@ def _detached(value: torch.Tensor) -> torch.Tensor:
     """``value`` outside the autograd graph: itself where it needs no gradient (the no-gradient path's buffers;
     ``detach`` would make a new view of it every call), else ``value.detach()``."""
     return value.detach() if value.requires_grad else value
+
+
+class _Trust(NamedTuple):
+    """What the last full call of :meth:`MPPI.command` that ran the captured graphs checked (``MPPI._trust``):
+    the controller's revision, the objects it held, its bound buffers ``(name, tensor, address)``, the state's
+    entry count, and the recorded evaluation and graphs that serve the control-rate path."""
+
+    revision: int | None
+    model: nn.Module
+    cost: nn.Module | None
+    simulator: object
+    sampler: nn.Module
+    scale_tril: torch.Tensor
+    buffers: tuple
+    entries: int
+    recorded: RecordedEvaluation
+    captured: CapturedIteration
 
 
 class MPPI(nn.Module):
@@ -577,7 +595,7 @@ class MPPI(nn.Module):
         compared every call (:meth:`aiflow.mppi.captured_iteration.CapturedIteration.evaluate` with ``trusted``),
         and the simulator's reset tests every entry of the state."""
         trusted = self.__dict__.get("_trusted")
-        if (trusted is None or self.__dict__.get("_revision") != trusted[0] or type(state) is not TensorDict
+        if (trusted is None or self.__dict__.get("_revision") != trusted.revision or type(state) is not TensorDict
                 or not self.control_rate_path):  # fmt: skip
             return None
         _, model, cost, simulator, sampler, scale_tril, buffers, entries, recorded, captured = trusted
@@ -602,9 +620,9 @@ class MPPI(nn.Module):
             return
         own = self._buffers
         buffers = tuple((name, own[name], own[name].data_ptr()) for name in self._bound_buffers)
-        self.__dict__["_trusted"] = (self.__dict__.get("_revision"), model, model._modules.get("cost"), simulator,
-                                     sampler, sampler._buffers["scale_tril"], buffers, len(state.keys()), recorded,
-                                     captured)  # fmt: skip
+        self.__dict__["_trusted"] = _Trust(self.__dict__.get("_revision"), model, model._modules.get("cost"), simulator,
+                                           sampler, sampler._buffers["scale_tril"], buffers, len(state.keys()),
+                                           recorded, captured)  # fmt: skip
 
     def command(self, state: torch.Tensor | TensorDict) -> torch.Tensor:
         """Optimise from the observed ``state`` and return the first input ``u*_0``: ``(m,)`` if B = 1 else

@@ -61,6 +61,7 @@ import types
 from pathlib import Path
 
 import torch
+import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -306,8 +307,6 @@ def side_by_side_arguments(description: str) -> argparse.Namespace:
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    import warp as wp
-
     print(f"torch {torch.__version__}, warp {wp.config.version}, load average at start {os.getloadavg()}")
     return args
 
@@ -354,8 +353,6 @@ def pytorch_mppi_table(iterations: int) -> None:
 def split_table(rows: list[Row], steps: int) -> None:
     """The captured rows' iteration split into the captured graphs' replays and everything around them (Python and
     torch), against ``rollout() alone``, one thread, in a round of their own (CPU time, medians)."""
-    import warp as wp
-
     import aiflow.mppi.captured_iteration as captured_module
 
     replays: list[float] = []
